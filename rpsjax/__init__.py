@@ -1,0 +1,43 @@
+"""rpsjax: batched, differentiable kinematics of the 3-RPS parallel manipulator.
+
+Importing rpsjax turns on JAX's float64 mode (``jax_enable_x64``), since the solver's
+tolerances are meant for float64. To work in float32 anyway, turn it off again after the
+import; rpsjax then warns once and scales its tolerances to float32.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .geometry import FIELDS, Geometry, case2_errors, paper_case2, with_errors  # noqa: E402
+from .kinematics import (  # noqa: E402
+    joint_displacement,
+    leg_joints,
+    loop_residual,
+    platform_rotation,
+    spherical_joints,
+)
+from .lm import MESSAGES, Status  # noqa: E402
+from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
+
+__all__ = [
+    "FIELDS",
+    "Geometry",
+    "MESSAGES",
+    "Solution",
+    "Status",
+    "case2_errors",
+    "fds",
+    "fds_start_pose",
+    "ids",
+    "ids_ideal",
+    "joint_displacement",
+    "leg_joints",
+    "loop_residual",
+    "paper_case2",
+    "platform_rotation",
+    "spherical_joints",
+    "with_errors",
+]
+
+__version__ = "0.1.0"

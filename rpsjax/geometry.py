@@ -1,0 +1,174 @@
+"""The manipulator's architecture: per-branch parameters as one batchable pytree."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: The eight per-branch fields, in the order the paper's Table 1 lists them.
+FIELDS = ("r_b", "r_p", "alpha", "beta", "zeta", "kappa", "gamma", "dq")
+
+#: Fields in metres; the others are radians.
+LENGTH_FIELDS = ("r_b", "r_p", "dq")
+
+#: Nominal branch angles of the paper's manipulator (rad).
+NOMINAL_ANGLES = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Per-branch parameters of the extended 3-RPS model (paper Table 1).
+
+    Every field has shape ``(..., 3)``: one entry per branch, with any leading batch
+    shape (one geometry per Monte Carlo sample, say). Lengths in metres, angles in
+    radians.
+
+    Attributes:
+      r_b: radius of B_i (revolute/prismatic intersection) in {O}.
+      r_p: radius of the spherical joint centre A_i in {O'}.
+      alpha: angle of A_i in {O'}.
+      beta: angle of B_i in {O}.
+      zeta: revolute axis rotated about b_i (out of the X-Y plane).
+      kappa: revolute axis rotated about the local Y (out of perpendicularity with b_i).
+      gamma: prismatic axis out of perpendicularity with the revolute axis.
+      dq: prismatic joint offset; the leg length is ``q + dq``.
+    """
+
+    r_b: Any
+    r_p: Any
+    alpha: Any
+    beta: Any
+    zeta: Any
+    kappa: Any
+    gamma: Any
+    dq: Any
+
+    @classmethod
+    def nominal(cls, r_b: float = 1.0, r_p: float = 0.5, **errors) -> "Geometry":
+        """The ideal manipulator (branches at 0/120/240 deg, all errors zero).
+
+        ``errors`` sets any field outright, e.g. ``Geometry.nominal(zeta=[0, 0, 0.01])``.
+        """
+        values = _nominal_values(r_b, r_p)
+        for name, value in errors.items():
+            if name not in FIELDS:
+                raise ValueError(f"unknown Geometry field {name!r}; expected one of {FIELDS}")
+            values[name] = value
+        return cls(**{k: _as_branch_array(k, v) for k, v in values.items()})
+
+    @classmethod
+    def from_dict(cls, data: dict, r_b: float = 1.0, r_p: float = 0.5) -> "Geometry":
+        """Build from a mapping of field -> 3 numbers (or a scalar, broadcast).
+
+        A missing field takes its nominal value; an unknown key is a ValueError.
+        """
+        unknown = sorted(set(data) - set(FIELDS))
+        if unknown:
+            raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)}")
+        return cls.nominal(r_b=r_b, r_p=r_p, **data)
+
+    @classmethod
+    def from_json(cls, path) -> "Geometry":
+        """Read a JSON file holding the eight fields, SI units (metres, radians)."""
+        with open(path) as f:
+            try:
+                data = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object with keys from {list(FIELDS)}")
+        try:
+            return cls.from_dict(data)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+
+    def to_dict(self) -> dict:
+        """Field -> nested lists (JSON-ready)."""
+        return {k: np.asarray(getattr(self, k)).tolist() for k in FIELDS}
+
+    def to_json(self, path) -> None:
+        """Write the eight fields to a JSON file (SI units)."""
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f, indent=2)
+            f.write("\n")
+
+    @property
+    def batch_shape(self) -> tuple:
+        """The broadcast leading shape of the fields (``()`` for one manipulator)."""
+        return jnp.broadcast_shapes(*(jnp.shape(getattr(self, k))[:-1] for k in FIELDS))
+
+    def replace(self, **fields) -> "Geometry":
+        """A copy with some fields replaced."""
+        return dataclasses.replace(self, **fields)
+
+
+def _nominal_values(r_b: float, r_p: float) -> dict:
+    return dict(
+        r_b=[r_b] * 3,
+        r_p=[r_p] * 3,
+        alpha=list(NOMINAL_ANGLES),
+        beta=list(NOMINAL_ANGLES),
+        zeta=[0.0] * 3,
+        kappa=[0.0] * 3,
+        gamma=[0.0] * 3,
+        dq=[0.0] * 3,
+    )
+
+
+def _as_branch_array(name: str, value) -> jax.Array:
+    """Convert one field to an array of shape (..., 3); a scalar broadcasts."""
+    try:
+        arr = np.asarray(value, dtype=float) if not isinstance(value, jax.Array) else value
+    except (TypeError, ValueError):
+        raise ValueError(f"Geometry field {name!r} must be numbers, got {value!r}") from None
+    if arr.ndim == 0:
+        arr = np.broadcast_to(arr, (3,)) if isinstance(arr, np.ndarray) else jnp.broadcast_to(arr, (3,))
+    if arr.shape[-1] != 3:
+        raise ValueError(f"Geometry field {name!r} must have shape (..., 3), got {arr.shape}")
+    return jnp.asarray(arr)
+
+
+def with_errors(geometry: Geometry, **deltas) -> Geometry:
+    """Add error deltas to fields (paper eqs. 6-9: ``r_b + d r_b``, ``beta + d beta``, ...).
+
+    Example: ``with_errors(Geometry.nominal(), beta=[0, 0.01, 0])``.
+    """
+    new = {}
+    for name, delta in deltas.items():
+        if name not in FIELDS:
+            raise ValueError(f"unknown Geometry field {name!r}; expected one of {FIELDS}")
+        new[name] = getattr(geometry, name) + jnp.asarray(delta)
+    return geometry.replace(**new)
+
+
+# The paper's Case 2 error set (Fig. 5b): angles in degrees, lengths in millimetres.
+# Branch 1's d alpha, d beta, d r_p, d r_b are N/A in the paper (zero here).
+_CASE2_TABLE = {
+    "zeta": (-1.97, 1.37, 1.06),
+    "kappa": (-1.49, -1.05, -0.6),
+    "gamma": (-1.58, 1.00, 1.68),
+    "alpha": (0.0, 1.29, 1.47),
+    "beta": (0.0, 0.78, 0.86),
+    "r_p": (0.0, 0.9, -0.6),
+    "r_b": (0.0, -1.2, -0.9),
+}
+
+
+def case2_errors() -> dict:
+    """The paper's Case 2 error set as SI deltas (rad, m), keyed by Geometry field."""
+    return {
+        k: [v * (1e-3 if k in LENGTH_FIELDS else math.pi / 180.0) for v in vals]
+        for k, vals in _CASE2_TABLE.items()
+    }
+
+
+def paper_case2() -> Geometry:
+    """The nominal manipulator with the paper's Case 2 error set applied."""
+    return with_errors(Geometry.nominal(), **case2_errors())

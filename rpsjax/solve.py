@@ -1,0 +1,306 @@
+"""The displacement problems: ideal IDS (closed form), extended IDS and FDS (batched LM).
+
+Both numerical solves return a :class:`Solution` and are differentiable by the implicit
+function theorem: the derivative of the solution ``u`` of ``F(u, p) = 0`` is
+``du = -(dF/du)^-1 dF/dp dp``, with the square 9x9 ``dF/du`` at the solution.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import kinematics as kin
+from .geometry import FIELDS, Geometry
+from .lm import Status, least_squares
+
+DEFAULT_MAX_STEPS = 100
+
+
+class Solution(NamedTuple):
+    """Result of a displacement solve, batch shape ``...``.
+
+    Attributes:
+      pose: ``(..., 6)`` ``(x, y, z, psi, theta, phi)``, metres and radians.
+      q: ``(..., 3)`` prismatic joint variables (m); the leg length is ``q + dq``.
+      lam: ``(..., 3)`` revolute joint variables (rad).
+      status: ``(...)`` int32 :class:`Status` code; 0 is converged.
+      converged: ``(...)`` bool, ``status == 0``.
+      residual: ``(...)`` max abs of the 9 loop equations at the returned point (m).
+      iterations: ``(...)`` int32 LM trial steps taken.
+    """
+
+    pose: jax.Array
+    q: jax.Array
+    lam: jax.Array
+    status: jax.Array
+    converged: jax.Array
+    residual: jax.Array
+    iterations: jax.Array
+
+
+# ---------------------------------------------------------------------------- packing
+# IDS unknowns u = (x, y, phi, q1, q2, q3, lam1, lam2, lam3), known k = (z, psi, theta).
+# FDS unknowns u = (x, y, z, psi, theta, phi, lam1, lam2, lam3), known k = (q1, q2, q3).
+
+
+def _ids_unpack(u, k):
+    pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
+    return pose, u[..., 3:6], u[..., 6:9]
+
+
+def _ids_pack(pose, q, lam):
+    return jnp.concatenate([pose[..., 0:2], pose[..., 5:6], q, lam], -1)
+
+
+def _fds_unpack(u, k):
+    return u[..., 0:6], k, u[..., 6:9]
+
+
+def _fds_pack(pose, q, lam):
+    return jnp.concatenate([pose, lam], -1)
+
+
+_PROBLEMS = {"ids": (_ids_unpack, _ids_pack), "fds": (_fds_unpack, _fds_pack)}
+
+
+def _residual(kind, u, k, geometry):
+    pose, q, lam = _PROBLEMS[kind][0](u, k)
+    return kin.loop_residual(pose, q, lam, geometry)
+
+
+def _lane_residual(kind, u, args):
+    k, constants = args
+    pose, q, lam = _PROBLEMS[kind][0](u, k)
+    return kin.loop_residual_from_constants(pose, q, lam, constants)
+
+
+# ---------------------------------------------------------------------------- start points
+
+
+def fds_start_pose(q, geometry: Geometry):
+    """Working-mode start pose for the FDS from leg lengths alone, ``(..., 3) -> (..., 6)``.
+
+    As the paper does, first estimate ``(z, psi, theta)``: each ideal leg's joint sits at
+    height ``h_i = sqrt((q_i + dq_i)^2 - (r_b_i - r_p_i)^2)`` above ``r_p_i (cos alpha_i, sin alpha_i)``; the plane
+    through the three points gives the platform normal, hence ``psi`` and ``theta``, and its
+    height gives ``z``. The closed-form ideal IDS then supplies ``x, y, phi``.
+    """
+    g = geometry
+    length = q + g.dq
+    h = jnp.sqrt(jnp.maximum(length**2 - (g.r_b - g.r_p) ** 2, 0.0))
+    pts = jnp.stack(jnp.broadcast_arrays(g.r_p * jnp.cos(g.alpha), g.r_p * jnp.sin(g.alpha), h), -1)
+    normal = jnp.cross(pts[..., 1, :] - pts[..., 0, :], pts[..., 2, :] - pts[..., 0, :])
+    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = jnp.where(normal[..., 2:3] < 0, -normal, normal)
+    psi = -jnp.arcsin(jnp.clip(normal[..., 1], -1.0, 1.0))
+    theta = jnp.arctan2(normal[..., 0], normal[..., 2])
+    # Platform centre height: mean of the joint heights less their offsets T a'_i (phi ~ 0).
+    t = kin.platform_rotation(psi, theta, jnp.zeros_like(psi))
+    offset_z = jnp.sum(t[..., None, 2, :] * kin.platform_points(g), -1)
+    z = jnp.mean(h - offset_z, -1)
+    return kin.ideal_pose(jnp.stack([z, psi, theta], -1), g)
+
+
+def _start_unknowns(kind, known, geometry, start):
+    """Start point ``u0`` for a flat batch: from the user's pose or the default estimates."""
+    if start is None:
+        pose = kin.ideal_pose(known, geometry) if kind == "ids" else fds_start_pose(known, geometry)
+    else:
+        pose = start
+        if kind == "ids":  # the task variables are given: keep them
+            pose = pose.at[..., 2:5].set(known)
+    q, lam = kin.leg_variables(pose, geometry)
+    if kind == "fds":
+        q = known
+    return _PROBLEMS[kind][1](pose, q, lam)
+
+
+# ---------------------------------------------------------------------------- the solve
+
+
+def default_atol(known, geometry, kind, dtype):
+    """Residual tolerance (m) per problem: 16 ulps of the manipulator's size."""
+    eps = jnp.finfo(dtype).eps
+    scale = jnp.maximum(jnp.max(jnp.abs(geometry.r_b), -1), jnp.max(jnp.abs(geometry.r_p), -1))
+    if kind == "fds":
+        scale = jnp.maximum(scale, jnp.max(jnp.abs(known), -1))
+    else:
+        scale = jnp.maximum(scale, jnp.abs(known[..., 0]))
+    return 16 * eps * jnp.maximum(scale, 1.0)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
+def _solve_flat(kind, known, geometry, u0, max_steps):
+    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), u0 (B, 9)."""
+    constants = kin.loop_constants(geometry)
+    reference = jax.eval_shape(kin.loop_constants, Geometry.nominal())
+    axes = jax.tree_util.tree_map(lambda c, ref: 0 if c.ndim > ref.ndim else None, constants, reference)
+    atol = default_atol(known, geometry, kind, u0.dtype)
+    fun = functools.partial(_lane_residual, kind)
+    res = least_squares(fun, u0, (known, constants), (0, axes), atol=atol, max_steps=max_steps)
+    return res.u, res.status, res.steps, jnp.max(jnp.abs(res.r), -1), res.jac
+
+
+@_solve_flat.defjvp
+def _solve_flat_jvp(kind, max_steps, primals, tangents):
+    known, geometry, u0 = primals
+    dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
+    u, status, steps, resid, jac = _solve_flat(kind, known, geometry, u0, max_steps)
+    ok = status == Status.CONVERGED
+    # dF/dp . dp at the solution, one jvp over the whole batch.
+    _, rhs = jax.jvp(lambda k, g: _residual(kind, u, k, g), (known, geometry), (dknown, dgeometry))
+    # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
+    eye = jnp.eye(u.shape[-1], dtype=u.dtype)
+    jac_safe = jnp.where(ok[:, None, None], jac, eye)
+    rhs_safe = jnp.where(ok[:, None], rhs, 0.0)
+    du = -jnp.linalg.solve(jac_safe, rhs_safe[..., None])[..., 0]
+    zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
+    return (u, status, steps, resid, jac), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(jac))
+
+
+# ---------------------------------------------------------------------------- public API
+
+
+def _check_x64(dtype):
+    if dtype != jnp.float64:
+        _warn_low_precision(str(dtype))
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_low_precision(dtype_name):
+    warnings.warn(
+        f"rpsjax is solving in {dtype_name}: tolerances follow that dtype's precision "
+        "(about 1e-4 m in float32, not 1e-13 m). Enable float64 with "
+        "jax.config.update('jax_enable_x64', True) before any computation.",
+        stacklevel=4,
+    )
+
+
+def _prepare(name, x, geometry, start, start_name="start"):
+    """Validate and broadcast inputs; returns flat arrays and the batch shape."""
+    if not isinstance(geometry, Geometry):
+        raise ValueError(f"geometry must be an rpsjax.Geometry, got {type(geometry).__name__}")
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    if x.ndim < 1 or x.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3), got {x.shape}")
+    dtype = x.dtype
+    leaves = {}
+    for f in FIELDS:
+        v = jnp.asarray(getattr(geometry, f))
+        if v.ndim < 1 or v.shape[-1] != 3:
+            raise ValueError(f"geometry.{f} must have shape (..., 3), got {v.shape}")
+        leaves[f] = v.astype(dtype)
+    shapes = [x.shape[:-1]] + [v.shape[:-1] for v in leaves.values()]
+    try:
+        batch_shape = np.broadcast_shapes(*shapes)
+    except ValueError:
+        detail = ", ".join(f"geometry.{f}: {v.shape}" for f, v in leaves.items())
+        raise ValueError(f"batch shapes do not broadcast: {name}: {x.shape}, {detail}") from None
+    size = math.prod(batch_shape)
+    flat_x = jnp.broadcast_to(x, batch_shape + (3,)).reshape(size, 3)
+    flat_g = Geometry(
+        **{
+            f: (v if v.ndim == 1 else jnp.broadcast_to(v, batch_shape + (3,)).reshape(size, 3))
+            for f, v in leaves.items()
+        }
+    )
+    flat_start = None
+    if start is not None:
+        if isinstance(start, Solution):
+            start = start.pose
+        start = jnp.asarray(start, dtype)
+        if start.ndim < 1 or start.shape[-1] != 6:
+            raise ValueError(f"{start_name} must be a pose of shape (..., 6) or a Solution, got {start.shape}")
+        try:
+            flat_start = jnp.broadcast_to(start, batch_shape + (6,)).reshape(size, 6)
+        except ValueError:
+            raise ValueError(f"{start_name} shape {start.shape} does not broadcast to the batch shape {batch_shape}") from None
+    return flat_x, flat_g, flat_start, batch_shape, dtype
+
+
+@functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
+def _solve(kind, known, geometry, start, max_steps):
+    u0 = _start_unknowns(kind, known, geometry, start)
+    u, status, steps, resid, _ = _solve_flat(kind, known, geometry, u0, max_steps)
+    pose, q, lam = _PROBLEMS[kind][0](u, known)
+    return pose, q, lam, status, resid, steps
+
+
+def _solve_public(kind, name, x, geometry, start, max_steps):
+    flat_x, flat_g, flat_start, batch_shape, dtype = _prepare(name, x, geometry, start)
+    _check_x64(dtype)
+    if flat_x.shape[0] == 0:
+        z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
+        i = jnp.zeros(batch_shape, jnp.int32)
+        return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i)
+    pose, q, lam, status, resid, steps = _solve(kind, flat_x, flat_g, flat_start, max_steps)
+    shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
+    return Solution(
+        pose=shape(pose, 6),
+        q=shape(q, 3),
+        lam=shape(lam, 3),
+        status=shape(status, 0),
+        converged=shape(status == Status.CONVERGED, 0),
+        residual=shape(resid, 0),
+        iterations=shape(steps, 0),
+    )
+
+
+def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+    """Extended inverse displacement solution: the full pose and joints from ``(z, psi, theta)``.
+
+    Args:
+      task: ``(..., 3)`` as ``(z, psi, theta)``, metres and radians.
+      geometry: a Geometry whose batch shape broadcasts against ``task``'s.
+      start: optional start pose ``(..., 6)`` (or a Solution), e.g. the previous point of a
+        trajectory; its ``z, psi, theta`` are replaced by ``task``. Default: the ideal closed form.
+      max_steps: LM trial steps allowed per problem.
+
+    Returns a Solution of batch shape ``broadcast(task.shape[:-1], geometry.batch_shape)``.
+    """
+    return _solve_public("ids", "task", task, geometry, start, max_steps)
+
+
+def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+    """Extended forward displacement solution: the pose and revolute angles from leg lengths.
+
+    Args:
+      q: ``(..., 3)`` prismatic joint variables (m).
+      geometry: a Geometry whose batch shape broadcasts against ``q``'s.
+      start: optional start pose ``(..., 6)`` (or a Solution) selecting the assembly mode,
+        e.g. the previous point of a trajectory. Default: the working-mode estimate of
+        :func:`fds_start_pose`.
+      max_steps: LM trial steps allowed per problem.
+
+    Returns a Solution of batch shape ``broadcast(q.shape[:-1], geometry.batch_shape)``.
+    """
+    return _solve_public("fds", "q", q, geometry, start, max_steps)
+
+
+def ids_ideal(task, geometry: Geometry) -> Solution:
+    """Closed-form ideal IDS: pose, ``q`` and ``lam`` from ``(z, psi, theta)``.
+
+    Exact for the ideal leg model (``zeta = kappa = gamma = 0``), any branch angles ``alpha``,
+    ``beta`` and radii. ``residual`` is the extended loop residual at the result, which is zero
+    to rounding for an ideal geometry and measures the model error otherwise.
+    """
+    flat_x, flat_g, _, batch_shape, dtype = _prepare("task", task, geometry, None)
+    pose = kin.ideal_pose(flat_x, flat_g)
+    q, lam = kin.leg_variables(pose, flat_g)
+    resid = jnp.max(jnp.abs(kin.loop_residual(pose, q, lam, flat_g)), -1)
+    finite = jnp.all(jnp.isfinite(pose), -1)
+    status = jnp.where(finite, Status.CONVERGED, Status.NONFINITE).astype(jnp.int32)
+    shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
+    return Solution(
+        shape(pose, 6), shape(q, 3), shape(lam, 3), shape(status, 0),
+        shape(status == Status.CONVERGED, 0), shape(resid, 0), jnp.zeros(batch_shape, jnp.int32),
+    )
