@@ -111,8 +111,8 @@ class Geometry:
 
 def _nominal_values(r_b: float, r_p: float) -> dict:
     return dict(
-        r_b=[r_b] * 3,
-        r_p=[r_p] * 3,
+        r_b=r_b,  # a scalar broadcasts to the three branches
+        r_p=r_p,
         alpha=list(NOMINAL_ANGLES),
         beta=list(NOMINAL_ANGLES),
         zeta=[0.0] * 3,

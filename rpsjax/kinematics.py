@@ -219,6 +219,13 @@ def ideal_pose(task, geometry: Geometry):
     return jnp.stack([x, y, z, psi, theta, phi], -1)
 
 
+def safe_norm(v, axis=-1):
+    """Euclidean norm whose derivative at the zero vector is 0 instead of NaN."""
+    sq = jnp.sum(v * v, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
 def joint_displacement(joints, joints_ref):
     """The paper's metric: sum over branches of ``|A_i - A_i_ref|``, ``(..., 3, 3) -> (...)`` metres."""
-    return jnp.sum(jnp.linalg.norm(joints - joints_ref, axis=-1), axis=-1)
+    return jnp.sum(safe_norm(joints - joints_ref), axis=-1)

@@ -1,0 +1,62 @@
+"""Shared fixtures. float64 everywhere; batch sizes are fixed so compiled solves are reused."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import rpsjax  # noqa: E402
+
+ANGLE = np.deg2rad(2.5)  # error box of the paper's study
+LENGTH = 1.3e-3
+
+
+def random_tasks(rng, n):
+    """(z, psi, theta) uniform in the stated box: z in [1.6, 2.1] m, angles in [-15, 15] deg."""
+    return np.stack([rng.uniform(1.6, 2.1, n), np.deg2rad(rng.uniform(-15, 15, n)), np.deg2rad(rng.uniform(-15, 15, n))], -1)
+
+
+def random_errors(rng, n, scale=1.0):
+    """A Geometry of n random error sets inside +-2.5 deg / +-1.3 mm (branch 1's alpha, beta fixed)."""
+    d = lambda s: scale * rng.uniform(-s, s, (n, 3))  # noqa: E731
+    frame = np.array([0.0, 1.0, 1.0])
+    return rpsjax.with_errors(
+        rpsjax.Geometry.nominal(), zeta=d(ANGLE), kappa=d(ANGLE), gamma=d(ANGLE),
+        alpha=d(ANGLE) * frame, beta=d(ANGLE) * frame, r_p=d(LENGTH), r_b=d(LENGTH), dq=d(LENGTH),
+    )
+
+
+def take(geometry, i):
+    """Problem i of a batched Geometry."""
+    return jax.tree_util.tree_map(lambda x: x[i], geometry)
+
+
+@pytest.fixture(scope="session")
+def nominal():
+    return rpsjax.Geometry.nominal()
+
+
+@pytest.fixture(scope="session")
+def batch():
+    """64 random poses with random error sets, solved by IDS (shared by several tests)."""
+    rng = np.random.default_rng(42)
+    task = random_tasks(rng, 64)
+    geom = random_errors(rng, 64)
+    return task, geom, rpsjax.ids(task, geom)
+
+
+# A leg-length set with random errors whose working-mode FDS solution has folded away
+# (found by sampling q uniform in [1.75, 2.15] m with errors inside the paper's box).
+STRAGGLER_Q = [2.067347300659775, 2.148940787141379, 1.7793965055483747]
+STRAGGLER_GEOMETRY = dict(
+    r_b=[1.0007009937766045, 0.9991584121156908, 1.000844422841203],
+    r_p=[0.4988851832668055, 0.5000182395966996, 0.5004386621233703],
+    alpha=[0.0, 2.1048095067505685, 4.205332284769112],
+    beta=[0.0, 2.071958774145897, 4.175466918815871],
+    zeta=[-0.03970190912334821, 0.037365539397597854, -0.03254533778659064],
+    kappa=[-0.009134964630926841, 0.039704124024150765, 0.03255461198086002],
+    gamma=[0.0418444381902398, -0.039208651498784226, 0.040106449665899775],
+    dq=[0.001298206822404333, -0.0002997922600054023, 0.0012516361468508795],
+)

@@ -1,0 +1,152 @@
+"""Extended IDS/FDS against the closed form, scipy on the same equations, and themselves."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, random_errors, random_tasks, take
+from scipy.optimize import least_squares
+
+import rpsjax
+from rpsjax import kinematics as kin
+
+
+@pytest.fixture(scope="module")
+def tasks1000():
+    return random_tasks(np.random.default_rng(0), 1000)
+
+
+def test_extended_ids_matches_closed_form(tasks1000, nominal):
+    exact = rpsjax.ids_ideal(tasks1000, nominal)
+    crude = np.concatenate([np.zeros((1000, 2)), tasks1000, np.zeros((1000, 1))], -1)  # x = y = phi = 0
+    sol = rpsjax.ids(tasks1000, nominal, start=crude)
+    assert bool(jnp.all(sol.converged))
+    assert int(jnp.min(sol.iterations)) >= 2  # the LM really had work to do
+    err = kin.joint_displacement(rpsjax.spherical_joints(sol.pose, nominal), rpsjax.spherical_joints(exact.pose, nominal))
+    assert float(jnp.max(err)) <= 1e-12
+    assert float(jnp.max(sol.residual)) <= 1e-12
+
+
+def test_ids_fds_round_trip(tasks1000, nominal):
+    sol = rpsjax.ids(tasks1000, nominal)
+    back = rpsjax.fds(sol.q, nominal)
+    assert bool(jnp.all(back.converged))
+    err = kin.joint_displacement(rpsjax.spherical_joints(back.pose, nominal), rpsjax.spherical_joints(sol.pose, nominal))
+    assert float(jnp.max(err)) <= 1e-11
+    np.testing.assert_allclose(back.pose[:, 2:5], tasks1000, atol=1e-12)
+
+
+def test_round_trip_with_random_errors(batch):
+    task, geom, sol = batch
+    assert bool(jnp.all(sol.converged)) and float(jnp.max(sol.residual)) <= 1e-12
+    back = rpsjax.fds(sol.q, geom)
+    assert bool(jnp.all(back.converged)) and float(jnp.max(back.residual)) <= 1e-12
+    np.testing.assert_allclose(back.pose, sol.pose, atol=1e-11)
+    np.testing.assert_allclose(back.lam, sol.lam, atol=1e-11)
+
+
+def _scipy_solve(kind, known, g, u0):
+    def fun(u):
+        if kind == "ids":
+            pose = np.array([u[0], u[1], *known, u[2]])
+            q, lam = u[3:6], u[6:9]
+        else:
+            pose, q, lam = u[:6], known, u[6:9]
+        return np.asarray(rpsjax.loop_residual(pose, q, lam, g))
+
+    return least_squares(fun, u0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000).x
+
+
+@pytest.mark.parametrize("kind", ["ids", "fds"])
+def test_agrees_with_scipy_least_squares(batch, kind):
+    task, geom, sol = batch
+    ref_sol = sol if kind == "ids" else rpsjax.fds(sol.q, geom)
+    for i in range(8):
+        g = take(geom, i)
+        pose0 = np.asarray(rpsjax.ids_ideal(task[i], g).pose)  # scipy's own start: the ideal model
+        q0, lam0 = (np.asarray(x) for x in kin.leg_variables(pose0, g))
+        if kind == "ids":
+            u = _scipy_solve("ids", task[i], g, np.concatenate([pose0[[0, 1, 5]], q0, lam0]))
+            mine = np.concatenate([ref_sol.pose[i, [0, 1, 5]], ref_sol.q[i], ref_sol.lam[i]])
+        else:
+            u = _scipy_solve("fds", np.asarray(sol.q[i]), g, np.concatenate([pose0, lam0]))
+            mine = np.concatenate([ref_sol.pose[i], ref_sol.lam[i]])
+        np.testing.assert_allclose(mine, u, atol=1e-10, rtol=0)
+
+
+def test_batch_equals_one_by_one(batch):
+    task, geom, sol = batch
+    for i in range(4):
+        one = rpsjax.ids(task[i], take(geom, i))
+        assert one.pose.shape == (6,)
+        np.testing.assert_allclose(one.pose, sol.pose[i], atol=1e-14, rtol=0)
+        assert int(one.iterations) == int(sol.iterations[i])
+
+
+def test_broadcasting_and_shapes(nominal):
+    q = np.full((2, 5, 3), 1.9)
+    g = random_errors(np.random.default_rng(3), 5)
+    sol = rpsjax.fds(q, g)
+    assert sol.pose.shape == (2, 5, 6) and sol.status.shape == (2, 5) and sol.lam.shape == (2, 5, 3)
+    np.testing.assert_allclose(sol.pose[0], sol.pose[1], atol=0)
+    assert rpsjax.fds(np.zeros((0, 3)), nominal).pose.shape == (0, 6)
+
+
+def test_warm_start_from_previous_solution(nominal):
+    q = np.array([[1.90, 1.95, 2.0], [1.901, 1.951, 2.001]])
+    cold = rpsjax.fds(q[1], nominal)
+    warm = rpsjax.fds(q[1], nominal, start=rpsjax.fds(q[0], nominal))
+    np.testing.assert_allclose(warm.pose, cold.pose, atol=1e-13)
+    assert int(warm.iterations) <= int(cold.iterations)
+    # A start in the other rotation mode (phi + pi) is followed, not overridden.
+    flipped = np.asarray(cold.pose).copy()
+    flipped[5] += np.pi
+    other = rpsjax.fds(q[1], nominal, start=flipped)
+    assert other.converged and abs(float(other.pose[5]) - float(cold.pose[5])) > 1.0
+
+
+def test_fds_start_point_selects_working_mode(batch):
+    task, geom, sol = batch
+    back = rpsjax.fds(sol.q, geom)
+    assert float(jnp.max(jnp.abs(back.pose[:, 5]))) < 0.5 and float(jnp.min(back.pose[:, 2])) > 1.0
+
+
+def test_straggler_reports_stationary_point():
+    g = rpsjax.Geometry(**{k: np.asarray(v) for k, v in STRAGGLER_GEOMETRY.items()})
+    sol = rpsjax.fds(np.asarray(STRAGGLER_Q), g)
+    assert not bool(sol.converged)
+    assert int(sol.status) == rpsjax.Status.STATIONARY
+    assert float(sol.residual) > 1e-6 and int(sol.iterations) < 100
+    # scipy from the same start finds no zero either: the residual stays far above tolerance.
+    u0 = np.concatenate([np.asarray(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g)),
+                         np.asarray(kin.leg_variables(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g), g)[1])])
+    u = _scipy_solve("fds", np.asarray(STRAGGLER_Q), g, u0)
+    res = np.asarray(rpsjax.loop_residual(u[:6], np.asarray(STRAGGLER_Q), u[6:], g))
+    assert np.max(np.abs(res)) > 1e-6
+
+
+def test_straggler_does_not_slow_the_batch(batch):
+    """The straggler's lane is compacted: the good problems keep their iteration counts."""
+    task, geom, sol = batch
+    n = 128
+    q = np.concatenate([np.asarray(sol.q)] * 2)
+    g = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x]), geom)
+    g = jax.tree_util.tree_map(lambda x, v: x.at[n - 1].set(jnp.asarray(v)), g,
+                               rpsjax.Geometry(**STRAGGLER_GEOMETRY))
+    q[n - 1] = STRAGGLER_Q
+    mixed = rpsjax.fds(q, g)
+    assert int(mixed.status[n - 1]) == rpsjax.Status.STATIONARY
+    assert bool(jnp.all(mixed.converged[: n - 1]))
+    clean = rpsjax.fds(np.asarray(sol.q), geom)
+    np.testing.assert_allclose(mixed.pose[:64], clean.pose, atol=1e-14, rtol=0)
+
+
+def test_repeated_calls_do_not_recompile(batch):
+    from rpsjax.solve import _solve
+
+    task, geom, sol = batch
+    rpsjax.ids(task + 1e-3, geom)
+    before = _solve._cache_size()
+    for k in range(3):
+        rpsjax.ids(task + 1e-4 * k, geom)
+    assert _solve._cache_size() == before
