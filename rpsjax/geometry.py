@@ -64,15 +64,15 @@ class Geometry:
         return cls(**{k: _as_branch_array(k, v) for k, v in values.items()})
 
     @classmethod
-    def from_dict(cls, data: dict, r_b: float = 1.0, r_p: float = 0.5) -> "Geometry":
+    def from_dict(cls, data: dict) -> "Geometry":
         """Build from a mapping of field -> 3 numbers (or a scalar, broadcast).
 
-        A missing field takes its nominal value; an unknown key is a ValueError.
+        A missing field takes its value in :meth:`nominal`; an unknown key is a ValueError.
         """
         unknown = sorted(set(data) - set(FIELDS))
         if unknown:
             raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)}")
-        return cls.nominal(r_b=r_b, r_p=r_p, **data)
+        return cls.nominal(**data)
 
     @classmethod
     def from_json(cls, path) -> "Geometry":

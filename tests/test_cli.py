@@ -1,0 +1,100 @@
+"""The rpsjax command: CSV in and out, clear one-line errors, no partial output."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import rpsjax
+from rpsjax.cli import OUTPUT_COLUMNS, main
+
+
+def _read(path):
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        rows = np.array([[float(x) for x in line.split(",")] for line in f if line.strip()])
+    return header, rows
+
+
+def test_ids_then_fds_round_trip(tmp_path):
+    inp = tmp_path / "task.csv"
+    inp.write_text("z,psi,theta\n1.9,5,-3\n1.7,-10,8\n")
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"zeta": [0.01, -0.02, 0.0], "dq": 0.001}))
+    assert main(["ids", "--input", str(inp), "--output", str(tmp_path / "ids.csv"), "--geometry", str(g), "--degrees"]) == 0
+    header, rows = _read(tmp_path / "ids.csv")
+    assert tuple(header) == OUTPUT_COLUMNS and rows.shape == (2, len(OUTPUT_COLUMNS))
+    np.testing.assert_allclose(rows[:, 2:5], [[1.9, 5, -3], [1.7, -10, 8]], atol=1e-12)
+    qcsv = tmp_path / "q.csv"
+    qcsv.write_text("q1,q2,q3\n" + "\n".join(",".join(repr(float(v)) for v in r[6:9]) for r in rows) + "\n")
+    assert main(["fds", "--input", str(qcsv), "--output", str(tmp_path / "fds.csv"), "--geometry", str(g), "--degrees"]) == 0
+    _, back = _read(tmp_path / "fds.csv")
+    np.testing.assert_allclose(back[:, :6], rows[:, :6], atol=1e-9)
+    assert np.all(back[:, header.index("status")] == 0)
+
+
+def test_unconverged_rows_are_written_in_order(tmp_path):
+    inp = tmp_path / "q.csv"
+    inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n1.95,1.9,2.0\n")
+    out = tmp_path / "out.csv"
+    assert main(["fds", "--input", str(inp), "--output", str(out)]) == 0
+    header, rows = _read(out)
+    status = rows[:, header.index("status")]
+    assert len(rows) == 3 and status[0] == 0 and status[1] != 0 and status[2] == 0
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("", "line 1: empty file"),
+        ("q1,q2\n1,2\n", "missing column(s) q3"),
+        ("q1,q2,q3\n1.9,1.9,1.9\n1.9,abc,1.9\n", "line 3, column 2 (q2): not a number"),
+        ("q1,q2,q3\n1.9,1.9\n", "line 2, column 3 (q3): missing value"),
+    ],
+)
+def test_malformed_csv(tmp_path, capsys, text, needle):
+    inp = tmp_path / "bad.csv"
+    inp.write_text(text)
+    out = tmp_path / "out.csv"
+    assert main(["fds", "--input", str(inp), "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and str(inp) in err and len(err.splitlines()) == 1
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ('{"zeta": [0, 0, 0], "banana": 1}', "unknown geometry key(s) ['banana']"),
+        ('{"zeta": [0, 0]}', "'zeta' must have shape (..., 3)"),
+        ('{"zeta": [0, 0, 0],\n "kappa": }', "line 2 column"),
+    ],
+)
+def test_malformed_geometry(tmp_path, capsys, text, needle):
+    g = tmp_path / "g.json"
+    g.write_text(text)
+    inp = tmp_path / "q.csv"
+    inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n")
+    assert main(["fds", "--input", str(inp), "--geometry", str(g), "--output", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and str(g) in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_missing_file(tmp_path, capsys):
+    assert main(["ids", "--input", str(tmp_path / "nope.csv")]) == 2
+    assert "nope.csv: cannot read" in capsys.readouterr().err
+
+
+def test_geometry_json_round_trip(tmp_path):
+    g = rpsjax.paper_case2()
+    g.to_json(tmp_path / "g.json")
+    back = rpsjax.Geometry.from_json(tmp_path / "g.json")
+    for f in rpsjax.FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(g, f)))
+    partial = tmp_path / "p.json"
+    partial.write_text('{"r_b": 1.1}')
+    p = rpsjax.Geometry.from_json(partial)
+    np.testing.assert_array_equal(np.asarray(p.r_b), [1.1, 1.1, 1.1])
+    np.testing.assert_array_equal(np.asarray(p.beta), np.asarray(rpsjax.Geometry.nominal().beta))
