@@ -52,6 +52,13 @@ def timed(fn, repeats):
     return out, med, max(first - med, 0.0)
 
 
+def start_unknowns(kind, known, geom):
+    """rpsjax's default start pose, with q and lam closing the ideal legs there (9 unknowns)."""
+    pose = S._start_pose(kind, known, geom, None)
+    q, lam = rpsjax.kinematics.leg_variables(pose, geom)
+    return S._PROBLEMS[kind][1](pose, known if kind == "fds" else q, lam)
+
+
 def peer_solvers(kind, known, geom, u0, max_steps=100):
     """optimistix and jaxopt LM under vmap, on rpsjax's residual and start points."""
     import jaxopt
@@ -119,7 +126,7 @@ def bench(kind, per_problem, n, repeats, scipy_count, seed=0):
                          iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())))
     # Peers start where rpsjax starts.
     flat_g = geom
-    u0 = jax.jit(lambda k, g: S._start_unknowns(kind, k, g, None))(known, flat_g)
+    u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, flat_g)
     for name, fn in peer_solvers(kind, known, flat_g, u0).items():
         (u, steps), tp, cp = timed(lambda: fn(u0, known, flat_g), repeats)
         steps = np.asarray(steps)

@@ -143,6 +143,21 @@ def spherical_joints(pose, geometry: Geometry):
     return _platform_joints(jnp.asarray(pose), loop_constants(geometry))
 
 
+def leg_vectors_local(pose, c: LoopConstants):
+    """``v_i = M_i^T (A_i - b_i)``: each leg vector B_i -> A_i in its revolute frame {V_i}, ``(..., 3, 3)``.
+
+    The loop closes exactly when ``v_i = (q_i + dq_i) (cos lam_i cos gamma_i, sin lam_i cos gamma_i,
+    -sin gamma_i)``, so ``|v_i|`` is the leg length and ``atan2(v_iy, v_ix)`` is ``lam_i``.
+    """
+    w = _platform_joints(pose, c) - c.b
+    branches = []
+    for i in range(3):
+        m = c.frames[..., i, :, :]
+        branches.append(jnp.stack([m[..., 0, j] * w[..., i, 0] + m[..., 1, j] * w[..., i, 1] + m[..., 2, j] * w[..., i, 2]
+                                   for j in range(3)], -1))
+    return jnp.stack(branches, -2)
+
+
 def loop_residual_from_constants(pose, q, lam, c: LoopConstants):
     """:func:`loop_residual` with the geometry factors precomputed, ``(..., 9)``."""
     diff = _leg_joints(q, lam, c) - _platform_joints(pose, c)

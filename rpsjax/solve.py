@@ -75,10 +75,41 @@ def _residual(kind, u, k, geometry):
     return kin.loop_residual(pose, q, lam, geometry)
 
 
-def _lane_residual(kind, u, args):
-    k, constants = args
-    pose, q, lam = _PROBLEMS[kind][0](u, k)
-    return kin.loop_residual_from_constants(pose, q, lam, constants)
+# The LM runs on a reduced system: given the pose, each leg's joint variables follow in closed
+# form from v_i = M_i^T (A_i - b_i) (see kinematics.leg_vectors_local): q_i + dq_i = |v_i| and
+# lam_i = atan2(v_iy, v_ix). What is left per branch is that v_i makes the angle gamma_i with
+# the revolute plane, v_iz + |v_i| sin gamma_i = 0, and for the FDS that |v_i| is the given
+# length. IDS: 3 equations in (x, y, phi); FDS: 6 equations in the pose. The 9-equation loop
+# residual is evaluated at the recovered (pose, q, lam) and reported.
+
+
+def _reduced_pose(kind, v, k):
+    if kind == "ids":
+        return jnp.stack([v[..., 0], v[..., 1], k[..., 0], k[..., 1], k[..., 2], v[..., 2]], -1)
+    return v
+
+
+def _reduced_unknowns(kind, pose):
+    return pose[..., jnp.array([0, 1, 5])] if kind == "ids" else pose
+
+
+def _reduced_residual(kind, v, args):
+    k, c = args
+    w = kin.leg_vectors_local(_reduced_pose(kind, v, k), c)
+    length = jnp.sqrt(jnp.sum(w * w, -1))
+    plane = w[..., 2] + length * c.sin_gamma
+    if kind == "ids":
+        return plane
+    return jnp.concatenate([length - (k + c.dq), w[..., 2] + (k + c.dq) * c.sin_gamma], -1)
+
+
+def _recover(kind, v, k, c):
+    """Full unknowns (9,) from the reduced ones: pose, then q and lam in closed form."""
+    pose = _reduced_pose(kind, v, k)
+    w = kin.leg_vectors_local(pose, c)
+    lam = jnp.arctan2(w[..., 1], w[..., 0])
+    q = k if kind == "fds" else jnp.sqrt(jnp.sum(w * w, -1)) - c.dq
+    return _PROBLEMS[kind][1](pose, q, lam)
 
 
 # ---------------------------------------------------------------------------- start points
@@ -88,9 +119,10 @@ def fds_start_pose(q, geometry: Geometry):
     """Working-mode start pose for the FDS from leg lengths alone, ``(..., 3) -> (..., 6)``.
 
     As the paper does, first estimate ``(z, psi, theta)``: each ideal leg's joint sits at
-    height ``h_i = sqrt((q_i + dq_i)^2 - (r_b_i - r_p_i)^2)`` above ``r_p_i (cos alpha_i, sin alpha_i)``; the plane
-    through the three points gives the platform normal, hence ``psi`` and ``theta``, and its
-    height gives ``z``. The closed-form ideal IDS then supplies ``x, y, phi``.
+    height ``h_i = sqrt((q_i + dq_i)^2 - (r_b_i - r_p_i)^2)`` above ``r_p_i (cos alpha_i, sin alpha_i)``;
+    the plane through the three points gives the platform normal, hence ``psi`` and ``theta``,
+    and its height gives ``z``. The closed-form ideal IDS then supplies ``x, y, phi``. (Refining
+    this ideal-model guess does not save LM steps: the model errors dominate the start error.)
     """
     g = geometry
     length = q + g.dq
@@ -108,18 +140,13 @@ def fds_start_pose(q, geometry: Geometry):
     return kin.ideal_pose(jnp.stack([z, psi, theta], -1), g)
 
 
-def _start_unknowns(kind, known, geometry, start):
-    """Start point ``u0`` for a flat batch: from the user's pose or the default estimates."""
+def _start_pose(kind, known, geometry, start):
+    """Start pose for a flat batch: the user's pose or the default estimates."""
     if start is None:
-        pose = kin.ideal_pose(known, geometry) if kind == "ids" else fds_start_pose(known, geometry)
-    else:
-        pose = start
-        if kind == "ids":  # the task variables are given: keep them
-            pose = pose.at[..., 2:5].set(known)
-    q, lam = kin.leg_variables(pose, geometry)
-    if kind == "fds":
-        q = known
-    return _PROBLEMS[kind][1](pose, q, lam)
+        return kin.ideal_pose(known, geometry) if kind == "ids" else fds_start_pose(known, geometry)
+    if kind == "ids":  # the task variables are given: keep them
+        return start.at[..., 2:5].set(known)
+    return start
 
 
 # ---------------------------------------------------------------------------- the solve
@@ -137,24 +164,32 @@ def default_atol(known, geometry, kind, dtype):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
-def _solve_flat(kind, known, geometry, u0, max_steps):
-    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), u0 (B, 9)."""
-    constants = kin.loop_constants(geometry)
+def _solve_flat(kind, known, geometry, pose0, max_steps):
+    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), pose0 (B, 6).
+
+    Returns the full unknowns u (B, 9), status, steps and the 9-equation residual (B,).
+    """
+    c = kin.loop_constants(geometry)
     reference = jax.eval_shape(kin.loop_constants, Geometry.nominal())
-    axes = jax.tree_util.tree_map(lambda c, ref: 0 if c.ndim > ref.ndim else None, constants, reference)
-    atol = default_atol(known, geometry, kind, u0.dtype)
-    fun = functools.partial(_lane_residual, kind)
-    res = least_squares(fun, u0, (known, constants), (0, axes), atol=atol, max_steps=max_steps)
-    return res.u, res.status, res.steps, jnp.max(jnp.abs(res.r), -1), res.jac
+    axes = jax.tree_util.tree_map(lambda x, ref: 0 if x.ndim > ref.ndim else None, c, reference)
+    atol = default_atol(known, geometry, kind, pose0.dtype)
+    fun = functools.partial(_reduced_residual, kind)
+    res = least_squares(fun, _reduced_unknowns(kind, pose0), (known, c), (0, axes), atol=atol, max_steps=max_steps)
+    u = _recover(kind, res.u, known, c)
+    resid = jnp.max(jnp.abs(_residual(kind, u, known, geometry)), -1)
+    # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
+    status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
+    return u, status.astype(jnp.int32), res.steps, resid
 
 
 @_solve_flat.defjvp
 def _solve_flat_jvp(kind, max_steps, primals, tangents):
-    known, geometry, u0 = primals
+    known, geometry, pose0 = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
-    u, status, steps, resid, jac = _solve_flat(kind, known, geometry, u0, max_steps)
+    u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
     ok = status == Status.CONVERGED
-    # dF/dp . dp at the solution, one jvp over the whole batch.
+    # The square 9x9 dF/du at the solution, and dF/dp . dp in one jvp over the whole batch.
+    jac = jax.vmap(jax.jacfwd(lambda u, k, g: _residual(kind, u, k, g)), in_axes=(0, 0, _axes(geometry)))(u, known, geometry)
     _, rhs = jax.jvp(lambda k, g: _residual(kind, u, k, g), (known, geometry), (dknown, dgeometry))
     # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
     eye = jnp.eye(u.shape[-1], dtype=u.dtype)
@@ -162,7 +197,11 @@ def _solve_flat_jvp(kind, max_steps, primals, tangents):
     rhs_safe = jnp.where(ok[:, None], rhs, 0.0)
     du = -jnp.linalg.solve(jac_safe, rhs_safe[..., None])[..., 0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    return (u, status, steps, resid, jac), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(jac))
+    return (u, status, steps, resid), (du, zeros(status), zeros(steps), jnp.zeros_like(resid))
+
+
+def _axes(geometry):
+    return Geometry(**{f: (None if getattr(geometry, f).ndim == 1 else 0) for f in FIELDS})
 
 
 # ---------------------------------------------------------------------------- public API
@@ -229,8 +268,8 @@ def _prepare(name, x, geometry, start, start_name="start"):
 
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def _solve(kind, known, geometry, start, max_steps):
-    u0 = _start_unknowns(kind, known, geometry, start)
-    u, status, steps, resid, _ = _solve_flat(kind, known, geometry, u0, max_steps)
+    pose0 = _start_pose(kind, known, geometry, start)
+    u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
     return pose, q, lam, status, resid, steps
 
