@@ -1,0 +1,76 @@
+"""Implicit differentiation of the solves against finite differences and across modes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, take
+
+import rpsjax
+
+
+def _fd(f, x, h):
+    x = np.asarray(x, float)
+    cols = []
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[j] = h
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, -1)
+
+
+def _check(jac, fd, scale_floor=1e-8):
+    big = np.abs(fd) > scale_floor * np.max(np.abs(fd))
+    rel = np.abs(jac - fd)[big] / np.abs(fd)[big]
+    assert np.max(rel) <= 1e-6, np.max(rel)
+
+
+@pytest.mark.parametrize("field", ["zeta", "gamma", "kappa", "beta", "r_p", "dq"])
+def test_fds_pose_gradient_matches_finite_differences(batch, field):
+    task, geom, sol = batch
+    i = 3
+    g0, q0 = take(geom, i), sol.q[i]
+    f = lambda v: rpsjax.fds(q0, g0.replace(**{field: v})).pose  # noqa: E731
+    x0 = np.asarray(getattr(g0, field))
+    h = 1e-7 if field in ("r_p", "dq") else 1e-6
+    jac = np.asarray(jax.jacfwd(f)(jnp.asarray(x0)))
+    _check(jac, _fd(f, x0, h))
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(x0))), jac, atol=1e-10, rtol=0)
+
+
+def test_ids_gradient_wrt_task_and_geometry(batch):
+    task, geom, sol = batch
+    g0 = take(geom, 5)
+    f = lambda t: jnp.concatenate([rpsjax.ids(t, g0).pose, rpsjax.ids(t, g0).q, rpsjax.ids(t, g0).lam])  # noqa: E731
+    jac = np.asarray(jax.jacfwd(f)(jnp.asarray(task[5])))
+    _check(jac, _fd(f, task[5], 1e-6))
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(task[5]))), jac, atol=1e-10, rtol=0)
+
+
+def test_vmap_of_grad_and_jacfwd_of_batched_loss(batch):
+    task, geom, sol = batch
+    g0 = take(geom, 0)
+    loss = lambda q: jnp.sum(rpsjax.fds(q, g0).pose[:3] ** 2)  # noqa: E731
+    qs = sol.q[:4]
+    per = jax.vmap(jax.grad(loss))(qs)
+    one = jnp.stack([jax.grad(loss)(qs[k]) for k in range(4)])
+    np.testing.assert_allclose(per, one, atol=1e-12)
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(loss)))(qs), per, atol=1e-12)
+    batched = lambda gamma: jnp.sum(rpsjax.fds(qs, g0.replace(gamma=gamma)).pose ** 2)  # noqa: E731
+    g_rev = jax.grad(batched)(g0.gamma)
+    g_fwd = jax.jacfwd(batched)(g0.gamma)
+    np.testing.assert_allclose(g_rev, g_fwd, atol=1e-10)
+    _check(np.asarray(g_fwd)[None], _fd(batched, g0.gamma, 1e-6)[None])
+
+
+def test_unconverged_problem_gives_zero_gradient_not_nan(batch):
+    task, geom, sol = batch
+    g_bad = rpsjax.Geometry(**{k: jnp.asarray(v) for k, v in STRAGGLER_GEOMETRY.items()})
+    qs = jnp.stack([sol.q[0], jnp.asarray(STRAGGLER_Q)])
+    g = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), take(geom, 0), g_bad)
+    loss = lambda qs: jnp.sum(rpsjax.fds(qs, g).pose)  # noqa: E731
+    grad = np.asarray(jax.grad(loss)(qs))
+    assert np.all(np.isfinite(grad))
+    assert np.all(grad[1] == 0) and np.any(grad[0] != 0)
+    good_alone = jax.grad(lambda q: jnp.sum(rpsjax.fds(q, take(geom, 0)).pose))(sol.q[0])
+    np.testing.assert_allclose(grad[0], good_alone, atol=1e-12)
