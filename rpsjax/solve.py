@@ -216,7 +216,7 @@ def _check_x64(dtype):
 def _warn_low_precision(dtype_name):
     warnings.warn(
         f"rpsjax is solving in {dtype_name}: tolerances follow that dtype's precision "
-        "(about 1e-4 m in float32, not 1e-13 m). Enable float64 with "
+        "(16 ulp of the manipulator: about 4e-6 m in float32, 7e-15 m in float64). Enable float64 with "
         "jax.config.update('jax_enable_x64', True) before any computation.",
         stacklevel=4,
     )
