@@ -3,6 +3,11 @@
 Shapes: a pose is ``(..., 6)`` as ``(x, y, z, psi, theta, phi)``; joint variables ``q`` and
 ``lam`` are ``(..., 3)``; points are ``(..., 3, 3)`` indexed ``[..., branch, xyz]``. Metres and
 radians throughout. Every function broadcasts its arguments against the Geometry's batch shape.
+
+Inside, the loop equations are written per component: a vector is a tuple of three arrays and a
+matrix a tuple of three rows, every entry an array over the batch. This is the solver's hot
+path; in this form XLA compiles each equation to a few contiguous vector loops, several times
+faster than stacked 3x3 products under ``vmap``.
 """
 
 from __future__ import annotations
@@ -12,25 +17,36 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .geometry import Geometry
+from .geometry import FIELDS, Geometry
+
+# ---------------------------------------------------------------------------- component form
 
 
-def rot_x(a):
-    """Rotation about X, ``(...,) -> (..., 3, 3)``."""
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([o, z, z, z, c, -s, z, s, c], -1).reshape(jnp.shape(a) + (3, 3))
+def _rx(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return ((1.0, 0.0, 0.0), (0.0, c, -s), (0.0, s, c))
 
 
-def rot_y(a):
-    """Rotation about Y, ``(...,) -> (..., 3, 3)``."""
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([c, z, s, z, o, z, -s, z, c], -1).reshape(jnp.shape(a) + (3, 3))
+def _ry(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return ((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c))
 
 
-def rot_z(a):
-    """Rotation about Z, ``(...,) -> (..., 3, 3)``."""
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(jnp.shape(a) + (3, 3))
+def _rz(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
+
+
+def _mm(a, b):
+    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)) for i in range(3))
+
+
+def _mv(m, v):
+    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
+
+
+def _mtv(m, v):
+    return tuple(m[0][j] * v[0] + m[1][j] * v[1] + m[2][j] * v[2] for j in range(3))
 
 
 def _rotation_entries(psi, theta, phi):
@@ -43,22 +59,144 @@ def _rotation_entries(psi, theta, phi):
     )
 
 
+class Branch(NamedTuple):
+    """Geometry-only factors of one branch's loop equation (entries: arrays over the batch)."""
+
+    b: tuple  # (b_x, b_y) of B_i in {O}
+    frame: tuple  # 3x3 rows of Rz(beta) Rx(pi/2 + zeta) Ry(kappa): the revolute frame {V_i}
+    cos_gamma: jax.Array
+    sin_gamma: jax.Array
+    a: tuple  # (a'_x, a'_y) of A_i in {O'}
+    dq: jax.Array
+
+
+def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
+    """One branch's factors from its eight parameters (arrays of any common shape)."""
+    frame = _mm(_mm(_rz(beta), _rx(jnp.pi / 2 + zeta)), _ry(kappa))
+    br = Branch(
+        (r_b * jnp.cos(beta), r_b * jnp.sin(beta)), frame, jnp.cos(gamma), jnp.sin(gamma),
+        (r_p * jnp.cos(alpha), r_p * jnp.sin(alpha)), dq,
+    )
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
+
+
+def branches(geometry: Geometry, axis: int = -1) -> tuple:
+    """The three Branch factors; ``axis`` is the geometry's branch axis (-1, or 0 for batch-last)."""
+    take = (lambda x, i: x[..., i]) if axis == -1 else (lambda x, i: x[i])
+    return tuple(branch(*(take(jnp.asarray(getattr(geometry, f)), i) for f in FIELDS)) for i in range(3))
+
+
+def leg_point(br: Branch, q, lam):
+    """A_i from the leg side: ``b_i + (q_i + dq_i) M_i (cos lam cos gamma, sin lam cos gamma, -sin gamma)``."""
+    length = q + br.dq
+    d = _mv(br.frame, (jnp.cos(lam) * br.cos_gamma, jnp.sin(lam) * br.cos_gamma, -br.sin_gamma))
+    return (br.b[0] + length * d[0], br.b[1] + length * d[1], length * d[2])
+
+
+def platform_point(br: Branch, p, t):
+    """A_i from the platform side, ``p + T a'_i``, for position ``p`` and rotation entries ``t``."""
+    return tuple(p[r] + t[r][0] * br.a[0] + t[r][1] * br.a[1] for r in range(3))
+
+
+def leg_local(br: Branch, point):
+    """``v_i = M_i^T (A_i - b_i)``: the leg vector B_i -> A_i in the revolute frame {V_i}.
+
+    The loop closes exactly when ``v_i = (q_i + dq_i) (cos lam cos gamma, sin lam cos gamma,
+    -sin gamma)``: ``|v_i|`` is the leg length and ``atan2(v_iy, v_ix)`` is ``lam_i``.
+    """
+    return _mtv(br.frame, (point[0] - br.b[0], point[1] - br.b[1], point[2]))
+
+
+def _sub(u, v):
+    return tuple(x - y for x, y in zip(u, v))
+
+
+def _cross(u, v):
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _unit(u):
+    n = jnp.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    return tuple(x / n for x in u)
+
+
+def _triangle_frame(p0, p1, p2):
+    e1 = _unit(_sub(p1, p0))
+    e3 = _unit(_cross(_sub(p1, p0), _sub(p2, p0)))
+    return (e1, _cross(e3, e1), e3)  # rows
+
+
+def pose_from_points(points, brs):
+    """The pose carrying the platform points ``a'_i`` onto ``points`` (three 3-tuples).
+
+    Exact when the triangles are congruent: ``T = F_O^T F_O'`` from the two triangle frames,
+    ``p`` from the centroids, then the angles of ``T = Ry(theta) Rx(psi) Rz(phi)``:
+    ``T_23 = -sin psi``, ``T_13 / T_33 = tan theta``, ``T_21 / T_22 = tan phi``. Returns 6 arrays.
+    """
+    zero = jnp.zeros_like(brs[0].a[0])
+    plat = [(br.a[0], br.a[1], zero) for br in brs]
+    fb, fp = _triangle_frame(*points), _triangle_frame(*plat)
+    t = tuple(tuple(sum(fb[k][r] * fp[k][c] for k in range(3)) for c in range(3)) for r in range(3))
+    cb = tuple(sum(pt[r] for pt in points) / 3.0 for r in range(3))
+    cp = tuple(sum(pt[r] for pt in plat) / 3.0 for r in range(3))
+    p = _sub(cb, _mv(t, cp))
+    psi = jnp.arcsin(jnp.clip(-t[1][2], -1.0, 1.0))
+    return (*p, psi, jnp.arctan2(t[0][2], t[2][2]), jnp.arctan2(t[1][0], t[1][1]))
+
+
+def loop_equations(pose, q, lam, brs):
+    """The 9 loop equations (leg side minus platform side) as a list of 9 arrays, metres."""
+    t = _rotation_entries(pose[3], pose[4], pose[5])
+    out = []
+    for i, br in enumerate(brs):
+        out += list(_sub(leg_point(br, q[i], lam[i]), platform_point(br, pose[:3], t)))
+    return out
+
+
+# ---------------------------------------------------------------------------- array form
+
+
+def _stack_points(points):
+    return jnp.stack([jnp.stack(jnp.broadcast_arrays(*pt), -1) for pt in points], -2)
+
+
+def rot_x(a):
+    """Rotation about X, ``(...,) -> (..., 3, 3)``."""
+    return _stack_matrix(_rx(a), a)
+
+
+def rot_y(a):
+    """Rotation about Y, ``(...,) -> (..., 3, 3)``."""
+    return _stack_matrix(_ry(a), a)
+
+
+def rot_z(a):
+    """Rotation about Z, ``(...,) -> (..., 3, 3)``."""
+    return _stack_matrix(_rz(a), a)
+
+
+def _stack_matrix(m, like):
+    shape = jnp.shape(like)
+    for row in m:
+        for x in row:
+            shape = jnp.broadcast_shapes(shape, jnp.shape(x))
+    return jnp.stack([jnp.stack([jnp.broadcast_to(jnp.asarray(x, jnp.result_type(like, float)), shape) for x in row], -1) for row in m], -2)
+
+
 def platform_rotation(psi, theta, phi):
     """``T = Ry(theta) Rx(psi) Rz(phi)`` (paper eq. 1), ``(...,) -> (..., 3, 3)``."""
-    rows = _rotation_entries(*jnp.broadcast_arrays(psi, theta, phi))
-    return jnp.stack([jnp.stack(row, -1) for row in rows], -2)
+    psi, theta, phi = jnp.broadcast_arrays(psi, theta, phi)
+    return _stack_matrix(_rotation_entries(psi, theta, phi), psi)
 
 
 def base_points(geometry: Geometry):
     """``b_i = r_b[i] (cos beta_i, sin beta_i, 0)``, shape ``(..., 3, 3)``."""
-    g = geometry
-    return jnp.stack([g.r_b * jnp.cos(g.beta), g.r_b * jnp.sin(g.beta), jnp.zeros_like(g.r_b)], -1)
+    return _stack_points([(br.b[0], br.b[1], jnp.zeros_like(br.b[0])) for br in branches(geometry)])
 
 
 def platform_points(geometry: Geometry):
     """``a'_i = r_p[i] (cos alpha_i, sin alpha_i, 0)`` in {O'}, shape ``(..., 3, 3)``."""
-    g = geometry
-    return jnp.stack([g.r_p * jnp.cos(g.alpha), g.r_p * jnp.sin(g.alpha), jnp.zeros_like(g.r_p)], -1)
+    return _stack_points([(br.a[0], br.a[1], jnp.zeros_like(br.a[0])) for br in branches(geometry)])
 
 
 def revolute_frames(geometry: Geometry):
@@ -66,64 +204,12 @@ def revolute_frames(geometry: Geometry):
 
     Its third column is the revolute axis in {O}.
     """
-    g = geometry
-    return rot_z(g.beta) @ rot_x(jnp.pi / 2 + g.zeta) @ rot_y(g.kappa)
+    return jnp.stack([_stack_matrix(br.frame, br.cos_gamma) for br in branches(geometry)], -3)
 
 
-class LoopConstants(NamedTuple):
-    """Geometry-only factors of the loop equations, computed once per solve."""
-
-    b: jax.Array  # (..., 3, 3) base points b_i
-    frames: jax.Array  # (..., 3, 3, 3) revolute frames Rz(beta) Rx(pi/2 + zeta) Ry(kappa)
-    cos_gamma: jax.Array  # (..., 3)
-    sin_gamma: jax.Array  # (..., 3)
-    a: jax.Array  # (..., 3, 3) platform points a'_i in {O'}
-    dq: jax.Array  # (..., 3)
-
-
-def loop_constants(geometry: Geometry) -> LoopConstants:
-    """The geometry-only factors of :func:`loop_residual`."""
-    g = geometry
-    return LoopConstants(
-        base_points(g), revolute_frames(g), jnp.cos(g.gamma), jnp.sin(g.gamma), platform_points(g), g.dq
-    )
-
-
-def _leg_directions(lam, c: LoopConstants):
-    # Rz(lam) Ry(pi/2 + gamma) e_z = (cos lam cos gamma, sin lam cos gamma, -sin gamma), then the
-    # revolute frame. Written per component (no tiny matrix products): it is the solver's hot
-    # path, and autodiff of this form is several times faster than of stacked 3x3 products.
-    branches = []
-    for i in range(3):
-        cg = c.cos_gamma[..., i]
-        d = (jnp.cos(lam[..., i]) * cg, jnp.sin(lam[..., i]) * cg, -c.sin_gamma[..., i])
-        m = c.frames[..., i, :, :]
-        branches.append(jnp.stack([m[..., r, 0] * d[0] + m[..., r, 1] * d[1] + m[..., r, 2] * d[2] for r in range(3)], -1))
-    return jnp.stack(branches, -2)
-
-
-def leg_directions(lam, geometry: Geometry):
-    """Unit prismatic axis of each leg in {O}, ``(..., 3, 3)``.
-
-    ``Rz(beta) Rx(pi/2 + zeta) Ry(kappa) Rz(lam) Ry(pi/2 + gamma) e_z``; the last two factors
-    applied to ``e_z`` give ``(cos lam cos gamma, sin lam cos gamma, -sin gamma)``.
-    """
-    return _leg_directions(lam, loop_constants(geometry))
-
-
-def _leg_joints(q, lam, c: LoopConstants):
-    return c.b + (q + c.dq)[..., None] * _leg_directions(lam, c)
-
-
-def _platform_joints(pose, c: LoopConstants):
-    x, y, z, psi, theta, phi = (pose[..., k] for k in range(6))
-    t = _rotation_entries(psi, theta, phi)
-    p = (x, y, z)
-    branches = []
-    for i in range(3):
-        a = c.a[..., i, :]
-        branches.append(jnp.stack([p[r] + t[r][0] * a[..., 0] + t[r][1] * a[..., 1] + t[r][2] * a[..., 2] for r in range(3)], -1))
-    return jnp.stack(branches, -2)
+def _split(x, n):
+    x = jnp.asarray(x)
+    return [x[..., k] for k in range(n)]
 
 
 def leg_joints(q, lam, geometry: Geometry):
@@ -131,7 +217,8 @@ def leg_joints(q, lam, geometry: Geometry):
 
     ``A_i = b_i + Rz(beta_i) Rx(pi/2 + zeta_i) Ry(kappa_i) Rz(lam_i) Ry(pi/2 + gamma_i) (0, 0, q_i + dq_i)``.
     """
-    return _leg_joints(q, lam, loop_constants(geometry))
+    q, lam = _split(q, 3), _split(lam, 3)
+    return _stack_points([leg_point(br, q[i], lam[i]) for i, br in enumerate(branches(geometry))])
 
 
 def spherical_joints(pose, geometry: Geometry):
@@ -140,33 +227,15 @@ def spherical_joints(pose, geometry: Geometry):
     Args:
       pose: ``(..., 6)`` as ``(x, y, z, psi, theta, phi)``.
     """
-    return _platform_joints(jnp.asarray(pose), loop_constants(geometry))
-
-
-def leg_vectors_local(pose, c: LoopConstants):
-    """``v_i = M_i^T (A_i - b_i)``: each leg vector B_i -> A_i in its revolute frame {V_i}, ``(..., 3, 3)``.
-
-    The loop closes exactly when ``v_i = (q_i + dq_i) (cos lam_i cos gamma_i, sin lam_i cos gamma_i,
-    -sin gamma_i)``, so ``|v_i|`` is the leg length and ``atan2(v_iy, v_ix)`` is ``lam_i``.
-    """
-    w = _platform_joints(pose, c) - c.b
-    branches = []
-    for i in range(3):
-        m = c.frames[..., i, :, :]
-        branches.append(jnp.stack([m[..., 0, j] * w[..., i, 0] + m[..., 1, j] * w[..., i, 1] + m[..., 2, j] * w[..., i, 2]
-                                   for j in range(3)], -1))
-    return jnp.stack(branches, -2)
-
-
-def loop_residual_from_constants(pose, q, lam, c: LoopConstants):
-    """:func:`loop_residual` with the geometry factors precomputed, ``(..., 9)``."""
-    diff = _leg_joints(q, lam, c) - _platform_joints(pose, c)
-    return diff.reshape(diff.shape[:-2] + (9,))
+    pose = _split(pose, 6)
+    t = _rotation_entries(pose[3], pose[4], pose[5])
+    return _stack_points([platform_point(br, pose[:3], t) for br in branches(geometry)])
 
 
 def loop_residual(pose, q, lam, geometry: Geometry):
     """The 9 loop-closure equations, leg side minus platform side, ``(..., 9)`` in metres."""
-    return loop_residual_from_constants(pose, q, lam, loop_constants(geometry))
+    eqs = loop_equations(_split(pose, 6), _split(q, 3), _split(lam, 3), branches(geometry))
+    return jnp.stack(jnp.broadcast_arrays(*eqs), -1)
 
 
 def leg_variables(pose, geometry: Geometry):

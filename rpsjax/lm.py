@@ -9,6 +9,7 @@ Nothing raises inside traced code: each problem ends with a status code.
 from __future__ import annotations
 
 import enum
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -35,11 +36,16 @@ RUNNING = -1  # internal: still iterating
 
 
 class LMState(NamedTuple):
-    """Loop state; ``B`` problems, ``n`` unknowns, ``m`` equations."""
+    """Loop state; ``B`` problems, ``n`` unknowns, ``m`` equations.
 
-    u: jax.Array  # (B, n) current unknowns
-    r: jax.Array  # (B, m) residual at u
-    jac: jax.Array  # (B, m, n) Jacobian at u
+    Vectors are tuples of ``(B,)`` arrays (``u[k]`` is unknown ``k`` of every problem) and the
+    Jacobian a tuple of rows: every operation of the loop is then one contiguous elementwise
+    loop over the batch, with no stacking inside the loop.
+    """
+
+    u: tuple  # n x (B,) current unknowns
+    r: tuple  # m x (B,) residual at u
+    jac: tuple  # m x n x (B,) Jacobian at u
     mu: jax.Array  # (B,) damping
     nu: jax.Array  # (B,) damping growth factor after a rejected step
     stall: jax.Array  # (B,) int32, consecutive accepted steps that barely reduced the cost
@@ -48,37 +54,36 @@ class LMState(NamedTuple):
 
 
 class LMResult(NamedTuple):
-    u: jax.Array  # (B, n)
-    r: jax.Array  # (B, m)
-    jac: jax.Array  # (B, m, n)
+    u: jax.Array  # (n, B)
+    r: jax.Array  # (m, B)
     steps: jax.Array  # (B,) int32
     status: jax.Array  # (B,) int32
 
 
 def cholesky_solve(a, b):
-    """Solve ``a x = b`` for symmetric positive definite ``a``, ``(B, n, n), (B, n) -> (B, n)``.
+    """Solve ``a x = b`` for symmetric positive definite ``a`` given as nested lists of arrays.
 
-    Unrolled over the (small, static) ``n`` so that each operation is one vector op across
-    the batch. A matrix that is not positive definite gives NaN (a rejected step upstream).
+    ``a[i][j]`` and ``b[i]`` are arrays over the batch (``(B,)``); returns ``x`` as a list.
+    Unrolled over the (small, static) ``n`` so that each operation is one contiguous vector op
+    across the batch. A matrix that is not positive definite gives NaN (a rejected step upstream).
     """
-    n = a.shape[-1]
-    col = [[a[:, i, j] for j in range(n)] for i in range(n)]
+    n = len(b)
     low = [[None] * n for _ in range(n)]
     for j in range(n):
-        s = col[j][j]
+        s = a[j][j]
         for k in range(j):
             s = s - low[j][k] * low[j][k]
         d = jnp.sqrt(s)
         low[j][j] = d
         inv = 1.0 / d
         for i in range(j + 1, n):
-            s = col[i][j]
+            s = a[i][j]
             for k in range(j):
                 s = s - low[i][k] * low[j][k]
             low[i][j] = s * inv
     y = [None] * n
     for i in range(n):
-        s = b[:, i]
+        s = b[i]
         for k in range(i):
             s = s - low[i][k] * y[k]
         y[i] = s / low[i][i]
@@ -88,15 +93,28 @@ def cholesky_solve(a, b):
         for k in range(i + 1, n):
             s = s - low[k][i] * x[k]
         x[i] = s / low[i][i]
-    return jnp.stack(x, -1)
+    return x
 
 
-def _all_finite(x, axes):
-    return jnp.all(jnp.isfinite(x), axis=axes)
+def _normal_equations(jac, r):
+    """``J^T J`` (nested lists) and ``J^T r`` (list), unrolled over the rows."""
+    m, n = len(jac), len(jac[0])
+    g = [sum(jac[i][a] * r[i] for i in range(m)) for a in range(n)]
+    h = [[sum(jac[i][a] * jac[i][b] for i in range(m)) for b in range(n)] for a in range(n)]
+    return h, g
 
 
-def _gather(tree, axes, idx):
-    return jax.tree_util.tree_map(lambda x, a: x if a is None else x[idx], tree, axes)
+def _all_finite(*trees):
+    leaves = jax.tree_util.tree_leaves(trees)
+    return functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in leaves])
+
+
+def _sq(v):
+    return sum(x * x for x in v)
+
+
+def _max_abs(v):
+    return functools.reduce(jnp.maximum, [jnp.abs(x) for x in v])
 
 
 def least_squares(
@@ -109,42 +127,43 @@ def least_squares(
     max_steps: int,
     compact_ratio: int = 32,
 ) -> LMResult:
-    """Solve ``fun(u_b, args_b) = 0`` for every problem ``b`` of a batch by Levenberg-Marquardt.
+    """Solve ``fun(u, args) = 0`` for every problem of a batch by Levenberg-Marquardt.
 
     Args:
-      fun: residual of one problem, ``(n,), args_b -> (m,)``.
-      u0: ``(B, n)`` start points.
-      args: pytree of problem data; a leaf with axis 0 in ``args_axes`` is per problem
-        (leading axis ``B``), a leaf with ``None`` is shared by the batch.
-      args_axes: pytree of 0 / None matching ``args``.
+      fun: residual of the whole batch, elementwise across it: a tuple of ``n`` arrays
+        ``(B,)`` (the unknowns) and ``args`` -> a tuple of ``m`` arrays ``(B,)``.
+      u0: ``(n, B)`` start points.
+      args: pytree of problem data; a leaf with axis -1 in ``args_axes`` is per problem
+        (last axis ``B``), a leaf with ``None`` is shared by the batch.
+      args_axes: pytree of -1 / None matching ``args``.
       atol: ``(B,)`` or scalar, tolerance on ``max|fun|``.
       max_steps: trial steps allowed per problem.
       compact_ratio: once at most ``B / compact_ratio`` problems are still running, the loop
         gathers them into a batch that much smaller and finishes them there.
 
-    Returns an LMResult; ``status`` holds Status codes.
+    Returns an LMResult (batch last); ``status`` holds Status codes.
     """
-    batch = u0.shape[0]
+    n, batch = u0.shape
     dtype = u0.dtype
-    eps = jnp.finfo(dtype).eps
     atol = jnp.broadcast_to(jnp.asarray(atol, dtype), (batch,))
 
     def fun_and_jac(u, a):
-        def f2(v):
-            r = fun(v, a)
-            return r, r
-
-        jac, r = jax.jacfwd(f2, has_aux=True)(u)
+        # Forward mode, one unknown at a time; XLA shares the primal computation between them.
+        cols = []
+        for j in range(n):
+            f = lambda x, j=j: tuple(fun(u[:j] + (x,) + u[j + 1:], a))  # noqa: E731
+            r, col = jax.jvp(f, (u[j],), (jnp.ones_like(u[j]),))
+            cols.append(col)
+        jac = tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
         return r, jac
 
-    batched = jax.vmap(fun_and_jac, in_axes=(0, args_axes))
-
-    r0, j0 = batched(u0, args)
-    finite0 = _all_finite(u0, 1) & _all_finite(r0, 1) & _all_finite(j0, (1, 2))
-    conv0 = jnp.max(jnp.abs(r0), -1) <= atol
+    u0 = tuple(u0[k] for k in range(n))
+    r0, j0 = fun_and_jac(u0, args)
+    finite0 = _all_finite(u0, r0, j0)
+    conv0 = _max_abs(r0) <= atol
     status0 = jnp.where(~finite0, Status.NONFINITE, jnp.where(conv0, Status.CONVERGED, RUNNING))
-    diag0 = jnp.sum(j0 * j0, axis=1)  # (B, n): diagonal of J^T J
-    mu0 = 1e-6 * jnp.max(jnp.where(finite0[:, None], diag0, 1.0), -1)
+    h0, _ = _normal_equations(j0, r0)
+    mu0 = 1e-6 * jnp.where(finite0, functools.reduce(jnp.maximum, [h0[i][i] for i in range(n)]), 1.0)
     state = LMState(
         u=u0,
         r=r0,
@@ -158,35 +177,33 @@ def least_squares(
 
     def step(s: LMState, a, tol) -> LMState:
         active = s.status == RUNNING
-        # J^T r and J^T J written elementwise: for 9x9 blocks this beats a batched dot on CPU.
-        g = jnp.sum(s.jac * s.r[:, :, None], 1)
-        h = jnp.sum(s.jac[:, :, :, None] * s.jac[:, :, None, :], 1)
-        n = h.shape[-1]
-        h_damped = h + s.mu[:, None, None] * jnp.eye(n, dtype=dtype)
-        du = cholesky_solve(h_damped, -g)
-        u_trial = s.u + du
-        r_trial, j_trial = batched(u_trial, a)
-        cost = 0.5 * jnp.sum(s.r * s.r, -1)
-        cost_trial = 0.5 * jnp.sum(r_trial * r_trial, -1)
-        predicted = 0.5 * jnp.sum(du * (s.mu[:, None] * du - g), -1)
-        finite = _all_finite(u_trial, 1) & _all_finite(r_trial, 1) & _all_finite(j_trial, (1, 2))
+        h, g = _normal_equations(s.jac, s.r)
+        du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
+        u_trial = tuple(x + d for x, d in zip(s.u, du))
+        r_trial, j_trial = fun_and_jac(u_trial, a)
+        cost = 0.5 * _sq(s.r)
+        cost_trial = 0.5 * _sq(r_trial)
+        predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))
+        finite = _all_finite(u_trial, r_trial, j_trial)
         accept = active & finite & (cost_trial < cost)
         rho = jnp.where(accept, (cost - cost_trial) / jnp.where(predicted > 0, predicted, 1.0), 0.0)
         mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
         nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
-        u = jnp.where(accept[:, None], u_trial, s.u)
-        r = jnp.where(accept[:, None], r_trial, s.r)
-        jac = jnp.where(accept[:, None, None], j_trial, s.jac)
+        keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        u = jax.tree_util.tree_map(keep, u_trial, s.u)
+        r = jax.tree_util.tree_map(keep, r_trial, s.r)
+        jac = jax.tree_util.tree_map(keep, j_trial, s.jac)
         steps = s.steps + active.astype(jnp.int32)
 
         # Termination, tested on the state after the step.
-        converged = accept & (jnp.max(jnp.abs(r_trial), -1) <= tol)
+        converged = accept & (_max_abs(r_trial) <= tol)
         # A stationary point: accepted steps keep reducing the cost by a vanishing fraction
         # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
         tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
         stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
-        unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + jnp.max(jnp.abs(jnp.diagonal(h, 0, 1, 2)), -1)))
+        h_scale = functools.reduce(jnp.maximum, [h[i][i] for i in range(n)])
+        unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + h_scale))
         status = jnp.where(
             active,
             jnp.where(
@@ -217,14 +234,16 @@ def least_squares(
             running = s.status == RUNNING
             (idx,) = jnp.nonzero(running, size=small, fill_value=0)
             valid = jnp.arange(small) < jnp.sum(running)
-            sub = jax.tree_util.tree_map(lambda x: x[idx], s)
+            take = lambda x: x[..., idx]  # noqa: E731
+            sub = jax.tree_util.tree_map(take, s)
             # Padding slots are copies of problem 0: mark them finished so they do not iterate.
             sub = sub._replace(status=jnp.where(valid, sub.status, Status.MAX_STEPS).astype(jnp.int32))
-            sub = run(sub, _gather(a, args_axes, idx), tol[idx], small, False)
+            sub_args = jax.tree_util.tree_map(lambda x, ax: x if ax is None else take(x), a, args_axes)
+            sub = run(sub, sub_args, tol[idx], small, False)
             target = jnp.where(valid, idx, size)  # out-of-range index: dropped by the scatter
-            return jax.tree_util.tree_map(lambda full, part: full.at[target].set(part, mode="drop"), s, sub)
+            return jax.tree_util.tree_map(lambda full, part: full.at[..., target].set(part, mode="drop"), s, sub)
 
         return jax.lax.cond(jnp.any(s.status == RUNNING), compacted, lambda s: s, s)
 
     final = run(state, args, atol, batch, True)
-    return LMResult(final.u, final.r, final.jac, final.steps, final.status)
+    return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status)

@@ -75,41 +75,65 @@ def _residual(kind, u, k, geometry):
     return kin.loop_residual(pose, q, lam, geometry)
 
 
-# The LM runs on a reduced system: given the pose, each leg's joint variables follow in closed
-# form from v_i = M_i^T (A_i - b_i) (see kinematics.leg_vectors_local): q_i + dq_i = |v_i| and
-# lam_i = atan2(v_iy, v_ix). What is left per branch is that v_i makes the angle gamma_i with
-# the revolute plane, v_iz + |v_i| sin gamma_i = 0, and for the FDS that |v_i| is the given
-# length. IDS: 3 equations in (x, y, phi); FDS: 6 equations in the pose. The 9-equation loop
-# residual is evaluated at the recovered (pose, q, lam) and reported.
+# The LM runs on a reduced system of 3 equations in 3 unknowns; the rest follows in closed form.
+# IDS: given the pose, each leg's joint variables follow from v_i = M_i^T (A_i - b_i) (see
+#   kinematics.leg_local): q_i + dq_i = |v_i|, lam_i = atan2(v_iy, v_ix); what is left per
+#   branch is that v_i makes the angle gamma_i with the revolute plane,
+#   v_iz + |v_i| sin gamma_i = 0: 3 equations in (x, y, phi).
+# FDS: given lam, the leg side places the three joints A_i(lam_i); they close the loop exactly
+#   when they form the platform's triangle, |A_i - A_j| = |a'_i - a'_j|: 3 equations in lam.
+#   The pose is then the rigid fit of the platform triangle (kinematics.pose_from_points).
+# The 9-equation loop residual is evaluated at the recovered (pose, q, lam) and reported.
+# These functions work per component on batch-last arrays: v (3, B), k (3, B), branches from
+# kinematics.branches(geometry, axis=0).
+_PAIRS = ((0, 1), (1, 2), (2, 0))
 
 
-def _reduced_pose(kind, v, k):
-    if kind == "ids":
-        return jnp.stack([v[..., 0], v[..., 1], k[..., 0], k[..., 1], k[..., 2], v[..., 2]], -1)
-    return v
+def _ids_pose(v, k):
+    return (v[0], v[1], k[0], k[1], k[2], v[2])
 
 
-def _reduced_unknowns(kind, pose):
-    return pose[..., jnp.array([0, 1, 5])] if kind == "ids" else pose
+def _norm(w):
+    return jnp.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+
+
+def _ids_legs(pose, brs):
+    t = kin._rotation_entries(pose[3], pose[4], pose[5])
+    return [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
 
 
 def _reduced_residual(kind, v, args):
-    k, c = args
-    w = kin.leg_vectors_local(_reduced_pose(kind, v, k), c)
-    length = jnp.sqrt(jnp.sum(w * w, -1))
-    plane = w[..., 2] + length * c.sin_gamma
+    k, brs = args
     if kind == "ids":
-        return plane
-    return jnp.concatenate([length - (k + c.dq), w[..., 2] + (k + c.dq) * c.sin_gamma], -1)
+        out = [w[2] + _norm(w) * br.sin_gamma for w, br in zip(_ids_legs(_ids_pose(v, k), brs), brs)]
+    else:
+        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
+        out = []
+        for i, j in _PAIRS:
+            d2 = sum((pts[i][r] - pts[j][r]) ** 2 for r in range(3))
+            s2 = (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
+            out.append((d2 - s2) / (2.0 * jnp.sqrt(s2)))  # ~ |A_i - A_j| - |a'_i - a'_j|, metres
+    return tuple(jnp.broadcast_arrays(*out))
 
 
-def _recover(kind, v, k, c):
-    """Full unknowns (9,) from the reduced ones: pose, then q and lam in closed form."""
-    pose = _reduced_pose(kind, v, k)
-    w = kin.leg_vectors_local(pose, c)
-    lam = jnp.arctan2(w[..., 1], w[..., 0])
-    q = k if kind == "fds" else jnp.sqrt(jnp.sum(w * w, -1)) - c.dq
-    return _PROBLEMS[kind][1](pose, q, lam)
+def _reduced_start(kind, pose, brs):
+    if kind == "ids":
+        return jnp.stack([pose[0], pose[1], pose[5]])
+    t = kin._rotation_entries(pose[3], pose[4], pose[5])
+    legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
+    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
+
+
+def _recover(kind, v, k, brs):
+    """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
+    if kind == "fds":
+        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
+        return list(kin.pose_from_points(pts, brs)), list(k), list(v)
+    pose = _ids_pose(v, k)
+    legs = _ids_legs(pose, brs)
+    lam = [jnp.arctan2(w[1], w[0]) for w in legs]
+    q = [_norm(w) - br.dq for w, br in zip(legs, brs)]
+    return list(pose), q, lam
 
 
 # ---------------------------------------------------------------------------- start points
@@ -169,14 +193,18 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
 
     Returns the full unknowns u (B, 9), status, steps and the 9-equation residual (B,).
     """
-    c = kin.loop_constants(geometry)
-    reference = jax.eval_shape(kin.loop_constants, Geometry.nominal())
-    axes = jax.tree_util.tree_map(lambda x, ref: 0 if x.ndim > ref.ndim else None, c, reference)
+    batch_last = Geometry(**{f: getattr(geometry, f).T for f in FIELDS})
+    brs = kin.branches(batch_last, axis=0)
+    k = known.T
+    args = (k, brs)
+    axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
     atol = default_atol(known, geometry, kind, pose0.dtype)
     fun = functools.partial(_reduced_residual, kind)
-    res = least_squares(fun, _reduced_unknowns(kind, pose0), (known, c), (0, axes), atol=atol, max_steps=max_steps)
-    u = _recover(kind, res.u, known, c)
-    resid = jnp.max(jnp.abs(_residual(kind, u, known, geometry)), -1)
+    res = least_squares(fun, _reduced_start(kind, pose0.T, brs), args, axes, atol=atol, max_steps=max_steps)
+    pose, q, lam = _recover(kind, res.u, k, brs)
+    eqs = kin.loop_equations(pose, q, lam, brs)
+    resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
+    u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
     # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
     return u, status.astype(jnp.int32), res.steps, resid
