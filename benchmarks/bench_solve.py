@@ -68,7 +68,7 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
 
     def optx_one(u, k, g):
         fn = lambda v, args: S._residual(kind, v, args[0], args[1])  # noqa: E731
-        sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=0.0, atol=1e-14), u, args=(k, g),
+        sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=0.0, atol=1e-12), u, args=(k, g),
                                  max_steps=max_steps, throw=False)
         return sol.value, sol.stats["num_steps"]
 

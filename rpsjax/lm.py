@@ -46,6 +46,10 @@ class LMState(NamedTuple):
     u: tuple  # n x (B,) current unknowns
     r: tuple  # m x (B,) residual at u
     jac: tuple  # m x n x (B,) Jacobian at u
+    u_trial: tuple  # n x (B,) the proposed step's point, decided on in the next iteration
+    r_trial: tuple  # m x (B,)
+    jac_trial: tuple  # m x n x (B,)
+    predicted: jax.Array  # (B,) cost reduction the linear model predicts for the trial
     mu: jax.Array  # (B,) damping
     nu: jax.Array  # (B,) damping growth factor after a rejected step
     stall: jax.Array  # (B,) int32, consecutive accepted steps that barely reduced the cost
@@ -164,45 +168,42 @@ def least_squares(
     status0 = jnp.where(~finite0, Status.NONFINITE, jnp.where(conv0, Status.CONVERGED, RUNNING))
     h0, _ = _normal_equations(j0, r0)
     mu0 = 1e-6 * jnp.where(finite0, functools.reduce(jnp.maximum, [h0[i][i] for i in range(n)]), 1.0)
-    state = LMState(
-        u=u0,
-        r=r0,
-        jac=j0,
-        mu=mu0,
-        nu=jnp.full((batch,), 2.0, dtype),
-        stall=jnp.zeros((batch,), jnp.int32),
-        steps=jnp.zeros((batch,), jnp.int32),
-        status=status0.astype(jnp.int32),
-    )
-
-    def step(s: LMState, a, tol) -> LMState:
-        active = s.status == RUNNING
+    def propose(s: LMState, a) -> LMState:
+        """Solve the damped normal equations and evaluate the trial point."""
         h, g = _normal_equations(s.jac, s.r)
         du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
         u_trial = tuple(x + d for x, d in zip(s.u, du))
         r_trial, j_trial = fun_and_jac(u_trial, a)
-        cost = 0.5 * _sq(s.r)
-        cost_trial = 0.5 * _sq(r_trial)
         predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))
-        finite = _all_finite(u_trial, r_trial, j_trial)
+        return s._replace(u_trial=u_trial, r_trial=r_trial, jac_trial=j_trial, predicted=predicted)
+
+    def decide(s: LMState, tol) -> LMState:
+        """Accept or reject the trial carried in the state, update the damping and the status.
+
+        Deciding at the start of the next iteration, on values the loop has carried, keeps
+        XLA from fusing the trial's whole computation into each select below (and repeating it).
+        """
+        active = s.status == RUNNING
+        cost = 0.5 * _sq(s.r)
+        cost_trial = 0.5 * _sq(s.r_trial)
+        finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
         accept = active & finite & (cost_trial < cost)
-        rho = jnp.where(accept, (cost - cost_trial) / jnp.where(predicted > 0, predicted, 1.0), 0.0)
+        rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
         mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
         nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        u = jax.tree_util.tree_map(keep, u_trial, s.u)
-        r = jax.tree_util.tree_map(keep, r_trial, s.r)
-        jac = jax.tree_util.tree_map(keep, j_trial, s.jac)
+        u = jax.tree_util.tree_map(keep, s.u_trial, s.u)
+        r = jax.tree_util.tree_map(keep, s.r_trial, s.r)
+        jac = jax.tree_util.tree_map(keep, s.jac_trial, s.jac)
         steps = s.steps + active.astype(jnp.int32)
 
-        # Termination, tested on the state after the step.
-        converged = accept & (_max_abs(r_trial) <= tol)
+        converged = accept & (_max_abs(s.r_trial) <= tol)
         # A stationary point: accepted steps keep reducing the cost by a vanishing fraction
         # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
         tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
         stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
-        h_scale = functools.reduce(jnp.maximum, [h[i][i] for i in range(n)])
+        h_scale = functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in s.jac) for i in range(n)])
         unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + h_scale))
         status = jnp.where(
             active,
@@ -213,7 +214,25 @@ def least_squares(
             ),
             s.status,
         ).astype(jnp.int32)
-        return LMState(u, r, jac, mu, nu, stall.astype(jnp.int32), steps, status)
+        return s._replace(u=u, r=r, jac=jac, mu=mu, nu=nu, stall=stall.astype(jnp.int32), steps=steps, status=status)
+
+    def step(s: LMState, a, tol) -> LMState:
+        return propose(decide(s, tol), a)
+
+    state = propose(LMState(
+        u=u0,
+        r=r0,
+        jac=j0,
+        u_trial=u0,
+        r_trial=r0,
+        jac_trial=j0,
+        predicted=jnp.zeros((batch,), dtype),
+        mu=mu0,
+        nu=jnp.full((batch,), 2.0, dtype),
+        stall=jnp.zeros((batch,), jnp.int32),
+        steps=jnp.zeros((batch,), jnp.int32),
+        status=status0.astype(jnp.int32),
+    ), args)
 
     def run(s: LMState, a, tol, size: int, compact: bool) -> LMState:
         """Iterate a batch of ``size`` problems, compacting once when few are left.
