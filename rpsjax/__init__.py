@@ -19,11 +19,25 @@ from .kinematics import (  # noqa: E402
 )
 from .lm import MESSAGES, Status  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
+from .tolerance import (  # noqa: E402
+    NAMES as PARAMETER_NAMES,
+    Sensitivity,
+    ToleranceSpec,
+    linear_covariance,
+    parameters,
+    ranking,
+    sensitivity,
+    tolerance_spec,
+    with_parameters,
+    worst_case,
+)
 
 __all__ = [
     "FIELDS",
     "Geometry",
     "MESSAGES",
+    "PARAMETER_NAMES",
+    "Sensitivity",
     "Solution",
     "Status",
     "case2_errors",
@@ -36,8 +50,16 @@ __all__ = [
     "loop_residual",
     "paper_case2",
     "platform_rotation",
+    "ranking",
+    "sensitivity",
     "spherical_joints",
+    "tolerance_spec",
+    "ToleranceSpec",
     "with_errors",
+    "with_parameters",
+    "worst_case",
+    "linear_covariance",
+    "parameters",
 ]
 
 __version__ = "0.1.0"

@@ -129,6 +129,48 @@ def _cmd_study(args) -> int:
     return 0
 
 
+def _triple(text, name):
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--{name} must be three comma-separated numbers, got {text!r}") from None
+    if len(vals) != 3:
+        raise InputError(f"--{name} must be three comma-separated numbers, got {text!r}")
+    return np.asarray(vals)
+
+
+def _cmd_tolerance(args) -> int:
+    import json
+
+    from . import tolerance
+
+    geometry = load_geometry(args.geometry)
+    if not os.path.exists(args.spec):
+        raise InputError(f"{args.spec}: no such file")
+    try:
+        spec = tolerance.load_tolerance_spec(args.spec)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    if (args.q is None) == (args.task is None):
+        raise InputError("give exactly one of --q (forward) or --task (inverse)")
+    kind, x = ("fds", _triple(args.q, "q")) if args.q is not None else ("ids", _triple(args.task, "task"))
+    if kind == "ids" and args.degrees:
+        x[1:] = np.deg2rad(x[1:])
+    rep = tolerance.report(kind, x, geometry, spec, starts=args.starts, steps=args.steps)
+    text = json.dumps(rep, indent=1) + "\n"
+    if args.output in (None, "-"):
+        sys.stdout.write(text)
+    else:
+        write_atomic(args.output, text)
+        wc = rep["worst_case"]
+        print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}")
+        for row in rep["ranking"]:
+            print(f"{row['parameter']:>10}  {row['contribution_m'] * 1e3:18.4f}  {row['per_unit']:24.4f}")
+        print(f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
+              f"nonlinear {wc['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}")
+    return 0 if rep["converged"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rpsjax", description="Kinematics of the 3-RPS parallel manipulator (ideal and extended models).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -140,6 +182,16 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--degrees", action="store_true", help="angle columns in degrees (input and output)")
         s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
         s.set_defaults(func=_cmd_solve)
+    s = sub.add_parser("tolerance", help="sensitivities, linearised covariance and worst case at one configuration")
+    s.add_argument("--spec", required=True, help='tolerance JSON: {"zeta": {"bound": 1e-3}, "r_b_2": {"sigma": 1e-4}, ...} (SI units)')
+    s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator")
+    s.add_argument("--q", help="leg lengths q1,q2,q3 (m): forward problem")
+    s.add_argument("--task", help="z,psi,theta (m, rad; deg with --degrees): inverse problem")
+    s.add_argument("--degrees", action="store_true", help="--task angles in degrees")
+    s.add_argument("--starts", type=int, default=16, help="starts of the nonlinear worst-case search")
+    s.add_argument("--steps", type=int, default=100, help="ascent steps of the nonlinear worst-case search")
+    s.add_argument("--output", default="-", help="report JSON (default: stdout)")
+    s.set_defaults(func=_cmd_tolerance)
     s = sub.add_parser("study", help="reproduce the paper's parametric study (figures, CSV, summary.md)")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
     s.add_argument("--quick", action="store_true", help="fewer samples and sweep points (for a smoke test)")

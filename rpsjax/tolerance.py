@@ -1,0 +1,266 @@
+"""Gradient-based tolerance analysis: sensitivities, linearised covariance, worst cases.
+
+The error parameters are the 24 per-branch Geometry entries less branch 1's ``alpha`` and
+``beta``, which fix the frames (22 in all), named ``field_branch`` with 1-based branches
+(``zeta_3``, ``r_b_1``). Derivatives come from implicit differentiation of the solves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import kinematics as kin
+from .geometry import FIELDS, Geometry
+from .solve import Solution, fds, ids
+
+#: (field, branch) of every error parameter, in a fixed order.
+PARAMETERS = tuple((f, b) for f in FIELDS for b in range(3) if not (f in ("alpha", "beta") and b == 0))
+NAMES = tuple(f"{f}_{b + 1}" for f, b in PARAMETERS)
+_INDEX = np.array([FIELDS.index(f) * 3 + b for f, b in PARAMETERS])
+
+
+def parameters(geometry: Geometry):
+    """The 22 error parameters of a geometry, ``(..., 22)`` (absolute values: ``r_b``, not ``d r_b``)."""
+    flat = jnp.concatenate(jnp.broadcast_arrays(*(jnp.asarray(getattr(geometry, f)) for f in FIELDS)), -1)
+    return flat[..., _INDEX]
+
+
+def with_parameters(geometry: Geometry, p) -> Geometry:
+    """``geometry`` with its 22 error parameters replaced by ``p`` ``(..., 22)``."""
+    p = jnp.asarray(p)
+    shape = jnp.broadcast_shapes(p.shape[:-1], geometry.batch_shape)
+    flat = jnp.concatenate([jnp.broadcast_to(jnp.asarray(getattr(geometry, f)), shape + (3,)) for f in FIELDS], -1)
+    flat = flat.at[..., _INDEX].set(jnp.broadcast_to(p, shape + (len(NAMES),)))
+    return Geometry(**{f: flat[..., 3 * i: 3 * i + 3] for i, f in enumerate(FIELDS)})
+
+
+def _solver(kind):
+    if kind not in ("fds", "ids"):
+        raise ValueError(f"kind must be 'fds' or 'ids', got {kind!r}")
+    return fds if kind == "fds" else ids
+
+
+def _joints_fn(kind, x, geometry):
+    solve = _solver(kind)
+
+    def f(p):
+        g = with_parameters(geometry, p)
+        sol = solve(x, g)
+        return sol.pose, kin.spherical_joints(sol.pose, g), sol
+
+    return f
+
+
+class Sensitivity(NamedTuple):
+    """Jacobians with respect to the 22 error parameters (SI units: m or rad per m or rad)."""
+
+    names: tuple  # the 22 parameter names
+    pose: jax.Array  # (..., 6, 22)
+    joints: jax.Array  # (..., 3, 3, 22)  d A_i / d p
+    solution: Solution  # the solve at the nominal parameters
+
+
+def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
+    """Jacobian of the pose and of the spherical joint centres with respect to every error parameter.
+
+    Args:
+      kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
+      x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
+      geometry: the manipulator, with its current error set.
+    """
+    f = _joints_fn(kind, x, geometry)
+    p0 = parameters(geometry)
+    pose, joints, sol = f(p0)
+    # Forward mode over the 22 parameters: one tangent each, batched by vmap.
+    def tangents(t):
+        return jax.jvp(lambda p: f(p)[:2], (p0,), (t,))[1]
+
+    dpose, djoints = jax.vmap(tangents, out_axes=-1)(jnp.eye(len(NAMES), dtype=p0.dtype))
+    return Sensitivity(NAMES, dpose, djoints, sol)
+
+
+# ---------------------------------------------------------------------------- tolerance specs
+
+
+class ToleranceSpec(NamedTuple):
+    """Per-parameter tolerances: ``bound`` (uniform within +-bound) or ``sigma`` (normal).
+
+    Both are ``(22,)`` arrays in SI units; a parameter has one or the other (the other is 0),
+    or neither (held at its value).
+    """
+
+    bound: np.ndarray
+    sigma: np.ndarray
+
+    @property
+    def std(self) -> np.ndarray:
+        """Standard deviation of each parameter's error: ``sigma``, or ``bound / sqrt(3)``."""
+        return np.where(self.sigma > 0, self.sigma, self.bound / math.sqrt(3.0))
+
+    @property
+    def box(self) -> np.ndarray:
+        """Half-width of the worst-case box: ``bound``, or 3 ``sigma`` for normal errors."""
+        return np.where(self.bound > 0, self.bound, 3.0 * self.sigma)
+
+    def scaled(self, factor: float) -> "ToleranceSpec":
+        return ToleranceSpec(self.bound * factor, self.sigma * factor)
+
+
+def tolerance_spec(data: dict) -> ToleranceSpec:
+    """Parse ``{name: {"bound": b} | {"sigma": s}}``; a name is a parameter (``zeta_3``) or a
+    field (``zeta``: every branch's parameter). SI units. Unknown names are a ValueError."""
+    bound, sigma = np.zeros(len(NAMES)), np.zeros(len(NAMES))
+    for key, entry in data.items():
+        if key in NAMES:
+            idx = [NAMES.index(key)]
+        elif key in FIELDS:
+            idx = [i for i, (f, _) in enumerate(PARAMETERS) if f == key]
+        else:
+            raise ValueError(f"unknown tolerance parameter {key!r}; expected a field {list(FIELDS)} or one of {list(NAMES)}")
+        if not isinstance(entry, dict) or set(entry) - {"bound", "sigma"} or len(entry) != 1:
+            raise ValueError(f"tolerance {key!r} must be {{\"bound\": number}} or {{\"sigma\": number}}, got {entry!r}")
+        (kind, value), = entry.items()
+        if not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
+            raise ValueError(f"tolerance {key!r}: {kind} must be a finite number >= 0, got {value!r}")
+        for i in idx:
+            (bound if kind == "bound" else sigma)[i] = value
+            (sigma if kind == "bound" else bound)[i] = 0.0
+    return ToleranceSpec(bound, sigma)
+
+
+def load_tolerance_spec(path) -> ToleranceSpec:
+    with open(path) as f:
+        try:
+            data = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object of tolerances")
+    try:
+        return tolerance_spec(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+# ---------------------------------------------------------------------------- analyses
+
+
+def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
+    """First-order covariance of the pose ``(..., 6, 6)`` and of the joints ``(..., 9, 9)``."""
+    var = jnp.asarray(spec.std) ** 2
+    jp = sens.pose
+    jj = sens.joints.reshape(sens.joints.shape[:-3] + (9, len(NAMES)))
+    return (jp * var) @ jnp.swapaxes(jp, -1, -2), (jj * var) @ jnp.swapaxes(jj, -1, -2)
+
+
+def ranking(sens: Sensitivity, spec: ToleranceSpec):
+    """Each parameter's first-order contribution to the joint metric at its tolerance box.
+
+    ``sum_i |dA_i/dp_k| * box_k`` (m), one configuration (``sens`` unbatched). Returns
+    ``[(name, contribution_m, sensitivity_per_unit)]`` sorted, largest first.
+    """
+    per_unit = np.asarray(jnp.sum(jnp.linalg.norm(sens.joints, axis=-2), axis=-2))  # (22,)
+    contrib = per_unit * spec.box
+    order = np.argsort(-contrib)
+    return [(NAMES[k], float(contrib[k]), float(per_unit[k])) for k in order]
+
+
+def _metric_fn(kind, x, geometry):
+    """Joint displacement from the geometry's own solution, as a function of parameter deltas."""
+    f = _joints_fn(kind, x, geometry)
+    p0 = parameters(geometry)
+    _, a0, _ = f(p0)
+
+    def metric(delta):  # delta (K, 22) -> (K,), and the solves' convergence
+        _, a, sol = f(p0 + delta)
+        return kin.joint_displacement(a, a0), sol.converged
+
+    return metric, p0
+
+
+class WorstCase(NamedTuple):
+    first_order: float  # max of the linearised metric over the box (m)
+    first_order_delta: np.ndarray  # (22,) the error set (deltas) attaining it
+    nonlinear: float  # max of the true metric found by projected gradient ascent (m)
+    nonlinear_delta: np.ndarray  # (22,)
+    converged: bool  # every solve along the way converged
+
+
+def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16,
+               steps: int = 100, seed: int = 0) -> WorstCase:
+    """Worst joint displacement within the tolerance box at one configuration ``x`` ``(3,)``.
+
+    First order: the linearised metric ``sum_i |J_i delta|`` is convex, so its maximum over the
+    box is at a vertex; sign iterations ``delta <- box * sign(grad)`` from many random vertices
+    find it. Nonlinear: projected gradient ascent (optax Adam, then clipped to the box) on the
+    true metric, from the first-order vertex and ``starts - 1`` random points, all as one batch.
+    """
+    box = jnp.asarray(spec.box)
+    sens = sensitivity(kind, x, geometry)
+    jac = sens.joints  # (3, 3, 22)
+    key = jax.random.PRNGKey(seed)
+
+    def lin(delta):  # (K, 22) -> (K,)
+        return jnp.sum(kin.safe_norm(jnp.einsum("irk,nk->nir", jac, delta)), -1)
+
+    k1, k2 = jax.random.split(key)
+    delta = box * jnp.sign(jax.random.normal(k1, (256, box.size)))
+    for _ in range(50):
+        delta = box * jnp.where(jax.grad(lambda d: jnp.sum(lin(d)))(delta) >= 0, 1.0, -1.0)
+    values = lin(delta)
+    best = int(jnp.argmax(values))
+    first, first_delta = float(values[best]), delta[best]
+
+    metric, _ = _metric_fn(kind, jnp.asarray(x), geometry)
+    d = jnp.concatenate([first_delta[None], box * jax.random.uniform(k2, (starts - 1, box.size), minval=-1, maxval=1)])
+    scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
+    opt = optax.adam(0.05)
+    z = d / scale
+    state = opt.init(z)
+    objective = lambda z: -jnp.sum(metric(z * scale)[0])  # noqa: E731
+    grad_fn = jax.jit(jax.value_and_grad(objective))
+    best_val, best_z = -np.inf, z[0]
+    all_ok = True
+    for _ in range(steps):
+        _, grad = grad_fn(z)
+        updates, state = opt.update(grad, state)
+        z = jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0)
+        z = jnp.where(box > 0, z, 0.0)
+        vals, ok = metric(z * scale)
+        all_ok &= bool(jnp.all(ok))
+        vals = jnp.where(ok, vals, -jnp.inf)
+        k = int(jnp.argmax(vals))
+        if float(vals[k]) > best_val:
+            best_val, best_z = float(vals[k]), z[k]
+    return WorstCase(first, np.asarray(first_delta), best_val, np.asarray(best_z * scale), all_ok)
+
+
+def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:
+    """Everything the tolerance analysis says at one configuration, JSON-ready."""
+    sens = sensitivity(kind, jnp.asarray(x), geometry)
+    cov_pose, cov_joints = linear_covariance(sens, spec)
+    wc = worst_case(kind, x, geometry, spec, starts=starts, steps=steps)
+    return {
+        "kind": kind,
+        "input": np.asarray(x).tolist(),
+        "converged": bool(sens.solution.converged),
+        "pose": np.asarray(sens.solution.pose).tolist(),
+        "pose_std": np.sqrt(np.diag(np.asarray(cov_pose))).tolist(),
+        "pose_covariance": np.asarray(cov_pose).tolist(),
+        "joint_std": np.sqrt(np.diag(np.asarray(cov_joints))).reshape(3, 3).tolist(),
+        "ranking": [{"parameter": n, "contribution_m": c, "per_unit": u} for n, c, u in ranking(sens, spec)],
+        "worst_case": {
+            "first_order_m": wc.first_order,
+            "first_order_errors": dict(zip(NAMES, wc.first_order_delta.tolist())),
+            "nonlinear_m": wc.nonlinear,
+            "nonlinear_errors": dict(zip(NAMES, wc.nonlinear_delta.tolist())),
+            "all_solves_converged": wc.converged,
+        },
+    }

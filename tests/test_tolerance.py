@@ -1,0 +1,113 @@
+"""Sensitivities against finite differences; worst cases against random sampling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rpsjax
+from rpsjax import tolerance as tol
+from rpsjax.cli import main
+
+Q = jnp.array([1.778, 2.159, 1.956])  # the paper's Case 2 leg lengths
+SPEC = {"zeta": {"bound": 1e-3}, "kappa": {"bound": 1e-3}, "gamma": {"bound": 1e-3}, "alpha": {"bound": 1e-3},
+        "beta": {"bound": 1e-3}, "r_p": {"bound": 1e-4}, "r_b": {"bound": 1e-4}, "dq": {"bound": 5e-5}}
+
+
+@pytest.fixture(scope="module")
+def case2():
+    return rpsjax.paper_case2()
+
+
+@pytest.mark.parametrize("kind, x", [("fds", Q), ("ids", jnp.array([1.85, 0.05, -0.08]))])
+def test_sensitivity_matches_finite_differences(case2, kind, x):
+    s = tol.sensitivity(kind, x, case2)
+    assert s.pose.shape == (6, 22) and s.joints.shape == (3, 3, 22) and len(s.names) == 22
+    assert "alpha_1" not in s.names and "beta_1" not in s.names and "r_b_1" in s.names
+    solve = rpsjax.fds if kind == "fds" else rpsjax.ids
+    p0 = tol.parameters(case2)
+    h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-7, 1e-6)
+    fd = np.stack([(solve(x, tol.with_parameters(case2, p0.at[k].add(h[k]))).pose
+                    - solve(x, tol.with_parameters(case2, p0.at[k].add(-h[k]))).pose) / (2 * h[k]) for k in range(22)], -1)
+    big = np.abs(fd) > 1e-8 * np.max(np.abs(fd))
+    assert np.max(np.abs(np.asarray(s.pose) - fd)[big] / np.abs(fd)[big]) <= 1e-6
+    rev = jax.jacrev(lambda p: solve(x, tol.with_parameters(case2, p)).pose)(p0)
+    np.testing.assert_allclose(rev, s.pose, atol=1e-10, rtol=0)
+
+
+def test_batched_sensitivity_equals_single(case2):
+    qs = jnp.stack([Q, Q + 0.01, Q - 0.02])
+    batched = tol.sensitivity("fds", qs, case2)
+    one = tol.sensitivity("fds", qs[2], case2)
+    assert batched.pose.shape == (3, 6, 22)
+    np.testing.assert_allclose(batched.pose[2], one.pose, atol=1e-12)
+
+
+def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
+    spec = tol.tolerance_spec({k: {"sigma": v["bound"] * 1e-2} for k, v in SPEC.items()})
+    s = tol.sensitivity("fds", Q, case2)
+    cov, _ = tol.linear_covariance(s, spec)
+    rng = np.random.default_rng(1)
+    n = 4000
+    delta = rng.normal(size=(n, 22)) * spec.std
+    g = tol.with_parameters(case2, tol.parameters(case2) + delta)
+    sol = rpsjax.fds(Q, g)
+    assert bool(jnp.all(sol.converged))
+    sampled = np.cov(np.asarray(sol.pose).T)
+    std = np.sqrt(np.diag(np.asarray(cov)))
+    # Sampling error of a variance estimate is ~ sqrt(2/n) relative: 2.2% at n = 4000.
+    np.testing.assert_allclose(np.sqrt(np.diag(sampled)), std, rtol=0.08)
+
+
+def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
+    spec = tol.tolerance_spec(SPEC)
+    wc = tol.worst_case("fds", Q, case2, spec, starts=8, steps=60)
+    assert wc.converged
+    assert np.all(np.abs(wc.nonlinear_delta) <= spec.box * (1 + 1e-12))
+    rng = np.random.default_rng(2)
+    metric, _ = tol._metric_fn("fds", Q, case2)
+    values, ok = metric(jnp.asarray(spec.box * rng.uniform(-1, 1, (10000, 22))))
+    assert bool(jnp.all(ok))
+    assert wc.nonlinear >= float(jnp.max(values))
+    # The attained error set really gives the reported value.
+    again, _ = metric(jnp.asarray(wc.nonlinear_delta)[None])
+    assert float(again[0]) == pytest.approx(wc.nonlinear, rel=1e-9)
+    # As the box shrinks the first-order worst case becomes exact.
+    gaps = []
+    for factor in (1.0, 0.1, 0.01):
+        w = tol.worst_case("fds", Q, case2, spec.scaled(factor), starts=4, steps=40)
+        gaps.append(abs(w.nonlinear / w.first_order - 1))
+    assert gaps[2] < 2e-3 and gaps[2] < gaps[0]
+
+
+def test_ranking_orders_by_contribution(case2):
+    spec = tol.tolerance_spec(SPEC)
+    rows = tol.ranking(tol.sensitivity("fds", Q, case2), spec)
+    contrib = [c for _, c, _ in rows]
+    assert contrib == sorted(contrib, reverse=True) and len(rows) == 22
+    assert rows[0][0].split("_")[0] in ("gamma", "zeta")  # the paper's dominant errors
+
+
+@pytest.mark.parametrize("data, needle", [
+    ({"banana": {"bound": 1}}, "unknown tolerance parameter 'banana'"),
+    ({"zeta": {"bound": -1}}, "must be a finite number >= 0"),
+    ({"zeta": {"bound": 1, "sigma": 2}}, "must be"),
+    ({"zeta": 0.1}, "must be"),
+])
+def test_bad_tolerance_specs(data, needle):
+    with pytest.raises(ValueError, match=None) as e:
+        tol.tolerance_spec(data)
+    assert needle in str(e.value)
+
+
+def test_tolerance_command(tmp_path, capsys):
+    import json
+
+    spec = tmp_path / "tol.json"
+    spec.write_text(json.dumps(SPEC))
+    out = tmp_path / "report.json"
+    assert main(["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--output", str(out), "--starts", "4", "--steps", "10"]) == 0
+    rep = json.loads(out.read_text())
+    assert len(rep["ranking"]) == 22 and rep["worst_case"]["nonlinear_m"] >= rep["worst_case"]["first_order_m"] * 0.9
+    assert "worst case joint displacement" in capsys.readouterr().out
+    assert main(["tolerance", "--spec", str(tmp_path / "missing.json"), "--q", "1,2,3"]) == 2
