@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -140,15 +141,24 @@ def bench(kind, per_problem, n, repeats, scipy_count, seed=0):
     return row
 
 
-def bench_stragglers(n, repeats, seed=1):
-    """Random leg lengths in [1.75, 2.15] m with per-problem errors (some fold away) vs a clean batch."""
+def bench_stragglers(n, repeats, seed=1, injected=5):
+    """Random leg lengths in [1.75, 2.15] m with per-problem errors (about 1 in 30,000 folds
+    away), plus ``injected`` copies of a known straggler, against the same batch with every
+    straggler replaced by a reachable problem."""
     rng = np.random.default_rng(seed)
     q = rng.uniform(1.75, 2.15, (n, 3))
     _, geom = random_problems(rng, n, True)
+    with open(os.path.join(os.path.dirname(__file__), "..", "tests", "straggler.json")) as f:
+        known = json.load(f)
+    at = rng.choice(n, injected, replace=False)
+    q[at] = known["q"]
+    geom = rpsjax.Geometry(**{k: getattr(geom, k).at[at].set(jnp.asarray(known["geometry"][k])) for k in FIELDS})
     sol, t_rand, _ = timed(lambda: rpsjax.fds(q, geom), repeats)
     bad = ~np.asarray(sol.converged)
     q_clean = np.where(bad[:, None], 1.95, q)  # replace the stragglers by a reachable problem
-    clean, t_clean, _ = timed(lambda: rpsjax.fds(q_clean, geom), repeats)
+    g_clean = rpsjax.Geometry(**{k: jnp.where(bad[:, None], 0.0 if k not in ("r_b", "r_p", "alpha", "beta") else
+                                              getattr(rpsjax.Geometry.nominal(), k), getattr(geom, k)) for k in FIELDS})
+    clean, t_clean, _ = timed(lambda: rpsjax.fds(q_clean, g_clean), repeats)
     statuses = {rpsjax.Status(s).name: int(c) for s, c in zip(*np.unique(np.asarray(sol.status), return_counts=True))}
     return dict(n=n, stragglers=int(bad.sum()), statuses=statuses, clean_converged=bool(np.all(clean.converged)),
                 cost_ratio=t_rand / t_clean)

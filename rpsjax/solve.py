@@ -18,7 +18,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
-from .lm import Status, least_squares
+from .lm import Status, gauss_solve, least_squares
 
 DEFAULT_MAX_STEPS = 100
 
@@ -193,8 +193,7 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
 
     Returns the full unknowns u (B, 9), status, steps and the 9-equation residual (B,).
     """
-    batch_last = Geometry(**{f: getattr(geometry, f).T for f in FIELDS})
-    brs = kin.branches(batch_last, axis=0)
+    brs = kin.branches(_batch_last(geometry), axis=0)
     k = known.T
     args = (k, brs)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
@@ -226,6 +225,48 @@ def _solve_flat_jvp(kind, max_steps, primals, tangents):
     du = -jnp.linalg.solve(jac_safe, rhs_safe[..., None])[..., 0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
     return (u, status, steps, resid), (du, zeros(status), zeros(steps), jnp.zeros_like(resid))
+
+
+def _batch_last(geometry):
+    return Geometry(**{f: getattr(geometry, f).T for f in FIELDS})
+
+
+def _full_equations(kind, u, k, geometry):
+    """The 9 loop equations per component: u 9 x (B,), k (3, B), geometry batch-last."""
+    brs = kin.branches(geometry, axis=0)
+    if kind == "ids":
+        pose, q, lam = (u[0], u[1], k[0], k[1], k[2], u[2]), u[3:6], u[6:9]
+    else:
+        pose, q, lam = u[0:6], tuple(k), u[6:9]
+    return tuple(jnp.broadcast_arrays(*kin.loop_equations(pose, q, lam, brs)))
+
+
+def tangent_solve(kind, u, converged, known, geometry, directions):
+    """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for many directions at once.
+
+    The same implicit derivative as the solves' JVP, for a list of geometry directions
+    (e.g. one per error parameter): dF/du is factorised once for all of them.
+
+    Args:
+      u: ``(B, 9)`` full unknowns at the solution; ``converged``: ``(B,)``.
+      known, geometry: the flat batch as given to the solve (``(B, 3)``; leaves ``(B, 3)`` or ``(3,)``).
+      directions: list of Geometry tangents shaped like ``geometry``.
+    Returns, per direction, the 9 tangent components (each ``(B,)``), zero for unconverged problems.
+    """
+    gl = _batch_last(geometry)
+    k = known.T
+    uc = tuple(u.T)
+    cols = []
+    for j in range(9):
+        f = lambda x, j=j: _full_equations(kind, uc[:j] + (x,) + uc[j + 1:], k, gl)  # noqa: E731
+        cols.append(jax.jvp(f, (uc[j],), (jnp.ones_like(uc[j]),))[1])
+    rhs = []
+    for d in directions:
+        _, r = jax.jvp(lambda g: _full_equations(kind, uc, k, g), (gl,), (_batch_last(d),))
+        rhs.append([jnp.where(converged, -x, 0.0) for x in r])
+    # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
+    jac = [[jnp.where(converged, cols[j][i], 1.0 if i == j else 0.0) for j in range(9)] for i in range(9)]
+    return [jnp.broadcast_arrays(*x) for x in gauss_solve(jac, rhs)]
 
 
 def _axes(geometry):

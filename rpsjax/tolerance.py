@@ -7,6 +7,7 @@ The error parameters are the 24 per-branch Geometry entries less branch 1's ``al
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from typing import NamedTuple
@@ -18,6 +19,7 @@ import optax
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
+from . import solve as S
 from .solve import Solution, fds, ids
 
 #: (field, branch) of every error parameter, in a fixed order.
@@ -74,16 +76,45 @@ def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
       kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
-    """
-    f = _joints_fn(kind, x, geometry)
-    p0 = parameters(geometry)
-    pose, joints, sol = f(p0)
-    # Forward mode over the 22 parameters: one tangent each, batched by vmap.
-    def tangents(t):
-        return jax.jvp(lambda p: f(p)[:2], (p0,), (t,))[1]
 
-    dpose, djoints = jax.vmap(tangents, out_axes=-1)(jnp.eye(len(NAMES), dtype=p0.dtype))
-    return Sensitivity(NAMES, dpose, djoints, sol)
+    One solve, then the implicit derivative for all 22 parameters with one factorisation of the
+    9x9 loop Jacobian per configuration (:func:`rpsjax.solve.tangent_solve`).
+    """
+    solve = _solver(kind)
+    sol = solve(x, geometry)
+    name = "q" if kind == "fds" else "task"
+    flat_x, flat_g, _, batch_shape, _ = S._prepare(name, x, geometry, None)
+    flat = [a.reshape(-1, a.shape[-1]) for a in (sol.pose, sol.q, sol.lam)]
+    dpose, djoints = _sensitivity_flat(kind, *flat, sol.converged.reshape(-1), flat_x, flat_g)
+    return Sensitivity(NAMES, dpose.reshape(batch_shape + (6, len(NAMES))),
+                       djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
+
+
+@functools.partial(jax.jit, static_argnames=("kind",))
+def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
+    """(B, 6, 22) and (B, 3, 3, 22) Jacobians; per component inside, one stack at the end."""
+    u = S._PROBLEMS[kind][1](pose, q, lam)
+    directions = [Geometry(**{fl: jnp.zeros_like(getattr(geometry, fl)).at[..., b].set(1.0 if fl == f else 0.0)
+                              for fl in FIELDS}) for f, b in PARAMETERS]
+    gl = S._batch_last(geometry)
+    pose_c = tuple(pose.T)
+
+    def joints(p, g):
+        brs = kin.branches(g, axis=0)
+        t = kin._rotation_entries(p[3], p[4], p[5])
+        return tuple(x for br in brs for x in kin.platform_point(br, p[:3], t))
+
+    zero = jnp.zeros_like(pose_c[0])
+    dpose, djoints = [], []
+    for du, d in zip(S.tangent_solve(kind, u, converged, known, geometry, directions), directions):
+        dp = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else tuple(du[:6])
+        dpose.append(dp)
+        dj = jax.jvp(joints, (pose_c, gl), (dp, S._batch_last(d)))[1]
+        djoints.append(jnp.broadcast_arrays(*dj))
+    # (component, parameter, B) stacks along leading axes, then one transpose to batch first.
+    dpose = jnp.stack([jnp.stack([dp[c] for dp in dpose]) for c in range(6)])
+    djoints = jnp.stack([jnp.stack([dj[c] for dj in djoints]) for c in range(9)])
+    return jnp.moveaxis(dpose, -1, 0), jnp.moveaxis(djoints, -1, 0).reshape(-1, 3, 3, len(NAMES))
 
 
 # ---------------------------------------------------------------------------- tolerance specs

@@ -1,5 +1,8 @@
 """Shared fixtures. float64 everywhere; batch sizes are fixed so compiled solves are reused."""
 
+import json
+import os
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -49,14 +52,8 @@ def batch():
 
 # A leg-length set with random errors whose working-mode FDS solution has folded away
 # (found by sampling q uniform in [1.75, 2.15] m with errors inside the paper's box).
-STRAGGLER_Q = [2.067347300659775, 2.148940787141379, 1.7793965055483747]
-STRAGGLER_GEOMETRY = dict(
-    r_b=[1.0007009937766045, 0.9991584121156908, 1.000844422841203],
-    r_p=[0.4988851832668055, 0.5000182395966996, 0.5004386621233703],
-    alpha=[0.0, 2.1048095067505685, 4.205332284769112],
-    beta=[0.0, 2.071958774145897, 4.175466918815871],
-    zeta=[-0.03970190912334821, 0.037365539397597854, -0.03254533778659064],
-    kappa=[-0.009134964630926841, 0.039704124024150765, 0.03255461198086002],
-    gamma=[0.0418444381902398, -0.039208651498784226, 0.040106449665899775],
-    dq=[0.001298206822404333, -0.0002997922600054023, 0.0012516361468508795],
-)
+# The benchmarks use the same file.
+with open(os.path.join(os.path.dirname(__file__), "straggler.json")) as _f:
+    _straggler = json.load(_f)
+STRAGGLER_Q = _straggler["q"]
+STRAGGLER_GEOMETRY = _straggler["geometry"]
