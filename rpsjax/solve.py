@@ -18,7 +18,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
-from .lm import Status, gauss_solve, least_squares
+from .lm import Status, least_squares
 
 DEFAULT_MAX_STEPS = 100
 
@@ -265,8 +265,13 @@ def tangent_solve(kind, u, converged, known, geometry, directions):
         _, r = jax.jvp(lambda g: _full_equations(kind, uc, k, g), (gl,), (_batch_last(d),))
         rhs.append([jnp.where(converged, -x, 0.0) for x in r])
     # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
-    jac = [[jnp.where(converged, cols[j][i], 1.0 if i == j else 0.0) for j in range(9)] for i in range(9)]
-    return [jnp.broadcast_arrays(*x) for x in gauss_solve(jac, rhs)]
+    eye = jnp.eye(9, dtype=u.dtype)
+    jac = jnp.stack([jnp.stack(jnp.broadcast_arrays(*(cols[j][i] for j in range(9)))) for i in range(9)])  # (9, 9, B)
+    jac = jnp.where(converged, jac, eye[:, :, None])
+    rhs = jnp.stack([jnp.stack(jnp.broadcast_arrays(*r)) for r in rhs])  # (D, 9, B)
+    # One LU per problem for all directions (LAPACK's batched solve: cheap to compile).
+    x = jnp.linalg.solve(jnp.moveaxis(jac, -1, 0), jnp.moveaxis(rhs, (0, 2), (2, 0)))  # (B, 9, D)
+    return [[x[:, i, d] for i in range(9)] for d in range(len(directions))]
 
 
 def _axes(geometry):

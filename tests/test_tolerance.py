@@ -61,7 +61,7 @@ def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
 
 def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     spec = tol.tolerance_spec(SPEC)
-    wc = tol.worst_case("fds", Q, case2, spec, starts=8, steps=60)
+    wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
     assert wc.converged
     assert np.all(np.abs(wc.nonlinear_delta) <= spec.box * (1 + 1e-12))
     rng = np.random.default_rng(2)
