@@ -77,17 +77,7 @@ class Geometry:
     @classmethod
     def from_json(cls, path) -> "Geometry":
         """Read a JSON file holding the eight fields, SI units (metres, radians)."""
-        with open(path) as f:
-            try:
-                data = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a JSON object with keys from {list(FIELDS)}")
-        try:
-            return cls.from_dict(data)
-        except ValueError as e:
-            raise ValueError(f"{path}: {e}") from None
+        return read_json_object(path, cls.from_dict, f"a JSON object with keys from {list(FIELDS)}")
 
     def to_dict(self) -> dict:
         """Field -> nested lists (JSON-ready)."""
@@ -107,6 +97,21 @@ class Geometry:
     def replace(self, **fields) -> "Geometry":
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **fields)
+
+
+def read_json_object(path, parse, expected: str):
+    """Load a JSON object from ``path`` and ``parse`` it; every error is a ValueError naming the file."""
+    with open(path) as f:
+        try:
+            data = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected {expected}")
+    try:
+        return parse(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
 
 
 def _nominal_values(r_b: float, r_p: float) -> dict:

@@ -100,44 +100,6 @@ def cholesky_solve(a, b):
     return x
 
 
-def gauss_solve(a, rhs):
-    """Solve ``a x = b`` for several right-hand sides by Gaussian elimination with partial pivoting.
-
-    ``a`` is a nested list ``n x n`` of arrays over the batch, ``rhs`` a list of right-hand
-    sides (each a list of ``n`` arrays); returns the solutions in the same form. Unrolled, with
-    row swaps as selects, so the whole solve is vectorised across the batch; the elimination is
-    done once for all right-hand sides.
-    """
-    n = len(a)
-    a = [list(row) for row in a]
-    bs = [list(b) for b in rhs]
-    for k in range(n):
-        # Bring the row with the largest |a[i][k]|, i >= k, to row k.
-        for i in range(k + 1, n):
-            swap = jnp.abs(a[i][k]) > jnp.abs(a[k][k])
-            for j in range(k, n):
-                a[k][j], a[i][j] = jnp.where(swap, a[i][j], a[k][j]), jnp.where(swap, a[k][j], a[i][j])
-            for b in bs:
-                b[k], b[i] = jnp.where(swap, b[i], b[k]), jnp.where(swap, b[k], b[i])
-        inv = 1.0 / a[k][k]
-        for i in range(k + 1, n):
-            f = a[i][k] * inv
-            for j in range(k + 1, n):
-                a[i][j] = a[i][j] - f * a[k][j]
-            for b in bs:
-                b[i] = b[i] - f * b[k]
-    out = []
-    for b in bs:
-        x = [None] * n
-        for i in reversed(range(n)):
-            s = b[i]
-            for j in range(i + 1, n):
-                s = s - a[i][j] * x[j]
-            x[i] = s / a[i][i]
-        out.append(x)
-    return out
-
-
 def _normal_equations(jac, r):
     """``J^T J`` (nested lists) and ``J^T r`` (list), unrolled over the rows."""
     m, n = len(jac), len(jac[0])

@@ -8,7 +8,6 @@ The error parameters are the 24 per-branch Geometry entries less branch 1's ``al
 from __future__ import annotations
 
 import functools
-import json
 import math
 from typing import NamedTuple
 
@@ -18,7 +17,7 @@ import numpy as np
 import optax
 
 from . import kinematics as kin
-from .geometry import FIELDS, Geometry
+from .geometry import FIELDS, Geometry, read_json_object
 from . import solve as S
 from .solve import Solution, fds, ids
 
@@ -167,17 +166,8 @@ def tolerance_spec(data: dict) -> ToleranceSpec:
 
 
 def load_tolerance_spec(path) -> ToleranceSpec:
-    with open(path) as f:
-        try:
-            data = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object of tolerances")
-    try:
-        return tolerance_spec(data)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    """Read a tolerance spec (see :func:`tolerance_spec`) from a JSON file."""
+    return read_json_object(path, tolerance_spec, "a JSON object of tolerances")
 
 
 # ---------------------------------------------------------------------------- analyses
