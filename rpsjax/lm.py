@@ -113,6 +113,11 @@ def _all_finite(*trees):
     return functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in leaves])
 
 
+def _jtj_diag_max(jac):
+    """Largest diagonal entry of ``J^T J``, per problem."""
+    return functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in jac) for i in range(len(jac[0]))])
+
+
 def _sq(v):
     return sum(x * x for x in v)
 
@@ -166,8 +171,7 @@ def least_squares(
     finite0 = _all_finite(u0, r0, j0)
     conv0 = _max_abs(r0) <= atol
     status0 = jnp.where(~finite0, Status.NONFINITE, jnp.where(conv0, Status.CONVERGED, RUNNING))
-    h0, _ = _normal_equations(j0, r0)
-    mu0 = 1e-6 * jnp.where(finite0, functools.reduce(jnp.maximum, [h0[i][i] for i in range(n)]), 1.0)
+    mu0 = 1e-6 * jnp.where(finite0, _jtj_diag_max(j0), 1.0)
     def propose(s: LMState, a) -> LMState:
         """Solve the damped normal equations and evaluate the trial point."""
         h, g = _normal_equations(s.jac, s.r)
@@ -203,8 +207,7 @@ def least_squares(
         # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
         tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
         stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
-        h_scale = functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in s.jac) for i in range(n)])
-        unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + h_scale))
+        unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
         status = jnp.where(
             active,
             jnp.where(

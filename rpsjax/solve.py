@@ -119,9 +119,7 @@ def _reduced_residual(kind, v, args):
 def _reduced_start(kind, pose, brs):
     if kind == "ids":
         return jnp.stack([pose[0], pose[1], pose[5]])
-    t = kin._rotation_entries(pose[3], pose[4], pose[5])
-    legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
-    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
+    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in _ids_legs(pose, brs))))
 
 
 def _recover(kind, v, k, brs):
@@ -214,17 +212,9 @@ def _solve_flat_jvp(kind, max_steps, primals, tangents):
     known, geometry, pose0 = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
     u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
-    ok = status == Status.CONVERGED
-    # The square 9x9 dF/du at the solution, and dF/dp . dp in one jvp over the whole batch.
-    jac = jax.vmap(jax.jacfwd(lambda u, k, g: _residual(kind, u, k, g)), in_axes=(0, 0, _axes(geometry)))(u, known, geometry)
-    _, rhs = jax.jvp(lambda k, g: _residual(kind, u, k, g), (known, geometry), (dknown, dgeometry))
-    # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
-    eye = jnp.eye(u.shape[-1], dtype=u.dtype)
-    jac_safe = jnp.where(ok[:, None, None], jac, eye)
-    rhs_safe = jnp.where(ok[:, None], rhs, 0.0)
-    du = -jnp.linalg.solve(jac_safe, rhs_safe[..., None])[..., 0]
+    (du,) = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, [(dknown, dgeometry)])
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    return (u, status, steps, resid), (du, zeros(status), zeros(steps), jnp.zeros_like(resid))
+    return (u, status, steps, resid), (jnp.stack(du, -1), zeros(status), zeros(steps), jnp.zeros_like(resid))
 
 
 def _batch_last(geometry):
@@ -235,7 +225,7 @@ def _full_equations(kind, u, k, geometry):
     """The 9 loop equations per component: u 9 x (B,), k (3, B), geometry batch-last."""
     brs = kin.branches(geometry, axis=0)
     if kind == "ids":
-        pose, q, lam = (u[0], u[1], k[0], k[1], k[2], u[2]), u[3:6], u[6:9]
+        pose, q, lam = _ids_pose(u, k), u[3:6], u[6:9]
     else:
         pose, q, lam = u[0:6], tuple(k), u[6:9]
     return tuple(jnp.broadcast_arrays(*kin.loop_equations(pose, q, lam, brs)))
@@ -244,13 +234,13 @@ def _full_equations(kind, u, k, geometry):
 def tangent_solve(kind, u, converged, known, geometry, directions):
     """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for many directions at once.
 
-    The same implicit derivative as the solves' JVP, for a list of geometry directions
-    (e.g. one per error parameter): dF/du is factorised once for all of them.
+    The implicit derivative of the solves (their JVP uses it with one direction), with the
+    square 9x9 dF/du factorised once for all directions (e.g. one per error parameter).
 
     Args:
       u: ``(B, 9)`` full unknowns at the solution; ``converged``: ``(B,)``.
       known, geometry: the flat batch as given to the solve (``(B, 3)``; leaves ``(B, 3)`` or ``(3,)``).
-      directions: list of Geometry tangents shaped like ``geometry``.
+      directions: list of ``(dknown, dgeometry)`` tangents shaped like ``(known, geometry)``.
     Returns, per direction, the 9 tangent components (each ``(B,)``), zero for unconverged problems.
     """
     gl = _batch_last(geometry)
@@ -261,8 +251,8 @@ def tangent_solve(kind, u, converged, known, geometry, directions):
         f = lambda x, j=j: _full_equations(kind, uc[:j] + (x,) + uc[j + 1:], k, gl)  # noqa: E731
         cols.append(jax.jvp(f, (uc[j],), (jnp.ones_like(uc[j]),))[1])
     rhs = []
-    for d in directions:
-        _, r = jax.jvp(lambda g: _full_equations(kind, uc, k, g), (gl,), (_batch_last(d),))
+    for dk, dg in directions:
+        _, r = jax.jvp(lambda kk, g: _full_equations(kind, uc, kk, g), (k, gl), (dk.T, _batch_last(dg)))
         rhs.append([jnp.where(converged, -x, 0.0) for x in r])
     # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
     eye = jnp.eye(9, dtype=u.dtype)
@@ -272,10 +262,6 @@ def tangent_solve(kind, u, converged, known, geometry, directions):
     # One LU per problem for all directions (LAPACK's batched solve: cheap to compile).
     x = jnp.linalg.solve(jnp.moveaxis(jac, -1, 0), jnp.moveaxis(rhs, (0, 2), (2, 0)))  # (B, 9, D)
     return [[x[:, i, d] for i in range(9)] for d in range(len(directions))]
-
-
-def _axes(geometry):
-    return Geometry(**{f: (None if getattr(geometry, f).ndim == 1 else 0) for f in FIELDS})
 
 
 # ---------------------------------------------------------------------------- public API

@@ -105,7 +105,9 @@ def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
 
     zero = jnp.zeros_like(pose_c[0])
     dpose, djoints = [], []
-    for du, d in zip(S.tangent_solve(kind, u, converged, known, geometry, directions), directions):
+    zero_known = jnp.zeros_like(known)
+    tangents = S.tangent_solve(kind, u, converged, known, geometry, [(zero_known, d) for d in directions])
+    for du, d in zip(tangents, directions):
         dp = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else tuple(du[:6])
         dpose.append(dp)
         dj = jax.jvp(joints, (pose_c, gl), (dp, S._batch_last(d)))[1]
