@@ -2,7 +2,8 @@
 
 Both numerical solves return a :class:`Solution` and are differentiable by the implicit
 function theorem: the derivative of the solution ``u`` of ``F(u, p) = 0`` is
-``du = -(dF/du)^-1 dF/dp dp``, with the square 9x9 ``dF/du`` at the solution.
+``du = -(dF/du)^-1 dF/dp dp``. It is taken on the square reduced system the LM solves (3
+equations in 3 unknowns, see below), whose solutions are exactly those of the 9 loop equations.
 """
 
 from __future__ import annotations
@@ -212,56 +213,93 @@ def _solve_flat_jvp(kind, max_steps, primals, tangents):
     known, geometry, pose0 = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
     u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
-    (du,) = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, [(dknown, dgeometry)])
+    lead = lambda t: t[None]  # noqa: E731  (one direction)
+    du = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, lead(dknown),
+                       jax.tree_util.tree_map(lead, dgeometry))[0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    return (u, status, steps, resid), (jnp.stack(du, -1), zeros(status), zeros(steps), jnp.zeros_like(resid))
+    return (u, status, steps, resid), (du, zeros(status), zeros(steps), jnp.zeros_like(resid))
 
 
-def _batch_last(geometry):
-    return Geometry(**{f: getattr(geometry, f).T for f in FIELDS})
+def _batch_last(geometry, columns=False):
+    """Leaves ``(B, 3)`` -> ``(3, B)``; shared ``(3,)`` leaves stay, or become ``(3, 1)`` with ``columns``."""
+    col = lambda a: a[:, None] if columns and a.ndim == 1 else a.T  # noqa: E731
+    return Geometry(**{f: col(getattr(geometry, f)) for f in FIELDS})
 
 
-def _full_equations(kind, u, k, geometry):
-    """The 9 loop equations per component: u 9 x (B,), k (3, B), geometry batch-last."""
-    brs = kin.branches(geometry, axis=0)
-    if kind == "ids":
-        pose, q, lam = _ids_pose(u, k), u[3:6], u[6:9]
-    else:
-        pose, q, lam = u[0:6], tuple(k), u[6:9]
-    return tuple(jnp.broadcast_arrays(*kin.loop_equations(pose, q, lam, brs)))
+def _reduced_unknowns(kind, uc):
+    """The reduced unknowns (3 arrays) inside the full ones (9 arrays)."""
+    return (uc[0], uc[1], uc[2]) if kind == "ids" else tuple(uc[6:9])
 
 
-def tangent_solve(kind, u, converged, known, geometry, directions):
-    """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for many directions at once.
+def _recover_packed(kind, v, k, gl):
+    """The full unknowns u (9 arrays, packing order) from the reduced ones, in closed form."""
+    pose, q, lam = _recover(kind, v, k, kin.branches(gl, axis=0))
+    u = (pose[0], pose[1], pose[5], *q, *lam) if kind == "ids" else (*pose, *lam)
+    return tuple(jnp.broadcast_arrays(*u))
 
-    The implicit derivative of the solves (their JVP uses it with one direction), with the
-    square 9x9 dF/du factorised once for all directions (e.g. one per error parameter).
+
+def _inverse3(a):
+    """Inverse and determinant of 3x3 ``a`` (nested lists of arrays), by cofactors."""
+    c = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3]
+          - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
+    det = a[0][0] * c[0][0] + a[0][1] * c[0][1] + a[0][2] * c[0][2]
+    return [[c[j][i] / det for j in range(3)] for i in range(3)], det
+
+
+def _direction_last(a):
+    """A stacked tangent ``(D, B, 3)`` or ``(D, 3)`` in batch-last form ``(D, 3, B)`` or ``(D, 3, 1)``."""
+    return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
+
+
+def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
+    """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for ``D`` directions at once.
+
+    The implicit derivative of the solves (their JVP uses it with one direction). It is taken
+    on the reduced system ``G(v, p) = 0`` of 3 equations in 3 unknowns that the LM solves
+    (``dv = -(dG/dv)^-1 dG/dp dp``, one 3x3 inverse per problem for all directions), then
+    carried through the closed-form recovery of the other 6 unknowns by forward mode. At a
+    solution this is the same derivative as from the 9 loop equations, whose zero set the
+    reduced system describes exactly. The directions are a vmapped axis: one trace for any D.
 
     Args:
       u: ``(B, 9)`` full unknowns at the solution; ``converged``: ``(B,)``.
       known, geometry: the flat batch as given to the solve (``(B, 3)``; leaves ``(B, 3)`` or ``(3,)``).
-      directions: list of ``(dknown, dgeometry)`` tangents shaped like ``(known, geometry)``.
-    Returns, per direction, the 9 tangent components (each ``(B,)``), zero for unconverged problems.
+      dknown: ``(D, B, 3)`` or ``(D, 3)`` (one tangent for the whole batch);
+      dgeometry: a Geometry of such stacked tangents.
+    Returns ``(D, B, 9)``, zero for unconverged problems (and for a singular reduced Jacobian).
     """
-    gl = _batch_last(geometry)
-    k = known.T
-    uc = tuple(u.T)
+    gl = _batch_last(geometry, columns=True)
+    k = tuple(known.T)
+    v = _reduced_unknowns(kind, tuple(u.T))
+
+    def shifted(dk, dg):  # the known values and geometry moved by (dk, dg), batch-last
+        return tuple(k[i] + dk[i] for i in range(3)), jax.tree_util.tree_map(jnp.add, gl, dg)
+
+    def g_fun(vv, dk, dg):
+        kk, g = shifted(dk, dg)
+        return _reduced_residual(kind, vv, (kk, kin.branches(g, axis=0)))
+
+    zk = jnp.zeros((3, 1), u.dtype)
+    zg = jax.tree_util.tree_map(lambda _: zk, gl)
     cols = []
-    for j in range(9):
-        f = lambda x, j=j: _full_equations(kind, uc[:j] + (x,) + uc[j + 1:], k, gl)  # noqa: E731
-        cols.append(jax.jvp(f, (uc[j],), (jnp.ones_like(uc[j]),))[1])
-    rhs = []
-    for dk, dg in directions:
-        _, r = jax.jvp(lambda kk, g: _full_equations(kind, uc, kk, g), (k, gl), (dk.T, _batch_last(dg)))
-        rhs.append([jnp.where(converged, -x, 0.0) for x in r])
-    # Unconverged problems get an identity matrix and a zero right-hand side: zero tangent, no NaN.
-    eye = jnp.eye(9, dtype=u.dtype)
-    jac = jnp.stack([jnp.stack(jnp.broadcast_arrays(*(cols[j][i] for j in range(9)))) for i in range(9)])  # (9, 9, B)
-    jac = jnp.where(converged, jac, eye[:, :, None])
-    rhs = jnp.stack([jnp.stack(jnp.broadcast_arrays(*r)) for r in rhs])  # (D, 9, B)
-    # One LU per problem for all directions (LAPACK's batched solve: cheap to compile).
-    x = jnp.linalg.solve(jnp.moveaxis(jac, -1, 0), jnp.moveaxis(rhs, (0, 2), (2, 0)))  # (B, 9, D)
-    return [[x[:, i, d] for i in range(9)] for d in range(len(directions))]
+    for j in range(3):
+        e = tuple(jnp.ones_like(x) if i == j else jnp.zeros_like(x) for i, x in enumerate(v))
+        cols.append(jax.jvp(lambda vv: g_fun(vv, zk, zg), (v,), (e,))[1])
+    jac = [[cols[j][i] for j in range(3)] for i in range(3)]
+    _, det = _inverse3(jac)
+    ok = converged & (det != 0) & jnp.isfinite(det)
+    # Unconverged or singular problems get an identity matrix and a zero right-hand side.
+    inv, _ = _inverse3([[jnp.where(ok, jac[i][j], float(i == j)) for j in range(3)] for i in range(3)])
+
+    def one(dk, dg):  # one direction, batch-last: dk (3, B or 1), dg leaves (3, B or 1)
+        dz = (jnp.zeros_like(dk), jax.tree_util.tree_map(jnp.zeros_like, dg))
+        r = jax.jvp(lambda a, b: g_fun(v, a, b), dz, (dk, dg))[1]
+        r = [jnp.where(ok, -x, 0.0) for x in r]
+        dv = tuple(inv[i][0] * r[0] + inv[i][1] * r[1] + inv[i][2] * r[2] for i in range(3))
+        du = jax.jvp(lambda vv, a, b: _recover_packed(kind, vv, *shifted(a, b)), (v, *dz), (dv, dk, dg))[1]
+        return jnp.stack([jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*du)], -1)
+
+    return jax.vmap(one)(_direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry))
 
 
 # ---------------------------------------------------------------------------- public API

@@ -76,8 +76,8 @@ def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
 
-    One solve, then the implicit derivative for all 22 parameters with one factorisation of the
-    9x9 loop Jacobian per configuration (:func:`rpsjax.solve.tangent_solve`).
+    One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse of the
+    reduced Jacobian per configuration (:func:`rpsjax.solve.tangent_solve`).
     """
     solve = _solver(kind)
     sol = solve(x, geometry)
@@ -89,33 +89,41 @@ def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
                        djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
 
 
+def _unit_directions(dtype):
+    """The 22 parameter directions as a Geometry of ``(22, 3)`` one-hot leaves."""
+    eye = np.zeros((len(NAMES), len(FIELDS) * 3))
+    eye[np.arange(len(NAMES)), _INDEX] = 1.0
+    return Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3], dtype) for i, f in enumerate(FIELDS)})
+
+
 @functools.partial(jax.jit, static_argnames=("kind",))
 def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
-    """(B, 6, 22) and (B, 3, 3, 22) Jacobians; per component inside, one stack at the end."""
+    """(B, 6, 22) and (B, 3, 3, 22) Jacobians, the 22 directions as one vmapped axis."""
     u = S._PROBLEMS[kind][1](pose, q, lam)
-    directions = [Geometry(**{fl: jnp.zeros_like(getattr(geometry, fl)).at[..., b].set(1.0 if fl == f else 0.0)
-                              for fl in FIELDS}) for f, b in PARAMETERS]
-    gl = S._batch_last(geometry)
-    pose_c = tuple(pose.T)
+    directions = _unit_directions(pose.dtype)
+    du = S.tangent_solve(kind, u, converged, known, geometry,
+                         jnp.zeros((len(NAMES), 3), pose.dtype), directions)  # (22, B, 9)
+    # A barrier keeps XLA from fusing the transposes below into the vmapped computation, which
+    # otherwise runs in a strided layout about 1000 times slower on the CPU.
+    du = jax.lax.optimization_barrier(du)
+    zero = jnp.zeros_like(du[..., 0])
+    dpose = (jnp.stack([du[..., 0], du[..., 1], zero, zero, zero, du[..., 2]], -1) if kind == "ids"
+             else du[..., :6])  # (22, B, 6)
+    gl = S._batch_last(geometry, columns=True)
+    q_c, lam_c = tuple(q.T), tuple(lam.T)
 
-    def joints(p, g):
-        brs = kin.branches(g, axis=0)
-        t = kin._rotation_entries(p[3], p[4], p[5])
-        return tuple(x for br in brs for x in kin.platform_point(br, p[:3], t))
+    def joints(du_d, d):  # d A_i / d p for one direction, from the leg side A_i(q_i, lam_i)
+        def f(qq, ll, dg):  # (the loop is closed along the solution: either side gives A_i)
+            g = jax.tree_util.tree_map(lambda a, b: a + b[:, None], gl, dg)
+            return tuple(x for i, br in enumerate(kin.branches(g, axis=0)) for x in kin.leg_point(br, qq[i], ll[i]))
+        zero = jnp.zeros_like(du_d[:, 0])
+        dq = tuple(du_d[:, 3 + i] for i in range(3)) if kind == "ids" else (zero,) * 3
+        dz = jax.tree_util.tree_map(jnp.zeros_like, d)
+        _, out = jax.jvp(f, (q_c, lam_c, dz), (dq, tuple(du_d[:, 6 + i] for i in range(3)), d))
+        return jnp.stack(jnp.broadcast_arrays(*out), -1)
 
-    zero = jnp.zeros_like(pose_c[0])
-    dpose, djoints = [], []
-    zero_known = jnp.zeros_like(known)
-    tangents = S.tangent_solve(kind, u, converged, known, geometry, [(zero_known, d) for d in directions])
-    for du, d in zip(tangents, directions):
-        dp = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else tuple(du[:6])
-        dpose.append(dp)
-        dj = jax.jvp(joints, (pose_c, gl), (dp, S._batch_last(d)))[1]
-        djoints.append(jnp.broadcast_arrays(*dj))
-    # (component, parameter, B) stacks along leading axes, then one transpose to batch first.
-    dpose = jnp.stack([jnp.stack([dp[c] for dp in dpose]) for c in range(6)])
-    djoints = jnp.stack([jnp.stack([dj[c] for dj in djoints]) for c in range(9)])
-    return jnp.moveaxis(dpose, -1, 0), jnp.moveaxis(djoints, -1, 0).reshape(-1, 3, 3, len(NAMES))
+    djoints = jax.lax.optimization_barrier(jax.vmap(joints)(du, directions))  # (22, B, 9)
+    return jnp.moveaxis(dpose, 0, -1), jnp.moveaxis(djoints, 0, -1).reshape(-1, 3, 3, len(NAMES))
 
 
 # ---------------------------------------------------------------------------- tolerance specs

@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, take
 
 import rpsjax
@@ -25,16 +24,21 @@ def _check(jac, fd, scale_floor=1e-8):
     assert np.max(rel) <= 1e-6, np.max(rel)
 
 
-@pytest.mark.parametrize("field", ["zeta", "gamma", "kappa", "beta", "r_p", "dq"])
-def test_fds_pose_gradient_matches_finite_differences(batch, field):
+FIELDS_CHECKED = ("zeta", "gamma", "kappa", "beta", "r_p", "dq")
+
+
+def test_fds_pose_gradient_matches_finite_differences(batch):
+    # One Jacobian with respect to six fields at once (one trace), checked per field.
     task, geom, sol = batch
     i = 3
     g0, q0 = take(geom, i), sol.q[i]
-    f = lambda v: rpsjax.fds(q0, g0.replace(**{field: v})).pose  # noqa: E731
-    x0 = np.asarray(getattr(g0, field))
-    h = 1e-7 if field in ("r_p", "dq") else 1e-6
+    x0 = np.concatenate([np.asarray(getattr(g0, f)) for f in FIELDS_CHECKED])
+    f = lambda v: rpsjax.fds(q0, g0.replace(**{f: v[3 * k: 3 * k + 3] for k, f in enumerate(FIELDS_CHECKED)})).pose  # noqa: E731
     jac = np.asarray(jax.jacfwd(f)(jnp.asarray(x0)))
-    _check(jac, _fd(f, x0, h))
+    for k, field in enumerate(FIELDS_CHECKED):
+        h = 1e-7 if field in ("r_p", "dq") else 1e-6
+        fk = lambda v: f(np.concatenate([x0[:3 * k], v, x0[3 * k + 3:]]))  # noqa: E731
+        _check(jac[:, 3 * k: 3 * k + 3], _fd(fk, x0[3 * k: 3 * k + 3], h))
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(x0))), jac, atol=1e-10, rtol=0)
 
 
