@@ -18,6 +18,7 @@ from .kinematics import (  # noqa: E402
     spherical_joints,
 )
 from .lm import MESSAGES, Status  # noqa: E402
+from .montecarlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
 from .tolerance import (  # noqa: E402
     NAMES as PARAMETER_NAMES,
@@ -36,6 +37,7 @@ __all__ = [
     "FIELDS",
     "Geometry",
     "MESSAGES",
+    "MonteCarloResult",
     "PARAMETER_NAMES",
     "Sensitivity",
     "Solution",
@@ -59,7 +61,9 @@ __all__ = [
     "with_parameters",
     "worst_case",
     "linear_covariance",
+    "montecarlo",
     "parameters",
+    "workspace_grid",
 ]
 
 __version__ = "0.1.0"

@@ -42,6 +42,14 @@ def with_parameters(geometry: Geometry, p) -> Geometry:
     return Geometry(**{f: flat[..., 3 * i: 3 * i + 3] for i, f in enumerate(FIELDS)})
 
 
+def add_errors(geometry: Geometry, delta) -> Geometry:
+    """``geometry`` with parameter errors ``delta`` ``(..., 22)`` added (a gather, no scatter)."""
+    delta = jnp.asarray(delta)
+    pad = jnp.concatenate([delta, jnp.zeros_like(delta[..., :1])], -1)  # column 22 is zero
+    cols = {f: [NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else len(NAMES) for b in range(3)] for f in FIELDS}
+    return Geometry(**{f: jnp.asarray(getattr(geometry, f)) + pad[..., cols[f]] for f in FIELDS})
+
+
 def _solver(kind):
     if kind not in ("fds", "ids"):
         raise ValueError(f"kind must be 'fds' or 'ids', got {kind!r}")

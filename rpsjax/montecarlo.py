@@ -1,0 +1,473 @@
+"""Monte Carlo tolerance studies: sampled error sets, streamed in chunks, sharded over devices.
+
+Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn from the key
+``fold_in(PRNGKey(seed), i)`` alone (normal with ``sigma`` or uniform within ``+-bound``, per
+the tolerance spec; :func:`sample_errors`), so the samples do not depend on the chunk size or the device count. Each
+sample is solved at every configuration; its errors are the pose and spherical-joint centres
+minus those of the geometry as given (the nominal).
+
+A run goes chunk by chunk. A chunk's samples are split over the devices of a
+:class:`jax.sharding.Mesh` (``shard_map``: each device runs the batched LM on its own share) and
+each device returns small per-configuration statistics: counts, means and centred second
+moments, maxima and log-binned histograms of error magnitudes (for percentiles). The host
+combines them in a fixed order (Chan's formula for the moments), so memory does not grow with
+the sample count, and it checkpoints the running totals atomically: a resumed run gives
+exactly the numbers of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import io
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.scipy.special import ndtri
+from jax.sharding import Mesh, PartitionSpec
+
+from . import kinematics as kin
+from . import solve as S
+from . import tolerance as tol
+from .geometry import Geometry
+from .lm import Status
+
+#: The 15 signed error components whose mean and covariance are accumulated.
+COMPONENTS = ("x", "y", "z", "psi", "theta", "phi") + tuple(f"A{i}{c}" for i in (1, 2, 3) for c in "xyz")
+#: The 8 error magnitudes with percentiles and maxima: ``|d x|`` ... ``|d phi|``, the platform
+#: centre's displacement ``|d (x, y, z)|`` and the joint metric ``sum_i |d A_i|`` (m or rad).
+QUANTITIES = ("x", "y", "z", "psi", "theta", "phi", "position", "joints")
+PERCENTILES = (50.0, 90.0, 95.0, 99.0)
+#: Histogram of magnitudes: 100 bins per decade from 1e-16 (everything smaller in the first
+#: bin) to 10 (everything larger in the last); a percentile is exact to half a bin, +-1.2 %.
+BINS_PER_DECADE = 100
+LOG_LO, LOG_HI = -16, 1
+NBINS = (LOG_HI - LOG_LO) * BINS_PER_DECADE
+N_STATUS = len(Status)
+STATE_FILE = "state.npz"
+RESULTS_FILE = "results.json"
+
+
+def bin_edges() -> np.ndarray:
+    """``(NBINS + 1,)`` histogram bin edges (m or rad)."""
+    return 10.0 ** (LOG_LO + np.arange(NBINS + 1) / BINS_PER_DECADE)
+
+
+def sample_errors(key, index, bound, sigma):
+    """Parameter errors ``(n, 22)`` of samples ``index`` ``(n,)``, one key per sample.
+
+    One uniform draw ``u = (k + 1/2) / 2**32`` per parameter (``k`` 32 random bits: ``u`` in
+    (0, 1), resolution 2.3e-10): ``bound (2u - 1)`` for a uniform tolerance, ``sigma ndtri(u)``
+    (the inverse normal CDF, so normal draws stop at 6.3 sigma) for a normal one.
+    """
+    def one(i):
+        bits = jax.random.bits(jax.random.fold_in(key, i), bound.shape, jnp.uint32)
+        u = (bits.astype(bound.dtype) + 0.5) * 2.0**-32
+        return sigma * ndtri(u) + bound * (2.0 * u - 1.0)
+    return jax.vmap(one)(index)
+
+
+# ---------------------------------------------------------------------------- one chunk
+
+
+def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps):
+    """Per-sample errors ``(n, C, 15)``, status ``(n, C)`` and the error sets ``(n, 22)``."""
+    n, c = index.shape[0], x.shape[0]
+    delta = sample_errors(key, index, bound, sigma)
+    g = tol.add_errors(geometry, delta)  # leaves (n, 3)
+    g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
+    pose, _, _, status, _, _ = S._solve(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
+    # Barriers keep XLA from fusing what follows into the solver's loop (several times slower).
+    pose, status = jax.lax.optimization_barrier((pose, status))
+    joints = kin.spherical_joints(pose, g).reshape(n * c, 9)
+    e = jnp.concatenate([pose, joints], -1).reshape(n, c, 15) - reference
+    return jax.lax.optimization_barrier((e, status.reshape(n, c), delta))
+
+
+def _magnitudes(e):
+    """The :data:`QUANTITIES` of errors ``(..., 15) -> (..., 8)``."""
+    joint = sum(kin.safe_norm(e[..., 6 + 3 * i: 9 + 3 * i]) for i in range(3))
+    return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
+
+
+def _chunk_stats(e, status, valid, usable):
+    """Statistics of one device's share: every entry gets a leading axis of 1 (per device)."""
+    n, c, _ = e.shape
+    w = valid[:, None] & (status == Status.CONVERGED) & usable  # (n, C)
+    e = jnp.where(w[..., None], e, 0.0)
+    count = jnp.sum(w, 0)
+    mean = jnp.sum(e, 0) / jnp.maximum(count, 1)[:, None]
+    d = jnp.where(w[..., None], e - mean, 0.0)
+    m2 = jnp.einsum("nci,ncj->cij", d, d)
+    mags = _magnitudes(e)  # zero where not usable
+    top = jnp.max(mags, 0)
+    bins = jnp.floor((jnp.log10(jnp.maximum(mags, 10.0**LOG_LO)) - LOG_LO) * BINS_PER_DECADE)
+    bins = jnp.clip(bins, 0, NBINS - 1).astype(jnp.int32)
+    ci = jnp.broadcast_to(jnp.arange(c)[None, :, None], bins.shape)
+    qi = jnp.broadcast_to(jnp.arange(len(QUANTITIES))[None, None, :], bins.shape)
+    hist = jnp.zeros((c, len(QUANTITIES), NBINS), jnp.int32).at[ci, qi, bins].add(
+        jnp.broadcast_to(w[..., None], bins.shape).astype(jnp.int32))
+    codes = jnp.clip(status, 0, N_STATUS - 1)
+    status_counts = jnp.zeros((c, N_STATUS), jnp.int32).at[jnp.broadcast_to(jnp.arange(c), codes.shape), codes].add(
+        jnp.broadcast_to(valid[:, None], codes.shape).astype(jnp.int32))
+    out = dict(count=count.astype(jnp.int32), mean=mean, m2=m2, max=top, hist=hist, status=status_counts)
+    return {k: v[None] for k, v in out.items()}
+
+
+@functools.lru_cache(maxsize=None)
+def _chunk_fn(kind, chunk, max_steps, keep, devices):
+    """The chunk: global sample indices split over a 1-D mesh of ``devices``.
+
+    Two jitted steps, errors then statistics, dispatched back to back: compiled as one
+    program, XLA's CPU backend schedules the statistics several times slower.
+    """
+    mesh = Mesh(np.array(devices), ("samples",))
+    shard, rep = PartitionSpec("samples"), PartitionSpec()
+
+    def errors(index, key, bound, sigma, x, geometry, reference):
+        return _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps)
+
+    def stats(index, n_valid, e, status, usable):
+        return _chunk_stats(e, status, index < n_valid, usable)
+
+    errors_sharded = jax.jit(jax.shard_map(errors, mesh=mesh, in_specs=(shard,) + (rep,) * 6,
+                                           out_specs=(shard, shard, shard), check_vma=False))
+    stats_sharded = jax.jit(jax.shard_map(stats, mesh=mesh, in_specs=(shard, rep, shard, shard, rep),
+                                          out_specs={k: shard for k in ("count", "mean", "m2", "max", "hist", "status")},
+                                          check_vma=False))
+    indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32),
+                      out_shardings=jax.sharding.NamedSharding(mesh, shard))
+
+    def run(start, n_valid, key, bound, sigma, x, geometry, reference, usable):
+        index = indices(start)
+        e, status, delta = errors_sharded(index, key, bound, sigma, x, geometry, reference)
+        return stats_sharded(index, n_valid, e, status, usable), ((delta, e, status) if keep else None)
+
+    return run
+
+
+# ---------------------------------------------------------------------------- running totals
+
+
+def _empty_totals(c):
+    return dict(count=np.zeros(c, np.int64), mean=np.zeros((c, 15)), m2=np.zeros((c, 15, 15)),
+                max=np.zeros((c, len(QUANTITIES))), hist=np.zeros((c, len(QUANTITIES), NBINS), np.int64),
+                status=np.zeros((c, N_STATUS), np.int64))
+
+
+def _combine(t, p):
+    """Fold one device's chunk statistics ``p`` into the running totals ``t`` (Chan et al.)."""
+    na, nb = t["count"].astype(np.float64), p["count"].astype(np.float64)
+    n = na + nb
+    frac = np.divide(nb, n, out=np.zeros_like(n), where=n > 0)
+    delta = p["mean"] - t["mean"]
+    t["mean"] = t["mean"] + delta * frac[:, None]
+    t["m2"] = t["m2"] + p["m2"] + delta[:, :, None] * delta[:, None, :] * (na * frac)[:, None, None]
+    t["count"] = t["count"] + p["count"]
+    t["max"] = np.maximum(t["max"], p["max"])
+    t["hist"] = t["hist"] + p["hist"]
+    t["status"] = t["status"] + p["status"]
+
+
+def _percentiles(hist, count, top):
+    """Percentiles ``(len(PERCENTILES), C, 8)`` from the histograms, geometric within a bin."""
+    cum = np.cumsum(hist, -1)
+    out = np.full((len(PERCENTILES),) + hist.shape[:2], np.nan)
+    for (c, q), n in np.ndenumerate(np.broadcast_to(count[:, None], hist.shape[:2])):
+        if n == 0:
+            continue
+        for k, p in enumerate(PERCENTILES):
+            target = p / 100.0 * n
+            b = int(np.searchsorted(cum[c, q], target))
+            below = cum[c, q, b - 1] if b else 0
+            frac = (target - below) / hist[c, q, b]
+            out[k, c, q] = min(10.0 ** (LOG_LO + (b + frac) / BINS_PER_DECADE), top[c, q])
+    return out
+
+
+# ---------------------------------------------------------------------------- results
+
+
+class MonteCarloResult(NamedTuple):
+    """Statistics per configuration ``C``; errors are sample minus nominal (m, rad).
+
+    ``mean (C, 15)`` and ``cov (C, 15, 15)`` are over :data:`COMPONENTS` (pose, then the three
+    joint centres); ``percentiles (4, C, 8)``, ``max (C, 8)`` and ``hist (C, 8, NBINS)`` over
+    :data:`QUANTITIES`. Only converged samples count; ``status (C, len(Status))`` counts every
+    sample by status code. ``linear_cov (C, 15, 15)`` is the first-order prediction.
+    """
+
+    kind: str
+    x: np.ndarray  # (C, 3) the solver input: q (fds) or (z, psi, theta) (ids)
+    task: np.ndarray | None  # (C, 3) the commanded task, when the configurations came as tasks
+    samples: int
+    seed: int
+    reference_pose: np.ndarray  # (C, 6) nominal solution
+    reference_status: np.ndarray  # (C,)
+    count: np.ndarray  # (C,) converged samples
+    status: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    linear_cov: np.ndarray
+    max: np.ndarray
+    percentiles: np.ndarray
+    hist: np.ndarray
+
+    @property
+    def convergence_rate(self) -> np.ndarray:
+        return self.count / self.samples
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.diagonal(self.cov, axis1=-2, axis2=-1))
+
+    @property
+    def linear_std(self) -> np.ndarray:
+        return np.sqrt(np.diagonal(self.linear_cov, axis1=-2, axis2=-1))
+
+    def to_json(self) -> dict:
+        """JSON-ready summary, one entry per configuration (floats round-trip exactly)."""
+        rows = []
+        for c in range(len(self.x)):
+            q = lambda a: dict(zip(QUANTITIES, a[c].tolist()))  # noqa: E731
+            rows.append({
+                "input": self.x[c].tolist(),
+                **({"task": self.task[c].tolist()} if self.task is not None else {}),
+                "reference_pose": self.reference_pose[c].tolist(),
+                "reference_status": int(self.reference_status[c]),
+                "samples": self.samples,
+                "converged": int(self.count[c]),
+                "convergence_rate": float(self.convergence_rate[c]),
+                "status_counts": {Status(s).name: int(self.status[c, s]) for s in range(N_STATUS)},
+                "mean": dict(zip(COMPONENTS, self.mean[c].tolist())),
+                "std": dict(zip(COMPONENTS, self.std[c].tolist())),
+                "linear_std": dict(zip(COMPONENTS, self.linear_std[c].tolist())),
+                "max": q(self.max),
+                "percentiles": {f"{p:g}": q(self.percentiles[k]) for k, p in enumerate(PERCENTILES)},
+                "covariance": self.cov[c].tolist(),
+                "linear_covariance": self.linear_cov[c].tolist(),
+            })
+        return {"kind": self.kind, "samples": self.samples, "seed": self.seed, "components": list(COMPONENTS),
+                "quantities": list(QUANTITIES), "configurations": rows}
+
+
+def workspace_grid(z, psi, theta) -> np.ndarray:
+    """Tasks on the grid of axis values ``z``, ``psi``, ``theta`` (1-D, m and rad):
+    ``(nz * npsi * ntheta, 3)``, z slowest, theta fastest."""
+    axes = [np.atleast_1d(np.asarray(a, np.float64)) for a in (z, psi, theta)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def results_csv(result: MonteCarloResult) -> str:
+    """One row per configuration: inputs, convergence, mean / std / linear std of every
+    component, percentiles and maximum of every magnitude (SI units)."""
+    inputs = ("q1", "q2", "q3") if result.kind == "fds" else ("z", "psi", "theta")
+    cols = {name: result.x[:, i] for i, name in enumerate(inputs)}
+    if result.task is not None and result.kind == "fds":
+        cols.update({name: result.task[:, i] for i, name in enumerate(("z", "psi", "theta"))})
+    cols["reference_status"] = result.reference_status
+    cols["convergence_rate"] = result.convergence_rate
+    for label, a in (("mean", result.mean), ("std", result.std), ("linear_std", result.linear_std)):
+        cols.update({f"{label}_{n}": a[:, i] for i, n in enumerate(COMPONENTS)})
+    for k, p in enumerate(PERCENTILES):
+        cols.update({f"p{p:g}_{n}": result.percentiles[k, :, i] for i, n in enumerate(QUANTITIES)})
+    cols.update({f"max_{n}": result.max[:, i] for i, n in enumerate(QUANTITIES)})
+    lines = [",".join(cols)]
+    for r in range(len(result.x)):
+        lines.append(",".join(str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()))
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """A one-line progress bar on stderr: samples done, rate, time left."""
+
+    def __init__(self, total, done=0, enabled=True, label="rpsjax montecarlo"):
+        self.total, self.start_done, self.enabled, self.label = total, done, enabled, label
+        self.t0 = self.last = None
+
+    def update(self, done, force=False):
+        now = time.perf_counter()
+        if self.t0 is None:  # the rate counts from the first chunk done (after compilation)
+            self.t0, self.last, self.start_done = now, now, done
+        if not self.enabled or (now - self.last < 0.25 and not force):
+            return
+        self.last = now
+        rate = (done - self.start_done) / (now - self.t0) if now > self.t0 else 0.0
+        left = (self.total - done) / rate if rate > 0 else (0.0 if done >= self.total else float("inf"))
+        eta = time.strftime("%H:%M:%S", time.gmtime(left)) if math.isfinite(left) else "--:--:--"
+        width = 30
+        fill = int(width * done / self.total)
+        sys.stderr.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {done:,}/{self.total:,} samples "
+                         f"{rate:,.0f}/s, {eta} left ")
+        sys.stderr.flush()
+
+    def close(self, done):
+        if self.enabled:
+            self.update(done, force=True)
+            sys.stderr.write("\n")
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+def _save_npz(path, **arrays):
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(buf.getvalue())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _as_configurations(name, x):
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[-1] != 3 or len(x) == 0:
+        raise ValueError(f"{name} must have shape (C, 3) or (3,) with C >= 1, got {np.shape(x)}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} must be finite")
+    return x
+
+
+def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None, kind=None,
+               samples: int, seed: int = 0, chunk: int | None = None, out: str | None = None,
+               resume: bool = False, keep_samples: bool = False, progress: bool | None = None,
+               checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS,
+               devices=None) -> MonteCarloResult:
+    """Distribution of the pose and joint errors over sampled error sets, per configuration.
+
+    Args:
+      spec: the tolerances (:func:`rpsjax.tolerance.tolerance_spec`).
+      geometry: the nominal manipulator (one, batch shape ``()``); samples add errors to it.
+      q: ``(C, 3)`` leg variables, solved by FDS; or
+      task: ``(C, 3)`` as ``(z, psi, theta)``: solved by IDS (``kind="ids"``, default), or, with
+        ``kind="fds"``, commanded through the legs ``q`` of the nominal IDS (the platform error
+        of a manipulator driven by its nominal model, as for :func:`workspace_grid`).
+      samples: error sets to draw; seed: the random seed.
+      chunk: samples per chunk (default: about 65,536 solves), rounded up to the device count.
+      out: folder for the checkpoint (``state.npz``), ``results.json`` and, with
+        ``keep_samples``, the raw samples (``samples/chunk_NNNNNN.npz``: errors ``(n, 22)``,
+        pose and joint errors ``(n, C, 15)``, status ``(n, C)``).
+      resume: continue the run checkpointed in ``out`` (same settings required).
+      progress: progress bar on stderr (default: when stderr is a terminal).
+      checkpoint_every: seconds between checkpoints (and at the end).
+      devices: the devices to shard over (default: ``jax.devices()``).
+    """
+    if not isinstance(spec, tol.ToleranceSpec):
+        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
+    if not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError("geometry must be one rpsjax.Geometry (batch shape ()), the nominal manipulator")
+    if (q is None) == (task is None):
+        raise ValueError("give exactly one of q (forward) or task (inverse / commanded)")
+    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
+    kind = kind or ("fds" if q is not None else "ids")
+    if kind not in ("fds", "ids") or (kind == "ids" and q is not None):
+        raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
+    if resume and out is None:
+        raise ValueError("resume needs out, the folder of the run to continue")
+    state_path = os.path.join(out, STATE_FILE) if out else None
+    if state_path and os.path.exists(state_path) and not resume:
+        raise ValueError(f"{out} already holds a run ({STATE_FILE}); resume it or choose another folder")
+    task_arr = _as_configurations("task", task) if task is not None else None
+    if q is not None:
+        x = _as_configurations("q", q)
+    elif kind == "fds":
+        x = np.asarray(S.ids(task_arr, geometry).q)
+    else:
+        x = task_arr
+    c = len(x)
+    devices = tuple(jax.devices() if devices is None else devices)
+    ndev = len(devices)
+    if chunk is None:
+        chunk = max(1, 65536 // c)
+    chunk = min(int(chunk), samples)
+    chunk = -(-chunk // ndev) * ndev
+    n_chunks = -(-samples // chunk)
+
+    solver = S.fds if kind == "fds" else S.ids
+    ref = solver(x, geometry, max_steps=max_steps)
+    reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(c, 9)], -1)
+    usable = np.asarray(ref.converged)
+    sens = tol.sensitivity(kind, x, geometry)
+    jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(c, 9, -1)], -2)  # (C, 15, 22)
+    linear_cov = (jac * spec.std**2) @ np.swapaxes(jac, -1, -2)
+
+    config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
+              "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
+              "geometry": {k: np.asarray(v).tolist() for k, v in geometry.to_dict().items()},
+              "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}
+    digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+    totals, done = _empty_totals(c), 0
+    if out:
+        os.makedirs(out, exist_ok=True)
+        if os.path.exists(state_path):
+            with np.load(state_path) as st:
+                if str(st["digest"]) != digest:
+                    raise ValueError(f"{state_path}: the checkpointed run has different settings; "
+                                     "resume with the same spec, geometry, configurations, samples, seed and chunk")
+                done = int(st["done"])
+                totals = {k: st[k] for k in totals}
+        if keep_samples:
+            os.makedirs(os.path.join(out, "samples"), exist_ok=True)
+
+    run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices)
+    key = jax.random.PRNGKey(seed)
+    args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
+            jnp.asarray(reference), jnp.asarray(usable))
+    bar = Progress(samples, min(done * chunk, samples), sys.stderr.isatty() if progress is None else progress)
+    writer = jax.process_index() == 0
+    gather = (multihost_utils.process_allgather if jax.process_count() > 1 else jax.device_get)
+
+    def save_state(done_chunks):
+        if state_path and writer:
+            _save_npz(state_path, digest=np.array(digest), done=np.array(done_chunks), **totals)
+
+    last_save = time.perf_counter()
+    pending = run(done * chunk, samples, *args) if done < n_chunks else None
+    for i in range(done, n_chunks):
+        stats, raw = gather(pending)
+        # Dispatch the next chunk before the host-side work on this one.
+        pending = run((i + 1) * chunk, samples, *args) if i + 1 < n_chunks else None
+        for d in range(ndev):
+            _combine(totals, {k: np.asarray(v[d]) for k, v in stats.items()})
+        if keep_samples and out and writer:
+            n_here = min(chunk, samples - i * chunk)
+            delta, e, status = (np.asarray(a)[:n_here] for a in raw)
+            _save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
+        now = time.perf_counter()
+        if i + 1 == n_chunks or now - last_save >= checkpoint_every:
+            save_state(i + 1)
+            last_save = now
+        bar.update(min((i + 1) * chunk, samples))
+    bar.close(samples)
+
+    m2 = totals["m2"]
+    cov = m2 / np.maximum(totals["count"] - 1, 1)[:, None, None]
+    cov[totals["count"] < 2] = np.nan
+    mean = np.where(totals["count"][:, None] > 0, totals["mean"], np.nan)
+    result = MonteCarloResult(
+        kind=kind, x=x, task=task_arr, samples=int(samples), seed=int(seed),
+        reference_pose=np.asarray(ref.pose), reference_status=np.asarray(ref.status),
+        count=totals["count"], status=totals["status"], mean=mean, cov=cov, linear_cov=linear_cov,
+        max=totals["max"], percentiles=_percentiles(totals["hist"], totals["count"], totals["max"]),
+        hist=totals["hist"])
+    if out and writer:
+        from .cli import write_atomic
+
+        write_atomic(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
+    return result

@@ -1,0 +1,150 @@
+"""Monte Carlo studies: statistics against the raw samples and the linearised prediction,
+resume after a hard kill, and four forced CPU devices against one."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import rpsjax
+from rpsjax import montecarlo as mc
+from rpsjax import tolerance as tol
+
+# Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
+SPEC = {"zeta": {"bound": 4e-3}, "kappa": {"bound": 4e-3}, "gamma": {"sigma": 2e-3}, "alpha": {"bound": 4e-3},
+        "beta": {"bound": 4e-3}, "r_p": {"sigma": 1e-4}, "r_b": {"bound": 1.3e-4}, "dq": {"sigma": 1e-4}}
+Q = np.array([[1.956, 1.956, 1.956], [1.778, 2.159, 1.956]])
+CHUNK, SAMPLES, SEED = 128, 128 * 160, 11
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One in-process run with the raw samples kept; the CLI runs below repeat it."""
+    out = tmp_path_factory.mktemp("mc")
+    res = mc.montecarlo(tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED,
+                        chunk=CHUNK, out=str(out), keep_samples=True, progress=False)
+    return res, out
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mc_inputs")
+    (d / "spec.json").write_text(json.dumps(SPEC))
+    (d / "q.csv").write_text("q1,q2,q3\n" + "\n".join(",".join(repr(float(v)) for v in row) for row in Q) + "\n")
+    return d
+
+
+def _raw(out):
+    files = sorted((out / "samples").glob("chunk_*.npz"))
+    parts = [np.load(f) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("errors", "pose_joint_errors", "status")}
+
+
+def test_streamed_statistics_equal_those_of_the_raw_samples(run):
+    res, out = run
+    raw = _raw(out)
+    assert raw["errors"].shape == (SAMPLES, 22)
+    # The samples follow the spec: uniform within the bound, normal with sigma.
+    spec = tol.tolerance_spec(SPEC)
+    assert np.all(np.abs(raw["errors"]) <= np.where(spec.bound > 0, spec.bound, np.inf))
+    np.testing.assert_allclose(raw["errors"].std(0), spec.std, rtol=0.05)
+    for c in range(len(Q)):
+        ok = raw["status"][:, c] == 0
+        e = raw["pose_joint_errors"][ok, c]
+        assert res.count[c] == ok.sum() == SAMPLES
+        np.testing.assert_allclose(res.mean[c], e.mean(0), rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(res.cov[c], np.cov(e.T), rtol=1e-9, atol=1e-18)
+        mags = np.asarray(mc._magnitudes(e))
+        np.testing.assert_array_equal(res.max[c], mags.max(0))
+        for k, p in enumerate(mc.PERCENTILES):  # histogram percentiles: within half a bin
+            exact = np.percentile(mags, p, axis=0)
+            np.testing.assert_allclose(res.percentiles[k, c], exact, rtol=0.012)
+
+
+def test_sampled_moments_match_the_linearised_prediction():
+    # The mean error is second order in the tolerances (the z error of a symmetric pose is
+    # quadratic), so "small" must be small against the sampling error: 1/200 of the spec above.
+    res = mc.montecarlo(tol.tolerance_spec(SPEC).scaled(0.005), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES,
+                        seed=SEED + 1, chunk=CHUNK, progress=False)  # same shapes: no new compile
+    n = res.count[:, None, None]
+    sd = np.sqrt(np.diagonal(res.linear_cov, axis1=-2, axis2=-1))
+    # Sampling error of a mean and of a covariance entry (normal approximation), 5 sigma.
+    assert np.all(np.abs(res.mean) <= 5 * sd / np.sqrt(res.count[:, None]))
+    cov_err = np.sqrt((sd[:, :, None] ** 2 * sd[:, None, :] ** 2 + res.linear_cov**2) / n)
+    assert np.all(np.abs(res.cov - res.linear_cov) <= 5 * cov_err)
+
+
+def _cli(inputs, out, *extra, env=None):
+    # The subprocesses share a persistent compilation cache: the resumed run reuses the
+    # killed run's compiled functions.
+    env = {"JAX_COMPILATION_CACHE_DIR": str(inputs / "jax_cache"), **(env or {})}
+    cmd = [sys.executable, "-m", "rpsjax.cli", "montecarlo", "--spec", str(inputs / "spec.json"),
+           "--q", str(inputs / "q.csv"), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
+           "--out", str(out), "--no-progress", *extra]
+    return cmd, {**os.environ, **env}
+
+
+def _configurations(path):
+    return json.loads((path / mc.RESULTS_FILE).read_text())["configurations"]
+
+
+def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_path):
+    res, _ = run
+    out = tmp_path / "killed"
+    cmd, env = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    state = out / mc.STATE_FILE
+    deadline = time.time() + 240
+    while not state.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    with np.load(state) as st:
+        done = int(st["done"])
+    assert 1 <= done < SAMPLES // CHUNK  # killed part way
+    assert not (out / mc.RESULTS_FILE).exists()
+    # Without --resume the folder is refused; with it the run completes.
+    cmd_resume, _ = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
+    again = subprocess.run(cmd_resume, env=env, capture_output=True, text=True)
+    assert again.returncode == 2 and "resume" in again.stderr
+    done_run = subprocess.run(cmd_resume + ["--resume"], env=env, capture_output=True, text=True)
+    assert done_run.returncode == 0, done_run.stderr
+    assert _configurations(out) == res.to_json()["configurations"]  # exactly, every float
+
+
+def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
+    res, _ = run
+    cmd, env = _cli(inputs, tmp_path / "sharded", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
+    probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.device_count())"], env=env,
+                           capture_output=True, text=True)
+    assert probe.stdout.strip() == "4"
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    got, want = _configurations(tmp_path / "sharded"), res.to_json()["configurations"]
+    for g, w in zip(got, want):
+        assert g["status_counts"] == w["status_counts"] and g["converged"] == w["converged"]
+        for key in ("mean", "std", "max"):
+            np.testing.assert_allclose(list(g[key].values()), list(w[key].values()), rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(g["covariance"], w["covariance"], rtol=1e-10, atol=1e-22)
+        for p in w["percentiles"]:
+            np.testing.assert_allclose(list(g["percentiles"][p].values()), list(w["percentiles"][p].values()), rtol=1e-12)
+
+
+def test_bad_arguments_are_refused():
+    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    with pytest.raises(ValueError, match="exactly one of q"):
+        mc.montecarlo(spec, g, samples=10)
+    with pytest.raises(ValueError, match="samples"):
+        mc.montecarlo(spec, g, q=Q, samples=0)
+    with pytest.raises(ValueError, match="q must have shape"):
+        mc.montecarlo(spec, g, q=np.ones((2, 4)), samples=10)
+    with pytest.raises(ValueError, match="batch shape"):
+        mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
+    with pytest.raises(ValueError, match="resume needs out"):
+        mc.montecarlo(spec, g, q=Q, samples=10, resume=True)
