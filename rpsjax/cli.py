@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import os
 import sys
 import tempfile
@@ -157,6 +158,16 @@ def _cmd_tolerance(args) -> int:
     if kind == "ids" and args.degrees:
         x[1:] = np.deg2rad(x[1:])
     rep = tolerance.report(kind, x, geometry, spec, starts=args.starts, steps=args.steps)
+    if args.shrink:
+        from . import plots
+
+        factors = [float(f) for f in args.shrink.split(",")]
+        cases = [tolerance.worst_case(kind, x, geometry, spec.scaled(f), starts=args.starts, steps=args.steps)
+                 for f in factors]
+        rep["shrink"] = [{"factor": f, "first_order_m": w.first_order, "nonlinear_m": w.nonlinear,
+                          "ratio": w.nonlinear / w.first_order} for f, w in zip(factors, cases)]
+        if args.plot:
+            plots.worst_case_ratio(rep["shrink"], args.plot)
     text = json.dumps(rep, indent=1) + "\n"
     if args.output in (None, "-"):
         sys.stdout.write(text)
@@ -169,6 +180,96 @@ def _cmd_tolerance(args) -> int:
         print(f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
               f"nonlinear {wc['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}")
     return 0 if rep["converged"] else 1
+
+
+def _configurations(text, columns, name):
+    """A CSV file with ``columns``, or one inline triple ``a,b,c``: ``(C, 3)``."""
+    if os.path.exists(text):
+        return read_columns(text, columns)
+    try:
+        return _triple(text, name)[None]
+    except InputError:
+        raise InputError(f"--{name}: {text!r} is neither a CSV file nor three comma-separated numbers") from None
+
+
+def _grid(text, degrees):
+    """``lo:hi:n,lo:hi:n,lo:hi:n`` for z, psi, theta -> the three axes."""
+    parts = text.split(",")
+    axes = []
+    for part, label in zip(parts, ("z", "psi", "theta")):
+        try:
+            lo, hi, n = part.split(":")
+            lo, hi, n = float(lo), float(hi), int(n)
+        except ValueError:
+            raise InputError(f"--grid: {label} must be lo:hi:n, got {part!r}") from None
+        if n < 1:
+            raise InputError(f"--grid: {label} needs n >= 1, got {n}")
+        scale = math.pi / 180.0 if degrees and label != "z" else 1.0
+        axes.append(np.linspace(lo * scale, hi * scale, n))
+    if len(parts) != 3:
+        raise InputError(f"--grid must be z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta, got {text!r}")
+    return axes
+
+
+def _cmd_montecarlo(args) -> int:
+    import json
+
+    from . import montecarlo as mc
+    from . import plots, tolerance
+
+    geometry = load_geometry(args.geometry)
+    if not os.path.exists(args.spec):
+        raise InputError(f"{args.spec}: no such file")
+    try:
+        spec = tolerance.load_tolerance_spec(args.spec)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    if sum(a is not None for a in (args.q, args.task, args.grid)) != 1:
+        raise InputError("give exactly one of --q, --task or --grid")
+    axes = None
+    if args.q is not None:
+        where = {"q": _configurations(args.q, INPUT_COLUMNS["fds"], "q")}
+    elif args.task is not None:
+        task = _configurations(args.task, INPUT_COLUMNS["ids"], "task")
+        if args.degrees:
+            task[:, 1:] = np.deg2rad(task[:, 1:])
+        where = {"task": task}
+    else:
+        axes = _grid(args.grid, args.degrees)
+        where = {"task": mc.workspace_grid(*axes)}
+    kind = args.kind or ("ids" if args.task is not None else "fds")
+    if args.samples < 1 or (args.chunk is not None and args.chunk < 1):
+        raise InputError("--samples and --chunk must be at least 1")
+    scales = [1.0] if args.scales is None else [float(s) for s in args.scales.split(",")]
+    results = []
+    for factor in scales:
+        out = args.out if args.scales is None else os.path.join(args.out, f"scale_{factor:g}")
+        try:
+            res = mc.montecarlo(spec.scaled(factor), geometry, kind=kind, samples=args.samples, seed=args.seed,
+                                chunk=args.chunk, out=out, resume=args.resume, keep_samples=args.keep_samples,
+                                progress=None if args.progress is None else args.progress,
+                                checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, **where)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+        plots.montecarlo_histograms(res, os.path.join(out, "histograms.png"))
+        if axes is not None:
+            plots.percentile_map(res, axes, os.path.join(out, "percentile_map.png"))
+        write_atomic(os.path.join(out, "results.csv"), mc.results_csv(res))
+        results.append(res)
+        bad = int(np.sum(res.reference_status != 0))
+        if bad:
+            print(f"rpsjax montecarlo: {bad} configuration(s) have no nominal solution; their statistics are empty",
+                  file=sys.stderr)
+        worst = int(np.argmax(res.percentiles[2, :, -1])) if np.any(res.count) else 0
+        print(f"scale {factor:g}: {res.samples:,} samples x {len(res.x)} configurations, converged "
+              f"{np.sum(res.count) / (res.samples * len(res.x)):.4%}; joint error p95 "
+              f"{np.nanmax(res.percentiles[2, :, -1]) * 1e3:.4f} mm (configuration {worst + 1}), "
+              f"max {np.max(res.max[:, -1]) * 1e3:.4f} mm; wrote {out}/")
+    if args.scales is not None:
+        plots.linear_gap(scales, results, os.path.join(args.out, "linear_vs_sampled.png"))
+        write_atomic(os.path.join(args.out, "linear_vs_sampled.json"), json.dumps(
+            {"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}) + "\n")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,8 +291,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--degrees", action="store_true", help="--task angles in degrees")
     s.add_argument("--starts", type=int, default=16, help="starts of the nonlinear worst-case search")
     s.add_argument("--steps", type=int, default=100, help="ascent steps of the nonlinear worst-case search")
+    s.add_argument("--shrink", help="also the worst cases of the box scaled by these factors (e.g. 1,0.1,0.01)")
+    s.add_argument("--plot", help="with --shrink: figure of nonlinear / first-order worst case against the factor")
     s.add_argument("--output", default="-", help="report JSON (default: stdout)")
     s.set_defaults(func=_cmd_tolerance)
+    s = sub.add_parser("montecarlo", help="sampled error distribution at configurations or over a workspace grid")
+    s.add_argument("--spec", required=True, help="tolerance JSON (as for 'rpsjax tolerance'): sigma -> normal, bound -> uniform")
+    s.add_argument("--geometry", help="nominal geometry JSON (SI units); default: the paper's nominal manipulator")
+    s.add_argument("--q", help="leg variables: a CSV with q1,q2,q3 or one triple a,b,c (FDS)")
+    s.add_argument("--task", help="z,psi,theta: a CSV or one triple (IDS; with --kind fds, legs commanded by the nominal IDS)")
+    s.add_argument("--grid", help="workspace grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (legs commanded by the nominal IDS)")
+    s.add_argument("--kind", choices=("fds", "ids"), help="solve per sample (default: fds for --q and --grid, ids for --task)")
+    s.add_argument("--degrees", action="store_true", help="psi, theta of --task / --grid in degrees")
+    s.add_argument("--samples", type=int, required=True, help="error sets to draw")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--chunk", type=int, help="samples per chunk (default: about 65,536 solves)")
+    s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
+    s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
+    s.add_argument("--keep-samples", action="store_true", help="also write every sample (--out/samples/chunk_*.npz)")
+    s.add_argument("--scales", help="run at these multiples of the spec (e.g. 0.25,1,4) and plot sampled vs linear std")
+    s.add_argument("--checkpoint-every", type=float, default=2.0, help="seconds between checkpoints")
+    s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)")
+    s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
+    s.set_defaults(func=_cmd_montecarlo)
     s = sub.add_parser("study", help="reproduce the paper's parametric study (figures, CSV, summary.md)")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
     s.add_argument("--quick", action="store_true", help="fewer samples and sweep points (for a smoke test)")

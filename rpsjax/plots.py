@@ -129,3 +129,133 @@ def write_study(out, acc, curves) -> None:
             _sweep_figure(os.path.join(out, f"{stem}_branch{b + 1}.png"), os.path.join(out, f"{stem}_branch{b + 1}.csv"),
                           f"{what}: branch {b + 1} parameter variation", items)
     fig5a(out)
+
+
+# ---------------------------------------------------------------------------- Monte Carlo
+
+
+def _save(fig, path):
+    """Save through a temporary name and a rename (no half-written figure on an interrupt)."""
+    stem, ext = os.path.splitext(path)
+    tmp = f"{stem}.tmp{ext}"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _picked_configurations(result, limit=5):
+    """Up to ``limit`` configurations spanning the joint-error p95 range (best to worst)."""
+    p95 = result.percentiles[2, :, -1]
+    ok = np.flatnonzero(np.isfinite(p95))
+    if len(ok) <= limit:
+        return ok
+    order = ok[np.argsort(p95[ok])]
+    return order[np.unique(np.linspace(0, len(order) - 1, limit).round().astype(int))]
+
+
+def _config_label(result, c):
+    if result.task is not None:
+        z, psi, theta = result.task[c]
+        return f"z={z:.3f} m, psi={math.degrees(psi):.1f}, theta={math.degrees(theta):.1f} deg"
+    return "q=(" + ", ".join(f"{v:.3f}" for v in result.x[c]) + ") m"
+
+
+def montecarlo_histograms(result, path) -> None:
+    """Distributions of the platform-centre and joint errors (log bins), p95 marked."""
+    from .montecarlo import BINS_PER_DECADE, QUANTITIES, bin_edges
+
+    merge = BINS_PER_DECADE // 10  # plot 10 bins per decade
+    edges = bin_edges()[::merge] * 1e3
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
+    for ax, qname, title in ((axes[0], "position", "platform centre |d(x, y, z)|"),
+                             (axes[1], "joints", "joint metric sum_i |d A_i|")):
+        qi = QUANTITIES.index(qname)
+        for c in _picked_configurations(result):
+            h = result.hist[c, qi].reshape(-1, merge).sum(-1) / max(result.count[c], 1)
+            line = ax.stairs(h, edges, label=_config_label(result, c))
+            ax.axvline(result.percentiles[2, c, qi] * 1e3, color=line.get_edgecolor(), ls="--", lw=0.8)
+        nz = np.flatnonzero(result.hist[:, qi].sum(0))
+        if len(nz):
+            lo, hi = bin_edges()[nz[0]] * 1e3, bin_edges()[nz[-1] + 1] * 1e3
+            ax.set_xlim(lo / 2, hi * 2)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{title} (mm); dashed: 95th percentile")
+        ax.set_ylabel("fraction of samples per bin (10 per decade)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()})")
+    _save(fig, path)
+
+
+def percentile_map(result, axes, path) -> None:
+    """95th percentile of the joint metric over a workspace grid: one (theta, psi) panel per z."""
+    from .montecarlo import QUANTITIES
+
+    z, psi, theta = axes
+    p95 = result.percentiles[2, :, QUANTITIES.index("joints")].reshape(len(z), len(psi), len(theta)) * 1e3
+    picks = np.unique(np.linspace(0, len(z) - 1, min(len(z), 4)).round().astype(int))
+    fig, axs = plt.subplots(1, len(picks), figsize=(4.2 * len(picks) + 1, 3.8), constrained_layout=True, squeeze=False)
+    finite = p95[np.isfinite(p95)]
+    vmin, vmax = (finite.min(), finite.max()) if finite.size else (0, 1)
+    for ax, k in zip(axs[0], picks):
+        def edges(v):
+            v = np.degrees(v)
+            if len(v) == 1:
+                return np.array([v[0] - 0.5, v[0] + 0.5])
+            mid = (v[1:] + v[:-1]) / 2
+            return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+        im = ax.pcolormesh(edges(theta), edges(psi), np.ma.masked_invalid(p95[k]), vmin=vmin, vmax=vmax, cmap="viridis")
+        ax.set_title(f"z = {z[k]:.3f} m")
+        ax.set_xlabel("theta (deg)")
+        ax.set_ylabel("psi (deg)")
+    fig.colorbar(im, ax=axs[0].tolist(), label="95th percentile of sum_i |d A_i| (mm)")
+    fig.suptitle(f"Joint error over the workspace, {result.samples:,} samples per point; white: no nominal solution")
+    _save(fig, path)
+
+
+def linear_gap(scales, results, path) -> None:
+    """Sampled std over the first-order std, and |mean| over the first-order std, vs tolerance scale."""
+    from .montecarlo import COMPONENTS
+
+    scales = np.asarray(scales, float)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
+    groups = [(n, [i]) for i, n in enumerate(COMPONENTS[:6])] + [("joints (median of 9)", list(range(6, 15)))]
+    for name, idx in groups:
+        ratio = [np.nanmedian((r.std / r.linear_std)[:, idx]) for r in results]
+        bias = [np.nanmedian((np.abs(r.mean) / r.linear_std)[:, idx]) for r in results]
+        line, = axes[0].plot(scales, ratio, "o-", label=name)
+        axes[1].plot(scales, bias, "o-", color=line.get_color(), label=name)
+    n = results[0].samples
+    axes[0].axhline(1.0, color="k", lw=0.8)
+    axes[0].axhspan(1 - 3 / math.sqrt(2 * n), 1 + 3 / math.sqrt(2 * n), color="0.85", label="3 sigma sampling band")
+    axes[1].axhline(3 / math.sqrt(n), color="k", lw=0.8, ls="--", label="3 sigma sampling error of a mean")
+    for ax, label in ((axes[0], "sampled std / first-order std"), (axes[1], "|sampled mean| / first-order std")):
+        ax.set_xscale("log")
+        ax.set_xlabel("tolerance scale (x the spec)")
+        ax.set_ylabel(f"{label} (median over configurations)")
+        ax.grid(alpha=0.3)
+    axes[1].set_yscale("log")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Linearised covariance against Monte Carlo ({n:,} samples per scale)")
+    _save(fig, path)
+
+
+def worst_case_ratio(rows, path) -> None:
+    """Nonlinear and first-order worst cases as the tolerance box shrinks (``rows`` from
+    ``rpsjax tolerance --shrink``)."""
+    f = np.array([r["factor"] for r in rows])
+    first = np.array([r["first_order_m"] for r in rows]) * 1e3
+    nonlin = np.array([r["nonlinear_m"] for r in rows]) * 1e3
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    axes[0].loglog(f, first, "o-", label="first-order bound")
+    axes[0].loglog(f, nonlin, "s--", label="nonlinear (projected Adam)")
+    axes[0].set_ylabel("worst joint metric sum_i |d A_i| (mm)")
+    axes[0].legend()
+    axes[1].semilogx(f, nonlin / first, "o-")
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[1].set_ylabel("nonlinear / first-order")
+    for ax in axes:
+        ax.set_xlabel("tolerance box scale (x the spec)")
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle("Worst case within the tolerance box: the first-order bound is exact to first order")
+    _save(fig, path)
