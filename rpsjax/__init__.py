@@ -18,7 +18,7 @@ from .kinematics import (  # noqa: E402
     spherical_joints,
 )
 from .lm import MESSAGES, Status  # noqa: E402
-from .montecarlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
+from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
 from .tolerance import (  # noqa: E402
     NAMES as PARAMETER_NAMES,

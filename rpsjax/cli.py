@@ -14,7 +14,7 @@ import numpy as np
 
 OUTPUT_COLUMNS = (
     "x", "y", "z", "psi", "theta", "phi", "q1", "q2", "q3",
-    "lambda1", "lambda2", "lambda3", "status", "residual", "iterations",
+    "lambda1", "lambda2", "lambda3", "status", "residual", "iterations", "cond",
 )
 ANGLE_COLUMNS = {"psi", "theta", "phi", "lambda1", "lambda2", "lambda3"}
 INPUT_COLUMNS = {"ids": ("z", "psi", "theta"), "fds": ("q1", "q2", "q3")}
@@ -81,6 +81,7 @@ def solution_csv(solution, degrees: bool) -> str:
         "status": np.asarray(solution.status),
         "residual": np.asarray(solution.residual),
         "iterations": np.asarray(solution.iterations),
+        "cond": np.asarray(solution.cond),
     }
     if degrees:
         for k in ANGLE_COLUMNS:
@@ -214,7 +215,7 @@ def _grid(text, degrees):
 def _cmd_montecarlo(args) -> int:
     import json
 
-    from . import montecarlo as mc
+    from . import monte_carlo as mc
     from . import plots, tolerance
 
     geometry = load_geometry(args.geometry)

@@ -23,6 +23,8 @@ class Status(enum.IntEnum):
     MAX_STEPS = 1  #: the step limit was reached before the residual tolerance
     STATIONARY = 2  #: a local minimum of the residual above tolerance: no solution in this mode
     NONFINITE = 3  #: the input, the start point or the residual there is NaN or inf
+    DEGENERATE = 4  #: the geometry has coincident platform or base joints (e.g. ``r_p = 0``)
+    SINGULAR = 5  #: the equations hold, but at a singular point: the solution is not locally unique
 
 
 MESSAGES = {
@@ -30,6 +32,8 @@ MESSAGES = {
     Status.MAX_STEPS: "step limit reached before the residual tolerance",
     Status.STATIONARY: "stationary point with non-zero residual: no solution in this assembly mode",
     Status.NONFINITE: "non-finite input, start point or residual",
+    Status.DEGENERATE: "degenerate geometry: coincident platform or base joints",
+    Status.SINGULAR: "singular configuration: the loop equations hold but their Jacobian is singular",
 }
 
 RUNNING = -1  # internal: still iterating

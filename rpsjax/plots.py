@@ -162,7 +162,7 @@ def _config_label(result, c):
 
 def montecarlo_histograms(result, path) -> None:
     """Distributions of the platform-centre and joint errors (log bins), p95 marked."""
-    from .montecarlo import BINS_PER_DECADE, QUANTITIES, bin_edges
+    from .monte_carlo import BINS_PER_DECADE, QUANTITIES, bin_edges
 
     merge = BINS_PER_DECADE // 10  # plot 10 bins per decade
     edges = bin_edges()[::merge] * 1e3
@@ -189,7 +189,7 @@ def montecarlo_histograms(result, path) -> None:
 
 def percentile_map(result, axes, path) -> None:
     """95th percentile of the joint metric over a workspace grid: one (theta, psi) panel per z."""
-    from .montecarlo import QUANTITIES
+    from .monte_carlo import QUANTITIES
 
     z, psi, theta = axes
     p95 = result.percentiles[2, :, QUANTITIES.index("joints")].reshape(len(z), len(psi), len(theta)) * 1e3
@@ -215,7 +215,7 @@ def percentile_map(result, axes, path) -> None:
 
 def linear_gap(scales, results, path) -> None:
     """Sampled std over the first-order std, and |mean| over the first-order std, vs tolerance scale."""
-    from .montecarlo import COMPONENTS
+    from .monte_carlo import COMPONENTS
 
     scales = np.asarray(scales, float)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)

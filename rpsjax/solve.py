@@ -35,6 +35,8 @@ class Solution(NamedTuple):
       converged: ``(...)`` bool, ``status == 0``.
       residual: ``(...)`` max abs of the 9 loop equations at the returned point (m).
       iterations: ``(...)`` int32 LM trial steps taken.
+      cond: ``(...)`` 1-norm condition number of the reduced 3x3 Jacobian at the returned point
+        (large near a singularity; ``SINGULAR`` above 1/(1000 eps); NaN for ``ids_ideal``).
     """
 
     pose: jax.Array
@@ -44,6 +46,7 @@ class Solution(NamedTuple):
     converged: jax.Array
     residual: jax.Array
     iterations: jax.Array
+    cond: jax.Array
 
 
 # ---------------------------------------------------------------------------- packing
@@ -186,11 +189,41 @@ def default_atol(known, geometry, kind, dtype):
     return 16 * eps * jnp.maximum(scale, 1.0)
 
 
+def _degenerate(brs, dtype):
+    """(B,) True where two platform joints or two base joints (nearly) coincide."""
+    scale = jnp.maximum(functools.reduce(jnp.maximum, [jnp.abs(br.b[0]) + jnp.abs(br.b[1]) for br in brs]), 1.0)
+    tiny = (1e3 * jnp.finfo(dtype).eps * scale) ** 2
+    bad = False
+    for i, j in _PAIRS:
+        for side in ("a", "b"):
+            p, q = getattr(brs[i], side), getattr(brs[j], side)
+            bad = bad | ((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 <= tiny)
+    return bad
+
+
+def _reduced_jacobian(kind, v, k, brs):
+    """dG/dv of the reduced system as a 3x3 nested list of (B,) arrays (3 forward passes)."""
+    cols = []
+    for j in range(3):
+        e = tuple(jnp.ones_like(x) if i == j else jnp.zeros_like(x) for i, x in enumerate(v))
+        cols.append(jax.jvp(lambda vv: _reduced_residual(kind, vv, (k, brs)), (tuple(v),), (e,))[1])
+    return [[cols[j][i] for j in range(3)] for i in range(3)]
+
+
+def _cond1(a):
+    """1-norm condition number of 3x3 ``a`` (nested lists of (B,) arrays); inf if singular."""
+    inv, det = _inverse3(a)
+    norm1 = lambda m: functools.reduce(jnp.maximum, [sum(jnp.abs(m[i][j]) for i in range(3)) for j in range(3)])  # noqa: E731
+    c = norm1(a) * norm1(inv)
+    return jnp.where((det != 0) & jnp.isfinite(c), c, jnp.inf)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
 def _solve_flat(kind, known, geometry, pose0, max_steps):
     """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), pose0 (B, 6).
 
-    Returns the full unknowns u (B, 9), status, steps and the 9-equation residual (B,).
+    Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,) and the
+    condition number of the reduced Jacobian (B,).
     """
     brs = kin.branches(_batch_last(geometry), axis=0)
     k = known.T
@@ -203,21 +236,27 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
     eqs = kin.loop_equations(pose, q, lam, brs)
     resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
     u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
+    cond = jnp.broadcast_to(_cond1(_reduced_jacobian(kind, tuple(res.u), k, brs)), resid.shape)
     # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
-    return u, status.astype(jnp.int32), res.steps, resid
+    status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(pose0.dtype).eps), Status.SINGULAR, status)
+    degenerate = jnp.broadcast_to(_degenerate(brs, pose0.dtype), resid.shape)
+    status = jnp.where(degenerate, Status.DEGENERATE, status)
+    u = jnp.where(degenerate[:, None], jnp.nan, u)
+    resid = jnp.where(degenerate, jnp.nan, resid)
+    return u, status.astype(jnp.int32), res.steps, resid, cond
 
 
 @_solve_flat.defjvp
 def _solve_flat_jvp(kind, max_steps, primals, tangents):
     known, geometry, pose0 = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
-    u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
+    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, pose0, max_steps)
     lead = lambda t: t[None]  # noqa: E731  (one direction)
     du = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, lead(dknown),
                        jax.tree_util.tree_map(lead, dgeometry))[0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    return (u, status, steps, resid), (du, zeros(status), zeros(steps), jnp.zeros_like(resid))
+    return (u, status, steps, resid, cond), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(cond))
 
 
 def _batch_last(geometry, columns=False):
@@ -246,6 +285,24 @@ def _inverse3(a):
     return [[c[j][i] / det for j in range(3)] for i in range(3)], det
 
 
+def _sanitized(kind, converged, gl, u, known):
+    """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate)."""
+    nominal = Geometry.nominal()
+    keep = converged & jnp.all(jnp.isfinite(u), -1) & jnp.all(jnp.isfinite(known), -1)
+    fields = {}
+    for f in FIELDS:
+        a, n = getattr(gl, f), jnp.asarray(getattr(nominal, f), u.dtype)[:, None]
+        if a.shape[-1] == 1:  # shared by the batch: replaced only when no problem can use it
+            a = jnp.where(jnp.all(jnp.isfinite(a)) & jnp.any(keep), a, n)
+        else:
+            keep = keep & jnp.all(jnp.isfinite(a), 0)
+        fields[f] = a
+    fields = {f: a if a.shape[-1] == 1 else jnp.where(keep, a, jnp.asarray(getattr(nominal, f), u.dtype)[:, None])
+              for f, a in fields.items()}
+    safe_known = jnp.array([2.0, 2.0, 2.0] if kind == "fds" else [2.0, 0.0, 0.0], u.dtype)
+    return Geometry(**fields), jnp.where(keep[:, None], u, 0.0), jnp.where(keep[:, None], known, safe_known)
+
+
 def _direction_last(a):
     """A stacked tangent ``(D, B, 3)`` or ``(D, 3)`` in batch-last form ``(D, 3, B)`` or ``(D, 3, 1)``."""
     return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
@@ -267,8 +324,10 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
       dknown: ``(D, B, 3)`` or ``(D, 3)`` (one tangent for the whole batch);
       dgeometry: a Geometry of such stacked tangents.
     Returns ``(D, B, 9)``, zero for unconverged problems (and for a singular reduced Jacobian).
+    Their values are first replaced by a regular problem (the nominal manipulator), so that no
+    NaN or inf enters the linear map, whose transpose (reverse mode) would otherwise spread it.
     """
-    gl = _batch_last(geometry, columns=True)
+    gl, u, known = _sanitized(kind, converged, _batch_last(geometry, columns=True), u, known)
     k = tuple(known.T)
     v = _reduced_unknowns(kind, tuple(u.T))
 
@@ -279,13 +338,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
         kk, g = shifted(dk, dg)
         return _reduced_residual(kind, vv, (kk, kin.branches(g, axis=0)))
 
-    zk = jnp.zeros((3, 1), u.dtype)
-    zg = jax.tree_util.tree_map(lambda _: zk, gl)
-    cols = []
-    for j in range(3):
-        e = tuple(jnp.ones_like(x) if i == j else jnp.zeros_like(x) for i, x in enumerate(v))
-        cols.append(jax.jvp(lambda vv: g_fun(vv, zk, zg), (v,), (e,))[1])
-    jac = [[cols[j][i] for j in range(3)] for i in range(3)]
+    jac = _reduced_jacobian(kind, v, k, kin.branches(gl, axis=0))
     _, det = _inverse3(jac)
     ok = converged & (det != 0) & jnp.isfinite(det)
     # Unconverged or singular problems get an identity matrix and a zero right-hand side.
@@ -324,7 +377,12 @@ def _prepare(name, x, geometry, start, start_name="start"):
     """Validate and broadcast inputs; returns flat arrays and the batch shape."""
     if not isinstance(geometry, Geometry):
         raise ValueError(f"geometry must be an rpsjax.Geometry, got {type(geometry).__name__}")
-    x = jnp.asarray(x)
+    try:
+        x = jnp.asarray(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real array of shape (..., 3), got {type(x).__name__}") from None
+    if jnp.issubdtype(x.dtype, jnp.complexfloating) or x.dtype == jnp.bool_:
+        raise ValueError(f"{name} must be a real array of shape (..., 3), got dtype {x.dtype}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     if x.ndim < 1 or x.shape[-1] != 3:
@@ -367,9 +425,9 @@ def _prepare(name, x, geometry, start, start_name="start"):
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def _solve(kind, known, geometry, start, max_steps):
     pose0 = _start_pose(kind, known, geometry, start)
-    u, status, steps, resid = _solve_flat(kind, known, geometry, pose0, max_steps)
+    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, pose0, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
-    return pose, q, lam, status, resid, steps
+    return pose, q, lam, status, resid, steps, cond
 
 
 def _solve_public(kind, name, x, geometry, start, max_steps):
@@ -378,8 +436,8 @@ def _solve_public(kind, name, x, geometry, start, max_steps):
     if flat_x.shape[0] == 0:
         z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
         i = jnp.zeros(batch_shape, jnp.int32)
-        return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i)
-    pose, q, lam, status, resid, steps = _solve(kind, flat_x, flat_g, flat_start, max_steps)
+        return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
+    pose, q, lam, status, resid, steps, cond = _solve(kind, flat_x, flat_g, flat_start, max_steps)
     shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
     return Solution(
         pose=shape(pose, 6),
@@ -389,6 +447,7 @@ def _solve_public(kind, name, x, geometry, start, max_steps):
         converged=shape(status == Status.CONVERGED, 0),
         residual=shape(resid, 0),
         iterations=shape(steps, 0),
+        cond=shape(cond, 0),
     )
 
 
@@ -440,4 +499,5 @@ def ids_ideal(task, geometry: Geometry) -> Solution:
     return Solution(
         shape(pose, 6), shape(q, 3), shape(lam, 3), shape(status, 0),
         shape(status == Status.CONVERGED, 0), shape(resid, 0), jnp.zeros(batch_shape, jnp.int32),
+        jnp.full(batch_shape, jnp.nan, dtype),
     )

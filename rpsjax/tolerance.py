@@ -56,17 +56,6 @@ def _solver(kind):
     return fds if kind == "fds" else ids
 
 
-def _joints_fn(kind, x, geometry):
-    solve = _solver(kind)
-
-    def f(p):
-        g = with_parameters(geometry, p)
-        sol = solve(x, g)
-        return sol.pose, kin.spherical_joints(sol.pose, g), sol
-
-    return f
-
-
 class Sensitivity(NamedTuple):
     """Jacobians with respect to the 22 error parameters (SI units: m or rad per m or rad)."""
 
@@ -211,17 +200,27 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
     return [(NAMES[k], float(contrib[k]), float(per_unit[k])) for k in order]
 
 
+def _metric(kind, x, geometry, p0, a0, delta):
+    """Joint displacement from ``a0`` with parameters ``p0 + delta`` ``(K, 22)``, and convergence."""
+    g = with_parameters(geometry, p0 + delta)
+    sol = _solver(kind)(x, g)
+    return kin.joint_displacement(kin.spherical_joints(sol.pose, g), a0), sol.converged
+
+
+_metric_jit = jax.jit(_metric, static_argnames=("kind",))
+
+
+@functools.partial(jax.jit, static_argnames=("kind",))
+def _ascent_grad(kind, x, geometry, p0, a0, scale, z):
+    """Gradient of minus the summed metric at ``delta = z * scale`` (compiled once per shape)."""
+    return jax.grad(lambda z: -jnp.sum(_metric(kind, x, geometry, p0, a0, z * scale)[0]))(z)
+
+
 def _metric_fn(kind, x, geometry):
     """Joint displacement from the geometry's own solution, as a function of parameter deltas."""
-    f = _joints_fn(kind, x, geometry)
     p0 = parameters(geometry)
-    _, a0, _ = f(p0)
-
-    def metric(delta):  # delta (K, 22) -> (K,), and the solves' convergence
-        _, a, sol = f(p0 + delta)
-        return kin.joint_displacement(a, a0), sol.converged
-
-    return metric, p0
+    a0 = kin.spherical_joints(_solver(kind)(x, geometry).pose, geometry)
+    return functools.partial(_metric_jit, kind, x, geometry, p0, a0), p0, a0
 
 
 class WorstCase(NamedTuple):
@@ -257,18 +256,18 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     best = int(jnp.argmax(values))
     first, first_delta = float(values[best]), delta[best]
 
-    metric, _ = _metric_fn(kind, jnp.asarray(x), geometry)
+    x = jnp.asarray(x)
+    metric, p0, a0 = _metric_fn(kind, x, geometry)
     d = jnp.concatenate([first_delta[None], box * jax.random.uniform(k2, (starts - 1, box.size), minval=-1, maxval=1)])
     scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
     opt = optax.adam(0.05)
     z = d / scale
     state = opt.init(z)
-    objective = lambda z: -jnp.sum(metric(z * scale)[0])  # noqa: E731
-    grad_fn = jax.jit(jax.value_and_grad(objective))
+    grad_fn = functools.partial(_ascent_grad, kind, x, geometry, p0, a0, scale)
     best_val, best_z = -np.inf, z[0]
     all_ok = True
     for _ in range(steps):
-        _, grad = grad_fn(z)
+        grad = grad_fn(z)
         updates, state = opt.update(grad, state)
         z = jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0)
         z = jnp.where(box > 0, z, 0.0)

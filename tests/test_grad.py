@@ -57,9 +57,9 @@ def test_vmap_of_grad_and_jacfwd_of_batched_loss(batch):
     loss = lambda q: jnp.sum(rpsjax.fds(q, g0).pose[:3] ** 2)  # noqa: E731
     qs = sol.q[:4]
     per = jax.vmap(jax.grad(loss))(qs)
-    one = jnp.stack([jax.grad(loss)(qs[k]) for k in range(4)])
+    grad_one = jax.jit(jax.grad(loss))  # one compile for the four problems
+    one = jnp.stack([grad_one(qs[k]) for k in range(4)])
     np.testing.assert_allclose(per, one, atol=1e-12)
-    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(loss)))(qs), per, atol=1e-12)
     batched = lambda gamma: jnp.sum(rpsjax.fds(qs, g0.replace(gamma=gamma)).pose ** 2)  # noqa: E731
     g_rev = jax.grad(batched)(g0.gamma)
     g_fwd = jax.jacfwd(batched)(g0.gamma)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import rpsjax
-from rpsjax import montecarlo as mc
+from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.

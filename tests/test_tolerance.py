@@ -65,7 +65,7 @@ def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     assert wc.converged
     assert np.all(np.abs(wc.nonlinear_delta) <= spec.box * (1 + 1e-12))
     rng = np.random.default_rng(2)
-    metric, _ = tol._metric_fn("fds", Q, case2)
+    metric, *_ = tol._metric_fn("fds", Q, case2)
     values, ok = metric(jnp.asarray(spec.box * rng.uniform(-1, 1, (10000, 22))))
     assert bool(jnp.all(ok))
     assert wc.nonlinear >= float(jnp.max(values))

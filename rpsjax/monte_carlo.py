@@ -84,7 +84,7 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps):
     delta = sample_errors(key, index, bound, sigma)
     g = tol.add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
-    pose, _, _, status, _, _ = S._solve(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
+    pose, _, _, status, _, _, _ = S._solve(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
     # Barriers keep XLA from fusing what follows into the solver's loop (several times slower).
     pose, status = jax.lax.optimization_barrier((pose, status))
     joints = kin.spherical_joints(pose, g).reshape(n * c, 9)
