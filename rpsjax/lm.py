@@ -66,6 +66,7 @@ class LMResult(NamedTuple):
     r: jax.Array  # (m, B)
     steps: jax.Array  # (B,) int32
     status: jax.Array  # (B,) int32
+    jac: tuple  # m x n x (B,) the Jacobian at u
 
 
 def cholesky_solve(a, b):
@@ -272,4 +273,4 @@ def least_squares(
         return jax.lax.cond(jnp.any(s.status == RUNNING), compacted, lambda s: s, s)
 
     final = run(state, args, atol, batch, True)
-    return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status)
+    return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status, final.jac)

@@ -236,7 +236,7 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
     eqs = kin.loop_equations(pose, q, lam, brs)
     resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
     u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
-    cond = jnp.broadcast_to(_cond1(_reduced_jacobian(kind, tuple(res.u), k, brs)), resid.shape)
+    cond = jnp.broadcast_to(_cond1([list(row) for row in res.jac]), resid.shape)  # the LM's last Jacobian
     # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(pose0.dtype).eps), Status.SINGULAR, status)
