@@ -42,12 +42,14 @@ def test_every_bad_problem_gets_its_documented_status():
     assert np.all(np.isnan(pose[[1, 3, 7]]))  # NONFINITE and DEGENERATE: NaN outputs
     assert np.all(np.isfinite(pose[5])) and float(sol.residual[5]) > 1e-3  # STATIONARY: the minimiser
     assert np.all(np.asarray(sol.residual)[GOOD_ROWS] <= 1e-12)
-    # A geometry with two coincident platform joints, and the IDS, report alike.
-    coincident = G.replace(alpha=jnp.deg2rad(jnp.array([0.0, 0.0, 240.0])))
-    assert int(rpsjax.fds(jnp.asarray(GOOD[0]), coincident).status) == Status.DEGENERATE
-    ids = rpsjax.ids(jnp.array([[1.9, 0.1, 0.0], [np.nan, 0.0, 0.0]]), G)
-    assert [int(s) for s in ids.status] == [Status.CONVERGED, Status.NONFINITE]
-    assert int(rpsjax.ids(jnp.array([1.9, 0.1, 0.0]), G.replace(r_p=jnp.zeros(3))).status) == Status.DEGENERATE
+    # The IDS reports alike; the last problem has two coincident platform joints.
+    r_p = np.full((4, 3), 0.5)
+    r_p[2] = 0.0
+    alpha = np.tile(np.deg2rad([0.0, 120.0, 240.0]), (4, 1))
+    alpha[3, 1] = 0.0
+    ids = rpsjax.ids(jnp.array([[1.9, 0.1, 0.0], [np.nan, 0.0, 0.0], [1.9, 0.1, 0.0], [1.9, 0.1, 0.0]]),
+                     G.replace(r_p=jnp.asarray(r_p), alpha=jnp.asarray(alpha)))
+    assert [int(s) for s in ids.status] == [Status.CONVERGED, Status.NONFINITE, Status.DEGENERATE, Status.DEGENERATE]
 
 
 def _jacobians(q, g):
@@ -64,7 +66,8 @@ def test_good_problems_are_isolated_from_bad_ones():
     assert np.all(jac_mixed[[1, 3, 5, 7]] == 0.0)  # unconverged: zero derivative, not NaN
     clean_q = q.copy()
     clean_q[[1, 3, 5, 7]] = GOOD[[0, 1, 2, 3]]
-    jac_clean = _jacobians(clean_q, G)  # the good problems without bad neighbours
+    clean_g = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (8, 3)), G)  # same shapes: no new compile
+    jac_clean = _jacobians(clean_q, clean_g)  # the good problems without bad neighbours
     for i in GOOD_ROWS:
         alone = rpsjax.fds(jnp.asarray(q[i]), G)
         np.testing.assert_allclose(mixed.pose[i], alone.pose, rtol=0, atol=1e-14)

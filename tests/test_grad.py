@@ -51,7 +51,7 @@ def test_ids_gradient_wrt_task_and_geometry(batch):
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(task[5]))), jac, atol=1e-10, rtol=0)
 
 
-def test_vmap_of_grad_and_jacfwd_of_batched_loss(batch):
+def test_vmap_of_grad_and_grad_of_batched_loss(batch):
     task, geom, sol = batch
     g0 = take(geom, 0)
     loss = lambda q: jnp.sum(rpsjax.fds(q, g0).pose[:3] ** 2)  # noqa: E731
@@ -61,10 +61,8 @@ def test_vmap_of_grad_and_jacfwd_of_batched_loss(batch):
     one = jnp.stack([grad_one(qs[k]) for k in range(4)])
     np.testing.assert_allclose(per, one, atol=1e-12)
     batched = lambda gamma: jnp.sum(rpsjax.fds(qs, g0.replace(gamma=gamma)).pose ** 2)  # noqa: E731
-    g_rev = jax.grad(batched)(g0.gamma)
-    g_fwd = jax.jacfwd(batched)(g0.gamma)
-    np.testing.assert_allclose(g_rev, g_fwd, atol=1e-10)
-    _check(np.asarray(g_fwd)[None], _fd(batched, g0.gamma, 1e-6)[None])
+    g_rev = jax.grad(batched)(g0.gamma)  # (forward vs reverse mode: the FDS gradient test)
+    _check(np.asarray(g_rev)[None], _fd(batched, g0.gamma, 1e-6)[None])
 
 
 def test_unconverged_problem_gives_zero_gradient_not_nan(batch):
