@@ -255,7 +255,7 @@ def write_summary(path, acc, curves, concl, elapsed, t_acc, t_sweep) -> None:
     lines.append(f"- gamma and zeta cause the largest deviation: **{'confirmed' if top2 == {'gamma', 'zeta'} else 'not confirmed'}** "
                  f"(the two largest peaks are {', '.join(concl['ranked'][:2])}).")
     sig = [n for n in concl["ranked"] if n.rsplit("_", 1)[0] in ("kappa", "d_beta", "d_alpha")]
-    lines.append(f"- kappa, d beta, d alpha are significant: peaks " +
+    lines.append("- kappa, d beta, d alpha are significant: peaks " +
                  ", ".join(f"{n} {concl['peak'][n] * 1e3:.2f} mm" for n in sig) +
                  " (against the 1.3 mm length tolerance's "
                  + ", ".join(f"{n} {concl['peak'][n] * 1e3:.2f} mm" for n in concl["ranked"] if n.startswith("d_r")) + ").")

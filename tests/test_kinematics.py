@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 import rpsjax
-from rpsjax import kinematics as kin
 
 
 def rx(a):
