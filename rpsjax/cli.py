@@ -108,6 +108,18 @@ def load_geometry(path):
         raise InputError(str(e)) from None
 
 
+def load_spec(path):
+    """The tolerance spec JSON at ``path``; a missing or malformed file is an InputError."""
+    from .tolerance import load_tolerance_spec
+
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        return load_tolerance_spec(path)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
 def _cmd_solve(args) -> int:
     from . import solve
 
@@ -147,12 +159,7 @@ def _cmd_tolerance(args) -> int:
     from . import tolerance
 
     geometry = load_geometry(args.geometry)
-    if not os.path.exists(args.spec):
-        raise InputError(f"{args.spec}: no such file")
-    try:
-        spec = tolerance.load_tolerance_spec(args.spec)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    spec = load_spec(args.spec)
     if (args.q is None) == (args.task is None):
         raise InputError("give exactly one of --q (forward) or --task (inverse)")
     kind, x = ("fds", _triple(args.q, "q")) if args.q is not None else ("ids", _triple(args.task, "task"))
@@ -196,6 +203,8 @@ def _configurations(text, columns, name):
 def _grid(text, degrees):
     """``lo:hi:n,lo:hi:n,lo:hi:n`` for z, psi, theta -> the three axes."""
     parts = text.split(",")
+    if len(parts) != 3:
+        raise InputError(f"--grid must be z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta, got {text!r}")
     axes = []
     for part, label in zip(parts, ("z", "psi", "theta")):
         try:
@@ -207,8 +216,6 @@ def _grid(text, degrees):
             raise InputError(f"--grid: {label} needs n >= 1, got {n}")
         scale = math.pi / 180.0 if degrees and label != "z" else 1.0
         axes.append(np.linspace(lo * scale, hi * scale, n))
-    if len(parts) != 3:
-        raise InputError(f"--grid must be z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta, got {text!r}")
     return axes
 
 
@@ -216,15 +223,10 @@ def _cmd_montecarlo(args) -> int:
     import json
 
     from . import monte_carlo as mc
-    from . import plots, tolerance
+    from . import plots
 
     geometry = load_geometry(args.geometry)
-    if not os.path.exists(args.spec):
-        raise InputError(f"{args.spec}: no such file")
-    try:
-        spec = tolerance.load_tolerance_spec(args.spec)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    spec = load_spec(args.spec)
     if sum(a is not None for a in (args.q, args.task, args.grid)) != 1:
         raise InputError("give exactly one of --q, --task or --grid")
     axes = None
@@ -248,7 +250,7 @@ def _cmd_montecarlo(args) -> int:
         try:
             res = mc.montecarlo(spec.scaled(factor), geometry, kind=kind, samples=args.samples, seed=args.seed,
                                 chunk=args.chunk, out=out, resume=args.resume, keep_samples=args.keep_samples,
-                                progress=None if args.progress is None else args.progress,
+                                progress=args.progress,
                                 checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, **where)
         except ValueError as e:
             raise InputError(str(e)) from None

@@ -399,8 +399,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     chunk = -(-chunk // ndev) * ndev
     n_chunks = -(-samples // chunk)
 
-    solver = S.fds if kind == "fds" else S.ids
-    ref = solver(x, geometry, max_steps=max_steps)
+    ref = tol._solver(kind)(x, geometry, max_steps=max_steps)  # the nominal, with the samples' step limit
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(c, 9)], -1)
     usable = np.asarray(ref.converged)
     sens = tol.sensitivity(kind, x, geometry)
@@ -409,7 +408,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
 
     config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
               "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
-              "geometry": {k: np.asarray(v).tolist() for k, v in geometry.to_dict().items()},
+              "geometry": geometry.to_dict(),
               "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     totals, done = _empty_totals(c), 0

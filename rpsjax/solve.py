@@ -287,18 +287,18 @@ def _inverse3(a):
 
 def _sanitized(kind, converged, gl, u, known):
     """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate)."""
-    nominal = Geometry.nominal()
     keep = converged & jnp.all(jnp.isfinite(u), -1) & jnp.all(jnp.isfinite(known), -1)
+    for f in FIELDS:
+        a = getattr(gl, f)
+        if a.shape[-1] != 1:  # per problem
+            keep = keep & jnp.all(jnp.isfinite(a), 0)
+    nominal = Geometry.nominal()
     fields = {}
     for f in FIELDS:
         a, n = getattr(gl, f), jnp.asarray(getattr(nominal, f), u.dtype)[:, None]
-        if a.shape[-1] == 1:  # shared by the batch: replaced only when no problem can use it
-            a = jnp.where(jnp.all(jnp.isfinite(a)) & jnp.any(keep), a, n)
-        else:
-            keep = keep & jnp.all(jnp.isfinite(a), 0)
-        fields[f] = a
-    fields = {f: a if a.shape[-1] == 1 else jnp.where(keep, a, jnp.asarray(getattr(nominal, f), u.dtype)[:, None])
-              for f, a in fields.items()}
+        # A leaf shared by the batch is replaced only when no problem can use it.
+        use = (jnp.all(jnp.isfinite(a)) & jnp.any(keep)) if a.shape[-1] == 1 else keep
+        fields[f] = jnp.where(use, a, n)
     safe_known = jnp.array([2.0, 2.0, 2.0] if kind == "fds" else [2.0, 0.0, 0.0], u.dtype)
     return Geometry(**fields), jnp.where(keep[:, None], u, 0.0), jnp.where(keep[:, None], known, safe_known)
 
