@@ -113,6 +113,19 @@ def _normal_equations(jac, r):
     return h, g
 
 
+def stored(like, fn, *args):
+    """``fn(*args)``, computed once and stored; ``like``: any array of the batch.
+
+    XLA's CPU backend copies elementwise producers, trigonometry and divisions included, into
+    every fusion that reads them, so a value read by many outputs is recomputed for each (an
+    optimization barrier does not stop this). The outputs of a conditional are stored. Both
+    branches are ``fn``; the data-dependent predicate only hides which from the compiler. (Under
+    ``vmap`` with a batched predicate the conditional becomes a select: still correct.)
+    """
+    pred = jnp.isnan(jnp.ravel(like)[:1]).any()
+    return jax.lax.cond(pred, fn, fn, *args)
+
+
 def _all_finite(*trees):
     leaves = jax.tree_util.tree_leaves(trees)
     return functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in leaves])
@@ -180,7 +193,7 @@ def least_squares(
     def propose(s: LMState, a) -> LMState:
         """Solve the damped normal equations and evaluate the trial point."""
         h, g = _normal_equations(s.jac, s.r)
-        du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
+        du = stored(s.mu, lambda h, g, mu: cholesky_solve([[h[i][j] + mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g]), h, g, s.mu)
         u_trial = tuple(x + d for x, d in zip(s.u, du))
         r_trial, j_trial = fun_and_jac(u_trial, a)
         predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
-from .lm import Status, least_squares
+from .lm import Status, least_squares, stored
 
 DEFAULT_MAX_STEPS = 100
 
@@ -129,7 +129,7 @@ def _reduced_start(kind, pose, brs):
 def _recover(kind, v, k, brs):
     """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
     if kind == "fds":
-        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
+        pts = stored(v, lambda v: [jnp.broadcast_arrays(*kin.leg_point(br, k[i], v[i])) for i, br in enumerate(brs)], v)
         return list(kin.pose_from_points(pts, brs)), list(k), list(v)
     pose = _ids_pose(v, k)
     legs = _ids_legs(pose, brs)
@@ -201,15 +201,6 @@ def _degenerate(brs, dtype):
     return bad
 
 
-def _reduced_jacobian(kind, v, k, brs):
-    """dG/dv of the reduced system as a 3x3 nested list of (B,) arrays (3 forward passes)."""
-    cols = []
-    for j in range(3):
-        e = tuple(jnp.ones_like(x) if i == j else jnp.zeros_like(x) for i, x in enumerate(v))
-        cols.append(jax.jvp(lambda vv: _reduced_residual(kind, vv, (k, brs)), (tuple(v),), (e,))[1])
-    return [[cols[j][i] for j in range(3)] for i in range(3)]
-
-
 def _cond1(a):
     """1-norm condition number of 3x3 ``a`` (nested lists of (B,) arrays); inf if singular."""
     inv, det = _inverse3(a)
@@ -231,8 +222,10 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
     atol = default_atol(known, geometry, kind, pose0.dtype)
     fun = functools.partial(_reduced_residual, kind)
-    res = least_squares(fun, _reduced_start(kind, pose0.T, brs), args, axes, atol=atol, max_steps=max_steps)
-    pose, q, lam = _recover(kind, res.u, k, brs)
+    # (stored: see lm.stored; every consumer would otherwise recompute the start and the recovery)
+    v0 = stored(pose0, lambda p: _reduced_start(kind, p.T, brs), pose0)
+    res = least_squares(fun, v0, args, axes, atol=atol, max_steps=max_steps)
+    pose, q, lam = stored(res.u, lambda v: _recover(kind, v, k, brs), res.u)
     eqs = kin.loop_equations(pose, q, lam, brs)
     resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
     u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
@@ -263,18 +256,6 @@ def _batch_last(geometry, columns=False):
     """Leaves ``(B, 3)`` -> ``(3, B)``; shared ``(3,)`` leaves stay, or become ``(3, 1)`` with ``columns``."""
     col = lambda a: a[:, None] if columns and a.ndim == 1 else a.T  # noqa: E731
     return Geometry(**{f: col(getattr(geometry, f)) for f in FIELDS})
-
-
-def _reduced_unknowns(kind, uc):
-    """The reduced unknowns (3 arrays) inside the full ones (9 arrays)."""
-    return (uc[0], uc[1], uc[2]) if kind == "ids" else tuple(uc[6:9])
-
-
-def _recover_packed(kind, v, k, gl):
-    """The full unknowns u (9 arrays, packing order) from the reduced ones, in closed form."""
-    pose, q, lam = _recover(kind, v, k, kin.branches(gl, axis=0))
-    u = (pose[0], pose[1], pose[5], *q, *lam) if kind == "ids" else (*pose, *lam)
-    return tuple(jnp.broadcast_arrays(*u))
 
 
 def _inverse3(a):
@@ -308,15 +289,128 @@ def _direction_last(a):
     return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
 
 
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _add(u, v):
+    return tuple(x + y for x, y in zip(u, v))
+
+
+def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
+    """Tangents of the solution and of the joints, ``(D, B, 9)`` each, for ``D`` directions.
+
+    Differentiates the 9 loop equations ``L_i(q_i, lam_i) = p + T a'_i`` (leg side = platform
+    side). Per branch, the leg side moves by ``m_i dq_i + t_i dlam_i`` plus its explicit part,
+    with ``m_i`` the unit leg direction and ``t_i = l_i cos(gamma_i) n_i`` (``n_i`` unit,
+    orthogonal to ``m_i``); the platform side by ``dp + omega x r_i`` (``r_i = T a'_i``,
+    ``omega`` the angular velocity) plus its explicit part. The 9x9 system is solved by
+    eliminating down to 3x3:
+      FDS: the dot of branch differences with ``r_i - r_j`` removes ``dp`` and ``omega`` and
+        leaves 3 equations in ``dlam``; then ``omega`` and ``dp`` follow from the rigid motion
+        of the three joints, and the angle rates from ``omega``.
+      IDS: the dot with ``g_i``, orthogonal to ``m_i`` and ``n_i``, removes ``dq_i, dlam_i`` and
+        leaves 3 equations in ``(dx, dy, dphi)``; then ``dq_i, dlam_i`` by projection.
+    The 3x3 matrices are the rows of the LM's reduced Jacobian, each scaled by a constant.
+    Returns zero tangents for unconverged problems and for a singular 3x3 matrix.
+    """
+    gl, u, known = _sanitized(kind, converged, _batch_last(geometry, columns=True), u, known)
+    pose, q, lam = (tuple(x.T) for x in _PROBLEMS[kind][0](u, known))
+    dks, dgs = _direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry)
+    store = functools.partial(stored, u)  # (u is not batched over the directions)
+
+    def stage1(gl, dgs, pose, lam):  # the Branch factors and their tangents (leaves (D, B or 1))
+        brs = kin.branches(gl, axis=0)
+        dbrs = jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (d,))[1])(dgs)
+        rot = lambda a: kin._rotation_entries(*a)  # noqa: E731
+        units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
+        t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
+        trig = [f(x) for f in (jnp.cos, jnp.sin) for x in (*lam, pose[3], pose[4])]
+        return brs, dbrs, rot(pose[3:]), t_rate, trig
+
+    brs, dbrs, t, t_rate, trig = store(stage1, gl, dgs, pose, lam)
+    cl, sl, angles = trig[0:3], trig[5:8], (trig[3], trig[8], trig[4], trig[9])  # cos, sin psi; cos, sin theta
+
+    def stage2(brs, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
+        m, n, g, r, r_rate, tl = [], [], [], [], [], []
+        for i, br in enumerate(brs):
+            m.append(kin._mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
+            n.append(kin._mv(br.frame, (-sl[i], cl[i], 0.0)))
+            g.append(kin._mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
+            a = (br.a[0], br.a[1], 0.0)
+            r.append(kin._mv(t, a))
+            r_rate.append([kin._mv(tr, a) for tr in t_rate])
+            tl.append((q[i] + br.dq) * br.cos_gamma)
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (m, n, g, r, r_rate, tl))
+
+    m, n, g, r, r_rate, tl = store(stage2, brs, t, t_rate, cl, sl, q)
+
+    def matrix(m, n, g, r, r_rate, tl):  # the 3x3 matrix of the eliminated system
+        if kind == "ids":
+            return [[g[i][0], g[i][1], _dot(g[i], r_rate[i][2])] for i in range(3)]
+        a = [[jnp.zeros_like(tl[0])] * 3 for _ in range(3)]
+        for row, (i, j) in enumerate(_PAIRS):
+            d = kin._sub(r[i], r[j])
+            a[row][i], a[row][j] = tl[i] * _dot(d, n[i]), -tl[j] * _dot(d, n[j])
+        return a
+
+    def inverse(a, converged):  # its inverse (identity where singular) and the mask
+        _, det = _inverse3(a)
+        ok = converged & (det != 0) & jnp.isfinite(det)
+        return _inverse3([[jnp.where(ok, a[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0], ok
+
+    inv, ok = store(inverse, store(matrix, m, n, g, r, r_rate, tl), converged)
+    solve3 = lambda b: tuple(inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] for i in range(3))  # noqa: E731
+    scale = lambda s, v: tuple(s * x for x in v)  # noqa: E731
+
+    def explicit(dk, dbr):  # the explicit parts of one direction: of the leg side, of the loop equations
+        dl, e = [], []
+        for i, (br, db) in enumerate(zip(brs, dbr)):
+            length, dlength = q[i] + br.dq, db.dq + (dk[i] if kind == "fds" else 0.0)
+            c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
+            dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
+            dd = _add(kin._mv(db.frame, c), kin._mv(br.frame, dc))
+            dl.append(_add((db.b[0], db.b[1], 0.0), _add(scale(dlength, m[i]), scale(length, dd))))
+            dplat = kin._mv(t, (db.a[0], db.a[1], 0.0))
+            if kind == "ids":
+                dplat = _add(dplat, _add((0.0, 0.0, dk[0]), _add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
+            e.append(kin._sub(dl[i], dplat))
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, e))
+
+    def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
+        dl, e = store(explicit, dk, dbr)
+        if kind == "fds":
+            dlam = store(lambda e: solve3([-_dot(kin._sub(r[i], r[j]), kin._sub(e[i], e[j])) for i, j in _PAIRS]), e)
+            z = [scale(tl[i] * dlam[i], n[i]) for i in range(3)]  # leg side, unknown part
+            y = [_add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
+            ra, rb = kin._sub(r[1], r[0]), kin._sub(r[2], r[0])
+            ya, yb = kin._sub(y[1], y[0]), kin._sub(y[2], y[0])
+            nn = kin._cross(ra, rb)
+            nsq = _dot(nn, nn)
+            c_a, c_b = _dot(yb, nn) / nsq, -_dot(ya, nn) / nsq
+            c_n = _dot(ya, kin._cross(nn, ra)) / (nsq * _dot(ra, ra))
+            omega = store(lambda *c: _add(scale(c[0], ra), _add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
+            dp = kin._sub(y[0], kin._cross(omega, r[0]))
+            cps, sps, cth, sth = angles
+            dphi = (sth * omega[0] + cth * omega[2]) / cps
+            du = (*dp, cth * omega[0] - sth * omega[2], omega[1] + sps * dphi, dphi, *dlam)
+        else:
+            dx, dy, dphi = store(lambda e: solve3([_dot(g[i], e[i]) for i in range(3)]), e)
+            z = [kin._sub(_add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
+            du = (dx, dy, dphi, *(_dot(m[i], z[i]) for i in range(3)), *(_dot(n[i], z[i]) / tl[i] for i in range(3)))
+        da = [x for i in range(3) for x in _add(z[i], dl[i])]
+        out = lambda xs: jnp.stack([jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1]], -1)  # noqa: E731
+        return out(du), out(da)
+
+    return jax.vmap(one)(dks, dbrs)
+
+
 def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for ``D`` directions at once.
 
-    The implicit derivative of the solves (their JVP uses it with one direction). It is taken
-    on the reduced system ``G(v, p) = 0`` of 3 equations in 3 unknowns that the LM solves
-    (``dv = -(dG/dv)^-1 dG/dp dp``, one 3x3 inverse per problem for all directions), then
-    carried through the closed-form recovery of the other 6 unknowns by forward mode. At a
-    solution this is the same derivative as from the 9 loop equations, whose zero set the
-    reduced system describes exactly. The directions are a vmapped axis: one trace for any D.
+    The implicit derivative of the solves (their JVP uses it with one direction), from the 9
+    loop equations by the block elimination of :func:`_linearised`: one 3x3 inverse per
+    problem for all directions. The directions are a vmapped axis: one trace for any D.
 
     Args:
       u: ``(B, 9)`` full unknowns at the solution; ``converged``: ``(B,)``.
@@ -327,32 +421,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     Their values are first replaced by a regular problem (the nominal manipulator), so that no
     NaN or inf enters the linear map, whose transpose (reverse mode) would otherwise spread it.
     """
-    gl, u, known = _sanitized(kind, converged, _batch_last(geometry, columns=True), u, known)
-    k = tuple(known.T)
-    v = _reduced_unknowns(kind, tuple(u.T))
-
-    def shifted(dk, dg):  # the known values and geometry moved by (dk, dg), batch-last
-        return tuple(k[i] + dk[i] for i in range(3)), jax.tree_util.tree_map(jnp.add, gl, dg)
-
-    def g_fun(vv, dk, dg):
-        kk, g = shifted(dk, dg)
-        return _reduced_residual(kind, vv, (kk, kin.branches(g, axis=0)))
-
-    jac = _reduced_jacobian(kind, v, k, kin.branches(gl, axis=0))
-    _, det = _inverse3(jac)
-    ok = converged & (det != 0) & jnp.isfinite(det)
-    # Unconverged or singular problems get an identity matrix and a zero right-hand side.
-    inv, _ = _inverse3([[jnp.where(ok, jac[i][j], float(i == j)) for j in range(3)] for i in range(3)])
-
-    def one(dk, dg):  # one direction, batch-last: dk (3, B or 1), dg leaves (3, B or 1)
-        dz = (jnp.zeros_like(dk), jax.tree_util.tree_map(jnp.zeros_like, dg))
-        r = jax.jvp(lambda a, b: g_fun(v, a, b), dz, (dk, dg))[1]
-        r = [jnp.where(ok, -x, 0.0) for x in r]
-        dv = tuple(inv[i][0] * r[0] + inv[i][1] * r[1] + inv[i][2] * r[2] for i in range(3))
-        du = jax.jvp(lambda vv, a, b: _recover_packed(kind, vv, *shifted(a, b)), (v, *dz), (dv, dk, dg))[1]
-        return jnp.stack([jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*du)], -1)
-
-    return jax.vmap(one)(_direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry))
+    return _linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0]
 
 
 # ---------------------------------------------------------------------------- public API

@@ -73,8 +73,8 @@ def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
 
-    One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse of the
-    reduced Jacobian per configuration (:func:`rpsjax.solve.tangent_solve`).
+    One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
+    configuration (:func:`rpsjax.solve.tangent_solve`).
     """
     solve = _solver(kind)
     sol = solve(x, geometry)
@@ -97,29 +97,13 @@ def _unit_directions(dtype):
 def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
     """(B, 6, 22) and (B, 3, 3, 22) Jacobians, the 22 directions as one vmapped axis."""
     u = S._PROBLEMS[kind][1](pose, q, lam)
-    directions = _unit_directions(pose.dtype)
-    du = S.tangent_solve(kind, u, converged, known, geometry,
-                         jnp.zeros((len(NAMES), 3), pose.dtype), directions)  # (22, B, 9)
-    # A barrier keeps XLA from fusing the transposes below into the vmapped computation, which
-    # otherwise runs in a strided layout about 1000 times slower on the CPU.
-    du = jax.lax.optimization_barrier(du)
-    zero = jnp.zeros_like(du[..., 0])
-    dpose = (jnp.stack([du[..., 0], du[..., 1], zero, zero, zero, du[..., 2]], -1) if kind == "ids"
-             else du[..., :6])  # (22, B, 6)
-    gl = S._batch_last(geometry, columns=True)
-    q_c, lam_c = tuple(q.T), tuple(lam.T)
-
-    def joints(du_d, d):  # d A_i / d p for one direction, from the leg side A_i(q_i, lam_i)
-        def f(qq, ll, dg):  # (the loop is closed along the solution: either side gives A_i)
-            g = jax.tree_util.tree_map(lambda a, b: a + b[:, None], gl, dg)
-            return tuple(x for i, br in enumerate(kin.branches(g, axis=0)) for x in kin.leg_point(br, qq[i], ll[i]))
-        zero = jnp.zeros_like(du_d[:, 0])
-        dq = tuple(du_d[:, 3 + i] for i in range(3)) if kind == "ids" else (zero,) * 3
-        dz = jax.tree_util.tree_map(jnp.zeros_like, d)
-        _, out = jax.jvp(f, (q_c, lam_c, dz), (dq, tuple(du_d[:, 6 + i] for i in range(3)), d))
-        return jnp.stack(jnp.broadcast_arrays(*out), -1)
-
-    djoints = jax.lax.optimization_barrier(jax.vmap(joints)(du, directions))  # (22, B, 9)
+    du, djoints = S._linearised(kind, u, converged, known, geometry,
+                                jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
+    if kind == "ids":
+        zero = jnp.zeros_like(du[..., 0])
+        dpose = jnp.stack([du[..., 0], du[..., 1], zero, zero, zero, du[..., 2]], -1)
+    else:
+        dpose = du[..., :6]
     return jnp.moveaxis(dpose, 0, -1), jnp.moveaxis(djoints, 0, -1).reshape(-1, 3, 3, len(NAMES))
 
 
