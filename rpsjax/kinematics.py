@@ -17,6 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .fusion import cos_sin
 from .geometry import FIELDS, Geometry
 
 # ---------------------------------------------------------------------------- component form
@@ -51,7 +52,7 @@ def _mtv(m, v):
 
 def _rotation_entries(psi, theta, phi):
     # The entries of T = Ry(theta) Rx(psi) Rz(phi) as written out in paper eq. 1.
-    cps, sps, cth, sth, cph, sph = jnp.cos(psi), jnp.sin(psi), jnp.cos(theta), jnp.sin(theta), jnp.cos(phi), jnp.sin(phi)
+    (cps, sps), (cth, sth), (cph, sph) = cos_sin(psi), cos_sin(theta), cos_sin(phi)
     return (
         (cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
         (cps * sph, cps * cph, -sps),
@@ -89,7 +90,8 @@ def branches(geometry: Geometry, axis: int = -1) -> tuple:
 def leg_point(br: Branch, q, lam):
     """A_i from the leg side: ``b_i + (q_i + dq_i) M_i (cos lam cos gamma, sin lam cos gamma, -sin gamma)``."""
     length = q + br.dq
-    d = _mv(br.frame, (jnp.cos(lam) * br.cos_gamma, jnp.sin(lam) * br.cos_gamma, -br.sin_gamma))
+    c, s = cos_sin(lam)
+    d = _mv(br.frame, (c * br.cos_gamma, s * br.cos_gamma, -br.sin_gamma))
     return (br.b[0] + length * d[0], br.b[1] + length * d[1], length * d[2])
 
 

@@ -15,6 +15,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .fusion import stored
+
 
 class Status(enum.IntEnum):
     """Per-problem result codes. ``CONVERGED`` (0) is the only success."""
@@ -111,19 +113,6 @@ def _normal_equations(jac, r):
     g = [sum(jac[i][a] * r[i] for i in range(m)) for a in range(n)]
     h = [[sum(jac[i][a] * jac[i][b] for i in range(m)) for b in range(n)] for a in range(n)]
     return h, g
-
-
-def stored(like, fn, *args):
-    """``fn(*args)``, computed once and stored; ``like``: any array of the batch.
-
-    XLA's CPU backend copies elementwise producers, trigonometry and divisions included, into
-    every fusion that reads them, so a value read by many outputs is recomputed for each (an
-    optimization barrier does not stop this). The outputs of a conditional are stored. Both
-    branches are ``fn``; the data-dependent predicate only hides which from the compiler. (Under
-    ``vmap`` with a batched predicate the conditional becomes a select: still correct.)
-    """
-    pred = jnp.isnan(jnp.ravel(like)[:1]).any()
-    return jax.lax.cond(pred, fn, fn, *args)
 
 
 def _all_finite(*trees):

@@ -19,7 +19,8 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
-from .lm import Status, least_squares, stored
+from .fusion import stored
+from .lm import Status, least_squares
 
 DEFAULT_MAX_STEPS = 100
 
@@ -222,7 +223,7 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
     atol = default_atol(known, geometry, kind, pose0.dtype)
     fun = functools.partial(_reduced_residual, kind)
-    # (stored: see lm.stored; every consumer would otherwise recompute the start and the recovery)
+    # (stored: see rpsjax.fusion; every consumer would otherwise recompute the start and the recovery)
     v0 = stored(pose0, lambda p: _reduced_start(kind, p.T, brs), pose0)
     res = least_squares(fun, v0, args, axes, atol=atol, max_steps=max_steps)
     pose, q, lam = stored(res.u, lambda v: _recover(kind, v, k, brs), res.u)
