@@ -16,6 +16,10 @@ import jax.numpy as jnp
 MIN_SIZE = 256  # elements of ``like`` below which nothing is stored
 
 
+def _skip(like):
+    return jnp.size(like) < MIN_SIZE or jax.default_backend() != "cpu"
+
+
 def stored(like, fn, *args):
     """``fn(*args)``, computed once and stored; ``like`` is any array of the batch.
 
@@ -23,19 +27,25 @@ def stored(like, fn, *args):
     choice from the compiler. Under ``vmap`` with a batched predicate the conditional becomes
     a select of two equal values: still correct, merely not stored.
     """
-    if jnp.size(like) < MIN_SIZE or jax.default_backend() != "cpu":
+    if _skip(like):
         return fn(*args)
     pred = jnp.isnan(jnp.ravel(like)[:1]).any()
     return jax.lax.cond(pred, fn, fn, *args)
 
 
-@jax.custom_jvp
 def cos_sin(x):
     """``(cos x, sin x)``, stored; the derivative reuses them instead of recomputing."""
+    if _skip(x):
+        return jnp.cos(x), jnp.sin(x)
+    return _cos_sin(x)
+
+
+@jax.custom_jvp
+def _cos_sin(x):
     return stored(x, lambda x: (jnp.cos(x), jnp.sin(x)), x)
 
 
-@cos_sin.defjvp
+@_cos_sin.defjvp
 def _cos_sin_jvp(primals, tangents):
-    c, s = cos_sin(primals[0])
+    c, s = _cos_sin(primals[0])
     return (c, s), (-s * tangents[0], c * tangents[0])

@@ -299,7 +299,7 @@ def _add(u, v):
 
 
 def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
-    """Tangents of the solution and of the joints, ``(D, B, 9)`` each, for ``D`` directions.
+    """Tangents of the solution and of the joints for ``D`` directions: two tuples of 9 ``(D, B)``.
 
     Differentiates the 9 loop equations ``L_i(q_i, lam_i) = p + T a'_i`` (leg side = platform
     side). Per branch, the leg side moves by ``m_i dq_i + t_i dlam_i`` plus its explicit part,
@@ -379,7 +379,7 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, e))
 
     def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
-        dl, e = store(explicit, dk, dbr)
+        dl, e = explicit(dk, dbr)
         if kind == "fds":
             dlam = store(lambda e: solve3([-_dot(kin._sub(r[i], r[j]), kin._sub(e[i], e[j])) for i, j in _PAIRS]), e)
             z = [scale(tl[i] * dlam[i], n[i]) for i in range(3)]  # leg side, unknown part
@@ -400,7 +400,7 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
             z = [kin._sub(_add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
             du = (dx, dy, dphi, *(_dot(m[i], z[i]) for i in range(3)), *(_dot(n[i], z[i]) / tl[i] for i in range(3)))
         da = [x for i in range(3) for x in _add(z[i], dl[i])]
-        out = lambda xs: jnp.stack([jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1]], -1)  # noqa: E731
+        out = lambda xs: tuple(jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1])  # noqa: E731
         return out(du), out(da)
 
     return jax.vmap(one)(dks, dbrs)
@@ -422,7 +422,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     Their values are first replaced by a regular problem (the nominal manipulator), so that no
     NaN or inf enters the linear map, whose transpose (reverse mode) would otherwise spread it.
     """
-    return _linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0]
+    return jnp.stack(_linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0], -1)
 
 
 # ---------------------------------------------------------------------------- public API

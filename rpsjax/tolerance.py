@@ -99,12 +99,10 @@ def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
     u = S._PROBLEMS[kind][1](pose, q, lam)
     du, djoints = S._linearised(kind, u, converged, known, geometry,
                                 jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
-    if kind == "ids":
-        zero = jnp.zeros_like(du[..., 0])
-        dpose = jnp.stack([du[..., 0], du[..., 1], zero, zero, zero, du[..., 2]], -1)
-    else:
-        dpose = du[..., :6]
-    return jnp.moveaxis(dpose, 0, -1), jnp.moveaxis(djoints, 0, -1).reshape(-1, 3, 3, len(NAMES))
+    zero = jnp.zeros_like(du[0])
+    dpose = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else du[:6]  # (22, B) each
+    batch_first = lambda xs: jnp.stack([x.T for x in xs], 1)  # noqa: E731  (B, len(xs), 22)
+    return batch_first(dpose), batch_first(djoints).reshape(-1, 3, 3, len(NAMES))
 
 
 # ---------------------------------------------------------------------------- tolerance specs
