@@ -2,8 +2,9 @@
 
 Both numerical solves return a :class:`Solution` and are differentiable by the implicit
 function theorem: the derivative of the solution ``u`` of ``F(u, p) = 0`` is
-``du = -(dF/du)^-1 dF/dp dp``. It is taken on the square reduced system the LM solves (3
-equations in 3 unknowns, see below), whose solutions are exactly those of the 9 loop equations.
+``du = -(dF/du)^-1 dF/dp dp``, with ``F`` the 9 loop equations, solved by block elimination
+down to one 3x3 system per problem (:func:`_linearised`). The LM itself solves a reduced
+system of 3 equations in 3 unknowns (see below), whose zeros are exactly those of ``F``.
 """
 
 from __future__ import annotations
