@@ -24,17 +24,17 @@ from .geometry import FIELDS, Geometry
 
 
 def _rx(a):
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos_sin(a)
     return ((1.0, 0.0, 0.0), (0.0, c, -s), (0.0, s, c))
 
 
 def _ry(a):
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos_sin(a)
     return ((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c))
 
 
 def _rz(a):
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos_sin(a)
     return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
 
 
@@ -74,9 +74,9 @@ class Branch(NamedTuple):
 def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     """One branch's factors from its eight parameters (arrays of any common shape)."""
     frame = _mm(_mm(_rz(beta), _rx(jnp.pi / 2 + zeta)), _ry(kappa))
+    (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
     br = Branch(
-        (r_b * jnp.cos(beta), r_b * jnp.sin(beta)), frame, jnp.cos(gamma), jnp.sin(gamma),
-        (r_p * jnp.cos(alpha), r_p * jnp.sin(alpha)), dq,
+        (r_b * cb, r_b * sb), frame, *cos_sin(gamma), (r_p * ca, r_p * sa), dq,
     )
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
 
