@@ -113,6 +113,14 @@ def _sub(u, v):
     return tuple(x - y for x, y in zip(u, v))
 
 
+def _add(u, v):
+    return tuple(x + y for x, y in zip(u, v))
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
 def _cross(u, v):
     return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
 

@@ -15,8 +15,6 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .fusion import stored
-
 
 class Status(enum.IntEnum):
     """Per-problem result codes. ``CONVERGED`` (0) is the only success."""
@@ -182,7 +180,7 @@ def least_squares(
     def propose(s: LMState, a) -> LMState:
         """Solve the damped normal equations and evaluate the trial point."""
         h, g = _normal_equations(s.jac, s.r)
-        du = stored(s.mu, lambda h, g, mu: cholesky_solve([[h[i][j] + mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g]), h, g, s.mu)
+        du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
         u_trial = tuple(x + d for x, d in zip(s.u, du))
         r_trial, j_trial = fun_and_jac(u_trial, a)
         predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))

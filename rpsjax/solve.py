@@ -131,7 +131,7 @@ def _reduced_start(kind, pose, brs):
 def _recover(kind, v, k, brs):
     """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
     if kind == "fds":
-        pts = stored(v, lambda v: [jnp.broadcast_arrays(*kin.leg_point(br, k[i], v[i])) for i, br in enumerate(brs)], v)
+        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
         return list(kin.pose_from_points(pts, brs)), list(k), list(v)
     pose = _ids_pose(v, k)
     legs = _ids_legs(pose, brs)
@@ -224,10 +224,8 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
     atol = default_atol(known, geometry, kind, pose0.dtype)
     fun = functools.partial(_reduced_residual, kind)
-    # (stored: see rpsjax.fusion; every consumer would otherwise recompute the start and the recovery)
-    v0 = stored(pose0, lambda p: _reduced_start(kind, p.T, brs), pose0)
-    res = least_squares(fun, v0, args, axes, atol=atol, max_steps=max_steps)
-    pose, q, lam = stored(res.u, lambda v: _recover(kind, v, k, brs), res.u)
+    res = least_squares(fun, _reduced_start(kind, pose0.T, brs), args, axes, atol=atol, max_steps=max_steps)
+    pose, q, lam = _recover(kind, res.u, k, brs)
     eqs = kin.loop_equations(pose, q, lam, brs)
     resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
     u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
@@ -291,14 +289,6 @@ def _direction_last(a):
     return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
 
 
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def _add(u, v):
-    return tuple(x + y for x, y in zip(u, v))
-
-
 def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
     """Tangents of the solution and of the joints for ``D`` directions: two tuples of 9 ``(D, B)``.
 
@@ -349,11 +339,11 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
 
     def matrix(m, n, g, r, r_rate, tl):  # the 3x3 matrix of the eliminated system
         if kind == "ids":
-            return [[g[i][0], g[i][1], _dot(g[i], r_rate[i][2])] for i in range(3)]
+            return [[g[i][0], g[i][1], kin._dot(g[i], r_rate[i][2])] for i in range(3)]
         a = [[jnp.zeros_like(tl[0])] * 3 for _ in range(3)]
         for row, (i, j) in enumerate(_PAIRS):
             d = kin._sub(r[i], r[j])
-            a[row][i], a[row][j] = tl[i] * _dot(d, n[i]), -tl[j] * _dot(d, n[j])
+            a[row][i], a[row][j] = tl[i] * kin._dot(d, n[i]), -tl[j] * kin._dot(d, n[j])
         return a
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
@@ -371,36 +361,36 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
             length, dlength = q[i] + br.dq, db.dq + (dk[i] if kind == "fds" else 0.0)
             c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
             dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
-            dd = _add(kin._mv(db.frame, c), kin._mv(br.frame, dc))
-            dl.append(_add((db.b[0], db.b[1], 0.0), _add(scale(dlength, m[i]), scale(length, dd))))
+            dd = kin._add(kin._mv(db.frame, c), kin._mv(br.frame, dc))
+            dl.append(kin._add((db.b[0], db.b[1], 0.0), kin._add(scale(dlength, m[i]), scale(length, dd))))
             dplat = kin._mv(t, (db.a[0], db.a[1], 0.0))
             if kind == "ids":
-                dplat = _add(dplat, _add((0.0, 0.0, dk[0]), _add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
+                dplat = kin._add(dplat, kin._add((0.0, 0.0, dk[0]), kin._add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
             e.append(kin._sub(dl[i], dplat))
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, e))
 
     def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
         dl, e = explicit(dk, dbr)
         if kind == "fds":
-            dlam = store(lambda e: solve3([-_dot(kin._sub(r[i], r[j]), kin._sub(e[i], e[j])) for i, j in _PAIRS]), e)
+            dlam = store(lambda e: solve3([-kin._dot(kin._sub(r[i], r[j]), kin._sub(e[i], e[j])) for i, j in _PAIRS]), e)
             z = [scale(tl[i] * dlam[i], n[i]) for i in range(3)]  # leg side, unknown part
-            y = [_add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
+            y = [kin._add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
             ra, rb = kin._sub(r[1], r[0]), kin._sub(r[2], r[0])
             ya, yb = kin._sub(y[1], y[0]), kin._sub(y[2], y[0])
             nn = kin._cross(ra, rb)
-            nsq = _dot(nn, nn)
-            c_a, c_b = _dot(yb, nn) / nsq, -_dot(ya, nn) / nsq
-            c_n = _dot(ya, kin._cross(nn, ra)) / (nsq * _dot(ra, ra))
-            omega = store(lambda *c: _add(scale(c[0], ra), _add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
+            nsq = kin._dot(nn, nn)
+            c_a, c_b = kin._dot(yb, nn) / nsq, -kin._dot(ya, nn) / nsq
+            c_n = kin._dot(ya, kin._cross(nn, ra)) / (nsq * kin._dot(ra, ra))
+            omega = store(lambda *c: kin._add(scale(c[0], ra), kin._add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
             dp = kin._sub(y[0], kin._cross(omega, r[0]))
             cps, sps, cth, sth = angles
             dphi = (sth * omega[0] + cth * omega[2]) / cps
             du = (*dp, cth * omega[0] - sth * omega[2], omega[1] + sps * dphi, dphi, *dlam)
         else:
-            dx, dy, dphi = store(lambda e: solve3([_dot(g[i], e[i]) for i in range(3)]), e)
-            z = [kin._sub(_add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
-            du = (dx, dy, dphi, *(_dot(m[i], z[i]) for i in range(3)), *(_dot(n[i], z[i]) / tl[i] for i in range(3)))
-        da = [x for i in range(3) for x in _add(z[i], dl[i])]
+            dx, dy, dphi = store(lambda e: solve3([kin._dot(g[i], e[i]) for i in range(3)]), e)
+            z = [kin._sub(kin._add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
+            du = (dx, dy, dphi, *(kin._dot(m[i], z[i]) for i in range(3)), *(kin._dot(n[i], z[i]) / tl[i] for i in range(3)))
+        da = [x for i in range(3) for x in kin._add(z[i], dl[i])]
         out = lambda xs: tuple(jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1])  # noqa: E731
         return out(du), out(da)
 
