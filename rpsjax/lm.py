@@ -15,6 +15,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .fusion import stored
+
 
 class Status(enum.IntEnum):
     """Per-problem result codes. ``CONVERGED`` (0) is the only success."""
@@ -192,37 +194,41 @@ def least_squares(
         Deciding at the start of the next iteration, on values the loop has carried, keeps
         XLA from fusing the trial's whole computation into each select below (and repeating it).
         """
-        active = s.status == RUNNING
-        cost = 0.5 * _sq(s.r)
-        cost_trial = 0.5 * _sq(s.r_trial)
-        finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
-        accept = active & finite & (cost_trial < cost)
-        rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
-        mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
-        nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
+        def verdict(s):
+            active = s.status == RUNNING
+            cost = 0.5 * _sq(s.r)
+            cost_trial = 0.5 * _sq(s.r_trial)
+            finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
+            accept = active & finite & (cost_trial < cost)
+            rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
+            mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
+            nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
+            steps = s.steps + active.astype(jnp.int32)
+            converged = accept & (_max_abs(s.r_trial) <= tol)
+            # A stationary point: accepted steps keep reducing the cost by a vanishing fraction
+            # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
+            tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
+            stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
+            unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
+            status = jnp.where(
+                active,
+                jnp.where(
+                    converged,
+                    Status.CONVERGED,
+                    jnp.where(unpromising, Status.STATIONARY, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING)),
+                ),
+                s.status,
+            ).astype(jnp.int32)
+            return accept, mu, nu, stall.astype(jnp.int32), steps, status
+
+        # Stored: otherwise every select below recomputes the decision from the whole trial.
+        accept, mu, nu, stall, steps, status = stored(s.mu, verdict, s)
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         u = jax.tree_util.tree_map(keep, s.u_trial, s.u)
         r = jax.tree_util.tree_map(keep, s.r_trial, s.r)
         jac = jax.tree_util.tree_map(keep, s.jac_trial, s.jac)
-        steps = s.steps + active.astype(jnp.int32)
-
-        converged = accept & (_max_abs(s.r_trial) <= tol)
-        # A stationary point: accepted steps keep reducing the cost by a vanishing fraction
-        # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
-        tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
-        stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
-        unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
-        status = jnp.where(
-            active,
-            jnp.where(
-                converged,
-                Status.CONVERGED,
-                jnp.where(unpromising, Status.STATIONARY, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING)),
-            ),
-            s.status,
-        ).astype(jnp.int32)
-        return s._replace(u=u, r=r, jac=jac, mu=mu, nu=nu, stall=stall.astype(jnp.int32), steps=steps, status=status)
+        return s._replace(u=u, r=r, jac=jac, mu=mu, nu=nu, stall=stall, steps=steps, status=status)
 
     def step(s: LMState, a, tol) -> LMState:
         return propose(decide(s, tol), a)
