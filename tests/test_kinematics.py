@@ -79,3 +79,31 @@ def test_joint_displacement_metric_and_its_gradient_at_zero():
     assert float(rpsjax.joint_displacement(a, b)) == pytest.approx(6.0)
     grad = jax.grad(lambda x: rpsjax.joint_displacement(x, a))(a)
     assert np.all(np.isfinite(grad)) and np.all(grad == 0)
+
+
+def test_cos_sin_against_numpy_per_element():
+    """The polynomial cosine and sine every kinematic function uses: 1 ulp from numpy's, the
+    library functions beyond their range, and each element independent of its batch."""
+    import jax
+    import jax.numpy as jnp
+    from rpsjax.fusion import _POLY_LIMIT, cos_sin
+
+    rng = np.random.default_rng(5)
+    near = np.concatenate([rng.uniform(-4, 4, 20000), rng.uniform(-_POLY_LIMIT, _POLY_LIMIT, 20000),
+                           np.arange(-40, 41) * np.pi / 4, [0.0, -0.0, 1e-300, 5e-324]])
+    c, s = (np.asarray(v) for v in cos_sin(jnp.asarray(near)))
+    for got, want in ((c, np.cos(near)), (s, np.sin(near))):
+        assert np.all(np.abs(got - want) <= np.spacing(np.abs(want)))
+    far = np.array([_POLY_LIMIT, -3e7, 1e300, np.inf, -np.inf, np.nan])
+    mixed = np.concatenate([near[:500], far])
+    c, s = cos_sin(jnp.asarray(mixed))
+    np.testing.assert_array_equal(c[500:], jnp.cos(far))
+    np.testing.assert_array_equal(s[500:], jnp.sin(far))
+    np.testing.assert_array_equal(c[:500], cos_sin(jnp.asarray(near[:500]))[0])  # far neighbours change nothing
+    np.testing.assert_array_equal(s[:3], np.asarray([cos_sin(jnp.asarray(x))[1] for x in near[:3]]))
+    # The derivative: (-sin, cos), forward and reverse, jitted and vmapped.
+    x = jnp.asarray(near[:300])
+    dc = jax.vmap(jax.grad(lambda a: cos_sin(a)[0]))(x)
+    ds = jax.jit(lambda a: jax.jvp(lambda b: cos_sin(b)[1], (a,), (jnp.ones_like(a),))[1])(x)
+    np.testing.assert_allclose(dc, -np.sin(near[:300]), rtol=0, atol=2e-16)
+    np.testing.assert_allclose(ds, np.cos(near[:300]), rtol=0, atol=2e-16)
