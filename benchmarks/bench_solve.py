@@ -54,10 +54,14 @@ def timed(fn, repeats):
 
 
 def start_unknowns(kind, known, geom):
-    """rpsjax's default start pose, with q and lam closing the ideal legs there (9 unknowns)."""
-    pose = S._start_pose(kind, known, geom, None)
-    q, lam = rpsjax.kinematics.leg_variables(pose, geom)
-    return S._PROBLEMS[kind][1](pose, known if kind == "fds" else q, lam)
+    """rpsjax's start point as the peers' 9 unknowns: its start pose (FDS) or the closed-form
+    leg variables there (IDS), and its start lam (FDS)."""
+    k, gl = known.T, S._batch_last(geom)
+    brs = rpsjax.kinematics.branches(gl, axis=0)
+    v = S._start_unknowns(kind, k, gl, brs, None)
+    if kind == "ids":
+        return S._PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in S._recover(kind, v, k, brs)))
+    return jnp.concatenate([rpsjax.fds_start_pose(known, geom), v.T], -1)
 
 
 def peer_solvers(kind, known, geom, u0, max_steps=100):

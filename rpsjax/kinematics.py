@@ -51,8 +51,12 @@ def _mtv(m, v):
 
 
 def _rotation_entries(psi, theta, phi):
-    # The entries of T = Ry(theta) Rx(psi) Rz(phi) as written out in paper eq. 1.
-    (cps, sps), (cth, sth), (cph, sph) = cos_sin(psi), cos_sin(theta), cos_sin(phi)
+    """The entries of ``T = Ry(theta) Rx(psi) Rz(phi)`` (rows of arrays)."""
+    return _rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
+
+
+def _rotation_from(cps, sps, cth, sth, cph, sph):
+    # T from the cosines and sines of psi, theta, phi, as written out in paper eq. 1.
     return (
         (cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
         (cps * sph, cps * cph, -sps),
@@ -64,6 +68,7 @@ class Branch(NamedTuple):
     """Geometry-only factors of one branch's loop equation (entries: arrays over the batch)."""
 
     b: tuple  # (b_x, b_y) of B_i in {O}
+    radial: tuple  # (cos beta_i, sin beta_i)
     frame: tuple  # 3x3 rows of Rz(beta) Rx(pi/2 + zeta) Ry(kappa): the revolute frame {V_i}
     cos_gamma: jax.Array
     sin_gamma: jax.Array
@@ -76,7 +81,7 @@ def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     frame = _mm(_mm(_rz(beta), _rx(jnp.pi / 2 + zeta)), _ry(kappa))
     (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
     br = Branch(
-        (r_b * cb, r_b * sb), frame, *cos_sin(gamma), (r_p * ca, r_p * sa), dq,
+        (r_b * cb, r_b * sb), (cb, sb), frame, *cos_sin(gamma), (r_p * ca, r_p * sa), dq,
     )
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
 
@@ -266,51 +271,51 @@ def leg_variables(pose, geometry: Geometry):
 def ideal_pose(task, geometry: Geometry):
     """Closed-form ideal IDS: the full pose from ``task = (z, psi, theta)``, ``(..., 3) -> (..., 6)``.
 
-    Each ideal leg moves in the vertical plane through O and B_i, so ``n_i . A_i = 0`` with
-    ``n_i = (-sin beta_i, cos beta_i, 0)``. The three equations are linear in ``(x, y)`` and in
-    ``(cos phi, sin phi)``: eliminating ``(x, y)`` leaves ``c P + s Q = 0``, solved by ``atan2``
-    (the root with ``cos phi > 0``, the working mode), then ``(x, y)`` by back-substitution.
-    Uses ``r_p``, ``alpha``, ``beta`` of the geometry; ignores the other fields.
+    Uses ``r_p``, ``alpha``, ``beta`` of the geometry; ignores the other fields (see
+    :func:`ideal_platform`).
     """
     task = jnp.asarray(task)
-    g = geometry
     z, psi, theta = task[..., 0], task[..., 1], task[..., 2]
-    m = rot_y(theta) @ rot_x(psi)  # (..., 3, 3); T = m Rz(phi)
-    sb, cb = jnp.sin(g.beta), jnp.cos(g.beta)  # (..., 3)
-    ax, ay = g.r_p * jnp.cos(g.alpha), g.r_p * jnp.sin(g.alpha)
-    # T a' = m[:, :2] @ (c ax - s ay, s ax + c ay) = c u + s v with
-    m0x, m1x = m[..., 0, 0, None], m[..., 0, 1, None]
-    m0y, m1y = m[..., 1, 0, None], m[..., 1, 1, None]
-    ux, vx = m0x * ax + m1x * ay, -m0x * ay + m1x * ax
-    uy, vy = m0y * ax + m1y * ay, -m0y * ay + m1y * ax
-    # n_i . A_i = -sb x + cb y + c P_i + s Q_i
-    p = -sb * ux + cb * uy
-    qq = -sb * vx + cb * vy
-    # w annihilates the (x, y) columns: w = (-sb) x (cb), a cross product of the two columns.
-    n0, n1 = -sb, cb
-    w = jnp.stack(
-        [
-            n0[..., 1] * n1[..., 2] - n0[..., 2] * n1[..., 1],
-            n0[..., 2] * n1[..., 0] - n0[..., 0] * n1[..., 2],
-            n0[..., 0] * n1[..., 1] - n0[..., 1] * n1[..., 0],
-        ],
-        -1,
-    )
-    wp, wq = jnp.sum(w * p, -1), jnp.sum(w * qq, -1)
+    (cps, sps), (cth, sth) = cos_sin(psi), cos_sin(theta)
+    x, y, cph, sph = ideal_platform(cps, sps, cth, sth, branches(geometry))
+    x, y, z, psi, theta = jnp.broadcast_arrays(x, y, z, psi, theta)
+    return jnp.stack([x, y, z, psi, theta, jnp.broadcast_to(jnp.arctan2(sph, cph), x.shape)], -1)
+
+
+def ideal_platform(cps, sps, cth, sth, brs):
+    """``(x, y, cos phi, sin phi)`` of the ideal IDS from the cosines and sines of psi and theta.
+
+    Each ideal leg moves in the vertical plane through O and B_i, so ``n_i . A_i = 0`` with
+    ``n_i = (-sin beta_i, cos beta_i, 0)``. The three equations are linear in ``(x, y)`` and in
+    ``(cos phi, sin phi)`` (and free of ``z``): eliminating ``(x, y)`` leaves ``c P + s Q = 0``,
+    whose root with ``cos phi > 0`` is the working mode; then ``(x, y)`` by back-substitution.
+    Component form: ``brs`` are the three Branch factors, every entry an array over the batch.
+    """
+    # T a'_i = m Rz(phi) a'_i = c u_i + s v_i, m = Ry(theta) Rx(psi) (its row 1 is (0, cps, -sps)).
+    m00, m01 = cth, sth * sps
+    p, qq, n0, n1 = [], [], [], []
+    for br in brs:
+        (ax, ay), (cb, sb) = br.a, br.radial
+        ux, vx = m00 * ax + m01 * ay, m01 * ax - m00 * ay
+        uy, vy = cps * ay, cps * ax
+        p.append(-sb * ux + cb * uy)  # n_i . A_i = -sb x + cb y + c P_i + s Q_i
+        qq.append(-sb * vx + cb * vy)
+        n0.append(-sb)
+        n1.append(cb)
+    w = _cross(n0, n1)  # annihilates the (x, y) columns
+    wp, wq = _dot(w, p), _dot(w, qq)
     # c wp + s wq = 0  ->  (c, s) = sigma (wq, -wp) / |.|, with sigma choosing cos phi > 0.
     sigma = jnp.where(wq < 0, -1.0, 1.0)
-    phi = jnp.arctan2(-sigma * wp, sigma * wq)
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    rhs = -(c[..., None] * p + s[..., None] * qq)  # n_i . (x, y) = rhs_i
+    h = jnp.sqrt(wp * wp + wq * wq)
+    pos = h > 0
+    h = jnp.where(pos, h, 1.0)
+    c, s = jnp.where(pos, sigma * wq / h, 1.0), jnp.where(pos, -sigma * wp / h, 0.0)
+    rhs = [-(c * pi + s * qi) for pi, qi in zip(p, qq)]  # n_i . (x, y) = rhs_i
     # Least squares on the 3 (consistent) equations: 2x2 normal equations.
-    a11, a12, a22 = jnp.sum(n0 * n0, -1), jnp.sum(n0 * n1, -1), jnp.sum(n1 * n1, -1)
-    b1, b2 = jnp.sum(n0 * rhs, -1), jnp.sum(n1 * rhs, -1)
+    a11, a12, a22 = _dot(n0, n0), _dot(n0, n1), _dot(n1, n1)
+    b1, b2 = _dot(n0, rhs), _dot(n1, rhs)
     det = a11 * a22 - a12 * a12
-    x = (a22 * b1 - a12 * b2) / det
-    y = (a11 * b2 - a12 * b1) / det
-    x, y, z, psi, theta = jnp.broadcast_arrays(x, y, z, psi, theta)
-    phi = jnp.broadcast_to(phi, x.shape)
-    return jnp.stack([x, y, z, psi, theta, phi], -1)
+    return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det, c, s
 
 
 def safe_norm(v, axis=-1):

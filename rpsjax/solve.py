@@ -20,7 +20,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry
-from .fusion import stored
+from .fusion import cos_sin, stored
 from .lm import Status, least_squares
 
 DEFAULT_MAX_STEPS = 100
@@ -122,12 +122,6 @@ def _reduced_residual(kind, v, args):
     return tuple(jnp.broadcast_arrays(*out))
 
 
-def _reduced_start(kind, pose, brs):
-    if kind == "ids":
-        return jnp.stack([pose[0], pose[1], pose[5]])
-    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in _ids_legs(pose, brs))))
-
-
 def _recover(kind, v, k, brs):
     """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
     if kind == "fds":
@@ -152,42 +146,70 @@ def fds_start_pose(q, geometry: Geometry):
     and its height gives ``z``. The closed-form ideal IDS then supplies ``x, y, phi``. (Refining
     this ideal-model guess does not save LM steps: the model errors dominate the start error.)
     """
+    q = jnp.asarray(q)
     g = geometry
-    length = q + g.dq
-    h = jnp.sqrt(jnp.maximum(length**2 - (g.r_b - g.r_p) ** 2, 0.0))
-    pts = jnp.stack(jnp.broadcast_arrays(g.r_p * jnp.cos(g.alpha), g.r_p * jnp.sin(g.alpha), h), -1)
-    normal = jnp.cross(pts[..., 1, :] - pts[..., 0, :], pts[..., 2, :] - pts[..., 0, :])
-    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
-    normal = jnp.where(normal[..., 2:3] < 0, -normal, normal)
-    psi = -jnp.arcsin(jnp.clip(normal[..., 1], -1.0, 1.0))
-    theta = jnp.arctan2(normal[..., 0], normal[..., 2])
-    # Platform centre height: mean of the joint heights less their offsets T a'_i (phi ~ 0).
-    t = kin.platform_rotation(psi, theta, jnp.zeros_like(psi))
-    offset_z = jnp.sum(t[..., None, 2, :] * kin.platform_points(g), -1)
-    z = jnp.mean(h - offset_z, -1)
-    return kin.ideal_pose(jnp.stack([z, psi, theta], -1), g)
+    split = lambda a: [jnp.asarray(a)[..., i] for i in range(3)]  # noqa: E731
+    p, cs = _fds_start(split(q), split(g.r_b), split(g.r_p), kin.branches(g))
+    angles = [jnp.arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
+    return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
 
-def _start_pose(kind, known, geometry, start):
-    """Start pose for a flat batch: the user's pose or the default estimates."""
-    if start is None:
-        return kin.ideal_pose(known, geometry) if kind == "ids" else fds_start_pose(known, geometry)
-    if kind == "ids":  # the task variables are given: keep them
-        return start.at[..., 2:5].set(known)
-    return start
+def _fds_start(q, r_b, r_p, brs):
+    """:func:`fds_start_pose` per component: ``(x, y, z)`` and ``(cos, sin)`` of psi, theta, phi."""
+    pts = []
+    for i, br in enumerate(brs):
+        length = q[i] + br.dq
+        h = jnp.sqrt(jnp.maximum(length * length - (r_b[i] - r_p[i]) ** 2, 0.0))
+        pts.append((br.a[0], br.a[1], h))
+    nx, ny, nz = kin._cross(kin._sub(pts[1], pts[0]), kin._sub(pts[2], pts[0]))
+    nz_sign = jnp.where(nz < 0, -1.0, 1.0)
+    rho = jnp.sqrt(nx * nx + nz * nz)
+    size = jnp.sqrt(rho * rho + ny * ny)
+    # Unit normal (sin theta cos psi, -sin psi, cos theta cos psi), pointing up.
+    cps, sps = rho / size, -nz_sign * ny / size
+    pos = rho > 0
+    rho = jnp.where(pos, rho, 1.0)
+    cth, sth = jnp.where(pos, nz_sign * nz / rho, 1.0), jnp.where(pos, nz_sign * nx / rho, 0.0)
+    # Platform centre height: mean of the joint heights less their offsets (T a'_i)_z at phi = 0.
+    z = sum(pt[2] - (-sth * br.a[0] + sps * cth * br.a[1]) for pt, br in zip(pts, brs)) / 3.0
+    x, y, cph, sph = kin.ideal_platform(cps, sps, cth, sth, brs)
+    return (x, y, z), (cps, sps, cth, sth, cph, sph)
+
+
+def _start_unknowns(kind, k, gl, brs, start):
+    """The LM's reduced unknowns at the start, ``(3, B)``: the default estimates or ``start``.
+
+    ``k``: (3, B) known variables; ``gl``: the geometry batch-last; ``start``: None or (B, 6).
+    FDS: ``lam`` closing each leg at the start pose (the angle of ``v_i``, see kinematics.leg_local);
+    IDS: ``(x, y, phi)``.
+    """
+    if start is not None:
+        s = start.T
+        if kind == "ids":
+            return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
+        p, cs = (s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)]
+    elif kind == "ids":
+        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
+        return jnp.stack(jnp.broadcast_arrays(x, y, jnp.arctan2(sph, cph)))
+    else:
+        p, cs = _fds_start(k, gl.r_b, gl.r_p, brs)
+    t = kin._rotation_from(*cs)
+    legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
+    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
 
 
 # ---------------------------------------------------------------------------- the solve
 
 
 def default_atol(known, geometry, kind, dtype):
-    """Residual tolerance (m) per problem: 16 ulps of the manipulator's size."""
+    """Residual tolerance (m) per problem: 16 ulps of the manipulator's size.
+
+    ``known`` (3, B) and ``geometry`` batch-last (leaves (3, B) or (3,)).
+    """
     eps = jnp.finfo(dtype).eps
-    scale = jnp.maximum(jnp.max(jnp.abs(geometry.r_b), -1), jnp.max(jnp.abs(geometry.r_p), -1))
-    if kind == "fds":
-        scale = jnp.maximum(scale, jnp.max(jnp.abs(known), -1))
-    else:
-        scale = jnp.maximum(scale, jnp.abs(known[..., 0]))
+    big = lambda a, n=3: functools.reduce(jnp.maximum, [jnp.abs(a[i]) for i in range(n)])  # noqa: E731
+    scale = jnp.maximum(big(geometry.r_b), big(geometry.r_p))
+    scale = jnp.maximum(scale, big(known) if kind == "fds" else jnp.abs(known[0]))
     return 16 * eps * jnp.maximum(scale, 1.0)
 
 
@@ -212,28 +234,30 @@ def _cond1(a):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
-def _solve_flat(kind, known, geometry, pose0, max_steps):
-    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), pose0 (B, 6).
+def _solve_flat(kind, known, geometry, start, max_steps):
+    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), start None or (B, 6).
 
     Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,) and the
     condition number of the reduced Jacobian (B,).
     """
-    brs = kin.branches(_batch_last(geometry), axis=0)
+    dtype = known.dtype
+    gl = _batch_last(geometry)
+    brs = kin.branches(gl, axis=0)
     k = known.T
     args = (k, brs)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
-    atol = default_atol(known, geometry, kind, pose0.dtype)
+    atol = default_atol(k, gl, kind, dtype)
     fun = functools.partial(_reduced_residual, kind)
-    res = least_squares(fun, _reduced_start(kind, pose0.T, brs), args, axes, atol=atol, max_steps=max_steps)
+    res = least_squares(fun, _start_unknowns(kind, k, gl, brs, start), args, axes, atol=atol, max_steps=max_steps)
     pose, q, lam = _recover(kind, res.u, k, brs)
     eqs = kin.loop_equations(pose, q, lam, brs)
-    resid = jnp.max(jnp.abs(jnp.stack(jnp.broadcast_arrays(*eqs))), 0)
+    resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
     u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
     cond = jnp.broadcast_to(_cond1([list(row) for row in res.jac]), resid.shape)  # the LM's last Jacobian
     # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
-    status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(pose0.dtype).eps), Status.SINGULAR, status)
-    degenerate = jnp.broadcast_to(_degenerate(brs, pose0.dtype), resid.shape)
+    status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
+    degenerate = jnp.broadcast_to(_degenerate(brs, dtype), resid.shape)
     status = jnp.where(degenerate, Status.DEGENERATE, status)
     u = jnp.where(degenerate[:, None], jnp.nan, u)
     resid = jnp.where(degenerate, jnp.nan, resid)
@@ -242,9 +266,9 @@ def _solve_flat(kind, known, geometry, pose0, max_steps):
 
 @_solve_flat.defjvp
 def _solve_flat_jvp(kind, max_steps, primals, tangents):
-    known, geometry, pose0 = primals
+    known, geometry, start = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
-    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, pose0, max_steps)
+    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
     lead = lambda t: t[None]  # noqa: E731  (one direction)
     du = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, lead(dknown),
                        jax.tree_util.tree_map(lead, dgeometry))[0]
@@ -485,8 +509,9 @@ def _prepare(name, x, geometry, start, start_name="start"):
 
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def _solve(kind, known, geometry, start, max_steps):
-    pose0 = _start_pose(kind, known, geometry, start)
-    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, pose0, max_steps)
+    if start is not None and kind == "ids":  # the task variables are given: keep them
+        start = start.at[..., 2:5].set(known)
+    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
     return pose, q, lam, status, resid, steps, cond
 
