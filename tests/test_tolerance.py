@@ -26,7 +26,7 @@ def test_sensitivity_matches_finite_differences(case2, kind, x):
     assert "alpha_1" not in s.names and "beta_1" not in s.names and "r_b_1" in s.names
     solve = rpsjax.fds if kind == "fds" else rpsjax.ids
     p0 = tol.parameters(case2)
-    h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-7, 1e-6)
+    h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-6, 1e-5)
     fd = np.stack([(solve(x, tol.with_parameters(case2, p0.at[k].add(h[k]))).pose
                     - solve(x, tol.with_parameters(case2, p0.at[k].add(-h[k]))).pose) / (2 * h[k]) for k in range(22)], -1)
     big = np.abs(fd) > 1e-8 * np.max(np.abs(fd))
