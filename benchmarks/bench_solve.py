@@ -5,6 +5,9 @@ Problems have known answers: random poses in the box z in [1.6, 2.1] m, psi, the
 the batch, and a random error set per problem (inside +-2.5 deg / +-1.3 mm). Every solver
 gets the same start points (rpsjax's default estimates) and is judged by the same rule:
 success = max residual <= 1e-12 m and pose within 1e-9 of the one the problem was made from.
+Times are medians over the repeats; the scipy loop's over as many passes over its sample.
+The peers evaluate the loop equations with jnp.cos and jnp.sin, as a residual written without
+rpsjax would (rpsjax.fusion.plain_cos_sin).
 
     python benchmarks/bench_solve.py [--n 100000] [--repeats 3] [--scipy 200]
 """
@@ -22,6 +25,7 @@ import numpy as np
 
 import rpsjax
 from rpsjax import solve as S
+from rpsjax.fusion import plain_cos_sin
 from rpsjax.geometry import FIELDS
 
 TOL = 1e-12
@@ -88,24 +92,28 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
     }
 
 
-def scipy_loop(kind, known, geom, u0, count):
+def scipy_loop(kind, known, geom, u0, count, repeats):
+    """``least_squares`` one problem at a time over the first ``count`` problems, ``repeats``
+    passes; returns the solutions and the median seconds per solve of the passes."""
     from scipy.optimize import least_squares
 
     res_fn = jax.jit(lambda u, k, g: S._residual(kind, u, k, g))
     jac_fn = jax.jit(jax.jacfwd(lambda u, k, g: S._residual(kind, u, k, g)))
     shared = getattr(geom, "r_b").ndim == 1
-    out = []
     take = lambda i: geom if shared else jax.tree_util.tree_map(lambda x: x[i], geom)  # noqa: E731
-    res_fn(u0[0], known[0], take(0))
-    jac_fn(u0[0], known[0], take(0))
-    t0 = time.perf_counter()
-    for i in range(count):
-        g = take(i)
-        k = known[i]
-        sol = least_squares(lambda u: np.asarray(res_fn(u, k, g)), np.asarray(u0[i]), jac=lambda u: np.asarray(jac_fn(u, k, g)),
-                            method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-        out.append(sol.x)
-    return np.asarray(out), (time.perf_counter() - t0) / count
+    problems = [(np.asarray(u0[i]), known[i], take(i)) for i in range(count)]
+    res_fn(*problems[0])
+    jac_fn(*problems[0])
+    times = []
+    for _ in range(max(repeats, 1)):
+        out = []
+        t0 = time.perf_counter()
+        for u, k, g in problems:
+            sol = least_squares(lambda u: np.asarray(res_fn(u, k, g)), u, jac=lambda u: np.asarray(jac_fn(u, k, g)),
+                                method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+            out.append(sol.x)
+        times.append((time.perf_counter() - t0) / count)
+    return np.asarray(out), float(np.median(times))
 
 
 def judge(kind, u, known, geom, truth_pose):
@@ -133,11 +141,13 @@ def bench(kind, per_problem, n, repeats, scipy_count, seed=0):
     flat_g = geom
     u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, flat_g)
     for name, fn in peer_solvers(kind, known, flat_g, u0).items():
-        (u, steps), tp, cp = timed(lambda: fn(u0, known, flat_g), repeats)
+        with plain_cos_sin():
+            (u, steps), tp, cp = timed(lambda: fn(u0, known, flat_g), repeats)
         steps = np.asarray(steps)
         row[name] = dict(per_s=n / tp, compile_s=cp, success=judge(kind, u, known, flat_g, np.asarray(truth.pose)),
                          iterations=dict(median=float(np.median(steps)), p99=float(np.percentile(steps, 99)), max=int(steps.max())))
-    u, per = scipy_loop(kind, known, flat_g, u0, scipy_count)
+    with plain_cos_sin():
+        u, per = scipy_loop(kind, known, flat_g, u0, scipy_count, repeats)
     sub = lambda x: x[:scipy_count]  # noqa: E731
     gsub = flat_g if not per_problem else jax.tree_util.tree_map(sub, flat_g)
     row["scipy"] = dict(per_s=1.0 / per, compile_s=0.0, success=judge(kind, u, sub(known), gsub, sub(np.asarray(truth.pose))),

@@ -11,6 +11,8 @@ computation. XLA's CPU cosine and sine of float64 are not vectorised: :func:`cos
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 
@@ -43,9 +45,27 @@ def cos_sin(x):
     depend on the batch it is solved in. Elsewhere, ``jnp.cos`` and ``jnp.sin``.
     """
     x = jnp.asarray(x)
-    if jax.default_backend() != "cpu" or x.dtype != jnp.float64:
+    if _PLAIN[0] or jax.default_backend() != "cpu" or x.dtype != jnp.float64:
         return jnp.cos(x), jnp.sin(x)
     return _cos_sin(x)
+
+
+_PLAIN = [False]
+
+
+@contextlib.contextmanager
+def plain_cos_sin():
+    """Within this context, functions traced use ``jnp.cos`` and ``jnp.sin``.
+
+    For reference solvers that should run the loop equations as written without rpsjax (the
+    benchmarks' peers): the polynomial helps a batched loop, but under ``vmap`` its conditional
+    becomes a select of both branches, and alone it adds a conditional to every call.
+    """
+    old, _PLAIN[0] = _PLAIN[0], True
+    try:
+        yield
+    finally:
+        _PLAIN[0] = old
 
 
 @jax.custom_jvp
