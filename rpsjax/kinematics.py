@@ -38,10 +38,6 @@ def _rz(a):
     return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
 
 
-def _mm(a, b):
-    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)) for i in range(3))
-
-
 def _mv(m, v):
     return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
 
@@ -76,10 +72,24 @@ class Branch(NamedTuple):
     dq: jax.Array
 
 
+def _frame(cb, sb, cz, sz, ck, sk):
+    """Rows of ``Rz(beta) Rx(pi/2 + zeta) Ry(kappa)`` from the cosines and sines of beta, zeta, kappa.
+
+    Written out (``cos(pi/2 + zeta) = -sin zeta``, ``sin(pi/2 + zeta) = cos zeta``): the product
+    of the three rotations as arrays would multiply by their zeros and ones too.
+    """
+    scz, ccz = sb * cz, cb * cz
+    return (
+        (cb * ck - scz * sk, sb * sz, cb * sk + scz * ck),
+        (sb * ck + ccz * sk, -cb * sz, sb * sk - ccz * ck),
+        (sz * sk, cz, -sz * ck),
+    )
+
+
 def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     """One branch's factors from its eight parameters (arrays of any common shape)."""
-    frame = _mm(_mm(_rz(beta), _rx(jnp.pi / 2 + zeta)), _ry(kappa))
     (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
+    frame = _frame(cb, sb, *cos_sin(zeta), *cos_sin(kappa))
     br = Branch(
         (r_b * cb, r_b * sb), (cb, sb), frame, *cos_sin(gamma), (r_p * ca, r_p * sa), dq,
     )
