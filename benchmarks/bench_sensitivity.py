@@ -77,9 +77,10 @@ def main():
     sens, t_ad = timed(lambda: tol.sensitivity("fds", q, g).pose, args.repeats)
     fd, t_fd = timed(lambda: fd_rpsjax(q, g), args.repeats)
     scale = float(jnp.max(jnp.abs(sens)))
-    print(f"rpsjax implicit: {n / t_ad:,.0f} matrices/s")
-    print(f"rpsjax central FD (44 batched solves): {n / t_fd:,.0f} matrices/s  ratio {t_fd / t_ad:.1f}x; "
-          f"max |AD - FD| = {float(jnp.max(jnp.abs(sens - fd))):.2e} (largest entry {scale:.2f})")
+    _, t_pose = timed(lambda: tol.sensitivity("fds", q, g, joints=False).pose, args.repeats)
+    print(f"rpsjax implicit: {n / t_ad:,.0f} matrices/s with the joints' Jacobian too, {n / t_pose:,.0f} for the pose's only")
+    print(f"rpsjax central FD (44 batched solves, the pose's): {n / t_fd:,.0f} matrices/s  ratio {t_fd / t_ad:.1f}x, "
+          f"pose only {t_fd / t_pose:.1f}x; max |AD - FD| = {float(jnp.max(jnp.abs(sens - fd))):.2e} (largest entry {scale:.2f})")
     sol = rpsjax.fds(q[: args.scipy], g)
     u0 = np.concatenate([np.asarray(sol.pose), np.asarray(sol.lam)], -1)
     t0 = time.perf_counter()

@@ -341,7 +341,8 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
         rot = lambda a: kin._rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
-        trig = [f(x) for f in (jnp.cos, jnp.sin) for x in (*lam, pose[3], pose[4])]
+        cs = [cos_sin(x) for x in (*lam, pose[3], pose[4])]
+        trig = [c for c, _ in cs] + [s for _, s in cs]
         return brs, dbrs, rot(pose[3:]), t_rate, trig
 
     brs, dbrs, t, t_rate, trig = store(stage1, gl, dgs, pose, lam)

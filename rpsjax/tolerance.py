@@ -61,17 +61,18 @@ class Sensitivity(NamedTuple):
 
     names: tuple  # the 22 parameter names
     pose: jax.Array  # (..., 6, 22)
-    joints: jax.Array  # (..., 3, 3, 22)  d A_i / d p
+    joints: jax.Array | None  # (..., 3, 3, 22)  d A_i / d p; None when not asked for
     solution: Solution  # the solve at the nominal parameters
 
 
-def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
+def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sensitivity:
     """Jacobian of the pose and of the spherical joint centres with respect to every error parameter.
 
     Args:
       kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
+      joints: also the joints' Jacobian (``False``: the pose's only, about half the work).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.tangent_solve`).
@@ -81,9 +82,9 @@ def sensitivity(kind: str, x, geometry: Geometry) -> Sensitivity:
     name = "q" if kind == "fds" else "task"
     flat_x, flat_g, _, batch_shape, _ = S._prepare(name, x, geometry, None)
     flat = [a.reshape(-1, a.shape[-1]) for a in (sol.pose, sol.q, sol.lam)]
-    dpose, djoints = _sensitivity_flat(kind, *flat, sol.converged.reshape(-1), flat_x, flat_g)
+    dpose, djoints = _sensitivity_flat(kind, *flat, sol.converged.reshape(-1), flat_x, flat_g, joints)
     return Sensitivity(NAMES, dpose.reshape(batch_shape + (6, len(NAMES))),
-                       djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
+                       None if djoints is None else djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
 
 
 def _unit_directions(dtype):
@@ -93,16 +94,16 @@ def _unit_directions(dtype):
     return Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3], dtype) for i, f in enumerate(FIELDS)})
 
 
-@functools.partial(jax.jit, static_argnames=("kind",))
-def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry):
-    """(B, 6, 22) and (B, 3, 3, 22) Jacobians, the 22 directions as one vmapped axis."""
+@functools.partial(jax.jit, static_argnames=("kind", "joints"))
+def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry, joints=True):
+    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians, the 22 directions as one vmapped axis."""
     u = S._PROBLEMS[kind][1](pose, q, lam)
     du, djoints = S._linearised(kind, u, converged, known, geometry,
                                 jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
     zero = jnp.zeros_like(du[0])
     dpose = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else du[:6]  # (22, B) each
     batch_first = lambda xs: jnp.stack([x.T for x in xs], 1)  # noqa: E731  (B, len(xs), 22)
-    return batch_first(dpose), batch_first(djoints).reshape(-1, 3, 3, len(NAMES))
+    return batch_first(dpose), batch_first(djoints).reshape(-1, 3, 3, len(NAMES)) if joints else None
 
 
 # ---------------------------------------------------------------------------- tolerance specs

@@ -41,6 +41,9 @@ def test_batched_sensitivity_equals_single(case2):
     one = tol.sensitivity("fds", qs[2], case2)
     assert batched.pose.shape == (3, 6, 22)
     np.testing.assert_allclose(batched.pose[2], one.pose, atol=1e-12)
+    pose_only = tol.sensitivity("fds", qs, case2, joints=False)
+    assert pose_only.joints is None
+    np.testing.assert_array_equal(pose_only.pose, batched.pose)
 
 
 def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
