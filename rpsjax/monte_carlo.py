@@ -61,27 +61,35 @@ def bin_edges() -> np.ndarray:
     return 10.0 ** (LOG_LO + np.arange(NBINS + 1) / BINS_PER_DECADE)
 
 
-def sample_errors(key, index, bound, sigma):
+def sample_errors(key, index, bound, sigma, normal=None):
     """Parameter errors ``(n, 22)`` of samples ``index`` ``(n,)``, one key per sample.
 
     One uniform draw ``u = (k + 1/2) / 2**32`` per parameter (``k`` 32 random bits: ``u`` in
     (0, 1), resolution 2.3e-10): ``bound (2u - 1)`` for a uniform tolerance, ``sigma ndtri(u)``
-    (the inverse normal CDF, so normal draws stop at 6.3 sigma) for a normal one.
+    (the inverse normal CDF, so normal draws stop at 6.3 sigma) for a normal one. ``normal``:
+    the indices of the parameters with ``sigma > 0``, if known (a static tuple): the inverse
+    CDF, the costliest part, is then evaluated for those only; the values are the same.
     """
     def one(i):
         bits = jax.random.bits(jax.random.fold_in(key, i), bound.shape, jnp.uint32)
         u = (bits.astype(bound.dtype) + 0.5) * 2.0**-32
-        return sigma * ndtri(u) + bound * (2.0 * u - 1.0)
+        if normal is None:
+            return sigma * ndtri(u) + bound * (2.0 * u - 1.0)
+        uniform = bound * (2.0 * u - 1.0)
+        if not normal:
+            return uniform
+        cols = np.asarray(normal)
+        return uniform.at[cols].set(sigma[cols] * ndtri(u[cols]) + uniform[cols])
     return jax.vmap(one)(index)
 
 
 # ---------------------------------------------------------------------------- one chunk
 
 
-def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps):
+def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, normal=None):
     """Per-sample errors ``(n, C, 15)``, status ``(n, C)`` and the error sets ``(n, 22)``."""
     n, c = index.shape[0], x.shape[0]
-    delta = sample_errors(key, index, bound, sigma)
+    delta = sample_errors(key, index, bound, sigma, normal)
     g = tol.add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
     pose, _, _, status, _, _, _ = S._solve(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
@@ -123,7 +131,7 @@ def _chunk_stats(e, status, valid, usable):
 
 
 @functools.lru_cache(maxsize=None)
-def _chunk_fn(kind, chunk, max_steps, keep, devices):
+def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
     """The chunk: global sample indices split over a 1-D mesh of ``devices``.
 
     Two jitted steps, errors then statistics, dispatched back to back: compiled as one
@@ -133,7 +141,7 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices):
     shard, rep = PartitionSpec("samples"), PartitionSpec()
 
     def errors(index, key, bound, sigma, x, geometry, reference):
-        return _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps)
+        return _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, normal)
 
     def stats(index, n_valid, e, status, usable):
         return _chunk_stats(e, status, index < n_valid, usable)
@@ -424,7 +432,8 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         if keep_samples:
             os.makedirs(os.path.join(out, "samples"), exist_ok=True)
 
-    run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices)
+    normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])  # the normally distributed parameters
+    run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
     key = jax.random.PRNGKey(seed)
     args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
             jnp.asarray(reference), jnp.asarray(usable))

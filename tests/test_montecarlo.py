@@ -148,3 +148,22 @@ def test_bad_arguments_are_refused():
         mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
     with pytest.raises(ValueError, match="resume needs out"):
         mc.montecarlo(spec, g, q=Q, samples=10, resume=True)
+
+
+def test_inverse_cdf_only_where_normal_gives_the_same_draws():
+    import jax
+    import jax.numpy as jnp
+    from jax.scipy.special import ndtri
+
+    rng = np.random.default_rng(4)
+    bound = np.where(rng.uniform(size=22) < 0.5, 1e-3, 0.0)
+    sigma = np.where(bound == 0, 2e-4, 0.0)
+    bound[3] = sigma[3] = 0.0  # held
+    key, index = jax.random.PRNGKey(3), jnp.arange(1000, dtype=jnp.int32)
+    normal = tuple(int(i) for i in np.nonzero(sigma > 0)[0])
+    full = mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma))
+    np.testing.assert_array_equal(mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma), normal), full)
+    # Independently: u from the sample's own bits, then bound (2u - 1) or sigma ndtri(u).
+    u = (np.asarray(jax.random.bits(jax.random.fold_in(key, 7), (22,), jnp.uint32), float) + 0.5) * 2.0**-32
+    np.testing.assert_allclose(full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0)
+    assert np.all(full[:, 3] == 0) and np.all(np.abs(full[:, bound > 0]) < bound[bound > 0])
