@@ -72,7 +72,7 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
       kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
-      joints: also the joints' Jacobian (``False``: the pose's only, about half the work).
+      joints: also the joints' Jacobian (``False``: the pose's only, 1.3-1.5x faster).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.tangent_solve`).
