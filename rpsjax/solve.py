@@ -146,10 +146,8 @@ def fds_start_pose(q, geometry: Geometry):
     and its height gives ``z``. The closed-form ideal IDS then supplies ``x, y, phi``. (Refining
     this ideal-model guess does not save LM steps: the model errors dominate the start error.)
     """
-    q = jnp.asarray(q)
     g = geometry
-    split = lambda a: [jnp.asarray(a)[..., i] for i in range(3)]  # noqa: E731
-    p, cs = _fds_start(split(q), split(g.r_b), split(g.r_p), kin.branches(g))
+    p, cs = _fds_start(kin._split(q, 3), kin._split(g.r_b, 3), kin._split(g.r_p, 3), kin.branches(g))
     angles = [jnp.arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
     return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
@@ -185,7 +183,7 @@ def _start_unknowns(kind, k, gl, brs, start):
     """
     if start is not None:
         s = start.T
-        if kind == "ids":
+        if kind == "ids":  # only (x, y, phi): the task gives z, psi, theta
             return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
         p, cs = (s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)]
     elif kind == "ids":
@@ -207,7 +205,7 @@ def default_atol(known, geometry, kind, dtype):
     ``known`` (3, B) and ``geometry`` batch-last (leaves (3, B) or (3,)).
     """
     eps = jnp.finfo(dtype).eps
-    big = lambda a, n=3: functools.reduce(jnp.maximum, [jnp.abs(a[i]) for i in range(n)])  # noqa: E731
+    big = lambda a: functools.reduce(jnp.maximum, [jnp.abs(a[i]) for i in range(3)])  # noqa: E731
     scale = jnp.maximum(big(geometry.r_b), big(geometry.r_p))
     scale = jnp.maximum(scale, big(known) if kind == "fds" else jnp.abs(known[0]))
     return 16 * eps * jnp.maximum(scale, 1.0)
@@ -341,12 +339,11 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
         rot = lambda a: kin._rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
-        cs = [cos_sin(x) for x in (*lam, pose[3], pose[4])]
-        trig = [c for c, _ in cs] + [s for _, s in cs]
-        return brs, dbrs, rot(pose[3:]), t_rate, trig
+        return brs, dbrs, rot(pose[3:]), t_rate, [cos_sin(x) for x in (*lam, pose[3], pose[4])]
 
     brs, dbrs, t, t_rate, trig = store(stage1, gl, dgs, pose, lam)
-    cl, sl, angles = trig[0:3], trig[5:8], (trig[3], trig[8], trig[4], trig[9])  # cos, sin psi; cos, sin theta
+    cl, sl = zip(*trig[:3])
+    angles = (*trig[3], *trig[4])  # cos, sin psi; cos, sin theta
 
     def stage2(brs, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
         m, n, g, r, r_rate, tl = [], [], [], [], [], []
@@ -510,8 +507,6 @@ def _prepare(name, x, geometry, start, start_name="start"):
 
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def _solve(kind, known, geometry, start, max_steps):
-    if start is not None and kind == "ids":  # the task variables are given: keep them
-        start = start.at[..., 2:5].set(known)
     u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
     return pose, q, lam, status, resid, steps, cond
