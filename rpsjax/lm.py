@@ -174,7 +174,8 @@ def least_squares(
         return r, jac
 
     u0 = tuple(u0[k] for k in range(n))
-    r0, j0 = fun_and_jac(u0, args)
+    # Stored: the first trial's normal equations would otherwise recompute them per entry.
+    r0, j0 = stored(u0[0], fun_and_jac, u0, args)
     finite0 = _all_finite(u0, r0, j0)
     conv0 = _max_abs(r0) <= atol
     status0 = jnp.where(~finite0, Status.NONFINITE, jnp.where(conv0, Status.CONVERGED, RUNNING))

@@ -85,7 +85,9 @@ def _residual(kind, u, k, geometry):
 # IDS: given the pose, each leg's joint variables follow from v_i = M_i^T (A_i - b_i) (see
 #   kinematics.leg_local): q_i + dq_i = |v_i|, lam_i = atan2(v_iy, v_ix); what is left per
 #   branch is that v_i makes the angle gamma_i with the revolute plane,
-#   v_iz + |v_i| sin gamma_i = 0: 3 equations in (x, y, phi).
+#   v_iz + |v_i| sin gamma_i = 0: 3 equations in (x, y, phi). As |v_i| = |A_i - b_i| and
+#   v_iz = w_i . (A_i - b_i), with w_i the revolute axis (third column of M_i), the frame
+#   enters only through its axis.
 # FDS: given lam, the leg side places the three joints A_i(lam_i); they close the loop exactly
 #   when they form the platform's triangle, |A_i - A_j| = |a'_i - a'_j|: 3 equations in lam.
 #   The pose is then the rigid fit of the platform triangle (kinematics.pose_from_points).
@@ -108,11 +110,28 @@ def _ids_legs(pose, brs):
     return [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
 
 
+def _residual_args(kind, k, brs):
+    """What the reduced residual reads: only what it needs, so that each LM step reads little.
+
+    IDS: ``z``, the cosines and sines of ``psi, theta``, and per branch ``(b, a, axis, sin gamma)``.
+    FDS: the known leg variables and the Branch factors.
+    """
+    if kind == "fds":
+        return k, brs
+    task = (k[0], *cos_sin(k[1]), *cos_sin(k[2]))
+    return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in brs)
+
+
 def _reduced_residual(kind, v, args):
-    k, brs = args
     if kind == "ids":
-        out = [w[2] + _norm(w) * br.sin_gamma for w, br in zip(_ids_legs(_ids_pose(v, k), brs), brs)]
+        (z, cps, sps, cth, sth), legs = args
+        t = kin._rotation_from(cps, sps, cth, sth, *cos_sin(v[2]))
+        out = []
+        for b, a, axis, sin_gamma in legs:
+            w = tuple(p + t[r][0] * a[0] + t[r][1] * a[1] for r, p in enumerate((v[0] - b[0], v[1] - b[1], z)))
+            out.append(kin._dot(axis, w) + _norm(w) * sin_gamma)
     else:
+        k, brs = args
         pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
         out = []
         for i, j in _PAIRS:
@@ -239,19 +258,24 @@ def _solve_flat(kind, known, geometry, start, max_steps):
     condition number of the reduced Jacobian (B,).
     """
     dtype = known.dtype
-    gl = _batch_last(geometry)
+    # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
+    gl, k = stored(known, lambda g, x: (_batch_last(g), x.T), geometry, known)
     brs = kin.branches(gl, axis=0)
-    k = known.T
-    args = (k, brs)
+    args = _residual_args(kind, k, brs)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
     atol = default_atol(k, gl, kind, dtype)
     fun = functools.partial(_reduced_residual, kind)
     res = least_squares(fun, _start_unknowns(kind, k, gl, brs, start), args, axes, atol=atol, max_steps=max_steps)
-    pose, q, lam = _recover(kind, res.u, k, brs)
-    eqs = kin.loop_equations(pose, q, lam, brs)
-    resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
-    u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
-    cond = jnp.broadcast_to(_cond1([list(row) for row in res.jac]), resid.shape)  # the LM's last Jacobian
+
+    def finish(v, jac):  # the full unknowns, their loop residual, the condition number
+        pose, q, lam = _recover(kind, v, k, brs)
+        eqs = kin.loop_equations(pose, q, lam, brs)
+        resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
+        u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
+        return u, resid, jnp.broadcast_to(_cond1([list(row) for row in jac]), resid.shape)
+
+    # Stored: each status test below would otherwise recompute the residual or the condition.
+    u, resid, cond = stored(known, finish, res.u, res.jac)
     # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
