@@ -8,9 +8,10 @@ import io
 import math
 import os
 import sys
-import tempfile
 
 import numpy as np
+
+from .files import OutputError, write_text
 
 OUTPUT_COLUMNS = (
     "x", "y", "z", "psi", "theta", "phi", "q1", "q2", "q3",
@@ -53,23 +54,6 @@ def read_columns(path, columns):
                 raise InputError(f"{name}: line {lineno}, column {j + 1} ({c}): not a number: {row[j]!r}") from None
         values.append(out)
     return np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
-
-
-def write_atomic(path, text: str) -> None:
-    """Write text to ``path`` through a temporary file and a rename; ``None`` or ``-`` is stdout."""
-    if path in (None, "-"):
-        sys.stdout.write(text)
-        return
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".rpsjax-", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def solution_csv(solution, degrees: bool) -> str:
@@ -129,7 +113,7 @@ def _cmd_solve(args) -> int:
         x[:, 1:] = np.deg2rad(x[:, 1:])
     fn = solve.ids if args.command == "ids" else solve.fds
     sol = fn(x, geometry, max_steps=args.max_steps)
-    write_atomic(args.output, solution_csv(sol, args.degrees))
+    write_text(args.output, solution_csv(sol, args.degrees))
     failed = int(np.sum(~np.asarray(sol.converged)))
     if failed:
         print(f"rpsjax {args.command}: {failed} of {len(x)} problems did not converge (see the status column)", file=sys.stderr)
@@ -180,7 +164,7 @@ def _cmd_tolerance(args) -> int:
     if args.output in (None, "-"):
         sys.stdout.write(text)
     else:
-        write_atomic(args.output, text)
+        write_text(args.output, text)
         wc = rep["worst_case"]
         print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}")
         for row in rep["ranking"]:
@@ -257,7 +241,7 @@ def _cmd_montecarlo(args) -> int:
         plots.montecarlo_histograms(res, os.path.join(out, "histograms.png"))
         if axes is not None:
             plots.percentile_map(res, axes, os.path.join(out, "percentile_map.png"))
-        write_atomic(os.path.join(out, "results.csv"), mc.results_csv(res))
+        write_text(os.path.join(out, "results.csv"), mc.results_csv(res))
         results.append(res)
         bad = int(np.sum(res.reference_status != 0))
         if bad:
@@ -270,7 +254,7 @@ def _cmd_montecarlo(args) -> int:
               f"max {np.max(res.max[:, -1]) * 1e3:.4f} mm; wrote {out}/")
     if args.scales is not None:
         plots.linear_gap(scales, results, os.path.join(args.out, "linear_vs_sampled.png"))
-        write_atomic(os.path.join(args.out, "linear_vs_sampled.json"), json.dumps(
+        write_text(os.path.join(args.out, "linear_vs_sampled.json"), json.dumps(
             {"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}) + "\n")
     return 0
 
@@ -331,7 +315,7 @@ def main(argv=None) -> int:
         return 2
     try:
         return args.func(args)
-    except InputError as e:
+    except (InputError, OutputError) as e:
         print(f"rpsjax {args.command}: {e}", file=sys.stderr)
         return 2
 

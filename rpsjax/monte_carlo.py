@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 import math
 import os
@@ -37,6 +36,7 @@ from jax.sharding import Mesh, PartitionSpec
 from . import kinematics as kin
 from . import solve as S
 from . import tolerance as tol
+from .files import save_npz, write_text
 from .geometry import Geometry
 from .lm import Status
 
@@ -329,17 +329,6 @@ class Progress:
 # ---------------------------------------------------------------------------- the run
 
 
-def _save_npz(path, **arrays):
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _as_configurations(name, x):
     x = np.asarray(x, dtype=np.float64)
     if x.ndim == 1:
@@ -443,7 +432,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
 
     def save_state(done_chunks):
         if state_path and writer:
-            _save_npz(state_path, digest=np.array(digest), done=np.array(done_chunks), **totals)
+            save_npz(state_path, digest=np.array(digest), done=np.array(done_chunks), **totals)
 
     last_save = time.perf_counter()
     pending = run(done * chunk, samples, *args) if done < n_chunks else None
@@ -456,7 +445,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         if keep_samples and out and writer:
             n_here = min(chunk, samples - i * chunk)
             delta, e, status = (np.asarray(a)[:n_here] for a in raw)
-            _save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
+            save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
         now = time.perf_counter()
         if i + 1 == n_chunks or now - last_save >= checkpoint_every:
             save_state(i + 1)
@@ -475,7 +464,5 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         max=totals["max"], percentiles=_percentiles(totals["hist"], totals["count"], totals["max"]),
         hist=totals["hist"])
     if out and writer:
-        from .cli import write_atomic
-
-        write_atomic(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
+        write_text(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
     return result

@@ -14,18 +14,17 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import kinematics as kin  # noqa: E402
+from .files import save_figure, write_text  # noqa: E402
 
 
 def _write_csv(path, columns: dict) -> None:
-    from .cli import write_atomic
-
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     names = list(columns)
     w.writerow(names)
     for row in zip(*(columns[n] for n in names)):
         w.writerow([repr(float(x)) for x in row])
-    write_atomic(path, buf.getvalue())
+    write_text(path, buf.getvalue())
 
 
 def fig3(out, acc) -> None:
@@ -40,8 +39,7 @@ def fig3(out, acc) -> None:
         ax.set_ylabel("sum of spherical joint errors (m)")
         ax.set_title(title)
         ax.legend()
-    fig.savefig(os.path.join(out, "fig3_accuracy.png"), dpi=120)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "fig3_accuracy.png"), dpi=120)
     _write_csv(os.path.join(out, "fig3_accuracy.csv"), {
         "z": acc["task"][:, 0], "psi": acc["task"][:, 1], "theta": acc["task"][:, 2],
         "error_a": acc["a"], "error_b": acc["b"],
@@ -74,8 +72,7 @@ def _sweep_figure(path_png, path_csv, title, items) -> None:
     axes[0, 0].set_title("angular errors (dotted: first-order prediction)")
     axes[0, 1].set_title("length errors (dotted: first-order prediction)")
     fig.suptitle(title)
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path_png)
     # Slopes in SI (m per rad or m per m); values in deg or mm as plotted.
     _write_csv(path_csv, cols)
 
@@ -116,8 +113,7 @@ def fig5a(out, curves=None) -> None:
                  f"pose x={p[0]*1e3:.1f} mm, y={p[1]*1e3:.1f} mm, z={p[2]:.4f} m, "
                  f"psi={math.degrees(p[3]):.2f}, theta={math.degrees(p[4]):.2f}, phi={math.degrees(p[5]):.2f} deg", fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
-    fig.savefig(os.path.join(out, "fig5a_case2_configuration.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "fig5a_case2_configuration.png"))
 
 
 def write_study(out, acc, curves) -> None:
@@ -132,15 +128,6 @@ def write_study(out, acc, curves) -> None:
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
-
-
-def _save(fig, path):
-    """Save through a temporary name and a rename (no half-written figure on an interrupt)."""
-    stem, ext = os.path.splitext(path)
-    tmp = f"{stem}.tmp{ext}"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _picked_configurations(result, limit=5):
@@ -184,7 +171,7 @@ def montecarlo_histograms(result, path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle(f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()})")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def percentile_map(result, axes, path) -> None:
@@ -210,7 +197,7 @@ def percentile_map(result, axes, path) -> None:
         ax.set_ylabel("psi (deg)")
     fig.colorbar(im, ax=axs[0].tolist(), label="95th percentile of sum_i |d A_i| (mm)")
     fig.suptitle(f"Joint error over the workspace, {result.samples:,} samples per point; white: no nominal solution")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def linear_gap(scales, results, path) -> None:
@@ -237,7 +224,7 @@ def linear_gap(scales, results, path) -> None:
     axes[1].set_yscale("log")
     axes[0].legend(fontsize=7)
     fig.suptitle(f"Linearised covariance against Monte Carlo ({n:,} samples per scale)")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def worst_case_ratio(rows, path) -> None:
@@ -258,4 +245,4 @@ def worst_case_ratio(rows, path) -> None:
         ax.set_xlabel("tolerance box scale (x the spec)")
         ax.grid(alpha=0.3, which="both")
     fig.suptitle("Worst case within the tolerance box: the first-order bound is exact to first order")
-    _save(fig, path)
+    save_figure(fig, path)

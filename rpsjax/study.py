@@ -16,6 +16,7 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, LENGTH_FIELDS, Geometry, paper_case2
+from .files import write_text
 from .solve import fds, ids, ids_ideal
 
 #: The swept parameters in the paper's order, with the label used in figures and CSV.
@@ -231,8 +232,6 @@ def _display(sw: Sweep, x):
 
 
 def write_summary(path, acc, curves, concl, elapsed, t_acc, t_sweep) -> None:
-    from .cli import write_atomic
-
     lines = ["# rpsjax study: the paper's parametric study, reproduced", ""]
     lines += [f"Run time {elapsed:.1f} s, compile included (accuracy tests {t_acc:.1f} s, sweeps {t_sweep:.1f} s).", ""]
     lines += ["## Fig. 3: solver accuracy", ""]
@@ -284,4 +283,4 @@ def write_summary(path, acc, curves, concl, elapsed, t_acc, t_sweep) -> None:
               f"**{'Confirmed' if worse else 'Not confirmed'}**: setting "
               f"{', '.join(worse) if worse else 'no parameter'} to zero, the others held, *increases* the metric "
               "(metric at 0 above the metric at the paper's value).", ""]
-    write_atomic(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")

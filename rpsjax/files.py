@@ -1,0 +1,82 @@
+"""Writing result files: atomically (a temporary file and a rename) and readable by others.
+
+The bottom layer for every module that writes (the CLI, the studies, the figures). A written
+file gets the mode the user's umask gives a new file (``mkstemp``'s private ``0600`` would
+survive the rename otherwise). Failures are :class:`OutputError`, one line naming the path.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import sys
+import tempfile
+
+
+class OutputError(OSError):
+    """A result file could not be written (missing folder, no permission, disk full)."""
+
+
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically; the folder must exist."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise OutputError(f"{path}: cannot write: folder {directory} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".rpsjax-", suffix=".tmp")
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write: {e.strerror}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise OutputError(f"{path}: cannot write: {e.strerror}") from None
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_text(path, text: str) -> None:
+    """Write text to ``path`` atomically; ``None`` or ``-`` is standard output."""
+    if path in (None, "-"):
+        sys.stdout.write(text)
+        return
+    write_bytes(path, text.encode())
+
+
+def save_npz(path, **arrays) -> None:
+    """``numpy.savez_compressed`` to ``path``, atomically."""
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_bytes(path, buf.getvalue())
+
+
+def save_figure(fig, path, dpi: int = 110) -> None:
+    """Save a matplotlib figure to ``path`` (format from its extension) atomically and close it.
+
+    PNG metadata carries no software version or date, so the same figure gives the same bytes.
+    """
+    import matplotlib.pyplot as plt
+
+    ext = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
+    buf = io.BytesIO()
+    metadata = {"Software": None} if ext == "png" else None
+    fig.savefig(buf, format=ext, dpi=dpi, metadata=metadata)
+    plt.close(fig)
+    write_bytes(path, buf.getvalue())
