@@ -359,7 +359,9 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
 
     def stage1(gl, dgs, pose, lam):  # the Branch factors and their tangents (leaves (D, B or 1))
         brs = kin.branches(gl, axis=0)
-        dbrs = jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (d,))[1])(dgs)
+        # A direction shared by the batch against a per-problem leaf is broadcast to the leaf.
+        like = lambda d: jax.tree_util.tree_map(lambda t, g: jnp.broadcast_to(t, jnp.broadcast_shapes(t.shape, g.shape)), d, gl)  # noqa: E731
+        dbrs = jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (like(d),))[1])(dgs)
         rot = lambda a: kin._rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi

@@ -114,3 +114,13 @@ def test_tolerance_command(tmp_path, capsys):
     assert len(rep["ranking"]) == 22 and rep["worst_case"]["nonlinear_m"] >= rep["worst_case"]["first_order_m"] * 0.9
     assert "worst case joint displacement" in capsys.readouterr().out
     assert main(["tolerance", "--spec", str(tmp_path / "missing.json"), "--q", "1,2,3"]) == 2
+
+
+def test_sensitivity_with_an_error_set_per_problem(case2):
+    """A batched Geometry (one error set per configuration) used to fail in the tangents."""
+    qs = jnp.stack([Q, Q + 0.01, Q - 0.02])
+    g = jax.tree_util.tree_map(lambda a: jnp.stack([a, a * 1.001, a]), case2)
+    batched = tol.sensitivity("fds", qs, g, joints=False)
+    for i in (1, 2):
+        one = tol.sensitivity("fds", qs[i], jax.tree_util.tree_map(lambda a: a[i], g), joints=False)
+        np.testing.assert_allclose(batched.pose[i], one.pose, atol=1e-12)
