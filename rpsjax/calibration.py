@@ -1,0 +1,653 @@
+"""Calibration: identify a real manipulator's errors and measurement frames from measurements.
+
+The parameters are the paper's Table 1: the 22 per-branch error parameters
+(:data:`rpsjax.PARAMETER_NAMES`, absolute values), then the 12 frame parameters
+(:data:`rpsjax.frames.FRAME_NAMES`), then for point measurements the targets' coordinates in
+{O'} (``target1_x, ...``). Lengths in metres, angles in radians.
+
+Formulation: the FDS inside the residual. For encoder readings ``q_n`` the model predicts the
+instrument's reading ``h(fds(q_n, g), frames)``; the Jacobian with respect to the 22 geometry
+parameters is the implicit derivative of the FDS (:func:`rpsjax.sensitivity`, one 3x3 inverse
+per configuration), the frames' and targets' columns are differentiated directly. Each
+calibration is then a dense least-squares problem in at most ``34 + 3K`` unknowns, solved by
+Levenberg's method batched over calibrations (one FDS solve of all configurations of all
+calibrations per iteration).
+
+Units for comparing parameters: an angle is scaled by a length ``L`` (the largest base radius,
+1 m for the paper's manipulator), so that 1 rad counts as ``L`` metres, in the columns of the
+identification Jacobian and (without ``sigma``) in the rows of angle measurements.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .frames import FRAME_NAMES, POSE_NAMES, Frames, angle_difference, measure, measure_points, pose_matrix
+from .geometry import Geometry
+from .lm import Status
+from .solve import fds
+from .tolerance import NAMES as ERROR_NAMES
+from .tolerance import parameters, sensitivity, with_parameters
+
+MEASUREMENTS = ("pose", "points")
+LOSSES = ("linear", "huber", "cauchy")
+#: Singular values of the scaled identification Jacobian below this fraction of the largest
+#: count as zero (the structural null directions sit at 1e-13 and below, see the README).
+RANK_RTOL = 1e-8
+#: A measurement is flagged an outlier when a component exceeds this many standard deviations.
+OUTLIER_SIGMAS = 3.0
+_HUBER_C, _CAUCHY_C = 1.345, 2.385
+_ANGLE_FIELDS = ("alpha", "beta", "zeta", "kappa", "gamma")
+
+
+def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
+    """The calibration parameters' names: 22 errors, 12 frame parameters, then ``3 targets`` coordinates."""
+    _check_measurement(measurement)
+    extra = tuple(f"target{k + 1}_{c}" for k in range(targets) for c in "xyz") if measurement == "points" else ()
+    return tuple(ERROR_NAMES) + FRAME_NAMES + extra
+
+
+def _is_angle(name: str) -> bool:
+    return name.split("_")[-1] in ("psi", "theta", "phi") or name.rsplit("_", 1)[0] in _ANGLE_FIELDS
+
+
+def length_scale(geometry: Geometry) -> float:
+    """``L`` (m per rad) that makes angle parameters comparable with lengths: the largest base radius."""
+    return float(np.max(np.abs(np.asarray(geometry.r_b))))
+
+
+def parameter_scale(names, length: float) -> np.ndarray:
+    """``(P,)`` column scaling: 1 for a length, ``length`` for an angle."""
+    return np.array([length if _is_angle(n) else 1.0 for n in names])
+
+
+def pack(geometry: Geometry, frames: Frames, targets=None):
+    """The parameter vector ``(..., P)`` of a geometry, frames and (for points) targets ``(..., K, 3)``."""
+    parts = [parameters(geometry), jnp.asarray(frames.base), jnp.asarray(frames.platform)]
+    if targets is not None:
+        t = jnp.asarray(targets)
+        parts.append(t.reshape(t.shape[:-2] + (-1,)))
+    shape = jnp.broadcast_shapes(*(p.shape[:-1] for p in parts))
+    return jnp.concatenate([jnp.broadcast_to(p, shape + p.shape[-1:]) for p in parts], -1)
+
+
+def unpack(theta, nominal: Geometry, targets: int = 0):
+    """``(geometry, frames, targets or None)`` from parameter vectors ``(..., P)``."""
+    n = len(ERROR_NAMES)
+    g = with_parameters(nominal, theta[..., :n])
+    fr = Frames(theta[..., n:n + 6], theta[..., n + 6:n + 12])
+    t = theta[..., n + 12:].reshape(theta.shape[:-1] + (targets, 3)) if targets else None
+    return g, fr, t
+
+
+def _check_measurement(measurement):
+    if measurement not in MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}")
+
+
+# ---------------------------------------------------------------------------- the model
+
+
+def _reading_residual(measurement, pose, base, platform, targets, measured):
+    """One configuration's residual, prediction minus measurement, ``(m,)`` (m and rad)."""
+    fr = Frames(base, platform)
+    if measurement == "pose":
+        pred = measure(pose, fr)
+        return jnp.concatenate([pred[:3] - measured[:3], angle_difference(pred[3:], measured[3:])])
+    return (measure_points(pose, fr, targets) - measured).reshape(-1)
+
+
+@functools.partial(jax.jit, static_argnames=("measurement", "targets"))
+def _evaluate(theta, q, measured, nominal, measurement, targets):
+    """Residuals ``(C, N, m)``, Jacobian ``(C, N, m, P)`` and reachability ``(C, N)``.
+
+    ``theta (C, P)``, ``q (C, N, 3)``; rows of unreachable configurations are zero.
+    """
+    g, fr, tg = unpack(theta, nominal, targets)
+    sens = sensitivity("fds", q, jax.tree_util.tree_map(lambda a: a[:, None, :], g), joints=False)
+    pose, ok = sens.solution.pose, sens.solution.converged
+    tg = jnp.zeros(theta.shape[:1] + (0, 3), theta.dtype) if tg is None else tg
+    fn = functools.partial(_reading_residual, measurement)
+    jac_fn = jax.jacfwd(fn, argnums=(0, 1, 2, 3))
+    per_n = lambda f: jax.vmap(f, in_axes=(0, None, None, None, 0))  # noqa: E731  over N
+    safe_pose = jnp.where(ok[..., None], pose, 0.0)
+    r = jax.vmap(per_n(fn))(safe_pose, fr.base, fr.platform, tg, measured)
+    jp, jb, jpl, jt = jax.vmap(per_n(jac_fn))(safe_pose, fr.base, fr.platform, tg, measured)
+    jgeom = jnp.einsum("cnmk,cnkp->cnmp", jp, jnp.where(ok[..., None, None], sens.pose, 0.0))
+    jac = jnp.concatenate([jgeom, jb, jpl, jt.reshape(jt.shape[:3] + (-1,))], -1)
+    r = jnp.where(ok[..., None], r, 0.0)
+    jac = jnp.where(ok[..., None, None], jac, 0.0)
+    return r, jac, ok
+
+
+def _row_weights(measurement, sigma, length, targets):
+    """``(m,)`` 1 / standard deviation of each residual component of one configuration."""
+    if measurement == "pose":
+        if sigma is None:
+            pos, ang = 1.0, 1.0 / length
+        else:
+            s = np.broadcast_to(np.asarray(sigma, float), (2,))
+            pos, ang = s
+        return np.array([1 / pos] * 3 + [1 / ang] * 3)
+    s = 1.0 if sigma is None else float(np.asarray(sigma).reshape(-1)[0])
+    return np.full(3 * targets, 1.0 / s)
+
+
+# ---------------------------------------------------------------------------- identifiability
+
+
+class Identifiability(NamedTuple):
+    """Which parameters a set of measurements determines.
+
+    Attributes:
+      names: the ``P`` parameter names.
+      singular_values: ``(P,)`` of the scaled identification Jacobian, largest first.
+      rank: numerical rank: singular values above ``threshold * singular_values[0]``.
+      threshold: the relative rank threshold (:data:`RANK_RTOL`).
+      scale: ``(P,)`` column scaling (1 for lengths, ``length`` m/rad for angles).
+      length: ``L``, m per rad.
+      null_vectors: ``(P - rank, P)`` unit null directions, in scaled units, each led by one
+        parameter outside ``identifiable`` (zero at the others outside it); not orthogonal.
+      null_directions: each null direction as ``[(name, coefficient), ...]``, largest first
+        (coefficients above 1 % of the largest).
+      identifiable: the suggested identifiable subset (QR with column pivoting), ``rank`` names.
+      indices: observability indices of the subset's Jacobian: ``product`` (product of its singular
+        values to the 1/rank power), ``condition``, ``min_singular``, ``noise_amplification``
+        (sigma_min^2 / sigma_max).
+    """
+
+    names: tuple
+    singular_values: np.ndarray
+    rank: int
+    threshold: float
+    scale: np.ndarray
+    length: float
+    null_vectors: np.ndarray
+    null_directions: list
+    identifiable: tuple
+    indices: dict
+
+
+def pivoted_qr_order(a) -> np.ndarray:
+    """Column order of a Householder QR with column pivoting (largest remaining norm first)."""
+    a = np.array(a, float)
+    m, n = a.shape
+    order = np.arange(n)
+    for k in range(min(m, n)):
+        norms = np.sum(a[k:, k:] ** 2, axis=0)
+        j = k + int(np.argmax(norms))
+        a[:, [k, j]], order[[k, j]] = a[:, [j, k]], order[[j, k]]
+        x = a[k:, k]
+        alpha = -np.copysign(np.linalg.norm(x), x[0] if x[0] != 0 else 1.0)
+        v = x.copy()
+        v[0] -= alpha
+        vn = np.linalg.norm(v)
+        if vn == 0:
+            continue
+        v /= vn
+        a[k:, k:] -= 2.0 * np.outer(v, v @ a[k:, k:])
+    return order
+
+
+def observability_indices(s) -> dict:
+    """Indices of singular values ``s`` (all non-zero): product^(1/n), condition, min, noise amplification."""
+    s = np.sort(np.asarray(s, float))[::-1]
+    return {
+        "product": float(np.exp(np.mean(np.log(s)))),
+        "condition": float(s[0] / s[-1]),
+        "min_singular": float(s[-1]),
+        "noise_amplification": float(s[-1] ** 2 / s[0]),
+    }
+
+
+def _analyse(jac, names, scale, length, free=None) -> Identifiability:
+    """Identifiability of a scaled Jacobian ``(M, P)`` (rows weighted, columns already scaled)."""
+    names = tuple(names)
+    cols = np.arange(len(names)) if free is None else np.flatnonzero(free)
+    j = np.asarray(jac)[:, cols]
+    _, s, vt = np.linalg.svd(j, full_matrices=True)
+    s_full = np.zeros(len(cols))
+    s_full[:len(s)] = s
+    rank = int(np.sum(s_full > RANK_RTOL * s_full[0])) if s_full[0] > 0 else 0
+    null = vt[rank:]
+    sub_names = [names[c] for c in cols]
+    order = pivoted_qr_order(j)[:rank]
+    subset = tuple(sub_names[k] for k in sorted(order))
+    # Each null direction led by one parameter outside the subset (1 there, 0 at the others
+    # outside it): "moving this parameter is compensated by these", then normalised.
+    out = [k for k in range(len(cols)) if k not in set(order)]
+    if len(out) == len(null) and len(null):
+        null = np.linalg.solve(null[:, out], null)
+        null = null / np.linalg.norm(null, axis=1, keepdims=True)
+    null_dirs = []
+    for v in null:
+        big = np.max(np.abs(v))
+        null_dirs.append([(sub_names[k], float(v[k])) for k in np.argsort(-np.abs(v)) if abs(v[k]) > 0.01 * big])
+    s_sub = np.linalg.svd(j[:, sorted(order)], compute_uv=False) if rank else np.array([np.nan])
+    return Identifiability(sub_names if free is not None else names, s_full, rank, RANK_RTOL,
+                           np.asarray(scale)[cols], length, null, null_dirs, subset, observability_indices(s_sub))
+
+
+def _scaled_jacobian(q, geometry, frames, measurement, targets, sigma=None):
+    """The weighted, column-scaled identification Jacobian ``(M, P)`` at ``q (N, 3)``, and the scaling."""
+    k = 0 if targets is None else int(np.shape(targets)[0])
+    names = parameter_names(measurement, k)
+    length = length_scale(geometry)
+    scale = parameter_scale(names, length)
+    theta = pack(geometry, frames, targets if measurement == "points" else None)[None]
+    q = jnp.asarray(q, float)[None]
+    m = 6 if measurement == "pose" else 3 * k
+    meas_shape = (1, q.shape[1], 6) if measurement == "pose" else (1, q.shape[1], k, 3)
+    r, jac, ok = _evaluate(theta, q, jnp.zeros(meas_shape), geometry, measurement, k)
+    w = _row_weights(measurement, sigma, length, k)
+    jac = np.asarray(jac[0]) * w[:, None] * scale
+    return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0]), m
+
+
+def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
+                    targets=None, free=None) -> Identifiability:
+    """Identifiability of the calibration parameters from measurements at configurations ``q (N, 3)``.
+
+    Args:
+      q: ``(N, 3)`` leg variables of the planned (or measured) configurations (m).
+      geometry: the manipulator (nominal, or a current estimate).
+      frames: the measurement frames (default: identity).
+      measurement: ``"pose"`` (6-DOF readings) or ``"points"`` (targets' positions).
+      targets: ``(K, 3)`` targets in {O'} (m), for point measurements.
+      free: optional parameter names to analyse (default: all).
+
+    The Jacobian's rows are weighted as in :func:`calibrate` without ``sigma`` (angles times
+    ``L``) and its columns scaled by :func:`parameter_scale`; ranks use :data:`RANK_RTOL`.
+    """
+    _check_measurement(measurement)
+    targets = _check_targets(measurement, targets)
+    frames = Frames.identity() if frames is None else frames
+    jac, names, scale, length, ok, _ = _scaled_jacobian(q, geometry, frames, measurement, targets)
+    if not np.all(ok):
+        raise ValueError(f"configuration(s) {_rows(~ok)} (0-based) have no FDS solution for this geometry")
+    mask = None if free is None else _free_mask(free, names)
+    return _analyse(jac, names, scale, length, mask)
+
+
+def _check_targets(measurement, targets):
+    if measurement == "pose":
+        return None
+    if targets is None:
+        raise ValueError("point measurements need targets: their (K, 3) positions in {O'} (m), a starting guess")
+    t = np.asarray(targets, float)
+    if t.ndim != 2 or t.shape[1] != 3 or len(t) < 1 or not np.all(np.isfinite(t)):
+        raise ValueError(f"targets must be a finite (K, 3) array (m), got shape {t.shape}")
+    return t
+
+
+def _free_mask(free, names):
+    unknown = [n for n in free if n not in names]
+    if unknown:
+        raise ValueError(f"unknown parameter name(s) {unknown}; expected names from {list(names)}")
+    return np.array([n in set(free) for n in names])
+
+
+def _rows(mask, limit=8):
+    idx = np.flatnonzero(np.asarray(mask).reshape(-1))
+    text = ", ".join(str(i) for i in idx[:limit])
+    return text + (f" and {len(idx) - limit} more" if len(idx) > limit else "")
+
+
+# ---------------------------------------------------------------------------- frames from the data
+
+
+def _log_rotation(r):
+    """Rotation vectors ``(..., 3)`` of rotations ``(..., 3, 3)``."""
+    c = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(c)
+    w = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    s = np.sin(angle)
+    factor = np.where(s > 1e-12, angle / (2 * np.where(s > 1e-12, s, 1.0)), 0.5)
+    return w * factor[..., None]
+
+
+def _kabsch(x, y):
+    """Rotation ``R`` minimising ``sum |y_i - R x_i|^2`` for centred point sets ``(n, 3)``."""
+    u, _, vt = np.linalg.svd(x.T @ y)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+
+
+def _project_rotation(m):
+    u, _, vt = np.linalg.svd(m)
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+
+
+def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=None) -> Frames:
+    """Closed-form measurement frames from model poses ``(N, 6)`` and one calibration's readings.
+
+    Pose readings (``M_n = B T_n P``, the AX = YB problem): the relative motions
+    ``M_n M_0^-1 = B (T_n T_0^-1) B^-1`` give ``R_B`` by a rotation fit of their rotation
+    vectors; ``R_P`` is the rotation mean of ``R_Tn^T R_B^T R_Mn``; both translations follow by
+    linear least squares. Point readings: one rigid fit of all targets (``platform`` identity).
+    """
+    rt, tt = (np.asarray(a) for a in pose_matrix(jnp.asarray(model_pose)))
+    if measurement == "points":
+        x = (tt[:, None, :] + np.einsum("nij,kj->nki", rt, np.asarray(targets))).reshape(-1, 3)
+        y = np.asarray(measured).reshape(-1, 3)
+        rb = _kabsch(x - x.mean(0), y - y.mean(0))
+        base = _matrix_pose(rb, y.mean(0) - rb @ x.mean(0))
+        return Frames(jnp.asarray(base), jnp.zeros(6))
+    rm, tm = (np.asarray(a) for a in pose_matrix(jnp.asarray(measured)))
+    alpha = _log_rotation(rm[1:] @ rm[0].T)
+    beta = _log_rotation(rt[1:] @ rt[0].T)
+    rb = _kabsch(beta, alpha) if len(alpha) else np.eye(3)
+    rp = _project_rotation(np.sum(np.einsum("nji,kj,nkl->nil", rt, rb, rm), 0))
+    # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B]
+    a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
+    b = (tm - tt @ rb.T).reshape(-1)
+    sol = np.linalg.lstsq(a, b, rcond=None)[0]
+    return Frames(jnp.asarray(_matrix_pose(rb, sol[3:])), jnp.asarray(_matrix_pose(rp, sol[:3])))
+
+
+def _matrix_pose(rot, t):
+    psi = math.atan2(-rot[1, 2], math.hypot(rot[0, 2], rot[2, 2]))
+    return np.array([*t, psi, math.atan2(rot[0, 2], rot[2, 2]), math.atan2(rot[1, 0], rot[1, 1])])
+
+
+# ---------------------------------------------------------------------------- calibrate
+
+
+class Calibration(NamedTuple):
+    """Result of :func:`calibrate`, batch shape ``...`` (the leading axes of ``q``).
+
+    Attributes:
+      names: the ``P`` parameter names.
+      geometry: the identified Geometry (leaves ``(..., 3)``).
+      frames: the identified Frames (leaves ``(..., 6)``).
+      targets: ``(..., K, 3)`` identified targets in {O'} (m), or None for pose measurements.
+      parameters: ``(..., P)`` the identified parameter vector; ``start`` the one it started from.
+      covariance: ``(..., P, P)`` of the free identifiable parameters (zero rows for held ones),
+        from ``sigma`` or, without it, from the residuals.
+      std: ``(..., P)`` square root of its diagonal.
+      free: ``(P,)`` bool, the parameters identified; the rest were held at their start values.
+      rms_before, rms_after: ``(..., 2)`` RMS residual of positions (m) and angles (rad, NaN for
+        points) at the start and at the result.
+      residuals: ``(..., N, m)`` prediction minus measurement per measurement (m, rad).
+      residuals_before: the same at the start.
+      outliers: ``(..., N)`` measurements with a component above :data:`OUTLIER_SIGMAS` standard
+        deviations (``sigma``, or a robust scale of the residuals).
+      reachable: ``(..., N)`` configurations the model could assemble (the others are not used).
+      status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
+      identifiability: at the measured configurations (of the first calibration).
+    """
+
+    names: tuple
+    geometry: Geometry
+    frames: Frames
+    targets: jax.Array | None
+    parameters: np.ndarray
+    start: np.ndarray
+    covariance: np.ndarray
+    std: np.ndarray
+    free: np.ndarray
+    rms_before: np.ndarray
+    rms_after: np.ndarray
+    residuals: np.ndarray
+    residuals_before: np.ndarray
+    outliers: np.ndarray
+    reachable: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    identifiability: Identifiability
+
+
+def _robust_weights(loss, z):
+    a = np.abs(z)
+    if loss == "huber":
+        return np.where(a <= _HUBER_C, 1.0, _HUBER_C / np.maximum(a, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (z / _CAUCHY_C) ** 2)
+    return np.ones_like(z)
+
+
+@jax.jit
+def _step(jac, r, mu, free, null):
+    """Levenberg step ``(C, P)`` of ``min |J dz + r|^2 + mu |dz|^2`` over the free parameters.
+
+    ``jac (C, M, P)`` scaled, ``r (C, M)`` weighted; ``null (C, P, P)`` projects out directions
+    the data do not determine. Returns the step and the cost reduction the linear model predicts.
+    """
+    jf = jac * free[:, None, :]
+    h = jnp.einsum("cmp,cmq->cpq", jf, jf)
+    g = jnp.einsum("cmp,cm->cp", jf, r)
+    eye = jnp.eye(h.shape[-1])
+    fixed = (1.0 - free)[:, :, None] * eye
+    dz = -jnp.linalg.solve(h + mu[:, None, None] * eye + fixed, g[..., None])[..., 0]
+    dz = dz - jnp.einsum("cpq,cq->cp", null, dz)
+    jdz = jnp.einsum("cmp,cp->cm", jf, dz)
+    predicted = -(jnp.sum(jdz * r, -1) + 0.5 * jnp.sum(jdz * jdz, -1))
+    return dz, predicted
+
+
+def _validate(q, measured, measurement):
+    q = np.asarray(q, float)
+    measured = np.asarray(measured, float)
+    if q.ndim < 2 or q.shape[-1] != 3:
+        raise ValueError(f"q must have shape (..., N, 3), got {q.shape}")
+    tail = 1 if measurement == "pose" else 2
+    want = "(..., N, 6)" if measurement == "pose" else "(..., N, K, 3)"
+    if measured.ndim < tail + 1 or measured.shape[:q.ndim - 1] != q.shape[:-1] or (
+            measurement == "pose" and measured.shape[-1] != 6) or (measurement == "points" and measured.shape[-1] != 3):
+        raise ValueError(f"measured must have shape {want} matching q {q.shape}, got {measured.shape}")
+    bad = ~np.isfinite(q).all(-1) | ~np.isfinite(measured.reshape(q.shape[:-1] + (-1,))).all(-1)
+    if bad.any():
+        raise ValueError(f"measurement row(s) {_rows(bad)} (0-based, flattened) contain NaN or inf")
+    return q, measured
+
+
+def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
+              targets=None, free=None, sigma=None, loss: str = "linear", max_steps: int = 50) -> Calibration:
+    """Identify the geometry and measurement frames from readings at configurations ``q``.
+
+    Args:
+      q: ``(..., N, 3)`` encoder readings (m); leading axes are independent calibrations.
+      measured: ``(..., N, 6)`` pose readings of {P} in {W} (m, rad), or ``(..., N, K, 3)`` target
+        positions in {W} (m).
+      nominal: the starting geometry (one manipulator).
+      frames: starting frames; None estimates them from the data (:func:`estimate_frames`).
+      measurement: ``"pose"`` or ``"points"``.
+      targets: ``(K, 3)`` starting positions of the targets in {O'} (m), for points.
+      free: names of the parameters to identify (default: the identifiable subset).
+      sigma: measurement standard deviation: ``(position m, angle rad)`` for poses, metres for
+        points; without it the covariance is scaled by the residuals.
+      loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
+      max_steps: Levenberg iterations allowed per calibration (per reweighting).
+    """
+    _check_measurement(measurement)
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    targets = _check_targets(measurement, targets)
+    k = 0 if targets is None else len(targets)
+    q, measured = _validate(q, measured, measurement)
+    batch = q.shape[:-2]
+    n = q.shape[-2]
+    qf = q.reshape((-1, n, 3))
+    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1:])
+    c = qf.shape[0]
+    names = parameter_names(measurement, k)
+    length = length_scale(nominal)
+    scale = parameter_scale(names, length)
+    w = _row_weights(measurement, sigma, length, k)
+    m = len(w)
+
+    # Start: nominal geometry, frames given or estimated from the nominal model's poses.
+    sol0 = fds(jnp.asarray(qf), nominal)
+    if frames is None:
+        est = [estimate_frames(np.asarray(sol0.pose[i])[np.asarray(sol0.converged[i])],
+                               mf[i][np.asarray(sol0.converged[i])], measurement=measurement, targets=targets)
+               for i in range(c)]
+        base = np.stack([np.asarray(e.base) for e in est])
+        plat = np.stack([np.asarray(e.platform) for e in est])
+    else:
+        base = np.broadcast_to(np.asarray(frames.base, float), (c, 6))
+        plat = np.broadcast_to(np.asarray(frames.platform, float), (c, 6))
+    theta0 = np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)),
+                             None if targets is None else np.broadcast_to(targets, (c, k, 3))))
+    theta0 = np.broadcast_to(theta0, (c, len(names))).copy()
+
+    ev = lambda th: _evaluate(jnp.asarray(th), jnp.asarray(qf), jnp.asarray(mf), nominal, measurement, k)  # noqa: E731
+    r0, j0, ok0 = (np.asarray(a) for a in ev(theta0))
+    reachable = ok0
+    if reachable.sum(-1).min() * m < 1:
+        raise ValueError("no configuration can be assembled by the starting model")
+
+    # Free parameters and the directions the data do not determine.
+    jw0 = (j0 * w[:, None] * scale).reshape(c, n * m, -1)
+    ident = _analyse(jw0[0][np.repeat(reachable[0], m)], names, scale, length)
+    if free is None:
+        free_mask = np.array([nm in ident.identifiable for nm in names])
+    else:
+        free_mask = _free_mask(free, names)
+    counts = reachable.sum(-1) * m
+    if counts.min() < free_mask.sum() or counts.min() <= ident.rank:
+        what = (f"fewer than the {int(free_mask.sum())} free parameters" if counts.min() < free_mask.sum() else
+                f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
+        raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
+                         f"measurements) are {what}; measure more configurations")
+    null = np.zeros((c, len(names), len(names)))
+    sub = _analyse(jw0[0][np.repeat(reachable[0], m)], names, scale, length, free_mask)
+    if sub.rank < free_mask.sum():
+        mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
+        warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
+                      "they are not moved along the undetermined direction(s)", stacklevel=2)
+    for i in range(c):
+        si = _analyse(jw0[i][np.repeat(reachable[i], m)], names, scale, length, free_mask) if i else sub
+        v = np.zeros((len(names), len(si.null_vectors)))
+        v[free_mask] = np.linalg.qr(si.null_vectors.T)[0] if len(si.null_vectors) else v[free_mask]
+        null[i] = v @ v.T
+    free_f = np.broadcast_to(free_mask.astype(float), (c, len(names)))
+
+    rw = np.ones((c, n, m))  # robust weights
+    theta, r, jac = theta0, r0, j0
+    iterations = np.zeros(c, np.int32)
+    for rnd in range(1 if loss == "linear" else 8):
+        if rnd:
+            new = _robust_weights(loss, r * w / robust_scale[:, None, None])
+            if np.max(np.abs(new - rw)) < 1e-6:
+                break
+            rw = new
+        theta, r, jac, status, its = _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free_f, null, max_steps)
+        iterations = iterations + its
+        if rnd == 0:  # the scale of the normalised residuals: 1 with sigma, else robust (MAD)
+            robust_scale = np.ones(c) if sigma is not None else np.array(
+                [max(1.4826 * np.median(np.abs((r[i] * w)[reachable[i]])), 1e-300) for i in range(c)])
+
+    # Covariance of the free parameters, from the final (weighted) Jacobian.
+    jw = (jac * w[:, None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
+    rw_res = (r * w * np.sqrt(rw)).reshape(c, -1)
+    used = np.repeat(reachable, m, axis=-1).reshape(c, -1)
+    cov = np.zeros((c, len(names), len(names)))
+    for i in range(c):
+        ji = jw[i][used[i]][:, free_mask]
+        sv = np.linalg.svd(ji, compute_uv=False)
+        rank = int(np.sum(sv > RANK_RTOL * sv[0]))
+        s2 = 1.0 if sigma is not None else float(np.sum(rw_res[i][used[i]] ** 2) / max(int(used[i].sum()) - rank, 1))
+        cz = np.zeros((len(names), len(names)))
+        cz[np.ix_(free_mask, free_mask)] = s2 * np.linalg.pinv(ji, rcond=RANK_RTOL) @ np.linalg.pinv(ji, rcond=RANK_RTOL).T
+        cov[i] = cz * np.outer(scale, scale)
+    outliers = np.any(np.abs(r * w / robust_scale[:, None, None]) > OUTLIER_SIGMAS, -1) & reachable
+
+    g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
+    shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
+    return Calibration(
+        names=names,
+        geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
+        frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
+        targets=None if tg is None else jnp.reshape(tg, batch + (k, 3)),
+        parameters=shape(theta, (len(names),)),
+        start=shape(theta0, (len(names),)),
+        covariance=shape(cov, (len(names), len(names))),
+        std=shape(np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0)), (len(names),)),
+        free=free_mask,
+        rms_before=shape(_rms(r0, reachable, measurement), (2,)),
+        rms_after=shape(_rms(r, reachable, measurement), (2,)),
+        residuals=shape(r, (n, m)),
+        residuals_before=shape(r0, (n, m)),
+        outliers=shape(outliers, (n,)),
+        reachable=shape(reachable, (n,)),
+        status=shape(status, ()),
+        iterations=shape(iterations, ()),
+        identifiability=ident,
+    )
+
+
+def _rms(r, reachable, measurement):
+    """``(C, 2)`` RMS of the position and angle residual components of the usable rows."""
+    out = np.full((r.shape[0], 2), np.nan)
+    for i in range(r.shape[0]):
+        ri = r[i][reachable[i]]
+        if measurement == "pose":
+            out[i] = [np.sqrt(np.mean(ri[:, :3] ** 2)), np.sqrt(np.mean(ri[:, 3:] ** 2))]
+        else:
+            out[i, 0] = np.sqrt(np.mean(ri ** 2))
+    return out
+
+
+def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps):
+    """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations."""
+    c, n, m = r.shape
+    sw = w * np.sqrt(rw)  # (C, N, m) row weights
+    use = reachable[..., None]
+
+    def weighted(r, jac):
+        rr = np.where(use, r * sw, 0.0).reshape(c, -1)
+        jj = np.where(use[..., None], jac * sw[..., None] * scale, 0.0).reshape(c, n * m, -1)
+        return rr, jj
+
+    rr, jj = weighted(r, jac)
+    cost = 0.5 * np.sum(rr * rr, -1)
+    mu = 1e-3 * np.max(np.sum(jj * jj, 1), -1)
+    nu = np.full(c, 2.0)
+    done = np.zeros(c, bool)
+    status = np.full(c, Status.MAX_STEPS, np.int32)
+    its = np.zeros(c, np.int32)
+    for _ in range(max_steps):
+        if done.all():
+            break
+        dz, pred = (np.asarray(a) for a in _step(jnp.asarray(jj), jnp.asarray(rr), jnp.asarray(mu),
+                                                 jnp.asarray(free), jnp.asarray(null)))
+        trial = theta + np.where(done[:, None], 0.0, dz * scale)
+        r_t, j_t, ok_t = (np.asarray(a) for a in ev(trial))
+        rr_t, jj_t = weighted(r_t, j_t)
+        cost_t = 0.5 * np.sum(rr_t * rr_t, -1)
+        reach_ok = np.all(ok_t | ~reachable, -1) & np.isfinite(cost_t)
+        rho = (cost - cost_t) / np.where(pred > 0, pred, np.inf)
+        accept = ~done & reach_ok & (cost_t <= cost) & (rho > 1e-4)
+        its += ~done
+        # Converged: the residual is orthogonal to the Jacobian's columns (MINPACK's gtol, for a
+        # well-modelled step), or a step changed the parameters or the cost only at rounding level.
+        small = np.max(np.abs(dz), -1) <= 1e-12 * (1.0 + np.max(np.abs(theta / scale), -1))
+        good = accept & (rho > 0.25)
+        tiny_gain = (cost - cost_t) <= 1e-15 * cost
+        col = np.sqrt(np.sum(jj_t * jj_t, 1)) * np.sqrt(2 * cost_t)[:, None]
+        cosine = np.max(np.abs(np.einsum("cmp,cm->cp", jj_t, rr_t)) * free / np.where(col > 0, col, np.inf), -1)
+        conv = ~done & ((accept & (small | tiny_gain)) | (good & (cosine <= 1e-10))
+                        | (~accept & reach_ok & (small | (pred <= 1e-16 * cost))))
+        theta = np.where(accept[:, None], trial, theta)
+        r = np.where(accept[:, None, None], r_t, r)
+        jac = np.where(accept[:, None, None, None], j_t, jac)
+        rr = np.where(accept[:, None], rr_t, rr)
+        jj = np.where(accept[:, None, None], jj_t, jj)
+        cost = np.where(accept, cost_t, cost)
+        factor = np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3)
+        mu = np.where(accept, mu * factor, mu * nu)
+        nu = np.where(accept, 2.0, nu * 2)
+        status = np.where(conv, Status.CONVERGED, status)
+        done |= conv
+        bad = ~done & ~np.isfinite(cost)
+        status = np.where(bad, Status.NONFINITE, status)
+        done |= bad
+    return theta, r, jac, status.astype(np.int32), its

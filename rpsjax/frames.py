@@ -1,0 +1,132 @@
+"""The external measurement frames (the paper's Table 1, X_B ... phi_P) and what an instrument reports.
+
+An instrument (laser tracker, CMM, camera) has its own frame {W}. ``base`` is the pose of the
+base frame {O} in {W}; ``platform`` is the pose of the measured frame {P} in the platform frame
+{O'}. Both are ``(x, y, z, psi, theta, phi)`` with ``T = Ry(theta) Rx(psi) Rz(phi)``, as the
+manipulator's pose, metres and radians. A 6-DOF instrument reports
+``T_W = T(base) T(pose) T(platform)``; a point instrument reports reflector ``k`` (at ``t_k``
+in {O'}) at ``T(base) (p + T t_k)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .geometry import read_json_object
+
+#: The six pose coordinates, in order.
+POSE_NAMES = ("x", "y", "z", "psi", "theta", "phi")
+
+#: The 12 frame parameters: the base frame's 6, then the measured platform frame's 6.
+FRAME_NAMES = tuple(f"base_{c}" for c in POSE_NAMES) + tuple(f"platform_{c}" for c in POSE_NAMES)
+
+
+def pose_matrix(pose):
+    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of poses ``(..., 6)``."""
+    pose = jnp.asarray(pose)
+    cps, sps = jnp.cos(pose[..., 3]), jnp.sin(pose[..., 3])
+    cth, sth = jnp.cos(pose[..., 4]), jnp.sin(pose[..., 4])
+    cph, sph = jnp.cos(pose[..., 5]), jnp.sin(pose[..., 5])
+    rows = (
+        (cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
+        (cps * sph, cps * cph, -sps),
+        (-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth),
+    )
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2), pose[..., :3]
+
+
+def matrix_pose(rot, t):
+    """Poses ``(..., 6)`` from rotations ``(..., 3, 3)`` and translations ``(..., 3)``.
+
+    Inverts ``T = Ry(theta) Rx(psi) Rz(phi)`` with ``psi`` in ``[-pi/2, pi/2]``.
+    """
+    psi = jnp.arctan2(-rot[..., 1, 2], jnp.hypot(rot[..., 0, 2], rot[..., 2, 2]))
+    theta = jnp.arctan2(rot[..., 0, 2], rot[..., 2, 2])
+    phi = jnp.arctan2(rot[..., 1, 0], rot[..., 1, 1])
+    return jnp.concatenate([t, jnp.stack([psi, theta, phi], -1)], -1)
+
+
+def compose(a, b):
+    """The pose of ``T(a) T(b)``, ``(..., 6)``."""
+    ra, ta = pose_matrix(a)
+    rb, tb = pose_matrix(b)
+    return matrix_pose(ra @ rb, ta + jnp.einsum("...ij,...j->...i", ra, tb))
+
+
+def angle_difference(a, b):
+    """``a - b`` wrapped to ``(-pi, pi]``."""
+    d = a - b
+    return jnp.arctan2(jnp.sin(d), jnp.cos(d))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Frames:
+    """The two measurement frames, each ``(..., 6)`` as ``(x, y, z, psi, theta, phi)`` (m, rad).
+
+    Attributes:
+      base: pose of the base frame {O} in the instrument frame {W}.
+      platform: pose of the measured frame {P} in the platform frame {O'}.
+    """
+
+    base: Any
+    platform: Any
+
+    @classmethod
+    def identity(cls) -> "Frames":
+        """The instrument at {O} measuring {O'} itself."""
+        return cls(jnp.zeros(6), jnp.zeros(6))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Frames":
+        """From ``{"base": [6 numbers], "platform": [6 numbers]}`` (a missing key is the identity)."""
+        unknown = sorted(set(data) - {"base", "platform"})
+        if unknown:
+            raise ValueError(f"unknown frames key(s) {unknown}; expected 'base' and 'platform'")
+        out = {}
+        for key in ("base", "platform"):
+            value = data.get(key, [0.0] * 6)
+            if (not isinstance(value, list) or len(value) != 6
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+                raise ValueError(f"frames {key!r} must be 6 finite numbers (x, y, z in m, psi, theta, phi in rad), "
+                                 f"got {value!r}")
+            out[key] = jnp.asarray(value, float)
+        return cls(**out)
+
+    @classmethod
+    def from_json(cls, path) -> "Frames":
+        """Read ``{"base": [...], "platform": [...]}`` from a JSON file (m, rad)."""
+        return read_json_object(path, cls.from_dict, "a JSON object with keys 'base' and 'platform'")
+
+    def to_dict(self) -> dict:
+        return {"base": np.asarray(self.base).tolist(), "platform": np.asarray(self.platform).tolist()}
+
+    def to_json(self, path) -> None:
+        """Write the frames to a JSON file (m, rad)."""
+        from .files import write_text
+
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @property
+    def batch_shape(self) -> tuple:
+        return jnp.broadcast_shapes(jnp.shape(self.base)[:-1], jnp.shape(self.platform)[:-1])
+
+
+def measure(pose, frames: Frames):
+    """The pose of {P} in {W} the instrument reports, ``T(base) T(pose) T(platform)``: ``(..., 6)``."""
+    return compose(compose(frames.base, pose), frames.platform)
+
+
+def measure_points(pose, frames: Frames, targets):
+    """Positions in {W} of targets ``(K, 3)`` fixed in {O'}: ``(..., K, 3)``, ``T(base) (p + T t_k)``."""
+    rb, tb = pose_matrix(frames.base)
+    r, p = pose_matrix(pose)
+    local = p[..., None, :] + jnp.einsum("...ij,...kj->...ki", r, jnp.asarray(targets))
+    return tb[..., None, :] + jnp.einsum("...ij,...kj->...ki", rb, local)

@@ -1,0 +1,231 @@
+"""Calibration against independent references: simulated measurements of known manipulators,
+a finite-difference identification Jacobian, and the chi-square law of the noise."""
+
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import rpsjax
+from rpsjax import calibration as cal
+from rpsjax import testing
+from rpsjax.frames import FRAME_NAMES, Frames, measure, measure_points
+
+N = 30  # configurations per calibration: one compiled shape for most tests
+NOMINAL = rpsjax.Geometry.nominal()
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rng = np.random.default_rng(7)
+    true = testing.random_errors(rng)
+    frames = testing.random_frames(rng)
+    q = testing.random_q(rng, N)
+    q_check = testing.random_q(rng, 20)
+    return true, frames, q, q_check
+
+
+def _predicted(q, geometry, frames, measurement, targets=None):
+    pose = rpsjax.fds(q, geometry).pose
+    return np.asarray(measure(pose, frames) if measurement == "pose" else measure_points(pose, frames, targets))
+
+
+@pytest.mark.parametrize("measurement", ["pose", "points"])
+def test_noise_free_calibration_predicts_other_configurations(setup, measurement):
+    true, frames, q, q_check = setup
+    targets = testing.TARGETS if measurement == "points" else None
+    measured, ok = testing.simulate(q, true, frames, measurement=measurement, targets=targets)
+    assert ok.all()
+    # The instrument's frames are unknown (estimated from the data); targets known to 3 mm.
+    guess = None if targets is None else targets + 3e-3
+    res = cal.calibrate(q, measured, NOMINAL, measurement=measurement, targets=guess)
+    assert int(res.status) == 0
+    truth = _predicted(q_check, true, frames, measurement, targets)
+    model = _predicted(q_check, res.geometry, res.frames, measurement, res.targets)
+    before = _predicted(q_check, NOMINAL, Frames(res.start[22:28], res.start[28:34]), measurement, guess)
+    err = np.abs(model - truth)
+    if measurement == "pose":
+        assert err[:, :3].max() <= 1e-9 and err[:, 3:].max() <= 1e-9
+    else:
+        assert err.max() <= 1e-9
+    assert np.abs(before - truth)[..., :3].max() > 1e-4  # the start was really off
+    assert res.rms_after[0] <= 1e-12 < res.rms_before[0]
+
+
+def _fd_jacobian(q, geometry, frames, h=1e-6):
+    """Central differences of the 6N pose readings w.r.t. the 34 parameters, angles scaled by 1 m."""
+    theta0 = np.asarray(cal.pack(geometry, frames))
+
+    def f(theta):
+        g = rpsjax.with_parameters(geometry, jnp.asarray(theta[:22]))
+        return _predicted(q, g, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])), "pose").reshape(-1)
+
+    cols = []
+    for k in range(len(theta0)):
+        e = np.zeros_like(theta0)
+        e[k] = h
+        d = f(theta0 + e) - f(theta0 - e)
+        d = np.concatenate([d.reshape(-1, 6)[:, :3], np.arctan2(np.sin(d.reshape(-1, 6)[:, 3:]), np.cos(d.reshape(-1, 6)[:, 3:]))], -1)
+        cols.append(d.reshape(-1) / (2 * h))
+    return np.stack(cols, -1)  # rows: metres and radians; columns per m or per rad (L = 1 m)
+
+
+def test_rank_and_null_space_agree_with_a_finite_difference_jacobian(setup):
+    _, frames, q, _ = setup
+    ident = cal.identifiability(q, NOMINAL, frames)
+    assert ident.names == rpsjax.PARAMETER_NAMES + FRAME_NAMES and ident.length == 1.0
+    s_fd = np.linalg.svd(_fd_jacobian(q, NOMINAL, frames), compute_uv=False)
+    rank_fd = int(np.sum(s_fd > 1e-6 * s_fd[0]))  # FD noise ~1e-9 relative; the smallest real one ~1e-4
+    assert ident.rank == rank_fd
+    np.testing.assert_allclose(ident.singular_values[:rank_fd], s_fd[:rank_fd], rtol=1e-5)
+    assert len(ident.identifiable) == ident.rank and len(ident.null_vectors) == 34 - ident.rank
+
+
+def _base_shift(frames, direction):
+    """The null direction of relocating {O} in its own plane (along x, or along y with the turn that keeps
+    B_1 on its x axis), written out from the geometry: r_b, beta, kappa of each branch and the base frame."""
+    g = NOMINAL
+    beta, r_b = np.asarray(g.beta), np.asarray(g.r_b)
+    d = np.array([1.0, 0.0]) if direction == "x" else np.array([0.0, 1.0])
+    turn = 0.0 if direction == "x" else -1.0 / r_b[0]  # rotation of the new frame about z, per unit shift
+    v = dict.fromkeys(rpsjax.PARAMETER_NAMES + FRAME_NAMES, 0.0)
+    for i in range(3):
+        radial, tangent = np.array([np.cos(beta[i]), np.sin(beta[i])]), np.array([-np.sin(beta[i]), np.cos(beta[i])])
+        v[f"r_b_{i + 1}"] = -radial @ d
+        dbeta = -tangent @ d / r_b[i] - turn
+        if i:
+            v[f"beta_{i + 1}"] = dbeta
+        v[f"kappa_{i + 1}"] = -turn - dbeta  # the revolute axes keep their direction in space
+    rb, _ = (np.asarray(a) for a in rpsjax.frames.pose_matrix(frames.base))
+    shift = rb @ np.array([d[0], d[1], 0.0])
+    for c, x in zip("xyz", shift):
+        v[f"base_{c}"] = x
+    # The base frame turns by `turn` about its own z: d(psi, theta, phi) of Rb Rz(turn) at turn = 0.
+    eps = 1e-7
+    rot = np.asarray(rpsjax.frames.matrix_pose(jnp.asarray(rb @ np.array([[np.cos(eps * turn), -np.sin(eps * turn), 0],
+                                                                            [np.sin(eps * turn), np.cos(eps * turn), 0], [0, 0, 1]])),
+                                               jnp.zeros(3)))[3:]
+    for c, x in zip(("psi", "theta", "phi"), (rot - np.asarray(frames.base)[3:]) / eps):
+        v[f"base_{c}"] = x
+    return np.array([v[n] for n in rpsjax.PARAMETER_NAMES + FRAME_NAMES])
+
+
+@pytest.mark.parametrize("direction", ["x", "y"])
+def test_relocating_the_base_frame_is_a_found_null_direction(setup, direction):
+    _, frames, q, _ = setup
+    ident = cal.identifiability(q, NOMINAL, frames)
+    v = _base_shift(frames, direction) / ident.scale  # into scaled units
+    basis = np.linalg.qr(ident.null_vectors.T)[0]
+    resid = v - basis @ (basis.T @ v)
+    assert np.linalg.norm(resid) <= 1e-6 * np.linalg.norm(v)
+    # and it really does not change the readings (independent of the analysis)
+    theta = np.asarray(cal.pack(NOMINAL, frames))
+    step = 1e-6 * _base_shift(frames, direction)
+    g = rpsjax.with_parameters(NOMINAL, jnp.asarray(theta[:22] + step[:22]))
+    moved = _predicted(q, g, Frames(jnp.asarray(theta[22:28] + step[22:28]), jnp.asarray(theta[28:34] + step[28:34])), "pose")
+    assert np.abs(moved - _predicted(q, NOMINAL, frames, "pose")).max() <= 1e-11
+
+
+C = 128  # simulated calibrations in one batch
+
+
+@pytest.fixture(scope="module")
+def noisy(setup):
+    """C noisy calibrations of one manipulator at the same configurations, and the noise-free one."""
+    true, frames, q, _ = setup
+    rng = np.random.default_rng(11)
+    # Tiny noise: the weakest combinations (singular values ~1e-3 of the largest) are nonlinear
+    # enough that at 1e-6 m the sampled errors are several times the first-order ones.
+    sigma = (1e-8, 5e-8)
+    clean, _ = testing.simulate(q, true, frames)
+    noisy = clean[None] + rng.normal(size=(C,) + clean.shape) * np.repeat(sigma, 3)
+    qs = np.broadcast_to(q, (C,) + q.shape)
+    return cal.calibrate(qs, noisy, NOMINAL, frames, sigma=sigma), cal.calibrate(q, clean, NOMINAL, frames, sigma=sigma), noisy
+
+
+def test_noise_errors_follow_the_reported_covariance(noisy):
+    res, ref, _ = noisy
+    assert np.all(res.status == 0)
+    free = res.free
+    k = int(free.sum())
+    err = res.parameters[:, free] - ref.parameters[free]
+    chi2 = np.array([e @ np.linalg.solve(cv[np.ix_(free, free)], e) for e, cv in zip(err, res.covariance)])
+    # mean of C chi-square(k) values: k +- 4 sqrt(2k / C)
+    assert abs(chi2.mean() - k) <= 4 * np.sqrt(2 * k / C)
+    assert stats.kstest(chi2, stats.chi2(k).cdf).pvalue > 1e-3
+    # per parameter: the sampled std within the chi band of C samples (4 sigma: sd of s/sigma ~ 1/sqrt(2C))
+    ratio = err.std(0) / np.sqrt(np.diagonal(ref.covariance)[free])
+    assert np.all(np.abs(ratio - 1) <= 4 / np.sqrt(2 * C))
+
+
+def test_batch_equals_each_calibration_alone(noisy, setup):
+    res, _, readings = noisy
+    _, frames, q, _ = setup
+    for i in (0, C - 1):
+        one = cal.calibrate(q, readings[i], NOMINAL, frames, sigma=(1e-8, 5e-8))
+        # Alone and in the batch the LM takes different rounding paths; the FDS's own rounding
+        # (residuals ~1e-15 m) leaves the weakest combinations flat to ~1e-9: compare against
+        # the statistical uncertainty, and the readings the two models predict.
+        free = res.free
+        diff = np.abs(one.parameters - res.parameters[i])[free] / res.std[i][free]
+        assert diff.max() <= 1e-3
+        np.testing.assert_allclose(one.covariance, res.covariance[i], rtol=1e-4, atol=0)
+        np.testing.assert_allclose(one.residuals, res.residuals[i], rtol=0, atol=1e-12)
+
+
+def test_bad_data(setup):
+    true, frames, q, _ = setup
+    measured, _ = testing.simulate(q, true, frames)
+    bad = measured.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"row\(s\) 3 .*NaN"):
+        cal.calibrate(q, bad, NOMINAL)
+    free = cal.identifiability(q, NOMINAL, frames).identifiable
+    with pytest.raises(ValueError, match=r"24 measured values \(from 4 usable measurements\) are fewer than the 30 free"):
+        cal.calibrate(q[:4], measured[:4], NOMINAL, frames, free=free)
+    with pytest.raises(ValueError, match="24 measured values .* no more than the 24 parameters they determine"):
+        cal.calibrate(q[:4], measured[:4], NOMINAL, frames)
+    with pytest.raises(ValueError, match="shape"):
+        cal.calibrate(q, measured[:, :5], NOMINAL)
+
+
+def test_unidentifiable_free_parameters_warn_and_do_not_move(setup):
+    true, frames, q, q_check = setup
+    measured, _ = testing.simulate(q, true, frames)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = cal.calibrate(q, measured, NOMINAL, frames, free=cal.parameter_names())
+    text = " ".join(str(w.message) for w in caught)
+    assert "alpha_2" in text and "beta_3" in text and "not identifiable" in text
+    ident = cal.identifiability(q, NOMINAL, frames)
+    basis = np.linalg.qr(ident.null_vectors.T)[0]
+    moved = (res.parameters - res.start) / ident.scale
+    assert np.linalg.norm(basis.T @ moved) <= 1e-9 * np.linalg.norm(moved)
+    model = _predicted(q_check, res.geometry, res.frames, "pose")
+    assert np.abs(model - _predicted(q_check, true, frames, "pose")).max() <= 1e-9
+
+
+def test_an_unreachable_configuration_is_flagged_and_the_rest_used(setup):
+    true, frames, q, q_check = setup
+    measured, _ = testing.simulate(q, true, frames)
+    q = q.copy()
+    q[5] = [0.2, 0.2, 4.0]  # no assembly
+    res = cal.calibrate(q, measured, NOMINAL, frames)
+    assert not res.reachable[5] and res.reachable.sum() == N - 1 and int(res.status) == 0
+    model = _predicted(q_check, res.geometry, res.frames, "pose")
+    assert np.abs(model - _predicted(q_check, true, frames, "pose")).max() <= 1e-9
+
+
+def test_robust_loss_flags_an_outlier(setup):
+    true, frames, q, q_check = setup
+    rng = np.random.default_rng(3)
+    measured, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
+    measured[7, :3] += 5e-3  # a 5 mm blunder
+    plain = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4))
+    robust = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="huber")
+    assert robust.outliers[7] and robust.outliers.sum() <= 2
+    truth = _predicted(q_check, true, frames, "pose")
+    err = lambda r: np.abs(_predicted(q_check, r.geometry, r.frames, "pose") - truth)[:, :3].max()  # noqa: E731
+    assert err(robust) < 0.5 * err(plain)
