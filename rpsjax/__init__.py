@@ -9,6 +9,15 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .calibration import (  # noqa: E402
+    Calibration,
+    Identifiability,
+    calibrate,
+    estimate_frames,
+    identifiability,
+    parameter_names,
+)
+from .frames import FRAME_NAMES, Frames, measure, measure_points  # noqa: E402
 from .geometry import FIELDS, Geometry, case2_errors, paper_case2, with_errors  # noqa: E402
 from .kinematics import (  # noqa: E402
     joint_displacement,
@@ -34,6 +43,16 @@ from .tolerance import (  # noqa: E402
 )
 
 __all__ = [
+    "Calibration",
+    "FRAME_NAMES",
+    "Frames",
+    "Identifiability",
+    "calibrate",
+    "estimate_frames",
+    "identifiability",
+    "measure",
+    "measure_points",
+    "parameter_names",
     "FIELDS",
     "Geometry",
     "MESSAGES",

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .frames import FRAME_NAMES, POSE_NAMES, Frames, angle_difference, measure, measure_points, pose_matrix
+from .frames import FRAME_NAMES, Frames, angle_difference, measure, measure_points, pose_matrix
 from .geometry import Geometry
 from .lm import Status
 from .solve import fds
@@ -44,6 +44,7 @@ RANK_RTOL = 1e-8
 #: A measurement is flagged an outlier when a component exceeds this many standard deviations.
 OUTLIER_SIGMAS = 3.0
 _HUBER_C, _CAUCHY_C = 1.345, 2.385
+_PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
 _ANGLE_FIELDS = ("alpha", "beta", "zeta", "kappa", "gamma")
 
 
@@ -104,27 +105,30 @@ def _reading_residual(measurement, pose, base, platform, targets, measured):
     return (measure_points(pose, fr, targets) - measured).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("measurement", "targets"))
-def _evaluate(theta, q, measured, nominal, measurement, targets):
-    """Residuals ``(C, N, m)``, Jacobian ``(C, N, m, P)`` and reachability ``(C, N)``.
-
-    ``theta (C, P)``, ``q (C, N, 3)``; rows of unreachable configurations are zero.
+@functools.partial(jax.jit, static_argnames=("measurement", "targets", "jacobian"))
+def _evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
+    """Residuals ``(C, N, m)``, Jacobian ``(C, N, m, P)`` (None without ``jacobian``) and
+    reachability ``(C, N)`` for ``theta (C, P)``, ``q (C, N, 3)``; unreachable rows are zero.
     """
     g, fr, tg = unpack(theta, nominal, targets)
-    sens = sensitivity("fds", q, jax.tree_util.tree_map(lambda a: a[:, None, :], g), joints=False)
-    pose, ok = sens.solution.pose, sens.solution.converged
+    g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)
+    if jacobian:
+        sens = sensitivity("fds", q, g, joints=False)
+        sol = sens.solution
+    else:
+        sol = fds(q, g)
+    pose, ok = sol.pose, sol.converged
     tg = jnp.zeros(theta.shape[:1] + (0, 3), theta.dtype) if tg is None else tg
     fn = functools.partial(_reading_residual, measurement)
-    jac_fn = jax.jacfwd(fn, argnums=(0, 1, 2, 3))
     per_n = lambda f: jax.vmap(f, in_axes=(0, None, None, None, 0))  # noqa: E731  over N
     safe_pose = jnp.where(ok[..., None], pose, 0.0)
-    r = jax.vmap(per_n(fn))(safe_pose, fr.base, fr.platform, tg, measured)
-    jp, jb, jpl, jt = jax.vmap(per_n(jac_fn))(safe_pose, fr.base, fr.platform, tg, measured)
+    r = jnp.where(ok[..., None], jax.vmap(per_n(fn))(safe_pose, fr.base, fr.platform, tg, measured), 0.0)
+    if not jacobian:
+        return r, None, ok
+    jp, jb, jpl, jt = jax.vmap(per_n(jax.jacfwd(fn, argnums=(0, 1, 2, 3))))(safe_pose, fr.base, fr.platform, tg, measured)
     jgeom = jnp.einsum("cnmk,cnkp->cnmp", jp, jnp.where(ok[..., None, None], sens.pose, 0.0))
     jac = jnp.concatenate([jgeom, jb, jpl, jt.reshape(jt.shape[:3] + (-1,))], -1)
-    r = jnp.where(ok[..., None], r, 0.0)
-    jac = jnp.where(ok[..., None, None], jac, 0.0)
-    return r, jac, ok
+    return r, jnp.where(ok[..., None, None], jac, 0.0), ok
 
 
 def _row_weights(measurement, sigma, length, targets):
@@ -372,13 +376,16 @@ class Calibration(NamedTuple):
       covariance: ``(..., P, P)`` of the free identifiable parameters (zero rows for held ones),
         from ``sigma`` or, without it, from the residuals.
       std: ``(..., P)`` square root of its diagonal.
+      sigma: ``(..., 2)`` measurement standard deviations used (position m, angle rad; NaN for
+        points): ``sigma`` as given, or estimated from the residuals per kind of component
+        (their RMS corrected for the parameters fitted, or 1.4826 MAD with a robust loss).
       free: ``(P,)`` bool, the parameters identified; the rest were held at their start values.
       rms_before, rms_after: ``(..., 2)`` RMS residual of positions (m) and angles (rad, NaN for
         points) at the start and at the result.
       residuals: ``(..., N, m)`` prediction minus measurement per measurement (m, rad).
       residuals_before: the same at the start.
-      outliers: ``(..., N)`` measurements with a component above :data:`OUTLIER_SIGMAS` standard
-        deviations (``sigma``, or a robust scale of the residuals).
+      outliers: ``(..., N)`` measurements with a component above :data:`OUTLIER_SIGMAS` times its
+        standard deviation (``sigma`` below).
       reachable: ``(..., N)`` configurations the model could assemble (the others are not used).
       status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
       identifiability: at the measured configurations (of the first calibration).
@@ -392,6 +399,7 @@ class Calibration(NamedTuple):
     start: np.ndarray
     covariance: np.ndarray
     std: np.ndarray
+    sigma: np.ndarray
     free: np.ndarray
     rms_before: np.ndarray
     rms_after: np.ndarray
@@ -418,7 +426,7 @@ def _step(jac, r, mu, free, null):
     """Levenberg step ``(C, P)`` of ``min |J dz + r|^2 + mu |dz|^2`` over the free parameters.
 
     ``jac (C, M, P)`` scaled, ``r (C, M)`` weighted; ``null (C, P, P)`` projects out directions
-    the data do not determine. Returns the step and the cost reduction the linear model predicts.
+    the data do not determine.
     """
     jf = jac * free[:, None, :]
     h = jnp.einsum("cmp,cmq->cpq", jf, jf)
@@ -426,10 +434,7 @@ def _step(jac, r, mu, free, null):
     eye = jnp.eye(h.shape[-1])
     fixed = (1.0 - free)[:, :, None] * eye
     dz = -jnp.linalg.solve(h + mu[:, None, None] * eye + fixed, g[..., None])[..., 0]
-    dz = dz - jnp.einsum("cpq,cq->cp", null, dz)
-    jdz = jnp.einsum("cmp,cp->cm", jf, dz)
-    predicted = -(jnp.sum(jdz * r, -1) + 0.5 * jnp.sum(jdz * jdz, -1))
-    return dz, predicted
+    return dz - jnp.einsum("cpq,cq->cp", null, dz)
 
 
 def _validate(q, measured, measurement):
@@ -462,7 +467,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
       targets: ``(K, 3)`` starting positions of the targets in {O'} (m), for points.
       free: names of the parameters to identify (default: the identifiable subset).
       sigma: measurement standard deviation: ``(position m, angle rad)`` for poses, metres for
-        points; without it the covariance is scaled by the residuals.
+        points; without it, it is estimated from the residuals (the fit is then repeated with it).
       loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
       max_steps: Levenberg iterations allowed per calibration (per reweighting).
     """
@@ -498,7 +503,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
                              None if targets is None else np.broadcast_to(targets, (c, k, 3))))
     theta0 = np.broadcast_to(theta0, (c, len(names))).copy()
 
-    ev = lambda th: _evaluate(jnp.asarray(th), jnp.asarray(qf), jnp.asarray(mf), nominal, measurement, k)  # noqa: E731
+    ev = lambda th, jacobian=True: _evaluate(jnp.asarray(th), jnp.asarray(qf), jnp.asarray(mf), nominal,  # noqa: E731
+                                             measurement, k, jacobian)
     r0, j0, ok0 = (np.asarray(a) for a in ev(theta0))
     reachable = ok0
     if reachable.sum(-1).min() * m < 1:
@@ -531,34 +537,35 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     free_f = np.broadcast_to(free_mask.astype(float), (c, len(names)))
 
     rw = np.ones((c, n, m))  # robust weights
+    wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
     theta, r, jac = theta0, r0, j0
     iterations = np.zeros(c, np.int32)
-    for rnd in range(1 if loss == "linear" else 8):
-        if rnd:
-            new = _robust_weights(loss, r * w / robust_scale[:, None, None])
+    rounds = (1 if loss == "linear" else 8) + (sigma is None)
+    for rnd in range(rounds):
+        if rnd and (sigma is not None or rnd > 1):
+            new = _robust_weights(loss, r * wc)
             if np.max(np.abs(new - rw)) < 1e-6:
                 break
             rw = new
-        theta, r, jac, status, its = _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free_f, null, max_steps)
+        theta, r, jac, status, its = _levenberg(ev, theta, r, jac, reachable, wc, scale, rw, free_f, null, max_steps)
         iterations = iterations + its
-        if rnd == 0:  # the scale of the normalised residuals: 1 with sigma, else robust (MAD)
-            robust_scale = np.ones(c) if sigma is not None else np.array(
-                [max(1.4826 * np.median(np.abs((r[i] * w)[reachable[i]])), 1e-300) for i in range(c)])
+        if rnd == 0 and sigma is None:  # estimate sigma per kind of component, then refit with it
+            wc = 1.0 / _estimate_sigma(r, reachable, measurement, loss, free_mask.sum())
+    sigma_used = 1.0 / wc[:, 0, [0, -1]]
+    if measurement == "points":
+        sigma_used[:, 1] = np.nan
 
     # Covariance of the free parameters, from the final (weighted) Jacobian.
-    jw = (jac * w[:, None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
-    rw_res = (r * w * np.sqrt(rw)).reshape(c, -1)
+    jw = (jac * wc[..., None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
     used = np.repeat(reachable, m, axis=-1).reshape(c, -1)
     cov = np.zeros((c, len(names), len(names)))
     for i in range(c):
         ji = jw[i][used[i]][:, free_mask]
-        sv = np.linalg.svd(ji, compute_uv=False)
-        rank = int(np.sum(sv > RANK_RTOL * sv[0]))
-        s2 = 1.0 if sigma is not None else float(np.sum(rw_res[i][used[i]] ** 2) / max(int(used[i].sum()) - rank, 1))
+        s2 = 1.0
         cz = np.zeros((len(names), len(names)))
         cz[np.ix_(free_mask, free_mask)] = s2 * np.linalg.pinv(ji, rcond=RANK_RTOL) @ np.linalg.pinv(ji, rcond=RANK_RTOL).T
         cov[i] = cz * np.outer(scale, scale)
-    outliers = np.any(np.abs(r * w / robust_scale[:, None, None]) > OUTLIER_SIGMAS, -1) & reachable
+    outliers = np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
 
     g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
     shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
@@ -572,6 +579,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         covariance=shape(cov, (len(names), len(names))),
         std=shape(np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0)), (len(names),)),
         free=free_mask,
+        sigma=shape(sigma_used, (2,)),
         rms_before=shape(_rms(r0, reachable, measurement), (2,)),
         rms_after=shape(_rms(r, reachable, measurement), (2,)),
         residuals=shape(r, (n, m)),
@@ -582,6 +590,21 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         iterations=shape(iterations, ()),
         identifiability=ident,
     )
+
+
+def _estimate_sigma(r, reachable, measurement, loss, fitted):
+    """``(C, 1, m)`` standard deviations per kind of component (positions, angles) from residuals."""
+    c, n, m = r.shape
+    groups = [slice(0, 3), slice(3, 6)] if measurement == "pose" else [slice(0, m)]
+    out = np.ones((c, 1, m))
+    for i in range(c):
+        ri = r[i][reachable[i]]
+        dof = max(1.0 - fitted / ri.size, 1e-3)  # share of the residual left after the fit
+        for g in groups:
+            x = ri[:, g]
+            est = 1.4826 * np.median(np.abs(x)) if loss != "linear" else np.sqrt(np.mean(x * x) / dof)
+            out[i, 0, g] = max(est, 1e-300)
+    return out
 
 
 def _rms(r, reachable, measurement):
@@ -599,17 +622,19 @@ def _rms(r, reachable, measurement):
 def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps):
     """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations."""
     c, n, m = r.shape
-    sw = w * np.sqrt(rw)  # (C, N, m) row weights
+    sw = w * np.sqrt(rw)  # (C, N, m) row weights; w (C, 1, m)
     use = reachable[..., None]
 
     def weighted(r, jac):
         rr = np.where(use, r * sw, 0.0).reshape(c, -1)
+        if jac is None:
+            return rr, None
         jj = np.where(use[..., None], jac * sw[..., None] * scale, 0.0).reshape(c, n * m, -1)
         return rr, jj
 
     rr, jj = weighted(r, jac)
     cost = 0.5 * np.sum(rr * rr, -1)
-    mu = 1e-3 * np.max(np.sum(jj * jj, 1), -1)
+    mu = 1e-9 * np.max(np.sum(jj * jj, 1), -1)
     nu = np.full(c, 2.0)
     done = np.zeros(c, bool)
     status = np.full(c, Status.MAX_STEPS, np.int32)
@@ -617,8 +642,19 @@ def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps
     for _ in range(max_steps):
         if done.all():
             break
-        dz, pred = (np.asarray(a) for a in _step(jnp.asarray(jj), jnp.asarray(rr), jnp.asarray(mu),
-                                                 jnp.asarray(free), jnp.asarray(null)))
+        # Levenberg step with geodesic acceleration (Transtrum & Sethna 2012): the second
+        # directional derivative along the step bends it along the curved valleys that weakly
+        # identifiable combinations make; kept when it is small against the step.
+        step = lambda rhs: np.asarray(_step(jnp.asarray(jj), jnp.asarray(rhs), jnp.asarray(mu),  # noqa: E731
+                                            jnp.asarray(free), jnp.asarray(null)))
+        v = step(rr)
+        r_h, _, ok_h = (np.asarray(a) if a is not None else None for a in ev(theta + _PROBE * v * scale, False))
+        jv = np.einsum("cmp,cp->cm", jj, v)
+        rvv = (2 / _PROBE) * ((weighted(r_h, None)[0] - rr) / _PROBE - jv)
+        a = step(rvv)
+        bend = np.all(ok_h | ~reachable, -1) & (2 * np.linalg.norm(a, axis=-1) <= 0.75 * np.linalg.norm(v, axis=-1))
+        dz = np.where(bend[:, None], v + 0.5 * a, v)
+        pred = -(np.sum(jv * rr, -1) + 0.5 * np.sum(jv * jv, -1))  # the linear model's, for the velocity (>= 0)
         trial = theta + np.where(done[:, None], 0.0, dz * scale)
         r_t, j_t, ok_t = (np.asarray(a) for a in ev(trial))
         rr_t, jj_t = weighted(r_t, j_t)
@@ -642,7 +678,7 @@ def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps
         rr = np.where(accept[:, None], rr_t, rr)
         jj = np.where(accept[:, None, None], jj_t, jj)
         cost = np.where(accept, cost_t, cost)
-        factor = np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3)
+        factor = np.where(rho > 0.25, 1 / 3, np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3))
         mu = np.where(accept, mu * factor, mu * nu)
         nu = np.where(accept, 2.0, nu * 2)
         status = np.where(conv, Status.CONVERGED, status)
@@ -651,3 +687,78 @@ def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps
         status = np.where(bad, Status.NONFINITE, status)
         done |= bad
     return theta, r, jac, status.astype(np.int32), its
+
+
+# ---------------------------------------------------------------------------- reports
+
+
+def identifiability_report(ident: Identifiability) -> dict:
+    """JSON-ready summary of an :class:`Identifiability`."""
+    return {
+        "parameters": list(ident.names),
+        "rank": ident.rank,
+        "rank_threshold_relative": ident.threshold,
+        "length_scale_m_per_rad": ident.length,
+        "column_scaling": "lengths in m; angles times length_scale_m_per_rad (rows: angles times it too)",
+        "singular_values": ident.singular_values.tolist(),
+        "identifiable": list(ident.identifiable),
+        "not_identifiable_combinations": [[{"parameter": n, "coefficient": c} for n, c in d] for d in ident.null_directions],
+        "indices": ident.indices,
+    }
+
+
+def report(result: Calibration, index: int | None = None) -> dict:
+    """JSON-ready summary of one calibration (``index`` into a batch; None for an unbatched one)."""
+    pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
+    theta, std, start = pick(result.parameters), pick(result.std), pick(result.start)
+    units = ["rad" if _is_angle(n) else "m" for n in result.names]
+    return {
+        "status": int(pick(result.status)),
+        "iterations": int(pick(result.iterations)),
+        "measurements": int(pick(result.reachable).size),
+        "usable_measurements": int(np.sum(pick(result.reachable))),
+        "outliers": np.flatnonzero(pick(result.outliers)).tolist(),
+        "rms_before": {"position_m": float(pick(result.rms_before)[0]), "angle_rad": _nan_none(pick(result.rms_before)[1])},
+        "rms_after": {"position_m": float(pick(result.rms_after)[0]), "angle_rad": _nan_none(pick(result.rms_after)[1])},
+        "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
+                        "std": float(sd) if f else None, "free": bool(f)}
+                       for n, u, v, s0, sd, f in zip(result.names, units, theta, start, std, result.free)],
+        "identifiability": identifiability_report(result.identifiability),
+    }
+
+
+def _nan_none(x):
+    return None if not np.isfinite(x) else float(x)
+
+
+def report_markdown(rep: dict) -> str:
+    """``report.md`` from :func:`report`'s dictionary."""
+    ident = rep["identifiability"]
+    lines = ["# rpsjax calibration report", ""]
+    lines += [f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
+              f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used"
+              + (f"; outliers (0-based rows): {rep['outliers']}" if rep["outliers"] else "") + ".", ""]
+    lines += ["| RMS residual | before | after |", "|---|---|---|",
+              f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |"]
+    if rep["rms_before"]["angle_rad"] is not None:
+        lines.append(f"| angle (mrad) | {rep['rms_before']['angle_rad'] * 1e3:.4g} | {rep['rms_after']['angle_rad'] * 1e3:.4g} |")
+    lines += ["", "## Parameters", "",
+              "Values in mm and mrad (absolute values for r_b, r_p, alpha, beta; errors for zeta, kappa, gamma, dq); "
+              "held parameters kept their starting values.", "",
+              "| parameter | value | start | change | std | |", "|---|---|---|---|---|---|"]
+    for p in rep["parameters"]:
+        f = 1e3
+        std = f"{p['std'] * f:.4g}" if p["std"] is not None else ""
+        lines.append(f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {std} | "
+                     f"{'identified' if p['free'] else 'held'} |")
+    lines += ["", "## Identifiability at the measured configurations", "",
+              f"Rank {ident['rank']} of {len(ident['parameters'])} (singular values above "
+              f"{ident['rank_threshold_relative']:g} of the largest; {ident['column_scaling']}, "
+              f"{ident['length_scale_m_per_rad']:g} m/rad). Observability: "
+              + ", ".join(f"{k} {v:.4g}" for k, v in ident["indices"].items()) + ".", ""]
+    if ident["not_identifiable_combinations"]:
+        lines += ["Combinations the measurements do not determine (scaled units, largest first):", ""]
+        for d in ident["not_identifiable_combinations"]:
+            lines.append("- " + " ".join(f"{c['coefficient']:+.3f} {c['parameter']}" for c in d[:8])
+                         + (" ..." if len(d) > 8 else ""))
+    return "\n".join(lines) + "\n"

@@ -120,6 +120,165 @@ def _cmd_solve(args) -> int:
     return 0
 
 
+def _header(path):
+    """The column names of a CSV file (a byte-order mark dropped)."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            first = f.readline()
+    except OSError as e:
+        raise InputError(f"{path}: cannot read: {e.strerror}") from None
+    return [h.strip() for h in first.strip().split(",")]
+
+
+def _targets(text):
+    """Targets in {O'}: a CSV with x,y,z or inline ``x,y,z;x,y,z;...`` (m)."""
+    if text is None:
+        return None
+    if os.path.exists(text):
+        return read_columns(text, ("x", "y", "z"))
+    try:
+        t = np.array([[float(v) for v in part.split(",")] for part in text.split(";")])
+    except ValueError:
+        raise InputError(f"--targets must be a CSV file with x,y,z or x,y,z;x,y,z;... (m), got {text!r}") from None
+    if t.ndim != 2 or t.shape[1] != 3:
+        raise InputError(f"--targets must be x,y,z triples separated by ';', got {text!r}")
+    return t
+
+
+def _sigma(text, measurement):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--sigma must be numbers, got {text!r}") from None
+    want = 2 if measurement == "pose" else 1
+    if len(vals) != want or not all(v > 0 and math.isfinite(v) for v in vals):
+        raise InputError("--sigma must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}")
+    return tuple(vals) if want == 2 else vals[0]
+
+
+def _measurements(path, measurement, degrees):
+    """``q (N, 3)`` and readings ``(N, 6)`` or ``(N, K, 3)`` from a measurement CSV."""
+    if measurement == "pose":
+        data = read_columns(path, ("q1", "q2", "q3", "x", "y", "z", "psi", "theta", "phi"))
+        if degrees:
+            data[:, 6:] = np.deg2rad(data[:, 6:])
+        return data[:, :3], data[:, 3:]
+    header = _header(path)
+    k = 0
+    while f"t{k + 1}_x" in header:
+        k += 1
+    if k == 0:
+        raise InputError(f"{path}: line 1: point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); header is {','.join(header)}")
+    cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
+    data = read_columns(path, cols)
+    return data[:, :3], data[:, 3:].reshape(len(data), k, 3)
+
+
+def _load_frames(path):
+    from .frames import Frames
+
+    if path is None:
+        return None
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        return Frames.from_json(path)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
+def _cmd_calibrate(args) -> int:
+    import json
+
+    from . import calibration, plots
+
+    nominal = load_geometry(args.geometry)
+    frames = _load_frames(args.frames)
+    q, measured = _measurements(args.measurements, args.measurement, args.degrees)
+    targets = _targets(args.targets)
+    if args.measurement == "points" and targets is not None and len(targets) != measured.shape[1]:
+        raise InputError(f"--targets has {len(targets)} targets but {args.measurements} has {measured.shape[1]}")
+    free = None if args.free is None else [f.strip() for f in args.free.split(",")]
+    try:
+        res = calibration.calibrate(q, measured, nominal, frames, measurement=args.measurement, targets=targets,
+                                    free=free, sigma=_sigma(args.sigma, args.measurement), loss=args.loss,
+                                    max_steps=args.max_steps)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    rep = calibration.report(res)
+    identified = {"geometry": res.geometry.to_dict(),
+                  "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()}}
+    if res.targets is not None:
+        identified["targets"] = np.asarray(res.targets).tolist()
+    identified["calibration"] = {k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after")}
+    write_text(args.output, json.dumps(identified, indent=1) + "\n")
+    if args.report:
+        os.makedirs(args.report, exist_ok=True)
+        write_text(os.path.join(args.report, "report.json"), json.dumps(rep, indent=1) + "\n")
+        write_text(os.path.join(args.report, "report.md"), calibration.report_markdown(rep))
+        write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res))
+        plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
+        plots.singular_values(res.identifiability, os.path.join(args.report, "singular_values.png"))
+    before, after = rep["rms_before"], rep["rms_after"]
+    angle = (f", angle {before['angle_rad'] * 1e3:.4g} -> {after['angle_rad'] * 1e3:.4g} mrad"
+             if before["angle_rad"] is not None else "")
+    print(f"rpsjax calibrate: {'converged' if rep['status'] == 0 else 'NOT converged'} in {rep['iterations']} iterations; "
+          f"RMS position {before['position_m'] * 1e3:.4g} -> {after['position_m'] * 1e3:.4g} mm{angle}; "
+          f"{int(res.free.sum())} parameters identified (rank {res.identifiability.rank} of {len(res.names)}); "
+          f"wrote {args.output}" + (f" and {args.report}/" if args.report else ""), file=sys.stderr)
+    if rep["outliers"]:
+        print(f"rpsjax calibrate: outlier rows (0-based): {rep['outliers'][:10]}", file=sys.stderr)
+    if not res.reachable.all():
+        print(f"rpsjax calibrate: rows {np.flatnonzero(~res.reachable)[:10].tolist()} (0-based) could not be assembled "
+              "by the model and were not used", file=sys.stderr)
+    return 0 if rep["status"] == 0 else 1
+
+
+def calibration_residuals_csv(res) -> str:
+    """One row per measurement: reachability, outlier flag, residuals before and after (m, rad)."""
+    m = res.residuals.shape[-1]
+    names = (["x", "y", "z", "psi", "theta", "phi"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)])
+    unit = lambda n: "rad" if n in ("psi", "theta", "phi") else "m"  # noqa: E731
+    header = ["row", "reachable", "outlier"] + [f"before_{n}_{unit(n)}" for n in names] + [f"after_{n}_{unit(n)}" for n in names]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for i in range(len(res.residuals)):
+        w.writerow([i, int(res.reachable[i]), int(res.outliers[i])]
+                   + [repr(float(x)) for x in res.residuals_before[i]] + [repr(float(x)) for x in res.residuals[i]])
+    return buf.getvalue()
+
+
+def _cmd_identifiability(args) -> int:
+    import json
+
+    from . import calibration, plots
+
+    geometry = load_geometry(args.geometry)
+    frames = _load_frames(args.frames)
+    q = read_columns(args.q, ("q1", "q2", "q3"))
+    try:
+        ident = calibration.identifiability(q, geometry, frames, measurement=args.measurement, targets=_targets(args.targets))
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    rep = calibration.identifiability_report(ident)
+    if args.output:
+        write_text(args.output, json.dumps(rep, indent=1) + "\n")
+    if args.plot:
+        plots.singular_values(ident, args.plot)
+    idx = ", ".join(f"{k} {v:.4g}" for k, v in ident.indices.items())
+    print(f"rank {ident.rank} of {len(ident.names)} parameters from {len(q)} {args.measurement} measurements "
+          f"(singular values above {ident.threshold:g} of the largest; angles scaled by {ident.length:g} m/rad)")
+    print(f"observability of the identifiable subset: {idx}")
+    print("not identifiable (each: a combination the measurements cannot see, scaled units):")
+    for d in ident.null_directions:
+        print("  " + " ".join(f"{c:+.3f} {n}" for n, c in d[:8]) + (" ..." if len(d) > 8 else ""))
+    print("suggested identifiable subset: " + ",".join(ident.identifiable))
+    return 0
+
+
 def _cmd_study(args) -> int:
     from . import study
 
@@ -301,6 +460,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)")
     s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
     s.set_defaults(func=_cmd_montecarlo)
+    s = sub.add_parser("calibrate", help="identify the geometry and measurement frames from measurements",
+                       description="Identify a manipulator's errors and the instrument's frames from measured poses or target points.")
+    s.add_argument("--measurements", required=True, help="CSV: q1,q2,q3,x,y,z,psi,theta,phi (pose) or q1,q2,q3,t1_x,t1_y,t1_z,... (points); m, rad")
+    s.add_argument("--geometry", help="starting (nominal) geometry JSON; default: the paper's nominal manipulator (r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg)")
+    s.add_argument("--frames", help="starting frames JSON {\"base\": [6], \"platform\": [6]}; default: estimated from the data")
+    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures (default: pose)")
+    s.add_argument("--targets", help="points: starting target positions in {O'}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
+    s.add_argument("--sigma", help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals")
+    s.add_argument("--free", help="comma-separated parameters to identify (default: the identifiable subset)")
+    s.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss for outliers (default: linear)")
+    s.add_argument("--degrees", action="store_true", help="psi, theta, phi columns in degrees")
+    s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed")
+    s.add_argument("--output", required=True, help="identified JSON: geometry (usable as --geometry), frames (usable as --frames), fit summary")
+    s.add_argument("--report", help="folder for report.md, report.json, residuals.csv and figures")
+    s.set_defaults(func=_cmd_calibrate)
+    s = sub.add_parser("identifiability", help="rank, observability and unidentifiable combinations for planned configurations",
+                       description="Which calibration parameters a set of configurations can identify.")
+    s.add_argument("--q", required=True, help="CSV with q1,q2,q3 (m): the planned configurations")
+    s.add_argument("--geometry", help="geometry JSON; default: the paper's nominal manipulator")
+    s.add_argument("--frames", help="frames JSON; default: identity")
+    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures")
+    s.add_argument("--targets", help="points: target positions in {O'}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
+    s.add_argument("--output", help="JSON report")
+    s.add_argument("--plot", help="figure of the singular value spectrum (PNG)")
+    s.set_defaults(func=_cmd_identifiability)
     s = sub.add_parser("study", help="reproduce the paper's parametric study (figures, CSV, summary.md)")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
     s.add_argument("--quick", action="store_true", help="fewer samples and sweep points (for a smoke test)")

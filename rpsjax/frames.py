@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import write_text
 from .geometry import read_json_object
 
 #: The six pose coordinates, in order.
@@ -102,16 +103,18 @@ class Frames:
 
     @classmethod
     def from_json(cls, path) -> "Frames":
-        """Read ``{"base": [...], "platform": [...]}`` from a JSON file (m, rad)."""
-        return read_json_object(path, cls.from_dict, "a JSON object with keys 'base' and 'platform'")
+        """Read ``{"base": [...], "platform": [...]}`` from a JSON file (m, rad).
+
+        A file with a ``"frames"`` object (what ``rpsjax calibrate`` writes) is read from it.
+        """
+        parse = lambda d: cls.from_dict(d["frames"] if isinstance(d.get("frames"), dict) else d)  # noqa: E731
+        return read_json_object(path, parse, "a JSON object with keys 'base' and 'platform'")
 
     def to_dict(self) -> dict:
         return {"base": np.asarray(self.base).tolist(), "platform": np.asarray(self.platform).tolist()}
 
     def to_json(self, path) -> None:
         """Write the frames to a JSON file (m, rad)."""
-        from .files import write_text
-
         write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @property

@@ -76,8 +76,12 @@ class Geometry:
 
     @classmethod
     def from_json(cls, path) -> "Geometry":
-        """Read a JSON file holding the eight fields, SI units (metres, radians)."""
-        return read_json_object(path, cls.from_dict, f"a JSON object with keys from {list(FIELDS)}")
+        """Read a JSON file holding the eight fields, SI units (metres, radians).
+
+        A file with a ``"geometry"`` object (what ``rpsjax calibrate`` writes) is read from it.
+        """
+        parse = lambda d: cls.from_dict(d["geometry"] if isinstance(d.get("geometry"), dict) else d)  # noqa: E731
+        return read_json_object(path, parse, f"a JSON object with keys from {list(FIELDS)}")
 
     def to_dict(self) -> dict:
         """Field -> nested lists (JSON-ready)."""

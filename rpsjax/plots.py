@@ -246,3 +246,49 @@ def worst_case_ratio(rows, path) -> None:
         ax.grid(alpha=0.3, which="both")
     fig.suptitle("Worst case within the tolerance box: the first-order bound is exact to first order")
     save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------------- calibration
+
+
+def calibration_residuals(result, path, index=None) -> None:
+    """Residual per measurement before and after a calibration (position mm, angle mrad)."""
+    pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
+    before, after, ok = pick(result.residuals_before), pick(result.residuals), pick(result.reachable)
+    pose = before.shape[-1] == 6
+    n = np.arange(len(before))
+    panels = [("position", slice(0, 3) if pose else slice(None), 1e3, "mm")] + ([("angle", slice(3, 6), 1e3, "mrad")] if pose else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), constrained_layout=True, squeeze=False)
+    for ax, (what, sl, f, unit) in zip(axes[0], panels):
+        for data, label, style in ((before, "before", "o"), (after, "after", "s")):
+            norm = np.linalg.norm(data[:, sl].reshape(len(data), -1), axis=-1) * f
+            ax.semilogy(n[ok], np.maximum(norm[ok], 1e-12), style, ms=4, label=f"{label} (RMS {np.sqrt(np.mean(norm[ok] ** 2)):.3g} {unit})")
+        if (~ok).any():
+            ax.plot(n[~ok], np.full((~ok).sum(), ax.get_ylim()[0]), "x", color="C3", label="unreachable (not used)")
+        out = pick(result.outliers)
+        if out.any():
+            ax.plot(n[out], np.linalg.norm(after[out][:, sl].reshape(out.sum(), -1), axis=-1) * f, "o", mfc="none",
+                    ms=10, color="C3", label="outlier")
+        ax.set_xlabel("measurement (row, 0-based)")
+        ax.set_ylabel(f"|{what} residual| ({unit})")
+        ax.set_title(f"{what}: model minus measurement")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def singular_values(ident, path) -> None:
+    """Singular value spectrum of the scaled identification Jacobian, with the rank threshold."""
+    s = np.asarray(ident.singular_values)
+    fig, ax = plt.subplots(figsize=(7, 3.8), constrained_layout=True)
+    k = np.arange(1, len(s) + 1)
+    ax.semilogy(k[:ident.rank], s[:ident.rank], "o", label=f"identifiable ({ident.rank})")
+    ax.semilogy(k[ident.rank:], np.maximum(s[ident.rank:], 1e-17), "x", color="C3",
+                label=f"not identifiable ({len(s) - ident.rank}; zeros drawn at 1e-17)")
+    ax.axhline(ident.threshold * s[0], color="0.5", ls="--", lw=1, label=f"rank threshold {ident.threshold:g} x largest")
+    ax.set_xlabel("index")
+    ax.set_ylabel("singular value (scaled units)")
+    ax.set_title(f"identification Jacobian, angles scaled by {ident.length:g} m/rad")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
