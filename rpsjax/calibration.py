@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .frames import FRAME_NAMES, Frames, angle_difference, measure, measure_points, pose_matrix
+from .frames import FRAME_NAMES, Frames, measure, measure_points, pose_matrix
 from .geometry import Geometry
 from .lm import Status
 from .solve import fds
@@ -100,8 +100,15 @@ def _reading_residual(measurement, pose, base, platform, targets, measured):
     """One configuration's residual, prediction minus measurement, ``(m,)`` (m and rad)."""
     fr = Frames(base, platform)
     if measurement == "pose":
-        pred = measure(pose, fr)
-        return jnp.concatenate([pred[:3] - measured[:3], angle_difference(pred[3:], measured[3:])])
+        # Position difference, and the orientation error as a rotation vector in {W}
+        # (vee of the skew part of R_pred R_meas^T): well defined at every orientation, also
+        # where the reported angles have a gimbal lock (|psi| = 90 deg).
+        (rb, tb), (rt, tt), (rp, tp) = (pose_matrix(x) for x in (base, pose, platform))
+        rot = rb @ rt @ rp
+        pos = tb + rb @ (tt + rt @ tp)
+        rm, tm = pose_matrix(measured)
+        e = rot @ rm.T
+        return jnp.concatenate([pos - tm, 0.5 * jnp.stack([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])])
     return (measure_points(pose, fr, targets) - measured).reshape(-1)
 
 
@@ -248,8 +255,10 @@ def _scaled_jacobian(q, geometry, frames, measurement, targets, sigma=None):
     theta = pack(geometry, frames, targets if measurement == "points" else None)[None]
     q = jnp.asarray(q, float)[None]
     m = 6 if measurement == "pose" else 3 * k
-    meas_shape = (1, q.shape[1], 6) if measurement == "pose" else (1, q.shape[1], k, 3)
-    r, jac, ok = _evaluate(theta, q, jnp.zeros(meas_shape), geometry, measurement, k)
+    # At the model's own readings (zero residual), where the orientation rows are the angular velocity.
+    pose = fds(q, geometry).pose
+    own = measure(pose, frames) if measurement == "pose" else measure_points(pose, frames, targets)
+    _, jac, ok = _evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
     w = _row_weights(measurement, sigma, length, k)
     jac = np.asarray(jac[0]) * w[:, None] * scale
     return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0]), m
@@ -382,7 +391,8 @@ class Calibration(NamedTuple):
       free: ``(P,)`` bool, the parameters identified; the rest were held at their start values.
       rms_before, rms_after: ``(..., 2)`` RMS residual of positions (m) and angles (rad, NaN for
         points) at the start and at the result.
-      residuals: ``(..., N, m)`` prediction minus measurement per measurement (m, rad).
+      residuals: ``(..., N, m)`` prediction minus measurement per measurement: positions (m)
+        and, for poses, the orientation error as a rotation vector in {W} (rad).
       residuals_before: the same at the start.
       outliers: ``(..., N)`` measurements with a component above :data:`OUTLIER_SIGMAS` times its
         standard deviation (``sigma`` below).

@@ -237,10 +237,11 @@ def _cmd_calibrate(args) -> int:
 
 
 def calibration_residuals_csv(res) -> str:
-    """One row per measurement: reachability, outlier flag, residuals before and after (m, rad)."""
+    """One row per measurement: reachability, outlier flag, residuals before and after (m; the
+    orientation error as a rotation vector in {W}, rad)."""
     m = res.residuals.shape[-1]
-    names = (["x", "y", "z", "psi", "theta", "phi"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)])
-    unit = lambda n: "rad" if n in ("psi", "theta", "phi") else "m"  # noqa: E731
+    names = (["x", "y", "z", "rot_x", "rot_y", "rot_z"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)])
+    unit = lambda n: "rad" if n.startswith("rot") else "m"  # noqa: E731
     header = ["row", "reachable", "outlier"] + [f"before_{n}_{unit(n)}" for n in names] + [f"after_{n}_{unit(n)}" for n in names]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")

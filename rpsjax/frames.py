@@ -61,12 +61,6 @@ def compose(a, b):
     return matrix_pose(ra @ rb, ta + jnp.einsum("...ij,...j->...i", ra, tb))
 
 
-def angle_difference(a, b):
-    """``a - b`` wrapped to ``(-pi, pi]``."""
-    d = a - b
-    return jnp.arctan2(jnp.sin(d), jnp.cos(d))
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Frames:

@@ -262,7 +262,8 @@ def calibration_residuals(result, path, index=None) -> None:
     for ax, (what, sl, f, unit) in zip(axes[0], panels):
         for data, label, style in ((before, "before", "o"), (after, "after", "s")):
             norm = np.linalg.norm(data[:, sl].reshape(len(data), -1), axis=-1) * f
-            ax.semilogy(n[ok], np.maximum(norm[ok], 1e-12), style, ms=4, label=f"{label} (RMS {np.sqrt(np.mean(norm[ok] ** 2)):.3g} {unit})")
+            ax.semilogy(n[ok], np.maximum(norm[ok], 1e-12), style, ms=4,
+                        label=f"{label} (RMS of |residual| {np.sqrt(np.mean(norm[ok] ** 2)):.3g} {unit})")
         if (~ok).any():
             ax.plot(n[~ok], np.full((~ok).sum(), ax.get_ylim()[0]), "x", color="C3", label="unreachable (not used)")
         out = pick(result.outliers)

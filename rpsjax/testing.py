@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .frames import Frames, measure, measure_points
+from .frames import Frames, matrix_pose, measure, measure_points, pose_matrix
 from .geometry import Geometry, with_errors
 from .solve import fds
 
@@ -68,7 +68,9 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
     """What an instrument reports at configurations ``q (..., N, 3)``, with Gaussian noise.
 
     ``noise``: ``(position m, angle rad)`` standard deviations for poses; its first entry for
-    points. Returns ``(..., N, 6)`` or ``(..., N, K, 3)`` and the FDS convergence ``(..., N)``.
+    points; pose noise is a random rotation of ``noise[1]`` rad per axis. Returns
+    ``(..., N, 6)`` or ``(..., N, K, 3)`` and the FDS convergence ``(..., N)`` (a reading where
+    it is False is meaningless: draw ``q`` with :func:`reachable_q`).
     Geometry and frames leaves with a leading batch broadcast against ``q``'s leading axes.
     """
     expand = lambda a: jnp.asarray(a)[..., None, :]  # noqa: E731  (one per calibration, over N)
@@ -77,11 +79,41 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
     sol = fds(q, g)
     noise = np.broadcast_to(np.asarray(noise, float), (2,))
     if measurement == "pose":
-        out = np.asarray(measure(sol.pose, fr))
         if rng is not None and noise.any():
-            out = out + rng.normal(size=out.shape) * np.repeat(noise, 3)
+            # position noise, and a small random rotation (noise[1] rad per axis, in {W})
+            rot, t = (np.asarray(a) for a in pose_matrix(measure(sol.pose, fr)))
+            t = t + rng.normal(size=t.shape) * noise[0]
+            w = rng.normal(size=t.shape) * noise[1]
+            rot = np.einsum("...ij,...jk->...ik", _exp_so3(w), rot)
+            out = np.array(matrix_pose(jnp.asarray(rot), jnp.asarray(t)))
+        else:
+            out = np.array(measure(sol.pose, fr))
     else:
-        out = np.asarray(measure_points(sol.pose, fr, targets))
+        out = np.array(measure_points(sol.pose, fr, targets))
         if rng is not None and noise[0] > 0:
             out = out + rng.normal(size=out.shape) * noise[0]
     return out, np.asarray(sol.converged)
+
+
+def _exp_so3(w):
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues)."""
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros(w.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    safe = np.where(theta > 0, theta, 1.0)
+    return (np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe ** 2 * k @ k)
+
+
+def reachable_q(rng, geometry: Geometry, n: int) -> np.ndarray:
+    """``(..., n, 3)`` random leg lengths in :data:`Q_BOX` that ``geometry`` (leaves ``(..., 3)``)
+    assembles in its working mode; rows where the FDS finds no solution are drawn again."""
+    batch = geometry.batch_shape
+    q = rng.uniform(*Q_BOX, batch + (n, 3))
+    g = geometry if not batch else jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None, :], geometry)
+    for _ in range(100):
+        bad = ~np.asarray(fds(q, g).converged)
+        if not bad.any():
+            return q
+        q[bad] = rng.uniform(*Q_BOX, (int(bad.sum()), 3))
+    raise RuntimeError("could not draw reachable leg lengths")

@@ -22,8 +22,8 @@ def setup():
     rng = np.random.default_rng(7)
     true = testing.random_errors(rng)
     frames = testing.random_frames(rng)
-    q = testing.random_q(rng, N)
-    q_check = testing.random_q(rng, 20)
+    q = testing.reachable_q(rng, true, N)
+    q_check = testing.reachable_q(rng, true, 20)
     return true, frames, q, q_check
 
 
@@ -55,21 +55,24 @@ def test_noise_free_calibration_predicts_other_configurations(setup, measurement
 
 
 def _fd_jacobian(q, geometry, frames, h=1e-6):
-    """Central differences of the 6N pose readings w.r.t. the 34 parameters, angles scaled by 1 m."""
+    """Central differences of the 6N readings w.r.t. the 34 parameters (positions in m, the
+    orientation change as a rotation vector in rad); columns per m or per rad (L = 1 m)."""
     theta0 = np.asarray(cal.pack(geometry, frames))
 
     def f(theta):
         g = rpsjax.with_parameters(geometry, jnp.asarray(theta[:22]))
-        return _predicted(q, g, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])), "pose").reshape(-1)
+        pose = _predicted(q, g, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])), "pose")
+        return (np.asarray(a) for a in rpsjax.frames.pose_matrix(jnp.asarray(pose)))
 
     cols = []
     for k in range(len(theta0)):
         e = np.zeros_like(theta0)
         e[k] = h
-        d = f(theta0 + e) - f(theta0 - e)
-        d = np.concatenate([d.reshape(-1, 6)[:, :3], np.arctan2(np.sin(d.reshape(-1, 6)[:, 3:]), np.cos(d.reshape(-1, 6)[:, 3:]))], -1)
-        cols.append(d.reshape(-1) / (2 * h))
-    return np.stack(cols, -1)  # rows: metres and radians; columns per m or per rad (L = 1 m)
+        (r1, t1), (r0, t0) = f(theta0 + e), f(theta0 - e)
+        d = np.einsum("nij,nkj->nik", r1, r0)
+        w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
+        cols.append(np.concatenate([t1 - t0, w], -1).reshape(-1) / (2 * h))
+    return np.stack(cols, -1)
 
 
 def test_rank_and_null_space_agree_with_a_finite_difference_jacobian(setup):
@@ -140,8 +143,8 @@ def noisy(setup):
     # enough that at 1e-6 m the sampled errors are several times the first-order ones.
     sigma = (1e-8, 5e-8)
     clean, _ = testing.simulate(q, true, frames)
-    noisy = clean[None] + rng.normal(size=(C,) + clean.shape) * np.repeat(sigma, 3)
     qs = np.broadcast_to(q, (C,) + q.shape)
+    noisy, _ = testing.simulate(qs, true, frames, noise=sigma, rng=rng)
     return cal.calibrate(qs, noisy, NOMINAL, frames, sigma=sigma), cal.calibrate(q, clean, NOMINAL, frames, sigma=sigma), noisy
 
 
