@@ -96,20 +96,62 @@ def _check_measurement(measurement):
 # ---------------------------------------------------------------------------- the model
 
 
-def _reading_residual(measurement, pose, base, platform, targets, measured):
-    """One configuration's residual, prediction minus measurement, ``(m,)`` (m and rad)."""
-    fr = Frames(base, platform)
-    if measurement == "pose":
-        # Position difference, and the orientation error as a rotation vector in {W}
-        # (vee of the skew part of R_pred R_meas^T): well defined at every orientation, also
-        # where the reported angles have a gimbal lock (|psi| = 90 deg).
-        (rb, tb), (rt, tt), (rp, tp) = (pose_matrix(x) for x in (base, pose, platform))
-        rot = rb @ rt @ rp
-        pos = tb + rb @ (tt + rt @ tp)
-        rm, tm = pose_matrix(measured)
-        e = rot @ rm.T
-        return jnp.concatenate([pos - tm, 0.5 * jnp.stack([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])])
-    return (measure_points(pose, fr, targets) - measured).reshape(-1)
+def _rot(a):
+    """Rows of ``T = Ry(theta) Rx(psi) Rz(phi)`` (entries are arrays) and the translation, of poses ``(..., 6)``."""
+    cps, sps = jnp.cos(a[..., 3]), jnp.sin(a[..., 3])
+    cth, sth = jnp.cos(a[..., 4]), jnp.sin(a[..., 4])
+    cph, sph = jnp.cos(a[..., 5]), jnp.sin(a[..., 5])
+    rows = ((cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
+            (cps * sph, cps * cph, -sps),
+            (-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth))
+    return rows, (a[..., 0], a[..., 1], a[..., 2])
+
+
+def _mm(a, b):
+    return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+
+
+def _mv(a, v):
+    return tuple(sum(a[i][k] * v[k] for k in range(3)) for i in range(3))
+
+
+def _pose_residual(pose, base, platform, measured):
+    """Pose readings' residual ``(..., 6)``: the position difference (m), and the orientation error
+    as a rotation vector in {W} (rad), the vee of the skew part of ``R_pred R_meas^T``: well
+    defined at every orientation, also where the reported angles have a gimbal lock.
+    Written per component, so that each operation is one elementwise loop over the batch.
+    """
+    (rb, tb), (rt, tt), (rp, tp), (rm, tm) = (_rot(x) for x in (base, pose, platform, measured))
+    rot = _mm(_mm(rb, rt), rp)
+    pos = tuple(x + y for x, y in zip(tb, _mv(rb, tuple(a + b for a, b in zip(tt, _mv(rt, tp))))))
+    e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
+    rv = (0.5 * (e[2][1] - e[1][2]), 0.5 * (e[0][2] - e[2][0]), 0.5 * (e[1][0] - e[0][1]))
+    return jnp.stack(jnp.broadcast_arrays(*(p - m for p, m in zip(pos, tm)), *rv), -1)
+
+
+def _points_residual(pose, base, targets, measured):
+    """Point readings' residual ``(..., K * 3)`` (m) for targets ``(..., K * 3)`` in {O'}."""
+    pred = measure_points(pose, Frames(base, jnp.zeros_like(base)), targets.reshape(targets.shape[:-1] + (-1, 3)))
+    return (pred - measured).reshape(pred.shape[:-2] + (-1,))
+
+
+def _jacobians(fn, args):
+    """``fn``'s Jacobian with respect to each argument's trailing axis, ``(..., m, n_arg)`` each.
+
+    Forward mode with the directions as one vmapped axis, each a one-hot tangent over the batch:
+    the per-problem derivatives stay elementwise loops (``jacfwd`` under ``vmap`` would make
+    tiny batched matrix products).
+    """
+    out = []
+    for a, x in enumerate(args):
+        n = x.shape[-1]
+        eye = jnp.broadcast_to(jnp.eye(n, dtype=x.dtype).reshape((n,) + (1,) * (x.ndim - 1) + (n,)), (n,) + x.shape)
+
+        def one(t, a=a):
+            return jax.jvp(fn, args, tuple(t if b == a else jnp.zeros_like(y) for b, y in enumerate(args)))[1]
+
+        out.append(jnp.moveaxis(jax.vmap(one)(eye), 0, -1))
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("measurement", "targets", "jacobian"))
@@ -125,16 +167,22 @@ def _evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
     else:
         sol = fds(q, g)
     pose, ok = sol.pose, sol.converged
-    tg = jnp.zeros(theta.shape[:1] + (0, 3), theta.dtype) if tg is None else tg
-    fn = functools.partial(_reading_residual, measurement)
-    per_n = lambda f: jax.vmap(f, in_axes=(0, None, None, None, 0))  # noqa: E731  over N
     safe_pose = jnp.where(ok[..., None], pose, 0.0)
-    r = jnp.where(ok[..., None], jax.vmap(per_n(fn))(safe_pose, fr.base, fr.platform, tg, measured), 0.0)
+    base, plat = fr.base[:, None, :], fr.platform[:, None, :]  # one per calibration, over N
+    if measurement == "pose":
+        fn = lambda p, b, pl: _pose_residual(p, b, pl, measured)  # noqa: E731
+        args = (safe_pose, base, plat)
+    else:
+        fn = lambda p, b, t: _points_residual(p, b, t, measured)  # noqa: E731
+        args = (safe_pose, base, tg.reshape(tg.shape[0], 1, -1))
+    r = jnp.where(ok[..., None], fn(*args), 0.0)
     if not jacobian:
         return r, None, ok
-    jp, jb, jpl, jt = jax.vmap(per_n(jax.jacfwd(fn, argnums=(0, 1, 2, 3))))(safe_pose, fr.base, fr.platform, tg, measured)
-    jgeom = jnp.einsum("cnmk,cnkp->cnmp", jp, jnp.where(ok[..., None, None], sens.pose, 0.0))
-    jac = jnp.concatenate([jgeom, jb, jpl, jt.reshape(jt.shape[:3] + (-1,))], -1)
+    jp, j1, j2 = (jnp.broadcast_to(x, r.shape + x.shape[-1:]) for x in _jacobians(fn, args))
+    dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
+    jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
+    cols = [jgeom, j1, j2] if measurement == "pose" else [jgeom, j1, jnp.zeros(r.shape + (6,), r.dtype), j2]
+    jac = jnp.concatenate(cols, -1)
     return r, jnp.where(ok[..., None, None], jac, 0.0), ok
 
 
@@ -346,14 +394,14 @@ def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=
     vectors; ``R_P`` is the rotation mean of ``R_Tn^T R_B^T R_Mn``; both translations follow by
     linear least squares. Point readings: one rigid fit of all targets (``platform`` identity).
     """
-    rt, tt = (np.asarray(a) for a in pose_matrix(jnp.asarray(model_pose)))
+    rt, tt = pose_matrix(np.asarray(model_pose, float))
     if measurement == "points":
         x = (tt[:, None, :] + np.einsum("nij,kj->nki", rt, np.asarray(targets))).reshape(-1, 3)
         y = np.asarray(measured).reshape(-1, 3)
         rb = _kabsch(x - x.mean(0), y - y.mean(0))
         base = _matrix_pose(rb, y.mean(0) - rb @ x.mean(0))
-        return Frames(jnp.asarray(base), jnp.zeros(6))
-    rm, tm = (np.asarray(a) for a in pose_matrix(jnp.asarray(measured)))
+        return Frames(base, np.zeros(6))
+    rm, tm = pose_matrix(np.asarray(measured, float))
     alpha = _log_rotation(rm[1:] @ rm[0].T)
     beta = _log_rotation(rt[1:] @ rt[0].T)
     rb = _kabsch(beta, alpha) if len(alpha) else np.eye(3)
@@ -362,7 +410,7 @@ def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=
     a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
     b = (tm - tt @ rb.T).reshape(-1)
     sol = np.linalg.lstsq(a, b, rcond=None)[0]
-    return Frames(jnp.asarray(_matrix_pose(rb, sol[3:])), jnp.asarray(_matrix_pose(rp, sol[:3])))
+    return Frames(_matrix_pose(rb, sol[3:]), _matrix_pose(rp, sol[:3]))
 
 
 def _matrix_pose(rot, t):
@@ -431,22 +479,6 @@ def _robust_weights(loss, z):
     return np.ones_like(z)
 
 
-@jax.jit
-def _step(jac, r, mu, free, null):
-    """Levenberg step ``(C, P)`` of ``min |J dz + r|^2 + mu |dz|^2`` over the free parameters.
-
-    ``jac (C, M, P)`` scaled, ``r (C, M)`` weighted; ``null (C, P, P)`` projects out directions
-    the data do not determine.
-    """
-    jf = jac * free[:, None, :]
-    h = jnp.einsum("cmp,cmq->cpq", jf, jf)
-    g = jnp.einsum("cmp,cm->cp", jf, r)
-    eye = jnp.eye(h.shape[-1])
-    fixed = (1.0 - free)[:, :, None] * eye
-    dz = -jnp.linalg.solve(h + mu[:, None, None] * eye + fixed, g[..., None])[..., 0]
-    return dz - jnp.einsum("cpq,cq->cp", null, dz)
-
-
 def _validate(q, measured, measurement):
     q = np.asarray(q, float)
     measured = np.asarray(measured, float)
@@ -501,9 +533,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
     sol0 = fds(jnp.asarray(qf), nominal)
     if frames is None:
-        est = [estimate_frames(np.asarray(sol0.pose[i])[np.asarray(sol0.converged[i])],
-                               mf[i][np.asarray(sol0.converged[i])], measurement=measurement, targets=targets)
-               for i in range(c)]
+        pose0, ok0 = np.asarray(sol0.pose), np.asarray(sol0.converged)
+        est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
         base = np.stack([np.asarray(e.base) for e in est])
         plat = np.stack([np.asarray(e.platform) for e in est])
     else:
@@ -513,9 +544,11 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
                              None if targets is None else np.broadcast_to(targets, (c, k, 3))))
     theta0 = np.broadcast_to(theta0, (c, len(names))).copy()
 
-    ev = lambda th, jacobian=True: _evaluate(jnp.asarray(th), jnp.asarray(qf), jnp.asarray(mf), nominal,  # noqa: E731
-                                             measurement, k, jacobian)
-    r0, j0, ok0 = (np.asarray(a) for a in ev(theta0))
+    def ev(th, idx=slice(None), jacobian=True):
+        out = _evaluate(jnp.asarray(th), jnp.asarray(qf[idx]), jnp.asarray(mf[idx]), nominal, measurement, k, jacobian)
+        return tuple(None if x is None else np.asarray(x) for x in out)
+
+    r0, j0, ok0 = ev(theta0)
     reachable = ok0
     if reachable.sum(-1).min() * m < 1:
         raise ValueError("no configuration can be assembled by the starting model")
@@ -539,11 +572,10 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
         warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
                       "they are not moved along the undetermined direction(s)", stacklevel=2)
-    for i in range(c):
-        si = _analyse(jw0[i][np.repeat(reachable[i], m)], names, scale, length, free_mask) if i else sub
-        v = np.zeros((len(names), len(si.null_vectors)))
-        v[free_mask] = np.linalg.qr(si.null_vectors.T)[0] if len(si.null_vectors) else v[free_mask]
-        null[i] = v @ v.T
+    # Per calibration, the projector on the null space of its free columns (zero when full rank).
+    _, sv, vt = np.linalg.svd(jw0[:, :, free_mask], full_matrices=False)
+    nullity = (sv <= RANK_RTOL * sv[:, :1]).astype(float)
+    null[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, nullity, vt)
     free_f = np.broadcast_to(free_mask.astype(float), (c, len(names)))
 
     rw = np.ones((c, n, m))  # robust weights
@@ -567,14 +599,12 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
 
     # Covariance of the free parameters, from the final (weighted) Jacobian.
     jw = (jac * wc[..., None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
-    used = np.repeat(reachable, m, axis=-1).reshape(c, -1)
+    # (rows of unreachable configurations are zero)
+    _, sv, vt = np.linalg.svd(jw[:, :, free_mask], full_matrices=False)
+    inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
     cov = np.zeros((c, len(names), len(names)))
-    for i in range(c):
-        ji = jw[i][used[i]][:, free_mask]
-        s2 = 1.0
-        cz = np.zeros((len(names), len(names)))
-        cz[np.ix_(free_mask, free_mask)] = s2 * np.linalg.pinv(ji, rcond=RANK_RTOL) @ np.linalg.pinv(ji, rcond=RANK_RTOL).T
-        cov[i] = cz * np.outer(scale, scale)
+    cov[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, inv2, vt)
+    cov *= np.outer(scale, scale)
     outliers = np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
 
     g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
@@ -630,73 +660,92 @@ def _rms(r, reachable, measurement):
 
 
 def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps):
-    """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations."""
+    """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations.
+
+    ``ev(theta, idx, jacobian)`` evaluates the calibrations ``idx``. Once at most an eighth of a
+    large batch is still iterating, they are gathered into a batch of that size (one more
+    compiled shape), so that a few slow calibrations do not make the whole batch pay.
+    """
     c, n, m = r.shape
     sw = w * np.sqrt(rw)  # (C, N, m) row weights; w (C, 1, m)
-    use = reachable[..., None]
+    theta, r, jac = theta.copy(), r.copy(), jac.copy()
+    small = -(-c // 8) if c >= 16 else c
+    eye = np.eye(theta.shape[1])
 
-    def weighted(r, jac):
-        rr = np.where(use, r * sw, 0.0).reshape(c, -1)
+    def weighted(r, jac, act):  # residuals (k, M) and Jacobian (k, M, P) scaled, free columns only
+        use = reachable[act][..., None]
+        rr = np.where(use, r * sw[act], 0.0).reshape(len(act), -1)
         if jac is None:
             return rr, None
-        jj = np.where(use[..., None], jac * sw[..., None] * scale, 0.0).reshape(c, n * m, -1)
-        return rr, jj
+        jj = np.where(use[..., None], jac * sw[act][..., None] * scale, 0.0).reshape(len(act), n * m, -1)
+        return rr, jj * free[act][:, None, :]
 
-    rr, jj = weighted(r, jac)
+    def solve(act, rhs):  # Levenberg step for right-hand sides (k, M): -(H + mu I)^-1 J^T rhs, null-projected
+        a = hess[act] + mu[act][:, None, None] * eye + (1.0 - free[act])[:, :, None] * eye
+        g = np.matmul(np.swapaxes(jj[act], 1, 2), rhs[..., None])
+        dz = -np.linalg.solve(a, g)[..., 0]
+        return dz - np.matmul(null[act], dz[..., None])[..., 0]
+
+    rr, jj = weighted(r, jac, np.arange(c))
+    hess = np.matmul(np.swapaxes(jj, 1, 2), jj)
     cost = 0.5 * np.sum(rr * rr, -1)
-    mu = 1e-9 * np.max(np.sum(jj * jj, 1), -1)
+    mu = 1e-9 * np.max(np.diagonal(hess, axis1=1, axis2=2), -1)
     nu = np.full(c, 2.0)
     done = np.zeros(c, bool)
     status = np.full(c, Status.MAX_STEPS, np.int32)
     its = np.zeros(c, np.int32)
     for _ in range(max_steps):
-        if done.all():
+        act = np.flatnonzero(~done)
+        if not len(act):
             break
+        k = len(act)
+        if k <= small < c:  # gather the active ones (padded with the first) into the small batch
+            idx, pos = np.concatenate([act, np.full(small - k, act[0])]), np.arange(k)
+        else:
+            idx, pos = np.arange(c), act
         # Levenberg step with geodesic acceleration (Transtrum & Sethna 2012): the second
         # directional derivative along the step bends it along the curved valleys that weakly
         # identifiable combinations make; kept when it is small against the step.
-        step = lambda rhs: np.asarray(_step(jnp.asarray(jj), jnp.asarray(rhs), jnp.asarray(mu),  # noqa: E731
-                                            jnp.asarray(free), jnp.asarray(null)))
-        v = step(rr)
-        r_h, _, ok_h = (np.asarray(a) if a is not None else None for a in ev(theta + _PROBE * v * scale, False))
-        jv = np.einsum("cmp,cp->cm", jj, v)
-        rvv = (2 / _PROBE) * ((weighted(r_h, None)[0] - rr) / _PROBE - jv)
-        a = step(rvv)
-        bend = np.all(ok_h | ~reachable, -1) & (2 * np.linalg.norm(a, axis=-1) <= 0.75 * np.linalg.norm(v, axis=-1))
+        v = solve(act, rr[act])
+        probe = theta[idx].copy()
+        probe[pos] += _PROBE * v * scale
+        r_h, _, ok_h = ev(probe, idx, False)
+        jv = np.matmul(jj[act], v[..., None])[..., 0]
+        rvv = (2 / _PROBE) * ((weighted(np.asarray(r_h)[pos], None, act)[0] - rr[act]) / _PROBE - jv)
+        a = solve(act, rvv)
+        bend = np.all(np.asarray(ok_h)[pos] | ~reachable[act], -1) & (
+            2 * np.linalg.norm(a, axis=-1) <= 0.75 * np.linalg.norm(v, axis=-1))
         dz = np.where(bend[:, None], v + 0.5 * a, v)
-        pred = -(np.sum(jv * rr, -1) + 0.5 * np.sum(jv * jv, -1))  # the linear model's, for the velocity (>= 0)
-        trial = theta + np.where(done[:, None], 0.0, dz * scale)
-        r_t, j_t, ok_t = (np.asarray(a) for a in ev(trial))
-        rr_t, jj_t = weighted(r_t, j_t)
+        pred = -(np.sum(jv * rr[act], -1) + 0.5 * np.sum(jv * jv, -1))  # the linear model's, for the velocity (>= 0)
+        trial = theta[idx].copy()
+        trial[pos] += dz * scale
+        r_t, j_t, ok_t = (np.asarray(x)[pos] for x in ev(trial, idx, True))
+        rr_t, jj_t = weighted(r_t, j_t, act)
         cost_t = 0.5 * np.sum(rr_t * rr_t, -1)
-        reach_ok = np.all(ok_t | ~reachable, -1) & np.isfinite(cost_t)
-        rho = (cost - cost_t) / np.where(pred > 0, pred, np.inf)
-        accept = ~done & reach_ok & (cost_t <= cost) & (rho > 1e-4)
-        its += ~done
+        reach_ok = np.all(ok_t | ~reachable[act], -1) & np.isfinite(cost_t)
+        rho = (cost[act] - cost_t) / np.where(pred > 0, pred, np.inf)
+        accept = reach_ok & (cost_t <= cost[act]) & (rho > 1e-4)
+        its[act] += 1
         # Converged: the residual is orthogonal to the Jacobian's columns (MINPACK's gtol, for a
         # well-modelled step), or a step changed the parameters or the cost only at rounding level.
-        small = np.max(np.abs(dz), -1) <= 1e-12 * (1.0 + np.max(np.abs(theta / scale), -1))
+        tiny = np.max(np.abs(dz), -1) <= 1e-12 * (1.0 + np.max(np.abs(theta[act] / scale), -1))
         good = accept & (rho > 0.25)
-        tiny_gain = (cost - cost_t) <= 1e-15 * cost
+        tiny_gain = (cost[act] - cost_t) <= 1e-15 * cost[act]
         col = np.sqrt(np.sum(jj_t * jj_t, 1)) * np.sqrt(2 * cost_t)[:, None]
-        cosine = np.max(np.abs(np.einsum("cmp,cm->cp", jj_t, rr_t)) * free / np.where(col > 0, col, np.inf), -1)
-        conv = ~done & ((accept & (small | tiny_gain)) | (good & (cosine <= 1e-10))
-                        | (~accept & reach_ok & (small | (pred <= 1e-16 * cost))))
-        theta = np.where(accept[:, None], trial, theta)
-        r = np.where(accept[:, None, None], r_t, r)
-        jac = np.where(accept[:, None, None, None], j_t, jac)
-        rr = np.where(accept[:, None], rr_t, rr)
-        jj = np.where(accept[:, None, None], jj_t, jj)
-        cost = np.where(accept, cost_t, cost)
+        cosine = np.max(np.abs(np.matmul(np.swapaxes(jj_t, 1, 2), rr_t[..., None])[..., 0]) / np.where(col > 0, col, np.inf), -1)
+        conv = (accept & (tiny | tiny_gain)) | (good & (cosine <= 1e-10)) | (~accept & reach_ok & (tiny | (pred <= 1e-16 * cost[act])))
+        up = act[accept]
+        theta[up], r[up], jac[up] = trial[pos][accept], r_t[accept], j_t[accept]
+        rr[up], jj[up], cost[up] = rr_t[accept], jj_t[accept], cost_t[accept]
+        hess[up] = np.matmul(np.swapaxes(jj_t[accept], 1, 2), jj_t[accept])
         factor = np.where(rho > 0.25, 1 / 3, np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3))
-        mu = np.where(accept, mu * factor, mu * nu)
-        nu = np.where(accept, 2.0, nu * 2)
-        status = np.where(conv, Status.CONVERGED, status)
-        done |= conv
-        bad = ~done & ~np.isfinite(cost)
-        status = np.where(bad, Status.NONFINITE, status)
-        done |= bad
-    return theta, r, jac, status.astype(np.int32), its
+        mu[act] = np.where(accept, mu[act] * factor, mu[act] * nu[act])
+        nu[act] = np.where(accept, 2.0, nu[act] * 2)
+        status[act[conv]] = Status.CONVERGED
+        bad = ~conv & ~np.isfinite(cost[act])
+        status[act[bad]] = Status.NONFINITE
+        done[act[conv | bad]] = True
+    return theta, r, jac, status, its
 
 
 # ---------------------------------------------------------------------------- reports

@@ -30,17 +30,21 @@ FRAME_NAMES = tuple(f"base_{c}" for c in POSE_NAMES) + tuple(f"platform_{c}" for
 
 
 def pose_matrix(pose):
-    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of poses ``(..., 6)``."""
-    pose = jnp.asarray(pose)
-    cps, sps = jnp.cos(pose[..., 3]), jnp.sin(pose[..., 3])
-    cth, sth = jnp.cos(pose[..., 4]), jnp.sin(pose[..., 4])
-    cph, sph = jnp.cos(pose[..., 5]), jnp.sin(pose[..., 5])
+    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of poses ``(..., 6)``.
+
+    NumPy in, NumPy out (no dispatch cost in Python loops); anything else goes through JAX.
+    """
+    xp = np if isinstance(pose, np.ndarray) else jnp
+    pose = xp.asarray(pose)
+    cps, sps = xp.cos(pose[..., 3]), xp.sin(pose[..., 3])
+    cth, sth = xp.cos(pose[..., 4]), xp.sin(pose[..., 4])
+    cph, sph = xp.cos(pose[..., 5]), xp.sin(pose[..., 5])
     rows = (
         (cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
         (cps * sph, cps * cph, -sps),
         (-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth),
     )
-    return jnp.stack([jnp.stack(r, -1) for r in rows], -2), pose[..., :3]
+    return xp.stack([xp.stack(r, -1) for r in rows], -2), pose[..., :3]
 
 
 def matrix_pose(rot, t):

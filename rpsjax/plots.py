@@ -293,3 +293,26 @@ def singular_values(ident, path) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     save_figure(fig, path)
+
+
+def calibration_accuracy(axes, before, after, path, title="") -> None:
+    """Maps of the model's pose error over a (psi, theta) grid before and after a calibration.
+
+    ``axes``: (psi, theta) grid values (rad); ``before``/``after``: dicts with ``position`` (m) and
+    ``angle`` (rad) arrays of shape ``(len(psi), len(theta))``.
+    """
+    psi, theta = (np.degrees(a) for a in axes)
+    fig, axs = plt.subplots(2, 2, figsize=(10, 8), constrained_layout=True)
+    for row, (key, f, unit) in enumerate((("position", 1e3, "mm"), ("angle", 1e3, "mrad"))):
+        lo = max(min(np.nanmin(before[key]), np.nanmin(after[key])) * f, 1e-9)
+        hi = max(np.nanmax(before[key]), np.nanmax(after[key])) * f
+        norm = matplotlib.colors.LogNorm(vmin=lo, vmax=hi)
+        for col, (data, label) in enumerate(((before, "nominal model"), (after, "calibrated model"))):
+            ax = axs[row, col]
+            im = ax.pcolormesh(theta, psi, data[key] * f, norm=norm, shading="nearest", cmap="viridis")
+            ax.set_xlabel("theta (deg)")
+            ax.set_ylabel("psi (deg)")
+            ax.set_title(f"{label}: {key} error, max {np.nanmax(data[key]) * f:.3g} {unit}")
+        fig.colorbar(im, ax=axs[row, :], label=f"{key} error ({unit}, log scale)")
+    fig.suptitle(title, fontsize=10)
+    save_figure(fig, path)
