@@ -2,9 +2,10 @@
 
 A simulated manipulator with the paper's Case 2 errors, measured by a laser tracker (20 um per
 coordinate, 0.1 mrad orientation) at 40 random leg-length sets, is calibrated from the nominal
-model with unknown tracker frames. Both models are then compared with the true manipulator over
-a (psi, theta) grid of the workspace at z = 1.85 m: the legs are commanded by the nominal IDS and
-each model's FDS predicts the pose the real manipulator reaches there.
+model with unknown tracker frames. Both models (before: the nominal geometry with the frames
+estimated from the data; after: the calibrated one) are then compared with the true manipulator
+over a (psi, theta) grid of the workspace at z = 1.85 m: the legs are commanded by the nominal
+IDS, and each model predicts what the tracker reads there.
 
     python benchmarks/figure_calibration.py  # writes figures/calibration_accuracy.png and
                                              # benchmarks/results/calibration_accuracy.json
@@ -28,13 +29,17 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 NOISE = (2e-5, 1e-4)
 
 
-def pose_errors(q, model, truth):
-    """Position (m) and orientation (rad) differences between two models' FDS at the same legs."""
-    a, b = rpsjax.fds(q, model), rpsjax.fds(q, truth)
-    ra, _ = rpsjax.frames.pose_matrix(a.pose)
-    rb, _ = rpsjax.frames.pose_matrix(b.pose)
+def reading_errors(q, model, model_frames, truth, true_frames):
+    """Position (m) and orientation (rad) differences, in the tracker's frame {W}, between what a
+    model predicts the tracker will read at legs ``q`` and what the true manipulator gives.
+    (Poses in {O} are not comparable across models: {O} and {O'} are fixed only up to the
+    unidentifiable relocations, see Identifiability.)"""
+    a = rpsjax.measure(rpsjax.fds(q, model).pose, model_frames)
+    b = rpsjax.measure(rpsjax.fds(q, truth).pose, true_frames)
+    ra, _ = rpsjax.frames.pose_matrix(a)
+    rb, _ = rpsjax.frames.pose_matrix(b)
     cos = (jnp.trace(jnp.einsum("...ji,...jk->...ik", ra, rb), axis1=-2, axis2=-1) - 1) / 2
-    return (np.asarray(jnp.linalg.norm(a.pose[..., :3] - b.pose[..., :3], axis=-1)),
+    return (np.asarray(jnp.linalg.norm(a[..., :3] - b[..., :3], axis=-1)),
             np.asarray(jnp.arccos(jnp.clip(cos, -1, 1))))
 
 
@@ -50,8 +55,9 @@ def main():
     grid = rpsjax.workspace_grid([1.85], psi, theta)
     q_grid = np.asarray(rpsjax.ids_ideal(grid, nominal).q)
     out = {}
-    for name, model in (("before", nominal), ("after", cal.geometry)):
-        pos, ang = pose_errors(q_grid, model, truth)
+    start = rpsjax.Frames(jnp.asarray(cal.start[22:28]), jnp.asarray(cal.start[28:34]))  # estimated from the data
+    for name, model, fr in (("before", nominal, start), ("after", cal.geometry, cal.frames)):
+        pos, ang = reading_errors(q_grid, model, fr, truth, frames)
         out[name] = {"position": pos.reshape(len(psi), len(theta)), "angle": ang.reshape(len(psi), len(theta))}
     plots.calibration_accuracy((psi, theta), out["before"], out["after"], os.path.join(HERE, "..", "figures", "calibration_accuracy.png"),
                                title="Case 2 errors, laser tracker 20 um / 0.1 mrad, 40 measured poses; z = 1.85 m, "

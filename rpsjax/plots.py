@@ -296,7 +296,7 @@ def singular_values(ident, path) -> None:
 
 
 def calibration_accuracy(axes, before, after, path, title="") -> None:
-    """Maps of the model's pose error over a (psi, theta) grid before and after a calibration.
+    """Maps of a model's prediction error over a (psi, theta) grid before and after a calibration.
 
     ``axes``: (psi, theta) grid values (rad); ``before``/``after``: dicts with ``position`` (m) and
     ``angle`` (rad) arrays of shape ``(len(psi), len(theta))``.
