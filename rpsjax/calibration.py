@@ -663,13 +663,13 @@ def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps
     """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations.
 
     ``ev(theta, idx, jacobian)`` evaluates the calibrations ``idx``. Once at most an eighth of a
-    large batch is still iterating, they are gathered into a batch of that size (one more
-    compiled shape), so that a few slow calibrations do not make the whole batch pay.
+    large batch (256 or more) is still iterating, they are gathered into a batch of that size
+    (one more compiled shape), so that a few slow calibrations do not make the whole batch pay.
     """
     c, n, m = r.shape
     sw = w * np.sqrt(rw)  # (C, N, m) row weights; w (C, 1, m)
     theta, r, jac = theta.copy(), r.copy(), jac.copy()
-    small = -(-c // 8) if c >= 16 else c
+    small = -(-c // 8) if c >= 256 else c  # (below, the second compiled shape costs more than it saves)
     eye = np.eye(theta.shape[1])
 
     def weighted(r, jac, act):  # residuals (k, M) and Jacobian (k, M, P) scaled, free columns only

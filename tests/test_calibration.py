@@ -1,6 +1,7 @@
 """Calibration against independent references: simulated measurements of known manipulators,
 a finite-difference identification Jacobian, and the chi-square law of the noise."""
 
+import json
 import warnings
 
 import jax.numpy as jnp
@@ -11,6 +12,7 @@ from scipy import stats
 import rpsjax
 from rpsjax import calibration as cal
 from rpsjax import testing
+from rpsjax.cli import main
 from rpsjax.frames import FRAME_NAMES, Frames, measure, measure_points
 
 N = 30  # configurations per calibration: one compiled shape for most tests
@@ -186,10 +188,12 @@ def test_bad_data(setup):
     with pytest.raises(ValueError, match=r"row\(s\) 3 .*NaN"):
         cal.calibrate(q, bad, NOMINAL)
     free = cal.identifiability(q, NOMINAL, frames).identifiable
+    few = q.copy()
+    few[4:] = [0.2, 0.2, 4.0]  # 4 usable configurations (the others cannot be assembled), one compiled shape
     with pytest.raises(ValueError, match=r"24 measured values \(from 4 usable measurements\) are fewer than the 30 free"):
-        cal.calibrate(q[:4], measured[:4], NOMINAL, frames, free=free)
+        cal.calibrate(few, measured, NOMINAL, frames, free=free)
     with pytest.raises(ValueError, match="24 measured values .* no more than the 24 parameters they determine"):
-        cal.calibrate(q[:4], measured[:4], NOMINAL, frames)
+        cal.calibrate(few, measured, NOMINAL, frames)
     with pytest.raises(ValueError, match="shape"):
         cal.calibrate(q, measured[:, :5], NOMINAL)
 
@@ -232,3 +236,56 @@ def test_robust_loss_flags_an_outlier(setup):
     truth = _predicted(q_check, true, frames, "pose")
     err = lambda r: np.abs(_predicted(q_check, r.geometry, r.frames, "pose") - truth)[:, :3].max()  # noqa: E731
     assert err(robust) < 0.5 * err(plain)
+
+
+# ---------------------------------------------------------------------------- the command (same worker: compiled shapes shared)
+
+def _calibration_files(tmp_path):
+    rng = np.random.default_rng(5)
+    true, frames = testing.random_errors(rng), testing.random_frames(rng)
+    q = testing.reachable_q(rng, true, N)  # the shape the other tests compiled
+    readings, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
+    m = tmp_path / "m.csv"
+    m.write_text("q1,q2,q3,x,y,z,psi,theta,phi\n" + "".join(",".join(repr(float(v)) for v in (*a, *b)) + "\n"
+                                                           for a, b in zip(q, readings)))
+    planned = tmp_path / "q.csv"
+    planned.write_text("q1,q2,q3\n" + "".join(",".join(repr(float(v)) for v in a) + "\n" for a in q))
+    return m, planned, q
+
+
+def test_calibrate_writes_a_usable_model_and_a_report(tmp_path, capsys):
+    m, planned, q = _calibration_files(tmp_path)
+    out, rep = tmp_path / "identified.json", tmp_path / "rep"
+    assert main(["calibrate", "--measurements", str(m), "--output", str(out), "--report", str(rep)]) == 0
+    data = json.loads(out.read_text())
+    assert data["calibration"]["status"] == 0 and data["calibration"]["rms_after"]["position_m"] < 3e-5
+    for name in ("report.md", "report.json", "residuals.csv", "residuals.png", "singular_values.png"):
+        assert (rep / name).stat().st_size > 0
+        assert (rep / name).stat().st_mode & 0o044 == 0o044  # readable by others, as the umask gives
+    header = (rep / "residuals.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["row", "reachable", "outlier", "before_x_m"] and "after_rot_z_rad" in header
+    assert "Rank 30 of 34" in (rep / "report.md").read_text()
+    # the identified file is a geometry and a frames file for the other commands
+    g = rpsjax.Geometry.from_json(out)
+    fr = rpsjax.Frames.from_json(out)
+    np.testing.assert_allclose(np.asarray(g.r_b), data["geometry"]["r_b"])
+    np.testing.assert_allclose(np.asarray(fr.base), data["frames"]["base"])
+    assert main(["fds", "--input", str(planned), "--geometry", str(out), "--output", str(tmp_path / "fds.csv")]) == 0
+    capsys.readouterr()
+    assert main(["identifiability", "--q", str(planned)]) == 0
+    text = capsys.readouterr().out
+    assert "rank 30 of 34" in text and "alpha_2" in text.split("not identifiable")[1]
+
+
+def test_calibrate_errors_are_one_line_with_exit_2(tmp_path, capsys):
+    m, _, _ = _calibration_files(tmp_path)
+    assert main(["calibrate", "--measurements", str(m), "--output", str(tmp_path / "nope" / "x.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nope" in err and "does not exist" in err
+    lines = m.read_text().splitlines()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(lines[:3] + [lines[3].replace(lines[3].split(",")[4], "nan", 1)] + lines[4:]) + "\n")
+    assert main(["calibrate", "--measurements", str(bad), "--output", str(tmp_path / "x.json")]) == 2
+    assert "row(s) 2 (0-based" in capsys.readouterr().err
+    assert main(["calibrate", "--measurements", str(m), "--sigma", "1e-5", "--output", str(tmp_path / "x.json")]) == 2
+    assert "--sigma must be position_m,angle_rad" in capsys.readouterr().err
