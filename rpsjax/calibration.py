@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import kinematics as kin
 from .frames import FRAME_NAMES, Frames, measure, measure_points, pose_matrix
 from .geometry import Geometry
 from .lm import Status
@@ -97,22 +98,12 @@ def _check_measurement(measurement):
 
 
 def _rot(a):
-    """Rows of ``T = Ry(theta) Rx(psi) Rz(phi)`` (entries are arrays) and the translation, of poses ``(..., 6)``."""
-    cps, sps = jnp.cos(a[..., 3]), jnp.sin(a[..., 3])
-    cth, sth = jnp.cos(a[..., 4]), jnp.sin(a[..., 4])
-    cph, sph = jnp.cos(a[..., 5]), jnp.sin(a[..., 5])
-    rows = ((cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
-            (cps * sph, cps * cph, -sps),
-            (-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth))
-    return rows, (a[..., 0], a[..., 1], a[..., 2])
+    """Rows of ``T`` (entries are arrays) and the translation, of poses ``(..., 6)``."""
+    return kin.rotation_entries(a[..., 3], a[..., 4], a[..., 5]), (a[..., 0], a[..., 1], a[..., 2])
 
 
 def _mm(a, b):
     return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
-
-
-def _mv(a, v):
-    return tuple(sum(a[i][k] * v[k] for k in range(3)) for i in range(3))
 
 
 def _pose_residual(pose, base, platform, measured):
@@ -123,7 +114,7 @@ def _pose_residual(pose, base, platform, measured):
     """
     (rb, tb), (rt, tt), (rp, tp), (rm, tm) = (_rot(x) for x in (base, pose, platform, measured))
     rot = _mm(_mm(rb, rt), rp)
-    pos = tuple(x + y for x, y in zip(tb, _mv(rb, tuple(a + b for a, b in zip(tt, _mv(rt, tp))))))
+    pos = kin.add(tb, kin.mv(rb, kin.add(tt, kin.mv(rt, tp))))
     e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
     rv = (0.5 * (e[2][1] - e[1][2]), 0.5 * (e[0][2] - e[2][0]), 0.5 * (e[1][0] - e[0][1]))
     return jnp.stack(jnp.broadcast_arrays(*(p - m for p, m in zip(pos, tm)), *rv), -1)

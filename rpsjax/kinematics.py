@@ -38,20 +38,20 @@ def _rz(a):
     return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
 
 
-def _mv(m, v):
+def mv(m, v):
     return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
 
 
-def _mtv(m, v):
+def mtv(m, v):
     return tuple(m[0][j] * v[0] + m[1][j] * v[1] + m[2][j] * v[2] for j in range(3))
 
 
-def _rotation_entries(psi, theta, phi):
+def rotation_entries(psi, theta, phi):
     """The entries of ``T = Ry(theta) Rx(psi) Rz(phi)`` (rows of arrays)."""
-    return _rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
+    return rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
 
 
-def _rotation_from(cps, sps, cth, sth, cph, sph):
+def rotation_from(cps, sps, cth, sth, cph, sph):
     # T from the cosines and sines of psi, theta, phi, as written out in paper eq. 1.
     return (
         (cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth),
@@ -106,7 +106,7 @@ def leg_point(br: Branch, q, lam):
     """A_i from the leg side: ``b_i + (q_i + dq_i) M_i (cos lam cos gamma, sin lam cos gamma, -sin gamma)``."""
     length = q + br.dq
     c, s = cos_sin(lam)
-    d = _mv(br.frame, (c * br.cos_gamma, s * br.cos_gamma, -br.sin_gamma))
+    d = mv(br.frame, (c * br.cos_gamma, s * br.cos_gamma, -br.sin_gamma))
     return (br.b[0] + length * d[0], br.b[1] + length * d[1], length * d[2])
 
 
@@ -121,34 +121,34 @@ def leg_local(br: Branch, point):
     The loop closes exactly when ``v_i = (q_i + dq_i) (cos lam cos gamma, sin lam cos gamma,
     -sin gamma)``: ``|v_i|`` is the leg length and ``atan2(v_iy, v_ix)`` is ``lam_i``.
     """
-    return _mtv(br.frame, (point[0] - br.b[0], point[1] - br.b[1], point[2]))
+    return mtv(br.frame, (point[0] - br.b[0], point[1] - br.b[1], point[2]))
 
 
-def _sub(u, v):
+def sub(u, v):
     return tuple(x - y for x, y in zip(u, v))
 
 
-def _add(u, v):
+def add(u, v):
     return tuple(x + y for x, y in zip(u, v))
 
 
-def _dot(u, v):
+def dot(u, v):
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
-def _cross(u, v):
+def cross(u, v):
     return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
 
 
-def _unit(u):
+def unit(u):
     n = jnp.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
     return tuple(x / n for x in u)
 
 
 def _triangle_frame(p0, p1, p2):
-    e1 = _unit(_sub(p1, p0))
-    e3 = _unit(_cross(_sub(p1, p0), _sub(p2, p0)))
-    return (e1, _cross(e3, e1), e3)  # rows
+    e1 = unit(sub(p1, p0))
+    e3 = unit(cross(sub(p1, p0), sub(p2, p0)))
+    return (e1, cross(e3, e1), e3)  # rows
 
 
 def pose_from_points(points, brs):
@@ -164,17 +164,17 @@ def pose_from_points(points, brs):
     t = tuple(tuple(sum(fb[k][r] * fp[k][c] for k in range(3)) for c in range(3)) for r in range(3))
     cb = tuple(sum(pt[r] for pt in points) / 3.0 for r in range(3))
     cp = tuple(sum(pt[r] for pt in plat) / 3.0 for r in range(3))
-    p = _sub(cb, _mv(t, cp))
+    p = sub(cb, mv(t, cp))
     psi = jnp.arcsin(jnp.clip(-t[1][2], -1.0, 1.0))
     return (*p, psi, jnp.arctan2(t[0][2], t[2][2]), jnp.arctan2(t[1][0], t[1][1]))
 
 
 def loop_equations(pose, q, lam, brs):
     """The 9 loop equations (leg side minus platform side) as a list of 9 arrays, metres."""
-    t = _rotation_entries(pose[3], pose[4], pose[5])
+    t = rotation_entries(pose[3], pose[4], pose[5])
     out = []
     for i, br in enumerate(brs):
-        out += list(_sub(leg_point(br, q[i], lam[i]), platform_point(br, pose[:3], t)))
+        out += list(sub(leg_point(br, q[i], lam[i]), platform_point(br, pose[:3], t)))
     return out
 
 
@@ -211,7 +211,7 @@ def _stack_matrix(m, like):
 def platform_rotation(psi, theta, phi):
     """``T = Ry(theta) Rx(psi) Rz(phi)`` (paper eq. 1), ``(...,) -> (..., 3, 3)``."""
     psi, theta, phi = jnp.broadcast_arrays(psi, theta, phi)
-    return _stack_matrix(_rotation_entries(psi, theta, phi), psi)
+    return _stack_matrix(rotation_entries(psi, theta, phi), psi)
 
 
 def base_points(geometry: Geometry):
@@ -232,7 +232,7 @@ def revolute_frames(geometry: Geometry):
     return jnp.stack([_stack_matrix(br.frame, br.cos_gamma) for br in branches(geometry)], -3)
 
 
-def _split(x, n):
+def split(x, n):
     x = jnp.asarray(x)
     return [x[..., k] for k in range(n)]
 
@@ -242,7 +242,7 @@ def leg_joints(q, lam, geometry: Geometry):
 
     ``A_i = b_i + Rz(beta_i) Rx(pi/2 + zeta_i) Ry(kappa_i) Rz(lam_i) Ry(pi/2 + gamma_i) (0, 0, q_i + dq_i)``.
     """
-    q, lam = _split(q, 3), _split(lam, 3)
+    q, lam = split(q, 3), split(lam, 3)
     return _stack_points([leg_point(br, q[i], lam[i]) for i, br in enumerate(branches(geometry))])
 
 
@@ -252,14 +252,14 @@ def spherical_joints(pose, geometry: Geometry):
     Args:
       pose: ``(..., 6)`` as ``(x, y, z, psi, theta, phi)``.
     """
-    pose = _split(pose, 6)
-    t = _rotation_entries(pose[3], pose[4], pose[5])
+    pose = split(pose, 6)
+    t = rotation_entries(pose[3], pose[4], pose[5])
     return _stack_points([platform_point(br, pose[:3], t) for br in branches(geometry)])
 
 
 def loop_residual(pose, q, lam, geometry: Geometry):
     """The 9 loop-closure equations, leg side minus platform side, ``(..., 9)`` in metres."""
-    eqs = loop_equations(_split(pose, 6), _split(q, 3), _split(lam, 3), branches(geometry))
+    eqs = loop_equations(split(pose, 6), split(q, 3), split(lam, 3), branches(geometry))
     return jnp.stack(jnp.broadcast_arrays(*eqs), -1)
 
 
@@ -312,8 +312,8 @@ def ideal_platform(cps, sps, cth, sth, brs):
         qq.append(-sb * vx + cb * vy)
         n0.append(-sb)
         n1.append(cb)
-    w = _cross(n0, n1)  # annihilates the (x, y) columns
-    wp, wq = _dot(w, p), _dot(w, qq)
+    w = cross(n0, n1)  # annihilates the (x, y) columns
+    wp, wq = dot(w, p), dot(w, qq)
     # c wp + s wq = 0  ->  (c, s) = sigma (wq, -wp) / |.|, with sigma choosing cos phi > 0.
     sigma = jnp.where(wq < 0, -1.0, 1.0)
     h = jnp.sqrt(wp * wp + wq * wq)
@@ -322,8 +322,8 @@ def ideal_platform(cps, sps, cth, sth, brs):
     c, s = jnp.where(pos, sigma * wq / h, 1.0), jnp.where(pos, -sigma * wp / h, 0.0)
     rhs = [-(c * pi + s * qi) for pi, qi in zip(p, qq)]  # n_i . (x, y) = rhs_i
     # Least squares on the 3 (consistent) equations: 2x2 normal equations.
-    a11, a12, a22 = _dot(n0, n0), _dot(n0, n1), _dot(n1, n1)
-    b1, b2 = _dot(n0, rhs), _dot(n1, rhs)
+    a11, a12, a22 = dot(n0, n0), dot(n0, n1), dot(n1, n1)
+    b1, b2 = dot(n0, rhs), dot(n1, rhs)
     det = a11 * a22 - a12 * a12
     return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det, c, s
 

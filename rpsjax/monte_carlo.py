@@ -92,7 +92,7 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, n
     delta = sample_errors(key, index, bound, sigma, normal)
     g = tol.add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
-    pose, _, _, status, _, _, _ = S._solve(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
+    pose, _, _, status, _, _, _ = S.solve_batch(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
     # Barriers keep XLA from fusing what follows into the solver's loop (several times slower).
     pose, status = jax.lax.optimization_barrier((pose, status))
     joints = kin.spherical_joints(pose, g).reshape(n * c, 9)
@@ -396,7 +396,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     chunk = -(-chunk // ndev) * ndev
     n_chunks = -(-samples // chunk)
 
-    ref = tol._solver(kind)(x, geometry, max_steps=max_steps)  # the nominal, with the samples' step limit
+    ref = tol.solver(kind)(x, geometry, max_steps=max_steps)  # the nominal, with the samples' step limit
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(c, 9)], -1)
     usable = np.asarray(ref.converged)
     sens = tol.sensitivity(kind, x, geometry)

@@ -3,7 +3,7 @@
 Both numerical solves return a :class:`Solution` and are differentiable by the implicit
 function theorem: the derivative of the solution ``u`` of ``F(u, p) = 0`` is
 ``du = -(dF/du)^-1 dF/dp dp``, with ``F`` the 9 loop equations, solved by block elimination
-down to one 3x3 system per problem (:func:`_linearised`). The LM itself solves a reduced
+down to one 3x3 system per problem (:func:`linearised`). The LM itself solves a reduced
 system of 3 equations in 3 unknowns (see below), whose zeros are exactly those of ``F``.
 """
 
@@ -76,6 +76,11 @@ def _fds_pack(pose, q, lam):
 _PROBLEMS = {"ids": (_ids_unpack, _ids_pack), "fds": (_fds_unpack, _fds_pack)}
 
 
+def pack_unknowns(kind, pose, q, lam):
+    """The full unknowns ``u (..., 9)`` of problem ``kind`` from a solution's pose, q and lam."""
+    return _PROBLEMS[kind][1](pose, q, lam)
+
+
 def _residual(kind, u, k, geometry):
     pose, q, lam = _PROBLEMS[kind][0](u, k)
     return kin.loop_residual(pose, q, lam, geometry)
@@ -106,7 +111,7 @@ def _norm(w):
 
 
 def _ids_legs(pose, brs):
-    t = kin._rotation_entries(pose[3], pose[4], pose[5])
+    t = kin.rotation_entries(pose[3], pose[4], pose[5])
     return [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
 
 
@@ -125,11 +130,11 @@ def _residual_args(kind, k, brs):
 def _reduced_residual(kind, v, args):
     if kind == "ids":
         (z, cps, sps, cth, sth), legs = args
-        t = kin._rotation_from(cps, sps, cth, sth, *cos_sin(v[2]))
+        t = kin.rotation_from(cps, sps, cth, sth, *cos_sin(v[2]))
         out = []
         for b, a, axis, sin_gamma in legs:
             w = tuple(p + t[r][0] * a[0] + t[r][1] * a[1] for r, p in enumerate((v[0] - b[0], v[1] - b[1], z)))
-            out.append(kin._dot(axis, w) + _norm(w) * sin_gamma)
+            out.append(kin.dot(axis, w) + _norm(w) * sin_gamma)
     else:
         k, brs = args
         pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
@@ -166,7 +171,7 @@ def fds_start_pose(q, geometry: Geometry):
     this ideal-model guess does not save LM steps: the model errors dominate the start error.)
     """
     g = geometry
-    p, cs = _fds_start(kin._split(q, 3), kin._split(g.r_b, 3), kin._split(g.r_p, 3), kin.branches(g))
+    p, cs = _fds_start(kin.split(q, 3), kin.split(g.r_b, 3), kin.split(g.r_p, 3), kin.branches(g))
     angles = [jnp.arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
     return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
@@ -178,7 +183,7 @@ def _fds_start(q, r_b, r_p, brs):
         length = q[i] + br.dq
         h = jnp.sqrt(jnp.maximum(length * length - (r_b[i] - r_p[i]) ** 2, 0.0))
         pts.append((br.a[0], br.a[1], h))
-    nx, ny, nz = kin._cross(kin._sub(pts[1], pts[0]), kin._sub(pts[2], pts[0]))
+    nx, ny, nz = kin.cross(kin.sub(pts[1], pts[0]), kin.sub(pts[2], pts[0]))
     nz_sign = jnp.where(nz < 0, -1.0, 1.0)
     rho = jnp.sqrt(nx * nx + nz * nz)
     size = jnp.sqrt(rho * rho + ny * ny)
@@ -210,7 +215,7 @@ def _start_unknowns(kind, k, gl, brs, start):
         return jnp.stack(jnp.broadcast_arrays(x, y, jnp.arctan2(sph, cph)))
     else:
         p, cs = _fds_start(k, gl.r_b, gl.r_p, brs)
-    t = kin._rotation_from(*cs)
+    t = kin.rotation_from(*cs)
     legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
     return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
 
@@ -335,7 +340,7 @@ def _direction_last(a):
     return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
 
 
-def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
+def linearised(kind, u, converged, known, geometry, dknown, dgeometry):
     """Tangents of the solution and of the joints for ``D`` directions: two tuples of 9 ``(D, B)``.
 
     Differentiates the 9 loop equations ``L_i(q_i, lam_i) = p + T a'_i`` (leg side = platform
@@ -362,7 +367,7 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
         # A direction shared by the batch against a per-problem leaf is broadcast to the leaf.
         like = lambda d: jax.tree_util.tree_map(lambda t, g: jnp.broadcast_to(t, jnp.broadcast_shapes(t.shape, g.shape)), d, gl)  # noqa: E731
         dbrs = jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (like(d),))[1])(dgs)
-        rot = lambda a: kin._rotation_entries(*a)  # noqa: E731
+        rot = lambda a: kin.rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
         return brs, dbrs, rot(pose[3:]), t_rate, [cos_sin(x) for x in (*lam, pose[3], pose[4])]
@@ -374,12 +379,12 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
     def stage2(brs, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
         m, n, g, r, r_rate, tl = [], [], [], [], [], []
         for i, br in enumerate(brs):
-            m.append(kin._mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
-            n.append(kin._mv(br.frame, (-sl[i], cl[i], 0.0)))
-            g.append(kin._mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
+            m.append(kin.mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
+            n.append(kin.mv(br.frame, (-sl[i], cl[i], 0.0)))
+            g.append(kin.mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
             a = (br.a[0], br.a[1], 0.0)
-            r.append(kin._mv(t, a))
-            r_rate.append([kin._mv(tr, a) for tr in t_rate])
+            r.append(kin.mv(t, a))
+            r_rate.append([kin.mv(tr, a) for tr in t_rate])
             tl.append((q[i] + br.dq) * br.cos_gamma)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (m, n, g, r, r_rate, tl))
 
@@ -387,11 +392,11 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
 
     def matrix(m, n, g, r, r_rate, tl):  # the 3x3 matrix of the eliminated system
         if kind == "ids":
-            return [[g[i][0], g[i][1], kin._dot(g[i], r_rate[i][2])] for i in range(3)]
+            return [[g[i][0], g[i][1], kin.dot(g[i], r_rate[i][2])] for i in range(3)]
         a = [[jnp.zeros_like(tl[0])] * 3 for _ in range(3)]
         for row, (i, j) in enumerate(_PAIRS):
-            d = kin._sub(r[i], r[j])
-            a[row][i], a[row][j] = tl[i] * kin._dot(d, n[i]), -tl[j] * kin._dot(d, n[j])
+            d = kin.sub(r[i], r[j])
+            a[row][i], a[row][j] = tl[i] * kin.dot(d, n[i]), -tl[j] * kin.dot(d, n[j])
         return a
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
@@ -409,36 +414,36 @@ def _linearised(kind, u, converged, known, geometry, dknown, dgeometry):
             length, dlength = q[i] + br.dq, db.dq + (dk[i] if kind == "fds" else 0.0)
             c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
             dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
-            dd = kin._add(kin._mv(db.frame, c), kin._mv(br.frame, dc))
-            dl.append(kin._add((db.b[0], db.b[1], 0.0), kin._add(scale(dlength, m[i]), scale(length, dd))))
-            dplat = kin._mv(t, (db.a[0], db.a[1], 0.0))
+            dd = kin.add(kin.mv(db.frame, c), kin.mv(br.frame, dc))
+            dl.append(kin.add((db.b[0], db.b[1], 0.0), kin.add(scale(dlength, m[i]), scale(length, dd))))
+            dplat = kin.mv(t, (db.a[0], db.a[1], 0.0))
             if kind == "ids":
-                dplat = kin._add(dplat, kin._add((0.0, 0.0, dk[0]), kin._add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
-            e.append(kin._sub(dl[i], dplat))
+                dplat = kin.add(dplat, kin.add((0.0, 0.0, dk[0]), kin.add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
+            e.append(kin.sub(dl[i], dplat))
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, e))
 
     def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
         dl, e = explicit(dk, dbr)
         if kind == "fds":
-            dlam = store(lambda e: solve3([-kin._dot(kin._sub(r[i], r[j]), kin._sub(e[i], e[j])) for i, j in _PAIRS]), e)
+            dlam = store(lambda e: solve3([-kin.dot(kin.sub(r[i], r[j]), kin.sub(e[i], e[j])) for i, j in _PAIRS]), e)
             z = [scale(tl[i] * dlam[i], n[i]) for i in range(3)]  # leg side, unknown part
-            y = [kin._add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
-            ra, rb = kin._sub(r[1], r[0]), kin._sub(r[2], r[0])
-            ya, yb = kin._sub(y[1], y[0]), kin._sub(y[2], y[0])
-            nn = kin._cross(ra, rb)
-            nsq = kin._dot(nn, nn)
-            c_a, c_b = kin._dot(yb, nn) / nsq, -kin._dot(ya, nn) / nsq
-            c_n = kin._dot(ya, kin._cross(nn, ra)) / (nsq * kin._dot(ra, ra))
-            omega = store(lambda *c: kin._add(scale(c[0], ra), kin._add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
-            dp = kin._sub(y[0], kin._cross(omega, r[0]))
+            y = [kin.add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
+            ra, rb = kin.sub(r[1], r[0]), kin.sub(r[2], r[0])
+            ya, yb = kin.sub(y[1], y[0]), kin.sub(y[2], y[0])
+            nn = kin.cross(ra, rb)
+            nsq = kin.dot(nn, nn)
+            c_a, c_b = kin.dot(yb, nn) / nsq, -kin.dot(ya, nn) / nsq
+            c_n = kin.dot(ya, kin.cross(nn, ra)) / (nsq * kin.dot(ra, ra))
+            omega = store(lambda *c: kin.add(scale(c[0], ra), kin.add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
+            dp = kin.sub(y[0], kin.cross(omega, r[0]))
             cps, sps, cth, sth = angles
             dphi = (sth * omega[0] + cth * omega[2]) / cps
             du = (*dp, cth * omega[0] - sth * omega[2], omega[1] + sps * dphi, dphi, *dlam)
         else:
-            dx, dy, dphi = store(lambda e: solve3([kin._dot(g[i], e[i]) for i in range(3)]), e)
-            z = [kin._sub(kin._add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
-            du = (dx, dy, dphi, *(kin._dot(m[i], z[i]) for i in range(3)), *(kin._dot(n[i], z[i]) / tl[i] for i in range(3)))
-        da = [x for i in range(3) for x in kin._add(z[i], dl[i])]
+            dx, dy, dphi = store(lambda e: solve3([kin.dot(g[i], e[i]) for i in range(3)]), e)
+            z = [kin.sub(kin.add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
+            du = (dx, dy, dphi, *(kin.dot(m[i], z[i]) for i in range(3)), *(kin.dot(n[i], z[i]) / tl[i] for i in range(3)))
+        da = [x for i in range(3) for x in kin.add(z[i], dl[i])]
         out = lambda xs: tuple(jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1])  # noqa: E731
         return out(du), out(da)
 
@@ -449,7 +454,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for ``D`` directions at once.
 
     The implicit derivative of the solves (their JVP uses it with one direction), from the 9
-    loop equations by the block elimination of :func:`_linearised`: one 3x3 inverse per
+    loop equations by the block elimination of :func:`linearised`: one 3x3 inverse per
     problem for all directions. The directions are a vmapped axis: one trace for any D.
 
     Args:
@@ -461,7 +466,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     Their values are first replaced by a regular problem (the nominal manipulator), so that no
     NaN or inf enters the linear map, whose transpose (reverse mode) would otherwise spread it.
     """
-    return jnp.stack(_linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0], -1)
+    return jnp.stack(linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0], -1)
 
 
 # ---------------------------------------------------------------------------- public API
@@ -482,7 +487,7 @@ def _warn_low_precision(dtype_name):
     )
 
 
-def _prepare(name, x, geometry, start, start_name="start"):
+def prepare(name, x, geometry, start, start_name="start"):
     """Validate and broadcast inputs; returns flat arrays and the batch shape."""
     if not isinstance(geometry, Geometry):
         raise ValueError(f"geometry must be an rpsjax.Geometry, got {type(geometry).__name__}")
@@ -532,20 +537,22 @@ def _prepare(name, x, geometry, start, start_name="start"):
 
 
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
-def _solve(kind, known, geometry, start, max_steps):
+def solve_batch(kind, known, geometry, start, max_steps):
+    """The jitted flat batch solve: ``known (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``, start
+    None or ``(B, 6)``. Returns pose, q, lam, status, residual, iterations, cond (batch-first)."""
     u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
     return pose, q, lam, status, resid, steps, cond
 
 
 def _solve_public(kind, name, x, geometry, start, max_steps):
-    flat_x, flat_g, flat_start, batch_shape, dtype = _prepare(name, x, geometry, start)
+    flat_x, flat_g, flat_start, batch_shape, dtype = prepare(name, x, geometry, start)
     _check_x64(dtype)
     if flat_x.shape[0] == 0:
         z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
         i = jnp.zeros(batch_shape, jnp.int32)
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
-    pose, q, lam, status, resid, steps, cond = _solve(kind, flat_x, flat_g, flat_start, max_steps)
+    pose, q, lam, status, resid, steps, cond = solve_batch(kind, flat_x, flat_g, flat_start, max_steps)
     shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
     return Solution(
         pose=shape(pose, 6),
@@ -597,7 +604,7 @@ def ids_ideal(task, geometry: Geometry) -> Solution:
     ``beta`` and radii. ``residual`` is the extended loop residual at the result, which is zero
     to rounding for an ideal geometry and measures the model error otherwise.
     """
-    flat_x, flat_g, _, batch_shape, dtype = _prepare("task", task, geometry, None)
+    flat_x, flat_g, _, batch_shape, dtype = prepare("task", task, geometry, None)
     pose = kin.ideal_pose(flat_x, flat_g)
     q, lam = kin.leg_variables(pose, flat_g)
     resid = jnp.max(jnp.abs(kin.loop_residual(pose, q, lam, flat_g)), -1)

@@ -50,7 +50,8 @@ def add_errors(geometry: Geometry, delta) -> Geometry:
     return Geometry(**{f: jnp.asarray(getattr(geometry, f)) + pad[..., cols[f]] for f in FIELDS})
 
 
-def _solver(kind):
+def solver(kind):
+    """``rpsjax.fds`` or ``rpsjax.ids`` by name; anything else is a ValueError."""
     if kind not in ("fds", "ids"):
         raise ValueError(f"kind must be 'fds' or 'ids', got {kind!r}")
     return fds if kind == "fds" else ids
@@ -77,10 +78,10 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.tangent_solve`).
     """
-    solve = _solver(kind)
+    solve = solver(kind)
     sol = solve(x, geometry)
     name = "q" if kind == "fds" else "task"
-    flat_x, flat_g, _, batch_shape, _ = S._prepare(name, x, geometry, None)
+    flat_x, flat_g, _, batch_shape, _ = S.prepare(name, x, geometry, None)
     flat = [a.reshape(-1, a.shape[-1]) for a in (sol.pose, sol.q, sol.lam)]
     dpose, djoints = _sensitivity_flat(kind, *flat, sol.converged.reshape(-1), flat_x, flat_g, joints)
     return Sensitivity(NAMES, dpose.reshape(batch_shape + (6, len(NAMES))),
@@ -97,8 +98,8 @@ def _unit_directions(dtype):
 @functools.partial(jax.jit, static_argnames=("kind", "joints"))
 def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry, joints=True):
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians, the 22 directions as one vmapped axis."""
-    u = S._PROBLEMS[kind][1](pose, q, lam)
-    du, djoints = S._linearised(kind, u, converged, known, geometry,
+    u = S.pack_unknowns(kind, pose, q, lam)
+    du, djoints = S.linearised(kind, u, converged, known, geometry,
                                 jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
     zero = jnp.zeros_like(du[0])
     dpose = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else du[:6]  # (22, B) each
@@ -186,7 +187,7 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
 def _metric(kind, x, geometry, p0, a0, delta):
     """Joint displacement from ``a0`` with parameters ``p0 + delta`` ``(K, 22)``, and convergence."""
     g = with_parameters(geometry, p0 + delta)
-    sol = _solver(kind)(x, g)
+    sol = solver(kind)(x, g)
     return kin.joint_displacement(kin.spherical_joints(sol.pose, g), a0), sol.converged
 
 
@@ -202,7 +203,7 @@ def _ascent_grad(kind, x, geometry, p0, a0, scale, z):
 def _metric_fn(kind, x, geometry):
     """Joint displacement from the geometry's own solution, as a function of parameter deltas."""
     p0 = parameters(geometry)
-    a0 = kin.spherical_joints(_solver(kind)(x, geometry).pose, geometry)
+    a0 = kin.spherical_joints(solver(kind)(x, geometry).pose, geometry)
     return functools.partial(_metric_jit, kind, x, geometry, p0, a0), p0, a0
 
 

@@ -142,11 +142,11 @@ def test_straggler_does_not_slow_the_batch(batch):
 
 
 def test_repeated_calls_do_not_recompile(batch):
-    from rpsjax.solve import _solve
+    from rpsjax.solve import solve_batch
 
     task, geom, sol = batch
     rpsjax.ids(task + 1e-3, geom)
-    before = _solve._cache_size()
+    before = solve_batch._cache_size()
     for k in range(3):
         rpsjax.ids(task + 1e-4 * k, geom)
-    assert _solve._cache_size() == before
+    assert solve_batch._cache_size() == before
