@@ -29,7 +29,12 @@ def read_columns(path, columns):
     """Read the named numeric columns of a CSV file, ``-> (rows, len(columns))`` float64."""
     name = "<stdin>" if path in (None, "-") else path
     try:
-        text = sys.stdin.read() if name == "<stdin>" else open(path, newline="").read()
+        if name == "<stdin>":
+            text = sys.stdin.read()
+        else:
+            with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's byte-order mark is dropped
+                text = f.read()
+        text = text.removeprefix("\ufeff")
     except OSError as e:
         raise InputError(f"{name}: cannot read: {e.strerror}") from None
     rows = list(csv.reader(io.StringIO(text)))
@@ -420,7 +425,10 @@ def _cmd_montecarlo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="rpsjax", description="Kinematics of the 3-RPS parallel manipulator (ideal and extended models).")
+    p.add_argument("--version", action="version", version=f"rpsjax {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for name, what in (("ids", "inverse displacement: z,psi,theta -> pose and joints"), ("fds", "forward displacement: q1,q2,q3 -> pose and joints")):
         s = sub.add_parser(name, help=what, description=what)

@@ -71,7 +71,10 @@ class Geometry:
         """
         unknown = sorted(set(data) - set(FIELDS))
         if unknown:
-            raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)}")
+            raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)} "
+                             f"({FIELD_KINDS})")
+        for key, value in data.items():
+            _check_file_value(key, value)
         return cls.nominal(**data)
 
     @classmethod
@@ -101,6 +104,22 @@ class Geometry:
     def replace(self, **fields) -> "Geometry":
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **fields)
+
+
+#: Which fields are absolute values and which are errors, for messages.
+FIELD_KINDS = "r_b, r_p (m) and alpha, beta (rad) are absolute values; zeta, kappa, gamma (rad) and dq (m) are errors"
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_file_value(key, value) -> None:
+    """A geometry file holds one manipulator: a finite number or a list of 3 finite numbers per key."""
+    if _is_number(value) or (isinstance(value, list) and len(value) == 3 and all(_is_number(v) for v in value)):
+        return
+    raise ValueError(f"geometry {key!r} must be a finite number or a list of 3 finite numbers (one manipulator), "
+                     f"got {json.dumps(value)}; {FIELD_KINDS}")
 
 
 def read_json_object(path, parse, expected: str):
@@ -153,7 +172,15 @@ def with_errors(geometry: Geometry, **deltas) -> Geometry:
     for name, delta in deltas.items():
         if name not in FIELDS:
             raise ValueError(f"unknown Geometry field {name!r}; expected one of {FIELDS}")
-        new[name] = getattr(geometry, name) + jnp.asarray(delta)
+        current, delta = getattr(geometry, name), jnp.asarray(delta)
+        try:
+            shape = jnp.broadcast_shapes(jnp.shape(current), delta.shape)
+        except ValueError:
+            shape = None
+        if shape is None or (delta.ndim and delta.shape[-1] not in (1, 3)):
+            raise ValueError(f"with_errors: {name} must have shape (..., 3) (one delta per branch) broadcasting "
+                             f"against {jnp.shape(current)}, got {delta.shape}")
+        new[name] = current + delta
     return geometry.replace(**new)
 
 

@@ -149,3 +149,34 @@ def test_property_round_trip_and_honest_status(u):
     ok = np.asarray(inv.converged & fwd.converged)
     assert ok.mean() == 1.0  # inside this box every problem is solvable
     np.testing.assert_allclose(np.asarray(fwd.pose)[ok], np.asarray(inv.pose)[ok], rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("text, key", [('{"zeta": [0, null, 0]}', "zeta"), ('{"zeta": "0.01"}', "zeta"),
+                                       ('{"dq": [[0, 0.01, 0], [0, 0, 0]]}', "dq"), ('{"r_b": [1, 1]}', "r_b")])
+def test_geometry_json_holds_one_manipulator_of_numbers(tmp_path, text, key):
+    path = tmp_path / "g.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=f"'{key}' must be a finite number or a list of 3 finite numbers") as e:
+        rpsjax.Geometry.from_json(path)
+    assert "absolute values" in str(e.value) and str(path) in str(e.value)
+
+
+def test_with_errors_names_the_field_and_shape():
+    with pytest.raises(ValueError, match=r"with_errors: zeta must have shape \(\.\.\., 3\)"):
+        rpsjax.with_errors(rpsjax.Geometry.nominal(), zeta=[0, 0.01])
+
+
+def test_csv_with_a_byte_order_mark_is_read(tmp_path):
+    from rpsjax.cli import read_columns
+
+    path = tmp_path / "q.csv"
+    path.write_bytes("q1,q2,q3\n1.9,1.9,1.9\n".encode("utf-8-sig"))
+    np.testing.assert_array_equal(read_columns(str(path), ("q1", "q2", "q3")), [[1.9, 1.9, 1.9]])
+
+
+def test_version(capsys):
+    from rpsjax.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"rpsjax {rpsjax.__version__}"
