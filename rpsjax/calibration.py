@@ -437,7 +437,8 @@ class Calibration(NamedTuple):
         standard deviation (``sigma`` below).
       reachable: ``(..., N)`` configurations the model could assemble (the others are not used).
       status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
-      identifiability: at the measured configurations (of the first calibration).
+      identifiability: at the measured configurations and the starting model (of the first
+        calibration of a batch).
     """
 
     names: tuple

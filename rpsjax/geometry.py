@@ -118,8 +118,8 @@ def _check_file_value(key, value) -> None:
     """A geometry file holds one manipulator: a finite number or a list of 3 finite numbers per key."""
     if _is_number(value) or (isinstance(value, list) and len(value) == 3 and all(_is_number(v) for v in value)):
         return
-    raise ValueError(f"geometry {key!r} must be a finite number or a list of 3 finite numbers (one manipulator), "
-                     f"got {json.dumps(value)}; {FIELD_KINDS}")
+    raise ValueError(f"geometry {key!r} must have shape (..., 3): one finite number or a list of 3 finite numbers "
+                     f"(a file holds one manipulator), got {json.dumps(value)}; {FIELD_KINDS}")
 
 
 def read_json_object(path, parse, expected: str):

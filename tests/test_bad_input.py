@@ -156,7 +156,7 @@ def test_property_round_trip_and_honest_status(u):
 def test_geometry_json_holds_one_manipulator_of_numbers(tmp_path, text, key):
     path = tmp_path / "g.json"
     path.write_text(text)
-    with pytest.raises(ValueError, match=f"'{key}' must be a finite number or a list of 3 finite numbers") as e:
+    with pytest.raises(ValueError, match=rf"'{key}' must have shape \(\.\.\., 3\): one finite number or a list of 3") as e:
         rpsjax.Geometry.from_json(path)
     assert "absolute values" in str(e.value) and str(path) in str(e.value)
 
