@@ -6,6 +6,16 @@ import os
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# The suite is bound by XLA compiles (the same solver shapes in several test files and workers):
+# JAX's persistent compilation cache lets a worker or a later run load what another compiled.
+# RPSJAX_TEST_CACHE=0 turns it off; a folder name moves it.
+_cache = os.environ.get("RPSJAX_TEST_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "rpsjax", "test-xla-cache"))
+if _cache != "0":
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    # the tests' subprocesses (multi-device, kill-and-resume) inherit it
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

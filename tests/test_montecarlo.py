@@ -80,9 +80,9 @@ def test_sampled_moments_match_the_linearised_prediction():
 
 
 def _cli(inputs, out, *extra, env=None):
-    # The subprocesses share a persistent compilation cache: the resumed run reuses the
-    # killed run's compiled functions.
-    env = {"JAX_COMPILATION_CACHE_DIR": str(inputs / "jax_cache"), **(env or {})}
+    # The subprocesses share a persistent compilation cache (the suite's, see conftest.py): the
+    # resumed run reuses the killed run's compiled functions.
+    env = {"JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR", str(inputs / "jax_cache")), **(env or {})}
     cmd = [sys.executable, "-m", "rpsjax.cli", "montecarlo", "--spec", str(inputs / "spec.json"),
            "--q", str(inputs / "q.csv"), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
            "--out", str(out), "--no-progress", *extra]
