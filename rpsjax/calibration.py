@@ -43,7 +43,7 @@ LOSSES = ("linear", "huber", "cauchy")
 #: count as zero (the structural null directions sit at 1e-13 and below, see the README).
 RANK_RTOL = 1e-8
 #: A measurement is flagged an outlier when a component exceeds this many standard deviations.
-OUTLIER_SIGMAS = 3.0
+OUTLIER_SIGMAS = 4.0  # (3 would flag about 1 in 370 Gaussian components)
 _HUBER_C, _CAUCHY_C = 1.345, 2.385
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
 _ANGLE_FIELDS = ("alpha", "beta", "zeta", "kappa", "gamma")

@@ -424,6 +424,15 @@ def _cmd_montecarlo(args) -> int:
     return 0
 
 
+def _measurement_arguments(s, starting, frames_default) -> None:
+    """--geometry, --frames, --measurement and --targets of the calibration commands."""
+    s.add_argument("--geometry", help=f"{starting}geometry JSON; default: the paper's nominal manipulator "
+                                      "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg)")
+    s.add_argument("--frames", help=f"{starting}frames JSON {{\"base\": [6], \"platform\": [6]}} (m, rad); default: {frames_default}")
+    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures (default: pose)")
+    s.add_argument("--targets", help=f"points: {starting}target positions in {{O'}}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -472,10 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("calibrate", help="identify the geometry and measurement frames from measurements",
                        description="Identify a manipulator's errors and the instrument's frames from measured poses or target points.")
     s.add_argument("--measurements", required=True, help="CSV: q1,q2,q3,x,y,z,psi,theta,phi (pose) or q1,q2,q3,t1_x,t1_y,t1_z,... (points); m, rad")
-    s.add_argument("--geometry", help="starting (nominal) geometry JSON; default: the paper's nominal manipulator (r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg)")
-    s.add_argument("--frames", help="starting frames JSON {\"base\": [6], \"platform\": [6]}; default: estimated from the data")
-    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures (default: pose)")
-    s.add_argument("--targets", help="points: starting target positions in {O'}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
+    _measurement_arguments(s, "starting ", "estimated from the data")
     s.add_argument("--sigma", help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals")
     s.add_argument("--free", help="comma-separated parameters to identify (default: the identifiable subset)")
     s.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss for outliers (default: linear)")
@@ -487,10 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("identifiability", help="rank, observability and unidentifiable combinations for planned configurations",
                        description="Which calibration parameters a set of configurations can identify.")
     s.add_argument("--q", required=True, help="CSV with q1,q2,q3 (m): the planned configurations")
-    s.add_argument("--geometry", help="geometry JSON; default: the paper's nominal manipulator")
-    s.add_argument("--frames", help="frames JSON; default: identity")
-    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures")
-    s.add_argument("--targets", help="points: target positions in {O'}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
+    _measurement_arguments(s, "", "identity")
     s.add_argument("--output", help="JSON report")
     s.add_argument("--plot", help="figure of the singular value spectrum (PNG)")
     s.set_defaults(func=_cmd_identifiability)
