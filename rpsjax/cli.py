@@ -116,13 +116,32 @@ def _cmd_solve(args) -> int:
     x = read_columns(args.input, INPUT_COLUMNS[args.command])
     if args.degrees and args.command == "ids":
         x[:, 1:] = np.deg2rad(x[:, 1:])
+    if args.command == "ids":
+        _warn_rows(args.command, x[:, 0] <= 0, "have z <= 0 (m)")
+        if not args.degrees:
+            _warn_rows(args.command, np.any(np.abs(x[:, 1:]) > math.pi / 2, -1),
+                       "have |psi| or |theta| above pi/2: degrees given without --degrees?")
     fn = solve.ids if args.command == "ids" else solve.fds
     sol = fn(x, geometry, max_steps=args.max_steps)
     write_text(args.output, solution_csv(sol, args.degrees))
-    failed = int(np.sum(~np.asarray(sol.converged)))
-    if failed:
-        print(f"rpsjax {args.command}: {failed} of {len(x)} problems did not converge (see the status column)", file=sys.stderr)
+    status = np.asarray(sol.status)
+    failed = np.flatnonzero(status != 0)
+    if len(failed):
+        from .lm import Status
+
+        rows = ", ".join(f"{i + 1} ({Status(int(status[i])).name})" for i in failed[:5])
+        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+        print(f"rpsjax {args.command}: {len(failed)} of {len(x)} problems did not converge: row(s) {rows}{more} "
+              "(data rows, 1-based; see the status column)", file=sys.stderr)
     return 0
+
+
+def _warn_rows(command, mask, what) -> None:
+    """One warning on stderr naming the first data rows (1-based) in ``mask``."""
+    rows = np.flatnonzero(mask)
+    if len(rows):
+        more = f" and {len(rows) - 5} more" if len(rows) > 5 else ""
+        print(f"rpsjax {command}: warning: row(s) {', '.join(str(i + 1) for i in rows[:5])}{more} {what}", file=sys.stderr)
 
 
 def _header(path):

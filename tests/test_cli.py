@@ -99,3 +99,19 @@ def test_geometry_json_round_trip(tmp_path):
     np.testing.assert_array_equal(np.asarray(p.r_b), [1.1, 1.1, 1.1])
     np.testing.assert_array_equal(np.asarray(p.beta), np.asarray(rpsjax.Geometry.nominal().beta))
 
+
+
+def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
+    inp = tmp_path / "q.csv"
+    inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n")
+    assert main(["fds", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "1 of 2 problems did not converge: row(s) 2 (" in err and "did not converge" in err
+    task = tmp_path / "t.csv"
+    task.write_text("z,psi,theta\n1.9,5,-3\n-1.0,0,0\n")
+    assert main(["ids", "--input", str(task), "--output", str(tmp_path / "ids.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "row(s) 1 have |psi| or |theta| above pi/2: degrees given without --degrees?" in err
+    assert "row(s) 2 have z <= 0 (m)" in err
+    assert main(["ids", "--input", str(task), "--degrees", "--output", str(tmp_path / "ids.csv")]) == 0
+    assert "without --degrees" not in capsys.readouterr().err
