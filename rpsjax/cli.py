@@ -25,8 +25,12 @@ class InputError(Exception):
     """A user mistake in a file or argument: reported in one line, exit status 2."""
 
 
-def read_columns(path, columns):
-    """Read the named numeric columns of a CSV file, ``-> (rows, len(columns))`` float64."""
+def read_columns(path, columns, extra: bool = False):
+    """Read the named numeric columns of a CSV file, ``-> (rows, len(columns))`` float64.
+
+    With ``extra``, also the other columns as text, to carry through to an output:
+    ``(values, extra_names, extra_rows)``.
+    """
     name = "<stdin>" if path in (None, "-") else path
     try:
         if name == "<stdin>":
@@ -45,10 +49,12 @@ def read_columns(path, columns):
     if missing:
         raise InputError(f"{name}: line 1: missing column(s) {','.join(missing)}; header is {','.join(header)}")
     index = [header.index(c) for c in columns]
-    values = []
+    others = [j for j, h in enumerate(header) if h not in columns]
+    values, kept = [], []
     for lineno, row in enumerate(rows[1:], start=2):
         if not any(cell.strip() for cell in row):
             continue  # blank line
+        kept.append([row[j] if j < len(row) else "" for j in others])
         out = []
         for c, j in zip(columns, index):
             if j >= len(row):
@@ -58,11 +64,13 @@ def read_columns(path, columns):
             except ValueError:
                 raise InputError(f"{name}: line {lineno}, column {j + 1} ({c}): not a number: {row[j]!r}") from None
         values.append(out)
-    return np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
+    values = np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
+    return (values, [header[j] for j in others], kept) if extra else values
 
 
-def solution_csv(solution, degrees: bool) -> str:
-    """Format a flat Solution as CSV with :data:`OUTPUT_COLUMNS`."""
+def solution_csv(solution, degrees: bool, extra_names=(), extra_rows=()) -> str:
+    """Format a flat Solution as CSV with :data:`OUTPUT_COLUMNS`, after the input's other columns
+    (``extra_names``, one list of cells per row in ``extra_rows``) in their order."""
     cols = {
         **{k: np.asarray(solution.pose[:, i]) for i, k in enumerate(("x", "y", "z", "psi", "theta", "phi"))},
         **{f"q{i + 1}": np.asarray(solution.q[:, i]) for i in range(3)},
@@ -77,10 +85,13 @@ def solution_csv(solution, degrees: bool) -> str:
             cols[k] = np.rad2deg(cols[k])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(OUTPUT_COLUMNS)
+    clash = [h for h in extra_names if h in OUTPUT_COLUMNS]
+    names = [f"input_{h}" if h in clash else h for h in extra_names]
+    w.writerow([*names, *OUTPUT_COLUMNS])
     n = len(cols["status"])
     for i in range(n):
-        w.writerow([int(cols[k][i]) if k in ("status", "iterations") else repr(float(cols[k][i])) for k in OUTPUT_COLUMNS])
+        carried = list(extra_rows[i]) if len(extra_names) else []
+        w.writerow(carried + [int(cols[k][i]) if k in ("status", "iterations") else repr(float(cols[k][i])) for k in OUTPUT_COLUMNS])
     return buf.getvalue()
 
 
@@ -113,7 +124,7 @@ def _cmd_solve(args) -> int:
     from . import solve
 
     geometry = load_geometry(args.geometry)
-    x = read_columns(args.input, INPUT_COLUMNS[args.command])
+    x, extra_names, extra_rows = read_columns(args.input, INPUT_COLUMNS[args.command], extra=True)
     if args.degrees and args.command == "ids":
         x[:, 1:] = np.deg2rad(x[:, 1:])
     if args.command == "ids":
@@ -123,7 +134,7 @@ def _cmd_solve(args) -> int:
                        "have |psi| or |theta| above pi/2: degrees given without --degrees?")
     fn = solve.ids if args.command == "ids" else solve.fds
     sol = fn(x, geometry, max_steps=args.max_steps)
-    write_text(args.output, solution_csv(sol, args.degrees))
+    write_text(args.output, solution_csv(sol, args.degrees, extra_names, extra_rows))
     status = np.asarray(sol.status)
     failed = np.flatnonzero(status != 0)
     if len(failed):

@@ -115,3 +115,14 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     assert "row(s) 2 have z <= 0 (m)" in err
     assert main(["ids", "--input", str(task), "--degrees", "--output", str(tmp_path / "ids.csv")]) == 0
     assert "without --degrees" not in capsys.readouterr().err
+
+
+def test_extra_columns_are_carried_through_in_order(tmp_path):
+    inp = tmp_path / "q.csv"
+    inp.write_text("id,q1,stamp,q2,q3,x\nA7,1.9,2026-12-15T10:00,1.9,1.9,note\nB2,1.95,later,1.9,2.0,\n")
+    assert main(["fds", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
+    lines = (tmp_path / "out.csv").read_text().splitlines()
+    assert lines[0].split(",") == ["id", "stamp", "input_x", *OUTPUT_COLUMNS]
+    assert lines[1].split(",")[:3] == ["A7", "2026-12-15T10:00", "note"] and lines[2].split(",")[:3] == ["B2", "later", ""]
+    pose = rpsjax.fds(np.array([1.9, 1.9, 1.9]), rpsjax.Geometry.nominal()).pose
+    np.testing.assert_allclose([float(v) for v in lines[1].split(",")[3:9]], pose, atol=1e-12)
