@@ -21,7 +21,6 @@ identification Jacobian and (without ``sigma``) in the rows of angle measurement
 from __future__ import annotations
 
 import functools
-import math
 import warnings
 from typing import NamedTuple
 
@@ -30,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
-from .frames import FRAME_NAMES, Frames, measure, measure_points, pose_matrix
-from .geometry import Geometry
+from .frames import FRAME_NAMES, Frames, matrix_pose, measure, measure_points, pose_matrix
+from .geometry import FIELDS, LENGTH_FIELDS, Geometry
 from .lm import Status
 from .solve import fds
 from .tolerance import NAMES as ERROR_NAMES
@@ -46,7 +45,6 @@ RANK_RTOL = 1e-8
 OUTLIER_SIGMAS = 4.0  # (3 would flag about 1 in 370 Gaussian components)
 _HUBER_C, _CAUCHY_C = 1.345, 2.385
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
-_ANGLE_FIELDS = ("alpha", "beta", "zeta", "kappa", "gamma")
 
 
 def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
@@ -57,7 +55,8 @@ def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
 
 
 def _is_angle(name: str) -> bool:
-    return name.split("_")[-1] in ("psi", "theta", "phi") or name.rsplit("_", 1)[0] in _ANGLE_FIELDS
+    head, tail = name.rsplit("_", 1)
+    return head not in LENGTH_FIELDS if head in FIELDS else tail in ("psi", "theta", "phi")
 
 
 def length_scale(geometry: Geometry) -> float:
@@ -285,7 +284,7 @@ def _analyse(jac, names, scale, length, free=None) -> Identifiability:
                            np.asarray(scale)[cols], length, null, null_dirs, subset, observability_indices(s_sub))
 
 
-def _scaled_jacobian(q, geometry, frames, measurement, targets, sigma=None):
+def _scaled_jacobian(q, geometry, frames, measurement, targets):
     """The weighted, column-scaled identification Jacobian ``(M, P)`` at ``q (N, 3)``, and the scaling."""
     k = 0 if targets is None else int(np.shape(targets)[0])
     names = parameter_names(measurement, k)
@@ -293,14 +292,13 @@ def _scaled_jacobian(q, geometry, frames, measurement, targets, sigma=None):
     scale = parameter_scale(names, length)
     theta = pack(geometry, frames, targets if measurement == "points" else None)[None]
     q = jnp.asarray(q, float)[None]
-    m = 6 if measurement == "pose" else 3 * k
     # At the model's own readings (zero residual), where the orientation rows are the angular velocity.
     pose = fds(q, geometry).pose
     own = measure(pose, frames) if measurement == "pose" else measure_points(pose, frames, targets)
     _, jac, ok = _evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
-    w = _row_weights(measurement, sigma, length, k)
+    w = _row_weights(measurement, None, length, k)
     jac = np.asarray(jac[0]) * w[:, None] * scale
-    return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0]), m
+    return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0])
 
 
 def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
@@ -321,7 +319,7 @@ def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, meas
     _check_measurement(measurement)
     targets = _check_targets(measurement, targets)
     frames = Frames.identity() if frames is None else frames
-    jac, names, scale, length, ok, _ = _scaled_jacobian(q, geometry, frames, measurement, targets)
+    jac, names, scale, length, ok = _scaled_jacobian(q, geometry, frames, measurement, targets)
     if not np.all(ok):
         raise ValueError(f"configuration(s) {_rows(~ok)} (0-based) have no FDS solution for this geometry")
     mask = None if free is None else _free_mask(free, names)
@@ -365,14 +363,9 @@ def _log_rotation(r):
     return w * factor[..., None]
 
 
-def _kabsch(x, y):
-    """Rotation ``R`` minimising ``sum |y_i - R x_i|^2`` for centred point sets ``(n, 3)``."""
-    u, _, vt = np.linalg.svd(x.T @ y)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-
-
 def _project_rotation(m):
+    """The rotation nearest to ``m`` (3, 3); ``_project_rotation(y.T @ x)`` minimises
+    ``sum |y_i - R x_i|^2`` for centred point sets (Kabsch)."""
     u, _, vt = np.linalg.svd(m)
     return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
 
@@ -389,24 +382,19 @@ def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=
     if measurement == "points":
         x = (tt[:, None, :] + np.einsum("nij,kj->nki", rt, np.asarray(targets))).reshape(-1, 3)
         y = np.asarray(measured).reshape(-1, 3)
-        rb = _kabsch(x - x.mean(0), y - y.mean(0))
-        base = _matrix_pose(rb, y.mean(0) - rb @ x.mean(0))
+        rb = _project_rotation((y - y.mean(0)).T @ (x - x.mean(0)))
+        base = matrix_pose(rb, y.mean(0) - rb @ x.mean(0))
         return Frames(base, np.zeros(6))
     rm, tm = pose_matrix(np.asarray(measured, float))
     alpha = _log_rotation(rm[1:] @ rm[0].T)
     beta = _log_rotation(rt[1:] @ rt[0].T)
-    rb = _kabsch(beta, alpha) if len(alpha) else np.eye(3)
+    rb = _project_rotation(alpha.T @ beta) if len(alpha) else np.eye(3)
     rp = _project_rotation(np.sum(np.einsum("nji,kj,nkl->nil", rt, rb, rm), 0))
     # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B]
     a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
     b = (tm - tt @ rb.T).reshape(-1)
     sol = np.linalg.lstsq(a, b, rcond=None)[0]
-    return Frames(_matrix_pose(rb, sol[3:]), _matrix_pose(rp, sol[:3]))
-
-
-def _matrix_pose(rot, t):
-    psi = math.atan2(-rot[1, 2], math.hypot(rot[0, 2], rot[2, 2]))
-    return np.array([*t, psi, math.atan2(rot[0, 2], rot[2, 2]), math.atan2(rot[1, 0], rot[1, 1])])
+    return Frames(matrix_pose(rb, sol[3:]), matrix_pose(rp, sol[:3]))
 
 
 # ---------------------------------------------------------------------------- calibrate
@@ -523,8 +511,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     m = len(w)
 
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
-    sol0 = fds(jnp.asarray(qf), nominal)
     if frames is None:
+        sol0 = fds(jnp.asarray(qf), nominal)
         pose0, ok0 = np.asarray(sol0.pose), np.asarray(sol0.converged)
         est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
         base = np.stack([np.asarray(e.base) for e in est])
@@ -546,8 +534,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         raise ValueError("no configuration can be assembled by the starting model")
 
     # Free parameters and the directions the data do not determine.
-    jw0 = (j0 * w[:, None] * scale).reshape(c, n * m, -1)
-    ident = _analyse(jw0[0][np.repeat(reachable[0], m)], names, scale, length)
+    jw0 = (j0 * w[:, None] * scale).reshape(c, n * m, -1)  # (rows of unreachable configurations are zero)
+    ident = _analyse(jw0[0], names, scale, length)
     if free is None:
         free_mask = np.array([nm in ident.identifiable for nm in names])
     else:
@@ -559,7 +547,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
                          f"measurements) are {what}; measure more configurations")
     null = np.zeros((c, len(names), len(names)))
-    sub = _analyse(jw0[0][np.repeat(reachable[0], m)], names, scale, length, free_mask)
+    sub = _analyse(jw0[0], names, scale, length, free_mask)
     if sub.rank < free_mask.sum():
         mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
         warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
@@ -591,7 +579,6 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
 
     # Covariance of the free parameters, from the final (weighted) Jacobian.
     jw = (jac * wc[..., None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
-    # (rows of unreachable configurations are zero)
     _, sv, vt = np.linalg.svd(jw[:, :, free_mask], full_matrices=False)
     inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
     cov = np.zeros((c, len(names), len(names)))

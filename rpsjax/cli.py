@@ -95,29 +95,28 @@ def solution_csv(solution, degrees: bool, extra_names=(), extra_rows=()) -> str:
     return buf.getvalue()
 
 
-def load_geometry(path):
-    from .geometry import Geometry
-
-    if path is None:
-        return Geometry.nominal()
+def _read_json(path, reader):
+    """``reader(path)``; a missing or malformed file is an InputError."""
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     try:
-        return Geometry.from_json(path)
+        return reader(path)
     except ValueError as e:
         raise InputError(str(e)) from None
+
+
+def load_geometry(path):
+    """The geometry JSON at ``path``, or the nominal manipulator for None."""
+    from .geometry import Geometry
+
+    return Geometry.nominal() if path is None else _read_json(path, Geometry.from_json)
 
 
 def load_spec(path):
     """The tolerance spec JSON at ``path``; a missing or malformed file is an InputError."""
     from .tolerance import load_tolerance_spec
 
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    try:
-        return load_tolerance_spec(path)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    return _read_json(path, load_tolerance_spec)
 
 
 def _cmd_solve(args) -> int:
@@ -212,16 +211,10 @@ def _measurements(path, measurement, degrees):
 
 
 def _load_frames(path):
+    """The frames JSON at ``path``, or None (estimate them, or the identity)."""
     from .frames import Frames
 
-    if path is None:
-        return None
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    try:
-        return Frames.from_json(path)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    return None if path is None else _read_json(path, Frames.from_json)
 
 
 def _cmd_calibrate(args) -> int:

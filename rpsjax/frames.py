@@ -50,12 +50,13 @@ def pose_matrix(pose):
 def matrix_pose(rot, t):
     """Poses ``(..., 6)`` from rotations ``(..., 3, 3)`` and translations ``(..., 3)``.
 
-    Inverts ``T = Ry(theta) Rx(psi) Rz(phi)`` with ``psi`` in ``[-pi/2, pi/2]``.
+    Inverts ``T = Ry(theta) Rx(psi) Rz(phi)`` with ``psi`` in ``[-pi/2, pi/2]``. NumPy in, NumPy out.
     """
-    psi = jnp.arctan2(-rot[..., 1, 2], jnp.hypot(rot[..., 0, 2], rot[..., 2, 2]))
-    theta = jnp.arctan2(rot[..., 0, 2], rot[..., 2, 2])
-    phi = jnp.arctan2(rot[..., 1, 0], rot[..., 1, 1])
-    return jnp.concatenate([t, jnp.stack([psi, theta, phi], -1)], -1)
+    xp = np if isinstance(rot, np.ndarray) else jnp
+    psi = xp.arctan2(-rot[..., 1, 2], xp.hypot(rot[..., 0, 2], rot[..., 2, 2]))
+    theta = xp.arctan2(rot[..., 0, 2], rot[..., 2, 2])
+    phi = xp.arctan2(rot[..., 1, 0], rot[..., 1, 1])
+    return xp.concatenate([xp.asarray(t, dtype=psi.dtype), xp.stack([psi, theta, phi], -1)], -1)
 
 
 def compose(a, b):
