@@ -9,6 +9,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .assembly import MODES, Assemblies, fds_all  # noqa: E402
 from .calibration import (  # noqa: E402
     Calibration,
     Identifiability,
@@ -43,6 +44,9 @@ from .tolerance import (  # noqa: E402
 )
 
 __all__ = [
+    "Assemblies",
+    "MODES",
+    "fds_all",
     "Calibration",
     "FRAME_NAMES",
     "Frames",

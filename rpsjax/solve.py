@@ -201,12 +201,15 @@ def _fds_start(q, r_b, r_p, brs):
 def _start_unknowns(kind, k, gl, brs, start):
     """The LM's reduced unknowns at the start, ``(3, B)``: the default estimates or ``start``.
 
-    ``k``: (3, B) known variables; ``gl``: the geometry batch-last; ``start``: None or (B, 6).
+    ``k``: (3, B) known variables; ``gl``: the geometry batch-last; ``start``: None, a pose
+    (B, 6) or, for the FDS, the revolute angles themselves (B, 3).
     FDS: ``lam`` closing each leg at the start pose (the angle of ``v_i``, see kinematics.leg_local);
     IDS: ``(x, y, phi)``.
     """
     if start is not None:
         s = start.T
+        if kind == "fds" and s.shape[0] == 3:
+            return s
         if kind == "ids":  # only (x, y, phi): the task gives z, psi, theta
             return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
         p, cs = (s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)]
@@ -218,6 +221,16 @@ def _start_unknowns(kind, k, gl, brs, start):
     t = kin.rotation_from(*cs)
     legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
     return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
+
+
+def fds_start_angles(q, geometry: Geometry):
+    """The revolute angles the FDS starts from by default: flat ``q (B, 3)`` -> ``lam (B, 3)``.
+
+    Geometry leaves ``(B, 3)`` or ``(3,)``. The same start as :func:`fds` without ``start``.
+    """
+    gl, k = _batch_last(geometry), q.T
+    brs = kin.branches(gl, axis=0)
+    return _start_unknowns("fds", k, gl, brs, None).T
 
 
 # ---------------------------------------------------------------------------- the solve
@@ -539,7 +552,8 @@ def prepare(name, x, geometry, start, start_name="start"):
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def solve_batch(kind, known, geometry, start, max_steps):
     """The jitted flat batch solve: ``known (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``, start
-    None or ``(B, 6)``. Returns pose, q, lam, status, residual, iterations, cond (batch-first)."""
+    None, a pose ``(B, 6)`` or (FDS only) start angles ``lam (B, 3)``. Returns pose, q, lam, status,
+    residual, iterations, cond (batch-first)."""
     u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
     pose, q, lam = _PROBLEMS[kind][0](u, known)
     return pose, q, lam, status, resid, steps, cond
