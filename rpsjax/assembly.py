@@ -42,6 +42,7 @@ _SAME = 1e-7  # rad: two polished solutions closer than this in every lam are on
 _NEAR = 1e-3  # rad: solutions closer than this in every angle are about to merge
 _NEAR_COND = 1e6  # or the reduced Jacobian's condition number above which a mode is about to merge
 _POLISH_STEPS = 30
+_TIE = 1e-9  # m or rad: heights or angles equal to this are ties in the order
 _PASSES = 4  # candidate pairs tried per root, closest first
 _MISS = 1e-3  # relative: a circle further than this from its sphere gives no candidate
 
@@ -50,8 +51,9 @@ class Assemblies(NamedTuple):
     """Every real FDS solution, batch shape ``...``, ``M = 16`` slots per problem.
 
     Valid solutions fill the first ``count`` slots, ordered by the platform's height ``z``,
-    highest first (so the modes above the base come before their mirror images below it);
-    the remaining slots hold NaN and ``valid = False``.
+    highest first (so the modes above the base come before their mirror images below it;
+    heights within 1 nm tie and are ordered by ``lam_1``, then ``lam_2``, ``lam_3``, to 1e-9 rad); the
+    remaining slots hold NaN and ``valid = False``.
 
     Attributes:
       pose: ``(..., M, 6)`` ``(x, y, z, psi, theta, phi)``, metres and radians.
@@ -317,24 +319,32 @@ def _polish(q, geometry, starts, max_steps):
 
 
 def _polish_few(q, geometry, starts, mask, max_steps):
-    """:func:`_polish` of the slots where ``mask (B, S)``, gathered into a batch of ``B // 4``
-    (at least 16) lanes; other slots come back not converged. Retries are rare: a full-size
-    solve would cost as much as the first polish."""
+    """:func:`_polish` of the slots where ``mask (B, S)``, gathered into batches of ``B // 4``
+    (at least 16) lanes, as many as it takes; other slots come back not converged. Retries are
+    few: a full-size solve would cost as much as the first polish."""
     batch, slots = mask.shape
     total = batch * slots
     cap = min(max(batch // 4, 16), total)
-    (idx,) = jnp.nonzero(mask.reshape(-1), size=cap, fill_value=total)
-    lane = jnp.minimum(idx, total - 1)
-    prob = lane // slots
-    pick = lambda x: x[prob] if x.ndim == 2 else x  # noqa: E731
-    start = jnp.where((idx < total)[:, None], starts.reshape(-1, 3)[lane], jnp.nan)
-    out = solve_batch("fds", q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
-    pose, lam, status, resid, steps, cond = (out[k] for k in (0, 2, 3, 4, 5, 6))
-    back = lambda x, fill: jnp.full((total,) + x.shape[1:], fill, x.dtype).at[idx].set(x, mode="drop").reshape(  # noqa: E731
-        (batch, slots) + x.shape[1:])
-    lam = jnp.arctan2(jnp.sin(lam), jnp.cos(lam))
-    return (back(pose, jnp.nan), back(lam, jnp.nan), back(status == Status.CONVERGED, False), back(resid, jnp.nan),
-            back(cond, jnp.nan), back(steps, 0))
+    flat_starts = starts.reshape(-1, 3)
+    pick = lambda prob, x: x[prob] if x.ndim == 2 else x  # noqa: E731
+
+    def chunk(state):
+        remaining, out = state
+        (idx,) = jnp.nonzero(remaining, size=cap, fill_value=total)
+        lane = jnp.minimum(idx, total - 1)
+        prob = lane // slots
+        start = jnp.where((idx < total)[:, None], flat_starts[lane], jnp.nan)
+        res = solve_batch("fds", q[prob], jax.tree_util.tree_map(functools.partial(pick, prob), geometry), start, max_steps)
+        pose, lam, status, resid, steps, cond = (res[k] for k in (0, 2, 3, 4, 5, 6))
+        new = (pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps)
+        out = tuple(o.at[idx].set(n, mode="drop") for o, n in zip(out, new))
+        return remaining.at[idx].set(False, mode="drop"), out
+
+    dtype = q.dtype
+    out = (jnp.full((total, 6), jnp.nan, dtype), jnp.full((total, 3), jnp.nan, dtype), jnp.zeros(total, bool),
+           jnp.full(total, jnp.nan, dtype), jnp.full(total, jnp.nan, dtype), jnp.zeros(total, jnp.int32))
+    _, out = jax.lax.while_loop(lambda s: jnp.any(s[0]), chunk, (mask.reshape(-1), out))
+    return tuple(o.reshape((batch, slots) + o.shape[1:]) for o in out)
 
 
 def _same(lam, ok):
@@ -381,8 +391,11 @@ def _all_flat(q, geometry, max_steps):
     close = jnp.all(cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= jnp.cos(_NEAR), -1)
     close = close & keep[:, :, None] & keep[:, None, :] & ~jnp.eye(lam.shape[1], dtype=bool)[None]
     near = keep & (jnp.any(close, -1) | (cond >= _NEAR_COND))
-    # Order: kept solutions by z, highest first; then the rest.
-    rank = jnp.argsort(jnp.where(keep, -pose[..., 2], jnp.inf), axis=1, stable=True)[:, :MODES]
+    # Order: kept solutions by z, highest first, then by lam_1, lam_2, lam_3, each to 1e-9
+    # (symmetric designs have mirror modes of equal height and lam_1); then the rest.
+    height = jnp.where(keep, jnp.round(-pose[..., 2] / _TIE), jnp.inf)
+    angle = lambda i: jnp.round(lam[..., i] / _TIE)  # noqa: E731
+    rank = jnp.lexsort((angle(2), angle(1), angle(0), height), axis=1)[:, :MODES]
     take = lambda x: jnp.take_along_axis(x, rank.reshape(rank.shape + (1,) * (x.ndim - 2)), 1)  # noqa: E731
     working = jnp.where(ok[:, 0], jnp.argmax(rank == 0, axis=1), -1).astype(jnp.int32)
     pose, lam, keep, resid, cond, steps, near = map(take, (pose, lam, keep, resid, cond, steps, near))

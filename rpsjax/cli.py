@@ -131,6 +131,8 @@ def _cmd_solve(args) -> int:
         if not args.degrees:
             _warn_rows(args.command, np.any(np.abs(x[:, 1:]) > math.pi / 2, -1),
                        "have |psi| or |theta| above pi/2: degrees given without --degrees?")
+    if getattr(args, "all", False):
+        return _write_assemblies(args, x, geometry, extra_names, extra_rows)
     fn = solve.ids if args.command == "ids" else solve.fds
     sol = fn(x, geometry, max_steps=args.max_steps)
     write_text(args.output, solution_csv(sol, args.degrees, extra_names, extra_rows))
@@ -143,6 +145,50 @@ def _cmd_solve(args) -> int:
         more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
         print(f"rpsjax {args.command}: {len(failed)} of {len(x)} problems did not converge: row(s) {rows}{more} "
               "(data rows, 1-based; see the status column)", file=sys.stderr)
+    return 0
+
+
+def assemblies_csv(asm, q, degrees: bool, extra_names=(), extra_rows=()) -> str:
+    """Format flat Assemblies as CSV: one row per solution, ``mode`` (its slot, 0-based; -1 for
+    an input row with no assembly, written with NaN and status STATIONARY), ``working`` (1 for
+    the solution :func:`rpsjax.fds` returns), ``near_double`` (0/1), then :data:`OUTPUT_COLUMNS`."""
+    from .lm import Status
+
+    pose, lam = np.asarray(asm.pose), np.asarray(asm.lam)
+    if degrees:
+        pose = np.concatenate([pose[..., :3], np.rad2deg(pose[..., 3:])], -1)
+        lam = np.rad2deg(lam)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = [f"input_{h}" if h in OUTPUT_COLUMNS or h in ("mode", "working", "near_double") else h for h in extra_names]
+    w.writerow([*names, "mode", "working", "near_double", *OUTPUT_COLUMNS])
+    count, working = np.asarray(asm.count), np.asarray(asm.working)
+    fmt = lambda v: repr(float(v))  # noqa: E731
+    for i in range(len(count)):
+        carried = list(extra_rows[i]) if len(extra_names) else []
+        if count[i] == 0:
+            w.writerow(carried + ["-1", "0", "0"] + ["nan"] * 6 + [fmt(v) for v in q[i]] + ["nan"] * 3
+                       + [int(Status.STATIONARY), "nan", "0", "nan"])
+            continue
+        for m in range(count[i]):
+            w.writerow(carried + [m, int(working[i] == m), int(asm.near_double[i, m])] + [fmt(v) for v in pose[i, m]]
+                       + [fmt(v) for v in q[i]] + [fmt(v) for v in lam[i, m]]
+                       + [int(Status.CONVERGED), fmt(asm.residual[i, m]), int(asm.iterations[i, m]), fmt(asm.cond[i, m])])
+    return buf.getvalue()
+
+
+def _write_assemblies(args, q, geometry, extra_names, extra_rows) -> int:
+    from .assembly import fds_all
+
+    asm = fds_all(q, geometry)
+    write_text(args.output, assemblies_csv(asm, q, args.degrees, extra_names, extra_rows))
+    count = np.asarray(asm.count)
+    none = np.flatnonzero(count == 0)
+    if len(none):
+        _warn_rows("fds", count == 0, "cannot be assembled: no real solution (mode -1 in the output)")
+    near = np.flatnonzero(np.any(np.asarray(asm.near_double), -1))
+    if len(near):
+        _warn_rows("fds", np.any(np.asarray(asm.near_double), -1), "have two assembly modes about to merge (near_double = 1)")
     return 0
 
 
@@ -469,6 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--output", default="-", help="output CSV (default: stdout)")
         s.add_argument("--degrees", action="store_true", help="angle columns in degrees (input and output)")
         s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
+        if name == "fds":
+            s.add_argument("--all", action="store_true",
+                           help="every assembly mode: one output row per real solution, with mode, working and near_double columns")
         s.set_defaults(func=_cmd_solve)
     s = sub.add_parser("tolerance", help="sensitivities, linearised covariance and worst case at one configuration")
     s.add_argument("--spec", required=True, help='tolerance JSON: {"zeta": {"bound": 1e-3}, "r_b_2": {"sigma": 1e-4}, ...} (SI units)')

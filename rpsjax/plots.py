@@ -316,3 +316,36 @@ def calibration_accuracy(axes, before, after, path, title="") -> None:
         fig.colorbar(im, ax=axs[row, :], label=f"{key} error ({unit}, log scale)")
     fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
+
+
+def assembly_modes(asm, q, geometry, path, title="") -> None:
+    """The manipulator drawn in every assembly mode of one leg-length set, one small 3-D panel
+    per mode, the working mode marked. ``asm``: Assemblies of one problem (batch shape ``()``)."""
+    count = int(asm.count)
+    b = np.asarray(kin.base_points(geometry))
+    cols = 4
+    rows = max(1, math.ceil(count / cols))
+    fig = plt.figure(figsize=(3.0 * cols, 3.0 * rows + 0.6), constrained_layout=True)
+    t = np.linspace(0, 2 * np.pi, 60)
+    for m in range(count):
+        pose = np.asarray(asm.pose[m])
+        a = np.asarray(kin.spherical_joints(pose, geometry))
+        ax = fig.add_subplot(rows, cols, m + 1, projection="3d")
+        ax.plot(np.cos(t), np.sin(t), 0 * t, color="0.8", lw=0.6)
+        ax.plot(*np.vstack([b, b[:1]]).T, color="k", lw=1.5)
+        working = int(asm.working) == m
+        ax.plot(*np.vstack([a, a[:1]]).T, color="C3" if working else "C0", lw=2)
+        for i in range(3):
+            ax.plot(*np.stack([b[i], a[i]]).T, color="C1", lw=2)
+        ax.set_xlim(-1.2, 1.2)
+        ax.set_ylim(-1.2, 1.2)
+        ax.set_zlim(-2.2, 2.2)
+        ax.set_box_aspect((1, 1, 1.8))
+        ax.tick_params(labelsize=6)
+        label = f"mode {m}: z = {pose[2]:.3f} m" + ("\nworking mode (rpsjax.fds)" if working else "")
+        if bool(asm.near_double[m]):
+            label += "\nnear-double"
+        ax.set_title(label, fontsize=8, color="C3" if working else "k")
+    fig.suptitle(title or f"All {count} assembly modes for q = ({', '.join(f'{x:.3f}' for x in np.asarray(q))}) m "
+                 "(base black, platform blue, working mode red; metres)", fontsize=10)
+    save_figure(fig, path)
