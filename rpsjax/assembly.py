@@ -4,17 +4,18 @@ Method (ideal and extended model alike). Leg ``i`` turns about its revolute axis
 spherical joint moves on a circle, ``A_i(lam_i) = c_i + U_i cos lam_i + V_i sin lam_i`` with
 ``U_i``, ``V_i`` orthogonal and of length ``(q_i + dq_i) cos gamma_i``. The loop closes exactly
 when the three joints form the platform's triangle, ``|A_i - A_j| = |a'_i - a'_j|``: three
-equations, each bilinear in ``(1, cos, sin)`` of two angles. In the half-angle tangents
-``t_i = tan(lam_i / 2)`` each is a biquadratic ``E_ij(t_i, t_j)``. Eliminating ``t_3`` (the
-resultant of two quadratics) and then ``t_2`` (the resultant of a quadratic and a quartic,
-evaluated through the quadratic's roots in homogeneous form) leaves one polynomial of degree 16
-in ``t_1``; its coefficients come from 17 values on the unit circle (a discrete Fourier
+equations, each bilinear in ``(1, cos, sin)`` of two angles. In ``z_i = exp(i lam_i)`` each is
+a biquadratic ``E_ij(z_i, z_j)``. Eliminating ``z_3`` (the resultant of two quadratics) and then
+``z_2`` (the resultant of a quadratic and a quartic, evaluated through the quadratic's roots in
+homogeneous form) leaves one polynomial of degree 16 in ``z_1`` whose real solutions lie on the
+unit circle; its coefficients come from 17 values on that circle (a discrete Fourier
 transform), its 16 complex roots from the Aberth-Ehrlich iteration (plain arithmetic: any JAX
-backend). Each nearly real root gives ``lam_1``, then ``lam_2`` and ``lam_3`` from the
+backend). Each root near the unit circle gives ``lam_1``, then ``lam_2`` and ``lam_3`` from the
 intersection of a circle with a sphere; every candidate is polished by the FDS solver on the
-reduced system and kept only if the 9 loop equations then hold (status CONVERGED). The working
-mode, the solution :func:`rpsjax.fds` returns, is solved in the same batch from the default
-start and joins the candidates. Candidates that polish to the same solution are merged.
+reduced system and kept only if the 9 loop equations then hold (status CONVERGED). Roots that
+share ``lam_1`` with another solution retry the other three angle pairs. The working mode, the
+solution :func:`rpsjax.fds` returns, is solved in the same batch from the default start and
+joins the candidates. Candidates that polish to the same solution are merged.
 """
 
 from __future__ import annotations
