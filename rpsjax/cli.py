@@ -502,6 +502,9 @@ def _measurement_arguments(s, starting, frames_default) -> None:
     s.add_argument("--targets", help=f"points: {starting}target positions in {{O'}}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
 
 
+NOMINAL_NUMBERS = "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg, zero errors)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -510,7 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for name, what in (("ids", "inverse displacement: z,psi,theta -> pose and joints"), ("fds", "forward displacement: q1,q2,q3 -> pose and joints")):
         s = sub.add_parser(name, help=what, description=what)
-        s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator")
+        s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
         s.add_argument("--input", default="-", help=f"CSV with columns {','.join(INPUT_COLUMNS[name])} (default: stdin)")
         s.add_argument("--output", default="-", help="output CSV (default: stdout)")
         s.add_argument("--degrees", action="store_true", help="angle columns in degrees (input and output)")
@@ -519,9 +522,10 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--all", action="store_true",
                            help="every assembly mode: one output row per real solution, with mode, working and near_double columns")
         s.set_defaults(func=_cmd_solve)
-    s = sub.add_parser("tolerance", help="sensitivities, linearised covariance and worst case at one configuration")
+    what = "sensitivities, linearised covariance and worst case at one configuration"
+    s = sub.add_parser("tolerance", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--spec", required=True, help='tolerance JSON: {"zeta": {"bound": 1e-3}, "r_b_2": {"sigma": 1e-4}, ...} (SI units)')
-    s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator")
+    s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
     s.add_argument("--q", help="leg lengths q1,q2,q3 (m): forward problem")
     s.add_argument("--task", help="z,psi,theta (m, rad; deg with --degrees): inverse problem")
     s.add_argument("--degrees", action="store_true", help="--task angles in degrees")
@@ -531,16 +535,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", help="with --shrink: figure of nonlinear / first-order worst case against the factor")
     s.add_argument("--output", default="-", help="report JSON (default: stdout)")
     s.set_defaults(func=_cmd_tolerance)
-    s = sub.add_parser("montecarlo", help="sampled error distribution at configurations or over a workspace grid")
+    what = "sampled error distribution at configurations or over a workspace grid"
+    s = sub.add_parser("montecarlo", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--spec", required=True, help="tolerance JSON (as for 'rpsjax tolerance'): sigma -> normal, bound -> uniform")
-    s.add_argument("--geometry", help="nominal geometry JSON (SI units); default: the paper's nominal manipulator")
+    s.add_argument("--geometry", help="nominal geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
     s.add_argument("--q", help="leg variables: a CSV with q1,q2,q3 or one triple a,b,c (FDS)")
     s.add_argument("--task", help="z,psi,theta: a CSV or one triple (IDS; with --kind fds, legs commanded by the nominal IDS)")
     s.add_argument("--grid", help="workspace grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (legs commanded by the nominal IDS)")
     s.add_argument("--kind", choices=("fds", "ids"), help="solve per sample (default: fds for --q and --grid, ids for --task)")
     s.add_argument("--degrees", action="store_true", help="psi, theta of --task / --grid in degrees")
     s.add_argument("--samples", type=int, required=True, help="error sets to draw")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the error-set draws: the same seed gives the same samples (default: 0)")
     s.add_argument("--chunk", type=int, help="samples per chunk (default: about 65,536 solves)")
     s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
     s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
@@ -569,7 +574,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", help="JSON report")
     s.add_argument("--plot", help="figure of the singular value spectrum (PNG)")
     s.set_defaults(func=_cmd_identifiability)
-    s = sub.add_parser("study", help="reproduce the paper's parametric study (figures, CSV, summary.md)")
+    what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
+    s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
     s.add_argument("--quick", action="store_true", help="fewer samples and sweep points (for a smoke test)")
     s.set_defaults(func=_cmd_study)

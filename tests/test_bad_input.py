@@ -180,3 +180,21 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out.strip() == f"rpsjax {rpsjax.__version__}"
+
+
+def test_every_command_and_option_is_described():
+    """Each subcommand has a description line for its --help, each option a help text, and the
+    default geometry is given with its numbers."""
+    import argparse
+
+    from rpsjax import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sp in sub.choices.items():
+        assert sp.description, name
+        for action in sp._actions:
+            if not isinstance(action, argparse._HelpAction):
+                assert action.help, (name, action.option_strings)
+            if "--geometry" in action.option_strings and "nominal" in action.help:
+                assert "r_b = 1 m, r_p = 0.5 m" in action.help, name
