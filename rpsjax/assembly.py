@@ -307,16 +307,20 @@ def _clustered(re, im):
     return jnp.min(diff, -1) <= _CLUSTER
 
 
-def _polish(q, geometry, starts, max_steps):
-    """The FDS solver from start angles ``starts (B, S, 3)`` (NaN: skip): ``(pose, lam, ok, resid, cond, steps)``."""
-    batch, slots = starts.shape[:2]
-    rep = lambda x: jnp.repeat(x, slots, axis=0) if x.ndim == 2 else x  # noqa: E731
+def _solve_lanes(q, geometry, prob, start, max_steps):
+    """The FDS solver on lanes of problems ``prob (L,)`` from start angles ``start (L, 3)``:
+    ``(pose, lam in (-pi, pi], converged, residual, cond, steps)``, each ``(L, ...)``."""
+    pick = lambda x: x[prob] if x.ndim == 2 else x  # noqa: E731
     pose, _, lam, status, resid, steps, cond = solve_batch(
-        "fds", rep(q), jax.tree_util.tree_map(rep, geometry), starts.reshape(-1, 3), max_steps)
-    shape = lambda a: a.reshape((batch, slots) + a.shape[1:])  # noqa: E731
-    lam = shape(lam)
-    return (shape(pose), jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), shape(status) == Status.CONVERGED, shape(resid),
-            shape(cond), shape(steps))
+        "fds", q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
+    return pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps
+
+
+def _polish(q, geometry, starts, max_steps):
+    """:func:`_solve_lanes` from start angles ``starts (B, S, 3)`` (NaN: skip), shaped ``(B, S, ...)``."""
+    batch, slots = starts.shape[:2]
+    out = _solve_lanes(q, geometry, jnp.repeat(jnp.arange(batch), slots), starts.reshape(-1, 3), max_steps)
+    return tuple(a.reshape((batch, slots) + a.shape[1:]) for a in out)
 
 
 def _polish_few(q, geometry, starts, mask, max_steps):
@@ -327,17 +331,13 @@ def _polish_few(q, geometry, starts, mask, max_steps):
     total = batch * slots
     cap = min(max(batch // 4, 16), total)
     flat_starts = starts.reshape(-1, 3)
-    pick = lambda prob, x: x[prob] if x.ndim == 2 else x  # noqa: E731
 
     def chunk(state):
         remaining, out = state
         (idx,) = jnp.nonzero(remaining, size=cap, fill_value=total)
         lane = jnp.minimum(idx, total - 1)
-        prob = lane // slots
         start = jnp.where((idx < total)[:, None], flat_starts[lane], jnp.nan)
-        res = solve_batch("fds", q[prob], jax.tree_util.tree_map(functools.partial(pick, prob), geometry), start, max_steps)
-        pose, lam, status, resid, steps, cond = (res[k] for k in (0, 2, 3, 4, 5, 6))
-        new = (pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps)
+        new = _solve_lanes(q, geometry, lane // slots, start, max_steps)
         out = tuple(o.at[idx].set(n, mode="drop") for o, n in zip(out, new))
         return remaining.at[idx].set(False, mode="drop"), out
 
@@ -348,10 +348,11 @@ def _polish_few(q, geometry, starts, mask, max_steps):
     return tuple(o.reshape((batch, slots) + o.shape[1:]) for o in out)
 
 
-def _same(lam, ok):
-    """``(B, S, S)``: slots ``a`` and ``b`` hold the same valid solution (every angle within ``_SAME``)."""
+def _same(lam, ok, within=_SAME):
+    """``(B, S, S)``: slots ``a`` and ``b`` hold valid solutions within ``within`` rad in every angle
+    (``cos(lam_a - lam_b) >= 1 - within^2 / 2``, from each slot's cosines and sines)."""
     cl, sl = jnp.cos(lam), jnp.sin(lam)
-    close = cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= 1.0 - 0.5 * _SAME ** 2
+    close = cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= 1.0 - 0.5 * within ** 2
     return jnp.all(close, -1) & ok[:, :, None] & ok[:, None, :]
 
 
@@ -388,9 +389,7 @@ def _all_flat(q, geometry, max_steps):
                                              for a, b_ in zip((pose, lam, ok, resid, cond, steps), again))
     keep = ok & ~_copies(lam, ok)  # slot 0 first: the working solution is never dropped for a copy
     # Near-double: another solution within _NEAR in every angle, or a nearly singular Jacobian.
-    cl, sl = jnp.cos(lam), jnp.sin(lam)
-    close = jnp.all(cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= jnp.cos(_NEAR), -1)
-    close = close & keep[:, :, None] & keep[:, None, :] & ~jnp.eye(lam.shape[1], dtype=bool)[None]
+    close = _same(lam, keep, _NEAR) & ~jnp.eye(lam.shape[1], dtype=bool)[None]
     near = keep & (jnp.any(close, -1) | (cond >= _NEAR_COND))
     # Order: kept solutions by z, highest first, then by lam_1, lam_2, lam_3, each to 1e-9
     # (symmetric designs have mirror modes of equal height and lam_1); then the rest.

@@ -68,6 +68,11 @@ def read_columns(path, columns, extra: bool = False):
     return (values, [header[j] for j in others], kept) if extra else values
 
 
+def _carried_names(extra_names, taken):
+    """The input's other column names as written: ``input_`` in front of a name in ``taken``."""
+    return [f"input_{h}" if h in taken else h for h in extra_names]
+
+
 def solution_csv(solution, degrees: bool, extra_names=(), extra_rows=()) -> str:
     """Format a flat Solution as CSV with :data:`OUTPUT_COLUMNS`, after the input's other columns
     (``extra_names``, one list of cells per row in ``extra_rows``) in their order."""
@@ -85,9 +90,7 @@ def solution_csv(solution, degrees: bool, extra_names=(), extra_rows=()) -> str:
             cols[k] = np.rad2deg(cols[k])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    clash = [h for h in extra_names if h in OUTPUT_COLUMNS]
-    names = [f"input_{h}" if h in clash else h for h in extra_names]
-    w.writerow([*names, *OUTPUT_COLUMNS])
+    w.writerow([*_carried_names(extra_names, OUTPUT_COLUMNS), *OUTPUT_COLUMNS])
     n = len(cols["status"])
     for i in range(n):
         carried = list(extra_rows[i]) if len(extra_names) else []
@@ -160,8 +163,8 @@ def assemblies_csv(asm, q, degrees: bool, extra_names=(), extra_rows=()) -> str:
         lam = np.rad2deg(lam)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    names = [f"input_{h}" if h in OUTPUT_COLUMNS or h in ("mode", "working", "near_double") else h for h in extra_names]
-    w.writerow([*names, "mode", "working", "near_double", *OUTPUT_COLUMNS])
+    first = ("mode", "working", "near_double")
+    w.writerow([*_carried_names(extra_names, first + OUTPUT_COLUMNS), *first, *OUTPUT_COLUMNS])
     count, working = np.asarray(asm.count), np.asarray(asm.working)
     fmt = lambda v: repr(float(v))  # noqa: E731
     for i in range(len(count)):
@@ -182,13 +185,8 @@ def _write_assemblies(args, q, geometry, extra_names, extra_rows) -> int:
 
     asm = fds_all(q, geometry)
     write_text(args.output, assemblies_csv(asm, q, args.degrees, extra_names, extra_rows))
-    count = np.asarray(asm.count)
-    none = np.flatnonzero(count == 0)
-    if len(none):
-        _warn_rows("fds", count == 0, "cannot be assembled: no real solution (mode -1 in the output)")
-    near = np.flatnonzero(np.any(np.asarray(asm.near_double), -1))
-    if len(near):
-        _warn_rows("fds", np.any(np.asarray(asm.near_double), -1), "have two assembly modes about to merge (near_double = 1)")
+    _warn_rows("fds", np.asarray(asm.count) == 0, "cannot be assembled: no real solution (mode -1 in the output)")
+    _warn_rows("fds", np.any(np.asarray(asm.near_double), -1), "have two assembly modes about to merge (near_double = 1)")
     return 0
 
 
