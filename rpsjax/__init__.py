@@ -10,6 +10,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from .assembly import MODES, Assemblies, fds_all  # noqa: E402
+from .cache import default_cache_dir, enable_compilation_cache  # noqa: E402
 from .calibration import (  # noqa: E402
     Calibration,
     Identifiability,
@@ -47,6 +48,8 @@ __all__ = [
     "Assemblies",
     "MODES",
     "fds_all",
+    "default_cache_dir",
+    "enable_compilation_cache",
     "Calibration",
     "FRAME_NAMES",
     "Frames",

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 
+from .cache import cache_disabled_by_environment, enable_compilation_cache
 from .files import OutputError, write_text
 
 OUTPUT_COLUMNS = (
@@ -508,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="rpsjax", description="Kinematics of the 3-RPS parallel manipulator (ideal and extended models).")
     p.add_argument("--version", action="version", version=f"rpsjax {__version__}")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not keep compiled solvers between runs (default: kept in $RPSJAX_CACHE_DIR or "
+                        "~/.cache/rpsjax/xla; RPSJAX_NO_CACHE=1 also turns it off)")
     sub = p.add_subparsers(dest="command", required=True)
     for name, what in (("ids", "inverse displacement: z,psi,theta -> pose and joints"), ("fds", "forward displacement: q1,q2,q3 -> pose and joints")):
         s = sub.add_parser(name, help=what, description=what)
@@ -585,6 +589,8 @@ def main(argv=None) -> int:
     if getattr(args, "max_steps", 1) < 1:
         print("rpsjax: --max-steps must be at least 1", file=sys.stderr)
         return 2
+    if not (args.no_cache or cache_disabled_by_environment()):
+        enable_compilation_cache()
     try:
         return args.func(args)
     except (InputError, OutputError) as e:

@@ -126,3 +126,32 @@ def test_extra_columns_are_carried_through_in_order(tmp_path):
     assert lines[1].split(",")[:3] == ["A7", "2026-12-15T10:00", "note"] and lines[2].split(",")[:3] == ["B2", "later", ""]
     pose = rpsjax.fds(np.array([1.9, 1.9, 1.9]), rpsjax.Geometry.nominal()).pose
     np.testing.assert_allclose([float(v) for v in lines[1].split(",")[3:9]], pose, atol=1e-12)
+
+
+def _clean_env(**extra):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE") and k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
+    env.update(extra)
+    return env
+
+
+def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
+    """The command stores compiled programs in RPSJAX_CACHE_DIR; --no-cache and RPSJAX_NO_CACHE
+    do not; importing rpsjax sets no cache folder."""
+    import subprocess
+    import sys
+
+    src = tmp_path / "q.csv"
+    src.write_text("q1,q2,q3\n1.9,2.0,2.1\n")
+    run = lambda cache, *flags, **env: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "rpsjax.cli", *flags, "fds", "--input", str(src), "--output", str(tmp_path / "o.csv")],
+        env=_clean_env(RPSJAX_CACHE_DIR=str(cache), **env), capture_output=True, text=True, check=True)
+    run(tmp_path / "on")
+    assert len(list((tmp_path / "on").iterdir())) > 0
+    run(tmp_path / "off", "--no-cache")
+    run(tmp_path / "off_env", RPSJAX_NO_CACHE="1")
+    assert not (tmp_path / "off").exists() and not (tmp_path / "off_env").exists()
+    out = subprocess.run([sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
+                         env=_clean_env(), capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "None"
