@@ -30,7 +30,7 @@ import numpy as np
 from . import kinematics as kin
 from .geometry import Geometry
 from .lm import Status
-from .solve import fds_start_angles, prepare, solve_batch
+from .solve import bucketed, device_array, fds_start_angles, prepare, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
 _SAMPLES = MODES + 1
@@ -419,8 +419,8 @@ def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assembl
         z = lambda *s, t=dtype: jnp.zeros(batch_shape + s, t)  # noqa: E731
         return Assemblies(z(MODES, 6), z(MODES, 3), z(MODES, t=bool), z(t=jnp.int32), z(MODES), z(MODES),
                           z(MODES, t=jnp.int32), z(MODES, t=bool), z(t=jnp.int32))
-    out = _all_flat(flat_q, flat_g, max_steps)
-    shape = lambda a: a.reshape(batch_shape + a.shape[1:])  # noqa: E731
+    out = bucketed(lambda x, g: _all_flat(x, g, max_steps), flat_q.shape[0], flat_q, flat_g)
+    shape = lambda a: device_array(a.reshape(batch_shape + a.shape[1:]))  # noqa: E731
     return Assemblies(*(shape(x) for x in out))
 
 

@@ -500,14 +500,32 @@ def _warn_low_precision(dtype_name):
     )
 
 
+def _flatten(v, batch_shape, size):
+    """``v (..., k)`` broadcast to ``batch_shape + (k,)`` and flattened to ``(size, k)``; in NumPy
+    for concrete arrays (a jnp broadcast, even a jnp.asarray, of each new shape compiles a small
+    program; jax.device_put does not)."""
+    if isinstance(v, jax.core.Tracer):
+        return jnp.broadcast_to(v, batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])
+    return jax.device_put(np.ascontiguousarray(np.broadcast_to(np.asarray(v), batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])))
+
+
+def device_array(a):
+    """A NumPy result as a JAX array (``jax.device_put``: no compile); traced values pass through."""
+    return a if isinstance(a, jax.core.Tracer) else jax.device_put(np.asarray(a, order="C"))
+
+
 def prepare(name, x, geometry, start, start_name="start"):
     """Validate and broadcast inputs; returns flat arrays and the batch shape."""
     if not isinstance(geometry, Geometry):
         raise ValueError(f"geometry must be an rpsjax.Geometry, got {type(geometry).__name__}")
-    try:
-        x = jnp.asarray(x)
+    given = type(x).__name__
+    try:  # concrete input stays in NumPy until it is flattened (see _flatten)
+        x = x if isinstance(x, jax.core.Tracer) else np.asarray(x)
+        if x.dtype.kind not in "biufc":
+            raise TypeError
+        x = x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real array of shape (..., 3), got {type(x).__name__}") from None
+        raise ValueError(f"{name} must be a real array of shape (..., 3), got {given}") from None
     if jnp.issubdtype(x.dtype, jnp.complexfloating) or x.dtype == jnp.bool_:
         raise ValueError(f"{name} must be a real array of shape (..., 3), got dtype {x.dtype}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
@@ -528,10 +546,10 @@ def prepare(name, x, geometry, start, start_name="start"):
         detail = ", ".join(f"geometry.{f}: {v.shape}" for f, v in leaves.items())
         raise ValueError(f"batch shapes do not broadcast: {name}: {x.shape}, {detail}") from None
     size = math.prod(batch_shape)
-    flat_x = jnp.broadcast_to(x, batch_shape + (3,)).reshape(size, 3)
+    flat_x = _flatten(x, batch_shape, size)
     flat_g = Geometry(
         **{
-            f: (v if v.ndim == 1 else jnp.broadcast_to(v, batch_shape + (3,)).reshape(size, 3))
+            f: (v if v.ndim == 1 else _flatten(v, batch_shape, size))
             for f, v in leaves.items()
         }
     )
@@ -543,7 +561,7 @@ def prepare(name, x, geometry, start, start_name="start"):
         if start.ndim < 1 or start.shape[-1] != 6:
             raise ValueError(f"{start_name} must be a pose of shape (..., 6) or a Solution, got {start.shape}")
         try:
-            flat_start = jnp.broadcast_to(start, batch_shape + (6,)).reshape(size, 6)
+            flat_start = _flatten(start, batch_shape, size)
         except ValueError:
             raise ValueError(f"{start_name} shape {start.shape} does not broadcast to the batch shape {batch_shape}") from None
     return flat_x, flat_g, flat_start, batch_shape, dtype
@@ -559,6 +577,61 @@ def solve_batch(kind, known, geometry, start, max_steps):
     return pose, q, lam, status, resid, steps, cond
 
 
+#: Batch sizes are served by compiled programs for powers of two from BUCKET_MIN to BUCKET_MAX
+#: (9 per problem kind): a batch is split into power-of-two chunks, the last padded up by at
+#: most a quarter (see :func:`chunks`).
+BUCKET_MIN = 256
+BUCKET_MAX = 65536
+
+
+def bucket_size(n: int) -> int:
+    """The compiled batch size that serves ``n`` problems in one chunk: the next power of two, at least BUCKET_MIN."""
+    return max(BUCKET_MIN, 1 << max(n - 1, 0).bit_length())
+
+
+def chunks(n: int) -> list:
+    """``(start, problems, compiled size)`` of each chunk of a batch of ``n``: while the rest would
+    need more than a quarter of padding (or more than BUCKET_MAX), the largest power of two that
+    fits is solved exactly; the rest is padded to :func:`bucket_size`."""
+    out, lo = [], 0
+    while lo < n:
+        rest = n - lo
+        size = bucket_size(rest)
+        if size <= BUCKET_MAX and (size == BUCKET_MIN or 4 * size <= 5 * rest):
+            out.append((lo, rest, size))
+            break
+        m = min(BUCKET_MAX, 1 << (rest.bit_length() - 1))
+        out.append((lo, m, m))
+        lo += m
+    return out
+
+
+def bucketed(fn, n: int, *args):
+    """``fn(*args)`` on a flat batch of ``n`` problems, run in compiled sizes of :func:`bucket_size`.
+
+    Leaves of ``args`` with two or more dimensions have the batch as their leading axis (a
+    geometry's shared ``(3,)`` leaves and None pass unchanged); the :func:`chunks` are solved in
+    turn, the last padded with copies of its first problem, whose results are dropped.
+    Every leaf ``fn`` returns has the batch as its leading axis; the results are concatenated,
+    as NumPy arrays for concrete inputs (reshaping them then compiles nothing).
+    """
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+    # Concrete inputs are cut and padded in NumPy: a jnp slice of each new size would compile.
+    xp = jnp if traced else np
+    outs = []
+    for lo, m, size in chunks(n):
+
+        def piece(x, lo=lo, m=m, size=size):
+            if x is None or jnp.ndim(x) < 2:
+                return x
+            x = xp.asarray(x)[lo:lo + m]
+            return x if size == m else xp.concatenate([x, xp.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
+
+        out = fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
+        outs.append(jax.tree_util.tree_map(lambda y, m=m: xp.asarray(y)[:m], out))
+    return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(lambda *ys: xp.concatenate(ys), *outs)
+
+
 def _solve_public(kind, name, x, geometry, start, max_steps):
     flat_x, flat_g, flat_start, batch_shape, dtype = prepare(name, x, geometry, start)
     _check_x64(dtype)
@@ -566,8 +639,9 @@ def _solve_public(kind, name, x, geometry, start, max_steps):
         z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
         i = jnp.zeros(batch_shape, jnp.int32)
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
-    pose, q, lam, status, resid, steps, cond = solve_batch(kind, flat_x, flat_g, flat_start, max_steps)
-    shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
+    pose, q, lam, status, resid, steps, cond = bucketed(
+        lambda x, g, st: solve_batch(kind, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
+    shape = lambda a, n: device_array(a.reshape(batch_shape + ((n,) if n else ())))  # noqa: E731
     return Solution(
         pose=shape(pose, 6),
         q=shape(q, 3),

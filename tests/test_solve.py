@@ -150,3 +150,32 @@ def test_repeated_calls_do_not_recompile(batch):
     for k in range(3):
         rpsjax.ids(task + 1e-4 * k, geom)
     assert solve_batch._cache_size() == before
+
+
+def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nominal, monkeypatch):
+    """Sizes within one bucket share a compiled program; the padded lanes do not change any real
+    problem's result or iterations; a batch over BUCKET_MAX is solved in chunks with the same answers;
+    chunks pad by at most a quarter."""
+    from rpsjax import solve
+
+    q = np.random.default_rng(3).uniform(1.75, 2.15, (700, 3))
+    ref = rpsjax.fds(q[:256], nominal)  # exactly one bucket: no padding
+    before = solve.solve_batch._cache_size()
+    for n in (100, 201, 255):
+        s = rpsjax.fds(q[:n], nominal)
+        np.testing.assert_array_equal(np.asarray(s.pose), np.asarray(ref.pose)[:n])
+        np.testing.assert_array_equal(np.asarray(s.iterations), np.asarray(ref.iterations)[:n])
+    assert solve.solve_batch._cache_size() == before
+    monkeypatch.setattr(solve, "BUCKET_MAX", 256)
+    assert solve.chunks(700) == [(0, 256, 256), (256, 256, 256), (512, 188, 256)]
+    whole = rpsjax.fds(q, nominal)
+    assert solve.solve_batch._cache_size() == before
+    for lo in (0, 256, 512):
+        part = rpsjax.fds(q[lo:lo + 256], nominal)
+        np.testing.assert_array_equal(np.asarray(whole.pose)[lo:lo + 256], np.asarray(part.pose))
+        np.testing.assert_array_equal(np.asarray(whole.iterations)[lo:lo + 256], np.asarray(part.iterations))
+    monkeypatch.setattr(solve, "BUCKET_MAX", 65536)
+    for n in range(1, 300_000, 997):
+        plan = solve.chunks(n)
+        assert sum(m for _, m, _ in plan) == n and all(size == m for _, m, size in plan[:-1])
+        assert plan[-1][1] <= plan[-1][2] <= max(256, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 9

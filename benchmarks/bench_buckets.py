@@ -1,0 +1,65 @@
+"""Compiled batch sizes: how many programs a process compiles for many batch sizes, and what the
+padding to a bucket costs against a program compiled for the exact size.
+
+    python benchmarks/bench_buckets.py [--sizes 1000] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+import rpsjax
+from rpsjax import solve
+
+
+def median_time(fn, repeats):
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, default=1000, help="distinct batch sizes, log-uniform in [1, 100000]")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--output", default=os.path.join(os.path.dirname(__file__), "results", "buckets_cpu.json"))
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    g = rpsjax.paper_case2()
+    q = rng.uniform(1.75, 2.15, (100_000, 3))
+    sizes = np.unique(np.round(np.exp(rng.uniform(0, np.log(100_000), 4 * args.sizes))).astype(int))
+    sizes = rng.permutation(sizes)[: args.sizes]
+    before = solve.solve_batch._cache_size()
+    t = time.perf_counter()
+    for n in sizes:
+        jax.block_until_ready(rpsjax.fds(q[:n], g).pose)
+    many = {"sizes": int(len(sizes)), "largest": int(sizes.max()), "problems": int(sizes.sum()),
+            "compiled_programs": int(solve.solve_batch._cache_size() - before), "seconds": time.perf_counter() - t}
+    padding = []
+    for n in (257, 1025, 4097, 16385, 50_000, 100_000):
+        x = q[:n]
+        flat_x, flat_g, _, _, _ = solve.prepare("q", x, g, None)
+        exact = median_time(lambda: solve.solve_batch("fds", flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
+        bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
+        padding.append({"n": n, "solved_as": [size for _, _, size in solve.chunks(n)],
+                        "exact_size_s": exact, "bucketed_s": bucket, "ratio": bucket / exact})
+    result = {"command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
+              "device": f"{jax.devices()[0].platform}, {os.cpu_count()} cores", "bucket_min": solve.BUCKET_MIN,
+              "bucket_max": solve.BUCKET_MAX, "many_sizes": many, "padding": padding}
+    with open(args.output, "w") as f:
+        json.dump(result, f, indent=1)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
