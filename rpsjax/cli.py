@@ -354,9 +354,9 @@ def _cmd_identifiability(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from . import study
+    from . import plots
 
-    study.run_study(args.out, quick=args.quick)
+    plots.run_study(args.out, quick=args.quick)
     return 0
 
 

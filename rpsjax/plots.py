@@ -6,6 +6,8 @@ import csv
 import io
 import math
 import os
+import sys
+import time
 
 import matplotlib
 
@@ -14,40 +16,52 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import kinematics as kin  # noqa: E402
+from . import study  # noqa: E402
+from .report import study_summary  # noqa: E402
 from .files import save_figure, write_text  # noqa: E402
 
 
-def _write_csv(path, columns: dict) -> None:
+def _write_csv(path, columns: dict, digits: int = 12) -> None:
+    """Columns of numbers to CSV, ``digits`` significant digits (12: far below any plotted
+    difference, and stable against last-bit differences between machines)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     names = list(columns)
     w.writerow(names)
     for row in zip(*(columns[n] for n in names)):
-        w.writerow([repr(float(x)) for x in row])
+        w.writerow([f"{float(x):.{digits}g}" for x in row])
     write_text(path, buf.getvalue())
 
 
-def fig3(out, acc) -> None:
-    """Error per sample of the two accuracy tests, log scale."""
+def fig3(out, acc) -> list:
+    """Error per sample of the two accuracy tests, log scale; exact zeros marked on the axis."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
     for ax, key, title in ((axes[0], "a", "(a) extended IDS vs closed-form ideal IDS"),
                            (axes[1], "b", "(b) IDS input vs FDS output")):
-        err = np.maximum(acc[key], 1e-18)
-        ax.semilogy(np.arange(len(err)), err, ".", ms=3)
-        ax.axhline(np.mean(acc[key]), color="C3", lw=1, label=f"mean {np.mean(acc[key]):.2e} m")
+        err = np.asarray(acc[key])
+        n = np.arange(len(err))
+        zero = err == 0
+        ax.semilogy(n[~zero], err[~zero], ".", ms=3, label=f"{np.sum(~zero)} samples")
+        if zero.any():  # log axes cannot show 0: a marker on the bottom axis, counted in the legend
+            ax.plot(n[zero], np.zeros(zero.sum()), "v", ms=4, color="C2", clip_on=False,
+                    transform=ax.get_xaxis_transform(), label=f"{zero.sum()} exact zeros (on the axis)")
+        ax.axhline(np.mean(err), color="C3", lw=1, label=f"mean {np.mean(err):.2e} m")
         ax.set_xlabel("sample")
         ax.set_ylabel("sum of spherical joint errors (m)")
         ax.set_title(title)
-        ax.legend()
-    save_figure(fig, os.path.join(out, "fig3_accuracy.png"), dpi=120)
-    _write_csv(os.path.join(out, "fig3_accuracy.csv"), {
-        "z": acc["task"][:, 0], "psi": acc["task"][:, 1], "theta": acc["task"][:, 2],
-        "error_a": acc["a"], "error_b": acc["b"],
+        ax.legend(fontsize=8)
+    png, csv_path = os.path.join(out, "fig3_accuracy.png"), os.path.join(out, "fig3_accuracy.csv")
+    save_figure(fig, png, dpi=120)
+    _write_csv(csv_path, {
+        "z_m": acc["task"][:, 0], "psi_rad": acc["task"][:, 1], "theta_rad": acc["task"][:, 2],
+        "error_a_m": acc["a"], "error_b_m": acc["b"],
     })
+    return [png, csv_path]
 
 
-def _sweep_figure(path_png, path_csv, title, items) -> None:
-    """Curves (top) and autodiff slopes (bottom); angles left, lengths right."""
+def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
+    """Curves (top) and autodiff slopes (bottom); angles left, lengths right. The first-order
+    prediction is drawn as open circles on every tenth point, over its curve."""
     fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), sharex="col", constrained_layout=True)
     cols = {}
     for sw, v in items:
@@ -55,11 +69,14 @@ def _sweep_figure(path_png, path_csv, title, items) -> None:
         x = v["values"] * 1e3 if sw.is_length else np.degrees(v["values"])
         per = 1.0 if sw.is_length else math.pi / 180.0  # slope per mm or per deg
         line, = axes[0, col].plot(x, v["metric"] * 1e3, label=sw.name)
-        axes[0, col].plot(x, v["prediction"] * 1e3, ls=":", color=line.get_color(), lw=1)
+        every = max(1, len(x) // 20)
+        axes[0, col].plot(x[::every], v["prediction"][::every] * 1e3, "o", mfc="none", ms=4, mew=0.8,
+                          color=line.get_color())
         axes[1, col].plot(x, v["slope"] * 1e3 * (1e-3 if sw.is_length else per), color=line.get_color(), label=sw.name)
-        cols.setdefault(f"{sw.name}_value", x)
+        unit = "mm" if sw.is_length else "deg"
+        cols.setdefault(f"{sw.name}_error_{unit}", x)
         cols[f"{sw.name}_metric_m"] = v["metric"]
-        cols[f"{sw.name}_slope"] = v["slope"]
+        cols[f"{sw.name}_slope_m_per_{'m' if sw.is_length else 'rad'}"] = v["slope"]
         cols[f"{sw.name}_first_order_m"] = v["prediction"]
     for col, unit in ((0, "deg"), (1, "mm")):
         axes[0, col].set_ylabel("sum of spherical joint displacements (mm)")
@@ -67,26 +84,29 @@ def _sweep_figure(path_png, path_csv, title, items) -> None:
         axes[1, col].set_xlabel(f"swept error ({unit})")
         if axes[0, col].lines:
             axes[0, col].legend(fontsize=8, ncol=2)
+        elif missing:
+            for ax in axes[:, col]:
+                ax.set_yticks([])
+                ax.text(0.5, 0.5, missing, ha="center", va="center", transform=ax.transAxes, fontsize=9, color="0.3")
         axes[0, col].grid(alpha=0.3)
         axes[1, col].grid(alpha=0.3)
-    axes[0, 0].set_title("angular errors (dotted: first-order prediction)")
-    axes[0, 1].set_title("length errors (dotted: first-order prediction)")
+    axes[0, 0].set_title("angular errors (circles: first-order prediction)")
+    axes[0, 1].set_title("length errors (circles: first-order prediction)")
     fig.suptitle(title)
     save_figure(fig, path_png)
-    # Slopes in SI (m per rad or m per m); values in deg or mm as plotted.
+    # Slopes in SI (m per rad or m per m); errors in deg or mm as plotted.
     _write_csv(path_csv, cols)
 
 
-def fig5a(out, curves=None) -> None:
-    """3D drawing of the manipulator in the Case 2 configuration."""
+def fig5a(out) -> str:
+    """3D drawing of the manipulator in the Case 2 configuration; returns the path written."""
     import jax.numpy as jnp
 
     from .geometry import paper_case2
     from .solve import fds
-    from .study import CASE2_Q
 
     g = paper_case2()
-    sol = fds(jnp.asarray(CASE2_Q), g)
+    sol = fds(jnp.asarray(study.CASE2_Q), g)
     a = np.asarray(kin.spherical_joints(sol.pose, g))
     b = np.asarray(kin.base_points(g))
     axis = np.asarray(kin.revolute_frames(g))[:, :, 2]  # revolute axes
@@ -113,18 +133,45 @@ def fig5a(out, curves=None) -> None:
                  f"pose x={p[0]*1e3:.1f} mm, y={p[1]*1e3:.1f} mm, z={p[2]:.4f} m, "
                  f"psi={math.degrees(p[3]):.2f}, theta={math.degrees(p[4]):.2f}, phi={math.degrees(p[5]):.2f} deg", fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
-    save_figure(fig, os.path.join(out, "fig5a_case2_configuration.png"))
+    path = os.path.join(out, "fig5a_case2_configuration.png")
+    save_figure(fig, path)
+    return path
 
 
-def write_study(out, acc, curves) -> None:
-    """All figures and CSVs of the study."""
-    fig3(out, acc)
+def write_study(out, acc, curves, conclusions) -> list:
+    """All figures and CSVs of the study and ``summary.md``; returns the paths written."""
+    files = fig3(out, acc)
+    missing = ("not swept: the paper's Case 2 gives branch 1\nno " + ", ".join(study.CASE2_NOT_SWEPT)
+               + " errors (N/A in its error table)")
     for case, stem, what in ((1, "fig4_case1", "Case 1 (no errors)"), (2, "fig6_case2", "Case 2 (with errors)")):
         for b in range(3):
             items = [(sw, v) for sw, v in curves.items() if sw.case == case and sw.branch == b]
-            _sweep_figure(os.path.join(out, f"{stem}_branch{b + 1}.png"), os.path.join(out, f"{stem}_branch{b + 1}.csv"),
-                          f"{what}: branch {b + 1} parameter variation", items)
-    fig5a(out)
+            png, csv_path = (os.path.join(out, f"{stem}_branch{b + 1}.{ext}") for ext in ("png", "csv"))
+            _sweep_figure(png, csv_path, f"{what}: branch {b + 1} parameter variation", items,
+                          missing=missing if case == 2 and b == 0 else "")
+            files += [png, csv_path]
+    files.append(fig5a(out))
+    summary = os.path.join(out, "summary.md")
+    write_text(summary, study_summary(acc, curves, conclusions))
+    return files + [summary]
+
+
+def run_study(out: str = "figures", quick: bool = False, verbose: bool = True) -> dict:
+    """The paper's study (:func:`rpsjax.study.compute`) with its figures, CSVs and
+    ``summary.md`` written into ``out``. The files hold no timings: a rerun on the same
+    machine rewrites them byte for byte. Adds ``files`` (the paths written) to the result."""
+    os.makedirs(out, exist_ok=True)
+    res = study.compute(quick=quick, verbose=verbose)
+    t0 = time.perf_counter()
+    res["files"] = write_study(out, res["accuracy"], res["curves"], res["conclusions"])
+    res["seconds"]["files"] = time.perf_counter() - t0
+    if verbose:
+        total = sum(res["seconds"].values())
+        print(f"rpsjax study: wrote {len(res['files'])} files in {res['seconds']['files']:.1f} s "
+              f"({total:.1f} s in all):", file=sys.stderr)
+        for f in res["files"]:
+            print(f"  {f}", file=sys.stderr)
+    return res
 
 
 # ---------------------------------------------------------------------------- Monte Carlo

@@ -16,16 +16,20 @@ import numpy as np
 
 from . import kinematics as kin
 from .geometry import FIELDS, LENGTH_FIELDS, Geometry, paper_case2
-from .files import write_text
 from .solve import fds, ids, ids_ideal
 
-#: The swept parameters in the paper's order, with the label used in figures and CSV.
-SWEPT = (("zeta", "zeta"), ("kappa", "kappa"), ("gamma", "gamma"), ("alpha", "d_alpha"),
-         ("beta", "d_beta"), ("r_p", "d_r_p"), ("r_b", "d_r_b"))
+#: The swept parameters in the paper's order. A sweep varies the *error* of the field (for the
+#: absolute fields ``alpha, beta, r_p, r_b``: the offset from the nominal value), named as the
+#: tolerance parameters are (``alpha_3``).
+SWEPT = ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b")
 ANGLE_RANGE = math.radians(2.5)  # +-2.5 deg
 LENGTH_RANGE = 1.3e-3  # +-1.3 mm
 CASE1_Q = (1.956, 1.956, 1.956)
 CASE2_Q = (1.778, 2.159, 1.956)
+#: Branch 1's errors that the paper's Case 2 does not sweep (N/A in its error table).
+CASE2_NOT_SWEPT = ("alpha", "beta", "r_p", "r_b")
+#: A pair of curves "looks alike" when they differ by less than this fraction of the peak.
+ALIKE = 0.05
 #: Sampling box of the Fig. 3 tests (the paper does not state its own).
 BOX = {"z": (1.6, 2.1), "psi_deg": (-15.0, 15.0), "theta_deg": (-15.0, 15.0)}
 PAPER_FIG3 = {
@@ -36,12 +40,11 @@ PAPER_FIG3 = {
 
 @dataclasses.dataclass(frozen=True)
 class Sweep:
-    """One curve: parameter ``field`` of branch ``branch`` (0-based) swept in ``case``."""
+    """One curve: the error of ``field`` of branch ``branch`` (0-based) swept in ``case``."""
 
     case: int
     branch: int
     field: str
-    label: str
 
     @property
     def is_length(self) -> bool:
@@ -49,18 +52,18 @@ class Sweep:
 
     @property
     def name(self) -> str:
-        return f"{self.label}_{self.branch + 1}"
+        return f"{self.field}_{self.branch + 1}"
 
 
 def sweeps(case: int) -> list[Sweep]:
     """The curves of a case: every parameter of every branch; branch 1's frame-fixing
-    ``d alpha, d beta`` and its ``d r_p, d r_b`` are N/A in Case 2, as in the paper."""
+    ``alpha, beta`` and its ``r_p, r_b`` errors are N/A in Case 2, as in the paper."""
     out = []
     for b in range(3):
-        for field, label in SWEPT:
-            if case == 2 and b == 0 and field in ("alpha", "beta", "r_p", "r_b"):
+        for field in SWEPT:
+            if case == 2 and b == 0 and field in CASE2_NOT_SWEPT:
                 continue
-            out.append(Sweep(case, b, field, label))
+            out.append(Sweep(case, b, field))
     return out
 
 
@@ -174,20 +177,33 @@ def stats(err) -> dict:
                 range=float(np.max(err) - np.min(err)))
 
 
+def _alike(d: float) -> str:
+    """The verdict on two curves that differ by ``d`` of their peak."""
+    return "identical" if d < 1e-3 else "alike" if d < ALIKE else "not alike"
+
+
 def conclusions(curves: dict) -> dict:
-    """The numbers that decide the paper's conclusions."""
+    """The numbers that decide the paper's conclusions, and the verdict on each claim.
+
+    ``verdicts``: ``largest`` (gamma and zeta give the two largest Case 1 peaks), ``significant``
+    (kappa, beta and alpha peak above every length error), ``gamma_zeta`` and ``kappa_beta``
+    (``"identical"`` below 1e-3 of the peak, ``"alike"`` below :data:`ALIKE`, else ``"not
+    alike"``), ``symmetric`` (the three branches' curves agree to 1e-12 m), ``not_monotone``
+    (zeroing one Case 2 error, the others held, raises the metric for some parameter; those
+    are listed in ``increases_when_zeroed``).
+    """
     c1 = {sw: v for sw, v in curves.items() if sw.case == 1}
     peak = {sw.name: float(np.max(v["metric"])) for sw, v in c1.items() if sw.branch == 2}
     ranked = sorted(peak, key=peak.get, reverse=True)
 
-    def curve(label, branch=2, case=1):
-        return next(v["metric"] for sw, v in curves.items() if (sw.case, sw.branch, sw.label) == (case, branch, label))
+    def curve(field, branch=2):
+        return next(v["metric"] for sw, v in c1.items() if (sw.branch, sw.field) == (branch, field))
 
-    def alike(a, b):
+    def differ(a, b):
         ca, cb = curve(a), curve(b)
         return float(np.max(np.abs(ca - cb)) / np.max(np.abs(ca)))
 
-    symmetry = max(float(np.max(np.abs(curve(lbl, b) - curve(lbl, 2)))) for _, lbl in SWEPT for b in (0, 1))
+    symmetry = max(float(np.max(np.abs(curve(f, b) - curve(f, 2)))) for f in SWEPT for b in (0, 1))
     case2 = {}
     for sw, v in curves.items():
         if sw.case != 2:
@@ -198,89 +214,44 @@ def conclusions(curves: dict) -> dict:
         best = int(np.argmin(v["metric"]))
         case2[sw.name] = dict(current=v["current"], at_current=at_current, at_zero=at_zero,
                               argmin=float(v["values"][best]), minimum=float(v["metric"][best]))
-    return dict(peak=peak, ranked=ranked, gamma_vs_zeta=alike("gamma", "zeta"),
-                kappa_vs_d_beta=alike("kappa", "d_beta"), symmetry=symmetry, case2=case2)
+    lengths = [peak[n] for n in peak if n.rsplit("_", 1)[0] in ("r_p", "r_b")]
+    angles = [peak[n] for n in peak if n.rsplit("_", 1)[0] in ("kappa", "beta", "alpha")]
+    increases = [n for n, c in case2.items() if c["at_zero"] > c["at_current"]]
+    gamma_zeta, kappa_beta = differ("gamma", "zeta"), differ("kappa", "beta")
+    verdicts = dict(
+        largest={n.rsplit("_", 1)[0] for n in ranked[:2]} == {"gamma", "zeta"},
+        significant=min(angles) > max(lengths),
+        gamma_zeta=_alike(gamma_zeta), kappa_beta=_alike(kappa_beta),
+        symmetric=symmetry <= 1e-12,
+        not_monotone=bool(increases))
+    return dict(peak=peak, ranked=ranked, gamma_vs_zeta=gamma_zeta, kappa_vs_beta=kappa_beta,
+                symmetry=symmetry, case2=case2, increases_when_zeroed=increases, verdicts=verdicts)
 
 
-def run_study(out: str = "figures", quick: bool = False) -> dict:
-    """Run the whole study and write figures, CSVs and ``summary.md`` into ``out``."""
-    from . import plots
+def compute(quick: bool = False, verbose: bool = True) -> dict:
+    """Run the whole study: the Fig. 3 accuracy tests, both cases' sweeps and the verdicts.
 
-    import os
+    ``quick``: 200 poses and 41 points per curve instead of 1000 and 201. With ``verbose``,
+    one line per stage on stderr. Returns ``accuracy``, ``curves``, ``conclusions`` and
+    ``seconds`` (per stage, compile included). Files: :func:`rpsjax.plots.run_study`.
+    """
+    import sys
 
-    os.makedirs(out, exist_ok=True)
-    t0 = time.perf_counter()
+    def say(text):
+        if verbose:
+            print(f"rpsjax study: {text}", file=sys.stderr, flush=True)
+
     samples, points = (200, 41) if quick else (1000, 201)
+    seconds = {}
+    t0 = time.perf_counter()
+    say(f"Fig. 3 accuracy tests, {samples} poses (compiling the solvers first) ...")
     acc = accuracy_tests(samples)
-    t_acc = time.perf_counter() - t0
+    seconds["accuracy"] = time.perf_counter() - t0
+    n_curves = len(sweeps(1) + sweeps(2))
+    say(f"  {seconds['accuracy']:.1f} s; Case 1 and Case 2 sweeps, {n_curves} curves x {points} points ...")
+    t1 = time.perf_counter()
     curves = parametric_sweeps(points)
-    t_sweep = time.perf_counter() - t0 - t_acc
     concl = conclusions(curves)
-    plots.write_study(out, acc, curves)
-    elapsed = time.perf_counter() - t0
-    write_summary(os.path.join(out, "summary.md"), acc, curves, concl, elapsed, t_acc, t_sweep)
-    print(f"rpsjax study: wrote {out}/ in {elapsed:.1f} s (compile included)")
-    return dict(accuracy=acc, curves=curves, conclusions=concl, seconds=elapsed)
-
-
-def _fmt(x):
-    return "n/a" if x is None else f"{x:.3g}"
-
-
-def _display(sw: Sweep, x):
-    return x * 1e3 if sw.is_length else math.degrees(x)
-
-
-def write_summary(path, acc, curves, concl, elapsed, t_acc, t_sweep) -> None:
-    lines = ["# rpsjax study: the paper's parametric study, reproduced", ""]
-    lines += [f"Run time {elapsed:.1f} s, compile included (accuracy tests {t_acc:.1f} s, sweeps {t_sweep:.1f} s).", ""]
-    lines += ["## Fig. 3: solver accuracy", ""]
-    lines += [f"Sampling box: z in [{BOX['z'][0]}, {BOX['z'][1]}] m, psi and theta in "
-              f"[{BOX['psi_deg'][0]:g}, {BOX['psi_deg'][1]:g}] deg, uniform, {len(acc['a'])} samples, seed 0. "
-              "Metric: sum over branches of |A_i - A_i_ref| (m). (a) extended IDS, errors zero, started "
-              "from x = y = phi = 0, against the closed-form ideal IDS; (b) extended IDS -> extended FDS.", ""]
-    lines += ["| test | | mean | min | max | range | converged |", "|---|---|---|---|---|---|---|"]
-    for key, conv in (("a", acc["converged_a"]), ("b", acc["converged_b"])):
-        st, paper = stats(acc[key]), PAPER_FIG3[key]
-        lines.append(f"| 3({key}) | rpsjax | {_fmt(st['mean'])} | {_fmt(st['min'])} | {_fmt(st['max'])} | {_fmt(st['range'])} | {conv}/{len(acc[key])} |")
-        lines.append(f"| 3({key}) | paper | {_fmt(paper['mean'])} | {_fmt(paper['min'])} | {_fmt(paper['max'])} | {_fmt(paper['range'])} | |")
-    lines += ["", "## Case 1 (all q = 1.956 m, errors zero but the one swept)", ""]
-    lines += ["Peak metric over the sweep (+-2.5 deg or +-1.3 mm), branch 3:", "",
-              "| parameter | peak (mm) |", "|---|---|"]
-    for name in concl["ranked"]:
-        lines.append(f"| {name} | {concl['peak'][name] * 1e3:.3f} |")
-    top2 = {n.rsplit("_", 1)[0] for n in concl["ranked"][:2]}
-    lines += ["", "Paper's claims, checked:", ""]
-    lines.append(f"- gamma and zeta cause the largest deviation: **{'confirmed' if top2 == {'gamma', 'zeta'} else 'not confirmed'}** "
-                 f"(the two largest peaks are {', '.join(concl['ranked'][:2])}).")
-    sig = [n for n in concl["ranked"] if n.rsplit("_", 1)[0] in ("kappa", "d_beta", "d_alpha")]
-    lines.append("- kappa, d beta, d alpha are significant: peaks " +
-                 ", ".join(f"{n} {concl['peak'][n] * 1e3:.2f} mm" for n in sig) +
-                 " (against the 1.3 mm length tolerance's "
-                 + ", ".join(f"{n} {concl['peak'][n] * 1e3:.2f} mm" for n in concl["ranked"] if n.startswith("d_r")) + ").")
-    for pair, key in (("gamma and zeta", "gamma_vs_zeta"), ("kappa and d beta", "kappa_vs_d_beta")):
-        d = concl[key]
-        verdict = ("identical to plot accuracy" if d < 1e-3 else
-                   "alike on a plot but not identical" if d < 0.05 else "not alike")
-        lines.append(f"- {pair} look alike: the curves differ by at most {d:.2e} of their peak, "
-                     f"**{verdict}** (threshold for 'alike': 5% of the peak).")
-    lines.append(f"- branches 1, 2 and 3 give identical curves: largest difference {concl['symmetry']:.2e} m: "
-                 f"**{'confirmed' if concl['symmetry'] <= 1e-12 else 'not confirmed'}**.")
-    lines += ["", "## Case 2 (q = 1.778, 2.159, 1.956 m, the paper's error set, one parameter replaced)", ""]
-    lines += ["| parameter | paper's value | metric there (mm) | metric at 0 (mm) | minimum at | minimum (mm) |",
-              "|---|---|---|---|---|---|"]
-    worse = []
-    for sw, v in curves.items():
-        if sw.case != 2:
-            continue
-        c = concl["case2"][sw.name]
-        unit = "mm" if sw.is_length else "deg"
-        lines.append(f"| {sw.name} | {_display(sw, c['current']):.2f} {unit} | {c['at_current'] * 1e3:.3f} | "
-                     f"{c['at_zero'] * 1e3:.3f} | {_display(sw, c['argmin']):.2f} {unit} | {c['minimum'] * 1e3:.3f} |")
-        if c["at_zero"] > c["at_current"]:
-            worse.append(sw.name)
-    lines += ["", "Paper's claim: reducing one error does not necessarily reduce the total error. "
-              f"**{'Confirmed' if worse else 'Not confirmed'}**: setting "
-              f"{', '.join(worse) if worse else 'no parameter'} to zero, the others held, *increases* the metric "
-              "(metric at 0 above the metric at the paper's value).", ""]
-    write_text(path, "\n".join(lines) + "\n")
+    seconds["sweeps"] = time.perf_counter() - t1
+    say(f"  {seconds['sweeps']:.1f} s")
+    return dict(accuracy=acc, curves=curves, conclusions=concl, seconds=seconds)
