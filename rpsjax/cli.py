@@ -149,6 +149,11 @@ def _cmd_solve(args) -> int:
         more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
         print(f"rpsjax {args.command}: {len(failed)} of {len(x)} problems did not converge: row(s) {rows}{more} "
               "(data rows, 1-based; see the status column)", file=sys.stderr)
+        if np.any(status[failed] == Status.DEGENERATE):
+            from .geometry import FIELD_KINDS
+
+            print(f"rpsjax {args.command}: DEGENERATE: two platform or base joints coincide in the geometry; "
+                  f"{FIELD_KINDS}", file=sys.stderr)
     return 0
 
 
@@ -399,7 +404,7 @@ def _cmd_tolerance(args) -> int:
     else:
         write_text(args.output, text)
         wc = rep["worst_case"]
-        print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}")
+        print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}   (box: bound, or 3 sigma)")
         for row in rep["ranking"]:
             print(f"{row['parameter']:>10}  {row['contribution_m'] * 1e3:18.4f}  {row['per_unit']:24.4f}")
         print(f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
@@ -465,16 +470,16 @@ def _cmd_montecarlo(args) -> int:
     for factor in scales:
         out = args.out if args.scales is None else os.path.join(args.out, f"scale_{factor:g}")
         try:
-            res = mc.montecarlo(spec.scaled(factor), geometry, kind=kind, samples=args.samples, seed=args.seed,
-                                chunk=args.chunk, out=out, resume=args.resume, keep_samples=args.keep_samples,
-                                progress=args.progress,
+            res = mc.montecarlo(spec, geometry, kind=kind, samples=args.samples, seed=args.seed, scale=factor,
+                                chunk=args.chunk, out=out, resume=args.resume, overwrite=args.overwrite,
+                                keep_samples=args.keep_samples, progress=args.progress,
                                 checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, **where)
         except ValueError as e:
             raise InputError(str(e)) from None
         plots.montecarlo_histograms(res, os.path.join(out, "histograms.png"))
         if axes is not None:
             plots.percentile_map(res, axes, os.path.join(out, "percentile_map.png"))
-        write_text(os.path.join(out, "results.csv"), mc.results_csv(res))
+        write_text(os.path.join(out, "results.csv"), mc.results_csv(res, degrees=args.degrees))
         results.append(res)
         bad = int(np.sum(res.reference_status != 0))
         if bad:
@@ -545,12 +550,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--task", help="z,psi,theta: a CSV or one triple (IDS; with --kind fds, legs commanded by the nominal IDS)")
     s.add_argument("--grid", help="workspace grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (legs commanded by the nominal IDS)")
     s.add_argument("--kind", choices=("fds", "ids"), help="solve per sample (default: fds for --q and --grid, ids for --task)")
-    s.add_argument("--degrees", action="store_true", help="psi, theta of --task / --grid in degrees")
+    s.add_argument("--degrees", action="store_true", help="psi, theta of --task / --grid, and every angle in results.csv, in degrees")
     s.add_argument("--samples", type=int, required=True, help="error sets to draw")
     s.add_argument("--seed", type=int, default=0, help="seed of the error-set draws: the same seed gives the same samples (default: 0)")
     s.add_argument("--chunk", type=int, help="samples per chunk (default: about 65,536 solves)")
     s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
     s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
+    s.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run (its checkpoint goes)")
     s.add_argument("--keep-samples", action="store_true", help="also write every sample (--out/samples/chunk_*.npz)")
     s.add_argument("--scales", help="run at these multiples of the spec (e.g. 0.25,1,4) and plot sampled vs linear std")
     s.add_argument("--checkpoint-every", type=float, default=2.0, help="seconds between checkpoints")

@@ -228,6 +228,9 @@ class MonteCarloResult(NamedTuple):
     max: np.ndarray
     percentiles: np.ndarray
     hist: np.ndarray
+    #: What produced it: ``spec`` (per parameter ``bound`` / ``sigma`` before scaling),
+    #: ``scale``, ``geometry``, ``max_steps``, ``chunk``, ``rpsjax_version``.
+    settings: dict | None = None
 
     @property
     def convergence_rate(self) -> np.ndarray:
@@ -263,8 +266,12 @@ class MonteCarloResult(NamedTuple):
                 "covariance": self.cov[c].tolist(),
                 "linear_covariance": self.linear_cov[c].tolist(),
             })
-        return {"kind": self.kind, "samples": self.samples, "seed": self.seed, "components": list(COMPONENTS),
-                "quantities": list(QUANTITIES), "configurations": rows}
+        units = {"input": "q1, q2, q3 in m" if self.kind == "fds" else "z in m, psi, theta in rad",
+                 "task": "z in m, psi, theta in rad", "errors": "x, y, z, A_i and position, joints in m; "
+                 "psi, theta, phi in rad"}
+        return {"kind": self.kind, "samples": self.samples, "seed": self.seed, **(self.settings or {}),
+                "units": units, "components": list(COMPONENTS), "quantities": list(QUANTITIES),
+                "configurations": rows}
 
 
 def workspace_grid(z, psi, theta) -> np.ndarray:
@@ -274,20 +281,41 @@ def workspace_grid(z, psi, theta) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
-def results_csv(result: MonteCarloResult) -> str:
+ANGLES = ("psi", "theta", "phi")
+
+
+def results_csv(result: MonteCarloResult, degrees: bool = False) -> str:
     """One row per configuration: inputs, convergence, mean / std / linear std of every
-    component, percentiles and maximum of every magnitude (SI units)."""
-    inputs = ("q1", "q2", "q3") if result.kind == "fds" else ("z", "psi", "theta")
-    cols = {name: result.x[:, i] for i, name in enumerate(inputs)}
-    if result.task is not None and result.kind == "fds":
-        cols.update({name: result.task[:, i] for i, name in enumerate(("z", "psi", "theta"))})
+    component, percentiles and maximum of every magnitude. Lengths in m; angles in rad, or in
+    deg with ``degrees``; every header names its unit."""
+    angle = ("deg", 180.0 / math.pi) if degrees else ("rad", 1.0)
+
+    def unit(name):
+        return angle if name in ANGLES else ("m", 1.0)
+
+    cols = {}
+
+    def add(prefix, name, values):
+        u, f = unit(name)
+        cols[f"{prefix}{name}_{u}"] = values * f
+
+    if result.kind == "fds":
+        for i, n in enumerate(("q1", "q2", "q3")):
+            add("", n, result.x[:, i])
+    task = result.task if result.task is not None else (result.x if result.kind == "ids" else None)
+    if task is not None:
+        for i, n in enumerate(("z", "psi", "theta")):
+            add("", n, task[:, i])
     cols["reference_status"] = result.reference_status
     cols["convergence_rate"] = result.convergence_rate
     for label, a in (("mean", result.mean), ("std", result.std), ("linear_std", result.linear_std)):
-        cols.update({f"{label}_{n}": a[:, i] for i, n in enumerate(COMPONENTS)})
+        for i, n in enumerate(COMPONENTS):
+            add(f"{label}_", n, a[:, i])
     for k, p in enumerate(PERCENTILES):
-        cols.update({f"p{p:g}_{n}": result.percentiles[k, :, i] for i, n in enumerate(QUANTITIES)})
-    cols.update({f"max_{n}": result.max[:, i] for i, n in enumerate(QUANTITIES)})
+        for i, n in enumerate(QUANTITIES):
+            add(f"p{p:g}_", n, result.percentiles[k, :, i])
+    for i, n in enumerate(QUANTITIES):
+        add("max_", n, result.max[:, i])
     lines = [",".join(cols)]
     for r in range(len(result.x)):
         lines.append(",".join(str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()))
@@ -340,11 +368,29 @@ def _as_configurations(name, x):
     return x
 
 
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _remove_run(out) -> None:
+    """Delete a run's checkpoint, results and samples from ``out`` (before ``overwrite``)."""
+    for name in (STATE_FILE, RESULTS_FILE):
+        if os.path.exists(os.path.join(out, name)):
+            os.unlink(os.path.join(out, name))
+    samples = os.path.join(out, "samples")
+    if os.path.isdir(samples):
+        for name in os.listdir(samples):
+            if name.startswith("chunk_") and name.endswith(".npz"):
+                os.unlink(os.path.join(samples, name))
+
+
 def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None, kind=None,
                samples: int, seed: int = 0, chunk: int | None = None, out: str | None = None,
                resume: bool = False, keep_samples: bool = False, progress: bool | None = None,
                checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS,
-               devices=None) -> MonteCarloResult:
+               devices=None, scale: float = 1.0, overwrite: bool = False) -> MonteCarloResult:
     """Distribution of the pose and joint errors over sampled error sets, per configuration.
 
     Args:
@@ -360,9 +406,11 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         ``keep_samples``, the raw samples (``samples/chunk_NNNNNN.npz``: errors ``(n, 22)``,
         pose and joint errors ``(n, C, 15)``, status ``(n, C)``).
       resume: continue the run checkpointed in ``out`` (same settings required).
+      overwrite: start afresh in an ``out`` that holds a run (its checkpoint and samples go).
       progress: progress bar on stderr (default: when stderr is a terminal).
       checkpoint_every: seconds between checkpoints (and at the end).
       devices: the devices to shard over (default: ``jax.devices()``).
+      scale: multiplies every tolerance of ``spec`` (recorded in ``results.json``).
     """
     if not isinstance(spec, tol.ToleranceSpec):
         raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
@@ -377,9 +425,20 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
     if resume and out is None:
         raise ValueError("resume needs out, the folder of the run to continue")
+    if resume and overwrite:
+        raise ValueError("give resume or overwrite, not both")
+    if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
     state_path = os.path.join(out, STATE_FILE) if out else None
     if state_path and os.path.exists(state_path) and not resume:
-        raise ValueError(f"{out} already holds a run ({STATE_FILE}); resume it or choose another folder")
+        if not overwrite:
+            raise ValueError(f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
+                             "start it again with overwrite=True (--overwrite), or choose another folder")
+        if jax.process_index() == 0:
+            _remove_run(out)
+    settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(),
+                "max_steps": int(max_steps)}
+    spec = spec.scaled(scale)
     task_arr = _as_configurations("task", task) if task is not None else None
     if q is not None:
         x = _as_configurations("q", q)
@@ -462,7 +521,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         reference_pose=np.asarray(ref.pose), reference_status=np.asarray(ref.status),
         count=totals["count"], status=totals["status"], mean=mean, cov=cov, linear_cov=linear_cov,
         max=totals["max"], percentiles=_percentiles(totals["hist"], totals["count"], totals["max"]),
-        hist=totals["hist"])
+        hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": _version()})
     if out and writer:
         write_text(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
     return result

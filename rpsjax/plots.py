@@ -217,7 +217,11 @@ def montecarlo_histograms(result, path) -> None:
         ax.set_ylabel("fraction of samples per bin (10 per decade)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()})")
+    shown = len(_picked_configurations(result))
+    which = (f"{shown} of {len(result.x)} configurations, from the lowest to the highest 95th percentile of the joint metric"
+             if shown < len(result.x) else f"all {shown} configurations")
+    fig.suptitle(f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()}); {which}",
+                 fontsize=10)
     save_figure(fig, path)
 
 
@@ -261,16 +265,18 @@ def linear_gap(scales, results, path) -> None:
         axes[1].plot(scales, bias, "o-", color=line.get_color(), label=name)
     n = results[0].samples
     axes[0].axhline(1.0, color="k", lw=0.8)
-    axes[0].axhspan(1 - 3 / math.sqrt(2 * n), 1 + 3 / math.sqrt(2 * n), color="0.85", label="3 sigma sampling band")
-    axes[1].axhline(3 / math.sqrt(n), color="k", lw=0.8, ls="--", label="3 sigma sampling error of a mean")
+    axes[0].axhspan(1 - 3 / math.sqrt(2 * n), 1 + 3 / math.sqrt(2 * n), color="0.85", label="3 sigma sampling band of a std")
+    axes[1].axhline(3 / math.sqrt(n), color="k", lw=0.8, ls="--",
+                    label="dashed: 3 sigma sampling error of a mean\n(a mean below it is zero within sampling)")
     for ax, label in ((axes[0], "sampled std / first-order std"), (axes[1], "|sampled mean| / first-order std")):
         ax.set_xscale("log")
         ax.set_xlabel("tolerance scale (x the spec)")
-        ax.set_ylabel(f"{label} (median over configurations)")
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[1].set_yscale("log")
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"Linearised covariance against Monte Carlo ({n:,} samples per scale)")
+    axes[1].legend(fontsize=7)
+    fig.suptitle(f"Linearised covariance against Monte Carlo: medians over configurations, {n:,} samples per scale")
     save_figure(fig, path)
 
 
@@ -281,7 +287,7 @@ def worst_case_ratio(rows, path) -> None:
     first = np.array([r["first_order_m"] for r in rows]) * 1e3
     nonlin = np.array([r["nonlinear_m"] for r in rows]) * 1e3
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    axes[0].loglog(f, first, "o-", label="first-order bound")
+    axes[0].loglog(f, first, "o-", label="first-order worst case (linearised metric)")
     axes[0].loglog(f, nonlin, "s--", label="nonlinear (projected Adam)")
     axes[0].set_ylabel("worst joint metric sum_i |d A_i| (mm)")
     axes[0].legend()
@@ -291,7 +297,8 @@ def worst_case_ratio(rows, path) -> None:
     for ax in axes:
         ax.set_xlabel("tolerance box scale (x the spec)")
         ax.grid(alpha=0.3, which="both")
-    fig.suptitle("Worst case within the tolerance box: the first-order bound is exact to first order")
+    fig.suptitle("Worst case within the tolerance box: the first-order value is not a bound,\n"
+                 "the nonlinear worst case exceeds it by a fraction that shrinks with the box", fontsize=10)
     save_figure(fig, path)
 
 

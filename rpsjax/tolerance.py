@@ -110,6 +110,11 @@ def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry, joints=Tru
 # ---------------------------------------------------------------------------- tolerance specs
 
 
+#: How a spec becomes the box of the worst cases and the ranking (recorded in reports).
+BOX_RULE = ("worst cases and ranking use the box +-bound, or +-3 sigma where the spec gives a sigma; "
+            "covariances use the std: sigma, or bound / sqrt(3)")
+
+
 class ToleranceSpec(NamedTuple):
     """Per-parameter tolerances: ``bound`` (uniform within +-bound) or ``sigma`` (normal).
 
@@ -132,6 +137,16 @@ class ToleranceSpec(NamedTuple):
 
     def scaled(self, factor: float) -> "ToleranceSpec":
         return ToleranceSpec(self.bound * factor, self.sigma * factor)
+
+    def to_dict(self) -> dict:
+        """The spec per parameter, as :func:`tolerance_spec` reads it (held parameters left out)."""
+        out = {}
+        for name, b, s in zip(NAMES, self.bound.tolist(), self.sigma.tolist()):
+            if b > 0:
+                out[name] = {"bound": b}
+            elif s > 0:
+                out[name] = {"sigma": s}
+        return out
 
 
 def tolerance_spec(data: dict) -> ToleranceSpec:
@@ -277,6 +292,8 @@ def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int
         "pose_std": np.sqrt(np.diag(np.asarray(cov_pose))).tolist(),
         "pose_covariance": np.asarray(cov_pose).tolist(),
         "joint_std": np.sqrt(np.diag(np.asarray(cov_joints))).reshape(3, 3).tolist(),
+        "box_rule": BOX_RULE,
+        "box_half_width": {n: float(b) for n, b in zip(NAMES, spec.box) if b > 0},
         "ranking": [{"parameter": n, "contribution_m": c, "per_unit": u} for n, c, u in ranking(sens, spec)],
         "worst_case": {
             "first_order_m": wc.first_order,

@@ -106,7 +106,18 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n")
     assert main(["fds", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
     err = capsys.readouterr().err
-    assert "1 of 2 problems did not converge: row(s) 2 (" in err and "did not converge" in err
+    from rpsjax.lm import Status
+
+    status = [int(line.split(",")[OUTPUT_COLUMNS.index("status")]) for line in (tmp_path / "out.csv").read_text().splitlines()[1:]]
+    assert status[0] == 0 and status[1] != 0
+    assert f"1 of 2 problems did not converge: row(s) 2 ({Status(status[1]).name})" in err and "DEGENERATE" not in err
+    # alpha taken for an error angle: two branches coincide; the message says which fields are absolute.
+    geo = tmp_path / "g.json"
+    geo.write_text('{"alpha": [0, 0.01, 0]}')
+    assert main(["fds", "--input", str(inp), "--geometry", str(geo), "--output", str(tmp_path / "out.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "row(s) 1 (DEGENERATE), 2 (DEGENERATE)" in err
+    assert "two platform or base joints coincide" in err and "alpha, beta (rad) are absolute values" in err
     task = tmp_path / "t.csv"
     task.write_text("z,psi,theta\n1.9,5,-3\n-1.0,0,0\n")
     assert main(["ids", "--input", str(task), "--output", str(tmp_path / "ids.csv")]) == 0

@@ -118,6 +118,55 @@ def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_pa
     assert _configurations(out) == res.to_json()["configurations"]  # exactly, every float
 
 
+def test_a_used_folder_needs_resume_or_overwrite_and_the_settings_are_recorded(run, tmp_path):
+    import shutil
+
+    res, out = run
+    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    kw = dict(q=Q, samples=SAMPLES, seed=SEED, chunk=CHUNK, progress=False)
+    with pytest.raises(ValueError, match=r"resume=True \(--resume\).*overwrite=True \(--overwrite\)"):
+        mc.montecarlo(spec, g, out=str(again), **kw)
+    # Overwrite at twice the tolerances (same shapes: no new compile).
+    res2 = mc.montecarlo(spec, g, out=str(again), overwrite=True, scale=2.0, **kw)
+    assert not list((again / "samples").glob("chunk_*.npz"))  # the old run's samples are gone
+    np.testing.assert_allclose(res2.linear_cov, 4 * res.linear_cov, rtol=1e-12, atol=0)
+    saved = json.loads((again / mc.RESULTS_FILE).read_text())
+    assert saved["scale"] == 2.0 and saved["spec"] == {n: e for n, e in _per_parameter(SPEC).items()}
+    assert saved["geometry"] == json.loads(json.dumps(g.to_dict()))
+    assert saved["rpsjax_version"] == rpsjax.__version__ and saved["chunk"] == CHUNK
+    assert "rad" in saved["units"]["errors"] and saved["configurations"][0]["samples"] == SAMPLES
+
+
+def _per_parameter(spec):
+    """SPEC written out per parameter (a field's entry applies to each of its parameters)."""
+    out = {}
+    for name in tol.NAMES:
+        field = name.rsplit("_", 1)[0]
+        if field in spec:
+            out[name] = spec[field]
+    return out
+
+
+def test_results_csv_names_units_and_converts_angles(run):
+    import csv
+    import io
+
+    res, _ = run
+    rad = list(csv.DictReader(io.StringIO(mc.results_csv(res))))
+    deg = list(csv.DictReader(io.StringIO(mc.results_csv(res, degrees=True))))
+    assert len(rad) == len(Q)
+    for name in rad[0]:
+        assert name.endswith(("_m", "_rad")) or name in ("reference_status", "convergence_rate"), name
+        other = name.replace("_rad", "_deg")
+        factor = 180 / np.pi if name.endswith("_rad") else 1.0
+        for r, d in zip(rad, deg):
+            np.testing.assert_allclose(float(d[other]), float(r[name]) * factor, rtol=1e-15)
+    assert [float(r["q1_m"]) for r in rad] == Q[:, 0].tolist()
+    assert {"mean_psi_deg", "p95_joints_m", "max_phi_deg"} <= set(deg[0])
+
+
 def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
     res, _ = run
     cmd, env = _cli(inputs, tmp_path / "sharded", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
@@ -148,6 +197,8 @@ def test_bad_arguments_are_refused():
         mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
     with pytest.raises(ValueError, match="resume needs out"):
         mc.montecarlo(spec, g, q=Q, samples=10, resume=True)
+    with pytest.raises(ValueError, match="scale"):
+        mc.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
 
 
 def test_inverse_cdf_only_where_normal_gives_the_same_draws():

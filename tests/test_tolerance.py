@@ -107,11 +107,16 @@ def test_tolerance_command(tmp_path, capsys):
     import json
 
     spec = tmp_path / "tol.json"
-    spec.write_text(json.dumps(SPEC))
+    spec.write_text(json.dumps({**SPEC, "r_b": {"sigma": 4e-5}}))  # a sigma: its box is +-3 sigma
     out = tmp_path / "report.json"
     assert main(["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--output", str(out), "--starts", "4", "--steps", "10"]) == 0
     rep = json.loads(out.read_text())
     assert len(rep["ranking"]) == 22 and rep["worst_case"]["nonlinear_m"] >= rep["worst_case"]["first_order_m"] * 0.9
+    assert "3 sigma" in rep["box_rule"]
+    box = rep["box_half_width"]
+    assert box["r_b_2"] == pytest.approx(1.2e-4, rel=1e-15) and box["zeta_1"] == 1e-3 and len(box) == 22
+    for row in rep["ranking"]:
+        assert row["contribution_m"] == pytest.approx(row["per_unit"] * box[row["parameter"]], rel=1e-12)
     assert "worst case joint displacement" in capsys.readouterr().out
     assert main(["tolerance", "--spec", str(tmp_path / "missing.json"), "--q", "1,2,3"]) == 2
 
