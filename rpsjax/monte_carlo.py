@@ -386,6 +386,74 @@ def _remove_run(out) -> None:
                 os.unlink(os.path.join(samples, name))
 
 
+class ChunkedRun:
+    """A sampled study run chunk by chunk with running totals: the folder rules (``resume``,
+    ``overwrite``), the checkpoint of the totals every ``checkpoint_every`` seconds (atomic, by
+    process 0), and the progress bar. Shared by :func:`montecarlo` and
+    :func:`rpsjax.calibration_study`.
+
+    ``config``: the settings that must match on resume (JSON-able, hashed); ``totals``: the
+    empty running totals (a dict of NumPy arrays), replaced by the checkpoint's on resume.
+    """
+
+    def __init__(self, out, config: dict, totals: dict, *, samples: int, chunk: int, resume: bool,
+                 overwrite: bool, progress, checkpoint_every: float, label: str):
+        self.check_folder(out, resume, overwrite)
+        self.out, self.samples, self.chunk = out, samples, chunk
+        self.n_chunks = -(-samples // chunk)
+        self.state_path = os.path.join(out, STATE_FILE) if out else None
+        self.writer = jax.process_index() == 0
+        self.checkpoint_every = checkpoint_every
+        self.digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+        self.totals, self.done = totals, 0
+        if self.state_path and os.path.exists(self.state_path) and not resume and self.writer:
+            _remove_run(out)  # overwrite (check_folder refused the rest)
+        if out:
+            os.makedirs(out, exist_ok=True)
+            if os.path.exists(self.state_path):
+                with np.load(self.state_path) as st:
+                    if str(st["digest"]) != self.digest:
+                        raise ValueError(f"{self.state_path}: the checkpointed run has different settings; resume "
+                                         "with the same spec, geometry, configurations, samples, seed and chunk")
+                    self.done = int(st["done"])
+                    self.totals = {k: st[k] for k in totals}
+        enabled = sys.stderr.isatty() if progress is None else progress
+        self.bar = Progress(samples, min(self.done * chunk, samples), enabled, label)
+
+    @staticmethod
+    def check_folder(out, resume: bool, overwrite: bool) -> None:
+        """The folder rules, checked before any work: a folder holding a run needs ``resume``
+        or ``overwrite``; ``resume`` needs a folder."""
+        if resume and out is None:
+            raise ValueError("resume needs out, the folder of the run to continue")
+        if resume and overwrite:
+            raise ValueError("give resume or overwrite, not both")
+        if out and os.path.exists(os.path.join(out, STATE_FILE)) and not (resume or overwrite):
+            raise ValueError(f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
+                             "start it again with overwrite=True (--overwrite), or choose another folder")
+
+    def save(self, done_chunks) -> None:
+        if self.state_path and self.writer:
+            save_npz(self.state_path, digest=np.array(self.digest), done=np.array(done_chunks), **self.totals)
+
+    def run(self, dispatch, collect) -> dict:
+        """``dispatch(i)`` starts chunk ``i`` (JAX dispatches asynchronously: the next chunk runs
+        while the host folds this one); ``collect(i, started)`` folds it into :attr:`totals`."""
+        last_save = time.perf_counter()
+        pending = dispatch(self.done) if self.done < self.n_chunks else None
+        for i in range(self.done, self.n_chunks):
+            started = pending
+            pending = dispatch(i + 1) if i + 1 < self.n_chunks else None
+            collect(i, started)
+            now = time.perf_counter()
+            if i + 1 == self.n_chunks or now - last_save >= self.checkpoint_every:
+                self.save(i + 1)
+                last_save = now
+            self.bar.update(min((i + 1) * self.chunk, self.samples))
+        self.bar.close(self.samples)
+        return self.totals
+
+
 def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None, kind=None,
                samples: int, seed: int = 0, chunk: int | None = None, out: str | None = None,
                resume: bool = False, keep_samples: bool = False, progress: bool | None = None,
@@ -423,19 +491,9 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     kind = kind or ("fds" if q is not None else "ids")
     if kind not in ("fds", "ids") or (kind == "ids" and q is not None):
         raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
-    if resume and out is None:
-        raise ValueError("resume needs out, the folder of the run to continue")
-    if resume and overwrite:
-        raise ValueError("give resume or overwrite, not both")
     if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale >= 0):
         raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
-    state_path = os.path.join(out, STATE_FILE) if out else None
-    if state_path and os.path.exists(state_path) and not resume:
-        if not overwrite:
-            raise ValueError(f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
-                             "start it again with overwrite=True (--overwrite), or choose another folder")
-        if jax.process_index() == 0:
-            _remove_run(out)
+    ChunkedRun.check_folder(out, resume, overwrite)
     settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(),
                 "max_steps": int(max_steps)}
     spec = spec.scaled(scale)
@@ -453,7 +511,6 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         chunk = max(1, 65536 // c)
     chunk = min(int(chunk), samples)
     chunk = -(-chunk // ndev) * ndev
-    n_chunks = -(-samples // chunk)
 
     ref = tol.solver(kind)(x, geometry, max_steps=max_steps)  # the nominal, with the samples' step limit
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(c, 9)], -1)
@@ -466,52 +523,29 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
               "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
               "geometry": geometry.to_dict(),
               "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}
-    digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-    totals, done = _empty_totals(c), 0
-    if out:
-        os.makedirs(out, exist_ok=True)
-        if os.path.exists(state_path):
-            with np.load(state_path) as st:
-                if str(st["digest"]) != digest:
-                    raise ValueError(f"{state_path}: the checkpointed run has different settings; "
-                                     "resume with the same spec, geometry, configurations, samples, seed and chunk")
-                done = int(st["done"])
-                totals = {k: st[k] for k in totals}
-        if keep_samples:
-            os.makedirs(os.path.join(out, "samples"), exist_ok=True)
+    state = ChunkedRun(out, config, _empty_totals(c), samples=samples, chunk=chunk, resume=resume,
+                       overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
+                       label="rpsjax montecarlo")
+    if out and keep_samples:
+        os.makedirs(os.path.join(out, "samples"), exist_ok=True)
 
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])  # the normally distributed parameters
     run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
     key = jax.random.PRNGKey(seed)
     args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
             jnp.asarray(reference), jnp.asarray(usable))
-    bar = Progress(samples, min(done * chunk, samples), sys.stderr.isatty() if progress is None else progress)
-    writer = jax.process_index() == 0
     gather = (multihost_utils.process_allgather if jax.process_count() > 1 else jax.device_get)
 
-    def save_state(done_chunks):
-        if state_path and writer:
-            save_npz(state_path, digest=np.array(digest), done=np.array(done_chunks), **totals)
-
-    last_save = time.perf_counter()
-    pending = run(done * chunk, samples, *args) if done < n_chunks else None
-    for i in range(done, n_chunks):
+    def collect(i, pending):
         stats, raw = gather(pending)
-        # Dispatch the next chunk before the host-side work on this one.
-        pending = run((i + 1) * chunk, samples, *args) if i + 1 < n_chunks else None
         for d in range(ndev):
-            _combine(totals, {k: np.asarray(v[d]) for k, v in stats.items()})
-        if keep_samples and out and writer:
+            _combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
+        if keep_samples and out and state.writer:
             n_here = min(chunk, samples - i * chunk)
             delta, e, status = (np.asarray(a)[:n_here] for a in raw)
             save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
-        now = time.perf_counter()
-        if i + 1 == n_chunks or now - last_save >= checkpoint_every:
-            save_state(i + 1)
-            last_save = now
-        bar.update(min((i + 1) * chunk, samples))
-    bar.close(samples)
 
+    totals = state.run(lambda i: run(i * chunk, samples, *args), collect)
     m2 = totals["m2"]
     cov = m2 / np.maximum(totals["count"] - 1, 1)[:, None, None]
     cov[totals["count"] < 2] = np.nan
@@ -522,6 +556,6 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         count=totals["count"], status=totals["status"], mean=mean, cov=cov, linear_cov=linear_cov,
         max=totals["max"], percentiles=_percentiles(totals["hist"], totals["count"], totals["max"]),
         hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": _version()})
-    if out and writer:
+    if out and state.writer:
         write_text(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
     return result
