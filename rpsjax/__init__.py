@@ -19,6 +19,8 @@ from .calibration import (  # noqa: E402
     identifiability,
     parameter_names,
 )
+from .calibration_design import Design, design_calibration  # noqa: E402
+from .calibration_study import CalibrationStudy, calibration_study  # noqa: E402
 from .frames import FRAME_NAMES, Frames, measure, measure_points  # noqa: E402
 from .geometry import FIELDS, Geometry, case2_errors, paper_case2, with_errors  # noqa: E402
 from .kinematics import (  # noqa: E402
@@ -51,6 +53,10 @@ __all__ = [
     "default_cache_dir",
     "enable_compilation_cache",
     "Calibration",
+    "CalibrationStudy",
+    "Design",
+    "calibration_study",
+    "design_calibration",
     "FRAME_NAMES",
     "Frames",
     "Identifiability",

@@ -105,7 +105,7 @@ def _mm(a, b):
     return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
 
 
-def _pose_residual(pose, base, platform, measured):
+def pose_residual(pose, base, platform, measured):
     """Pose readings' residual ``(..., 6)``: the position difference (m), and the orientation error
     as a rotation vector in {W} (rad), the vee of the skew part of ``R_pred R_meas^T``: well
     defined at every orientation, also where the reported angles have a gimbal lock.
@@ -119,7 +119,7 @@ def _pose_residual(pose, base, platform, measured):
     return jnp.stack(jnp.broadcast_arrays(*(p - m for p, m in zip(pos, tm)), *rv), -1)
 
 
-def _points_residual(pose, base, targets, measured):
+def points_residual(pose, base, targets, measured):
     """Point readings' residual ``(..., K * 3)`` (m) for targets ``(..., K * 3)`` in {O'}."""
     pred = measure_points(pose, Frames(base, jnp.zeros_like(base)), targets.reshape(targets.shape[:-1] + (-1, 3)))
     return (pred - measured).reshape(pred.shape[:-2] + (-1,))
@@ -145,9 +145,11 @@ def _jacobians(fn, args):
 
 
 @functools.partial(jax.jit, static_argnames=("measurement", "targets", "jacobian"))
-def _evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
-    """Residuals ``(C, N, m)``, Jacobian ``(C, N, m, P)`` (None without ``jacobian``) and
-    reachability ``(C, N)`` for ``theta (C, P)``, ``q (C, N, 3)``; unreachable rows are zero.
+def evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
+    """The calibration model at parameters ``theta (C, P)`` (:func:`pack`) and encoder readings
+    ``q (C, N, 3)``: residuals (prediction minus ``measured``) ``(C, N, m)``, their Jacobian
+    ``(C, N, m, P)`` in natural units (None without ``jacobian``) and reachability ``(C, N)``;
+    unreachable rows are zero. ``targets``: the number of targets (0 for poses).
     """
     g, fr, tg = unpack(theta, nominal, targets)
     g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)
@@ -160,10 +162,10 @@ def _evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
     safe_pose = jnp.where(ok[..., None], pose, 0.0)
     base, plat = fr.base[:, None, :], fr.platform[:, None, :]  # one per calibration, over N
     if measurement == "pose":
-        fn = lambda p, b, pl: _pose_residual(p, b, pl, measured)  # noqa: E731
+        fn = lambda p, b, pl: pose_residual(p, b, pl, measured)  # noqa: E731
         args = (safe_pose, base, plat)
     else:
-        fn = lambda p, b, t: _points_residual(p, b, t, measured)  # noqa: E731
+        fn = lambda p, b, t: points_residual(p, b, t, measured)  # noqa: E731
         args = (safe_pose, base, tg.reshape(tg.shape[0], 1, -1))
     r = jnp.where(ok[..., None], fn(*args), 0.0)
     if not jacobian:
@@ -176,8 +178,8 @@ def _evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
     return r, jnp.where(ok[..., None, None], jac, 0.0), ok
 
 
-def _row_weights(measurement, sigma, length, targets):
-    """``(m,)`` 1 / standard deviation of each residual component of one configuration."""
+def row_weights(measurement, sigma, length, targets):
+    """The rows' weights as :func:`calibrate` uses them: ``(m,)`` 1 / standard deviation of each residual component of one configuration."""
     if measurement == "pose":
         if sigma is None:
             pos, ang = 1.0, 1.0 / length
@@ -295,8 +297,8 @@ def _scaled_jacobian(q, geometry, frames, measurement, targets):
     # At the model's own readings (zero residual), where the orientation rows are the angular velocity.
     pose = fds(q, geometry).pose
     own = measure(pose, frames) if measurement == "pose" else measure_points(pose, frames, targets)
-    _, jac, ok = _evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
-    w = _row_weights(measurement, None, length, k)
+    _, jac, ok = evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
+    w = row_weights(measurement, None, length, k)
     jac = np.asarray(jac[0]) * w[:, None] * scale
     return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0])
 
@@ -507,7 +509,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     names = parameter_names(measurement, k)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
-    w = _row_weights(measurement, sigma, length, k)
+    w = row_weights(measurement, sigma, length, k)
     m = len(w)
 
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
@@ -525,7 +527,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     theta0 = np.broadcast_to(theta0, (c, len(names))).copy()
 
     def ev(th, idx=slice(None), jacobian=True):
-        out = _evaluate(jnp.asarray(th), jnp.asarray(qf[idx]), jnp.asarray(mf[idx]), nominal, measurement, k, jacobian)
+        out = evaluate(jnp.asarray(th), jnp.asarray(qf[idx]), jnp.asarray(mf[idx]), nominal, measurement, k, jacobian)
         return tuple(None if x is None else np.asarray(x) for x in out)
 
     r0, j0, ok0 = ev(theta0)

@@ -358,6 +358,100 @@ def _cmd_identifiability(args) -> int:
     return 0
 
 
+def _cmd_calibration_study(args) -> int:
+    from . import calibration_study as cs
+    from . import monte_carlo as mc
+    from . import plots
+
+    nominal = load_geometry(args.geometry)
+    spec = load_spec(args.spec)
+    frames = _load_frames(args.frames)
+    q = read_columns(args.q, ("q1", "q2", "q3"))
+    if args.validation is not None and args.grid is not None:
+        raise InputError("give --validation or --grid, not both")
+    axes = validation = task = None
+    if args.validation is not None:
+        validation = read_columns(args.validation, ("q1", "q2", "q3"))
+    elif args.grid is not None:
+        from . import solve
+
+        axes = _grid(args.grid, args.degrees)
+        task = mc.workspace_grid(*axes)
+        validation = np.asarray(solve.ids(task, nominal).q)
+    noise = _sigma(args.noise, args.measurement)
+    if noise is None:
+        raise InputError("--noise is required: position_m,angle_rad (pose) or position_m (points)")
+    if args.samples < 1 or (args.chunk is not None and args.chunk < 1):
+        raise InputError("--samples and --chunk must be at least 1")
+    free = None if args.free is None else [f.strip() for f in args.free.split(",")]
+    try:
+        res = cs.calibration_study(spec, nominal, q, noise=noise, samples=args.samples, measurement=args.measurement,
+                                   seed=args.seed, validation=validation, frames=frames, targets=_targets(args.targets),
+                                   free=free, chunk=args.chunk, out=args.out, resume=args.resume, overwrite=args.overwrite,
+                                   progress=args.progress, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    if task is not None:
+        res = res._replace(validation_task=task)
+    write_text(os.path.join(args.out, "results.csv"), cs.results_csv(res))
+    plots.calibration_study_errors(res, os.path.join(args.out, "errors_over_validation.png"))
+    if axes is not None:
+        plots.percentile_map(res, axes, os.path.join(args.out, "percentile_map.png"),
+                             title=f"Joint error after calibration over the workspace, {res.used:,} calibrations")
+    qi = cs.QUANTITIES.index
+    print(f"rpsjax calibration-study: {res.used:,} of {res.samples:,} calibrations used; after calibration, over "
+          f"{len(res.validation)} validation configurations: position error p95 "
+          f"{np.nanmax(res.percentiles[2, :, qi('position')]) * 1e3:.4g} mm (worst configuration), joint metric p95 "
+          f"{np.nanmax(res.percentiles[2, :, qi('joints')]) * 1e3:.4g} mm; residual RMS {res.rms_mean[0] * 1e6:.3g} um; "
+          f"wrote {args.out}/", file=sys.stderr)
+    return 0
+
+
+def _bounds(text, degrees):
+    """``q=lo:hi`` or ``z=lo:hi,psi=lo:hi,theta=lo:hi`` -> the bounds dict of design_calibration."""
+    out = {}
+    for part in text.split(","):
+        try:
+            key, rng = part.split("=")
+            lo, hi = (float(v) for v in rng.split(":"))
+        except ValueError:
+            raise InputError(f"--bounds must be q=lo:hi or z=lo:hi,psi=lo:hi,theta=lo:hi, got {text!r}") from None
+        scale = math.pi / 180.0 if degrees and key.strip() in ("psi", "theta") else 1.0
+        out[key.strip()] = (lo * scale, hi * scale)
+    return out
+
+
+def _cmd_design_calibration(args) -> int:
+    import json
+
+    from . import calibration_design as cd
+
+    nominal = load_geometry(args.geometry)
+    frames = _load_frames(args.frames)
+    bounds = None if args.bounds is None else _bounds(args.bounds, args.degrees)
+    try:
+        d = cd.design_calibration(nominal, frames, args.n, bounds=bounds, index=args.index, starts=args.starts,
+                                  steps=args.steps, seed=args.seed, measurement=args.measurement,
+                                  targets=_targets(args.targets))
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    from . import solve
+
+    task = d.task if d.task is not None else np.asarray(solve.fds(d.q, nominal).pose)[:, 2:5]
+    angle = 180.0 / math.pi if args.degrees else 1.0
+    unit = "deg" if args.degrees else "rad"
+    lines = [f"q1,q2,q3,z,psi_{unit},theta_{unit}"] + [
+        ",".join(repr(float(v)) for v in (*d.q[i], task[i, 0], task[i, 1] * angle, task[i, 2] * angle)) for i in range(len(d.q))]
+    write_text(args.output, "\n".join(lines) + "\n")
+    if args.report:
+        rep = {"index": d.index_name, "value": d.index, "indices": d.indices, "start_values": d.start_index.tolist(),
+               "final_values": d.final_index.tolist(), "free": list(d.free), "n": len(d.q), "bounds": bounds}
+        write_text(args.report, json.dumps(rep, indent=1) + "\n")
+    print(f"rpsjax design-calibration: {d.index_name} {d.index:.4g} (random starts: {np.min(d.start_index):.4g} to "
+          f"{np.max(d.start_index):.4g}); {len(d.q)} configurations written to {args.output}", file=sys.stderr)
+    return 0
+
+
 def _cmd_study(args) -> int:
     from . import plots
 
@@ -582,6 +676,42 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", help="JSON report")
     s.add_argument("--plot", help="figure of the singular value spectrum (PNG)")
     s.set_defaults(func=_cmd_identifiability)
+    what = "simulate calibrations of sampled manipulators and measure the identified models' accuracy"
+    s = sub.add_parser("calibration-study", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--spec", required=True, help="tolerance JSON the true manipulators are drawn from (as for 'rpsjax montecarlo')")
+    s.add_argument("--q", required=True, help="CSV with q1,q2,q3 (m): the configurations to measure")
+    s.add_argument("--noise", required=True, help="instrument standard deviations: position_m,angle_rad (pose) or position_m (points)")
+    s.add_argument("--samples", type=int, required=True, help="manipulators to draw and calibrate")
+    s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
+    s.add_argument("--validation", help="CSV with q1,q2,q3 (m): where to compare identified and true models "
+                                        "(default: 75 configurations over the workspace)")
+    s.add_argument("--grid", help="validate on a task grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (also draws a map)")
+    s.add_argument("--degrees", action="store_true", help="psi, theta of --grid in degrees")
+    _measurement_arguments(s, "", "random per sample (the calibrations estimate them)")
+    s.add_argument("--free", help="comma-separated parameters to identify (default: the identifiable subset)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the draws: the same seed gives the same samples (default: 0)")
+    s.add_argument("--chunk", type=int, help="calibrations per batch (default: 256)")
+    s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
+    s.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run (its checkpoint goes)")
+    s.add_argument("--checkpoint-every", type=float, default=2.0, help="seconds between checkpoints")
+    s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)")
+    s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed per calibration")
+    s.set_defaults(func=_cmd_calibration_study)
+    what = "choose the configurations to measure: maximise an observability index by gradient ascent"
+    s = sub.add_parser("design-calibration", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--n", type=int, required=True, help="configurations to choose")
+    s.add_argument("--bounds", help="q=lo:hi (leg strokes, m) or z=lo:hi,psi=lo:hi,theta=lo:hi (m, rad; deg with --degrees); "
+                                    "default: q=1.75:2.15")
+    s.add_argument("--degrees", action="store_true", help="psi, theta in --bounds and in the output in degrees")
+    s.add_argument("--index", choices=("noise_amplification", "product", "min_singular", "condition"),
+                   default="noise_amplification", help="observability index to maximise (condition: minimised)")
+    s.add_argument("--starts", type=int, default=8, help="random starting sets climbed at once")
+    s.add_argument("--steps", type=int, default=150, help="Adam steps")
+    s.add_argument("--seed", type=int, default=0, help="seed of the starting sets (default: 0)")
+    _measurement_arguments(s, "", "identity")
+    s.add_argument("--output", required=True, help="CSV of the chosen configurations: q1,q2,q3 (m) and their z, psi, theta")
+    s.add_argument("--report", help="JSON with the index reached, per start, and all four indices")
+    s.set_defaults(func=_cmd_design_calibration)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")

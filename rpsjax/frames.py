@@ -59,6 +59,33 @@ def matrix_pose(rot, t):
     return xp.concatenate([xp.asarray(t, dtype=psi.dtype), xp.stack([psi, theta, phi], -1)], -1)
 
 
+#: Half-widths of a randomly placed instrument, as ``(x, y, z, psi, theta, phi)`` (m, rad): the
+#: base frame within 5 m, tilts within +-60 deg, any heading; the measured frame within 0.2 m of
+#: {O'} and 30 deg.
+INSTRUMENT_BOX = {"base": (5.0, 5.0, 5.0, 1.05, 1.05, math.pi), "platform": (0.2, 0.2, 0.2, 0.52, 0.52, 0.52)}
+
+
+def exp_rotation(w):
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (rad), Rodrigues' formula.
+    NumPy in, NumPy out."""
+    xp = np if isinstance(w, np.ndarray) else jnp
+    w = xp.asarray(w)
+    angle = xp.sqrt(xp.sum(w * w, -1))[..., None, None]
+    zero = xp.zeros_like(w[..., 0])
+    k = xp.stack([xp.stack([zero, -w[..., 2], w[..., 1]], -1), xp.stack([w[..., 2], zero, -w[..., 0]], -1),
+                  xp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    safe = xp.where(angle > 0, angle, 1.0)
+    return xp.eye(3) + xp.sin(safe) / safe * k + (1 - xp.cos(safe)) / safe**2 * (k @ k)
+
+
+def perturb(readings, z, noise):
+    """Pose readings ``(..., 6)`` with instrument noise: ``z (..., 6)`` standard normal draws,
+    ``noise = (position m, angle rad)`` standard deviations; the position moves by
+    ``noise[0] z[:3]``, the orientation by the rotation ``noise[1] z[3:]`` (in {W})."""
+    rot, t = pose_matrix(readings)
+    return matrix_pose(exp_rotation(noise[1] * z[..., 3:]) @ rot, t + noise[0] * z[..., :3])
+
+
 def compose(a, b):
     """The pose of ``T(a) T(b)``, ``(..., 6)``."""
     ra, ta = pose_matrix(a)

@@ -106,28 +106,39 @@ def _magnitudes(e):
     return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
 
 
-def _chunk_stats(e, status, valid, usable):
-    """Statistics of one device's share: every entry gets a leading axis of 1 (per device)."""
-    n, c, _ = e.shape
-    w = valid[:, None] & (status == Status.CONVERGED) & usable  # (n, C)
+def moment_stats(e, mags, w, status, valid) -> dict:
+    """Statistics of ``n`` samples at ``C`` places, each entry with a leading axis of 1.
+
+    ``e (n, C, K)`` signed errors and ``mags (n, C, Q)`` magnitudes, counted where ``w (n, C)``;
+    ``status (n, C)`` codes counted where ``valid (n,)``. Returns ``count (C,)``, ``mean (C, K)``,
+    centred second moments ``m2 (C, K, K)``, ``max (C, Q)``, log-binned ``hist (C, Q, NBINS)``
+    and ``status (C, N_STATUS)``, to fold with :func:`combine`.
+    """
+    c = e.shape[1]
     e = jnp.where(w[..., None], e, 0.0)
+    mags = jnp.where(w[..., None], mags, 0.0)
     count = jnp.sum(w, 0)
     mean = jnp.sum(e, 0) / jnp.maximum(count, 1)[:, None]
     d = jnp.where(w[..., None], e - mean, 0.0)
     m2 = jnp.einsum("nci,ncj->cij", d, d)
-    mags = _magnitudes(e)  # zero where not usable
     top = jnp.max(mags, 0)
     bins = jnp.floor((jnp.log10(jnp.maximum(mags, 10.0**LOG_LO)) - LOG_LO) * BINS_PER_DECADE)
     bins = jnp.clip(bins, 0, NBINS - 1).astype(jnp.int32)
     ci = jnp.broadcast_to(jnp.arange(c)[None, :, None], bins.shape)
-    qi = jnp.broadcast_to(jnp.arange(len(QUANTITIES))[None, None, :], bins.shape)
-    hist = jnp.zeros((c, len(QUANTITIES), NBINS), jnp.int32).at[ci, qi, bins].add(
+    qi = jnp.broadcast_to(jnp.arange(mags.shape[-1])[None, None, :], bins.shape)
+    hist = jnp.zeros((c, mags.shape[-1], NBINS), jnp.int32).at[ci, qi, bins].add(
         jnp.broadcast_to(w[..., None], bins.shape).astype(jnp.int32))
     codes = jnp.clip(status, 0, N_STATUS - 1)
     status_counts = jnp.zeros((c, N_STATUS), jnp.int32).at[jnp.broadcast_to(jnp.arange(c), codes.shape), codes].add(
         jnp.broadcast_to(valid[:, None], codes.shape).astype(jnp.int32))
     out = dict(count=count.astype(jnp.int32), mean=mean, m2=m2, max=top, hist=hist, status=status_counts)
     return {k: v[None] for k, v in out.items()}
+
+
+def _chunk_stats(e, status, valid, usable):
+    """Statistics of one device's share (only converged samples at usable configurations count)."""
+    w = valid[:, None] & (status == Status.CONVERGED) & usable  # (n, C)
+    return moment_stats(e, _magnitudes(e), w, status, valid)
 
 
 @functools.lru_cache(maxsize=None)
@@ -165,14 +176,16 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
 # ---------------------------------------------------------------------------- running totals
 
 
-def _empty_totals(c):
-    return dict(count=np.zeros(c, np.int64), mean=np.zeros((c, 15)), m2=np.zeros((c, 15, 15)),
-                max=np.zeros((c, len(QUANTITIES))), hist=np.zeros((c, len(QUANTITIES), NBINS), np.int64),
+def empty_totals(c: int, k: int = len(COMPONENTS), q: int = len(QUANTITIES)) -> dict:
+    """Running totals for :func:`moment_stats` at ``c`` places, ``k`` components, ``q`` magnitudes."""
+    return dict(count=np.zeros(c, np.int64), mean=np.zeros((c, k)), m2=np.zeros((c, k, k)),
+                max=np.zeros((c, q)), hist=np.zeros((c, q, NBINS), np.int64),
                 status=np.zeros((c, N_STATUS), np.int64))
 
 
-def _combine(t, p):
-    """Fold one device's chunk statistics ``p`` into the running totals ``t`` (Chan et al.)."""
+def combine(t, p) -> None:
+    """Fold one share's :func:`moment_stats` ``p`` (leading axis dropped) into the running totals
+    ``t`` in place (Chan et al. for the moments)."""
     na, nb = t["count"].astype(np.float64), p["count"].astype(np.float64)
     n = na + nb
     frac = np.divide(nb, n, out=np.zeros_like(n), where=n > 0)
@@ -185,8 +198,15 @@ def _combine(t, p):
     t["status"] = t["status"] + p["status"]
 
 
-def _percentiles(hist, count, top):
-    """Percentiles ``(len(PERCENTILES), C, 8)`` from the histograms, geometric within a bin."""
+def covariance(t) -> tuple:
+    """Mean ``(C, K)`` and sample covariance ``(C, K, K)`` of running totals (NaN below 1 and 2 samples)."""
+    cov = t["m2"] / np.maximum(t["count"] - 1, 1)[:, None, None]
+    cov[t["count"] < 2] = np.nan
+    return np.where(t["count"][:, None] > 0, t["mean"], np.nan), cov
+
+
+def percentiles(hist, count, top):
+    """Percentiles ``(len(PERCENTILES), C, Q)`` from the histograms, geometric within a bin."""
     cum = np.cumsum(hist, -1)
     out = np.full((len(PERCENTILES),) + hist.shape[:2], np.nan)
     for (c, q), n in np.ndenumerate(np.broadcast_to(count[:, None], hist.shape[:2])):
@@ -368,7 +388,8 @@ def _as_configurations(name, x):
     return x
 
 
-def _version() -> str:
+def version() -> str:
+    """The rpsjax version, recorded in result files."""
     from . import __version__
 
     return __version__
@@ -523,7 +544,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
               "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
               "geometry": geometry.to_dict(),
               "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}
-    state = ChunkedRun(out, config, _empty_totals(c), samples=samples, chunk=chunk, resume=resume,
+    state = ChunkedRun(out, config, empty_totals(c), samples=samples, chunk=chunk, resume=resume,
                        overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
                        label="rpsjax montecarlo")
     if out and keep_samples:
@@ -539,23 +560,20 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     def collect(i, pending):
         stats, raw = gather(pending)
         for d in range(ndev):
-            _combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
+            combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
         if keep_samples and out and state.writer:
             n_here = min(chunk, samples - i * chunk)
             delta, e, status = (np.asarray(a)[:n_here] for a in raw)
             save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
 
     totals = state.run(lambda i: run(i * chunk, samples, *args), collect)
-    m2 = totals["m2"]
-    cov = m2 / np.maximum(totals["count"] - 1, 1)[:, None, None]
-    cov[totals["count"] < 2] = np.nan
-    mean = np.where(totals["count"][:, None] > 0, totals["mean"], np.nan)
+    mean, cov = covariance(totals)
     result = MonteCarloResult(
         kind=kind, x=x, task=task_arr, samples=int(samples), seed=int(seed),
         reference_pose=np.asarray(ref.pose), reference_status=np.asarray(ref.status),
         count=totals["count"], status=totals["status"], mean=mean, cov=cov, linear_cov=linear_cov,
-        max=totals["max"], percentiles=_percentiles(totals["hist"], totals["count"], totals["max"]),
-        hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": _version()})
+        max=totals["max"], percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
+        hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": version()})
     if out and state.writer:
         write_text(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
     return result

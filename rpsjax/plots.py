@@ -225,7 +225,7 @@ def montecarlo_histograms(result, path) -> None:
     save_figure(fig, path)
 
 
-def percentile_map(result, axes, path) -> None:
+def percentile_map(result, axes, path, title=None) -> None:
     """95th percentile of the joint metric over a workspace grid: one (theta, psi) panel per z."""
     from .monte_carlo import QUANTITIES
 
@@ -247,7 +247,8 @@ def percentile_map(result, axes, path) -> None:
         ax.set_xlabel("theta (deg)")
         ax.set_ylabel("psi (deg)")
     fig.colorbar(im, ax=axs[0].tolist(), label="95th percentile of sum_i |d A_i| (mm)")
-    fig.suptitle(f"Joint error over the workspace, {result.samples:,} samples per point; white: no nominal solution")
+    fig.suptitle((title or f"Joint error over the workspace, {result.samples:,} samples per point")
+                 + "; white: no nominal solution")
     save_figure(fig, path)
 
 
@@ -402,4 +403,35 @@ def assembly_modes(asm, q, geometry, path, title="") -> None:
         ax.set_title(label, fontsize=8, color="C3" if working else "k")
     fig.suptitle(title or f"All {count} assembly modes for q = ({', '.join(f'{x:.3f}' for x in np.asarray(q))}) m "
                  "(base black, platform blue, working mode red; metres)", fontsize=10)
+    save_figure(fig, path)
+
+
+def calibration_study_errors(result, path) -> None:
+    """After calibration, per validation configuration: the median, 95th percentile and maximum
+    of the position error and of the joint metric, with the first-order 95th percentile of the
+    position error beside them."""
+    from .calibration_study import QUANTITIES
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
+    v = np.arange(len(result.validation))
+    for ax, qname, title in ((axes[0], "position", "position error |d(x, y, z)| of the measured frame in {W}"),
+                             (axes[1], "joints", "joint metric sum_i |d A_i| in {W}")):
+        qi = QUANTITIES.index(qname)
+        order = np.argsort(result.percentiles[2, :, qi])
+        for k, (label, style) in ((0, ("median", "o")), (2, ("95th percentile", "s"))):
+            ax.plot(v, result.percentiles[k, order, qi] * 1e6, style, ms=3, label=label)
+        ax.plot(v, result.max[order, qi] * 1e6, "^", ms=3, label="maximum")
+        if qname == "position":
+            # |d| of a normal 3-vector with the first-order covariance: its 95th percentile by sampling.
+            z = np.random.default_rng(0).normal(size=(4000, 3))
+            lin = result.linear_cov[order, :3, :3]
+            chol = np.linalg.cholesky(lin + 1e-30 * np.eye(3))
+            p95 = np.percentile(np.linalg.norm(np.einsum("vij,sj->vsi", chol, z), axis=-1), 95, axis=1)
+            ax.plot(v, p95 * 1e6, "k_", ms=8, label="first-order 95th percentile")
+        ax.set_yscale("log")
+        ax.set_xlabel("validation configuration (sorted by 95th percentile)")
+        ax.set_ylabel(f"{title} (um)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Accuracy of the calibrated model: {result.used:,} simulated calibrations", fontsize=10)
     save_figure(fig, path)

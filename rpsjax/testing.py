@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .frames import Frames, matrix_pose, measure, measure_points, pose_matrix
+from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
 from .geometry import Geometry, with_errors
 from .solve import fds
 
@@ -54,12 +54,11 @@ def random_q(rng, n: int) -> np.ndarray:
 
 
 def random_frames(rng, n: int | None = None) -> Frames:
-    """Measurement frames of an instrument anywhere: base origin within 5 m, any heading, tilts
-    within +-60 deg; the measured frame within 0.2 m of {O'}, angles within +-30 deg."""
+    """Measurement frames of an instrument anywhere, uniform in :data:`rpsjax.frames.INSTRUMENT_BOX`
+    (base origin within 5 m, any heading, tilts within +-60 deg; the measured frame within 0.2 m
+    of {O'}, angles within +-30 deg)."""
     shape = () if n is None else (n,)
-    base = np.concatenate([rng.uniform(-5, 5, shape + (3,)), rng.uniform(-1.05, 1.05, shape + (2,)),
-                           rng.uniform(-math.pi, math.pi, shape + (1,))], -1)
-    platform = np.concatenate([rng.uniform(-0.2, 0.2, shape + (3,)), rng.uniform(-0.52, 0.52, shape + (3,))], -1)
+    base, platform = (rng.uniform(-1.0, 1.0, shape + (6,)) * np.asarray(INSTRUMENT_BOX[k]) for k in ("base", "platform"))
     return Frames(jnp.asarray(base), jnp.asarray(platform))
 
 
@@ -81,11 +80,8 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
     if measurement == "pose":
         if rng is not None and noise.any():
             # position noise, and a small random rotation (noise[1] rad per axis, in {W})
-            rot, t = (np.asarray(a) for a in pose_matrix(measure(sol.pose, fr)))
-            t = t + rng.normal(size=t.shape) * noise[0]
-            w = rng.normal(size=t.shape) * noise[1]
-            rot = np.einsum("...ij,...jk->...ik", _exp_so3(w), rot)
-            out = np.array(matrix_pose(jnp.asarray(rot), jnp.asarray(t)))
+            clean = np.asarray(measure(sol.pose, fr))
+            out = perturb(clean, rng.normal(size=clean.shape), noise)
         else:
             out = np.array(measure(sol.pose, fr))
     else:
@@ -93,16 +89,6 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
         if rng is not None and noise[0] > 0:
             out = out + rng.normal(size=out.shape) * noise[0]
     return out, np.asarray(sol.converged)
-
-
-def _exp_so3(w):
-    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues)."""
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    k = np.zeros(w.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k = k - np.swapaxes(k, -1, -2)
-    safe = np.where(theta > 0, theta, 1.0)
-    return (np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe ** 2 * k @ k)
 
 
 def reachable_q(rng, geometry: Geometry, n: int) -> np.ndarray:
@@ -117,3 +103,29 @@ def reachable_q(rng, geometry: Geometry, n: int) -> np.ndarray:
             return q
         q[bad] = rng.uniform(*Q_BOX, (int(bad.sum()), 3))
     raise RuntimeError("could not draw reachable leg lengths")
+
+
+def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float = 1e-6) -> np.ndarray:
+    """Central differences of the ``6N`` pose readings at ``q (N, 3)`` with respect to the 34
+    calibration parameters ``(6N, 34)``: positions in m, the orientation change as a rotation
+    vector in rad; columns per m or per rad. Independent of rpsjax's implicit derivatives (only
+    its FDS is used), as a reference for the identification Jacobian."""
+    from .calibration import pack
+    from .tolerance import with_parameters
+
+    theta0 = np.asarray(pack(geometry, frames))
+
+    def f(theta):
+        g = with_parameters(geometry, jnp.asarray(theta[:22]))
+        pose = measure(fds(jnp.asarray(q), g).pose, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])))
+        return (np.asarray(a) for a in pose_matrix(np.asarray(pose)))
+
+    cols = []
+    for k in range(len(theta0)):
+        e = np.zeros_like(theta0)
+        e[k] = h
+        (r1, t1), (r0, t0) = f(theta0 + e), f(theta0 - e)
+        d = np.einsum("nij,nkj->nik", r1, r0)
+        w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
+        cols.append(np.concatenate([t1 - t0, w], -1).reshape(-1) / (2 * h))
+    return np.stack(cols, -1)

@@ -56,32 +56,11 @@ def test_noise_free_calibration_predicts_other_configurations(setup, measurement
     assert res.rms_after[0] <= 1e-12 < res.rms_before[0]
 
 
-def _fd_jacobian(q, geometry, frames, h=1e-6):
-    """Central differences of the 6N readings w.r.t. the 34 parameters (positions in m, the
-    orientation change as a rotation vector in rad); columns per m or per rad (L = 1 m)."""
-    theta0 = np.asarray(cal.pack(geometry, frames))
-
-    def f(theta):
-        g = rpsjax.with_parameters(geometry, jnp.asarray(theta[:22]))
-        pose = _predicted(q, g, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])), "pose")
-        return (np.asarray(a) for a in rpsjax.frames.pose_matrix(jnp.asarray(pose)))
-
-    cols = []
-    for k in range(len(theta0)):
-        e = np.zeros_like(theta0)
-        e[k] = h
-        (r1, t1), (r0, t0) = f(theta0 + e), f(theta0 - e)
-        d = np.einsum("nij,nkj->nik", r1, r0)
-        w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
-        cols.append(np.concatenate([t1 - t0, w], -1).reshape(-1) / (2 * h))
-    return np.stack(cols, -1)
-
-
 def test_rank_and_null_space_agree_with_a_finite_difference_jacobian(setup):
     _, frames, q, _ = setup
     ident = cal.identifiability(q, NOMINAL, frames)
     assert ident.names == rpsjax.PARAMETER_NAMES + FRAME_NAMES and ident.length == 1.0
-    s_fd = np.linalg.svd(_fd_jacobian(q, NOMINAL, frames), compute_uv=False)
+    s_fd = np.linalg.svd(testing.fd_identification_jacobian(q, NOMINAL, frames), compute_uv=False)
     rank_fd = int(np.sum(s_fd > 1e-6 * s_fd[0]))  # FD noise ~1e-9 relative; the smallest real one ~1e-4
     assert ident.rank == rank_fd
     np.testing.assert_allclose(ident.singular_values[:rank_fd], s_fd[:rank_fd], rtol=1e-5)

@@ -1,0 +1,205 @@
+"""Choosing the configurations to measure: maximise an observability index of the identification
+Jacobian by gradient ascent, through the implicit derivatives of the FDS (and IDS).
+
+The index is a function of the singular values of the weighted, column-scaled identification
+Jacobian of the identifiable parameters (as :func:`rpsjax.identifiability` computes it, at the
+nominal geometry): ``noise_amplification`` (``s_min^2 / s_max``, Nahvi and Hollerbach's O4),
+``product`` (``(prod s)^(1/P)``, D-optimal), ``min_singular`` (E-optimal) or ``condition``
+(``s_max / s_min``, minimised). Every start is a set of ``n`` configurations; all starts climb
+at once (one batch), by projected Adam (optax) in coordinates scaled to the bounds.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import calibration as cal
+from .frames import Frames, measure, measure_points
+from .geometry import Geometry
+from .solve import fds, ids
+
+INDICES = ("noise_amplification", "product", "min_singular", "condition")
+#: Default leg strokes (m) of the paper's manipulator, where it has its working mode.
+DEFAULT_STROKE = (1.75, 2.15)
+TASK_KEYS = ("z", "psi", "theta")
+
+
+class Design(NamedTuple):
+    """A designed set of configurations.
+
+    ``q (n, 3)`` the configurations (m); ``task (n, 3)`` their ``(z, psi, theta)`` (m, rad) with
+    task bounds, else None; ``index``: the index reached (the best start); ``indices``: all four
+    indices of the design (:func:`rpsjax.calibration.observability_indices`); ``start_index`` and
+    ``final_index`` ``(starts,)``: per start, and ``start_q (starts, n, 3)`` the starting sets;
+    ``history (steps + 1, starts)``: the best index of each start so far; ``free``: the
+    parameters the index is about.
+    """
+
+    q: np.ndarray
+    start_q: np.ndarray
+    task: np.ndarray | None
+    index_name: str
+    index: float
+    indices: dict
+    start_index: np.ndarray
+    final_index: np.ndarray
+    history: np.ndarray
+    free: tuple
+
+
+def _log_index(s, name):
+    """The log of the index to maximise, from singular values ``(..., P)`` sorted largest first."""
+    log = jnp.log(s)
+    if name == "noise_amplification":
+        return 2 * log[..., -1] - log[..., 0]
+    if name == "product":
+        return jnp.mean(log, -1)
+    if name == "min_singular":
+        return log[..., -1]
+    return log[..., -1] - log[..., 0]  # condition, minimised: maximise its inverse
+
+
+def index_value(log_index, name):
+    """The index itself from :func:`_log_index`'s value (``condition``: ``s_max / s_min``)."""
+    return np.exp(-log_index) if name == "condition" else np.exp(log_index)
+
+
+@functools.partial(jax.jit, static_argnames=("by_task", "measurement", "k", "name"))
+def _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name):
+    """Log index per start ``(S,)`` of configurations ``lo + (hi - lo) y`` (``y (S, n, 3)`` in [0, 1]),
+    and whether every configuration of the start is reachable."""
+    x = lo + (hi - lo) * y
+    if by_task:
+        inv = ids(x, nominal)
+        q, ok_ids = inv.q, inv.converged
+    else:
+        q, ok_ids = x, jnp.ones(x.shape[:-1], bool)
+    sol = fds(q, nominal)
+    fr = Frames(theta[:, None, 22:28], theta[:, None, 28:34])
+    own = measure(sol.pose, fr) if measurement == "pose" else measure_points(
+        sol.pose, Frames(fr.base, jnp.zeros_like(fr.base)), targets)
+    safe = jnp.where(sol.converged[..., None] if measurement == "pose" else sol.converged[..., None, None], own, 0.0)
+    _, jac, ok = cal.evaluate(theta, q, safe, nominal, measurement, k)
+    j = (jac * w[:, None] * scale).reshape(y.shape[0], -1, scale.shape[0])[..., free_cols]
+    s = jnp.linalg.svd(j, compute_uv=False)
+    good = jnp.all(ok & ok_ids, -1)
+    return jnp.where(good, _log_index(s, name), -jnp.inf), good
+
+
+@functools.partial(jax.jit, static_argnames=("by_task", "measurement", "k", "name"))
+def _gradient(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name):
+    def total(y):
+        v, good = _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name)
+        return jnp.sum(jnp.where(good, v, 0.0))
+    return jax.grad(total)(y)
+
+
+def _bounds(bounds):
+    """``(lo (3,), hi (3,), by_task)`` from ``{"q": (lo, hi) or [(lo, hi)] * 3}`` or
+    ``{"z": (lo, hi), "psi": (lo, hi), "theta": (lo, hi)}``."""
+    if bounds is None:
+        bounds = {"q": DEFAULT_STROKE}
+    if not isinstance(bounds, dict) or not bounds:
+        raise ValueError('bounds must be {"q": (lo, hi)} (leg strokes, m) or {"z": .., "psi": .., "theta": ..} (m, rad)')
+    if set(bounds) == {"q"}:
+        b = np.broadcast_to(np.asarray(bounds["q"], float), (3, 2))
+        by_task = False
+    elif set(bounds) == set(TASK_KEYS):
+        b = np.array([np.asarray(bounds[k], float) for k in TASK_KEYS])
+        by_task = True
+        if b.shape != (3, 2):
+            raise ValueError("each of z, psi, theta needs (lo, hi)")
+    else:
+        raise ValueError(f"bounds keys must be q, or z, psi and theta; got {sorted(bounds)}")
+    if not np.all(np.isfinite(b)) or np.any(b[:, 1] <= b[:, 0]):
+        raise ValueError(f"bounds must be finite with lo < hi, got {b.tolist()}")
+    return b[:, 0], b[:, 1], by_task
+
+
+def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int = 30, *, bounds=None,
+                       index: str = "noise_amplification", starts: int = 8, steps: int = 150,
+                       learning_rate: float = 0.02, seed: int = 0, measurement: str = "pose", targets=None,
+                       free=None) -> Design:
+    """Choose ``n`` configurations inside ``bounds`` that maximise an observability index.
+
+    Args:
+      nominal: the manipulator (nominal, or a current estimate); frames: where the instrument will
+        be (default: identity; the index does not depend on the base frame's placement).
+      n: configurations to measure.
+      bounds: ``{"q": (lo, hi)}`` leg strokes (m; one pair, or one per leg), or ``{"z": (lo, hi),
+        "psi": (lo, hi), "theta": (lo, hi)}`` task ranges (m, rad). Default: strokes
+        :data:`DEFAULT_STROKE`.
+      index: one of :data:`INDICES`.
+      starts: random starting sets (uniform in the bounds), climbed at once; steps: Adam steps;
+        learning_rate: in units of the bounds' widths.
+      seed: of the starts; measurement, targets: as for :func:`rpsjax.calibrate`.
+      free: the parameters the index is about (default: the identifiable subset of the first start).
+    """
+    if index not in INDICES:
+        raise ValueError(f"index must be one of {INDICES}, got {index!r}")
+    if not isinstance(n, (int, np.integer)) or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    if not isinstance(starts, (int, np.integer)) or starts < 1 or steps < 0:
+        raise ValueError("starts must be >= 1 and steps >= 0")
+    if measurement not in cal.MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
+    lo, hi, by_task = _bounds(bounds)
+    frames = Frames.identity() if frames is None else frames
+    targets = None if targets is None else np.asarray(targets, float)
+    if (measurement == "points") != (targets is not None):
+        raise ValueError("targets (K, 3) are needed for, and only for, measurement='points'")
+    k = 0 if targets is None else len(targets)
+    rng = np.random.default_rng(seed)
+    y = rng.uniform(size=(starts, n, 3))
+    names = cal.parameter_names(measurement, k)
+    length = cal.length_scale(nominal)
+    scale = cal.parameter_scale(names, length)
+    w = cal.row_weights(measurement, None, length, k)
+    theta = np.broadcast_to(np.asarray(cal.pack(nominal, frames, targets)), (starts, len(names)))
+    args = (jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(theta), nominal, jnp.asarray(w), jnp.asarray(scale))
+    static = dict(by_task=by_task, measurement=measurement, k=k, name=index)
+    # Starts with unreachable configurations are drawn again (a few tries).
+    tg = None if targets is None else jnp.asarray(targets)
+    first_q = np.asarray(ids(lo + (hi - lo) * y[0], nominal).q) if by_task else lo + (hi - lo) * y[0]
+    ident = cal.identifiability(first_q, nominal, frames, measurement=measurement, targets=targets)
+    free_names = tuple(ident.identifiable if free is None else free)
+    free_cols = jnp.asarray(np.flatnonzero([nm in free_names for nm in names]))
+    value = lambda y: _objective(jnp.asarray(y), *args, free_cols, tg, **static)  # noqa: E731
+    for _ in range(20):
+        v, good = (np.asarray(a) for a in value(y))
+        if good.all():
+            break
+        y[~good] = rng.uniform(size=(int((~good).sum()), n, 3))
+    else:
+        raise ValueError("could not draw starting sets inside the bounds that the manipulator can reach")
+    opt = optax.adam(learning_rate)
+    state = opt.init(jnp.asarray(y))
+    best_y, best_v = y.copy(), v.copy()
+    start_v, start_y = v.copy(), y.copy()
+    history = [best_v.copy()]
+    for _ in range(steps):
+        grad = -_gradient(jnp.asarray(y), *args, free_cols, tg, **static)
+        upd, state = opt.update(grad, state)
+        trial = np.clip(np.asarray(optax.apply_updates(jnp.asarray(y), upd)), 0.0, 1.0)
+        tv, tgood = (np.asarray(a) for a in value(trial))
+        keep = tgood & np.isfinite(tv)
+        y = np.where(keep[:, None, None], trial, y)  # an unreachable step is not taken
+        v = np.where(keep, tv, v)
+        better = v > best_v
+        best_y[better], best_v[better] = y[better], v[better]
+        history.append(best_v.copy())
+    b = int(np.argmax(best_v))
+    x = lo + (hi - lo) * best_y[b]
+    to_q = lambda x: np.asarray(ids(x, nominal).q) if by_task else x  # noqa: E731
+    q = to_q(x)
+    start_q = np.stack([to_q(lo + (hi - lo) * s) for s in start_y])
+    final = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets, free=free_names)
+    return Design(q=q, start_q=start_q, task=x if by_task else None, index_name=index, index=float(index_value(best_v[b], index)),
+                  indices=final.indices, start_index=index_value(start_v, index), final_index=index_value(best_v, index),
+                  history=index_value(np.array(history), index), free=free_names)

@@ -1,0 +1,408 @@
+"""Calibration studies: how accurate a calibrated model will be, before anyone measures.
+
+Sample ``i`` is one manufactured manipulator measured by one instrument: its 22 errors are drawn
+from the tolerance spec exactly as sample ``i`` of :func:`rpsjax.montecarlo` with the same seed
+(the key ``fold_in(PRNGKey(seed), i)``); the instrument's frames (unless given) and its noise
+come from a second key per sample, ``fold_in(split(PRNGKey(seed))[1], i)``, so that the numbers
+do not depend on the chunk size. The readings at the configurations ``q (N, 3)`` are simulated
+(the true model's FDS, the instrument's frames, Gaussian noise), every sample of a chunk is
+calibrated in one batch (:func:`rpsjax.calibrate`, with the known noise as ``sigma``), and the
+identified model is compared with the true one at validation configurations ``(V, 3)``: what
+the instrument would read there (position, m, and orientation error as a rotation vector, rad,
+both in {W}) and the spherical joint centres in {W} (m).
+
+It runs on the Monte Carlo machinery (:class:`rpsjax.monte_carlo.ChunkedRun`): running totals
+only (memory flat in the sample count), checkpointed, resumable with identical numbers, with a
+progress bar.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import calibration as cal
+from . import kinematics as kin
+from . import monte_carlo as mc
+from . import tolerance as tol
+from .files import write_text
+from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
+from .geometry import Geometry
+from .lm import Status
+from .solve import fds, ids
+
+#: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
+#: {W}, then the joint centres A_i in {W} (m).
+COMPONENTS = ("x", "y", "z", "rx", "ry", "rz") + tuple(f"A{i}{c}" for i in (1, 2, 3) for c in "xyz")
+#: Their 8 magnitudes: ``|dx| .. |drz|``, the position error ``|d(x, y, z)|`` and ``sum_i |dA_i|``.
+QUANTITIES = ("x", "y", "z", "rx", "ry", "rz", "position", "joints")
+#: The residual RMS after calibration: positions (m), angles (rad).
+RMS = ("position", "angle")
+#: The default validation grid, as tasks (z m, psi rad, theta rad) commanded by the nominal IDS.
+VALIDATION_GRID = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 5)), np.radians(np.linspace(-12, 12, 5)))
+
+
+class CalibrationStudy(NamedTuple):
+    """Distributions over the samples, per validation configuration ``V`` and per parameter ``P``.
+
+    Validation errors (identified minus true, :data:`COMPONENTS`): ``mean (V, 15)``, ``cov (V,
+    15, 15)``; magnitudes (:data:`QUANTITIES`): ``percentiles (4, V, 8)``, ``max (V, 8)``,
+    ``hist``; ``count (V,)`` samples used there. ``linear_cov (V, 6, 6)``: the first-order
+    covariance of the reading's error, from each calibration's parameter covariance, averaged.
+    Parameters (identified minus true, natural units): ``parameter_mean``, ``parameter_cov``
+    (``(P,)``, ``(P, P)``), ``parameter_percentiles (4, P)`` and ``parameter_max (P,)`` of
+    ``|error|``, ``parameter_linear_cov (P, P)`` (the calibrations' reported covariance,
+    averaged; zero for parameters not identified). Residual RMS after calibration (:data:`RMS`):
+    ``rms_mean (2,)``, ``rms_percentiles (4, 2)``, ``rms_max (2,)``. ``status (N_STATUS,)``:
+    calibrations per status code; ``used``: samples that count (calibration converged, every
+    measured configuration reachable).
+    """
+
+    samples: int
+    seed: int
+    q: np.ndarray
+    validation: np.ndarray
+    validation_task: np.ndarray | None
+    parameter_names: tuple
+    free: np.ndarray
+    used: int
+    status: np.ndarray
+    count: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    linear_cov: np.ndarray
+    max: np.ndarray
+    percentiles: np.ndarray
+    hist: np.ndarray
+    parameter_mean: np.ndarray
+    parameter_cov: np.ndarray
+    parameter_linear_cov: np.ndarray
+    parameter_max: np.ndarray
+    parameter_percentiles: np.ndarray
+    rms_mean: np.ndarray
+    rms_percentiles: np.ndarray
+    rms_max: np.ndarray
+    settings: dict
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.diagonal(self.cov, axis1=-2, axis2=-1))
+
+    @property
+    def linear_std(self) -> np.ndarray:
+        return np.sqrt(np.diagonal(self.linear_cov, axis1=-2, axis2=-1))
+
+    @property
+    def kind(self) -> str:  # for the figures shared with Monte Carlo results
+        return "calibrated"
+
+    def to_json(self) -> dict:
+        """JSON-ready summary (floats round-trip exactly)."""
+        rows = []
+        for v in range(len(self.validation)):
+            q = lambda a: dict(zip(QUANTITIES, a[v].tolist()))  # noqa: E731
+            rows.append({
+                "q": self.validation[v].tolist(),
+                **({"task": self.validation_task[v].tolist()} if self.validation_task is not None else {}),
+                "samples_used": int(self.count[v]),
+                "mean": dict(zip(COMPONENTS, self.mean[v].tolist())),
+                "std": dict(zip(COMPONENTS, self.std[v].tolist())),
+                "linear_std": dict(zip(COMPONENTS[:6], self.linear_std[v].tolist())),
+                "max": q(self.max),
+                "percentiles": {f"{p:g}": q(self.percentiles[k]) for k, p in enumerate(mc.PERCENTILES)},
+            })
+        par = {n: {"mean": float(self.parameter_mean[k]), "std": float(np.sqrt(self.parameter_cov[k, k])),
+                   "linear_std": float(np.sqrt(self.parameter_linear_cov[k, k])), "identified": bool(self.free[k]),
+                   "max_abs": float(self.parameter_max[k]),
+                   "percentiles_abs": {f"{p:g}": float(self.parameter_percentiles[j, k]) for j, p in enumerate(mc.PERCENTILES)}}
+               for k, n in enumerate(self.parameter_names)}
+        return {"samples": self.samples, "seed": self.seed, "used": self.used,
+                "calibration_status": {Status(s).name: int(self.status[s]) for s in range(mc.N_STATUS)},
+                **self.settings,
+                "units": {"q": "m", "task": "z in m, psi, theta in rad",
+                          "errors": "x, y, z, A_i, position, joints in m; rx, ry, rz (rotation vector in {W}) in rad",
+                          "parameters": "m for lengths, rad for angles", "rms": "position m, angle rad"},
+                "measured_q": self.q.tolist(), "components": list(COMPONENTS), "quantities": list(QUANTITIES),
+                "residual_rms": {"mean": dict(zip(RMS, self.rms_mean.tolist())), "max": dict(zip(RMS, self.rms_max.tolist())),
+                                 "percentiles": {f"{p:g}": dict(zip(RMS, self.rms_percentiles[k].tolist()))
+                                                 for k, p in enumerate(mc.PERCENTILES)}},
+                "parameters": par, "validation": rows}
+
+
+def results_csv(result: CalibrationStudy) -> str:
+    """One row per validation configuration: q, the task, samples used, mean / std / first-order
+    std of the reading's errors, percentiles and maximum of every magnitude; every header names its unit."""
+    unit = lambda n: "rad" if n in ("rx", "ry", "rz") else "m"  # noqa: E731
+    cols = {f"q{i + 1}_m": result.validation[:, i] for i in range(3)}
+    if result.validation_task is not None:
+        cols.update({h: result.validation_task[:, i] for i, h in enumerate(("z_m", "psi_rad", "theta_rad"))})
+    cols["samples_used"] = result.count
+    for label, a, names in (("mean", result.mean, COMPONENTS), ("std", result.std, COMPONENTS),
+                            ("linear_std", result.linear_std, COMPONENTS[:6])):
+        cols.update({f"{label}_{n}_{unit(n)}": a[:, i] for i, n in enumerate(names)})
+    for k, p in enumerate(mc.PERCENTILES):
+        cols.update({f"p{p:g}_{n}_{unit(n)}": result.percentiles[k, :, i] for i, n in enumerate(QUANTITIES)})
+    cols.update({f"max_{n}_{unit(n)}": result.max[:, i] for i, n in enumerate(QUANTITIES)})
+    lines = [",".join(cols)]
+    for r in range(len(result.validation)):
+        lines.append(",".join(str(int(v[r])) if k == "samples_used" else repr(float(v[r])) for k, v in cols.items()))
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------- one chunk
+
+
+@functools.partial(jax.jit, static_argnames=("n_meas", "random_frames"))
+def _draws(key, index, bound, sigma, n_meas, random_frames):
+    """Per sample: errors ``(n, 22)``, frames ``(n, 6)`` twice (uniform in the instrument box)
+    and standard normal noise draws ``(n, n_meas, 6)``."""
+    delta = mc.sample_errors(key, index, bound, sigma)
+    second = jax.random.split(key)[1]
+    base_box, plat_box = (jnp.asarray(INSTRUMENT_BOX[k], bound.dtype) for k in ("base", "platform"))
+
+    def one(i):
+        kf, kn = jax.random.split(jax.random.fold_in(second, i))
+        u = jax.random.uniform(kf, (12,), bound.dtype, -1.0, 1.0)
+        return u[:6] * base_box, u[6:] * plat_box, jax.random.normal(kn, (n_meas, 6), bound.dtype)
+
+    base, plat, z = jax.vmap(one)(index)
+    if not random_frames:
+        base, plat = jnp.zeros_like(base), jnp.zeros_like(plat)
+    return delta, base, plat, z
+
+
+@functools.partial(jax.jit, static_argnames=("measurement",))
+def _simulate(theta, nominal, qb, z, noise, targets, measurement):
+    """What an instrument reads for models ``theta (n, P)`` at ``qb (n, N, 3)``, with noise
+    ``noise * z`` (``z (n, N, 6)`` standard normal): readings ``(n, N, m)``, the joint centres
+    in {W} ``(n, N, 9)`` and reachability ``(n, N)``."""
+    g, fr, _ = cal.unpack(theta[:, :34], nominal, 0)
+    sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
+    base, plat = fr.base[:, None, :], fr.platform[:, None, :]
+    if measurement == "pose":
+        out = perturb(measure(sol.pose, Frames(base, plat)), z, noise)
+    else:
+        pts = measure_points(sol.pose, Frames(base, jnp.zeros_like(base)), targets)
+        out = (pts + noise[0] * z[..., None, :3]).reshape(pts.shape[:-2] + (-1,))
+    a = kin.spherical_joints(sol.pose, jax.tree_util.tree_map(lambda x: x[:, None, :], g))  # (n, N, 3, 3)
+    rot, t = pose_matrix(fr.base)
+    joints = (jnp.einsum("nij,nvkj->nvki", rot, a) + t[:, None, None, :]).reshape(a.shape[:2] + (9,))
+    return jnp.where(sol.converged[..., None], out, 0.0), joints, sol.converged
+
+
+def _validation_errors(theta, theta_true, qv, nominal, measurement):
+    """Identified minus true at ``qv (V, 3)``: ``(n, V, 15)``, both models reachable ``(n, V)``,
+    and the reading's Jacobian ``(n, V, 6, P)`` for the first-order prediction. A point
+    instrument's calibration is validated on {O'} (its platform frame is {O'})."""
+    n = theta.shape[0]
+    qb = jnp.broadcast_to(jnp.asarray(qv), (n,) + qv.shape)
+    theta, theta_true = (jnp.asarray(a)[:, :34] for a in (theta, theta_true))
+    zero = jnp.zeros(qb.shape[:2] + (6,), theta.dtype)
+    reading, joints_t, ok_t = _simulate(theta_true, nominal, qb, zero, jnp.zeros(2), None, "pose")
+    _, joints_i, _ = _simulate(theta, nominal, qb, zero, jnp.zeros(2), None, "pose")
+    r, jac, ok = cal.evaluate(theta, qb, reading, nominal, "pose", 0)
+    both = ok & ok_t
+    e = jnp.concatenate([r, joints_i - joints_t], -1)
+    return jnp.where(both[..., None], e, 0.0), both, jac
+
+
+def _magnitudes(e):
+    joint = sum(kin.safe_norm(e[..., 6 + 3 * i: 9 + 3 * i]) for i in range(3))
+    return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
+
+
+_moments = jax.jit(mc.moment_stats)
+
+
+def _equivalent_truth(theta_true, qb, nominal, measurement, k, held):
+    """The true parameters ``(n, P)`` moved along the directions the measurements cannot see
+    until the ``held`` ones (not identified) are at their nominal values: what a perfect
+    calibration of the free parameters returns, and what their errors are measured against.
+
+    The null directions come from each sample's identification Jacobian at the nominal geometry
+    and its true frames (first order: exact up to products of errors).
+    """
+    if not held.any():
+        return theta_true
+    n = theta_true.shape[0]
+    names = cal.parameter_names(measurement, k)
+    theta0 = np.array(theta_true)
+    theta0[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
+    tail = (6,) if measurement == "pose" else (k, 3)
+    zero = jnp.zeros(qb.shape[:2] + tail)
+    own, _, _ = cal.evaluate(jnp.asarray(theta0), qb, zero, nominal, measurement, k, False)  # prediction - 0
+    own = jnp.reshape(own, qb.shape[:2] + tail)
+    _, jac, _ = cal.evaluate(jnp.asarray(theta0), qb, own, nominal, measurement, k)
+    length = cal.length_scale(nominal)
+    scale = cal.parameter_scale(names, length)
+    j = (np.asarray(jac) * cal.row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
+    _, sv, vt = np.linalg.svd(j, full_matrices=True)
+    rank = np.sum(sv > cal.RANK_RTOL * sv[:, :1], -1)
+    out = np.array(theta_true)
+    for i in range(n):
+        null = vt[i, rank[i]:].T  # (P, P - rank) in scaled units
+        d = (theta_true[i] - theta0[i]) / scale
+        c = np.linalg.lstsq(null[held], -d[held], rcond=None)[0]
+        out[i] = theta_true[i] + (null @ c) * scale
+    return out
+
+
+def _empty(v, p):
+    out = {f"v_{k}": a for k, a in mc.empty_totals(v).items()}
+    out.update({f"p_{k}": a for k, a in mc.empty_totals(1, p, p).items()})
+    out.update({f"r_{k}": a for k, a in mc.empty_totals(1, 2, 2).items()})
+    out.update(lin_v=np.zeros((v, 6, 6)), lin_p=np.zeros((p, p)), lin_n=np.zeros((), np.int64))
+    return out
+
+
+def _fold(totals, prefix, part):
+    sub = {k[len(prefix):]: a for k, a in totals.items() if k.startswith(prefix)}
+    mc.combine(sub, {k: np.asarray(a[0]) for k, a in part.items()})
+    totals.update({prefix + k: a for k, a in sub.items()})
+
+
+# ---------------------------------------------------------------------------- the study
+
+
+def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, samples: int,
+                      measurement: str = "pose", seed: int = 0, validation=None, frames: Frames | None = None,
+                      targets=None, free=None, chunk: int | None = None, out: str | None = None,
+                      resume: bool = False, overwrite: bool = False, progress: bool | None = None,
+                      checkpoint_every: float = 2.0, max_steps: int = 50) -> CalibrationStudy:
+    """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
+
+    Args:
+      spec: the tolerances the true manipulators are drawn from (as for :func:`rpsjax.montecarlo`).
+      nominal: the nominal manipulator (the calibrations start from it).
+      q: ``(N, 3)`` the configurations to measure (m).
+      noise: the instrument's standard deviations ``(position m, angle rad)`` (points: position).
+      samples: manipulators to draw; seed: the random seed.
+      measurement: ``"pose"`` or ``"points"`` (then ``targets (K, 3)`` in {O'}, m).
+      validation: ``(V, 3)`` leg variables to validate at (default: the nominal IDS of the task
+        grid :data:`VALIDATION_GRID`, 75 configurations).
+      frames: the instrument's frames, the same for every sample (default: random per sample in
+        :data:`rpsjax.frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
+      free: parameters to identify (default: the identifiable subset at the nominal).
+      chunk: calibrations per batch (default 256); out, resume, overwrite, progress,
+        checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets ``state.npz`` and
+        ``results.json``).
+      max_steps: Levenberg iterations per calibration.
+    """
+    if not isinstance(spec, tol.ToleranceSpec):
+        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
+    if not isinstance(nominal, Geometry) or nominal.batch_shape != ():
+        raise ValueError("nominal must be one rpsjax.Geometry (batch shape ())")
+    if measurement not in cal.MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
+    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
+        raise ValueError(f"q must be finite with shape (N, 3), got {q.shape}")
+    noise = np.broadcast_to(np.asarray(noise, np.float64), (2,)).copy()
+    needed = noise if measurement == "pose" else noise[:1]
+    if not np.all(np.isfinite(noise)) or np.any(needed <= 0):
+        raise ValueError(f"noise must be positive standard deviations (position m, angle rad), got {noise.tolist()}")
+    if measurement == "points":
+        if targets is None:
+            raise ValueError("point measurements need targets (K, 3) in {O'} (m)")
+        targets = np.asarray(targets, np.float64)
+    elif targets is not None:
+        raise ValueError("targets are for measurement='points'")
+    mc.ChunkedRun.check_folder(out, resume, overwrite)
+    task = None
+    if validation is None:
+        task = mc.workspace_grid(*VALIDATION_GRID)
+        validation = np.asarray(ids(task, nominal).q)
+    validation = np.asarray(validation, np.float64)
+    if validation.ndim != 2 or validation.shape[1] != 3 or not np.all(np.isfinite(validation)):
+        raise ValueError(f"validation must be finite with shape (V, 3), got {validation.shape}")
+    chunk = min(int(chunk or 256), samples)
+    k = 0 if targets is None else len(targets)
+    names = cal.parameter_names(measurement, k)
+    ident = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets)
+    free_names = ident.identifiable if free is None else tuple(free)
+    free_mask = np.array([n in free_names for n in names])
+    v, p = len(validation), len(names)
+    config = {"q": q.tolist(), "validation": validation.tolist(), "noise": noise.tolist(), "measurement": measurement,
+              "samples": int(samples), "seed": int(seed), "chunk": chunk, "bound": spec.bound.tolist(),
+              "sigma": spec.sigma.tolist(), "nominal": nominal.to_dict(), "free": list(free_names),
+              "frames": None if frames is None else frames.to_dict(), "max_steps": int(max_steps),
+              "targets": None if targets is None else targets.tolist(), "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE]}
+    state = mc.ChunkedRun(out, config, _empty(v, p), samples=samples, chunk=chunk, resume=resume, overwrite=overwrite,
+                          progress=progress, checkpoint_every=checkpoint_every, label="rpsjax calibration-study")
+    key = jax.random.PRNGKey(seed)
+    bound, sigma = jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
+    qb = jnp.broadcast_to(jnp.asarray(q), (chunk,) + q.shape)
+    tg = None if targets is None else jnp.asarray(targets)
+
+    def collect(i, _):
+        index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
+        valid = np.asarray(index < samples)
+        delta, base, plat, z = _draws(key, index, bound, sigma, len(q), frames is None)
+        if frames is not None:
+            base = jnp.broadcast_to(jnp.asarray(frames.base, base.dtype), base.shape)
+            plat = jnp.broadcast_to(jnp.asarray(frames.platform, plat.dtype), plat.shape)
+        true_g = tol.add_errors(nominal, delta)
+        true_theta = np.asarray(cal.pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
+        readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement))
+        if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
+            nominal_theta = true_theta.copy()
+            nominal_theta[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
+            model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
+            readings = np.where(reach[..., None], readings, np.asarray(model))
+        if measurement == "points":
+            readings = readings.reshape(readings.shape[:2] + (k, 3))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
+                                free=free_names, sigma=noise if measurement == "pose" else noise[0], max_steps=max_steps)
+        status = np.asarray(res.status)
+        used = valid & (status == Status.CONVERGED) & reach.all(-1)
+        e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
+        w = jnp.asarray(used)[:, None] & both
+        _fold(state.totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
+        reference = _equivalent_truth(true_theta, qb, nominal, measurement, k, ~free_mask)
+        dp = jnp.asarray(res.parameters - reference)[:, None, :]
+        _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
+                                           jnp.asarray(valid)))
+        rms = np.nan_to_num(np.asarray(res.rms_after))[:, None, :]
+        _fold(state.totals, "r_", _moments(jnp.asarray(rms), jnp.asarray(rms), jnp.asarray(used)[:, None],
+                                           jnp.zeros((chunk, 1), jnp.int32), jnp.asarray(valid)))
+        cov = np.asarray(res.covariance)[used]
+        jv = np.asarray(jac)[used][..., :34] if measurement == "points" else np.asarray(jac)[used]
+        cv = cov[:, :34, :34] if measurement == "points" else cov
+        state.totals["lin_v"] = state.totals["lin_v"] + np.einsum("nvip,npq,nvjq->vij", jv, cv, jv)
+        state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)
+        state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
+
+    totals = state.run(lambda i: i, collect)
+    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_")}
+    mean, cov = mc.covariance(t["v_"])
+    p_mean, p_cov = mc.covariance(t["p_"])
+    r_mean, _ = mc.covariance(t["r_"])
+    n_lin = max(int(totals["lin_n"]), 1)
+    result = CalibrationStudy(
+        samples=int(samples), seed=int(seed), q=q, validation=validation, validation_task=task,
+        parameter_names=names, free=free_mask, used=int(t["p_"]["count"][0]), status=t["p_"]["status"][0],
+        count=t["v_"]["count"], mean=mean, cov=cov, linear_cov=totals["lin_v"] / n_lin, max=t["v_"]["max"],
+        percentiles=mc.percentiles(t["v_"]["hist"], t["v_"]["count"], t["v_"]["max"]), hist=t["v_"]["hist"],
+        parameter_mean=p_mean[0], parameter_cov=p_cov[0], parameter_linear_cov=totals["lin_p"] / n_lin,
+        parameter_max=t["p_"]["max"][0],
+        parameter_percentiles=mc.percentiles(t["p_"]["hist"], t["p_"]["count"], t["p_"]["max"])[:, 0],
+        rms_mean=r_mean[0], rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
+        rms_max=t["r_"]["max"][0],
+        settings={"spec": spec.to_dict(), "nominal": nominal.to_dict(), "noise": noise.tolist(),
+                  "measurement": measurement, "frames": "random per sample" if frames is None else frames.to_dict(),
+                  "free": list(free_names), "chunk": chunk, "max_steps": int(max_steps),
+                  "rpsjax_version": mc.version()})
+    if out and state.writer:
+        write_text(os.path.join(out, mc.RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
+    return result

@@ -1,0 +1,162 @@
+"""Calibration studies and designs: the spread of the identified parameters against the
+first-order covariance (bands from the sample size), independence from the chunk size and the
+device count, resume after a kill, and designed configurations against their starts and random
+sets, with the index recomputed from a finite-difference Jacobian."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import rpsjax
+from rpsjax import calibration_design as cd
+from rpsjax import calibration_study as cs
+from rpsjax import testing
+from rpsjax import tolerance as tol
+from rpsjax.frames import Frames
+
+N = 16  # measured and validation configurations: one compiled shape for both
+Q = testing.random_q(np.random.default_rng(1), N)
+VALIDATION = testing.random_q(np.random.default_rng(2), N)
+# A tenth of the paper's box, a fixed instrument, low noise: the first-order regime.
+SPEC = {"zeta": {"bound": 4e-3}, "kappa": {"bound": 4e-3}, "gamma": {"bound": 4e-3}, "alpha": {"bound": 4e-3},
+        "beta": {"bound": 4e-3}, "r_p": {"bound": 1.3e-4}, "r_b": {"sigma": 7e-5}, "dq": {"bound": 1.3e-4}}
+FRAMES = Frames(np.array([1.2, -2.0, 0.4, 0.1, -0.2, 0.7]), np.array([0.05, 0.02, 0.1, 0.1, 0.0, -0.2]))
+NOISE = (2e-6, 1e-5)
+SAMPLES, CHUNK, SEED = 192, 64, 3
+NOMINAL = rpsjax.Geometry.nominal()
+
+
+def _study(**kw):
+    args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False)
+    return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, **{**args, **kw})
+
+
+@pytest.fixture(scope="module")
+def study():
+    return _study()
+
+
+def test_identified_parameters_spread_as_the_first_order_covariance(study):
+    r = study
+    assert r.used == SAMPLES and r.status[0] == SAMPLES
+    free = r.free
+    s = r.used
+    var, lin = np.diag(r.parameter_cov)[free], np.diag(r.parameter_linear_cov)[free]
+    # The variance ratio of a normal sample: sd sqrt(2 / (s - 1)); 4.5 sd for 30 parameters.
+    z = (var / lin - 1) / np.sqrt(2 / (s - 1))
+    assert np.all(np.abs(z) <= 4.5), np.round(z, 2)
+    # No bias: each mean within 4.5 standard errors.
+    assert np.all(np.abs(r.parameter_mean[free]) <= 4.5 * np.sqrt(lin / s))
+    # The reading's error at the validation configurations, likewise (6 components each).
+    zr = (r.std[:, :6] ** 2 / r.linear_std**2 - 1) / np.sqrt(2 / (r.count[:, None] - 1))
+    assert np.all(np.abs(zr) <= 5.0), np.round(zr, 2)
+    # The weighted residual sum of squares after the fit is chi-square with M - P degrees of
+    # freedom: per component, on average, 1 - P / M (sd of the mean over s samples: sqrt(2 / (M - P) / s)).
+    m = 6 * N
+    mean_square = np.mean((r.rms_mean / np.array(NOISE)) ** 2)
+    assert abs(mean_square / (1 - free.sum() / m) - 1) <= 4 * np.sqrt(2 / (m - free.sum()) / s) + 1 / (m - free.sum())
+
+
+def test_numbers_do_not_depend_on_the_chunk_size(study):
+    other = _study(chunk=32)
+    assert other.used == study.used
+    np.testing.assert_array_equal(other.count, study.count)
+    np.testing.assert_array_equal(other.hist, study.hist)
+    np.testing.assert_array_equal(other.max, study.max)
+    np.testing.assert_allclose(other.mean, study.mean, rtol=1e-9, atol=1e-18)
+    np.testing.assert_allclose(other.cov, study.cov, rtol=1e-9, atol=1e-24)
+    np.testing.assert_allclose(other.parameter_cov, study.parameter_cov, rtol=1e-9, atol=1e-24)
+    np.testing.assert_array_equal(other.parameter_percentiles, study.parameter_percentiles)
+
+
+def _cli_files(tmp_path):
+    (tmp_path / "spec.json").write_text(json.dumps(SPEC))
+    for name, arr in (("q.csv", Q), ("v.csv", VALIDATION)):
+        (tmp_path / name).write_text("q1,q2,q3\n" + "\n".join(",".join(repr(float(x)) for x in row) for row in arr) + "\n")
+    (tmp_path / "frames.json").write_text(json.dumps(FRAMES.to_dict()))
+
+
+def _cmd(tmp_path, out, *extra):
+    return [sys.executable, "-m", "rpsjax.cli", "calibration-study", "--spec", str(tmp_path / "spec.json"),
+            "--q", str(tmp_path / "q.csv"), "--validation", str(tmp_path / "v.csv"), "--frames", str(tmp_path / "frames.json"),
+            "--noise", ",".join(map(str, NOISE)), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
+            "--out", str(out), "--no-progress", *extra]
+
+
+def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path):
+    """Killed part way in a process with four (forced CPU) devices, resumed in a process with
+    one: every float of results.json equals the uninterrupted in-process run's."""
+    _cli_files(tmp_path)
+    out = tmp_path / "run"
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))}
+    four = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    proc = subprocess.Popen(_cmd(tmp_path, out, "--checkpoint-every", "0"), env=four, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    state = out / "state.npz"
+    deadline = time.time() + 300
+    while not state.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    with np.load(state) as st:
+        assert 1 <= int(st["done"]) < SAMPLES // CHUNK
+    again = subprocess.run(_cmd(tmp_path, out), env=env, capture_output=True, text=True)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    done = subprocess.run(_cmd(tmp_path, out, "--resume"), env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    saved = json.loads((out / "results.json").read_text())
+    want = json.loads(json.dumps(study.to_json()))
+    assert saved["validation"] == want["validation"] and saved["parameters"] == want["parameters"]
+    assert saved["residual_rms"] == want["residual_rms"]
+    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    assert "p95_position_m" in header and "linear_std_rx_rad" in header
+    assert (out / "errors_over_validation.png").exists()
+
+
+def test_bad_study_arguments():
+    spec = tol.tolerance_spec(SPEC)
+    with pytest.raises(ValueError, match="noise"):
+        cs.calibration_study(spec, NOMINAL, Q, noise=(-1e-6, 1e-5), samples=4)
+    with pytest.raises(ValueError, match="q must be"):
+        cs.calibration_study(spec, NOMINAL, Q[:, :2], noise=NOISE, samples=4)
+    with pytest.raises(ValueError, match="samples"):
+        cs.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=0)
+    with pytest.raises(ValueError, match="targets"):
+        cs.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=4, measurement="points")
+
+
+def _fd_index(q, free):
+    """Noise amplification s_min^2 / s_max of the finite-difference identification Jacobian."""
+    names = rpsjax.calibration.parameter_names()
+    j = testing.fd_identification_jacobian(q, NOMINAL, Frames.identity())[:, [n in free for n in names]]
+    s = np.linalg.svd(j, compute_uv=False)
+    return s[-1] ** 2 / s[0]
+
+
+def test_designed_configurations_beat_their_starts_and_random_sets():
+    d = cd.design_calibration(NOMINAL, n=10, starts=3, steps=25, seed=4)
+    assert d.q.shape == (10, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
+    designed = _fd_index(d.q, d.free)
+    np.testing.assert_allclose(designed, d.index, rtol=1e-4)  # the implicit-derivative index, independently
+    starts = [_fd_index(q, d.free) for q in d.start_q]
+    rng = np.random.default_rng(9)
+    random_sets = [_fd_index(rng.uniform(*cd.DEFAULT_STROKE, (10, 3)), d.free) for _ in range(5)]
+    assert designed >= max(starts) and designed >= max(random_sets)
+    assert designed >= 2 * np.median(random_sets)  # and by a clear margin
+    assert np.all(np.diff(d.history, axis=0) >= 0)
+
+
+def test_bad_design_arguments():
+    with pytest.raises(ValueError, match="index must be"):
+        cd.design_calibration(NOMINAL, n=10, index="banana")
+    with pytest.raises(ValueError, match="bounds keys"):
+        cd.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
+    with pytest.raises(ValueError, match="lo < hi"):
+        cd.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
