@@ -34,19 +34,13 @@ import rpsjax
 from rpsjax import testing
 
 
-def _np_rot(a, axis):
-    c, s = np.cos(a), np.sin(a)
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
-
-
 def circles(g, q):
     """Per leg ``(c, U, V)`` with ``A_i(lam) = c + U cos lam + V sin lam``, from the paper's loop (NumPy)."""
     out = []
     for i in range(3):
         b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        m = _np_rot(g["beta"][i], "z") @ _np_rot(np.pi / 2 + g["zeta"][i], "x") @ _np_rot(g["kappa"][i], "y")
-        tx, ty, tz = _np_rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]])
+        m = testing.numpy_rotation(g["beta"][i], "z") @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x") @ testing.numpy_rotation(g["kappa"][i], "y")
+        tx, ty, tz = testing.numpy_rotation(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]])
         out.append((b + m @ np.array([0, 0, tz]), m @ np.array([tx, ty, 0]), m @ np.array([-ty, tx, 0])))
     return out
 

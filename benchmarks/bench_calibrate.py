@@ -46,36 +46,14 @@ def problems(c, n, seed=0):
 # ---------------------------------------------------------------------------- the scipy peer (NumPy)
 
 
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _ry(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def _rz(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
 def _t(pose):
-    return _ry(pose[4]) @ _rx(pose[3]) @ _rz(pose[5])
+    rot = testing.numpy_rotation
+    return rot(pose[4], "y") @ rot(pose[3], "x") @ rot(pose[5], "z")
 
 
 def _loop(u, q, g):
-    """The 9 loop equations (paper 2.3.1) in NumPy; u = (x, y, z, psi, theta, phi, lam1..3)."""
-    p, t = u[:3], _t(u[:6])
-    out = []
-    for i in range(3):
-        b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        a = g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0])
-        leg = b + _rz(g["beta"][i]) @ _rx(np.pi / 2 + g["zeta"][i]) @ _ry(g["kappa"][i]) @ _rz(u[6 + i]) \
-            @ _ry(np.pi / 2 + g["gamma"][i]) @ np.array([0.0, 0.0, q[i] + g["dq"][i]])
-        out.append(leg - (p + t @ a))
-    return np.concatenate(out)
+    """The 9 loop equations in NumPy; u = (x, y, z, psi, theta, phi, lam1..3)."""
+    return testing.numpy_loop(u[:6], q, u[6:], g)
 
 
 def _measure(pose, base, plat):

@@ -359,7 +359,7 @@ def _cmd_identifiability(args) -> int:
 
 
 def _cmd_calibration_study(args) -> int:
-    from . import calibration_study as cs
+    from . import calibration_studies as cs
     from . import monte_carlo as mc
     from . import plots
 

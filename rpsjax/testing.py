@@ -129,3 +129,60 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
         w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
         cols.append(np.concatenate([t1 - t0, w], -1).reshape(-1) / (2 * h))
     return np.stack(cols, -1)
+
+
+# ---------------------------------------------------------------------------- NumPy reference model
+
+
+def numpy_rotation(a: float, axis: str) -> np.ndarray:
+    """The elementary rotation about ``axis`` ("x", "y" or "z") by ``a`` rad, ``(3, 3)``."""
+    c, s = np.cos(a), np.sin(a)
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def _numpy_rotation_derivative(a: float, axis: str) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return {"x": np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]]), "y": np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]]),
+            "z": np.array([[-s, -c, 0], [c, -s, 0], [0, 0, 0]])}[axis]
+
+
+def numpy_geometry(geometry: Geometry, k: int | None = None) -> dict:
+    """A Geometry's fields as NumPy ``(3,)`` arrays (problem ``k`` of a batched one)."""
+    from .geometry import FIELDS
+
+    return {f: np.asarray(getattr(geometry, f), float) if k is None else np.asarray(getattr(geometry, f), float)[k]
+            for f in FIELDS}
+
+
+def numpy_loop(pose, q, lam, g: dict) -> np.ndarray:
+    """The 9 loop equations written out in NumPy from the paper (leg side minus platform side, m):
+    ``b_i + Rz(beta) Rx(pi/2 + zeta) Ry(kappa) Rz(lam) Ry(pi/2 + gamma) (0, 0, q + dq) - (p + T a'_i)``,
+    ``T = Ry(theta) Rx(psi) Rz(phi)``. ``g`` from :func:`numpy_geometry`; one problem."""
+    return numpy_loop_jacobian(pose, q, lam, g)[0]
+
+
+def numpy_loop_jacobian(pose, q, lam, g: dict):
+    """:func:`numpy_loop` and its analytic partial derivatives with respect to the pose
+    ``(9, 6)``, the leg variables ``q (9, 3)`` and the revolute angles ``lam (9, 3)``."""
+    x, y, z, psi, theta, phi = (float(v) for v in pose)
+    rot = numpy_rotation
+    ry, rx, rz = rot(theta, "y"), rot(psi, "x"), rot(phi, "z")
+    t = ry @ rx @ rz
+    dt = (ry @ _numpy_rotation_derivative(psi, "x") @ rz, _numpy_rotation_derivative(theta, "y") @ rx @ rz,
+          ry @ rx @ _numpy_rotation_derivative(phi, "z"))
+    res, d_pose, d_q, d_lam = np.zeros(9), np.zeros((9, 6)), np.zeros((9, 3)), np.zeros((9, 3))
+    for i in range(3):
+        rows = slice(3 * i, 3 * i + 3)
+        b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
+        a = g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0])
+        frame = rot(g["beta"][i], "z") @ rot(np.pi / 2 + g["zeta"][i], "x") @ rot(g["kappa"][i], "y")
+        axis = rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0.0, 0.0, 1.0])
+        length = q[i] + g["dq"][i]
+        res[rows] = b + frame @ rot(lam[i], "z") @ axis * length - (np.array([x, y, z]) + t @ a)
+        d_pose[rows, :3] = -np.eye(3)
+        for k in range(3):
+            d_pose[rows, 3 + k] = -(dt[k] @ a)
+        d_q[rows, i] = frame @ rot(lam[i], "z") @ axis
+        d_lam[rows, i] = frame @ _numpy_rotation_derivative(lam[i], "z") @ axis * length
+    return res, d_pose, d_q, d_lam

@@ -16,36 +16,12 @@ from rpsjax import cli, testing
 N = 40
 
 
-def _np_rot(a, axis):
-    c, s = np.cos(a), np.sin(a)
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
-
-
-def _np_geometry(g, k=None):
-    return {f: np.asarray(getattr(g, f), float) if k is None else np.asarray(getattr(g, f), float)[k] for f in rpsjax.FIELDS}
-
-
-def _np_loop(pose, q, lam, g):
-    """The 9 loop equations written out in NumPy from DESIGN.md (leg side minus platform side)."""
-    x, y, z, psi, theta, phi = pose
-    t = _np_rot(theta, "y") @ _np_rot(psi, "x") @ _np_rot(phi, "z")
-    out = []
-    for i in range(3):
-        b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        leg = b + (_np_rot(g["beta"][i], "z") @ _np_rot(np.pi / 2 + g["zeta"][i], "x") @ _np_rot(g["kappa"][i], "y")
-                   @ _np_rot(lam[i], "z") @ _np_rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]]))
-        a = g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0])
-        out.append(leg - (np.array([x, y, z]) + t @ a))
-    return np.concatenate(out)
-
-
 def _multistart(g, q, starts, seed):
     """Every solution scipy's LM finds from ``starts`` random revolute angles (the 3 distance equations)."""
     def point(i, lam):
         b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        return b + (_np_rot(g["beta"][i], "z") @ _np_rot(np.pi / 2 + g["zeta"][i], "x") @ _np_rot(g["kappa"][i], "y")
-                    @ _np_rot(lam, "z") @ _np_rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]]))
+        return b + (testing.numpy_rotation(g["beta"][i], "z") @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x") @ testing.numpy_rotation(g["kappa"][i], "y")
+                    @ testing.numpy_rotation(lam, "z") @ testing.numpy_rotation(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]]))
     a = [g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0]) for i in range(3)]
     pairs = ((0, 1), (1, 2), (2, 0))
     side = [np.linalg.norm(a[i] - a[j]) for i, j in pairs]
@@ -92,7 +68,7 @@ def test_every_solution_closes_the_loop(problems):
     assert valid.sum() > 300
     worst = 0.0
     for k, m in zip(*np.nonzero(valid)):
-        r = _np_loop(np.asarray(a.pose[k, m]), q[k], np.asarray(a.lam[k, m]), _np_geometry(g, k))
+        r = testing.numpy_loop(np.asarray(a.pose[k, m]), q[k], np.asarray(a.lam[k, m]), testing.numpy_geometry(g, k))
         worst = max(worst, np.max(np.abs(r)))
     assert worst <= 1e-12, worst
     # valid slots first, the rest NaN
@@ -117,7 +93,7 @@ def test_complete_against_dense_multistart(problems):
     and the double-root cases included)."""
     q, g, a = problems
     for k in (0, 11, 12, 13, 20, 25, 30):
-        ref = _multistart(_np_geometry(g, k), q[k], 600, seed=k)
+        ref = _multistart(testing.numpy_geometry(g, k), q[k], 600, seed=k)
         mine = np.asarray(a.lam[k, : int(a.count[k])])
         missed = [r for r in ref if not any(_gap(r, m) < 1e-6 for m in mine)]
         assert not missed, (k, missed)
@@ -153,7 +129,7 @@ def test_counts_are_even_or_flagged(problems):
 def test_batch_equals_one_by_one(problems):
     q, g, a = problems
     for k in (1, 12, 26):
-        one = rpsjax.fds_all(q[k][None], rpsjax.Geometry(**_np_geometry(g, k)))
+        one = rpsjax.fds_all(q[k][None], rpsjax.Geometry(**testing.numpy_geometry(g, k)))
         n = int(a.count[k])
         assert int(one.count[0]) == n
         np.testing.assert_allclose(np.asarray(one.pose[0, :n]), np.asarray(a.pose[k, :n]), atol=1e-12, rtol=0)

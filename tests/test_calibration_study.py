@@ -15,7 +15,7 @@ import pytest
 
 import rpsjax
 from rpsjax import calibration_design as cd
-from rpsjax import calibration_study as cs
+from rpsjax import calibration_studies as cs
 from rpsjax import testing
 from rpsjax import tolerance as tol
 from rpsjax.frames import Frames

@@ -1,0 +1,108 @@
+"""Designed against random configurations: post-calibration error against the number of
+measured configurations, at two instrument noise levels, by calibration studies.
+
+For each n: ``rpsjax.design_calibration`` (noise amplification, leg strokes 1.75-2.15 m) and a
+random set of the same size uniform in the same strokes (the design's distribution of starts);
+for each set and noise level, ``rpsjax.calibration_study`` with the Monte Carlo spec
+(figures/montecarlo/spec.json), random instrument placements, and 75 validation configurations
+over the workspace. The metric: the 95th percentile of the position error of the measured frame,
+median and worst over the validation configurations. Then a map of the joint metric over a
+workspace grid for the designed 30-configuration set.
+
+    python benchmarks/figure_calibration_design.py [--ns 10,20,30,50,100] [--samples 256]
+
+Writes benchmarks/results/calibration_design.json, figures/calibration_design.png and
+figures/calibration_study_map.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import rpsjax  # noqa: E402
+from rpsjax import calibration_design as cd  # noqa: E402
+from rpsjax import calibration_studies as cs  # noqa: E402
+from rpsjax import monte_carlo as mc  # noqa: E402
+from rpsjax import plots, tolerance  # noqa: E402
+from rpsjax.files import save_figure  # noqa: E402
+
+NOISES = ((2e-5, 1e-4), (1e-4, 5e-4))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--ns", default="10,20,30,50,100")
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--starts", type=int, default=6)
+    ap.add_argument("--steps", type=int, default=120)
+    args = ap.parse_args()
+    rpsjax.enable_compilation_cache()
+    nominal = rpsjax.Geometry.nominal()
+    spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
+    qi = cs.QUANTITIES.index("position")
+    rows = []
+    designs = {}
+    for n in (int(v) for v in args.ns.split(",")):
+        t0 = time.perf_counter()
+        d = cd.design_calibration(nominal, n=n, starts=args.starts, steps=args.steps, seed=n)
+        t_design = time.perf_counter() - t0
+        designs[n] = d
+        rand = np.random.default_rng(1000 + n).uniform(*cd.DEFAULT_STROKE, (n, 3))
+        r_index = rpsjax.identifiability(rand, nominal, free=d.free).indices["noise_amplification"]
+        for label, q, index in (("designed", d.q, d.index), ("random", rand, r_index)):
+            for noise in NOISES:
+                res = cs.calibration_study(spec, nominal, q, noise=noise, samples=args.samples, seed=1, chunk=args.samples,
+                                           progress=False)
+                p95 = res.percentiles[2, :, qi]
+                rows.append({"n": n, "set": label, "noise": list(noise), "noise_amplification": index,
+                             "p95_position_median_m": float(np.nanmedian(p95)), "p95_position_worst_m": float(np.nanmax(p95)),
+                             "p95_joints_median_m": float(np.nanmedian(res.percentiles[2, :, cs.QUANTITIES.index("joints")])),
+                             "used": res.used, "samples": res.samples})
+                print(json.dumps(rows[-1]), file=sys.stderr)
+        rows[-1]["design_seconds"] = t_design
+    out = {"benchmark": "calibration_design", "spec": "figures/montecarlo/spec.json", "index": "noise_amplification",
+           "strokes_m": list(cd.DEFAULT_STROKE), "starts": args.starts, "steps": args.steps, "rows": rows,
+           "command": "python benchmarks/figure_calibration_design.py " + " ".join(sys.argv[1:])}
+    os.makedirs(os.path.join(ROOT, "benchmarks", "results"), exist_ok=True)
+    with open(os.path.join(ROOT, "benchmarks", "results", "calibration_design.json"), "w") as f:
+        json.dump(out, f, indent=1)
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.3), constrained_layout=True)
+    for ax, key, what in ((axes[0], "p95_position_median_m", "median over the workspace"),
+                          (axes[1], "p95_position_worst_m", "worst validation configuration")):
+        for k, noise in enumerate(NOISES):
+            for label, style in (("designed", "o-"), ("random", "s--")):
+                sel = [r for r in rows if r["set"] == label and r["noise"] == list(noise)]
+                ax.loglog([r["n"] for r in sel], [r[key] * 1e6 for r in sel], style, color=f"C{k}",
+                          label=f"{label}, noise {noise[0] * 1e6:g} um / {noise[1] * 1e3:g} mrad")
+        ax.set_xlabel("measured configurations n")
+        ax.set_ylabel(f"95th percentile position error (um), {what}")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Post-calibration error: designed (noise amplification) vs random configurations, "
+                 f"{args.samples} calibrations per point", fontsize=10)
+    save_figure(fig, os.path.join(ROOT, "figures", "calibration_design.png"))
+
+    n_map = 30 if 30 in designs else sorted(designs)[len(designs) // 2]
+    axes_grid = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 7)), np.radians(np.linspace(-12, 12, 7)))
+    task = mc.workspace_grid(*axes_grid)
+    res = cs.calibration_study(spec, nominal, designs[n_map].q, noise=NOISES[0], samples=args.samples, seed=1,
+                               validation=np.asarray(rpsjax.ids(task, nominal).q), chunk=args.samples, progress=False)
+    plots.percentile_map(res._replace(validation_task=task), axes_grid, os.path.join(ROOT, "figures", "calibration_study_map.png"),
+                         title=f"Joint metric after calibrating with {n_map} designed configurations "
+                               f"({NOISES[0][0] * 1e6:g} um / {NOISES[0][1] * 1e3:g} mrad), {res.used} calibrations")
+
+
+if __name__ == "__main__":
+    main()
