@@ -1,15 +1,28 @@
 """Throughput of rpsjax's batched FDS/IDS against optimistix, jaxopt and scipy, same process.
 
 Problems have known answers: random poses in the box z in [1.6, 2.1] m, psi, theta in
-[-15, 15] deg; q made from them by rpsjax's IDS. Two settings: one random error set shared by
-the batch, and a random error set per problem (inside +-2.5 deg / +-1.3 mm). Every solver
-gets the same start points (rpsjax's default estimates) and is judged by the same rule:
-success = max residual <= 1e-12 m and pose within 1e-9 of the one the problem was made from.
-Times are medians over the repeats; the scipy loop's over as many passes over its sample.
-The peers evaluate the loop equations with jnp.cos and jnp.sin, as a residual written without
-rpsjax would (rpsjax.fusion.plain_cos_sin).
+[-15, 15] deg; q made from them by rpsjax's IDS and checked by the NumPy loop equations
+(rpsjax.testing.numpy_loop). Two settings: one random error set shared by the batch, and a
+random error set per problem (inside +-2.5 deg / +-1.3 mm). Every solver gets the same start
+points (rpsjax's default estimates) and is judged by the same rule, on a random sample of
+``--check`` problems with the NumPy loop equations (independent of every solver timed):
+success = max residual <= 1e-12 m, and the pose within 1e-9 of the one the FDS problem was made
+from, or (IDS) within 0.05 of the closed-form ideal pose (the same assembly).
 
-    python benchmarks/bench_solve.py [--n 100000] [--repeats 3] [--scipy 200]
+Each peer runs in the configurations its documentation recommends for small dense problems,
+tried here, and the fastest that succeeds is reported (all are in the JSON):
+- jaxopt ``LevenbergMarquardt``: its default (matrix-free CG on the normal equations) and
+  ``solver="cholesky", materialize_jac=True``;
+- optimistix ``LevenbergMarquardt``: (rtol, atol) from a small grid, stopping soonest at a
+  1e-12 m residual;
+- scipy, NumPy residual with its analytic Jacobian: ``least_squares(method="lm")`` and MINPACK's
+  ``root(method="hybr")``; and, labelled apart, ``least_squares`` on a jitted JAX residual as
+  a user of JAX would first write it.
+Times are medians over the repeats; the scipy loops' over as many passes over their sample.
+The JAX peers evaluate the loop equations with jnp.cos and jnp.sin, as a residual written
+without rpsjax would (rpsjax.fusion.plain_cos_sin).
+
+    python benchmarks/bench_solve.py [--n 100000] [--repeats 3] [--scipy 200] [--check 5000]
 """
 
 from __future__ import annotations
@@ -17,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -25,6 +39,7 @@ import numpy as np
 
 import rpsjax
 from rpsjax import solve as S
+from rpsjax import testing
 from rpsjax.fusion import plain_cos_sin
 from rpsjax.geometry import FIELDS
 
@@ -68,33 +83,130 @@ def start_unknowns(kind, known, geom):
     return jnp.concatenate([rpsjax.fds_start_pose(known, geom), v.T], -1)
 
 
+OPTX_TOLERANCES = ((0.0, 1e-12), (1e-10, 1e-12), (1e-8, 1e-12), (1e-8, 1e-10), (1e-6, 1e-10))
+JAXOPT_CONFIGS = (("default (CG)", {}), ("cholesky, materialised Jacobian", {"solver": "cholesky", "materialize_jac": True}))
+
+
 def peer_solvers(kind, known, geom, u0, max_steps=100):
-    """optimistix and jaxopt LM under vmap, on rpsjax's residual and start points."""
+    """optimistix and jaxopt LM under vmap, on rpsjax's residual and start points, in every
+    configuration tried: ``{peer: {configuration: jitted solver}}``."""
     import jaxopt
     import optimistix as optx
 
     axes = rpsjax.Geometry(**{f: (None if getattr(geom, f).ndim == 1 else 0) for f in FIELDS})
 
-    def optx_one(u, k, g):
-        fn = lambda v, args: S._residual(kind, v, args[0], args[1])  # noqa: E731
-        sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=0.0, atol=1e-12), u, args=(k, g),
-                                 max_steps=max_steps, throw=False)
-        return sol.value, sol.stats["num_steps"]
+    def optx_one(rtol, atol):
+        def one(u, k, g):
+            fn = lambda v, args: S._residual(kind, v, args[0], args[1])  # noqa: E731
+            sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u, args=(k, g),
+                                     max_steps=max_steps, throw=False)
+            return sol.value, sol.stats["num_steps"]
+        return one
 
-    def jaxopt_one(u, k, g):
-        lm = jaxopt.LevenbergMarquardt(lambda v, k, g: S._residual(kind, v, k, g), maxiter=max_steps, tol=1e-14, xtol=1e-15, gtol=1e-15)
-        res = lm.run(u, k, g)
-        return res.params, res.state.iter_num
+    def jaxopt_one(options):
+        def one(u, k, g):
+            lm = jaxopt.LevenbergMarquardt(lambda v, k, g: S._residual(kind, v, k, g), maxiter=max_steps, tol=1e-14,
+                                           xtol=1e-15, gtol=1e-15, **options)
+            res = lm.run(u, k, g)
+            return res.params, res.state.iter_num
+        return one
 
+    vm = lambda f: jax.jit(jax.vmap(f, in_axes=(0, 0, axes)))  # noqa: E731
     return {
-        "optimistix": jax.jit(jax.vmap(optx_one, in_axes=(0, 0, axes))),
-        "jaxopt": jax.jit(jax.vmap(jaxopt_one, in_axes=(0, 0, axes))),
+        "optimistix": {f"rtol={r:g}, atol={a:g}": vm(optx_one(r, a)) for r, a in OPTX_TOLERANCES},
+        "jaxopt": {name: vm(jaxopt_one(opts)) for name, opts in JAXOPT_CONFIGS},
     }
 
 
+def _numpy_problem(kind, known, g):
+    """The residual and analytic Jacobian of one problem in NumPy, written for speed (the
+    geometry's constant factors computed once; the same equations as
+    rpsjax.testing.numpy_loop_jacobian, which checks it)."""
+    known = np.asarray(known, float)
+    rot = testing.numpy_rotation
+    b = np.stack([g["r_b"] * np.cos(g["beta"]), g["r_b"] * np.sin(g["beta"]), np.zeros(3)], -1)  # (3, 3)
+    a = np.stack([g["r_p"] * np.cos(g["alpha"]), g["r_p"] * np.sin(g["alpha"]), np.zeros(3)], -1)
+    frame = np.stack([rot(g["beta"][i], "z") @ rot(np.pi / 2 + g["zeta"][i], "x") @ rot(g["kappa"][i], "y") for i in range(3)])
+    axis = np.stack([rot(np.pi / 2 + g["gamma"][i], "y")[:, 2] for i in range(3)])  # (3, 3)
+    dq = g["dq"]
+    fds_kind = kind == "fds"
+
+    def parts(u):
+        if fds_kind:
+            x, y, z, psi, theta, phi = u[:6]
+            q = known
+        else:
+            x, y, phi = u[:3]
+            z, psi, theta = known
+            q = u[3:6]
+        lam = u[6:9]
+        cps, sps, cth, sth, cph, sph = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+        t = np.array([[cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth],
+                      [cps * sph, cps * cph, -sps],
+                      [-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth]])
+        cl, sl = np.cos(lam), np.sin(lam)
+        w = np.stack([cl * axis[:, 0] - sl * axis[:, 1], sl * axis[:, 0] + cl * axis[:, 1], axis[:, 2]], -1)  # Rz(lam) axis
+        dw = np.stack([-sl * axis[:, 0] - cl * axis[:, 1], cl * axis[:, 0] - sl * axis[:, 1], np.zeros(3)], -1)
+        direction = np.einsum("bij,bj->bi", frame, w)
+        length = q + dq
+        return (x, y, z, cps, sps, cth, sth, cph, sph, t, direction, np.einsum("bij,bj->bi", frame, dw), length)
+
+    def fun(u):
+        x, y, z, *_, t, direction, _, length = parts(u)
+        return (b + direction * length[:, None] - (np.array([x, y, z]) + a @ t.T)).reshape(-1)
+
+    def jac(u):
+        x, y, z, cps, sps, cth, sth, cph, sph, t, direction, ddir, length = parts(u)
+        ry = np.array([[cth, 0, sth], [0, 1, 0], [-sth, 0, cth]])
+        rx = np.array([[1, 0, 0], [0, cps, -sps], [0, sps, cps]])
+        rz = np.array([[cph, -sph, 0], [sph, cph, 0], [0, 0, 1]])
+        drx = np.array([[0, 0, 0], [0, -sps, -cps], [0, cps, -sps]])
+        dry = np.array([[-sth, 0, cth], [0, 0, 0], [-cth, 0, -sth]])
+        drz = np.array([[-sph, -cph, 0], [cph, -sph, 0], [0, 0, 0]])
+        dts = (ry @ drx @ rz, dry @ rx @ rz, ry @ rx @ drz)  # d T / d psi, theta, phi
+        j = np.zeros((9, 9))
+        for i in range(3):
+            rows = slice(3 * i, 3 * i + 3)
+            cols_xyz = [0, 1] if not fds_kind else [0, 1, 2]
+            for c, col in enumerate(cols_xyz):
+                j[3 * i + c, col] = -1.0
+            ang = [(2, dts[2])] if not fds_kind else [(3, dts[0]), (4, dts[1]), (5, dts[2])]
+            for col, dt in ang:
+                j[rows, col] = -(dt @ a[i])
+            if not fds_kind:
+                j[rows, 3 + i] = direction[i]
+            j[rows, 6 + i] = ddir[i] * length[i]
+        return j
+
+    return fun, jac
+
+
+def numpy_scipy_loop(kind, known, geom, u0, count, repeats, method):
+    """scipy on NumPy residuals with analytic Jacobians: ``least_squares(method="lm")`` or
+    ``root(method="hybr")``, one problem at a time; solutions and median seconds per solve."""
+    from scipy.optimize import least_squares, root
+
+    shared = getattr(geom, "r_b").ndim == 1
+    problems = [(np.asarray(u0[i]), _numpy_problem(kind, known[i], testing.numpy_geometry(geom, None if shared else i)))
+                for i in range(count)]
+    times = []
+    for _ in range(max(repeats, 1)):
+        out = []
+        t0 = time.perf_counter()
+        for u, (fun, jac) in problems:
+            if method == "lm":
+                sol = least_squares(fun, u, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+            else:
+                sol = root(fun, u, jac=jac, method="hybr", tol=1e-15)
+            out.append(sol.x)
+        times.append((time.perf_counter() - t0) / count)
+    return np.asarray(out), float(np.median(times))
+
+
 def scipy_loop(kind, known, geom, u0, count, repeats):
-    """``least_squares`` one problem at a time over the first ``count`` problems, ``repeats``
-    passes; returns the solutions and the median seconds per solve of the passes."""
+    """``least_squares`` as a JAX user first writes it (a jitted JAX residual and ``jacfwd``), one
+    problem at a time over the first ``count`` problems, ``repeats`` passes; returns the
+    solutions and the median seconds per solve of the passes."""
     from scipy.optimize import least_squares
 
     res_fn = jax.jit(lambda u, k, g: S._residual(kind, u, k, g))
@@ -116,42 +228,93 @@ def scipy_loop(kind, known, geom, u0, count, repeats):
     return np.asarray(out), float(np.median(times))
 
 
-def judge(kind, u, known, geom, truth_pose):
-    pose, q, lam = S._PROBLEMS[kind][0](jnp.asarray(u), jnp.asarray(known))
-    g = geom
-    resid = np.asarray(jnp.max(jnp.abs(rpsjax.loop_residual(pose, q, lam, g)), -1))
-    ok = (resid <= TOL) & (np.max(np.abs(np.asarray(pose) - truth_pose), -1) <= 1e-9)
+def ids_reference(task, geom, check):
+    """Independent IDS solutions of the problems ``check``: MINPACK ``hybr`` on the NumPy loop
+    equations, started from the closed-form ideal pose (and its leg variables), solved to 1e-15.
+    Returns poses ``(n, 6)`` (NaN outside ``check``)."""
+    from scipy.optimize import root
+
+    ideal = rpsjax.ids_ideal(task, geom)
+    u0 = np.asarray(S.pack_unknowns("ids", ideal.pose, ideal.q, ideal.lam))
+    shared = getattr(geom, "r_b").ndim == 1
+    out = np.full((len(task), 6), np.nan)
+    for i in check:
+        fun, jac = _numpy_problem("ids", task[i], testing.numpy_geometry(geom, None if shared else i))
+        u = root(fun, u0[i], jac=jac, method="hybr", tol=1e-15).x
+        if np.max(np.abs(fun(u))) <= TOL:
+            out[i] = [u[0], u[1], task[i, 0], task[i, 1], task[i, 2], u[2]]
+    return out
+
+
+def judge(kind, u, known, geom, reference_pose, check):
+    """Fraction of the problems ``check`` (indices) that succeed, by the NumPy loop equations."""
+    pose, q, lam = (np.asarray(a) for a in S._PROBLEMS[kind][0](jnp.asarray(u), jnp.asarray(known)))
+    shared = getattr(geom, "r_b").ndim == 1
+    g_shared = testing.numpy_geometry(geom) if shared else None
+    ok = []
+    for i in check:
+        g = g_shared if shared else testing.numpy_geometry(geom, i)
+        resid = np.max(np.abs(testing.numpy_loop(pose[i], q[i], lam[i], g)))
+        near = np.max(np.abs(pose[i] - reference_pose[i])) <= 1e-9
+        ok.append(resid <= TOL and near)
     return float(np.mean(ok))
 
 
-def bench(kind, per_problem, n, repeats, scipy_count, seed=0):
+def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
     rng = np.random.default_rng(seed)
     task, geom = random_problems(rng, n, per_problem)
     truth = rpsjax.ids(task, geom)
     assert bool(jnp.all(truth.converged))
     known = jnp.asarray(task) if kind == "ids" else truth.q
+    # The reference: scipy on the NumPy loop equations from the ideal closed form (IDS); for the
+    # FDS, the pose the problem was made from, checked to be that reference.
+    check = np.sort(rng.choice(n, min(check_count, n), replace=False))
+    reference = ids_reference(np.asarray(task), geom, check)
+    assert np.all(np.isfinite(reference[check]))
+    if kind == "fds":
+        assert np.max(np.abs(np.asarray(truth.pose)[check] - reference[check])) <= 1e-9
+        reference = np.asarray(truth.pose)
     call = (lambda: rpsjax.ids(known, geom)) if kind == "ids" else (lambda: rpsjax.fds(known, geom))
     sol, t, compile_s = timed(call, repeats)
-    row = {"kind": kind, "errors": "per problem" if per_problem else "shared", "n": n}
+    row = {"kind": kind, "errors": "per problem" if per_problem else "shared", "n": n, "checked": len(check)}
     it = np.asarray(sol.iterations)
-    row["rpsjax"] = dict(per_s=n / t, compile_s=compile_s, success=float(np.mean(np.asarray(sol.converged) &
-                         (np.max(np.abs(np.asarray(sol.pose) - np.asarray(truth.pose)), -1) <= 1e-9))),
+    u_rpsjax = S.pack_unknowns(kind, sol.pose, sol.q, sol.lam)
+    row["rpsjax"] = dict(per_s=n / t, compile_s=compile_s, success=judge(kind, u_rpsjax, known, geom, reference, check),
                          iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())))
     # Peers start where rpsjax starts.
-    flat_g = geom
-    u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, flat_g)
-    for name, fn in peer_solvers(kind, known, flat_g, u0).items():
-        with plain_cos_sin():
-            (u, steps), tp, cp = timed(lambda: fn(u0, known, flat_g), repeats)
-        steps = np.asarray(steps)
-        row[name] = dict(per_s=n / tp, compile_s=cp, success=judge(kind, u, known, flat_g, np.asarray(truth.pose)),
-                         iterations=dict(median=float(np.median(steps)), p99=float(np.percentile(steps, 99)), max=int(steps.max())))
-    with plain_cos_sin():
-        u, per = scipy_loop(kind, known, flat_g, u0, scipy_count, repeats)
+    u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, geom)
+    for name, configs in peer_solvers(kind, known, geom, u0).items():
+        tried = {}
+        for label, fn in configs.items():
+            with plain_cos_sin():
+                (u, steps), tp, cp = timed(lambda: fn(u0, known, geom), repeats)
+            steps = np.asarray(steps)
+            tried[label] = dict(per_s=n / tp, compile_s=cp, success=judge(kind, u, known, geom, reference, check),
+                                iterations=dict(median=float(np.median(steps)), p99=float(np.percentile(steps, 99)),
+                                                max=int(steps.max())))
+        good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
+        best = max(good, key=lambda k: good[k]["per_s"])
+        row[name] = dict(tried[best], configuration=best, tried=tried)
     sub = lambda x: x[:scipy_count]  # noqa: E731
-    gsub = flat_g if not per_problem else jax.tree_util.tree_map(sub, flat_g)
-    row["scipy"] = dict(per_s=1.0 / per, compile_s=0.0, success=judge(kind, u, sub(known), gsub, sub(np.asarray(truth.pose))),
-                        sample=scipy_count)
+    gsub = geom if not per_problem else jax.tree_util.tree_map(sub, geom)
+    first = np.arange(scipy_count)
+    if kind == "ids":  # the scipy sample needs its references too
+        missing = first[~np.isfinite(reference[first, 0])]
+        reference[missing] = ids_reference(np.asarray(task), geom, missing)[missing]
+    tried = {}
+    for method in ("lm", "hybr"):
+        u, per = numpy_scipy_loop(kind, known, geom, u0, scipy_count, repeats, method)
+        label = 'least_squares(method="lm")' if method == "lm" else 'root(method="hybr")'
+        tried[label] = dict(per_s=1.0 / per, compile_s=0.0, sample=scipy_count,
+                            success=judge(kind, u, sub(known), gsub, sub(reference), first))
+    good = {k: v for k, v in tried.items() if v["success"] >= 0.99} or tried
+    best = max(good, key=lambda k: good[k]["per_s"])
+    row["scipy"] = dict(tried[best], configuration=best + ", NumPy residual, analytic Jacobian", tried=tried)
+    with plain_cos_sin():
+        u, per = scipy_loop(kind, known, geom, u0, scipy_count, repeats)
+    row["scipy_as_written"] = dict(per_s=1.0 / per, compile_s=0.0, sample=scipy_count,
+                                   configuration='least_squares(method="lm") on a jitted JAX residual and jacfwd',
+                                   success=judge(kind, u, sub(known), gsub, sub(reference), first))
     return row
 
 
@@ -183,24 +346,27 @@ def main():
     p.add_argument("--n", type=int, default=100_000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scipy", type=int, default=200)
-    p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--check", type=int, default=5000, help="problems judged by the NumPy loop equations")
+    p.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json"),
+                   help="write the results here")
     args = p.parse_args()
     rows = []
     for kind in ("fds", "ids"):
         for per_problem in (False, True):
-            row = bench(kind, per_problem, args.n, args.repeats, args.scipy)
+            row = bench(kind, per_problem, args.n, args.repeats, args.scipy, args.check)
             rows.append(row)
             r = row["rpsjax"]["per_s"]
             print(f"{kind} errors {row['errors']:>11}: " + "  ".join(
                 f"{k} {row[k]['per_s']:,.0f}/s (x{r / row[k]['per_s']:.1f}, ok {row[k]['success']:.4f}, "
                 f"compile {row[k]['compile_s']:.1f}s, it med {row[k].get('iterations', {}).get('median', '-')} "
                 f"max {row[k].get('iterations', {}).get('max', '-')})"
-                for k in ("rpsjax", "optimistix", "jaxopt", "scipy")), flush=True)
+                for k in ("rpsjax", "optimistix", "jaxopt", "scipy", "scipy_as_written")), flush=True)
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(rows=rows, stragglers=s), f, indent=1)
+            json.dump(dict(rows=rows, stragglers=s, device=jax.devices()[0].platform,
+                           command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
 
 
 if __name__ == "__main__":

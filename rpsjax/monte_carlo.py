@@ -555,7 +555,10 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     key = jax.random.PRNGKey(seed)
     args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
             jnp.asarray(reference), jnp.asarray(usable))
-    gather = (multihost_utils.process_allgather if jax.process_count() > 1 else jax.device_get)
+    # Several processes: every process gets the whole global arrays (per-device statistics
+    # stacked along the devices), in the same order as on one host.
+    gather = (functools.partial(multihost_utils.process_allgather, tiled=True) if jax.process_count() > 1
+              else jax.device_get)
 
     def collect(i, pending):
         stats, raw = gather(pending)

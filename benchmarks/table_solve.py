@@ -1,0 +1,33 @@
+"""README table of benchmarks/results/solve_cpu.json (rpsjax against its best-configured peers)."""
+
+import json
+import os
+
+path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json")
+r = json.load(open(path))
+peers = ("optimistix", "jaxopt", "scipy", "scipy_as_written")
+print(f"`{r['command']}` ({r['device']}; solves per second, median; `xN`: rpsjax's speed over the peer's; "
+      "success on the problems checked by the NumPy loop equations):\n")
+print("| problem | errors | rpsjax | optimistix (best) | jaxopt (best) | scipy, NumPy + analytic Jacobian (best) | scipy on a JAX residual, as first written |")
+print("|---|---|---|---|---|---|---|")
+for row in r["rows"]:
+    base = row["rpsjax"]["per_s"]
+    cells = [f"{base:,.0f}/s (ok {row['rpsjax']['success']:.4f})"]
+    for p in peers:
+        v = row[p]
+        cells.append(f"{v['per_s']:,.0f}/s (x{base / v['per_s']:,.1f}, ok {v['success']:.4f})")
+    print(f"| {row['kind'].upper()} | {row['errors']} | " + " | ".join(cells) + " |")
+print("\nConfigurations chosen (the fastest that succeeds; all tried are in the JSON):\n")
+for row in r["rows"]:
+    print(f"- {row['kind'].upper()}, {row['errors']}: optimistix {row['optimistix']['configuration']}; "
+          f"jaxopt {row['jaxopt']['configuration']}; scipy {row['scipy']['configuration']}")
+fast_jax = min(min(row["rpsjax"]["per_s"] / row[p]["per_s"] for p in ("optimistix", "jaxopt")) for row in r["rows"])
+fast_scipy = min(row["rpsjax"]["per_s"] / row["scipy"]["per_s"] for row in r["rows"])
+as_written = min(row["rpsjax"]["per_s"] / row["scipy_as_written"]["per_s"] for row in r["rows"])
+print(f"\nTargets: at least 5x the faster JAX peer: x{fast_jax:.1f} at the thinnest ({'met' if fast_jax >= 5 else 'MISSED'}); "
+      f"1000x scipy as a user writes it: x{as_written:,.0f} at the thinnest ({'met' if as_written >= 1000 else 'MISSED'}); "
+      f"against scipy with NumPy and an analytic Jacobian: x{fast_scipy:,.0f} at the thinnest.")
+s = r["stragglers"]
+print(f"\nStragglers: {s['n']:,} random leg lengths with per-problem errors and injected folded-away problems: "
+      f"{s['stragglers']} end {', '.join(k for k in s['statuses'] if k != 'CONVERGED')}, the rest converge; the batch costs "
+      f"{s['cost_ratio']:.2f}x the same batch with the stragglers replaced by reachable problems.")

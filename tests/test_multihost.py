@@ -1,0 +1,50 @@
+"""Monte Carlo on several hosts, for real: two JAX processes on localhost (``jax.distributed``
+with a local coordinator and CPU collectives) give the numbers of one process with as many
+devices, and only process 0 writes files."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import jax
+    processes, pid, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    if processes > 1:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=processes, process_id=pid)
+    import numpy as np
+    import rpsjax
+    spec = rpsjax.tolerance_spec({"zeta": {"bound": 1e-3}, "gamma": {"sigma": 5e-4}, "r_b": {"bound": 1e-4}})
+    assert len(jax.devices()) == 2, jax.devices()
+    rpsjax.montecarlo(spec, rpsjax.Geometry.nominal(), q=np.array([[1.9, 1.9, 1.9], [1.8, 2.0, 1.95]]),
+                      samples=2048, chunk=512, out=out, progress=False)
+""")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_path):
+    script = tmp_path / "run.py"
+    script.write_text(SCRIPT)
+    env = {**os.environ, "XLA_FLAGS": ""}
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, str(script), "2", str(pid), port, str(tmp_path / f"p{pid}")], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for pid in (0, 1)]
+    outs = [p.communicate(timeout=400)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outs)
+    one = subprocess.run([sys.executable, str(script), "1", "0", port, str(tmp_path / "single")],
+                         env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+                         capture_output=True, text=True, timeout=400)
+    assert one.returncode == 0, one.stderr[-2000:]
+    got = json.loads((tmp_path / "p0" / "results.json").read_text())
+    want = json.loads((tmp_path / "single" / "results.json").read_text())
+    assert got["configurations"] == want["configurations"]  # every float
+    assert not os.path.exists(tmp_path / "p1") or os.listdir(tmp_path / "p1") == []
