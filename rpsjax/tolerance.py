@@ -180,9 +180,12 @@ def load_tolerance_spec(path) -> ToleranceSpec:
 
 
 def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
-    """First-order covariance of the pose ``(..., 6, 6)`` and of the joints ``(..., 9, 9)``."""
+    """First-order covariance of the pose ``(..., 6, 6)`` and of the joints ``(..., 9, 9)``
+    (None when ``sens`` was computed with ``joints=False``)."""
     var = jnp.asarray(spec.std) ** 2
     jp = sens.pose
+    if sens.joints is None:
+        return (jp * var) @ jnp.swapaxes(jp, -1, -2), None
     jj = sens.joints.reshape(sens.joints.shape[:-3] + (9, len(NAMES)))
     return (jp * var) @ jnp.swapaxes(jp, -1, -2), (jj * var) @ jnp.swapaxes(jj, -1, -2)
 
@@ -191,8 +194,11 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
     """Each parameter's first-order contribution to the joint metric at its tolerance box.
 
     ``sum_i |dA_i/dp_k| * box_k`` (m), one configuration (``sens`` unbatched). Returns
-    ``[(name, contribution_m, sensitivity_per_unit)]`` sorted, largest first.
+    ``[(name, contribution_m, sensitivity_per_unit)]`` sorted, largest first. Needs the
+    joints' Jacobian (``sensitivity(..., joints=True)``, the default).
     """
+    if sens.joints is None:
+        raise ValueError("ranking needs the joints' Jacobian: compute the sensitivity with joints=True")
     per_unit = np.asarray(jnp.sum(jnp.linalg.norm(sens.joints, axis=-2), axis=-2))  # (22,)
     contrib = per_unit * spec.box
     order = np.argsort(-contrib)

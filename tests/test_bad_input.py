@@ -96,6 +96,27 @@ def test_conditioning_grows_towards_a_singularity():
     assert int(beyond.status) in (Status.STATIONARY, Status.SINGULAR, Status.MAX_STEPS)
 
 
+def test_step_limit_and_singular_configurations_are_reported():
+    """MAX_STEPS: a regular problem given one step. SINGULAR: a platform twice the base's size
+    lying in the base plane, every leg horizontal and radial: the equations hold exactly, and a
+    common vertical motion of the three joints keeps every distance, so the FDS Jacobian is zero."""
+    from rpsjax import testing
+
+    q_asym = GOOD[[0, 1, 3]]  # (GOOD[2], all legs equal, starts at its solution)
+    cut = rpsjax.fds(jnp.asarray(q_asym), G, max_steps=1)
+    full = rpsjax.fds(jnp.asarray(q_asym), G)
+    assert np.all(np.asarray(cut.status) == Status.MAX_STEPS) and np.all(np.asarray(cut.iterations) == 1)
+    assert np.all(np.asarray(full.status) == Status.CONVERGED) and np.all(np.asarray(full.iterations) > 1)
+    assert np.all(np.isfinite(np.asarray(cut.pose))) and np.all(np.asarray(cut.residual) > 1e-9)
+    planar = rpsjax.with_errors(G, r_b=[-0.5] * 3, r_p=[0.5] * 3)  # r_b = 0.5 m, r_p = 1 m
+    q = np.full(3, 0.5)  # r_b + q = r_p
+    sol = rpsjax.fds(jnp.asarray(q), planar, start=np.zeros(6))
+    assert int(sol.status) == Status.SINGULAR
+    resid = testing.numpy_loop(np.asarray(sol.pose), q, np.asarray(sol.lam), testing.numpy_geometry(planar))
+    assert np.max(np.abs(resid)) <= 1e-15 and float(sol.cond) > 1e-3 / np.finfo(float).eps
+    assert "singular" in rpsjax.MESSAGES[Status.SINGULAR] and "step limit" in rpsjax.MESSAGES[Status.MAX_STEPS]
+
+
 @pytest.mark.parametrize("call, needle", [
     (lambda: rpsjax.fds(np.ones((4, 2)), G), r"q must have shape \(\.\.\., 3\), got \(4, 2\)"),
     (lambda: rpsjax.ids(np.ones(4), G), r"task must have shape \(\.\.\., 3\)"),

@@ -83,6 +83,46 @@ def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     assert gaps[2] < 2e-3 and gaps[2] < gaps[0]
 
 
+def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case2):
+    """First order: the exact maximum of the linearised metric over all 2^22 vertices of the box
+    (a convex function of delta peaks at a vertex). Nonlinear: a local maximiser in the box, so
+    the true metric's gradient points out of the box where a parameter sits at its bound and
+    vanishes where it does not."""
+    spec = tol.tolerance_spec(SPEC)
+    wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
+    jac = np.asarray(tol.sensitivity("fds", Q, case2).joints).reshape(3, 3, 22).transpose(2, 0, 1).reshape(22, 9)
+    scaled = jac * spec.box[:, None]
+    bits = np.arange(2**16, dtype=np.uint32)[:, None] >> np.arange(16, dtype=np.uint32) & 1
+    low = (1.0 - 2.0 * bits) @ scaled[:16]  # (65536, 9): every sign pattern of the first 16 parameters
+    best = 0.0
+    for high in range(2**6):
+        signs = 1.0 - 2.0 * ((high >> np.arange(6)) & 1)
+        v = low + signs @ scaled[16:]
+        best = max(best, float(np.max(np.linalg.norm(v.reshape(-1, 3, 3), axis=-1).sum(-1))))
+    assert wc.first_order == pytest.approx(best, rel=1e-12)
+    # The nonlinear worst case: KKT conditions of the box.
+    metric, *_ = tol._metric_fn("fds", Q, case2)
+    g = np.asarray(jax.grad(lambda d: jnp.sum(metric(d[None])[0]))(jnp.asarray(wc.nonlinear_delta)))
+    at_upper = wc.nonlinear_delta >= spec.box * (1 - 1e-9)
+    at_lower = wc.nonlinear_delta <= -spec.box * (1 - 1e-9)
+    inside = ~(at_upper | at_lower)
+    scale = np.max(np.abs(g) * spec.box)  # gradient times the box: metres per box width
+    assert np.all(g[at_upper] * spec.box[at_upper] >= -1e-6 * scale)
+    assert np.all(g[at_lower] * spec.box[at_lower] <= 1e-6 * scale)
+    assert np.all(np.abs(g[inside] * spec.box[inside]) <= 1e-3 * scale), (g * spec.box)[inside] / scale
+    assert wc.nonlinear >= wc.first_order * 0.99
+
+
+def test_pose_only_sensitivity_gives_the_pose_covariance_and_refuses_a_ranking(case2):
+    spec = tol.tolerance_spec(SPEC)
+    full, pose_only = tol.sensitivity("fds", Q, case2), tol.sensitivity("fds", Q, case2, joints=False)
+    cov_pose, cov_joints = tol.linear_covariance(pose_only, spec)
+    assert cov_joints is None
+    np.testing.assert_allclose(cov_pose, tol.linear_covariance(full, spec)[0], rtol=1e-12, atol=1e-30)
+    with pytest.raises(ValueError, match="joints=True"):
+        tol.ranking(pose_only, spec)
+
+
 def test_ranking_orders_by_contribution(case2):
     spec = tol.tolerance_spec(SPEC)
     rows = tol.ranking(tol.sensitivity("fds", Q, case2), spec)
