@@ -22,7 +22,8 @@ class Status(enum.IntEnum):
     """Per-problem result codes. ``CONVERGED`` (0) is the only success."""
 
     CONVERGED = 0
-    MAX_STEPS = 1  #: the step limit was reached before the residual tolerance
+    MAX_STEPS = 1  #: the step limit was reached before the residual tolerance (or the solver's
+    #: own equations met it while the caller's full check did not: see rpsjax.solve)
     STATIONARY = 2  #: a local minimum of the residual above tolerance: no solution in this mode
     NONFINITE = 3  #: the input, the start point or the residual there is NaN or inf
     DEGENERATE = 4  #: the geometry has coincident platform or base joints (e.g. ``r_p = 0``)
@@ -31,7 +32,7 @@ class Status(enum.IntEnum):
 
 MESSAGES = {
     Status.CONVERGED: "converged: every loop equation within tolerance",
-    Status.MAX_STEPS: "step limit reached before the residual tolerance",
+    Status.MAX_STEPS: "step limit reached before the loop equations met their tolerance",
     Status.STATIONARY: "stationary point with non-zero residual: no solution in this assembly mode",
     Status.NONFINITE: "non-finite input, start point or residual",
     Status.DEGENERATE: "degenerate geometry: coincident platform or base joints",

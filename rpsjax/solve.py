@@ -294,7 +294,9 @@ def _solve_flat(kind, known, geometry, start, max_steps):
 
     # Stored: each status test below would otherwise recompute the residual or the condition.
     u, resid, cond = stored(known, finish, res.u, res.jac)
-    # Converged means the 9 loop equations hold: the reduced equations imply them up to rounding.
+    # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
+    # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
+    # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
     degenerate = jnp.broadcast_to(_degenerate(brs, dtype), resid.shape)
