@@ -139,6 +139,9 @@ def test_straggler_does_not_slow_the_batch(batch):
     assert bool(jnp.all(mixed.converged[: n - 1]))
     clean = rpsjax.fds(np.asarray(sol.q), geom)
     np.testing.assert_allclose(mixed.pose[:64], clean.pose, atol=1e-14, rtol=0)
+    np.testing.assert_array_equal(mixed.iterations[:64], clean.iterations)
+    np.testing.assert_array_equal(mixed.iterations[64:n - 1], clean.iterations[:63])
+    assert int(mixed.iterations[n - 1]) > int(np.max(clean.iterations))  # it did iterate longer
 
 
 def test_repeated_calls_do_not_recompile(batch):
