@@ -98,7 +98,8 @@ def main():
     args = ap.parse_args()
     if args.rss_child:
         return rss_child(args.rss_child)
-    out = {"device": jax.devices()[0].device_kind, "throughput": throughput(args.configs, args.chunks, args.repeats)}
+    out = {"device": jax.devices()[0].device_kind, "throughput": throughput(args.configs, args.chunks, args.repeats),
+           "command": "python benchmarks/bench_montecarlo.py " + " ".join(sys.argv[1:])}
     t = out["throughput"]
     print(f"plain batched FDS: {t['plain_fds_solves_per_s']:,.0f} solves/s; montecarlo: {t['montecarlo_solves_per_s']:,.0f} "
           f"solves/s ({t['montecarlo_samples_per_s']:,.0f} samples/s x {t['configs']} configurations); "

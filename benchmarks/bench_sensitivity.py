@@ -11,6 +11,9 @@ psi, theta in [-15, 15] deg; geometry: the paper's Case 2 error set.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
 import time
 
 import jax
@@ -68,6 +71,8 @@ def main():
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scipy", type=int, default=10)
+    ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "sensitivity_cpu.json"),
+                    help="write the results here")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     n = args.n
@@ -88,6 +93,16 @@ def main():
     t_s = (time.perf_counter() - t0) / args.scipy
     print(f"scipy central FD (loop, {args.scipy} configurations, warm starts at the solution): {1 / t_s:,.1f} matrices/s  "
           f"ratio {t_s * n / t_ad:,.0f}x; max |AD - FD| = {float(np.max(np.abs(np.asarray(sens[: args.scipy]) - fd_s))):.2e}")
+    result = {"benchmark": "sensitivity", "device": jax.devices()[0].platform, "n": n,
+              "implicit_with_joints_per_s": n / t_ad, "implicit_pose_only_per_s": n / t_pose,
+              "central_fd_rpsjax_per_s": n / t_fd, "ratio_with_joints": t_fd / t_ad, "ratio_pose_only": t_fd / t_pose,
+              "max_abs_difference_fd": float(jnp.max(jnp.abs(sens - fd))), "largest_entry": scale,
+              "scipy_fd_per_s": 1 / t_s, "scipy_configurations": args.scipy,
+              "command": "python benchmarks/bench_sensitivity.py " + " ".join(sys.argv[1:])}
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -40,37 +41,63 @@ NOISES = ((2e-5, 1e-4), (1e-4, 5e-4))
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--ns", default="10,20,30,50,100")
-    ap.add_argument("--samples", type=int, default=256)
-    ap.add_argument("--starts", type=int, default=6)
-    ap.add_argument("--steps", type=int, default=120)
-    args = ap.parse_args()
-    rpsjax.enable_compilation_cache()
+def rows_for(n, samples, starts, steps):
+    """The four studies of one n (designed / random, two noise levels), and the design."""
     nominal = rpsjax.Geometry.nominal()
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     qi = cs.QUANTITIES.index("position")
+    t0 = time.perf_counter()
+    d = cd.design_calibration(nominal, n=n, starts=starts, steps=steps, seed=n)
+    t_design = time.perf_counter() - t0
+    rand = np.random.default_rng(1000 + n).uniform(*cd.DEFAULT_STROKE, (n, 3))
+    r_index = rpsjax.identifiability(rand, nominal, free=d.free).indices["noise_amplification"]
     rows = []
-    designs = {}
+    for label, q, index in (("designed", d.q, d.index), ("random", rand, r_index)):
+        for noise in NOISES:
+            res = cs.calibration_study(spec, nominal, q, noise=noise, samples=samples, seed=1, chunk=samples, progress=False)
+            p95 = res.percentiles[2, :, qi]
+            rows.append({"n": n, "set": label, "noise": list(noise), "noise_amplification": index,
+                         "p95_position_median_m": float(np.nanmedian(p95)), "p95_position_worst_m": float(np.nanmax(p95)),
+                         "p95_joints_median_m": float(np.nanmedian(res.percentiles[2, :, cs.QUANTITIES.index("joints")])),
+                         "used": res.used, "samples": res.samples, "design_seconds": t_design})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows, d.q
+
+
+def workspace_map(q, n, samples):
+    nominal = rpsjax.Geometry.nominal()
+    spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
+    axes_grid = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 7)), np.radians(np.linspace(-12, 12, 7)))
+    task = mc.workspace_grid(*axes_grid)
+    res = cs.calibration_study(spec, nominal, q, noise=NOISES[0], samples=samples, seed=1,
+                               validation=np.asarray(rpsjax.ids(task, nominal).q), chunk=samples, progress=False)
+    plots.percentile_map(res._replace(validation_task=task), axes_grid, os.path.join(ROOT, "figures", "calibration_study_map.png"),
+                         title=f"Joint metric after calibrating with {n} designed configurations "
+                               f"({NOISES[0][0] * 1e6:g} um / {NOISES[0][1] * 1e3:g} mrad), {res.used} calibrations")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--ns", default="10,20,30,60,100")
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--starts", type=int, default=6)
+    ap.add_argument("--steps", type=int, default=120)
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one n in this process (JSON to stdout)
+    args = ap.parse_args()
+    rpsjax.enable_compilation_cache()
+    if args.one:
+        rows, q = rows_for(args.one, args.samples, args.starts, args.steps)
+        if args.one == 30:
+            workspace_map(q, 30, args.samples)
+        print(json.dumps(rows))
+        return
+    rows = []
     for n in (int(v) for v in args.ns.split(",")):
-        t0 = time.perf_counter()
-        d = cd.design_calibration(nominal, n=n, starts=args.starts, steps=args.steps, seed=n)
-        t_design = time.perf_counter() - t0
-        designs[n] = d
-        rand = np.random.default_rng(1000 + n).uniform(*cd.DEFAULT_STROKE, (n, 3))
-        r_index = rpsjax.identifiability(rand, nominal, free=d.free).indices["noise_amplification"]
-        for label, q, index in (("designed", d.q, d.index), ("random", rand, r_index)):
-            for noise in NOISES:
-                res = cs.calibration_study(spec, nominal, q, noise=noise, samples=args.samples, seed=1, chunk=args.samples,
-                                           progress=False)
-                p95 = res.percentiles[2, :, qi]
-                rows.append({"n": n, "set": label, "noise": list(noise), "noise_amplification": index,
-                             "p95_position_median_m": float(np.nanmedian(p95)), "p95_position_worst_m": float(np.nanmax(p95)),
-                             "p95_joints_median_m": float(np.nanmedian(res.percentiles[2, :, cs.QUANTITIES.index("joints")])),
-                             "used": res.used, "samples": res.samples})
-                print(json.dumps(rows[-1]), file=sys.stderr)
-        rows[-1]["design_seconds"] = t_design
+        # One process per n: every n compiles its own programs, and one process holding them all
+        # ran out of code memory.
+        out = subprocess.run([sys.executable, __file__, "--one", str(n), "--samples", str(args.samples), "--starts",
+                              str(args.starts), "--steps", str(args.steps)], stdout=subprocess.PIPE, check=True, text=True)
+        rows += json.loads(out.stdout.strip().splitlines()[-1])
     out = {"benchmark": "calibration_design", "spec": "figures/montecarlo/spec.json", "index": "noise_amplification",
            "strokes_m": list(cd.DEFAULT_STROKE), "starts": args.starts, "steps": args.steps, "rows": rows,
            "command": "python benchmarks/figure_calibration_design.py " + " ".join(sys.argv[1:])}
@@ -93,15 +120,6 @@ def main():
     fig.suptitle(f"Post-calibration error: designed (noise amplification) vs random configurations, "
                  f"{args.samples} calibrations per point", fontsize=10)
     save_figure(fig, os.path.join(ROOT, "figures", "calibration_design.png"))
-
-    n_map = 30 if 30 in designs else sorted(designs)[len(designs) // 2]
-    axes_grid = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 7)), np.radians(np.linspace(-12, 12, 7)))
-    task = mc.workspace_grid(*axes_grid)
-    res = cs.calibration_study(spec, nominal, designs[n_map].q, noise=NOISES[0], samples=args.samples, seed=1,
-                               validation=np.asarray(rpsjax.ids(task, nominal).q), chunk=args.samples, progress=False)
-    plots.percentile_map(res._replace(validation_task=task), axes_grid, os.path.join(ROOT, "figures", "calibration_study_map.png"),
-                         title=f"Joint metric after calibrating with {n_map} designed configurations "
-                               f"({NOISES[0][0] * 1e6:g} um / {NOISES[0][1] * 1e3:g} mrad), {res.used} calibrations")
 
 
 if __name__ == "__main__":

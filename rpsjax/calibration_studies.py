@@ -213,11 +213,6 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
     return jnp.where(both[..., None], e, 0.0), both, jac
 
 
-def _magnitudes(e):
-    joint = sum(kin.safe_norm(e[..., 6 + 3 * i: 9 + 3 * i]) for i in range(3))
-    return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
-
-
 _moments = jax.jit(mc.moment_stats)
 
 
@@ -368,7 +363,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
         e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
-        _fold(state.totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
+        _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         reference = _equivalent_truth(true_theta, qb, nominal, measurement, k, ~free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],

@@ -100,8 +100,9 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, n
     return jax.lax.optimization_barrier((e, status.reshape(n, c), delta))
 
 
-def _magnitudes(e):
-    """The :data:`QUANTITIES` of errors ``(..., 15) -> (..., 8)``."""
+def magnitudes(e):
+    """The :data:`QUANTITIES` of errors ``(..., 15) -> (..., 8)``: the six components' absolute
+    values, the norm of the first three, the sum of the norms of the three joints' (each 3)."""
     joint = sum(kin.safe_norm(e[..., 6 + 3 * i: 9 + 3 * i]) for i in range(3))
     return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
 
@@ -138,7 +139,7 @@ def moment_stats(e, mags, w, status, valid) -> dict:
 def _chunk_stats(e, status, valid, usable):
     """Statistics of one device's share (only converged samples at usable configurations count)."""
     w = valid[:, None] & (status == Status.CONVERGED) & usable  # (n, C)
-    return moment_stats(e, _magnitudes(e), w, status, valid)
+    return moment_stats(e, magnitudes(e), w, status, valid)
 
 
 @functools.lru_cache(maxsize=None)

@@ -160,3 +160,19 @@ def test_bad_design_arguments():
         cd.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
     with pytest.raises(ValueError, match="lo < hi"):
         cd.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
+
+
+def test_design_command_writes_reachable_configurations(tmp_path, capsys):
+    from rpsjax.cli import main
+
+    out, rep = tmp_path / "poses.csv", tmp_path / "design.json"
+    assert main(["design-calibration", "--n", "10", "--starts", "3", "--steps", "2", "--bounds", "q=1.8:2.1",
+                 "--output", str(out), "--report", str(rep)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == 11
+    q = np.array([[float(v) for v in line.split(",")[:3]] for line in lines[1:]])
+    assert np.all((q >= 1.8) & (q <= 2.1)) and bool(np.all(rpsjax.fds(q, NOMINAL).converged))
+    report = json.loads(rep.read_text())
+    assert report["value"] >= max(report["start_values"]) and report["n"] == 10
+    assert "noise_amplification" in capsys.readouterr().err
+    assert main(["design-calibration", "--n", "10", "--bounds", "x=1:2", "--output", str(out)]) == 2

@@ -59,7 +59,7 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
         assert res.count[c] == ok.sum() == SAMPLES
         np.testing.assert_allclose(res.mean[c], e.mean(0), rtol=1e-9, atol=1e-14)
         np.testing.assert_allclose(res.cov[c], np.cov(e.T), rtol=1e-9, atol=1e-18)
-        mags = np.asarray(mc._magnitudes(e))
+        mags = np.asarray(mc.magnitudes(e))
         np.testing.assert_array_equal(res.max[c], mags.max(0))
         for k, p in enumerate(mc.PERCENTILES):  # histogram percentiles: within half a bin
             exact = np.percentile(mags, p, axis=0)
