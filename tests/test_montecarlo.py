@@ -52,7 +52,16 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
     # The samples follow the spec: uniform within the bound, normal with sigma.
     spec = tol.tolerance_spec(SPEC)
     assert np.all(np.abs(raw["errors"]) <= np.where(spec.bound > 0, spec.bound, np.inf))
-    np.testing.assert_allclose(raw["errors"].std(0), spec.std, rtol=0.05)
+    # Their shapes (Kolmogorov-Smirnov, each parameter; p >= 1e-4 for 22 tests) and independence
+    # (correlations within 4.5 / sqrt(n)).
+    from scipy import stats
+
+    for k in range(22):
+        x = raw["errors"][:, k]
+        law = stats.uniform(-spec.bound[k], 2 * spec.bound[k]) if spec.bound[k] > 0 else stats.norm(0, spec.sigma[k])
+        assert stats.kstest(x, law.cdf).pvalue >= 1e-4, k
+    rho = np.corrcoef(raw["errors"].T)[np.triu_indices(22, 1)]
+    assert np.all(np.abs(rho) <= 4.5 / np.sqrt(SAMPLES))
     for c in range(len(Q)):
         ok = raw["status"][:, c] == 0
         e = raw["pose_joint_errors"][ok, c]
@@ -218,3 +227,30 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
     u = (np.asarray(jax.random.bits(jax.random.fold_in(key, 7), (22,), jnp.uint32), float) + 0.5) * 2.0**-32
     np.testing.assert_allclose(full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0)
     assert np.all(full[:, 3] == 0) and np.all(np.abs(full[:, bound > 0]) < bound[bound > 0])
+
+
+def test_chunk_size_does_not_change_the_numbers(run):
+    res, _ = run
+    other = mc.montecarlo(tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED,
+                          chunk=4 * CHUNK, progress=False)
+    np.testing.assert_array_equal(other.count, res.count)
+    np.testing.assert_array_equal(other.hist, res.hist)
+    np.testing.assert_array_equal(other.max, res.max)
+    np.testing.assert_allclose(other.mean, res.mean, rtol=1e-10, atol=1e-18)
+    np.testing.assert_allclose(other.cov, res.cov, rtol=1e-10, atol=1e-24)
+
+
+def test_tasks_commanded_through_the_legs_and_solved_by_ids():
+    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    task = mc.workspace_grid([1.85], [0.0, 0.1], [0.05])
+    assert task.shape == (2, 3) and np.allclose(task, [[1.85, 0.0, 0.05], [1.85, 0.1, 0.05]])
+    kw = dict(samples=CHUNK * 2, seed=SEED, chunk=CHUNK, progress=False)
+    commanded = mc.montecarlo(spec, g, task=task, kind="fds", **kw)
+    direct = mc.montecarlo(spec, g, q=np.asarray(rpsjax.ids(task, g).q), **kw)
+    np.testing.assert_array_equal(commanded.mean, direct.mean)
+    np.testing.assert_array_equal(commanded.x, direct.x)
+    np.testing.assert_array_equal(commanded.task, task)
+    inverse = mc.montecarlo(spec, g, task=task, **kw)  # kind "ids": z, psi, theta are the input
+    assert inverse.kind == "ids"
+    np.testing.assert_allclose(inverse.reference_pose[:, 2:5], task, atol=1e-15)
+    assert np.all(inverse.std[:, 2:5] == 0) and np.all(inverse.std[:, [0, 1, 5]] > 0)

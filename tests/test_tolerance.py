@@ -57,9 +57,15 @@ def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
     sol = rpsjax.fds(Q, g)
     assert bool(jnp.all(sol.converged))
     sampled = np.cov(np.asarray(sol.pose).T)
-    std = np.sqrt(np.diag(np.asarray(cov)))
-    # Sampling error of a variance estimate is ~ sqrt(2/n) relative: 2.2% at n = 4000.
-    np.testing.assert_allclose(np.sqrt(np.diag(sampled)), std, rtol=0.08)
+    lin = np.asarray(cov)
+    # Normal errors: a variance estimate's relative sd is sqrt(2 / (n - 1)) (2.2 % at n = 4000);
+    # a correlation's sd is (1 - rho^2) / sqrt(n). 4.5 sd bands for the 6 variances and 15 correlations.
+    z = (np.diag(sampled) / np.diag(lin) - 1) / np.sqrt(2 / (n - 1))
+    assert np.all(np.abs(z) <= 4.5), z
+    rho_lin = lin / np.sqrt(np.outer(np.diag(lin), np.diag(lin)))
+    rho = sampled / np.sqrt(np.outer(np.diag(sampled), np.diag(sampled)))
+    iu = np.triu_indices(6, 1)
+    assert np.all(np.abs(rho[iu] - rho_lin[iu]) <= 4.5 * (1 - rho_lin[iu] ** 2) / np.sqrt(n) + 1e-9)
 
 
 def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
