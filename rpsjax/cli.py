@@ -229,16 +229,16 @@ def _targets(text):
     return t
 
 
-def _sigma(text, measurement):
+def _sigma(text, measurement, option="--sigma"):
     if text is None:
         return None
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise InputError(f"--sigma must be numbers, got {text!r}") from None
+        raise InputError(f"{option} must be numbers, got {text!r}") from None
     want = 2 if measurement == "pose" else 1
     if len(vals) != want or not all(v > 0 and math.isfinite(v) for v in vals):
-        raise InputError("--sigma must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}")
+        raise InputError(f"{option} must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}")
     return tuple(vals) if want == 2 else vals[0]
 
 
@@ -378,9 +378,7 @@ def _cmd_calibration_study(args) -> int:
         axes = _grid(args.grid, args.degrees)
         task = mc.workspace_grid(*axes)
         validation = np.asarray(solve.ids(task, nominal).q)
-    noise = _sigma(args.noise, args.measurement)
-    if noise is None:
-        raise InputError("--noise is required: position_m,angle_rad (pose) or position_m (points)")
+    noise = _sigma(args.noise, args.measurement, "--noise")
     if args.samples < 1 or (args.chunk is not None and args.chunk < 1):
         raise InputError("--samples and --chunk must be at least 1")
     free = None if args.free is None else [f.strip() for f in args.free.split(",")]
