@@ -83,7 +83,13 @@ def main():
     ap.add_argument("--starts", type=int, default=6)
     ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one n in this process (JSON to stdout)
+    ap.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON of the last run")
     args = ap.parse_args()
+    results = os.path.join(ROOT, "benchmarks", "results", "calibration_design.json")
+    if args.plot_only:
+        with open(results) as f:
+            saved = json.load(f)
+        return plot(saved["rows"], saved["rows"][0]["samples"])
     rpsjax.enable_compilation_cache()
     if args.one:
         rows, q = rows_for(args.one, args.samples, args.starts, args.steps)
@@ -101,10 +107,13 @@ def main():
     out = {"benchmark": "calibration_design", "spec": "figures/montecarlo/spec.json", "index": "noise_amplification",
            "strokes_m": list(cd.DEFAULT_STROKE), "starts": args.starts, "steps": args.steps, "rows": rows,
            "command": "python benchmarks/figure_calibration_design.py " + " ".join(sys.argv[1:])}
-    os.makedirs(os.path.join(ROOT, "benchmarks", "results"), exist_ok=True)
-    with open(os.path.join(ROOT, "benchmarks", "results", "calibration_design.json"), "w") as f:
+    os.makedirs(os.path.dirname(results), exist_ok=True)
+    with open(results, "w") as f:
         json.dump(out, f, indent=1)
+    plot(rows, args.samples)
 
+
+def plot(rows, samples):
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.3), constrained_layout=True)
     for ax, key, what in ((axes[0], "p95_position_median_m", "median over the workspace"),
                           (axes[1], "p95_position_worst_m", "worst validation configuration")):
@@ -114,11 +123,12 @@ def main():
                 ax.loglog([r["n"] for r in sel], [r[key] * 1e6 for r in sel], style, color=f"C{k}",
                           label=f"{label}, noise {noise[0] * 1e6:g} um / {noise[1] * 1e3:g} mrad")
         ax.set_xlabel("measured configurations n")
-        ax.set_ylabel(f"95th percentile position error (um), {what}")
+        ax.set_ylabel("95th percentile of the position error (um)")
+        ax.set_title(what, fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.suptitle(f"Post-calibration error: designed (noise amplification) vs random configurations, "
-                 f"{args.samples} calibrations per point", fontsize=10)
+    fig.suptitle(f"Post-calibration error of the measured frame: designed (noise amplification) vs random "
+                 f"configurations, {samples} calibrations per point", fontsize=10)
     save_figure(fig, os.path.join(ROOT, "figures", "calibration_design.png"))
 
 
