@@ -2,9 +2,10 @@
 ``rpsjax.calibrate`` on the same problems, and the study's memory against its sample count.
 
 Both sides calibrate batches of the same size (``--chunk``) of 30-configuration pose
-calibrations with the same noise, random true manipulators and random instruments. The plain
-side gets its measurements ready-made (``rpsjax.testing.simulate``) and is timed on
-``calibrate`` alone; the study does everything (draws, simulation, calibration, validation at
+calibrations of the same kind of problem: true manipulators drawn from the same spec
+(figures/montecarlo/spec.json, by ``monte_carlo.sample_errors``), instruments anywhere in
+``rpsjax.frames.INSTRUMENT_BOX``, the same noise. The plain side gets its measurements
+ready-made (``rpsjax.testing.simulate``) and is timed on ``calibrate`` alone; the study does everything (draws, simulation, calibration, validation at
 75 configurations, statistics, checkpoints). Medians of ``--repeats``; the first call of each is
 reported apart (compilation). Memory: the peak resident size of a fresh process running a study
 of ``chunk`` and of ``8 * chunk`` samples.
@@ -23,6 +24,7 @@ import sys
 import tempfile
 import time
 
+import jax
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,9 +64,15 @@ def main():
     from rpsjax import calibration as cal
     from rpsjax import testing
 
+    from rpsjax import monte_carlo as mc
+    from rpsjax import tolerance
+
     c = args.chunk
     rng = np.random.default_rng(1)
-    true = testing.random_errors(rng, c, scale=0.1)
+    spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
+    delta = mc.sample_errors(jax.random.PRNGKey(5), jax.numpy.arange(c), jax.numpy.asarray(spec.bound),
+                             jax.numpy.asarray(spec.sigma))
+    true = tolerance.add_errors(rpsjax.Geometry.nominal(), delta)
     frames = testing.random_frames(rng, c)
     q = np.broadcast_to(testing.random_q(np.random.default_rng(0), N), (c, N, 3)).copy()
     measured, _ = testing.simulate(q, true, frames, noise=NOISE, rng=rng)

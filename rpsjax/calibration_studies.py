@@ -216,7 +216,7 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
 _moments = jax.jit(mc.moment_stats)
 
 
-def _equivalent_truth(theta_true, qb, nominal, measurement, k, held):
+def _equivalent_truth(theta_true, qb, readings, nominal, measurement, k, held):
     """The true parameters ``(n, P)`` moved along the directions the measurements cannot see
     until the ``held`` ones (not identified) are at their nominal values: what a perfect
     calibration of the free parameters returns, and what their errors are measured against.
@@ -230,15 +230,13 @@ def _equivalent_truth(theta_true, qb, nominal, measurement, k, held):
     names = cal.parameter_names(measurement, k)
     theta0 = np.array(theta_true)
     theta0[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
-    tail = (6,) if measurement == "pose" else (k, 3)
-    zero = jnp.zeros(qb.shape[:2] + tail)
-    own, _, _ = cal.evaluate(jnp.asarray(theta0), qb, zero, nominal, measurement, k, False)  # prediction - 0
-    own = jnp.reshape(own, qb.shape[:2] + tail)
-    _, jac, _ = cal.evaluate(jnp.asarray(theta0), qb, own, nominal, measurement, k)
+    # The Jacobian at the samples' own readings (residuals of the order of the errors: the
+    # null directions to first order, which is all this needs).
+    _, jac, _ = cal.evaluate(jnp.asarray(theta0), qb, jnp.asarray(readings), nominal, measurement, k)
     length = cal.length_scale(nominal)
     scale = cal.parameter_scale(names, length)
     j = (np.asarray(jac) * cal.row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
-    _, sv, vt = np.linalg.svd(j, full_matrices=True)
+    _, sv, vt = np.linalg.svd(j, full_matrices=False)
     rank = np.sum(sv > cal.RANK_RTOL * sv[:, :1], -1)
     out = np.array(theta_true)
     for i in range(n):
@@ -364,7 +362,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
         _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        reference = _equivalent_truth(true_theta, qb, nominal, measurement, k, ~free_mask)
+        reference = _equivalent_truth(true_theta, qb, readings, nominal, measurement, k, ~free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
                                            jnp.asarray(valid)))
