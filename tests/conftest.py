@@ -67,3 +67,21 @@ with open(os.path.join(os.path.dirname(__file__), "straggler.json")) as _f:
     _straggler = json.load(_f)
 STRAGGLER_Q = _straggler["q"]
 STRAGGLER_GEOMETRY = _straggler["geometry"]
+
+
+def kill_at_first_checkpoint(cmd, env, state, timeout=300):
+    """Start ``cmd`` and SIGKILL it as soon as its checkpoint file ``state`` appears; returns the
+    number of chunks the checkpoint holds (the run was interrupted part way)."""
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + timeout
+    while not state.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    with np.load(state) as st:
+        return int(st["done"])

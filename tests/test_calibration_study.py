@@ -5,15 +5,14 @@ sets, with the index recomputed from a finite-difference Jacobian."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 import rpsjax
+from conftest import kill_at_first_checkpoint
 from rpsjax import calibration_design as cd
 from rpsjax import calibration_studies as cs
 from rpsjax import testing
@@ -96,17 +95,8 @@ def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(stu
     out = tmp_path / "run"
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))}
     four = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    proc = subprocess.Popen(_cmd(tmp_path, out, "--checkpoint-every", "0"), env=four, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    state = out / "state.npz"
-    deadline = time.time() + 300
-    while not state.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
-    with np.load(state) as st:
-        assert 1 <= int(st["done"]) < SAMPLES // CHUNK
+    done = kill_at_first_checkpoint(_cmd(tmp_path, out, "--checkpoint-every", "0"), four, out / "state.npz")
+    assert 1 <= done < SAMPLES // CHUNK
     again = subprocess.run(_cmd(tmp_path, out), env=env, capture_output=True, text=True)
     assert again.returncode == 2 and "--resume" in again.stderr
     done = subprocess.run(_cmd(tmp_path, out, "--resume"), env=env, capture_output=True, text=True)

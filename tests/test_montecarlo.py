@@ -3,15 +3,14 @@ resume after a hard kill, and four forced CPU devices against one."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 import rpsjax
+from conftest import kill_at_first_checkpoint
 from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
 
@@ -106,16 +105,7 @@ def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_pa
     res, _ = run
     out = tmp_path / "killed"
     cmd, env = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    state = out / mc.STATE_FILE
-    deadline = time.time() + 240
-    while not state.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
-    with np.load(state) as st:
-        done = int(st["done"])
+    done = kill_at_first_checkpoint(cmd, env, out / mc.STATE_FILE, timeout=240)
     assert 1 <= done < SAMPLES // CHUNK  # killed part way
     assert not (out / mc.RESULTS_FILE).exists()
     # Without --resume the folder is refused; with it the run completes.
