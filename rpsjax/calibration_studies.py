@@ -159,8 +159,8 @@ def results_csv(result: CalibrationStudy) -> str:
 # ---------------------------------------------------------------------------- one chunk
 
 
-@functools.partial(jax.jit, static_argnames=("n_meas", "random_frames"))
-def _draws(key, index, bound, sigma, n_meas, random_frames):
+@functools.partial(jax.jit, static_argnames=("n_meas",))
+def _draws(key, index, bound, sigma, n_meas):
     """Per sample: errors ``(n, 22)``, frames ``(n, 6)`` twice (uniform in the instrument box)
     and standard normal noise draws ``(n, n_meas, 6)``."""
     delta = mc.sample_errors(key, index, bound, sigma)
@@ -173,8 +173,6 @@ def _draws(key, index, bound, sigma, n_meas, random_frames):
         return u[:6] * base_box, u[6:] * plat_box, jax.random.normal(kn, (n_meas, 6), bound.dtype)
 
     base, plat, z = jax.vmap(one)(index)
-    if not random_frames:
-        base, plat = jnp.zeros_like(base), jnp.zeros_like(plat)
     return delta, base, plat, z
 
 
@@ -216,20 +214,18 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
 _moments = jax.jit(mc.moment_stats)
 
 
-def _equivalent_truth(theta_true, qb, readings, nominal, measurement, k, held):
+def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k, held):
     """The true parameters ``(n, P)`` moved along the directions the measurements cannot see
     until the ``held`` ones (not identified) are at their nominal values: what a perfect
     calibration of the free parameters returns, and what their errors are measured against.
 
-    The null directions come from each sample's identification Jacobian at the nominal geometry
-    and its true frames (first order: exact up to products of errors).
+    The null directions come from each sample's identification Jacobian at ``theta0``, the
+    nominal geometry with its true frames (first order: exact up to products of errors).
     """
     if not held.any():
         return theta_true
     n = theta_true.shape[0]
     names = cal.parameter_names(measurement, k)
-    theta0 = np.array(theta_true)
-    theta0[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
     # The Jacobian at the samples' own readings (residuals of the order of the errors: the
     # null directions to first order, which is all this needs).
     _, jac, _ = cal.evaluate(jnp.asarray(theta0), qb, jnp.asarray(readings), nominal, measurement, k)
@@ -339,16 +335,16 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
     def collect(i, _):
         index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
         valid = np.asarray(index < samples)
-        delta, base, plat, z = _draws(key, index, bound, sigma, len(q), frames is None)
+        delta, base, plat, z = _draws(key, index, bound, sigma, len(q))
         if frames is not None:
             base = jnp.broadcast_to(jnp.asarray(frames.base, base.dtype), base.shape)
             plat = jnp.broadcast_to(jnp.asarray(frames.platform, plat.dtype), plat.shape)
         true_g = tol.add_errors(nominal, delta)
         true_theta = np.asarray(cal.pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
+        nominal_theta = true_theta.copy()  # the nominal geometry, measured by the sample's instrument
+        nominal_theta[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
         readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement))
         if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
-            nominal_theta = true_theta.copy()
-            nominal_theta[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
             model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
             readings = np.where(reach[..., None], readings, np.asarray(model))
         if measurement == "points":
@@ -362,7 +358,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
         _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        reference = _equivalent_truth(true_theta, qb, readings, nominal, measurement, k, ~free_mask)
+        reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
                                            jnp.asarray(valid)))
