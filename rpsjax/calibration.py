@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
+from . import vec
 from .frames import FRAME_NAMES, Frames, matrix_pose, measure, measure_points, pose_matrix
 from .geometry import FIELDS, LENGTH_FIELDS, Geometry
 from .lm import Status
@@ -113,7 +114,7 @@ def pose_residual(pose, base, platform, measured):
     """
     (rb, tb), (rt, tt), (rp, tp), (rm, tm) = (_rot(x) for x in (base, pose, platform, measured))
     rot = _mm(_mm(rb, rt), rp)
-    pos = kin.add(tb, kin.mv(rb, kin.add(tt, kin.mv(rt, tp))))
+    pos = vec.add(tb, vec.mv(rb, vec.add(tt, vec.mv(rt, tp))))
     e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
     rv = (0.5 * (e[2][1] - e[1][2]), 0.5 * (e[0][2] - e[2][0]), 0.5 * (e[1][0] - e[0][1]))
     return jnp.stack(jnp.broadcast_arrays(*(p - m for p, m in zip(pos, tm)), *rv), -1)

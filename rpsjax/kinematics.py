@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from .fusion import cos_sin
 from .geometry import FIELDS, Geometry
+from .vec import cross, dot, mtv, mv, sub, unit
 
 # ---------------------------------------------------------------------------- component form
 
@@ -38,12 +39,6 @@ def _rz(a):
     return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
 
 
-def mv(m, v):
-    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
-
-
-def mtv(m, v):
-    return tuple(m[0][j] * v[0] + m[1][j] * v[1] + m[2][j] * v[2] for j in range(3))
 
 
 def rotation_entries(psi, theta, phi):
@@ -124,25 +119,9 @@ def leg_local(br: Branch, point):
     return mtv(br.frame, (point[0] - br.b[0], point[1] - br.b[1], point[2]))
 
 
-def sub(u, v):
-    return tuple(x - y for x, y in zip(u, v))
 
 
-def add(u, v):
-    return tuple(x + y for x, y in zip(u, v))
 
-
-def dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def cross(u, v):
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-
-
-def unit(u):
-    n = jnp.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
-    return tuple(x / n for x in u)
 
 
 def _triangle_frame(p0, p1, p2):
