@@ -49,7 +49,7 @@ def main() -> None:
     for n in (257, 1025, 4097, 16385, 50_000, 100_000):
         x = q[:n]
         flat_x, flat_g, _, _, _ = solve.prepare("q", x, g, None)
-        exact = median_time(lambda: solve.solve_batch("fds", flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
+        exact = median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
         bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
         padding.append({"n": n, "solved_as": [size for _, _, size in solve.chunks(n)],
                         "exact_size_s": exact, "bucketed_s": bucket, "ratio": bucket / exact})

@@ -47,16 +47,9 @@ TOL = 1e-12
 
 
 def random_problems(rng, n, per_problem):
-    task = np.stack([rng.uniform(1.6, 2.1, n), np.deg2rad(rng.uniform(-15, 15, n)), np.deg2rad(rng.uniform(-15, 15, n))], -1)
-    m = n if per_problem else 1
-    a, l = np.deg2rad(2.5), 1.3e-3
-    d = lambda s: rng.uniform(-s, s, (m, 3))  # noqa: E731
-    frame = np.array([0.0, 1.0, 1.0])
-    g = rpsjax.with_errors(rpsjax.Geometry.nominal(), zeta=d(a), kappa=d(a), gamma=d(a), alpha=d(a) * frame,
-                           beta=d(a) * frame, r_p=d(l), r_b=d(l), dq=d(l))
-    if not per_problem:
-        g = jax.tree_util.tree_map(lambda x: x[0], g)
-    return task, g
+    """``n`` tasks in rpsjax.testing's workspace box, with one error set per problem or one shared."""
+    task = testing.random_tasks(rng, n)
+    return task, testing.random_errors(rng, n if per_problem else None)
 
 
 def timed(fn, repeats):
@@ -75,11 +68,11 @@ def timed(fn, repeats):
 def start_unknowns(kind, known, geom):
     """rpsjax's start point as the peers' 9 unknowns: its start pose (FDS) or the closed-form
     leg variables there (IDS), and its start lam (FDS)."""
-    k, gl = known.T, S._batch_last(geom)
-    brs = rpsjax.kinematics.branches(gl, axis=0)
-    v = S._start_unknowns(kind, k, gl, brs, None)
+    problem = S.problem(kind)
+    sy = S.reduced_system(problem, known, geom)
+    v = sy.v0
     if kind == "ids":
-        return S._PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in S._recover(kind, v, k, brs)))
+        return problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in problem.recover(v, sy.known, sy.branches)))
     return jnp.concatenate([rpsjax.fds_start_pose(known, geom), v.T], -1)
 
 
@@ -97,7 +90,7 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
 
     def optx_one(rtol, atol):
         def one(u, k, g):
-            fn = lambda v, args: S._residual(kind, v, args[0], args[1])  # noqa: E731
+            fn = lambda v, args: S.problem(kind).residual(v, args[0], args[1])  # noqa: E731
             sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u, args=(k, g),
                                      max_steps=max_steps, throw=False)
             return sol.value, sol.stats["num_steps"]
@@ -105,7 +98,7 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
 
     def jaxopt_one(options):
         def one(u, k, g):
-            lm = jaxopt.LevenbergMarquardt(lambda v, k, g: S._residual(kind, v, k, g), maxiter=max_steps, tol=1e-14,
+            lm = jaxopt.LevenbergMarquardt(lambda v, k, g: S.problem(kind).residual(v, k, g), maxiter=max_steps, tol=1e-14,
                                            xtol=1e-15, gtol=1e-15, **options)
             res = lm.run(u, k, g)
             return res.params, res.state.iter_num
@@ -209,8 +202,8 @@ def scipy_loop(kind, known, geom, u0, count, repeats):
     solutions and the median seconds per solve of the passes."""
     from scipy.optimize import least_squares
 
-    res_fn = jax.jit(lambda u, k, g: S._residual(kind, u, k, g))
-    jac_fn = jax.jit(jax.jacfwd(lambda u, k, g: S._residual(kind, u, k, g)))
+    res_fn = jax.jit(lambda u, k, g: S.problem(kind).residual(u, k, g))
+    jac_fn = jax.jit(jax.jacfwd(lambda u, k, g: S.problem(kind).residual(u, k, g)))
     shared = getattr(geom, "r_b").ndim == 1
     take = lambda i: geom if shared else jax.tree_util.tree_map(lambda x: x[i], geom)  # noqa: E731
     problems = [(np.asarray(u0[i]), known[i], take(i)) for i in range(count)]
@@ -235,7 +228,7 @@ def ids_reference(task, geom, check):
     from scipy.optimize import root
 
     ideal = rpsjax.ids_ideal(task, geom)
-    u0 = np.asarray(S.pack_unknowns("ids", ideal.pose, ideal.q, ideal.lam))
+    u0 = np.asarray(S.IDS.pack(ideal.pose, ideal.q, ideal.lam))
     shared = getattr(geom, "r_b").ndim == 1
     out = np.full((len(task), 6), np.nan)
     for i in check:
@@ -248,7 +241,7 @@ def ids_reference(task, geom, check):
 
 def judge(kind, u, known, geom, reference_pose, check):
     """Fraction of the problems ``check`` (indices) that succeed, by the NumPy loop equations."""
-    pose, q, lam = (np.asarray(a) for a in S._PROBLEMS[kind][0](jnp.asarray(u), jnp.asarray(known)))
+    pose, q, lam = (np.asarray(a) for a in S.problem(kind).unpack(jnp.asarray(u), jnp.asarray(known)))
     shared = getattr(geom, "r_b").ndim == 1
     g_shared = testing.numpy_geometry(geom) if shared else None
     ok = []
@@ -278,7 +271,7 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
     sol, t, compile_s = timed(call, repeats)
     row = {"kind": kind, "errors": "per problem" if per_problem else "shared", "n": n, "checked": len(check)}
     it = np.asarray(sol.iterations)
-    u_rpsjax = S.pack_unknowns(kind, sol.pose, sol.q, sol.lam)
+    u_rpsjax = S.problem(kind).pack(sol.pose, sol.q, sol.lam)
     row["rpsjax"] = dict(per_s=n / t, compile_s=compile_s, success=judge(kind, u_rpsjax, known, geom, reference, check),
                          iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())))
     # Peers start where rpsjax starts.

@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
+from . import vec
 from .geometry import Geometry
 from .lm import Status
-from .solve import bucketed, device_array, fds_start_angles, prepare, solve_batch
+from .solve import FDS, bucketed, device_array, fds_start_angles, prepare, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
 _SAMPLES = MODES + 1
@@ -110,14 +111,20 @@ _W = np.array([[0.0, 1.0, 0.0], [0.5, 0.0, 0.5], [0.5j, 0.0, -0.5j]])
 def _biquadratic(ci, cj, side2):
     """Coefficients ``C[a][b]`` of ``z_i z_j (|A_i - A_j|^2 - side2) = sum C z_i^a z_j^b`` (complex)."""
     (c1, u1, v1), (c2, u2, v2) = ci, cj
-    e = kin.sub(c1, c2)
+    e = vec.sub(c1, c2)
     k = [
-        [kin.dot(e, e) + kin.dot(u1, u1) + kin.dot(u2, u2) - side2, -2 * kin.dot(e, u2), -2 * kin.dot(e, v2)],
-        [2 * kin.dot(e, u1), -2 * kin.dot(u1, u2), -2 * kin.dot(u1, v2)],
-        [2 * kin.dot(e, v1), -2 * kin.dot(v1, u2), -2 * kin.dot(v1, v2)],
+        [vec.dot(e, e) + vec.dot(u1, u1) + vec.dot(u2, u2) - side2, -2 * vec.dot(e, u2), -2 * vec.dot(e, v2)],
+        [2 * vec.dot(e, u1), -2 * vec.dot(u1, u2), -2 * vec.dot(u1, v2)],
+        [2 * vec.dot(e, v1), -2 * vec.dot(v1, u2), -2 * vec.dot(v1, v2)],
     ]
-    return [[sum(_W[r, a] * _W[s, b] * k[r][s] for r in range(3) for s in range(3) if _W[r, a] and _W[s, b])
-             for b in range(3)] for a in range(3)]
+
+    def entry(a, b):  # real and imaginary parts summed apart: no implicit float-to-complex promotion
+        w = [(complex(_W[r, a] * _W[s, b]), k[r][s]) for r in range(3) for s in range(3) if _W[r, a] and _W[s, b]]
+        parts = [sum(getattr(c, part) * x for c, x in w if getattr(c, part)) for part in ("real", "imag")]
+        like = next(p for p in parts if not isinstance(p, int))
+        return jax.lax.complex(*jnp.broadcast_arrays(*(jnp.zeros_like(like) if isinstance(p, int) else p for p in parts)))
+
+    return [[entry(a, b) for b in range(3)] for a in range(3)]
 
 
 def _poly_mul(a, b):
@@ -162,14 +169,14 @@ def _eliminated_values(c12, c23, c31, w):
 
 def _polynomial(c12, c23, c31, dtype):
     """Complex coefficients ``(B, 17)`` of the eliminated polynomial, lowest power first, max |.| = 1."""
-    ctype = jnp.result_type(dtype, jnp.complex64)
+    ctype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
     k = np.arange(_SAMPLES)
     w = jnp.asarray(np.exp(2j * np.pi * k / _SAMPLES), ctype)
     values = _eliminated_values(c12, c23, c31, w)
     dft = jnp.asarray(np.exp(-2j * np.pi * np.outer(k, k) / _SAMPLES) / _SAMPLES, ctype)
     coefs = values @ dft
     big = jnp.max(jnp.abs(coefs), -1, keepdims=True)
-    return coefs / jnp.where(big > 0, big, 1.0)
+    return coefs / jnp.where(big > 0, big, 1.0).astype(ctype)
 
 
 # ---------------------------------------------------------------------------- the roots
@@ -244,9 +251,9 @@ def _on_circle(circle, centre, side2):
     ``|ga| / hypot(al, be)`` exceeds 1 (> 0: the circle misses the sphere).
     """
     c, u, v = circle
-    e = kin.sub(c, centre)
-    al, be = 2 * kin.dot(e, u), 2 * kin.dot(e, v)
-    ga = side2 - kin.dot(e, e) - kin.dot(u, u)
+    e = vec.sub(c, centre)
+    al, be = 2 * vec.dot(e, u), 2 * vec.dot(e, v)
+    ga = side2 - vec.dot(e, e) - vec.dot(u, u)
     h = jnp.sqrt(al * al + be * be)
     h = jnp.where(h > 0, h, 1.0)
     cb, sb, ratio = al / h, be / h, ga / h
@@ -282,8 +289,8 @@ def _candidates(re, im, circles, brs):
     pairs = [(x2, x3) for x2 in cs2 for x3 in cs3]
     err = []
     for x2, x3 in pairs:
-        d = kin.sub(_point(c2, x2), _point(c3, x3))
-        err.append(jnp.abs(kin.dot(d, d) - s23))
+        d = vec.sub(_point(c2, x2), _point(c3, x3))
+        err.append(jnp.abs(vec.dot(d, d) - s23))
     # Rank the four pairs by their error (ties by order): ranked[r] is the r-th closest.
     rank = [sum(((err[j] < err[k]) | ((err[j] == err[k]) & (j < k))).astype(jnp.int32) for j in range(4) if j != k)
             for k in range(4)]
@@ -312,7 +319,7 @@ def _solve_lanes(q, geometry, prob, start, max_steps):
     ``(pose, lam in (-pi, pi], converged, residual, cond, steps)``, each ``(L, ...)``."""
     pick = lambda x: x[prob] if x.ndim == 2 else x  # noqa: E731
     pose, _, lam, status, resid, steps, cond = solve_batch(
-        "fds", q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
+        FDS, q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
     return pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps
 
 

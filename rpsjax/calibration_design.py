@@ -185,7 +185,8 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     history = [best_v.copy()]
     for _ in range(steps):
         grad = -_gradient(jnp.asarray(y), *args, free_cols, tg, **static)
-        upd, state = opt.update(grad, state)
+        with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
+            upd, state = opt.update(grad, state)
         trial = np.clip(np.asarray(optax.apply_updates(jnp.asarray(y), upd)), 0.0, 1.0)
         tv, tgood = (np.asarray(a) for a in value(trial))
         keep = tgood & np.isfinite(tv)

@@ -70,6 +70,8 @@ class LMResult(NamedTuple):
     steps: jax.Array  # (B,) int32
     status: jax.Array  # (B,) int32
     jac: tuple  # m x n x (B,) the Jacobian at u
+    trips: jax.Array  # (2,) int32: iterations of the loop over the whole batch, then of the compacted
+    # one (the first takes no step: it decides on the start point)
 
 
 def cholesky_solve(a, b):
@@ -134,6 +136,120 @@ def _max_abs(v):
     return functools.reduce(jnp.maximum, [jnp.abs(x) for x in v])
 
 
+def _fun_and_jac(fun, u, a):
+    """The residual (m arrays) and its Jacobian (m rows of n) at ``u`` (n arrays): forward mode,
+    one unknown at a time; XLA shares the primal computation between them."""
+    n, cols = len(u), []
+    for j in range(n):
+        f = lambda x, j=j: tuple(fun(u[:j] + (x,) + u[j + 1:], a))  # noqa: E731
+        r, col = jax.jvp(f, (u[j],), (jnp.ones_like(u[j]),))
+        cols.append(col)
+    return r, tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
+
+
+def _initial_state(fun, u0, args) -> LMState:
+    """The state before the first step: the start point is the trial the loop decides on first.
+
+    Its residual and Jacobian are evaluated here (stored), and nothing else: the program holds
+    one more copy of them, not a first proposal too. The current point has a huge residual
+    (finfo.max, so that the start point's cost is below it) and ``nu = 0`` marks that first
+    decision, which sets the damping and the status and counts no step.
+    """
+    n, batch = u0.shape
+    dtype = u0.dtype
+    u0 = tuple(u0[k] for k in range(n))
+    r0, j0 = stored(u0[0], functools.partial(_fun_and_jac, fun), u0, args)
+    zeros = jnp.zeros((batch,), dtype)
+    return LMState(
+        u=u0,
+        r=(jnp.full((batch,), jnp.finfo(dtype).max, dtype),) * len(r0),
+        jac=j0,
+        u_trial=u0,
+        r_trial=r0,
+        jac_trial=j0,
+        predicted=zeros,
+        mu=jnp.ones((batch,), dtype),
+        nu=zeros,
+        stall=jnp.zeros((batch,), jnp.int32),
+        steps=jnp.zeros((batch,), jnp.int32),
+        status=jnp.full((batch,), RUNNING, jnp.int32),
+    )
+
+
+def _propose(fun, s: LMState, a) -> LMState:
+    """Solve the damped normal equations and evaluate the trial point."""
+    n = len(s.u)
+    h, g = _normal_equations(s.jac, s.r)
+    du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
+    u_trial = tuple(x + d for x, d in zip(s.u, du))
+    r_trial, j_trial = _fun_and_jac(fun, u_trial, a)
+    predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))
+    return s._replace(u_trial=u_trial, r_trial=r_trial, jac_trial=j_trial, predicted=predicted)
+
+
+def _verdict(s: LMState, tol, max_steps: int):
+    """Whether to accept the trial, and the new damping, stall count, steps and status."""
+    active = s.status == RUNNING
+    cost = 0.5 * _sq(s.r)
+    cost_trial = 0.5 * _sq(s.r_trial)
+    finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
+    accept = active & finite & (cost_trial < cost)
+    rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
+    mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
+    nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
+    steps = s.steps + active.astype(jnp.int32)
+    converged = accept & (_max_abs(s.r_trial) <= tol)
+    # A stationary point: accepted steps keep reducing the cost by a vanishing fraction while
+    # it stays above tolerance, or no step can reduce it at all (damping exhausted).
+    tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
+    stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
+    unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
+    later = jnp.where(unpromising, Status.STATIONARY, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING))
+    status = jnp.where(active, jnp.where(converged, Status.CONVERGED, later), s.status)
+    # The decision on the start point (nu = 0, see _initial_state) sets the damping and the
+    # status, and counts no step.
+    first = s.nu == 0
+    status = jnp.where(first, jnp.where(~finite, Status.NONFINITE, jnp.where(converged, Status.CONVERGED, RUNNING)), status)
+    mu = jnp.where(first, 1e-6 * jnp.where(finite, _jtj_diag_max(s.jac_trial), 1.0), mu)
+    nu = jnp.where(first, 2.0, nu)
+    stall = jnp.where(first, 0, stall)
+    steps = jnp.where(first, s.steps, steps)
+    return accept, mu, nu, stall.astype(jnp.int32), steps, status.astype(jnp.int32)
+
+
+def _decide(s: LMState, tol, max_steps: int) -> LMState:
+    """Accept or reject the trial carried in the state, update the damping and the status.
+
+    Deciding at the start of the next iteration, on values the loop has carried, keeps XLA
+    from fusing the trial's whole computation into each select below (and repeating it).
+    """
+    # Stored: otherwise every select below recomputes the decision from the whole trial.
+    accept, mu, nu, stall, steps, status = stored(s.mu, functools.partial(_verdict, max_steps=max_steps), s, tol)
+    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+    u = jax.tree_util.tree_map(keep, s.u_trial, s.u)
+    r = jax.tree_util.tree_map(keep, s.r_trial, s.r)
+    jac = jax.tree_util.tree_map(keep, s.jac_trial, s.jac)
+    return s._replace(u=u, r=r, jac=jac, mu=mu, nu=nu, stall=stall, steps=steps, status=status)
+
+
+def _compact(s: LMState, args, args_axes, small: int, finish):
+    """Gather the (at most ``small``) running problems, ``finish`` them, scatter them back;
+    returns the state and ``finish``'s trip count."""
+    size = s.status.shape[0]
+    running = s.status == RUNNING
+    (idx,) = jnp.nonzero(running, size=small, fill_value=0)
+    valid = jnp.arange(small) < jnp.sum(running)
+    take = lambda x: x[..., idx]  # noqa: E731
+    sub = jax.tree_util.tree_map(take, s)
+    # Padding slots are copies of problem 0: mark them finished so they do not iterate.
+    sub = sub._replace(status=jnp.where(valid, sub.status, Status.MAX_STEPS).astype(jnp.int32))
+    sub_args = jax.tree_util.tree_map(lambda x, ax: x if ax is None else take(x), args, args_axes)
+    sub, trips = finish(sub, sub_args, idx)
+    target = jnp.where(valid, idx, size)  # out-of-range index: dropped by the scatter
+    return jax.tree_util.tree_map(lambda full, part: full.at[..., target].set(part, mode="drop"), s, sub), trips
+
+
 def least_squares(
     fun: Callable,
     u0: jax.Array,
@@ -156,129 +272,23 @@ def least_squares(
       atol: ``(B,)`` or scalar, tolerance on ``max|fun|``.
       max_steps: trial steps allowed per problem.
       compact_ratio: once at most ``B / compact_ratio`` problems are still running, the loop
-        gathers them into a batch that much smaller and finishes them there.
+        gathers them into a batch that much smaller and finishes them there (one level of
+        compaction: the program holds two copies of the loop).
 
     Returns an LMResult (batch last); ``status`` holds Status codes.
     """
-    n, batch = u0.shape
-    dtype = u0.dtype
-    atol = jnp.broadcast_to(jnp.asarray(atol, dtype), (batch,))
+    batch = u0.shape[1]
+    atol = jnp.broadcast_to(jnp.asarray(atol, u0.dtype), (batch,))
 
-    def fun_and_jac(u, a):
-        # Forward mode, one unknown at a time; XLA shares the primal computation between them.
-        cols = []
-        for j in range(n):
-            f = lambda x, j=j: tuple(fun(u[:j] + (x,) + u[j + 1:], a))  # noqa: E731
-            r, col = jax.jvp(f, (u[j],), (jnp.ones_like(u[j]),))
-            cols.append(col)
-        jac = tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
-        return r, jac
+    def loop(s, a, tol, small):  # iterate while more than ``small`` problems run; trips
+        body = lambda c: (_propose(fun, _decide(c[0], tol, max_steps), a), c[1] + 1)  # noqa: E731
+        return jax.lax.while_loop(lambda c: jnp.sum(c[0].status == RUNNING) > small, body, (s, jnp.int32(0)))
 
-    u0 = tuple(u0[k] for k in range(n))
-    # Stored: the first trial's normal equations would otherwise recompute them per entry.
-    r0, j0 = stored(u0[0], fun_and_jac, u0, args)
-    finite0 = _all_finite(u0, r0, j0)
-    conv0 = _max_abs(r0) <= atol
-    status0 = jnp.where(~finite0, Status.NONFINITE, jnp.where(conv0, Status.CONVERGED, RUNNING))
-    mu0 = 1e-6 * jnp.where(finite0, _jtj_diag_max(j0), 1.0)
-    def propose(s: LMState, a) -> LMState:
-        """Solve the damped normal equations and evaluate the trial point."""
-        h, g = _normal_equations(s.jac, s.r)
-        du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
-        u_trial = tuple(x + d for x, d in zip(s.u, du))
-        r_trial, j_trial = fun_and_jac(u_trial, a)
-        predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))
-        return s._replace(u_trial=u_trial, r_trial=r_trial, jac_trial=j_trial, predicted=predicted)
-
-    def decide(s: LMState, tol) -> LMState:
-        """Accept or reject the trial carried in the state, update the damping and the status.
-
-        Deciding at the start of the next iteration, on values the loop has carried, keeps
-        XLA from fusing the trial's whole computation into each select below (and repeating it).
-        """
-        def verdict(s):
-            active = s.status == RUNNING
-            cost = 0.5 * _sq(s.r)
-            cost_trial = 0.5 * _sq(s.r_trial)
-            finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
-            accept = active & finite & (cost_trial < cost)
-            rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
-            mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-            mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
-            nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
-            steps = s.steps + active.astype(jnp.int32)
-            converged = accept & (_max_abs(s.r_trial) <= tol)
-            # A stationary point: accepted steps keep reducing the cost by a vanishing fraction
-            # while it stays above tolerance, or no step can reduce it at all (damping exhausted).
-            tiny_gain = accept & (cost - cost_trial <= 1e-6 * cost)
-            stall = jnp.where(tiny_gain, s.stall + 1, jnp.where(accept, 0, s.stall))
-            unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
-            status = jnp.where(
-                active,
-                jnp.where(
-                    converged,
-                    Status.CONVERGED,
-                    jnp.where(unpromising, Status.STATIONARY, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING)),
-                ),
-                s.status,
-            ).astype(jnp.int32)
-            return accept, mu, nu, stall.astype(jnp.int32), steps, status
-
-        # Stored: otherwise every select below recomputes the decision from the whole trial.
-        accept, mu, nu, stall, steps, status = stored(s.mu, verdict, s)
-        keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        u = jax.tree_util.tree_map(keep, s.u_trial, s.u)
-        r = jax.tree_util.tree_map(keep, s.r_trial, s.r)
-        jac = jax.tree_util.tree_map(keep, s.jac_trial, s.jac)
-        return s._replace(u=u, r=r, jac=jac, mu=mu, nu=nu, stall=stall, steps=steps, status=status)
-
-    def step(s: LMState, a, tol) -> LMState:
-        return propose(decide(s, tol), a)
-
-    state = propose(LMState(
-        u=u0,
-        r=r0,
-        jac=j0,
-        u_trial=u0,
-        r_trial=r0,
-        jac_trial=j0,
-        predicted=jnp.zeros((batch,), dtype),
-        mu=mu0,
-        nu=jnp.full((batch,), 2.0, dtype),
-        stall=jnp.zeros((batch,), jnp.int32),
-        steps=jnp.zeros((batch,), jnp.int32),
-        status=status0.astype(jnp.int32),
-    ), args)
-
-    def run(s: LMState, a, tol, size: int, compact: bool) -> LMState:
-        """Iterate a batch of ``size`` problems, compacting once when few are left.
-
-        One level of compaction keeps the compile time at twice that of a plain loop.
-        """
-        small = size // compact_ratio if compact and size >= 2 * compact_ratio else 0
-
-        def cond(s):
-            n_active = jnp.sum(s.status == RUNNING)
-            return n_active > small
-
-        s = jax.lax.while_loop(cond, lambda s: step(s, a, tol), s)
-        if small == 0:
-            return s
-
-        def compacted(s):
-            running = s.status == RUNNING
-            (idx,) = jnp.nonzero(running, size=small, fill_value=0)
-            valid = jnp.arange(small) < jnp.sum(running)
-            take = lambda x: x[..., idx]  # noqa: E731
-            sub = jax.tree_util.tree_map(take, s)
-            # Padding slots are copies of problem 0: mark them finished so they do not iterate.
-            sub = sub._replace(status=jnp.where(valid, sub.status, Status.MAX_STEPS).astype(jnp.int32))
-            sub_args = jax.tree_util.tree_map(lambda x, ax: x if ax is None else take(x), a, args_axes)
-            sub = run(sub, sub_args, tol[idx], small, False)
-            target = jnp.where(valid, idx, size)  # out-of-range index: dropped by the scatter
-            return jax.tree_util.tree_map(lambda full, part: full.at[..., target].set(part, mode="drop"), s, sub)
-
-        return jax.lax.cond(jnp.any(s.status == RUNNING), compacted, lambda s: s, s)
-
-    final = run(state, args, atol, batch, True)
-    return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status, final.jac)
+    small = batch // compact_ratio if batch >= 2 * compact_ratio else 0
+    final, trips = loop(_initial_state(fun, u0, args), args, atol, small)
+    small_trips = jnp.int32(0)
+    if small:
+        finish = lambda sub, sub_args, idx: loop(sub, sub_args, atol[idx], 0)  # noqa: E731
+        final, small_trips = jax.lax.cond(jnp.any(final.status == RUNNING),
+                                          lambda s: _compact(s, args, args_axes, small, finish), lambda s: (s, small_trips), final)
+    return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status, final.jac, jnp.stack([trips, small_trips]))

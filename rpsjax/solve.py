@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
+from . import vec
 from .geometry import FIELDS, Geometry
 from .fusion import cos_sin, stored
 from .lm import Status, least_squares
@@ -51,41 +52,11 @@ class Solution(NamedTuple):
     cond: jax.Array
 
 
-# ---------------------------------------------------------------------------- packing
-# IDS unknowns u = (x, y, phi, q1, q2, q3, lam1, lam2, lam3), known k = (z, psi, theta).
-# FDS unknowns u = (x, y, z, psi, theta, phi, lam1, lam2, lam3), known k = (q1, q2, q3).
-
-
-def _ids_unpack(u, k):
-    pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
-    return pose, u[..., 3:6], u[..., 6:9]
-
-
-def _ids_pack(pose, q, lam):
-    return jnp.concatenate([pose[..., 0:2], pose[..., 5:6], q, lam], -1)
-
-
-def _fds_unpack(u, k):
-    return u[..., 0:6], k, u[..., 6:9]
-
-
-def _fds_pack(pose, q, lam):
-    return jnp.concatenate([pose, lam], -1)
-
-
-_PROBLEMS = {"ids": (_ids_unpack, _ids_pack), "fds": (_fds_unpack, _fds_pack)}
-
-
-def pack_unknowns(kind, pose, q, lam):
-    """The full unknowns ``u (..., 9)`` of problem ``kind`` from a solution's pose, q and lam."""
-    return _PROBLEMS[kind][1](pose, q, lam)
-
-
-def _residual(kind, u, k, geometry):
-    pose, q, lam = _PROBLEMS[kind][0](u, k)
-    return kin.loop_residual(pose, q, lam, geometry)
-
-
+# ---------------------------------------------------------------------------- the two problems
+# Each problem is one object: its unknowns and their packing, the reduced system the LM solves,
+# the closed-form recovery of the rest, the start point and the problem-specific parts of the
+# linearisation (:func:`linearised`). The solver, the tangents and the tolerance code take it.
+#
 # The LM runs on a reduced system of 3 equations in 3 unknowns; the rest follows in closed form.
 # IDS: given the pose, each leg's joint variables follow from v_i = M_i^T (A_i - b_i) (see
 #   kinematics.leg_local): q_i + dq_i = |v_i|, lam_i = atan2(v_iy, v_ix); what is left per
@@ -97,45 +68,177 @@ def _residual(kind, u, k, geometry):
 #   when they form the platform's triangle, |A_i - A_j| = |a'_i - a'_j|: 3 equations in lam.
 #   The pose is then the rigid fit of the platform triangle (kinematics.pose_from_points).
 # The 9-equation loop residual is evaluated at the recovered (pose, q, lam) and reported.
-# These functions work per component on batch-last arrays: v (3, B), k (3, B), branches from
+# The per-component methods work on batch-last arrays: v (3, B), k (3, B), branches from
 # kinematics.branches(geometry, axis=0).
 _PAIRS = ((0, 1), (1, 2), (2, 0))
 
 
-def _ids_pose(v, k):
-    return (v[0], v[1], k[0], k[1], k[2], v[2])
+class Elimination(NamedTuple):
+    """Per-branch quantities of the linearised loop equations (lists of 3, components ``(B,)``):
+    the unit leg direction ``m``, ``n`` orthogonal to it in the leg's plane of motion, ``g``
+    orthogonal to both, ``r = T a'_i``, ``r_rate`` its derivatives by ``(psi, theta, phi)``,
+    ``tl = (q + dq) cos gamma`` and the cosines and sines of ``psi, theta``."""
+
+    m: list
+    n: list
+    g: list
+    r: list
+    r_rate: list
+    tl: list
+    angles: tuple
 
 
-def _norm(w):
-    return jnp.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+class Problem:
+    """A displacement problem: 9 unknowns ``u``, 3 known variables ``k``, 3 reduced unknowns ``v``.
 
-
-def _ids_legs(pose, brs):
-    t = kin.rotation_entries(pose[3], pose[4], pose[5])
-    return [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
-
-
-def _residual_args(kind, k, brs):
-    """What the reduced residual reads: only what it needs, so that each LM step reads little.
-
-    IDS: ``z``, the cosines and sines of ``psi, theta``, and per branch ``(b, a, axis, sin gamma)``.
-    FDS: the known leg variables and the Branch factors.
+    Instances are immutable singletons (:data:`IDS`, :data:`FDS`), usable as static arguments of
+    jitted functions; :func:`problem` looks one up by name.
     """
-    if kind == "fds":
-        return k, brs
-    task = (k[0], *cos_sin(k[1]), *cos_sin(k[2]))
-    return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in brs)
+
+    name: str  #: "ids" or "fds"
+    known: str  #: the argument's name in messages
+    regular_known: tuple  #: a known value the nominal manipulator reaches (for sanitising)
+
+    def __repr__(self):
+        return self.name.upper()
+
+    def unpack(self, u, k):
+        """``(pose, q, lam)`` from the unknowns ``u (..., 9)`` and known ``k (..., 3)``."""
+        raise NotImplementedError
+
+    def pack(self, pose, q, lam):
+        """The unknowns ``u (..., 9)`` from a solution's pose, q and lam."""
+        raise NotImplementedError
+
+    def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+        """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
+        return _solve_public(self, x, geometry, start, max_steps)
+
+    def residual(self, u, k, geometry):
+        """The 9 loop equations (m) at the unknowns ``u (..., 9)``."""
+        return kin.loop_residual(*self.unpack(u, k), geometry)
+
+    def atol_scale(self, known):
+        """The known variables' part of the size that sets the tolerance (m), ``(B,)``."""
+        raise NotImplementedError
+
+    def residual_args(self, k, brs):
+        """What the reduced residual reads: only what it needs, so that each LM step reads little."""
+        raise NotImplementedError
+
+    def reduced_residual(self, v, args):
+        """The 3 reduced equations (m) at ``v`` (3 arrays ``(B,)``)."""
+        raise NotImplementedError
+
+    def recover(self, v, k, brs):
+        """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
+        raise NotImplementedError
+
+    def start(self, k, gl, brs, start):
+        """The LM's reduced unknowns at the start, ``(3, B)``: the default estimate or ``start``
+        (None, a pose (B, 6) or, for the FDS, the revolute angles themselves (B, 3)); ``gl`` the
+        geometry batch-last."""
+        return self.default_start(k, gl, brs) if start is None else self.start_from(start.T, brs)
+
+    def default_start(self, k, gl, brs):
+        """The reduced unknowns ``(3, B)`` the solve starts from when no start is given."""
+        raise NotImplementedError
+
+    def start_from(self, s, brs):
+        """The reduced unknowns ``(3, B)`` from a given start ``s`` (a pose ``(6, B)``, or for the
+        FDS the angles ``(3, B)``)."""
+        raise NotImplementedError
+
+    def eliminated_matrix(self, e: Elimination):
+        """The 3x3 matrix (nested lists of ``(B,)``) left by eliminating the linearised loop equations."""
+        raise NotImplementedError
+
+    def known_tangent(self, i, dk, e: Elimination):
+        """What a tangent ``dk`` of the known variables adds to branch ``i``: to its leg length
+        and to its platform point (a 3-tuple)."""
+        raise NotImplementedError
+
+    def unknowns_tangent(self, explicit, e: Elimination, solve3, store):
+        """The unknowns' tangents ``du`` (9 arrays) and the leg sides' unknown parts (3 vectors)
+        from the explicit parts of the loop equations' tangents (3 vectors)."""
+        raise NotImplementedError
 
 
-def _reduced_residual(kind, v, args):
-    if kind == "ids":
+class _IDS(Problem):
+    """IDS: unknowns ``(x, y, phi, q1, q2, q3, lam1, lam2, lam3)``, known ``(z, psi, theta)``."""
+
+    name, known, regular_known = "ids", "task", (2.0, 0.0, 0.0)
+
+    def unpack(self, u, k):
+        pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
+        return pose, u[..., 3:6], u[..., 6:9]
+
+    def pack(self, pose, q, lam):
+        return jnp.concatenate([pose[..., 0:2], pose[..., 5:6], q, lam], -1)
+
+    def atol_scale(self, known):
+        return jnp.abs(known[0])
+
+    def residual_args(self, k, brs):
+        # z, the cosines and sines of psi, theta, and per branch (b, a, axis, sin gamma)
+        task = (k[0], *cos_sin(k[1]), *cos_sin(k[2]))
+        return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in brs)
+
+    def reduced_residual(self, v, args):
         (z, cps, sps, cth, sth), legs = args
         t = kin.rotation_from(cps, sps, cth, sth, *cos_sin(v[2]))
         out = []
         for b, a, axis, sin_gamma in legs:
             w = tuple(p + t[r][0] * a[0] + t[r][1] * a[1] for r, p in enumerate((v[0] - b[0], v[1] - b[1], z)))
-            out.append(kin.dot(axis, w) + _norm(w) * sin_gamma)
-    else:
+            out.append(vec.dot(axis, w) + vec.norm(w) * sin_gamma)
+        return tuple(jnp.broadcast_arrays(*out))
+
+    def recover(self, v, k, brs):
+        pose = (v[0], v[1], k[0], k[1], k[2], v[2])
+        t = kin.rotation_entries(pose[3], pose[4], pose[5])
+        legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
+        lam = [jnp.arctan2(w[1], w[0]) for w in legs]
+        q = [vec.norm(w) - br.dq for w, br in zip(legs, brs)]
+        return list(pose), q, lam
+
+    def default_start(self, k, gl, brs):  # the ideal closed form
+        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
+        return jnp.stack(jnp.broadcast_arrays(x, y, jnp.arctan2(sph, cph)))
+
+    def start_from(self, s, brs):  # only (x, y, phi): the task gives z, psi, theta
+        return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
+
+    def eliminated_matrix(self, e):  # the dot with g_i removes dq_i and dlam_i
+        return [[e.g[i][0], e.g[i][1], vec.dot(e.g[i], e.r_rate[i][2])] for i in range(3)]
+
+    def known_tangent(self, i, dk, e):
+        return 0.0, vec.add((0.0, 0.0, dk[0]), vec.add(vec.scale(dk[1], e.r_rate[i][0]), vec.scale(dk[2], e.r_rate[i][1])))
+
+    def unknowns_tangent(self, explicit, e, solve3, store):
+        dx, dy, dphi = store(lambda x: solve3([vec.dot(e.g[i], x[i]) for i in range(3)]), explicit)
+        z = [vec.sub(vec.add(vec.scale(dphi, e.r_rate[i][2]), (dx, dy, 0.0)), explicit[i]) for i in range(3)]  # m dq + t dlam
+        du = (dx, dy, dphi, *(vec.dot(e.m[i], z[i]) for i in range(3)), *(vec.dot(e.n[i], z[i]) / e.tl[i] for i in range(3)))
+        return du, z
+
+
+class _FDS(Problem):
+    """FDS: unknowns ``(x, y, z, psi, theta, phi, lam1, lam2, lam3)``, known ``(q1, q2, q3)``."""
+
+    name, known, regular_known = "fds", "q", (2.0, 2.0, 2.0)
+
+    def unpack(self, u, k):
+        return u[..., 0:6], k, u[..., 6:9]
+
+    def pack(self, pose, q, lam):
+        return jnp.concatenate([pose, lam], -1)
+
+    def atol_scale(self, known):
+        return functools.reduce(jnp.maximum, [jnp.abs(known[i]) for i in range(3)])
+
+    def residual_args(self, k, brs):  # the known leg variables and the Branch factors
+        return k, brs
+
+    def reduced_residual(self, v, args):
         k, brs = args
         pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
         out = []
@@ -143,19 +246,68 @@ def _reduced_residual(kind, v, args):
             d2 = sum((pts[i][r] - pts[j][r]) ** 2 for r in range(3))
             s2 = (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
             out.append((d2 - s2) / (2.0 * jnp.sqrt(s2)))  # ~ |A_i - A_j| - |a'_i - a'_j|, metres
-    return tuple(jnp.broadcast_arrays(*out))
+        return tuple(jnp.broadcast_arrays(*out))
 
-
-def _recover(kind, v, k, brs):
-    """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
-    if kind == "fds":
+    def recover(self, v, k, brs):
         pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
         return list(kin.pose_from_points(pts, brs)), list(k), list(v)
-    pose = _ids_pose(v, k)
-    legs = _ids_legs(pose, brs)
-    lam = [jnp.arctan2(w[1], w[0]) for w in legs]
-    q = [_norm(w) - br.dq for w, br in zip(legs, brs)]
-    return list(pose), q, lam
+
+    def default_start(self, k, gl, brs):
+        return self._closing_angles(*_fds_start(k, gl.r_b, gl.r_p, brs), brs)
+
+    def start_from(self, s, brs):
+        if s.shape[0] == 3:  # the revolute angles themselves
+            return s
+        return self._closing_angles((s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)], brs)
+
+    @staticmethod
+    def _closing_angles(p, cs, brs):
+        """``lam`` closing each leg at the pose ``p, cs`` (the angle of ``v_i``, see kinematics.leg_local)."""
+        t = kin.rotation_from(*cs)
+        legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
+        return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
+
+    def eliminated_matrix(self, e):  # dots of branch differences with r_i - r_j remove dp and omega
+        a = [[jnp.zeros_like(e.tl[0])] * 3 for _ in range(3)]
+        for row, (i, j) in enumerate(_PAIRS):
+            d = vec.sub(e.r[i], e.r[j])
+            a[row][i], a[row][j] = e.tl[i] * vec.dot(d, e.n[i]), -e.tl[j] * vec.dot(d, e.n[j])
+        return a
+
+    def known_tangent(self, i, dk, e):
+        return dk[i], (0.0, 0.0, 0.0)
+
+    def unknowns_tangent(self, explicit, e, solve3, store):
+        r = e.r
+        dlam = store(lambda x: solve3([-vec.dot(vec.sub(r[i], r[j]), vec.sub(x[i], x[j])) for i, j in _PAIRS]), explicit)
+        z = [vec.scale(e.tl[i] * dlam[i], e.n[i]) for i in range(3)]  # leg side, unknown part
+        y = [vec.add(z[i], explicit[i]) for i in range(3)]  # = dp + omega x r_i
+        # omega and dp from the rigid motion of the three joints, the angle rates from omega
+        ra, rb = vec.sub(r[1], r[0]), vec.sub(r[2], r[0])
+        ya, yb = vec.sub(y[1], y[0]), vec.sub(y[2], y[0])
+        nn = vec.cross(ra, rb)
+        nsq = vec.dot(nn, nn)
+        c_a, c_b = vec.dot(yb, nn) / nsq, -vec.dot(ya, nn) / nsq
+        c_n = vec.dot(ya, vec.cross(nn, ra)) / (nsq * vec.dot(ra, ra))
+        omega = store(lambda *c: vec.add(vec.scale(c[0], ra), vec.add(vec.scale(c[1], rb), vec.scale(c[2], nn))), c_a, c_b, c_n)
+        dp = vec.sub(y[0], vec.cross(omega, r[0]))
+        cps, sps, cth, sth = e.angles
+        dphi = (sth * omega[0] + cth * omega[2]) / cps
+        return (*dp, cth * omega[0] - sth * omega[2], omega[1] + sps * dphi, dphi, *dlam), z
+
+
+#: The extended inverse displacement problem and the forward one.
+IDS, FDS = _IDS(), _FDS()
+PROBLEMS = {"ids": IDS, "fds": FDS}
+
+
+def problem(kind) -> Problem:
+    """The :class:`Problem` named ``kind`` ("ids" or "fds"); a Problem passes through."""
+    if isinstance(kind, Problem):
+        return kind
+    if kind not in PROBLEMS:
+        raise ValueError(f"kind must be 'fds' or 'ids', got {kind!r}")
+    return PROBLEMS[kind]
 
 
 # ---------------------------------------------------------------------------- start points
@@ -183,7 +335,7 @@ def _fds_start(q, r_b, r_p, brs):
         length = q[i] + br.dq
         h = jnp.sqrt(jnp.maximum(length * length - (r_b[i] - r_p[i]) ** 2, 0.0))
         pts.append((br.a[0], br.a[1], h))
-    nx, ny, nz = kin.cross(kin.sub(pts[1], pts[0]), kin.sub(pts[2], pts[0]))
+    nx, ny, nz = vec.cross(vec.sub(pts[1], pts[0]), vec.sub(pts[2], pts[0]))
     nz_sign = jnp.where(nz < 0, -1.0, 1.0)
     rho = jnp.sqrt(nx * nx + nz * nz)
     size = jnp.sqrt(rho * rho + ny * ny)
@@ -198,31 +350,6 @@ def _fds_start(q, r_b, r_p, brs):
     return (x, y, z), (cps, sps, cth, sth, cph, sph)
 
 
-def _start_unknowns(kind, k, gl, brs, start):
-    """The LM's reduced unknowns at the start, ``(3, B)``: the default estimates or ``start``.
-
-    ``k``: (3, B) known variables; ``gl``: the geometry batch-last; ``start``: None, a pose
-    (B, 6) or, for the FDS, the revolute angles themselves (B, 3).
-    FDS: ``lam`` closing each leg at the start pose (the angle of ``v_i``, see kinematics.leg_local);
-    IDS: ``(x, y, phi)``.
-    """
-    if start is not None:
-        s = start.T
-        if kind == "fds" and s.shape[0] == 3:
-            return s
-        if kind == "ids":  # only (x, y, phi): the task gives z, psi, theta
-            return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
-        p, cs = (s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)]
-    elif kind == "ids":
-        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
-        return jnp.stack(jnp.broadcast_arrays(x, y, jnp.arctan2(sph, cph)))
-    else:
-        p, cs = _fds_start(k, gl.r_b, gl.r_p, brs)
-    t = kin.rotation_from(*cs)
-    legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
-    return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
-
-
 def fds_start_angles(q, geometry: Geometry):
     """The revolute angles the FDS starts from by default: flat ``q (B, 3)`` -> ``lam (B, 3)``.
 
@@ -230,13 +357,13 @@ def fds_start_angles(q, geometry: Geometry):
     """
     gl, k = _batch_last(geometry), q.T
     brs = kin.branches(gl, axis=0)
-    return _start_unknowns("fds", k, gl, brs, None).T
+    return FDS.default_start(k, gl, brs).T
 
 
 # ---------------------------------------------------------------------------- the solve
 
 
-def default_atol(known, geometry, kind, dtype):
+def default_atol(known, geometry, problem: Problem, dtype):
     """Residual tolerance (m) per problem: 16 ulps of the manipulator's size.
 
     ``known`` (3, B) and ``geometry`` batch-last (leaves (3, B) or (3,)).
@@ -244,7 +371,7 @@ def default_atol(known, geometry, kind, dtype):
     eps = jnp.finfo(dtype).eps
     big = lambda a: functools.reduce(jnp.maximum, [jnp.abs(a[i]) for i in range(3)])  # noqa: E731
     scale = jnp.maximum(big(geometry.r_b), big(geometry.r_p))
-    scale = jnp.maximum(scale, big(known) if kind == "fds" else jnp.abs(known[0]))
+    scale = jnp.maximum(scale, problem.atol_scale(known))
     return 16 * eps * jnp.maximum(scale, 1.0)
 
 
@@ -268,28 +395,47 @@ def _cond1(a):
     return jnp.where((det != 0) & jnp.isfinite(c), c, jnp.inf)
 
 
+class System(NamedTuple):
+    """The reduced system of a flat batch, as :func:`rpsjax.lm.least_squares` takes it."""
+
+    fun: object  # (v, args) -> 3 residuals (B,)
+    v0: jax.Array  # (3, B) start
+    args: tuple
+    axes: tuple
+    atol: jax.Array  # (B,) m
+    known: jax.Array  # (3, B)
+    branches: tuple
+
+
+def reduced_system(problem: Problem, known, geometry, start=None) -> System:
+    """The reduced system of ``problem`` for a flat batch: ``known (B, 3)``, geometry leaves
+    ``(B, 3)`` or ``(3,)``, start as for :func:`solve_batch`."""
+    # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
+    gl, k = stored(known, lambda g, x: (_batch_last(g), x.T), geometry, known)
+    brs = kin.branches(gl, axis=0)
+    args = problem.residual_args(k, brs)
+    axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
+    atol = default_atol(k, gl, problem, known.dtype)
+    return System(problem.reduced_residual, problem.start(k, gl, brs, start), args, axes, atol, k, brs)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
-def _solve_flat(kind, known, geometry, start, max_steps):
+def _solve_flat(problem: Problem, known, geometry, start, max_steps):
     """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), start None or (B, 6).
 
     Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,) and the
     condition number of the reduced Jacobian (B,).
     """
     dtype = known.dtype
-    # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
-    gl, k = stored(known, lambda g, x: (_batch_last(g), x.T), geometry, known)
-    brs = kin.branches(gl, axis=0)
-    args = _residual_args(kind, k, brs)
-    axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
-    atol = default_atol(k, gl, kind, dtype)
-    fun = functools.partial(_reduced_residual, kind)
-    res = least_squares(fun, _start_unknowns(kind, k, gl, brs, start), args, axes, atol=atol, max_steps=max_steps)
+    sy = reduced_system(problem, known, geometry, start)
+    k, brs = sy.known, sy.branches
+    res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps)
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number
-        pose, q, lam = _recover(kind, v, k, brs)
+        pose, q, lam = problem.recover(v, k, brs)
         eqs = kin.loop_equations(pose, q, lam, brs)
         resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
-        u = _PROBLEMS[kind][1](*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
+        u = problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
         return u, resid, jnp.broadcast_to(_cond1([list(row) for row in jac]), resid.shape)
 
     # Stored: each status test below would otherwise recompute the residual or the condition.
@@ -297,7 +443,7 @@ def _solve_flat(kind, known, geometry, start, max_steps):
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
     # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).
-    status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, res.status)
+    status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * sy.atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
     degenerate = jnp.broadcast_to(_degenerate(brs, dtype), resid.shape)
     status = jnp.where(degenerate, Status.DEGENERATE, status)
@@ -307,12 +453,12 @@ def _solve_flat(kind, known, geometry, start, max_steps):
 
 
 @_solve_flat.defjvp
-def _solve_flat_jvp(kind, max_steps, primals, tangents):
+def _solve_flat_jvp(problem, max_steps, primals, tangents):
     known, geometry, start = primals
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
-    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
+    u, status, steps, resid, cond = _solve_flat(problem, known, geometry, start, max_steps)
     lead = lambda t: t[None]  # noqa: E731  (one direction)
-    du = tangent_solve(kind, u, status == Status.CONVERGED, known, geometry, lead(dknown),
+    du = tangent_solve(problem, u, status == Status.CONVERGED, known, geometry, lead(dknown),
                        jax.tree_util.tree_map(lead, dgeometry))[0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
     return (u, status, steps, resid, cond), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(cond))
@@ -332,7 +478,7 @@ def _inverse3(a):
     return [[c[j][i] / det for j in range(3)] for i in range(3)], det
 
 
-def _sanitized(kind, converged, gl, u, known):
+def _sanitized(problem: Problem, converged, gl, u, known):
     """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate)."""
     keep = converged & jnp.all(jnp.isfinite(u), -1) & jnp.all(jnp.isfinite(known), -1)
     for f in FIELDS:
@@ -346,7 +492,7 @@ def _sanitized(kind, converged, gl, u, known):
         # A leaf shared by the batch is replaced only when no problem can use it.
         use = (jnp.all(jnp.isfinite(a)) & jnp.any(keep)) if a.shape[-1] == 1 else keep
         fields[f] = jnp.where(use, a, n)
-    safe_known = jnp.array([2.0, 2.0, 2.0] if kind == "fds" else [2.0, 0.0, 0.0], u.dtype)
+    safe_known = jnp.array(problem.regular_known, u.dtype)
     return Geometry(**fields), jnp.where(keep[:, None], u, 0.0), jnp.where(keep[:, None], known, safe_known)
 
 
@@ -355,7 +501,7 @@ def _direction_last(a):
     return jnp.swapaxes(a, -1, -2) if a.ndim == 3 else a[..., None]
 
 
-def linearised(kind, u, converged, known, geometry, dknown, dgeometry):
+def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometry):
     """Tangents of the solution and of the joints for ``D`` directions: two tuples of 9 ``(D, B)``.
 
     Differentiates the 9 loop equations ``L_i(q_i, lam_i) = p + T a'_i`` (leg side = platform
@@ -372,8 +518,8 @@ def linearised(kind, u, converged, known, geometry, dknown, dgeometry):
     The 3x3 matrices are the rows of the LM's reduced Jacobian, each scaled by a constant.
     Returns zero tangents for unconverged problems and for a singular 3x3 matrix.
     """
-    gl, u, known = _sanitized(kind, converged, _batch_last(geometry, columns=True), u, known)
-    pose, q, lam = (tuple(x.T) for x in _PROBLEMS[kind][0](u, known))
+    gl, u, known = _sanitized(problem, converged, _batch_last(geometry, columns=True), u, known)
+    pose, q, lam = (tuple(x.T) for x in problem.unpack(u, known))
     dks, dgs = _direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry)
     store = functools.partial(stored, u)  # (u is not batched over the directions)
 
@@ -394,78 +540,49 @@ def linearised(kind, u, converged, known, geometry, dknown, dgeometry):
     def stage2(brs, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
         m, n, g, r, r_rate, tl = [], [], [], [], [], []
         for i, br in enumerate(brs):
-            m.append(kin.mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
-            n.append(kin.mv(br.frame, (-sl[i], cl[i], 0.0)))
-            g.append(kin.mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
+            m.append(vec.mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
+            n.append(vec.mv(br.frame, (-sl[i], cl[i], 0.0)))
+            g.append(vec.mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
             a = (br.a[0], br.a[1], 0.0)
-            r.append(kin.mv(t, a))
-            r_rate.append([kin.mv(tr, a) for tr in t_rate])
+            r.append(vec.mv(t, a))
+            r_rate.append([vec.mv(tr, a) for tr in t_rate])
             tl.append((q[i] + br.dq) * br.cos_gamma)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (m, n, g, r, r_rate, tl))
 
-    m, n, g, r, r_rate, tl = store(stage2, brs, t, t_rate, cl, sl, q)
-
-    def matrix(m, n, g, r, r_rate, tl):  # the 3x3 matrix of the eliminated system
-        if kind == "ids":
-            return [[g[i][0], g[i][1], kin.dot(g[i], r_rate[i][2])] for i in range(3)]
-        a = [[jnp.zeros_like(tl[0])] * 3 for _ in range(3)]
-        for row, (i, j) in enumerate(_PAIRS):
-            d = kin.sub(r[i], r[j])
-            a[row][i], a[row][j] = tl[i] * kin.dot(d, n[i]), -tl[j] * kin.dot(d, n[j])
-        return a
+    e = Elimination(*store(stage2, brs, t, t_rate, cl, sl, q), angles)
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
         _, det = _inverse3(a)
         ok = converged & (det != 0) & jnp.isfinite(det)
         return _inverse3([[jnp.where(ok, a[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0], ok
 
-    inv, ok = store(inverse, store(matrix, m, n, g, r, r_rate, tl), converged)
+    inv, ok = store(inverse, store(lambda e: problem.eliminated_matrix(e), e), converged)
     solve3 = lambda b: tuple(inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] for i in range(3))  # noqa: E731
-    scale = lambda s, v: tuple(s * x for x in v)  # noqa: E731
 
     def explicit(dk, dbr):  # the explicit parts of one direction: of the leg side, of the loop equations
-        dl, e = [], []
+        dl, ex = [], []
         for i, (br, db) in enumerate(zip(brs, dbr)):
-            length, dlength = q[i] + br.dq, db.dq + (dk[i] if kind == "fds" else 0.0)
+            dlength_known, dplat_known = problem.known_tangent(i, dk, e)
+            length, dlength = q[i] + br.dq, db.dq + dlength_known
             c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
             dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
-            dd = kin.add(kin.mv(db.frame, c), kin.mv(br.frame, dc))
-            dl.append(kin.add((db.b[0], db.b[1], 0.0), kin.add(scale(dlength, m[i]), scale(length, dd))))
-            dplat = kin.mv(t, (db.a[0], db.a[1], 0.0))
-            if kind == "ids":
-                dplat = kin.add(dplat, kin.add((0.0, 0.0, dk[0]), kin.add(scale(dk[1], r_rate[i][0]), scale(dk[2], r_rate[i][1]))))
-            e.append(kin.sub(dl[i], dplat))
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, e))
+            dd = vec.add(vec.mv(db.frame, c), vec.mv(br.frame, dc))
+            dl.append(vec.add((db.b[0], db.b[1], 0.0), vec.add(vec.scale(dlength, e.m[i]), vec.scale(length, dd))))
+            dplat = vec.add(vec.mv(t, (db.a[0], db.a[1], 0.0)), dplat_known)
+            ex.append(vec.sub(dl[i], dplat))
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, ex))
 
     def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
-        dl, e = explicit(dk, dbr)
-        if kind == "fds":
-            dlam = store(lambda e: solve3([-kin.dot(kin.sub(r[i], r[j]), kin.sub(e[i], e[j])) for i, j in _PAIRS]), e)
-            z = [scale(tl[i] * dlam[i], n[i]) for i in range(3)]  # leg side, unknown part
-            y = [kin.add(z[i], e[i]) for i in range(3)]  # = dp + omega x r_i
-            ra, rb = kin.sub(r[1], r[0]), kin.sub(r[2], r[0])
-            ya, yb = kin.sub(y[1], y[0]), kin.sub(y[2], y[0])
-            nn = kin.cross(ra, rb)
-            nsq = kin.dot(nn, nn)
-            c_a, c_b = kin.dot(yb, nn) / nsq, -kin.dot(ya, nn) / nsq
-            c_n = kin.dot(ya, kin.cross(nn, ra)) / (nsq * kin.dot(ra, ra))
-            omega = store(lambda *c: kin.add(scale(c[0], ra), kin.add(scale(c[1], rb), scale(c[2], nn))), c_a, c_b, c_n)
-            dp = kin.sub(y[0], kin.cross(omega, r[0]))
-            cps, sps, cth, sth = angles
-            dphi = (sth * omega[0] + cth * omega[2]) / cps
-            du = (*dp, cth * omega[0] - sth * omega[2], omega[1] + sps * dphi, dphi, *dlam)
-        else:
-            dx, dy, dphi = store(lambda e: solve3([kin.dot(g[i], e[i]) for i in range(3)]), e)
-            z = [kin.sub(kin.add(scale(dphi, r_rate[i][2]), (dx, dy, 0.0)), e[i]) for i in range(3)]  # m dq + t dlam
-            du = (dx, dy, dphi, *(kin.dot(m[i], z[i]) for i in range(3)), *(kin.dot(n[i], z[i]) / tl[i] for i in range(3)))
-        da = [x for i in range(3) for x in kin.add(z[i], dl[i])]
+        dl, ex = explicit(dk, dbr)
+        du, z = problem.unknowns_tangent(ex, e, solve3, store)
+        da = [x for i in range(3) for x in vec.add(z[i], dl[i])]
         out = lambda xs: tuple(jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1])  # noqa: E731
         return out(du), out(da)
 
     return jax.vmap(one)(dks, dbrs)
 
 
-def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
+def tangent_solve(problem: Problem, u, converged, known, geometry, dknown, dgeometry):
     """Solution tangents ``du = -(dF/du)^-1 dF/dp dp`` for ``D`` directions at once.
 
     The implicit derivative of the solves (their JVP uses it with one direction), from the 9
@@ -481,7 +598,7 @@ def tangent_solve(kind, u, converged, known, geometry, dknown, dgeometry):
     Their values are first replaced by a regular problem (the nominal manipulator), so that no
     NaN or inf enters the linear map, whose transpose (reverse mode) would otherwise spread it.
     """
-    return jnp.stack(linearised(kind, u, converged, known, geometry, dknown, dgeometry)[0], -1)
+    return jnp.stack(linearised(problem, u, converged, known, geometry, dknown, dgeometry)[0], -1)
 
 
 # ---------------------------------------------------------------------------- public API
@@ -569,13 +686,13 @@ def prepare(name, x, geometry, start, start_name="start"):
     return flat_x, flat_g, flat_start, batch_shape, dtype
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
-def solve_batch(kind, known, geometry, start, max_steps):
+@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
+def solve_batch(problem: Problem, known, geometry, start, max_steps):
     """The jitted flat batch solve: ``known (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``, start
     None, a pose ``(B, 6)`` or (FDS only) start angles ``lam (B, 3)``. Returns pose, q, lam, status,
     residual, iterations, cond (batch-first)."""
-    u, status, steps, resid, cond = _solve_flat(kind, known, geometry, start, max_steps)
-    pose, q, lam = _PROBLEMS[kind][0](u, known)
+    u, status, steps, resid, cond = _solve_flat(problem, known, geometry, start, max_steps)
+    pose, q, lam = problem.unpack(u, known)
     return pose, q, lam, status, resid, steps, cond
 
 
@@ -614,35 +731,35 @@ def bucketed(fn, n: int, *args):
     Leaves of ``args`` with two or more dimensions have the batch as their leading axis (a
     geometry's shared ``(3,)`` leaves and None pass unchanged); the :func:`chunks` are solved in
     turn, the last padded with copies of its first problem, whose results are dropped.
-    Every leaf ``fn`` returns has the batch as its leading axis; the results are concatenated,
-    as NumPy arrays for concrete inputs (reshaping them then compiles nothing).
+    Every leaf ``fn`` returns has the batch as its leading axis; the results are concatenated
+    as NumPy arrays (reshaping them then compiles nothing). Traced inputs are not cut.
     """
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
-    # Concrete inputs are cut and padded in NumPy: a jnp slice of each new size would compile.
-    xp = jnp if traced else np
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+        return fn(*args)  # inside a trace the caller's program is compiled for its shape anyway
+    # Cut and padded in NumPy: a jnp slice of each new size would compile.
     outs = []
     for lo, m, size in chunks(n):
 
         def piece(x, lo=lo, m=m, size=size):
             if x is None or jnp.ndim(x) < 2:
                 return x
-            x = xp.asarray(x)[lo:lo + m]
-            return x if size == m else xp.concatenate([x, xp.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
+            x = np.asarray(x)[lo:lo + m]
+            return x if size == m else np.concatenate([x, np.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
 
         out = fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
-        outs.append(jax.tree_util.tree_map(lambda y, m=m: xp.asarray(y)[:m], out))
-    return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(lambda *ys: xp.concatenate(ys), *outs)
+        outs.append(jax.tree_util.tree_map(lambda y, m=m: np.asarray(y)[:m], out))
+    return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
 
 
-def _solve_public(kind, name, x, geometry, start, max_steps):
-    flat_x, flat_g, flat_start, batch_shape, dtype = prepare(name, x, geometry, start)
+def _solve_public(problem: Problem, x, geometry, start, max_steps):
+    flat_x, flat_g, flat_start, batch_shape, dtype = prepare(problem.known, x, geometry, start)
     _check_x64(dtype)
     if flat_x.shape[0] == 0:
         z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
         i = jnp.zeros(batch_shape, jnp.int32)
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
     pose, q, lam, status, resid, steps, cond = bucketed(
-        lambda x, g, st: solve_batch(kind, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
+        lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
     shape = lambda a, n: device_array(a.reshape(batch_shape + ((n,) if n else ())))  # noqa: E731
     return Solution(
         pose=shape(pose, 6),
@@ -668,7 +785,7 @@ def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_ST
 
     Returns a Solution of batch shape ``broadcast(task.shape[:-1], geometry.batch_shape)``.
     """
-    return _solve_public("ids", "task", task, geometry, start, max_steps)
+    return _solve_public(IDS, task, geometry, start, max_steps)
 
 
 def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
@@ -684,7 +801,7 @@ def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS
 
     Returns a Solution of batch shape ``broadcast(q.shape[:-1], geometry.batch_shape)``.
     """
-    return _solve_public("fds", "q", q, geometry, start, max_steps)
+    return _solve_public(FDS, q, geometry, start, max_steps)
 
 
 def ids_ideal(task, geometry: Geometry) -> Solution:

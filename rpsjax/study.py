@@ -7,7 +7,6 @@ forward-mode tangent (implicit differentiation) that gives the slope of each cur
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import jax
@@ -15,15 +14,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
-from .geometry import FIELDS, LENGTH_FIELDS, Geometry, paper_case2
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, Geometry, paper_case2
 from .solve import fds, ids, ids_ideal
 
 #: The swept parameters in the paper's order. A sweep varies the *error* of the field (for the
 #: absolute fields ``alpha, beta, r_p, r_b``: the offset from the nominal value), named as the
 #: tolerance parameters are (``alpha_3``).
 SWEPT = ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b")
-ANGLE_RANGE = math.radians(2.5)  # +-2.5 deg
-LENGTH_RANGE = 1.3e-3  # +-1.3 mm
 CASE1_Q = (1.956, 1.956, 1.956)
 CASE2_Q = (1.778, 2.159, 1.956)
 #: Branch 1's errors that the paper's Case 2 does not sweep (N/A in its error table).
@@ -69,7 +66,7 @@ def sweeps(case: int) -> list[Sweep]:
 
 def sweep_values(sweep: Sweep, points: int) -> np.ndarray:
     """Swept error values (rad or m), symmetric about zero."""
-    span = LENGTH_RANGE if sweep.is_length else ANGLE_RANGE
+    span = ERROR_LENGTH if sweep.is_length else ERROR_ANGLE
     return np.linspace(-span, span, points)
 
 
@@ -77,8 +74,10 @@ def _case_geometry(case: int) -> Geometry:
     return Geometry.nominal() if case == 1 else paper_case2()
 
 
-def _rows(all_sweeps, points):
-    """Problem rows: each sweep's points, then each sweep's current (nominal) value."""
+def sweep_rows(all_sweeps, points):
+    """Problem rows: each sweep's points, then each sweep's current value: ``q (M, 3)``, the case
+    geometries' fields ``(M, 3)``, the swept entry's mask ``(M, 8, 3)`` and its value ``s (M,)`` (m or rad
+    from nominal)."""
     nominal = Geometry.nominal()
     q, base, mask, s = [], {f: [] for f in FIELDS}, [], []
     for with_points in (True, False):
@@ -98,7 +97,7 @@ def _rows(all_sweeps, points):
 
 
 @jax.jit
-def _solve_rows(q, base, mask, s):
+def solve_sweep_rows(q, base, mask, s):
     """Joints A (M, 3, 3), their derivative dA/ds (M, 3, 3), and the solve status (M,)."""
     nominal = Geometry.nominal()
 
@@ -131,8 +130,8 @@ def parametric_sweeps(points: int = 201) -> dict:
     ``A(s) ~ A(s0) + dA/ds (s - s0)``, then takes the metric.
     """
     all_sweeps = sweeps(1) + sweeps(2)
-    q, base, mask, s = _rows(all_sweeps, points)
-    a, da, status = (np.asarray(x) for x in _solve_rows(q, base, mask, s))
+    q, base, mask, s = sweep_rows(all_sweeps, points)
+    a, da, status = (np.asarray(x) for x in solve_sweep_rows(q, base, mask, s))
     nominal = Geometry.nominal()
     refs = {c: np.asarray(kin.spherical_joints(fds(jnp.asarray(qc), nominal).pose, nominal))
             for c, qc in ((1, CASE1_Q), (2, CASE2_Q))}

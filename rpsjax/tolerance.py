@@ -19,7 +19,7 @@ import optax
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry, read_json_object
 from . import solve as S
-from .solve import Solution, fds, ids
+from .solve import Solution
 
 #: (field, branch) of every error parameter, in a fixed order.
 PARAMETERS = tuple((f, b) for f in FIELDS for b in range(3) if not (f in ("alpha", "beta") and b == 0))
@@ -50,13 +50,6 @@ def add_errors(geometry: Geometry, delta) -> Geometry:
     return Geometry(**{f: jnp.asarray(getattr(geometry, f)) + pad[..., cols[f]] for f in FIELDS})
 
 
-def solver(kind):
-    """``rpsjax.fds`` or ``rpsjax.ids`` by name; anything else is a ValueError."""
-    if kind not in ("fds", "ids"):
-        raise ValueError(f"kind must be 'fds' or 'ids', got {kind!r}")
-    return fds if kind == "fds" else ids
-
-
 class Sensitivity(NamedTuple):
     """Jacobians with respect to the 22 error parameters (SI units: m or rad per m or rad)."""
 
@@ -78,12 +71,11 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.tangent_solve`).
     """
-    solve = solver(kind)
-    sol = solve(x, geometry)
-    name = "q" if kind == "fds" else "task"
-    flat_x, flat_g, _, batch_shape, _ = S.prepare(name, x, geometry, None)
+    problem = S.problem(kind)
+    sol = problem.solve(x, geometry)
+    flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
     flat = [a.reshape(-1, a.shape[-1]) for a in (sol.pose, sol.q, sol.lam)]
-    dpose, djoints = _sensitivity_flat(kind, *flat, sol.converged.reshape(-1), flat_x, flat_g, joints)
+    dpose, djoints = _sensitivity_flat(problem, *flat, sol.converged.reshape(-1), flat_x, flat_g, joints)
     return Sensitivity(NAMES, dpose.reshape(batch_shape + (6, len(NAMES))),
                        None if djoints is None else djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
 
@@ -95,16 +87,15 @@ def _unit_directions(dtype):
     return Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3], dtype) for i, f in enumerate(FIELDS)})
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "joints"))
-def _sensitivity_flat(kind, pose, q, lam, converged, known, geometry, joints=True):
+@functools.partial(jax.jit, static_argnames=("problem", "joints"))
+def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians, the 22 directions as one vmapped axis."""
-    u = S.pack_unknowns(kind, pose, q, lam)
-    du, djoints = S.linearised(kind, u, converged, known, geometry,
-                                jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
-    zero = jnp.zeros_like(du[0])
-    dpose = (du[0], du[1], zero, zero, zero, du[2]) if kind == "ids" else du[:6]  # (22, B) each
+    du, djoints = S.linearised(problem, problem.pack(pose, q, lam), converged, known, geometry,
+                               jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
+    du = jnp.stack(du, -1)  # (22, B, 9)
+    dpose = problem.unpack(du, jnp.zeros(du.shape[:-1] + (3,), du.dtype))[0]  # the known variables held
     batch_first = lambda xs: jnp.stack([x.T for x in xs], 1)  # noqa: E731  (B, len(xs), 22)
-    return batch_first(dpose), batch_first(djoints).reshape(-1, 3, 3, len(NAMES)) if joints else None
+    return jnp.moveaxis(dpose, 0, -1), batch_first(djoints).reshape(-1, 3, 3, len(NAMES)) if joints else None
 
 
 # ---------------------------------------------------------------------------- tolerance specs
@@ -179,15 +170,18 @@ def load_tolerance_spec(path) -> ToleranceSpec:
 # ---------------------------------------------------------------------------- analyses
 
 
+def first_order_covariance(jac, spec: ToleranceSpec):
+    """``J diag(std^2) J^T`` for a Jacobian ``jac (..., k, 22)`` by the 22 parameters: ``(..., k, k)``."""
+    return (jac * jnp.asarray(spec.std) ** 2) @ jnp.swapaxes(jac, -1, -2)
+
+
 def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
     """First-order covariance of the pose ``(..., 6, 6)`` and of the joints ``(..., 9, 9)``
     (None when ``sens`` was computed with ``joints=False``)."""
-    var = jnp.asarray(spec.std) ** 2
-    jp = sens.pose
     if sens.joints is None:
-        return (jp * var) @ jnp.swapaxes(jp, -1, -2), None
+        return first_order_covariance(sens.pose, spec), None
     jj = sens.joints.reshape(sens.joints.shape[:-3] + (9, len(NAMES)))
-    return (jp * var) @ jnp.swapaxes(jp, -1, -2), (jj * var) @ jnp.swapaxes(jj, -1, -2)
+    return first_order_covariance(sens.pose, spec), first_order_covariance(jj, spec)
 
 
 def ranking(sens: Sensitivity, spec: ToleranceSpec):
@@ -205,27 +199,28 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
     return [(NAMES[k], float(contrib[k]), float(per_unit[k])) for k in order]
 
 
-def _metric(kind, x, geometry, p0, a0, delta):
+def _metric(problem, x, geometry, p0, a0, delta):
     """Joint displacement from ``a0`` with parameters ``p0 + delta`` ``(K, 22)``, and convergence."""
     g = with_parameters(geometry, p0 + delta)
-    sol = solver(kind)(x, g)
+    sol = problem.solve(x, g)
     return kin.joint_displacement(kin.spherical_joints(sol.pose, g), a0), sol.converged
 
 
-_metric_jit = jax.jit(_metric, static_argnames=("kind",))
+_metric_jit = jax.jit(_metric, static_argnames=("problem",))
 
 
-@functools.partial(jax.jit, static_argnames=("kind",))
-def _ascent_grad(kind, x, geometry, p0, a0, scale, z):
-    """Gradient of minus the summed metric at ``delta = z * scale`` (compiled once per shape)."""
-    return jax.grad(lambda z: -jnp.sum(_metric(kind, x, geometry, p0, a0, z * scale)[0]))(z)
+def _reference(problem, x, geometry):
+    """The parameters and the spherical joint centres of the geometry's own solution at ``x``."""
+    return parameters(geometry), kin.spherical_joints(problem.solve(x, geometry).pose, geometry)
 
 
-def _metric_fn(kind, x, geometry):
-    """Joint displacement from the geometry's own solution, as a function of parameter deltas."""
-    p0 = parameters(geometry)
-    a0 = kin.spherical_joints(solver(kind)(x, geometry).pose, geometry)
-    return functools.partial(_metric_jit, kind, x, geometry, p0, a0), p0, a0
+def displacement_metric(kind: str, x, geometry: Geometry):
+    """The worst-case search's metric at one configuration ``x (3,)``, as a jitted function:
+    parameter deltas ``(K, 22)`` -> (the summed joint displacement ``sum_i |A_i - A_i0|`` (m)
+    from the geometry's own solution ``(K,)``, FDS/IDS convergence ``(K,)``)."""
+    problem = S.problem(kind)
+    x = jnp.asarray(x)
+    return functools.partial(_metric_jit, problem, x, geometry, *_reference(problem, x, geometry))
 
 
 class WorstCase(NamedTuple):
@@ -236,6 +231,10 @@ class WorstCase(NamedTuple):
     converged: bool  # every solve along the way converged
 
 
+#: Random vertices the first-order search starts from, and its sign iterations.
+FIRST_ORDER_STARTS, FIRST_ORDER_ITERATIONS = 256, 50
+
+
 def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16,
                steps: int = 100, seed: int = 0) -> WorstCase:
     """Worst joint displacement within the tolerance box at one configuration ``x`` ``(3,)``.
@@ -244,45 +243,62 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     box is at a vertex; sign iterations ``delta <- box * sign(grad)`` from many random vertices
     find it. Nonlinear: projected gradient ascent (optax Adam, then clipped to the box) on the
     true metric, from the first-order vertex and ``starts - 1`` random points, all as one batch.
+    Both searches run as one compiled program (one per problem kind, ``starts`` and ``steps``).
     """
-    box = jnp.asarray(spec.box)
-    sens = sensitivity(kind, x, geometry)
-    jac = sens.joints  # (3, 3, 22)
-    key = jax.random.PRNGKey(seed)
+    problem = S.problem(kind)
+    x = jnp.asarray(x)
+    sens = sensitivity(problem, x, geometry)
+    a0 = kin.spherical_joints(sens.solution.pose, geometry)
+    out = _worst_case(problem, x, geometry, a0, jnp.asarray(spec.box, x.dtype), sens.joints, jax.random.PRNGKey(seed),
+                      starts, steps)
+    first, first_delta, best_val, best_delta, ok = jax.device_get(out)
+    return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
 
+
+@functools.partial(jax.jit, static_argnames=("problem", "starts", "steps"))
+def _worst_case(problem, x, geometry, a0, box, jac, key, starts, steps):
+    """Both searches; ``a0 (3, 3)`` the joints of the geometry's own solution, ``jac (3, 3, 22)``
+    their sensitivity. One solve in the program (in the loop), so the LM is compiled once."""
     def lin(delta):  # (K, 22) -> (K,)
         return jnp.sum(kin.safe_norm(jnp.einsum("irk,nk->nir", jac, delta)), -1)
 
     k1, k2 = jax.random.split(key)
-    delta = box * jnp.sign(jax.random.normal(k1, (256, box.size)))
-    for _ in range(50):
-        delta = box * jnp.where(jax.grad(lambda d: jnp.sum(lin(d)))(delta) >= 0, 1.0, -1.0)
+    delta = box * jnp.sign(jax.random.normal(k1, (FIRST_ORDER_STARTS, box.size)))
+    sign_step = lambda _, d: box * jnp.where(jax.grad(lambda d: jnp.sum(lin(d)))(d) >= 0, 1.0, -1.0)  # noqa: E731
+    delta = jax.lax.fori_loop(0, FIRST_ORDER_ITERATIONS, sign_step, delta)
     values = lin(delta)
-    best = int(jnp.argmax(values))
-    first, first_delta = float(values[best]), delta[best]
+    first_delta = delta[jnp.argmax(values)]
 
-    x = jnp.asarray(x)
-    metric, p0, a0 = _metric_fn(kind, x, geometry)
+    p0 = parameters(geometry)
+    metric = lambda z: _metric(problem, x, geometry, p0, a0, z * scale)  # noqa: E731
     d = jnp.concatenate([first_delta[None], box * jax.random.uniform(k2, (starts - 1, box.size), minval=-1, maxval=1)])
     scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
     opt = optax.adam(0.05)
-    z = d / scale
-    state = opt.init(z)
-    grad_fn = functools.partial(_ascent_grad, kind, x, geometry, p0, a0, scale)
-    best_val, best_z = -np.inf, z[0]
-    all_ok = True
-    for _ in range(steps):
-        grad = grad_fn(z)
-        updates, state = opt.update(grad, state)
-        z = jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0)
-        z = jnp.where(box > 0, z, 0.0)
-        vals, ok = metric(z * scale)
-        all_ok &= bool(jnp.all(ok))
+
+    def objective(z):  # minus the summed metric, with the values and convergence at z
+        vals, ok = metric(z)
+        return -jnp.sum(vals), (vals, ok)
+
+    def keep_best(i, vals, ok, z, best_val, best_z, all_ok):  # the start points (i = 0) do not count
+        counts = i > 0
         vals = jnp.where(ok, vals, -jnp.inf)
-        k = int(jnp.argmax(vals))
-        if float(vals[k]) > best_val:
-            best_val, best_z = float(vals[k]), z[k]
-    return WorstCase(first, np.asarray(first_delta), best_val, np.asarray(best_z * scale), all_ok)
+        k = jnp.argmax(vals)
+        better = counts & (vals[k] > best_val)
+        return jnp.where(better, vals[k], best_val), jnp.where(better, z[k], best_z), all_ok & (~counts | jnp.all(ok))
+
+    def step(i, carry):  # the metric and its gradient at z, then the projected Adam step (the
+        z, state, best_val, best_z, all_ok = carry  # last, at i = steps, only evaluates)
+        (_, (vals, ok)), grad = jax.value_and_grad(objective, has_aux=True)(z)
+        best_val, best_z, all_ok = keep_best(i, vals, ok, z, best_val, best_z, all_ok)
+        with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
+            updates, state = opt.update(grad, state)
+        z = jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0)
+        return jnp.where(box > 0, z, 0.0), state, best_val, best_z, all_ok
+
+    z = d / scale
+    init = (z, opt.init(z), jnp.asarray(-jnp.inf, x.dtype), z[0], jnp.asarray(True))
+    _, _, best_val, best_z, all_ok = jax.lax.fori_loop(0, steps + 1, step, init)
+    return jnp.max(values), first_delta, best_val, best_z * scale, all_ok
 
 
 def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:

@@ -1,5 +1,7 @@
 """Extended IDS/FDS against the closed form, scipy on the same equations, and themselves."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,6 +144,24 @@ def test_straggler_does_not_slow_the_batch(batch):
     np.testing.assert_array_equal(mixed.iterations[:64], clean.iterations)
     np.testing.assert_array_equal(mixed.iterations[64:n - 1], clean.iterations[:63])
     assert int(mixed.iterations[n - 1]) > int(np.max(clean.iterations))  # it did iterate longer
+    # The loop itself: with compaction the full-width loop stops once few problems run (the
+    # straggler finishes in the small one); turned off, it runs as long as the straggler, and
+    # no problem's unknowns or steps differ between the two.
+    from rpsjax import lm, solve
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def run(ratio, q, g):
+        sy = solve.reduced_system(solve.FDS, q, g)
+        return lm.least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=100, compact_ratio=ratio)
+
+    on, off = run(32, jnp.asarray(q), g), run(10**6, jnp.asarray(q), g)
+    np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(off.steps))
+    np.testing.assert_array_equal(np.asarray(on.u), np.asarray(off.u))
+    np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(mixed.iterations))
+    # (one trip before the first step: the decision on the start point)
+    assert int(off.trips[0]) == int(np.max(off.steps)) + 1 and int(off.trips[1]) == 0
+    assert int(on.trips[0]) <= int(np.max(clean.iterations)) + 1 < int(off.trips[0])
+    assert int(on.trips[0]) + int(on.trips[1]) == int(off.trips[0])
 
 
 def test_repeated_calls_do_not_recompile(batch):

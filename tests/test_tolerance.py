@@ -74,7 +74,7 @@ def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     assert wc.converged
     assert np.all(np.abs(wc.nonlinear_delta) <= spec.box * (1 + 1e-12))
     rng = np.random.default_rng(2)
-    metric, *_ = tol._metric_fn("fds", Q, case2)
+    metric = tol.displacement_metric("fds", Q, case2)
     values, ok = metric(jnp.asarray(spec.box * rng.uniform(-1, 1, (10000, 22))))
     assert bool(jnp.all(ok))
     assert wc.nonlinear >= float(jnp.max(values))
@@ -107,7 +107,7 @@ def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case
         best = max(best, float(np.max(np.linalg.norm(v.reshape(-1, 3, 3), axis=-1).sum(-1))))
     assert wc.first_order == pytest.approx(best, rel=1e-12)
     # The nonlinear worst case: KKT conditions of the box.
-    metric, *_ = tol._metric_fn("fds", Q, case2)
+    metric = tol.displacement_metric("fds", Q, case2)
     g = np.asarray(jax.grad(lambda d: jnp.sum(metric(d[None])[0]))(jnp.asarray(wc.nonlinear_delta)))
     at_upper = wc.nonlinear_delta >= spec.box * (1 - 1e-9)
     at_lower = wc.nonlinear_delta <= -spec.box * (1 - 1e-9)
