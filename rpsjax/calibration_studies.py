@@ -2,7 +2,7 @@
 
 Sample ``i`` is one manufactured manipulator measured by one instrument: its 22 errors are drawn
 from the tolerance spec exactly as sample ``i`` of :func:`rpsjax.montecarlo` with the same seed
-(the key ``fold_in(PRNGKey(seed), i)``); the instrument's frames (unless given) and its noise
+(:func:`rpsjax.monte_carlo.sample_errors`); the instrument's frames (unless given) and its noise
 come from a second key per sample, ``fold_in(split(PRNGKey(seed))[1], i)``, so that the numbers
 do not depend on the chunk size. The readings at the configurations ``q (N, 3)`` are simulated
 (the true model's FDS, the instrument's frames, Gaussian noise), every sample of a chunk is
@@ -260,6 +260,64 @@ def _fold(totals, prefix, part):
 # ---------------------------------------------------------------------------- the study
 
 
+def _checked_arguments(spec, nominal, q, noise, samples, measurement, targets):
+    """``q (N, 3)``, ``noise (2,)`` and ``targets`` as arrays, after a one-line ValueError for any bad argument."""
+    if not isinstance(spec, tol.ToleranceSpec):
+        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
+    if not isinstance(nominal, Geometry) or nominal.batch_shape != ():
+        raise ValueError("nominal must be one rpsjax.Geometry (batch shape ())")
+    if measurement not in cal.MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
+    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
+        raise ValueError(f"q must be finite with shape (N, 3), got {q.shape}")
+    noise = np.broadcast_to(np.asarray(noise, np.float64), (2,)).copy()
+    needed = noise if measurement == "pose" else noise[:1]
+    if not np.all(np.isfinite(noise)) or np.any(needed <= 0):
+        raise ValueError(f"noise must be positive standard deviations (position m, angle rad), got {noise.tolist()}")
+    if measurement == "points":
+        if targets is None:
+            raise ValueError("point measurements need targets (K, 3) in {O'} (m)")
+        targets = np.asarray(targets, np.float64)
+    elif targets is not None:
+        raise ValueError("targets are for measurement='points'")
+    return q, noise, targets
+
+
+def _validation_set(validation, nominal):
+    """The validation leg variables ``(V, 3)`` and their tasks (None when given as legs)."""
+    task = None
+    if validation is None:
+        task = mc.workspace_grid(*VALIDATION_GRID)
+        validation = np.asarray(ids(task, nominal).q)
+    validation = np.asarray(validation, np.float64)
+    if validation.ndim != 2 or validation.shape[1] != 3 or not np.all(np.isfinite(validation)):
+        raise ValueError(f"validation must be finite with shape (V, 3), got {validation.shape}")
+    return validation, task
+
+
+def _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings) -> CalibrationStudy:
+    """The statistics of a finished run's running totals."""
+    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_")}
+    mean, cov = mc.covariance(t["v_"])
+    p_mean, p_cov = mc.covariance(t["p_"])
+    r_mean, _ = mc.covariance(t["r_"])
+    n_lin = max(int(totals["lin_n"]), 1)
+    return CalibrationStudy(
+        samples=int(samples), seed=int(seed), q=q, validation=validation, validation_task=task,
+        parameter_names=names, free=free_mask, used=int(t["p_"]["count"][0]), status=t["p_"]["status"][0],
+        count=t["v_"]["count"], mean=mean, cov=cov, linear_cov=totals["lin_v"] / n_lin, max=t["v_"]["max"],
+        percentiles=mc.percentiles(t["v_"]["hist"], t["v_"]["count"], t["v_"]["max"]), hist=t["v_"]["hist"],
+        parameter_mean=p_mean[0], parameter_cov=p_cov[0], parameter_linear_cov=totals["lin_p"] / n_lin,
+        parameter_max=t["p_"]["max"][0],
+        parameter_percentiles=mc.percentiles(t["p_"]["hist"], t["p_"]["count"], t["p_"]["max"])[:, 0],
+        rms_mean=r_mean[0], rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
+        rms_max=t["r_"]["max"][0],
+        settings=settings)
+
+
 def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, samples: int,
                       measurement: str = "pose", seed: int = 0, validation=None, frames: Frames | None = None,
                       targets=None, free=None, chunk: int | None = None, out: str | None = None,
@@ -284,35 +342,9 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         ``results.json``).
       max_steps: Levenberg iterations per calibration.
     """
-    if not isinstance(spec, tol.ToleranceSpec):
-        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
-    if not isinstance(nominal, Geometry) or nominal.batch_shape != ():
-        raise ValueError("nominal must be one rpsjax.Geometry (batch shape ())")
-    if measurement not in cal.MEASUREMENTS:
-        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
-    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
-        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
-    q = np.asarray(q, np.float64)
-    if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
-        raise ValueError(f"q must be finite with shape (N, 3), got {q.shape}")
-    noise = np.broadcast_to(np.asarray(noise, np.float64), (2,)).copy()
-    needed = noise if measurement == "pose" else noise[:1]
-    if not np.all(np.isfinite(noise)) or np.any(needed <= 0):
-        raise ValueError(f"noise must be positive standard deviations (position m, angle rad), got {noise.tolist()}")
-    if measurement == "points":
-        if targets is None:
-            raise ValueError("point measurements need targets (K, 3) in {O'} (m)")
-        targets = np.asarray(targets, np.float64)
-    elif targets is not None:
-        raise ValueError("targets are for measurement='points'")
+    q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
-    task = None
-    if validation is None:
-        task = mc.workspace_grid(*VALIDATION_GRID)
-        validation = np.asarray(ids(task, nominal).q)
-    validation = np.asarray(validation, np.float64)
-    if validation.ndim != 2 or validation.shape[1] != 3 or not np.all(np.isfinite(validation)):
-        raise ValueError(f"validation must be finite with shape (V, 3), got {validation.shape}")
+    validation, task = _validation_set(validation, nominal)
     chunk = min(int(chunk or 256), samples)
     k = 0 if targets is None else len(targets)
     names = cal.parameter_names(measurement, k)
@@ -373,25 +405,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
 
     totals = state.run(lambda i: i, collect)
-    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_")}
-    mean, cov = mc.covariance(t["v_"])
-    p_mean, p_cov = mc.covariance(t["p_"])
-    r_mean, _ = mc.covariance(t["r_"])
-    n_lin = max(int(totals["lin_n"]), 1)
-    result = CalibrationStudy(
-        samples=int(samples), seed=int(seed), q=q, validation=validation, validation_task=task,
-        parameter_names=names, free=free_mask, used=int(t["p_"]["count"][0]), status=t["p_"]["status"][0],
-        count=t["v_"]["count"], mean=mean, cov=cov, linear_cov=totals["lin_v"] / n_lin, max=t["v_"]["max"],
-        percentiles=mc.percentiles(t["v_"]["hist"], t["v_"]["count"], t["v_"]["max"]), hist=t["v_"]["hist"],
-        parameter_mean=p_mean[0], parameter_cov=p_cov[0], parameter_linear_cov=totals["lin_p"] / n_lin,
-        parameter_max=t["p_"]["max"][0],
-        parameter_percentiles=mc.percentiles(t["p_"]["hist"], t["p_"]["count"], t["p_"]["max"])[:, 0],
-        rms_mean=r_mean[0], rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
-        rms_max=t["r_"]["max"][0],
-        settings={"spec": spec.to_dict(), "nominal": nominal.to_dict(), "noise": noise.tolist(),
-                  "measurement": measurement, "frames": "random per sample" if frames is None else frames.to_dict(),
-                  "free": list(free_names), "chunk": chunk, "max_steps": int(max_steps),
-                  "rpsjax_version": mc.version()})
+    settings = {"spec": spec.to_dict(), "nominal": nominal.to_dict(), "noise": noise.tolist(),
+                "measurement": measurement, "frames": "random per sample" if frames is None else frames.to_dict(),
+                "free": list(free_names), "chunk": chunk, "max_steps": int(max_steps), "rpsjax_version": mc.version()}
+    result = _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings)
     if out and state.writer:
         write_text(os.path.join(out, mc.RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
     return result

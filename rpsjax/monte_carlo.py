@@ -1,8 +1,9 @@
 """Monte Carlo tolerance studies: sampled error sets, streamed in chunks, sharded over devices.
 
-Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn from the key
-``fold_in(PRNGKey(seed), i)`` alone (normal with ``sigma`` or uniform within ``+-bound``, per
-the tolerance spec; :func:`sample_errors`), so the samples do not depend on the chunk size or the device count. Each
+Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn from the
+Threefry hash of ``(i, j)`` under ``PRNGKey(seed)`` alone (normal with ``sigma`` or uniform
+within ``+-bound``, per the tolerance spec; :func:`sample_errors`), so the samples do not
+depend on the chunk size or the device count. Each
 sample is solved at every configuration; its errors are the pose and spherical-joint centres
 minus those of the geometry as given (the nominal).
 
@@ -30,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
+from jax.extend.random import threefry_2x32
 from jax.scipy.special import ndtri
 from jax.sharding import Mesh, PartitionSpec
 
@@ -61,8 +63,20 @@ def bin_edges() -> np.ndarray:
     return 10.0 ** (LOG_LO + np.arange(NBINS + 1) / BINS_PER_DECADE)
 
 
+def sample_words(key, index, words: int):
+    """``(n, words)`` random 32-bit words of samples ``index (n,)``: word ``2j`` and ``2j + 1`` of
+    sample ``i`` are the Threefry-2x32 hash, under ``key``, of the counter pair ``(i, j)``. One hash
+    per pair of words, and each sample's words depend only on its index (not on the chunk or
+    device that draws it)."""
+    pairs = -(-words // 2)
+    i = jnp.broadcast_to(index.astype(jnp.uint32)[:, None], (index.shape[0], pairs))
+    j = jnp.broadcast_to(jnp.arange(pairs, dtype=jnp.uint32), i.shape)
+    out = threefry_2x32(jax.random.key_data(key), jnp.concatenate([i.ravel(), j.ravel()]))
+    return jnp.stack([out[: i.size], out[i.size:]], -1).reshape(index.shape[0], 2 * pairs)[:, :words]
+
+
 def sample_errors(key, index, bound, sigma, normal=None):
-    """Parameter errors ``(n, 22)`` of samples ``index`` ``(n,)``, one key per sample.
+    """Parameter errors ``(n, 22)`` of samples ``index`` ``(n,)`` (:func:`sample_words`).
 
     One uniform draw ``u = (k + 1/2) / 2**32`` per parameter (``k`` 32 random bits: ``u`` in
     (0, 1), resolution 2.3e-10): ``bound (2u - 1)`` for a uniform tolerance, ``sigma ndtri(u)``
@@ -70,17 +84,14 @@ def sample_errors(key, index, bound, sigma, normal=None):
     the indices of the parameters with ``sigma > 0``, if known (a static tuple): the inverse
     CDF, the costliest part, is then evaluated for those only; the values are the same.
     """
-    def one(i):
-        bits = jax.random.bits(jax.random.fold_in(key, i), bound.shape, jnp.uint32)
-        u = (bits.astype(bound.dtype) + 0.5) * 2.0**-32
-        if normal is None:
-            return sigma * ndtri(u) + bound * (2.0 * u - 1.0)
-        uniform = bound * (2.0 * u - 1.0)
-        if not normal:
-            return uniform
-        cols = np.asarray(normal)
-        return uniform.at[cols].set(sigma[cols] * ndtri(u[cols]) + uniform[cols])
-    return jax.vmap(one)(index)
+    u = (sample_words(key, index, bound.shape[-1]).astype(bound.dtype) + 0.5) * 2.0**-32
+    if normal is None:
+        return sigma * ndtri(u) + bound * (2.0 * u - 1.0)
+    uniform = bound * (2.0 * u - 1.0)
+    if not normal:
+        return uniform
+    cols = np.asarray(normal)
+    return uniform.at[:, cols].set(sigma[cols] * ndtri(u[:, cols]) + uniform[:, cols])
 
 
 # ---------------------------------------------------------------------------- one chunk
@@ -92,7 +103,7 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, n
     delta = sample_errors(key, index, bound, sigma, normal)
     g = tol.add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
-    pose, _, _, status, _, _, _ = S.solve_batch(kind, jnp.tile(x, (n, 1)), g, None, max_steps)
+    pose, _, _, status, _, _, _ = S.solve_batch(S.problem(kind), jnp.tile(x, (n, 1)), g, None, max_steps)
     # Barriers keep XLA from fusing what follows into the solver's loop (several times slower).
     pose, status = jax.lax.optimization_barrier((pose, status))
     joints = kin.spherical_joints(pose, g).reshape(n * c, 9)
@@ -119,7 +130,7 @@ def moment_stats(e, mags, w, status, valid) -> dict:
     e = jnp.where(w[..., None], e, 0.0)
     mags = jnp.where(w[..., None], mags, 0.0)
     count = jnp.sum(w, 0)
-    mean = jnp.sum(e, 0) / jnp.maximum(count, 1)[:, None]
+    mean = jnp.sum(e, 0) / jnp.maximum(count, 1).astype(e.dtype)[:, None]
     d = jnp.where(w[..., None], e - mean, 0.0)
     m2 = jnp.einsum("nci,ncj->cij", d, d)
     top = jnp.max(mags, 0)
@@ -476,6 +487,44 @@ class ChunkedRun:
         return self.totals
 
 
+def _checked_kind(spec, geometry, q, task, kind, samples, scale) -> str:
+    """The problem kind solved per sample, after a one-line ValueError for any bad argument."""
+    if not isinstance(spec, tol.ToleranceSpec):
+        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
+    if not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError("geometry must be one rpsjax.Geometry (batch shape ()), the nominal manipulator")
+    if (q is None) == (task is None):
+        raise ValueError("give exactly one of q (forward) or task (inverse / commanded)")
+    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
+    kind = kind or ("fds" if q is not None else "ids")
+    if kind not in ("fds", "ids") or (kind == "ids" and q is not None):
+        raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
+    if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
+    return kind
+
+
+def _configurations(kind, q, task, geometry):
+    """The solver's input ``x (C, 3)`` per configuration, and the tasks given (or None)."""
+    task_arr = _as_configurations("task", task) if task is not None else None
+    if q is not None:
+        return _as_configurations("q", q), task_arr
+    if kind == "fds":  # commanded through the legs of the nominal IDS
+        return np.asarray(S.ids(task_arr, geometry).q), task_arr
+    return task_arr, task_arr
+
+
+def _nominal(kind, x, geometry, spec, max_steps):
+    """The nominal solution (with the samples' step limit), its pose and joints ``(C, 15)`` and
+    the first-order covariance of the errors ``(C, 15, 15)``."""
+    ref = S.problem(kind).solve(x, geometry, max_steps=max_steps)
+    reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
+    sens = tol.sensitivity(kind, x, geometry)
+    jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(len(x), 9, -1)], -2)  # (C, 15, 22)
+    return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
+
+
 def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None, kind=None,
                samples: int, seed: int = 0, chunk: int | None = None, out: str | None = None,
                resume: bool = False, keep_samples: bool = False, progress: bool | None = None,
@@ -502,30 +551,12 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
       devices: the devices to shard over (default: ``jax.devices()``).
       scale: multiplies every tolerance of ``spec`` (recorded in ``results.json``).
     """
-    if not isinstance(spec, tol.ToleranceSpec):
-        raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
-    if not isinstance(geometry, Geometry) or geometry.batch_shape != ():
-        raise ValueError("geometry must be one rpsjax.Geometry (batch shape ()), the nominal manipulator")
-    if (q is None) == (task is None):
-        raise ValueError("give exactly one of q (forward) or task (inverse / commanded)")
-    if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
-        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
-    kind = kind or ("fds" if q is not None else "ids")
-    if kind not in ("fds", "ids") or (kind == "ids" and q is not None):
-        raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
-    if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale >= 0):
-        raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
+    kind = _checked_kind(spec, geometry, q, task, kind, samples, scale)
     ChunkedRun.check_folder(out, resume, overwrite)
     settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(),
                 "max_steps": int(max_steps)}
     spec = spec.scaled(scale)
-    task_arr = _as_configurations("task", task) if task is not None else None
-    if q is not None:
-        x = _as_configurations("q", q)
-    elif kind == "fds":
-        x = np.asarray(S.ids(task_arr, geometry).q)
-    else:
-        x = task_arr
+    x, task_arr = _configurations(kind, q, task, geometry)
     c = len(x)
     devices = tuple(jax.devices() if devices is None else devices)
     ndev = len(devices)
@@ -534,12 +565,8 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     chunk = min(int(chunk), samples)
     chunk = -(-chunk // ndev) * ndev
 
-    ref = tol.solver(kind)(x, geometry, max_steps=max_steps)  # the nominal, with the samples' step limit
-    reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(c, 9)], -1)
+    ref, reference, linear_cov = _nominal(kind, x, geometry, spec, max_steps)
     usable = np.asarray(ref.converged)
-    sens = tol.sensitivity(kind, x, geometry)
-    jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(c, 9, -1)], -2)  # (C, 15, 22)
-    linear_cov = (jac * spec.std**2) @ np.swapaxes(jac, -1, -2)
 
     config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
               "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,

@@ -68,7 +68,8 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
         np.testing.assert_allclose(res.mean[c], e.mean(0), rtol=1e-9, atol=1e-14)
         np.testing.assert_allclose(res.cov[c], np.cov(e.T), rtol=1e-9, atol=1e-18)
         mags = np.asarray(mc.magnitudes(e))
-        np.testing.assert_array_equal(res.max[c], mags.max(0))
+        # the same magnitudes, computed here in another program: equal to an ulp or two
+        np.testing.assert_allclose(res.max[c], mags.max(0), rtol=4 * np.finfo(float).eps, atol=0)
         for k, p in enumerate(mc.PERCENTILES):  # histogram percentiles: within half a bin
             exact = np.percentile(mags, p, axis=0)
             np.testing.assert_allclose(res.percentiles[k, c], exact, rtol=0.012)
@@ -200,6 +201,33 @@ def test_bad_arguments_are_refused():
         mc.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
 
 
+def _threefry_2x32(key, counter):
+    """Threefry-2x32 with 20 rounds (Salmon et al., SC'11), written out in NumPy."""
+    mask = 0xFFFFFFFF
+    ks = [int(key[0]), int(key[1]), int(key[0]) ^ int(key[1]) ^ 0x1BD11BDA]
+    x = [(int(counter[0]) + ks[0]) & mask, (int(counter[1]) + ks[1]) & mask]
+    rotations = ((13, 15, 26, 6), (17, 29, 16, 24))
+    for block in range(5):
+        for r in rotations[block % 2]:
+            x[0] = (x[0] + x[1]) & mask
+            x[1] = (((x[1] << r) | (x[1] >> (32 - r))) & mask) ^ x[0]
+        x = [(x[0] + ks[(block + 1) % 3]) & mask, (x[1] + ks[(block + 2) % 3] + block + 1) & mask]
+    return x
+
+
+def test_sample_words_are_threefry_of_the_sample_and_word_pair():
+    import jax
+    import jax.numpy as jnp
+
+    assert _threefry_2x32((0, 0), (0, 0)) == [0x6B200159, 0x99BA4EFE]  # Random123's known answer
+    key = jax.random.PRNGKey(11)
+    words = np.asarray(mc.sample_words(key, jnp.asarray([0, 5, 2**31 - 1], jnp.int32), 5))
+    kd = np.asarray(jax.random.key_data(key))
+    for row, i in enumerate((0, 5, 2**31 - 1)):
+        expect = [w for j in range(3) for w in _threefry_2x32(kd, (i, j))][:5]
+        assert words[row].tolist() == expect
+
+
 def test_inverse_cdf_only_where_normal_gives_the_same_draws():
     import jax
     import jax.numpy as jnp
@@ -213,8 +241,9 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
     normal = tuple(int(i) for i in np.nonzero(sigma > 0)[0])
     full = mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma))
     np.testing.assert_array_equal(mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma), normal), full)
-    # Independently: u from the sample's own bits, then bound (2u - 1) or sigma ndtri(u).
-    u = (np.asarray(jax.random.bits(jax.random.fold_in(key, 7), (22,), jnp.uint32), float) + 0.5) * 2.0**-32
+    # Independently: u from the sample's own words (Threefry-2x32 in NumPy), then bound (2u - 1) or sigma ndtri(u).
+    words = np.array([_threefry_2x32(np.asarray(jax.random.key_data(key)), (7, j)) for j in range(11)]).ravel()
+    u = (words.astype(float) + 0.5) * 2.0**-32
     np.testing.assert_allclose(full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0)
     assert np.all(full[:, 3] == 0) and np.all(np.abs(full[:, bound > 0]) < bound[bound > 0])
 
