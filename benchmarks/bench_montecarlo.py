@@ -27,7 +27,7 @@ from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
 
 # The paper's box scaled to a realistic shop tolerance: +-0.25 deg, +-0.13 mm.
-SPEC = {f: {"bound": 0.1 * (1.3e-3 if f in ("r_p", "r_b", "dq") else np.deg2rad(2.5))}
+SPEC = {f: {"bound": 0.1 * (rpsjax.geometry.ERROR_LENGTH if f in rpsjax.geometry.LENGTH_FIELDS else rpsjax.geometry.ERROR_ANGLE)}
         for f in ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b", "dq")}
 Q = np.array([[1.956, 1.956, 1.956], [1.778, 2.159, 1.956], [1.85, 2.05, 1.9], [2.05, 1.8, 2.0]])
 SOLVES_PER_CHUNK = 65536

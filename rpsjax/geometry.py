@@ -16,6 +16,10 @@ FIELDS = ("r_b", "r_p", "alpha", "beta", "zeta", "kappa", "gamma", "dq")
 
 #: Fields in metres; the others are radians.
 LENGTH_FIELDS = ("r_b", "r_p", "dq")
+#: The paper's error box (its study and accuracy tests): every angle within +-2.5 deg (rad),
+#: every length within +-1.3 mm (m).
+ERROR_ANGLE = math.radians(2.5)
+ERROR_LENGTH = 1.3e-3
 
 #: Nominal branch angles of the paper's manipulator (rad).
 NOMINAL_ANGLES = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)

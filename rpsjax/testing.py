@@ -14,12 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
-from .geometry import Geometry, with_errors
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, Geometry, with_errors
 from .solve import fds
 
-#: The paper's error box: angles (rad) and lengths (m).
-ERROR_ANGLE = math.radians(2.5)
-ERROR_LENGTH = 1.3e-3
 #: The workspace box of the accuracy tests: z (m), psi and theta (rad).
 TASK_BOX = {"z": (1.6, 2.1), "psi": (-math.radians(15), math.radians(15)), "theta": (-math.radians(15), math.radians(15))}
 #: Leg lengths (m) where the paper's manipulator has its working mode.

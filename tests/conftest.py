@@ -6,6 +6,9 @@ import os
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# Strict dtype promotion: an implicit mix of dtypes inside rpsjax (int with float, float32 with
+# float64) raises here instead of silently promoting.
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 # The suite is bound by XLA compiles (the same solver shapes in several test files and workers):
 # JAX's persistent compilation cache lets a worker or a later run load what another compiled.
 # RPSJAX_TEST_CACHE=0 turns it off; a folder name moves it.
@@ -22,23 +25,7 @@ import pytest  # noqa: E402
 
 import rpsjax  # noqa: E402
 
-ANGLE = np.deg2rad(2.5)  # error box of the paper's study
-LENGTH = 1.3e-3
-
-
-def random_tasks(rng, n):
-    """(z, psi, theta) uniform in the stated box: z in [1.6, 2.1] m, angles in [-15, 15] deg."""
-    return np.stack([rng.uniform(1.6, 2.1, n), np.deg2rad(rng.uniform(-15, 15, n)), np.deg2rad(rng.uniform(-15, 15, n))], -1)
-
-
-def random_errors(rng, n, scale=1.0):
-    """A Geometry of n random error sets inside +-2.5 deg / +-1.3 mm (branch 1's alpha, beta fixed)."""
-    d = lambda s: scale * rng.uniform(-s, s, (n, 3))  # noqa: E731
-    frame = np.array([0.0, 1.0, 1.0])
-    return rpsjax.with_errors(
-        rpsjax.Geometry.nominal(), zeta=d(ANGLE), kappa=d(ANGLE), gamma=d(ANGLE),
-        alpha=d(ANGLE) * frame, beta=d(ANGLE) * frame, r_p=d(LENGTH), r_b=d(LENGTH), dq=d(LENGTH),
-    )
+from rpsjax.testing import random_errors, random_tasks  # noqa: E402,F401  (the tests' sampling box)
 
 
 def take(geometry, i):

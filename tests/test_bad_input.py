@@ -12,7 +12,8 @@ import rpsjax
 from rpsjax import Status
 from rpsjax.solve import _warn_low_precision
 
-from conftest import ANGLE, LENGTH
+from rpsjax.testing import ERROR_ANGLE as ANGLE
+from rpsjax.testing import ERROR_LENGTH as LENGTH
 
 G = rpsjax.Geometry.nominal()
 GOOD = np.array([[1.9, 1.95, 2.0], [1.8, 2.1, 1.9], [2.0, 2.0, 2.0], [1.85, 1.9, 2.1]])
