@@ -697,9 +697,10 @@ def solve_batch(problem: Problem, known, geometry, start, max_steps):
 
 
 #: Batch sizes are served by compiled programs for powers of two from BUCKET_MIN to BUCKET_MAX
-#: (9 per problem kind): a batch is split into power-of-two chunks, the last padded up by at
-#: most a quarter (see :func:`chunks`).
-BUCKET_MIN = 256
+#: (12 per problem kind): a batch is split into power-of-two chunks, the last padded up by at
+#: most a quarter (see :func:`chunks`). Batches of up to 32 compile in about 2.5 s on a 2-core
+#: CPU (no compaction stage), 256 in about 4 s.
+BUCKET_MIN = 32
 BUCKET_MAX = 65536
 
 
