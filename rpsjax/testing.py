@@ -102,6 +102,28 @@ def reachable_q(rng, geometry: Geometry, n: int) -> np.ndarray:
     raise RuntimeError("could not draw reachable leg lengths")
 
 
+def central_difference(f, x, h) -> np.ndarray:
+    """Central differences of ``f`` (array -> array) at ``x``: ``f(x).shape + (x.size,)``, ``h`` one
+    step or one per entry of ``x`` (in ``x``'s units)."""
+    x = np.asarray(x, float)
+    h = np.broadcast_to(np.asarray(h, float), x.shape)
+    cols = []
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[j] = h.flat[j]
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h.flat[j]))
+    return np.stack(cols, -1)
+
+
+def assert_matches_differences(jac, fd, rtol: float = 1e-6, floor: float = 1e-8) -> None:
+    """Every entry of ``jac`` within ``rtol`` of the finite differences ``fd`` where ``|fd|`` is
+    above ``floor`` times its largest entry (below that, the differences are rounding)."""
+    jac, fd = np.asarray(jac), np.asarray(fd)
+    big = np.abs(fd) > floor * np.max(np.abs(fd))
+    rel = np.abs(jac - fd)[big] / np.abs(fd)[big]
+    assert np.max(rel) <= rtol, f"largest relative difference {np.max(rel):.3g} > {rtol:g}"
+
+
 def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float = 1e-6) -> np.ndarray:
     """Central differences of the ``6N`` pose readings at ``q (N, 3)`` with respect to the 34
     calibration parameters ``(6N, 34)``: positions in m, the orientation change as a rotation

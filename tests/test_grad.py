@@ -6,22 +6,7 @@ import numpy as np
 from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, take
 
 import rpsjax
-
-
-def _fd(f, x, h):
-    x = np.asarray(x, float)
-    cols = []
-    for j in range(x.size):
-        e = np.zeros_like(x)
-        e.flat[j] = h
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(cols, -1)
-
-
-def _check(jac, fd, scale_floor=1e-8):
-    big = np.abs(fd) > scale_floor * np.max(np.abs(fd))
-    rel = np.abs(jac - fd)[big] / np.abs(fd)[big]
-    assert np.max(rel) <= 1e-6, np.max(rel)
+from rpsjax.testing import assert_matches_differences, central_difference
 
 
 FIELDS_CHECKED = ("zeta", "gamma", "kappa", "beta", "r_p", "dq")
@@ -38,7 +23,7 @@ def test_fds_pose_gradient_matches_finite_differences(batch):
     for k, field in enumerate(FIELDS_CHECKED):
         h = 1e-7 if field in ("r_p", "dq") else 1e-6
         fk = lambda v: f(np.concatenate([x0[:3 * k], v, x0[3 * k + 3:]]))  # noqa: E731
-        _check(jac[:, 3 * k: 3 * k + 3], _fd(fk, x0[3 * k: 3 * k + 3], h))
+        assert_matches_differences(jac[:, 3 * k: 3 * k + 3], central_difference(fk, x0[3 * k: 3 * k + 3], h))
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(x0))), jac, atol=1e-10, rtol=0)
 
 
@@ -47,7 +32,7 @@ def test_ids_gradient_wrt_task_and_geometry(batch):
     g0 = take(geom, 5)
     f = lambda t: jnp.concatenate([rpsjax.ids(t, g0).pose, rpsjax.ids(t, g0).q, rpsjax.ids(t, g0).lam])  # noqa: E731
     jac = np.asarray(jax.jacfwd(f)(jnp.asarray(task[5])))
-    _check(jac, _fd(f, task[5], 1e-6))
+    assert_matches_differences(jac, central_difference(f, task[5], 1e-6))
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(task[5]))), jac, atol=1e-10, rtol=0)
 
 
@@ -62,7 +47,7 @@ def test_vmap_of_grad_and_grad_of_batched_loss(batch):
     np.testing.assert_allclose(per, one, atol=1e-12)
     batched = lambda gamma: jnp.sum(rpsjax.fds(qs, g0.replace(gamma=gamma)).pose ** 2)  # noqa: E731
     g_rev = jax.grad(batched)(g0.gamma)  # (forward vs reverse mode: the FDS gradient test)
-    _check(np.asarray(g_rev)[None], _fd(batched, g0.gamma, 1e-6)[None])
+    assert_matches_differences(np.asarray(g_rev)[None], central_difference(batched, g0.gamma, 1e-6)[None])
 
 
 def test_unconverged_problem_gives_zero_gradient_not_nan(batch):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import rpsjax
+from rpsjax import testing
 from rpsjax import tolerance as tol
 from rpsjax.cli import main
 
@@ -27,10 +28,8 @@ def test_sensitivity_matches_finite_differences(case2, kind, x):
     solve = rpsjax.fds if kind == "fds" else rpsjax.ids
     p0 = tol.parameters(case2)
     h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-6, 1e-5)
-    fd = np.stack([(solve(x, tol.with_parameters(case2, p0.at[k].add(h[k]))).pose
-                    - solve(x, tol.with_parameters(case2, p0.at[k].add(-h[k]))).pose) / (2 * h[k]) for k in range(22)], -1)
-    big = np.abs(fd) > 1e-8 * np.max(np.abs(fd))
-    assert np.max(np.abs(np.asarray(s.pose) - fd)[big] / np.abs(fd)[big]) <= 1e-6
+    fd = testing.central_difference(lambda p: solve(x, tol.with_parameters(case2, jnp.asarray(p))).pose, p0, h)
+    testing.assert_matches_differences(s.pose, fd, rtol=1e-6)
     rev = jax.jacrev(lambda p: solve(x, tol.with_parameters(case2, p)).pose)(p0)
     np.testing.assert_allclose(rev, s.pose, atol=1e-10, rtol=0)
 
