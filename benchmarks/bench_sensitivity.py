@@ -22,7 +22,7 @@ import numpy as np
 
 import rpsjax
 from rpsjax import tolerance as tol
-from rpsjax.solve import _residual
+from rpsjax.solve import FDS
 
 H = 1e-6
 
@@ -51,7 +51,7 @@ def fd_scipy(q, g, u0):
     from scipy.optimize import least_squares
 
     p0 = np.asarray(tol.parameters(g))
-    res = jax.jit(lambda u, k, gg: _residual("fds", u, k, gg))
+    res = jax.jit(FDS.residual)
     out = []
     for i in range(len(q)):
         def solve(p):

@@ -42,7 +42,7 @@ def cos_sin(x):
     """``(cos x, sin x)``, stored; the derivative reuses them instead of recomputing.
 
     On the CPU in float64 both come from one vectorised polynomial evaluation (within 1 ulp,
-    about 6x faster than XLA's separate cosine and sine) for ``|x| < _POLY_LIMIT``, from
+    about 6x faster than XLA's separate cosine and sine) for ``|x| < POLY_LIMIT``, from
     ``jnp.cos`` and ``jnp.sin`` beyond: the rule is per element, so a problem's result does not
     depend on the batch it is solved in. Elsewhere, ``jnp.cos`` and ``jnp.sin``.
     """
@@ -79,7 +79,7 @@ def _cos_sin(x):
 
 
 def _far(x):
-    return ~(jnp.abs(x) < _POLY_LIMIT)  # and NaN
+    return ~(jnp.abs(x) < POLY_LIMIT)  # and NaN
 
 
 def _patch(x, c, s):
@@ -100,7 +100,8 @@ def _cos_sin_jvp(primals, tangents):
 # Cody-Waite reduction by pi/2 in parts of 33 bits (k * part exact for |k| < 2^20; the fourth
 # keeps the zeros of cosine and sine accurate) and the minimax kernels of fdlibm's __kernel_sin
 # and __kernel_cos on [-pi/4, pi/4]. Measured within 1 ulp of numpy's on [-64, 64].
-_POLY_LIMIT = 64.0
+#: Below this |x| (rad) cos_sin uses the polynomial, beyond it jnp.cos and jnp.sin.
+POLY_LIMIT = 64.0
 _PIO2 = (1.57079632673412561417e+00, 6.07710050630396597660e-11, 2.02226624871116645580e-21,
          8.47842766036889956997e-32)
 _SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
@@ -110,7 +111,7 @@ _COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.4801587289476
 
 
 def _poly_cos_sin(x):
-    """``(cos x, sin x)`` for float64 ``|x| < _POLY_LIMIT``, within 1 ulp, by range reduction."""
+    """``(cos x, sin x)`` for float64 ``|x| < POLY_LIMIT``, within 1 ulp, by range reduction."""
     k = jnp.round(x * (2.0 / jnp.pi))
     r = (((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]) - k * _PIO2[3]  # x - k pi/2, |r| <= pi/4
     z = r * r

@@ -606,11 +606,13 @@ def tangent_solve(problem: Problem, u, converged, known, geometry, dknown, dgeom
 
 def _check_x64(dtype):
     if dtype != jnp.float64:
-        _warn_low_precision(str(dtype))
+        warn_low_precision(str(dtype))
 
 
 @functools.lru_cache(maxsize=None)
-def _warn_low_precision(dtype_name):
+def warn_low_precision(dtype_name):
+    """Warn, once per dtype and process (``warn_low_precision.cache_clear()`` re-arms it), that a
+    solve runs below float64."""
     warnings.warn(
         f"rpsjax is solving in {dtype_name}: tolerances follow that dtype's precision "
         "(16 ulp of the manipulator: about 4e-6 m in float32, 7e-15 m in float64). Enable float64 with "

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import rpsjax
 from rpsjax import Status
-from rpsjax.solve import _warn_low_precision
+from rpsjax.solve import warn_low_precision
 
 from rpsjax.testing import ERROR_ANGLE as ANGLE
 from rpsjax.testing import ERROR_LENGTH as LENGTH
@@ -136,7 +136,7 @@ def test_malformed_arguments_raise_before_tracing(call, needle):
 
 
 def test_float32_warns_and_reports_its_own_precision():
-    _warn_low_precision.cache_clear()
+    warn_low_precision.cache_clear()
     q = np.asarray(GOOD, np.float32)
     with pytest.warns(UserWarning, match="float32"):
         sol = rpsjax.fds(q, G)

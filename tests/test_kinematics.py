@@ -86,15 +86,15 @@ def test_cos_sin_against_numpy_per_element():
     library functions beyond their range, and each element independent of its batch."""
     import jax
     import jax.numpy as jnp
-    from rpsjax.fusion import _POLY_LIMIT, cos_sin
+    from rpsjax.fusion import POLY_LIMIT, cos_sin
 
     rng = np.random.default_rng(5)
-    near = np.concatenate([rng.uniform(-4, 4, 20000), rng.uniform(-_POLY_LIMIT, _POLY_LIMIT, 20000),
+    near = np.concatenate([rng.uniform(-4, 4, 20000), rng.uniform(-POLY_LIMIT, POLY_LIMIT, 20000),
                            np.arange(-40, 41) * np.pi / 4, [0.0, -0.0, 1e-300, 5e-324]])
     c, s = (np.asarray(v) for v in cos_sin(jnp.asarray(near)))
     for got, want in ((c, np.cos(near)), (s, np.sin(near))):
         assert np.all(np.abs(got - want) <= np.spacing(np.abs(want)))
-    far = np.array([_POLY_LIMIT, -3e7, 1e300, np.inf, -np.inf, np.nan])
+    far = np.array([POLY_LIMIT, -3e7, 1e300, np.inf, -np.inf, np.nan])
     mixed = np.concatenate([near[:500], far])
     c, s = cos_sin(jnp.asarray(mixed))
     np.testing.assert_array_equal(c[500:], jnp.cos(far))
