@@ -7,7 +7,7 @@ path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "cali
 r = json.load(open(path))
 p, s = r["plain_calibrate"], r["study"]
 print(f"`{r['command']}` ({r['device']}; batches of {r['chunk']} calibrations, {r['configurations']} pose measurements each):\n")
-print("| | calibrations/s (median) | first call (s) |")
+print("| | calibrations/s (median) | first call (s; the persistent compilation cache on, as left by earlier runs) |")
 print("|---|---|---|")
 print(f"| `rpsjax.calibrate`, measurements given | {p['calibrations_per_second']:.1f} | {p['first_call_seconds']:.1f} |")
 print(f"| `rpsjax.calibration_study`, {s['samples']} samples, everything included | {s['calibrations_per_second']:.1f} | {s['first_call_seconds']:.1f} |")
