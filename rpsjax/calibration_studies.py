@@ -93,11 +93,11 @@ class CalibrationStudy(NamedTuple):
 
     @property
     def std(self) -> np.ndarray:
-        return np.sqrt(np.diagonal(self.cov, axis1=-2, axis2=-1))
+        return mc.standard_deviations(self.cov)
 
     @property
     def linear_std(self) -> np.ndarray:
-        return np.sqrt(np.diagonal(self.linear_cov, axis1=-2, axis2=-1))
+        return mc.standard_deviations(self.linear_cov)
 
     @property
     def kind(self) -> str:  # for the figures shared with Monte Carlo results

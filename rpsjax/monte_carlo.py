@@ -210,6 +210,11 @@ def combine(t, p) -> None:
     t["status"] = t["status"] + p["status"]
 
 
+def standard_deviations(cov) -> np.ndarray:
+    """The square roots of the diagonals of covariances ``(..., K, K) -> (..., K)``."""
+    return np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+
+
 def covariance(t) -> tuple:
     """Mean ``(C, K)`` and sample covariance ``(C, K, K)`` of running totals (NaN below 1 and 2 samples)."""
     cov = t["m2"] / np.maximum(t["count"] - 1, 1)[:, None, None]
@@ -270,11 +275,11 @@ class MonteCarloResult(NamedTuple):
 
     @property
     def std(self) -> np.ndarray:
-        return np.sqrt(np.diagonal(self.cov, axis1=-2, axis2=-1))
+        return standard_deviations(self.cov)
 
     @property
     def linear_std(self) -> np.ndarray:
-        return np.sqrt(np.diagonal(self.linear_cov, axis1=-2, axis2=-1))
+        return standard_deviations(self.linear_cov)
 
     def to_json(self) -> dict:
         """JSON-ready summary, one entry per configuration (floats round-trip exactly)."""
