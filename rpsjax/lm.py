@@ -66,10 +66,10 @@ class LMState(NamedTuple):
 
 class LMResult(NamedTuple):
     u: jax.Array  # (n, B)
-    r: jax.Array  # (m, B)
+    r: jax.Array  # (m, B) the residual at u (finfo.max where the start point was not finite: NONFINITE)
     steps: jax.Array  # (B,) int32
     status: jax.Array  # (B,) int32
-    jac: tuple  # m x n x (B,) the Jacobian at u
+    jac: tuple  # m x n x (B,) the Jacobian at u (at the start for NONFINITE)
     trips: jax.Array  # (2,) int32: iterations of the loop over the whole batch, then of the compacted
     # one (the first takes no step: it decides on the start point)
 
