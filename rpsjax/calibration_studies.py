@@ -107,16 +107,11 @@ class CalibrationStudy(NamedTuple):
         """JSON-ready summary (floats round-trip exactly)."""
         rows = []
         for v in range(len(self.validation)):
-            q = lambda a: dict(zip(QUANTITIES, a[v].tolist()))  # noqa: E731
             rows.append({
                 "q": self.validation[v].tolist(),
                 **({"task": self.validation_task[v].tolist()} if self.validation_task is not None else {}),
                 "samples_used": int(self.count[v]),
-                "mean": dict(zip(COMPONENTS, self.mean[v].tolist())),
-                "std": dict(zip(COMPONENTS, self.std[v].tolist())),
-                "linear_std": dict(zip(COMPONENTS[:6], self.linear_std[v].tolist())),
-                "max": q(self.max),
-                "percentiles": {f"{p:g}": q(self.percentiles[k]) for k, p in enumerate(mc.PERCENTILES)},
+                **mc.place_json(self, v, COMPONENTS, QUANTITIES),  # linear_std: the reading's 6 only
             })
         par = {n: {"mean": float(self.parameter_mean[k]), "std": float(np.sqrt(self.parameter_cov[k, k])),
                    "linear_std": float(np.sqrt(self.parameter_linear_cov[k, k])), "identified": bool(self.free[k]),

@@ -210,6 +210,15 @@ def combine(t, p) -> None:
     t["status"] = t["status"] + p["status"]
 
 
+def place_json(result, i: int, components=COMPONENTS, quantities=QUANTITIES) -> dict:
+    """The statistics of place ``i`` (a configuration) of a result with ``mean``, ``std``,
+    ``linear_std`` (its first entries named by ``components``), ``max`` and ``percentiles``, JSON-ready."""
+    q = lambda a: dict(zip(quantities, a[i].tolist()))  # noqa: E731
+    return {"mean": dict(zip(components, result.mean[i].tolist())), "std": dict(zip(components, result.std[i].tolist())),
+            "linear_std": dict(zip(components, result.linear_std[i].tolist())), "max": q(result.max),
+            "percentiles": {f"{p:g}": q(result.percentiles[k]) for k, p in enumerate(PERCENTILES)}}
+
+
 def standard_deviations(cov) -> np.ndarray:
     """The square roots of the diagonals of covariances ``(..., K, K) -> (..., K)``."""
     return np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
@@ -285,7 +294,6 @@ class MonteCarloResult(NamedTuple):
         """JSON-ready summary, one entry per configuration (floats round-trip exactly)."""
         rows = []
         for c in range(len(self.x)):
-            q = lambda a: dict(zip(QUANTITIES, a[c].tolist()))  # noqa: E731
             rows.append({
                 "input": self.x[c].tolist(),
                 **({"task": self.task[c].tolist()} if self.task is not None else {}),
@@ -295,11 +303,7 @@ class MonteCarloResult(NamedTuple):
                 "converged": int(self.count[c]),
                 "convergence_rate": float(self.convergence_rate[c]),
                 "status_counts": {Status(s).name: int(self.status[c, s]) for s in range(N_STATUS)},
-                "mean": dict(zip(COMPONENTS, self.mean[c].tolist())),
-                "std": dict(zip(COMPONENTS, self.std[c].tolist())),
-                "linear_std": dict(zip(COMPONENTS, self.linear_std[c].tolist())),
-                "max": q(self.max),
-                "percentiles": {f"{p:g}": q(self.percentiles[k]) for k, p in enumerate(PERCENTILES)},
+                **place_json(self, c),
                 "covariance": self.cov[c].tolist(),
                 "linear_covariance": self.linear_cov[c].tolist(),
             })
