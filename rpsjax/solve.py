@@ -110,6 +110,10 @@ class Problem:
         """The unknowns ``u (..., 9)`` from a solution's pose, q and lam."""
         raise NotImplementedError
 
+    def reduced_unknowns(self, u):
+        """The reduced unknowns ``v (..., 3)`` in the unknowns ``u (..., 9)``."""
+        raise NotImplementedError
+
     def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
         """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
         return _solve_public(self, x, geometry, start, max_steps)
@@ -132,6 +136,11 @@ class Problem:
 
     def recover(self, v, k, brs):
         """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
+        raise NotImplementedError
+
+    def joint_centres(self, v, k, brs):
+        """The spherical joint centres ``A_i`` (three 3-tuples, m) at the reduced unknowns ``v``,
+        from the side of the loop that needs no other unknown (equal to the other at a solution)."""
         raise NotImplementedError
 
     def start(self, k, gl, brs, start):
@@ -176,6 +185,9 @@ class _IDS(Problem):
     def pack(self, pose, q, lam):
         return jnp.concatenate([pose[..., 0:2], pose[..., 5:6], q, lam], -1)
 
+    def reduced_unknowns(self, u):  # (x, y, phi)
+        return u[..., 0:3]
+
     def atol_scale(self, known):
         return jnp.abs(known[0])
 
@@ -200,6 +212,10 @@ class _IDS(Problem):
         lam = [jnp.arctan2(w[1], w[0]) for w in legs]
         q = [vec.norm(w) - br.dq for w, br in zip(legs, brs)]
         return list(pose), q, lam
+
+    def joint_centres(self, v, k, brs):  # the platform side
+        t = kin.rotation_entries(k[1], k[2], v[2])
+        return [kin.platform_point(br, (v[0], v[1], k[0]), t) for br in brs]
 
     def default_start(self, k, gl, brs):  # the ideal closed form
         x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
@@ -232,6 +248,9 @@ class _FDS(Problem):
     def pack(self, pose, q, lam):
         return jnp.concatenate([pose, lam], -1)
 
+    def reduced_unknowns(self, u):  # the revolute angles
+        return u[..., 6:9]
+
     def atol_scale(self, known):
         return functools.reduce(jnp.maximum, [jnp.abs(known[i]) for i in range(3)])
 
@@ -249,8 +268,10 @@ class _FDS(Problem):
         return tuple(jnp.broadcast_arrays(*out))
 
     def recover(self, v, k, brs):
-        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
-        return list(kin.pose_from_points(pts, brs)), list(k), list(v)
+        return list(kin.pose_from_points(self.joint_centres(v, k, brs), brs)), list(k), list(v)
+
+    def joint_centres(self, v, k, brs):  # the leg side
+        return [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
 
     def default_start(self, k, gl, brs):
         return self._closing_angles(*_fds_start(k, gl.r_b, gl.r_p, brs), brs)

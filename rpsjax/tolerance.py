@@ -19,6 +19,7 @@ import optax
 from . import kinematics as kin
 from .geometry import FIELDS, Geometry, read_json_object
 from . import solve as S
+from .lm import Status
 from .solve import Solution
 
 #: (field, branch) of every error parameter, in a fixed order.
@@ -74,10 +75,15 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
     problem = S.problem(kind)
     sol = problem.solve(x, geometry)
     flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
-    flat = [a.reshape(-1, a.shape[-1]) for a in (sol.pose, sol.q, sol.lam)]
-    dpose, djoints = _sensitivity_flat(problem, *flat, sol.converged.reshape(-1), flat_x, flat_g, joints)
-    return Sensitivity(NAMES, dpose.reshape(batch_shape + (6, len(NAMES))),
-                       None if djoints is None else djoints.reshape(batch_shape + (3, 3, len(NAMES))), sol)
+    flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape):]) for a in (sol.pose, sol.q, sol.lam, sol.converged)]
+    dpose, djoints = _sensitivity_flat(problem, *flat, flat_x, flat_g, joints)
+    return Sensitivity(NAMES, _reshaped(dpose, batch_shape + (6, len(NAMES))),
+                       None if djoints is None else _reshaped(djoints, batch_shape + (3, 3, len(NAMES))), sol)
+
+
+def _reshaped(a, shape):
+    """``a.reshape(shape)``, in NumPy for a concrete array (an eager reshape of each new shape compiles)."""
+    return a.reshape(shape) if isinstance(a, jax.core.Tracer) else S.device_array(np.asarray(a).reshape(shape))
 
 
 def _unit_directions(dtype):
@@ -171,8 +177,11 @@ def load_tolerance_spec(path) -> ToleranceSpec:
 
 
 def first_order_covariance(jac, spec: ToleranceSpec):
-    """``J diag(std^2) J^T`` for a Jacobian ``jac (..., k, 22)`` by the 22 parameters: ``(..., k, k)``."""
-    return (jac * jnp.asarray(spec.std) ** 2) @ jnp.swapaxes(jac, -1, -2)
+    """``J diag(std^2) J^T`` for a Jacobian ``jac (..., k, 22)`` by the 22 parameters: ``(..., k, k)``
+    (a NumPy array for a concrete ``jac``)."""
+    xp = jnp if isinstance(jac, jax.core.Tracer) else np
+    jac = xp.asarray(jac)
+    return (jac * xp.asarray(spec.std, jac.dtype) ** 2) @ xp.swapaxes(jac, -1, -2)
 
 
 def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
@@ -180,7 +189,7 @@ def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
     (None when ``sens`` was computed with ``joints=False``)."""
     if sens.joints is None:
         return first_order_covariance(sens.pose, spec), None
-    jj = sens.joints.reshape(sens.joints.shape[:-3] + (9, len(NAMES)))
+    jj = _reshaped(sens.joints, sens.joints.shape[:-3] + (9, len(NAMES)))
     return first_order_covariance(sens.pose, spec), first_order_covariance(jj, spec)
 
 
@@ -193,7 +202,7 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
     """
     if sens.joints is None:
         raise ValueError("ranking needs the joints' Jacobian: compute the sensitivity with joints=True")
-    per_unit = np.asarray(jnp.sum(jnp.linalg.norm(sens.joints, axis=-2), axis=-2))  # (22,)
+    per_unit = np.sum(np.linalg.norm(np.asarray(sens.joints), axis=-2), axis=-2)  # (22,)
     contrib = per_unit * spec.box
     order = np.argsort(-contrib)
     return [(NAMES[k], float(contrib[k]), float(per_unit[k])) for k in order]
@@ -209,6 +218,37 @@ def _metric(problem, x, geometry, p0, a0, delta):
 _metric_jit = jax.jit(_metric, static_argnames=("problem",))
 
 
+def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converged):
+    """The metric of :func:`_metric` and its gradient by ``delta`` ``(K, 22)``, given the solves
+    (``pose, q, lam, converged`` of ``(K,)`` problems), from the adjoint of the reduced system.
+
+    With ``v`` the reduced unknowns and ``r(v, delta) = 0`` the reduced equations, the metric's
+    derivative is ``dm/ddelta - w^T dr/ddelta`` with ``(dr/dv)^T w = dm/dv`` (the implicit derivative,
+    as the solve's JVP gives it): forward derivatives of closed forms at the solution, so no
+    derivative passes through the solver's iterations. Where a solve did not converge, only the
+    metric's explicit dependence on the geometry at the returned pose counts (as the solve's
+    tangent is zero there).
+    """
+    vals = kin.joint_displacement(kin.spherical_joints(pose, add_errors(geometry, delta)), a0)
+    k = tuple(x[i] for i in range(3))
+
+    def parts(w):  # one problem, w = (v, delta) (25,) -> (metric, the 3 reduced residuals)
+        brs = kin.branches(add_errors(geometry, w[3:]))
+        v = tuple(w[i] for i in range(3))
+        joints = jnp.stack([jnp.stack(jnp.broadcast_arrays(*a)) for a in problem.joint_centres(v, k, brs)])
+        m = kin.joint_displacement(joints, a0)
+        return jnp.stack([m, *problem.reduced_residual(v, problem.residual_args(k, brs))])
+
+    v = problem.reduced_unknowns(problem.pack(pose, q, lam))
+    jac = jax.vmap(jax.jacfwd(parts))(jnp.concatenate([v, delta], -1))  # (K, 4, 25)
+    w = jnp.linalg.solve(jnp.swapaxes(jac[:, 1:, :3], -1, -2), jac[:, 0, :3, None])[..., 0]
+    implicit = jac[:, 0, 3:] - jnp.einsum("kr,krd->kd", w, jac[:, 1:, 3:])
+    explicit = jax.vmap(jax.grad(lambda pose, d: kin.joint_displacement(
+        kin.spherical_joints(pose, add_errors(geometry, d)), a0), 1))(pose, delta)
+    ok = converged & jnp.all(jnp.isfinite(implicit), -1)
+    return vals, jnp.where(ok[:, None], implicit, explicit)
+
+
 def _reference(problem, x, geometry):
     """The parameters and the spherical joint centres of the geometry's own solution at ``x``."""
     return parameters(geometry), kin.spherical_joints(problem.solve(x, geometry).pose, geometry)
@@ -221,6 +261,26 @@ def displacement_metric(kind: str, x, geometry: Geometry):
     problem = S.problem(kind)
     x = jnp.asarray(x)
     return functools.partial(_metric_jit, problem, x, geometry, *_reference(problem, x, geometry))
+
+
+_metric_and_gradient_jit = jax.jit(_metric_and_gradient, static_argnames=("problem",))
+
+
+def displacement_gradient(kind: str, x, geometry: Geometry):
+    """The worst-case search's metric with the gradient it ascends, as a function: parameter
+    deltas ``(K, 22)`` -> (the metric of :func:`displacement_metric` ``(K,)``, its gradient by the
+    deltas ``(K, 22)`` (m per m or rad), convergence ``(K,)``)."""
+    problem = S.problem(kind)
+    x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
+    a0 = _reference(problem, x, geometry)[1]
+
+    def fn(delta):
+        delta = S.device_array(np.asarray(delta, x.dtype))
+        sol = problem.solve(x, add_errors(geometry, delta))
+        vals, grad = _metric_and_gradient_jit(problem, x, geometry, a0, delta, sol.pose, sol.q, sol.lam, sol.converged)
+        return vals, grad, sol.converged
+
+    return fn
 
 
 class WorstCase(NamedTuple):
@@ -243,22 +303,50 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     box is at a vertex; sign iterations ``delta <- box * sign(grad)`` from many random vertices
     find it. Nonlinear: projected gradient ascent (optax Adam, then clipped to the box) on the
     true metric, from the first-order vertex and ``starts - 1`` random points, all as one batch.
-    Both searches run as one compiled program (one per problem kind, ``starts`` and ``steps``).
+    Each of the ``steps + 1`` steps solves the batch with the solver's own compiled program (the
+    one that solved the nominal configuration) and runs one compiled ascent step.
     """
     problem = S.problem(kind)
-    x = jnp.asarray(x)
-    sens = sensitivity(problem, x, geometry)
-    a0 = kin.spherical_joints(sens.solution.pose, geometry)
-    out = _worst_case(problem, x, geometry, a0, jnp.asarray(spec.box, x.dtype), sens.joints, jax.random.PRNGKey(seed),
-                      starts, steps)
-    first, first_delta, best_val, best_delta, ok = jax.device_get(out)
+    x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
+    sens = _own_sensitivity(problem, x, geometry)
+    lanes = S.bucket_size(starts)
+    box = S.device_array(np.asarray(spec.box, x.dtype))
+    first, first_delta, carry, g = _search_start(problem, x, geometry, sens.solution.pose, box, sens.joints,
+                                                 np.uint32(seed), starts, lanes)
+    known = S.device_array(np.broadcast_to(x, (lanes, 3)))
+    for _ in range(steps + 1):
+        pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
+        carry, g = _ascent_step(problem, x, geometry, carry, pose, q, lam, status == Status.CONVERGED)
+    best_val, best_delta, ok = jax.device_get(carry[-3:])
     return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "starts", "steps"))
-def _worst_case(problem, x, geometry, a0, box, jac, key, starts, steps):
-    """Both searches; ``a0 (3, 3)`` the joints of the geometry's own solution, ``jac (3, 3, 22)``
-    their sensitivity. One solve in the program (in the loop), so the LM is compiled once."""
+def _own_sensitivity(problem, x, geometry: Geometry) -> Sensitivity:
+    """:func:`sensitivity` at one configuration ``x (3,)``, the geometry given per problem: its
+    solve is then the compiled program of the worst-case search's solves."""
+    one = Geometry(**{f: np.broadcast_to(np.asarray(getattr(geometry, f), x.dtype), (1, 3)) for f in FIELDS})
+    sens = sensitivity(problem, x[None], one)
+    first = lambda a: S.device_array(np.asarray(a)[0])  # noqa: E731
+    return Sensitivity(sens.names, first(sens.pose), first(sens.joints), Solution(*map(first, sens.solution)))
+
+
+_ADAM = optax.adam(0.05)
+
+
+def _lanes(geometry: Geometry, delta, lanes: int) -> Geometry:
+    """The geometry with errors ``delta (K, 22)`` added, leaves ``(lanes, 3)`` (padded with lane 0)."""
+    delta = jnp.concatenate([delta, jnp.broadcast_to(delta[:1], (lanes - delta.shape[0],) + delta.shape[1:])])
+    g = add_errors(geometry, delta)
+    return Geometry(**{f: jnp.broadcast_to(getattr(g, f), (lanes, 3)) for f in FIELDS})
+
+
+@functools.partial(jax.jit, static_argnames=("problem", "starts", "lanes"))
+def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
+    """The first-order search and the ascent's start: ``pose (6,)`` the geometry's own solution,
+    ``jac (3, 3, 22)`` its joints' sensitivity. Returns the first-order maximum and its vertex,
+    the ascent's state and the geometries of its first solves."""
+    key = jax.random.PRNGKey(seed)
+
     def lin(delta):  # (K, 22) -> (K,)
         return jnp.sum(kin.safe_norm(jnp.einsum("irk,nk->nir", jac, delta)), -1)
 
@@ -269,41 +357,39 @@ def _worst_case(problem, x, geometry, a0, box, jac, key, starts, steps):
     values = lin(delta)
     first_delta = delta[jnp.argmax(values)]
 
-    p0 = parameters(geometry)
-    metric = lambda z: _metric(problem, x, geometry, p0, a0, z * scale)  # noqa: E731
     d = jnp.concatenate([first_delta[None], box * jax.random.uniform(k2, (starts - 1, box.size), minval=-1, maxval=1)])
     scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
-    opt = optax.adam(0.05)
-
-    def objective(z):  # minus the summed metric, with the values and convergence at z
-        vals, ok = metric(z)
-        return -jnp.sum(vals), (vals, ok)
-
-    def keep_best(i, vals, ok, z, best_val, best_z, all_ok):  # the start points (i = 0) do not count
-        counts = i > 0
-        vals = jnp.where(ok, vals, -jnp.inf)
-        k = jnp.argmax(vals)
-        better = counts & (vals[k] > best_val)
-        return jnp.where(better, vals[k], best_val), jnp.where(better, z[k], best_z), all_ok & (~counts | jnp.all(ok))
-
-    def step(i, carry):  # the metric and its gradient at z, then the projected Adam step (the
-        z, state, best_val, best_z, all_ok = carry  # last, at i = steps, only evaluates)
-        (_, (vals, ok)), grad = jax.value_and_grad(objective, has_aux=True)(z)
-        best_val, best_z, all_ok = keep_best(i, vals, ok, z, best_val, best_z, all_ok)
-        with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
-            updates, state = opt.update(grad, state)
-        z = jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0)
-        return jnp.where(box > 0, z, 0.0), state, best_val, best_z, all_ok
-
     z = d / scale
-    init = (z, opt.init(z), jnp.asarray(-jnp.inf, x.dtype), z[0], jnp.asarray(True))
-    _, _, best_val, best_z, all_ok = jax.lax.fori_loop(0, steps + 1, step, init)
-    return jnp.max(values), first_delta, best_val, best_z * scale, all_ok
+    a0 = kin.spherical_joints(pose, geometry)
+    carry = (box, scale, a0, jnp.asarray(0, jnp.int32), z, _ADAM.init(z), jnp.asarray(-jnp.inf, x.dtype), z[0] * scale,
+             jnp.asarray(True))
+    return jnp.max(values), first_delta, carry, _lanes(geometry, d, lanes)
+
+
+@functools.partial(jax.jit, static_argnames=("problem",))
+def _ascent_step(problem, x, geometry, carry, pose, q, lam, converged):
+    """One step of the ascent: the metric and its gradient at ``z`` from the solves there
+    (``(lanes,)`` problems), the best point so far (the start points, step 0, do not count), then
+    the projected Adam step. Returns the state and the geometries of the next solves."""
+    box, scale, a0, i, z, state, best_val, best_delta, all_ok = carry
+    lanes, k = pose.shape[0], z.shape[0]
+    pose, q, lam, converged = (a[:k] for a in (pose, q, lam, converged))
+    delta = z * scale
+    vals, grad = _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converged)
+    counts = i > 0
+    best = jnp.argmax(jnp.where(converged, vals, -jnp.inf))
+    better = counts & converged[best] & (vals[best] > best_val)
+    best_val, best_delta = jnp.where(better, vals[best], best_val), jnp.where(better, delta[best], best_delta)
+    all_ok = all_ok & (~counts | jnp.all(converged))
+    with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
+        updates, state = _ADAM.update(-grad * scale, state)  # minus the summed metric's gradient, by z
+    z = jnp.where(box > 0, jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0), 0.0)
+    return (box, scale, a0, i + 1, z, state, best_val, best_delta, all_ok), _lanes(geometry, z * scale, lanes)
 
 
 def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:
     """Everything the tolerance analysis says at one configuration, JSON-ready."""
-    sens = sensitivity(kind, jnp.asarray(x), geometry)
+    sens = _own_sensitivity(S.problem(kind), np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64)), geometry)
     cov_pose, cov_joints = linear_covariance(sens, spec)
     wc = worst_case(kind, x, geometry, spec, starts=starts, steps=steps)
     return {

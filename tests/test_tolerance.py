@@ -67,6 +67,26 @@ def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
     assert np.all(np.abs(rho[iu] - rho_lin[iu]) <= 4.5 * (1 - rho_lin[iu] ** 2) / np.sqrt(n) + 1e-9)
 
 
+@pytest.mark.parametrize("kind, x", [("fds", Q), ("ids", jnp.array([1.85, 0.05, -0.08]))])
+def test_the_ascents_gradient_against_reverse_mode_and_finite_differences(case2, kind, x):
+    """The worst-case ascent's gradient (the adjoint of the reduced system, no derivative through
+    the solver) against central differences of the metric and, for the FDS, against JAX's reverse
+    mode through the solve's implicit derivative."""
+    spec = tol.tolerance_spec(SPEC)
+    deltas = spec.box * np.random.default_rng(5).uniform(-1, 1, (2, 22))
+    metric = tol.displacement_metric(kind, x, case2)
+    values, grad, ok = tol.displacement_gradient(kind, x, case2)(deltas)
+    assert np.all(ok)
+    np.testing.assert_allclose(values, metric(jnp.asarray(deltas))[0], rtol=1e-12)
+    h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-7, 1e-6)
+    for k, d in enumerate(deltas):
+        fd = testing.central_difference(lambda e: metric(jnp.asarray(e)[None])[0][0], d, h)
+        testing.assert_matches_differences(grad[k], fd, rtol=1e-5, floor=1e-6)
+        if kind == "fds":  # the same reverse-mode program as the optimality test below
+            reverse = jax.grad(lambda e: jnp.sum(metric(e[None])[0]))(jnp.asarray(d))
+            np.testing.assert_allclose(grad[k], reverse, rtol=1e-9, atol=1e-12 * np.max(np.abs(reverse)))
+
+
 def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     spec = tol.tolerance_spec(SPEC)
     wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
