@@ -12,6 +12,7 @@ import time
 import matplotlib
 
 matplotlib.use("Agg")
+import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -35,7 +36,8 @@ def _write_csv(path, columns: dict, digits: int = 12) -> None:
 
 def fig3(out, acc) -> list:
     """Error per sample of the two accuracy tests, log scale; exact zeros marked on the axis."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig.subplots_adjust(left=0.075, right=0.99, bottom=0.12, top=0.92, wspace=0.22)
     for ax, key, title in ((axes[0], "a", "(a) extended IDS vs closed-form ideal IDS"),
                            (axes[1], "b", "(b) IDS input vs FDS output")):
         err = np.asarray(acc[key])
@@ -62,7 +64,10 @@ def fig3(out, acc) -> list:
 def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
     """Curves (top) and autodiff slopes (bottom); angles left, lengths right. The first-order
     prediction is drawn as open circles on every tenth point, over its curve."""
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), sharex="col", constrained_layout=True)
+    # Fixed margins: a constrained layout measured every tick label again, half of the time spent
+    # writing the study's figures.
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), sharex="col")
+    fig.subplots_adjust(left=0.065, right=0.99, bottom=0.07, top=0.9, wspace=0.17, hspace=0.06)
     cols = {}
     for sw, v in items:
         col = 1 if sw.is_length else 0
@@ -98,18 +103,14 @@ def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
     _write_csv(path_csv, cols)
 
 
-def fig5a(out) -> str:
-    """3D drawing of the manipulator in the Case 2 configuration; returns the path written."""
-    import jax.numpy as jnp
-
+def fig5a(out, case2) -> str:
+    """3D drawing of the manipulator in the Case 2 configuration (``case2``: the study's
+    solution there, ``pose`` and ``joints``); returns the path written."""
     from .geometry import paper_case2
-    from .solve import fds
 
     g = paper_case2()
-    sol = fds(jnp.asarray(study.CASE2_Q), g)
-    a = np.asarray(kin.spherical_joints(sol.pose, g))
-    b = np.asarray(kin.base_points(g))
-    axis = np.asarray(kin.revolute_frames(g))[:, :, 2]  # revolute axes
+    a = np.asarray(case2["joints"])
+    b, axis = (np.asarray(x) for x in _base_and_axes(g))
     fig = plt.figure(figsize=(7, 6.5), constrained_layout=True)
     ax = fig.add_subplot(projection="3d")
     t = np.linspace(0, 2 * np.pi, 100)
@@ -122,7 +123,7 @@ def fig5a(out) -> str:
         ax.plot(*ends.T, color="C2", lw=2, label="revolute axes" if i == 0 else None)
         ax.text(*a[i], f" A{i + 1}")
         ax.text(*b[i], f" B{i + 1}")
-    p = np.asarray(sol.pose)
+    p = np.asarray(case2["pose"])
     ax.scatter(*p[:3], color="C0")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -138,7 +139,13 @@ def fig5a(out) -> str:
     return path
 
 
-def write_study(out, acc, curves, conclusions) -> list:
+@jax.jit
+def _base_and_axes(geometry):
+    """The base points ``B_i`` and the revolute axes ``(3, 3)`` of one geometry."""
+    return kin.base_points(geometry), kin.revolute_frames(geometry)[:, :, 2]
+
+
+def write_study(out, acc, curves, conclusions, case2) -> list:
     """All figures and CSVs of the study and ``summary.md``; returns the paths written."""
     files = fig3(out, acc)
     missing = ("not swept: the paper's Case 2 gives branch 1\nno " + ", ".join(study.CASE2_NOT_SWEPT)
@@ -150,7 +157,7 @@ def write_study(out, acc, curves, conclusions) -> list:
             _sweep_figure(png, csv_path, f"{what}: branch {b + 1} parameter variation", items,
                           missing=missing if case == 2 and b == 0 else "")
             files += [png, csv_path]
-    files.append(fig5a(out))
+    files.append(fig5a(out, case2))
     summary = os.path.join(out, "summary.md")
     write_text(summary, study_summary(acc, curves, conclusions))
     return files + [summary]
@@ -163,7 +170,7 @@ def run_study(out: str = "figures", quick: bool = False, verbose: bool = True) -
     os.makedirs(out, exist_ok=True)
     res = study.compute(quick=quick, verbose=verbose)
     t0 = time.perf_counter()
-    res["files"] = write_study(out, res["accuracy"], res["curves"], res["conclusions"])
+    res["files"] = write_study(out, res["accuracy"], res["curves"], res["conclusions"], res["case2"])
     res["seconds"]["files"] = time.perf_counter() - t0
     if verbose:
         total = sum(res["seconds"].values())

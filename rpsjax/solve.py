@@ -836,14 +836,23 @@ def ids_ideal(task, geometry: Geometry) -> Solution:
     to rounding for an ideal geometry and measures the model error otherwise.
     """
     flat_x, flat_g, _, batch_shape, dtype = prepare("task", task, geometry, None)
-    pose = kin.ideal_pose(flat_x, flat_g)
-    q, lam = kin.leg_variables(pose, flat_g)
-    resid = jnp.max(jnp.abs(kin.loop_residual(pose, q, lam, flat_g)), -1)
-    finite = jnp.all(jnp.isfinite(pose), -1)
-    status = jnp.where(finite, Status.CONVERGED, Status.NONFINITE).astype(jnp.int32)
-    shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
-    return Solution(
-        shape(pose, 6), shape(q, 3), shape(lam, 3), shape(status, 0),
-        shape(status == Status.CONVERGED, 0), shape(resid, 0), jnp.zeros(batch_shape, jnp.int32),
-        jnp.full(batch_shape, jnp.nan, dtype),
-    )
+    out = _ids_ideal_flat(flat_x, flat_g)
+    if isinstance(out[0], jax.core.Tracer):
+        shape = lambda a, n: a.reshape(batch_shape + ((n,) if n else ()))  # noqa: E731
+    else:  # reshaped in NumPy (an eager reshape of each new shape compiles)
+        out = jax.device_get(out)
+        shape = lambda a, n: device_array(a.reshape(batch_shape + ((n,) if n else ())))  # noqa: E731
+    pose, q, lam, status, resid, iterations, cond = out
+    return Solution(shape(pose, 6), shape(q, 3), shape(lam, 3), shape(status, 0),
+                    shape(status == Status.CONVERGED, 0), shape(resid, 0), shape(iterations, 0), shape(cond, 0))
+
+
+@jax.jit
+def _ids_ideal_flat(task, geometry):
+    """:func:`ids_ideal` on a flat batch: pose, q, lam, status, the extended loop residual, and
+    the iterations (0) and condition numbers (NaN) of a closed form."""
+    pose = kin.ideal_pose(task, geometry)
+    q, lam = kin.leg_variables(pose, geometry)
+    resid = jnp.max(jnp.abs(kin.loop_residual(pose, q, lam, geometry)), -1)
+    status = jnp.where(jnp.all(jnp.isfinite(pose), -1), Status.CONVERGED, Status.NONFINITE).astype(jnp.int32)
+    return pose, q, lam, status, resid, jnp.zeros_like(status), jnp.full_like(resid, jnp.nan)

@@ -75,9 +75,10 @@ def _case_geometry(case: int) -> Geometry:
 
 
 def sweep_rows(all_sweeps, points):
-    """Problem rows: each sweep's points, then each sweep's current value: ``q (M, 3)``, the case
-    geometries' fields ``(M, 3)``, the swept entry's mask ``(M, 8, 3)`` and its value ``s (M,)`` (m or rad
-    from nominal)."""
+    """Problem rows: each sweep's points, then each sweep's current value, then the references
+    of Case 1 and Case 2 (the nominal manipulator at their ``q``) and Case 2 itself (the paper's
+    error set, for Fig. 5a), nothing swept in these three: ``q (M, 3)``, the geometries' fields
+    ``(M, 3)``, the swept entry's mask ``(M, 8, 3)`` and its value ``s (M,)`` (m or rad from nominal)."""
     nominal = Geometry.nominal()
     q, base, mask, s = [], {f: [] for f in FIELDS}, [], []
     for with_points in (True, False):
@@ -93,12 +94,18 @@ def sweep_rows(all_sweeps, points):
                 m[FIELDS.index(sw.field), sw.branch] = True
                 mask.append(m)
                 s.append(v)
+    for qc, g in ((CASE1_Q, nominal), (CASE2_Q, nominal), (CASE2_Q, paper_case2())):  # solved with the sweeps:
+        q.append(qc)  # one compiled solve fewer
+        for f in FIELDS:
+            base[f].append(np.asarray(getattr(g, f)))
+        mask.append(np.zeros((len(FIELDS), 3), bool))
+        s.append(0.0)
     return (np.asarray(q), {f: np.asarray(v) for f, v in base.items()}, np.asarray(mask), np.asarray(s))
 
 
 @jax.jit
 def solve_sweep_rows(q, base, mask, s):
-    """Joints A (M, 3, 3), their derivative dA/ds (M, 3, 3), and the solve status (M,)."""
+    """Joints A (M, 3, 3), their derivative dA/ds (M, 3, 3), the solve status (M,) and the pose (M, 6)."""
     nominal = Geometry.nominal()
 
     def joints(s):
@@ -107,10 +114,10 @@ def solve_sweep_rows(q, base, mask, s):
         }
         g = Geometry(**fields)
         sol = fds(q, g)
-        return kin.spherical_joints(sol.pose, g), sol.status
+        return kin.spherical_joints(sol.pose, g), (sol.status, sol.pose)
 
-    (a, status), (da, _) = jax.jvp(joints, (s,), (jnp.ones_like(s),))
-    return a, da, status
+    a, da, (status, pose) = jax.jvp(joints, (s,), (jnp.ones_like(s),), has_aux=True)
+    return a, da, status, pose
 
 
 def _metric_and_slope(a, da, a_ref):
@@ -129,12 +136,15 @@ def parametric_sweeps(points: int = 201) -> dict:
     first-order prediction moves the joints linearly from the current value:
     ``A(s) ~ A(s0) + dA/ds (s - s0)``, then takes the metric.
     """
+    return _sweeps_and_case2(points)[0]
+
+
+def _sweeps_and_case2(points):
+    """:func:`parametric_sweeps`, and Case 2's solution (``pose (6,)``, ``joints (3, 3)``), solved with them."""
     all_sweeps = sweeps(1) + sweeps(2)
     q, base, mask, s = sweep_rows(all_sweeps, points)
-    a, da, status = (np.asarray(x) for x in solve_sweep_rows(q, base, mask, s))
-    nominal = Geometry.nominal()
-    refs = {c: np.asarray(kin.spherical_joints(fds(jnp.asarray(qc), nominal).pose, nominal))
-            for c, qc in ((1, CASE1_Q), (2, CASE2_Q))}
+    a, da, status, pose = (np.asarray(x) for x in solve_sweep_rows(q, base, mask, s))
+    refs = {1: a[-3], 2: a[-2]}  # the nominal manipulator's joints at each case's q
     n = len(all_sweeps) * points
     out = {}
     for k, sw in enumerate(all_sweeps):
@@ -145,7 +155,13 @@ def parametric_sweeps(points: int = 201) -> dict:
         pred = np.linalg.norm(a0 + da0 * (s[sl] - s0)[:, None, None] - ref, axis=-1).sum(-1)
         out[sw] = dict(values=s[sl], metric=metric, slope=slope, prediction=pred, current=s0,
                        converged=bool(np.all(status[sl] == 0) and status[n + k] == 0))
-    return out
+    return out, dict(pose=pose[-1], joints=a[-1], converged=bool(status[-1] == 0))
+
+
+@jax.jit
+def _displacement(pose, pose_ref, geometry):
+    """The joint metric between two poses ``(N, 6)`` of one geometry ``(N,)`` (m)."""
+    return kin.joint_displacement(kin.spherical_joints(pose, geometry), kin.spherical_joints(pose_ref, geometry))
 
 
 def accuracy_tests(samples: int = 1000, seed: int = 0) -> dict:
@@ -163,9 +179,8 @@ def accuracy_tests(samples: int = 1000, seed: int = 0) -> dict:
     crude = np.concatenate([np.zeros((samples, 2)), task, np.zeros((samples, 1))], -1)
     ext = ids(task, g, start=crude)
     back = fds(ext.q, g)
-    joints = lambda sol: kin.spherical_joints(sol.pose, g)  # noqa: E731
-    err_a = np.asarray(kin.joint_displacement(joints(ext), joints(exact)))
-    err_b = np.asarray(kin.joint_displacement(joints(back), joints(ext)))
+    err_a = np.asarray(_displacement(ext.pose, exact.pose, g))
+    err_b = np.asarray(_displacement(back.pose, ext.pose, g))
     return dict(task=task, a=err_a, b=err_b,
                 converged_a=int(np.sum(ext.converged)), converged_b=int(np.sum(back.converged)),
                 iterations_a=np.asarray(ext.iterations), iterations_b=np.asarray(back.iterations))
@@ -249,8 +264,8 @@ def compute(quick: bool = False, verbose: bool = True) -> dict:
     n_curves = len(sweeps(1) + sweeps(2))
     say(f"  {seconds['accuracy']:.1f} s; Case 1 and Case 2 sweeps, {n_curves} curves x {points} points ...")
     t1 = time.perf_counter()
-    curves = parametric_sweeps(points)
+    curves, case2 = _sweeps_and_case2(points)
     concl = conclusions(curves)
     seconds["sweeps"] = time.perf_counter() - t1
     say(f"  {seconds['sweeps']:.1f} s")
-    return dict(accuracy=acc, curves=curves, conclusions=concl, seconds=seconds)
+    return dict(accuracy=acc, curves=curves, conclusions=concl, case2=case2, seconds=seconds)

@@ -80,8 +80,8 @@ def test_slopes_match_finite_differences_of_the_curves(quick):
     q, base, mask, s = study.sweep_rows(study.sweeps(1) + study.sweeps(2), 41)
     nominal_refs = {}
     h = np.where(np.isin(np.argmax(mask.reshape(len(s), -1), 1) // 3, [0, 1, 7]), 1e-8, 1e-7)  # lengths: smaller step
-    a_p, _, _ = (np.asarray(x) for x in study.solve_sweep_rows(q, base, mask, s + h))
-    a_m, _, _ = (np.asarray(x) for x in study.solve_sweep_rows(q, base, mask, s - h))
+    a_p = np.asarray(study.solve_sweep_rows(q, base, mask, s + h)[0])
+    a_m = np.asarray(study.solve_sweep_rows(q, base, mask, s - h)[0])
     sweeps = study.sweeps(1) + study.sweeps(2)
     checked = 0
     for k, sw in enumerate(sweeps):
