@@ -539,22 +539,101 @@ def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometr
     The 3x3 matrices are the rows of the LM's reduced Jacobian, each scaled by a constant.
     Returns zero tangents for unconverged problems and for a singular 3x3 matrix.
     """
-    gl, u, known = _sanitized(problem, converged, _batch_last(geometry, columns=True), u, known)
-    pose, q, lam = (tuple(x.T) for x in problem.unpack(u, known))
     dks, dgs = _direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry)
-    store = functools.partial(stored, u)  # (u is not batched over the directions)
 
-    def stage1(gl, dgs, pose, lam):  # the Branch factors and their tangents (leaves (D, B or 1))
-        brs = kin.branches(gl, axis=0)
+    def branch_tangents(gl):  # the Branch tangents of every direction (leaves (D, B or 1))
         # A direction shared by the batch against a per-problem leaf is broadcast to the leaf.
         like = lambda d: jax.tree_util.tree_map(lambda t, g: jnp.broadcast_to(t, jnp.broadcast_shapes(t.shape, g.shape)), d, gl)  # noqa: E731
-        dbrs = jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (like(d),))[1])(dgs)
+        return jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (like(d),))[1])(dgs)
+
+    lin = _linearisation(problem, u, converged, known, geometry, branch_tangents)
+
+    def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
+        dl, ex = zip(*(lin.explicit(i, dk, dbr[i]) for i in range(3)))
+        du, z = problem.unknowns_tangent(ex, lin.e, lin.solve3, lin.store)
+        da = [x for i in range(3) for x in vec.add(z[i], dl[i])]
+        return lin.masked(du), lin.masked(da)
+
+    return jax.vmap(one)(dks, lin.dbrs)
+
+
+def parameter_tangents(problem: Problem, u, converged, known, geometry):
+    """Tangents of the solution and of the joints for a unit change of each of the 24 geometry
+    entries: ``(24, 9, B)`` each (entry ``3 * FIELDS.index(field) + branch``; the batch last, as
+    computed).
+
+    The same as :func:`linearised` with those 24 unit directions, using that each moves one
+    branch: only that branch's factors and explicit parts are differentiated, and the unknowns'
+    response is computed once per problem for each of the 9 explicit components (3 per
+    branch), then combined (the response is linear in them).
+    """
+    dtype = u.dtype
+
+    def branch_tangents(gl):  # per branch, its factors' tangents by each of its 8 fields (leaves (8, B or 1))
+        eye = jnp.eye(len(FIELDS), dtype=dtype)
+        out = []
+        for b in range(3):
+            prim = tuple(getattr(gl, f)[b] for f in FIELDS)
+            out.append(jax.vmap(lambda row, prim=prim: jax.jvp(
+                kin.branch, prim, tuple(row[j] * jnp.ones_like(p) for j, p in enumerate(prim)))[1])(eye))
+        return out
+
+    lin = _linearisation(problem, u, converged, known, geometry, branch_tangents)
+    shape = lin.e.tl[0].shape
+
+    def response(x):  # the unknowns' and the joints' tangents for explicit parts x (9,)
+        du, z = problem.unknowns_tangent([tuple(x[3 * i + r] for r in range(3)) for i in range(3)],
+                                         lin.e, lin.solve3, lin.store)
+        return (jnp.stack(jnp.broadcast_arrays(*du, jnp.zeros(shape, dtype))[:-1]),
+                jnp.stack(jnp.broadcast_arrays(*[c for v in z for c in v], jnp.zeros(shape, dtype))[:-1]))
+
+    r_du, r_da = lin.store(lambda: jax.vmap(response)(jnp.eye(9, dtype=dtype)))  # (9 components, 9, B)
+    zero = (0.0, 0.0, 0.0)
+    du, da = [], []
+    for b in range(3):
+        dl, ex = lin.store(lambda db, b=b: jax.vmap(lambda d: jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, shape), lin.explicit(b, zero, d)))(db), lin.dbrs[b])  # 3-tuples of (8, B)
+        # Each output as a linear combination of the branch's explicit parts (8 fields, 9, B);
+        # the joints of branch b also move with its leg side's explicit part.
+        du.append(sum(r_du[3 * b + r][None] * ex[r][:, None] for r in range(3)))
+        legs = jnp.stack([dl[k - 3 * b] if 3 * b <= k < 3 * b + 3 else jnp.zeros_like(dl[0]) for k in range(9)], 1)
+        da.append(sum(r_da[3 * b + r][None] * ex[r][:, None] for r in range(3)) + legs)
+    order = lambda xs: jnp.where(lin.ok, jnp.stack(xs, 1).reshape(3 * len(FIELDS), 9, -1), 0.0)  # noqa: E731
+    return order(du), order(da)
+
+
+class _Linearisation(NamedTuple):
+    """What every direction of :func:`linearised` shares (see :func:`_linearisation`)."""
+
+    brs: tuple
+    dbrs: object  # the Branch tangents, as ``branch_tangents`` made them
+    e: Elimination
+    ok: jax.Array  # (B,) converged and the 3x3 matrix invertible
+    solve3: object  # b (3 arrays) -> the 3x3 inverse times b
+    store: object  # fusion.stored for this batch
+    explicit: object  # (i, dk, db) -> branch i's explicit parts (leg side, loop equation)
+
+    def masked(self, xs):
+        """Tangents ``xs`` (arrays), zero where not :attr:`ok`."""
+        return tuple(jnp.where(self.ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, self.ok)[:-1])
+
+
+def _linearisation(problem: Problem, u, converged, known, geometry, branch_tangents) -> _Linearisation:
+    """The factors of the linearised loop equations at the solutions (see :func:`linearised`);
+    ``branch_tangents(gl)`` gives the Branch tangents of the directions from the geometry
+    batch-last (computed and stored with the Branch factors)."""
+    gl, u, known = _sanitized(problem, converged, _batch_last(geometry, columns=True), u, known)
+    pose, q, lam = (tuple(x.T) for x in problem.unpack(u, known))
+    store = functools.partial(stored, u)  # (u is not batched over the directions)
+
+    def stage1(gl, pose, lam):  # the Branch factors and their tangents
+        brs = kin.branches(gl, axis=0)
         rot = lambda a: kin.rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
-        return brs, dbrs, rot(pose[3:]), t_rate, [cos_sin(x) for x in (*lam, pose[3], pose[4])]
+        return brs, branch_tangents(gl), rot(pose[3:]), t_rate, [cos_sin(x) for x in (*lam, pose[3], pose[4])]
 
-    brs, dbrs, t, t_rate, trig = store(stage1, gl, dgs, pose, lam)
+    brs, dbrs, t, t_rate, trig = store(stage1, gl, pose, lam)
     cl, sl = zip(*trig[:3])
     angles = (*trig[3], *trig[4])  # cos, sin psi; cos, sin theta
 
@@ -580,27 +659,18 @@ def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometr
     inv, ok = store(inverse, store(lambda e: problem.eliminated_matrix(e), e), converged)
     solve3 = lambda b: tuple(inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] for i in range(3))  # noqa: E731
 
-    def explicit(dk, dbr):  # the explicit parts of one direction: of the leg side, of the loop equations
-        dl, ex = [], []
-        for i, (br, db) in enumerate(zip(brs, dbr)):
-            dlength_known, dplat_known = problem.known_tangent(i, dk, e)
-            length, dlength = q[i] + br.dq, db.dq + dlength_known
-            c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
-            dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
-            dd = vec.add(vec.mv(db.frame, c), vec.mv(br.frame, dc))
-            dl.append(vec.add((db.b[0], db.b[1], 0.0), vec.add(vec.scale(dlength, e.m[i]), vec.scale(length, dd))))
-            dplat = vec.add(vec.mv(t, (db.a[0], db.a[1], 0.0)), dplat_known)
-            ex.append(vec.sub(dl[i], dplat))
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, ex))
+    def explicit(i, dk, db):  # branch i's explicit parts: of the leg side, of the loop equation
+        br = brs[i]
+        dlength_known, dplat_known = problem.known_tangent(i, dk, e)
+        length, dlength = q[i] + br.dq, db.dq + dlength_known
+        c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)
+        dc = (cl[i] * db.cos_gamma, sl[i] * db.cos_gamma, -db.sin_gamma)
+        dd = vec.add(vec.mv(db.frame, c), vec.mv(br.frame, dc))
+        dl = vec.add((db.b[0], db.b[1], 0.0), vec.add(vec.scale(dlength, e.m[i]), vec.scale(length, dd)))
+        dplat = vec.add(vec.mv(t, (db.a[0], db.a[1], 0.0)), dplat_known)
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, vec.sub(dl, dplat)))
 
-    def one(dk, dbr):  # one direction: dk (3, B or 1), dbr the Branch tangents
-        dl, ex = explicit(dk, dbr)
-        du, z = problem.unknowns_tangent(ex, e, solve3, store)
-        da = [x for i in range(3) for x in vec.add(z[i], dl[i])]
-        out = lambda xs: tuple(jnp.where(ok, x, 0.0) for x in jnp.broadcast_arrays(*xs, ok)[:-1])  # noqa: E731
-        return out(du), out(da)
-
-    return jax.vmap(one)(dks, dbrs)
+    return _Linearisation(brs, dbrs, e, ok, solve3, store, explicit)
 
 
 def tangent_solve(problem: Problem, u, converged, known, geometry, dknown, dgeometry):

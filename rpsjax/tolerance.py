@@ -86,22 +86,14 @@ def _reshaped(a, shape):
     return a.reshape(shape) if isinstance(a, jax.core.Tracer) else S.device_array(np.asarray(a).reshape(shape))
 
 
-def _unit_directions(dtype):
-    """The 22 parameter directions as a Geometry of ``(22, 3)`` one-hot leaves."""
-    eye = np.zeros((len(NAMES), len(FIELDS) * 3))
-    eye[np.arange(len(NAMES)), _INDEX] = 1.0
-    return Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3], dtype) for i, f in enumerate(FIELDS)})
-
-
 @functools.partial(jax.jit, static_argnames=("problem", "joints"))
 def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
-    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians, the 22 directions as one vmapped axis."""
-    du, djoints = S.linearised(problem, problem.pack(pose, q, lam), converged, known, geometry,
-                               jnp.zeros((len(NAMES), 3), pose.dtype), _unit_directions(pose.dtype))
-    du = jnp.stack(du, -1)  # (22, B, 9)
-    dpose = problem.unpack(du, jnp.zeros(du.shape[:-1] + (3,), du.dtype))[0]  # the known variables held
-    batch_first = lambda xs: jnp.stack([x.T for x in xs], 1)  # noqa: E731  (B, len(xs), 22)
-    return jnp.moveaxis(dpose, 0, -1), batch_first(djoints).reshape(-1, 3, 3, len(NAMES)) if joints else None
+    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.solve.parameter_tangents`)."""
+    du, da = S.parameter_tangents(problem, problem.pack(pose, q, lam), converged, known, geometry)
+    du, da = du[_INDEX], da[_INDEX]  # (22, 9, B): the error parameters
+    du = jnp.moveaxis(du, 1, -1)
+    dpose = problem.unpack(du, jnp.zeros(du.shape[:-1] + (3,), du.dtype))[0]  # (22, B, 6), the known variables held
+    return jnp.transpose(dpose, (1, 2, 0)), jnp.transpose(da, (2, 1, 0)).reshape(-1, 3, 3, len(NAMES)) if joints else None
 
 
 # ---------------------------------------------------------------------------- tolerance specs
@@ -241,6 +233,7 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
 
     v = problem.reduced_unknowns(problem.pack(pose, q, lam))
     jac = jax.vmap(jax.jacfwd(parts))(jnp.concatenate([v, delta], -1))  # (K, 4, 25)
+    # w = (dr/dv)^-T dm/dv by cofactors: with rows a_i of dr/dv, w_i = (a_j x a_k) . dm/dv / det
     w = jnp.linalg.solve(jnp.swapaxes(jac[:, 1:, :3], -1, -2), jac[:, 0, :3, None])[..., 0]
     implicit = jac[:, 0, 3:] - jnp.einsum("kr,krd->kd", w, jac[:, 1:, 3:])
     explicit = jax.vmap(jax.grad(lambda pose, d: kin.joint_displacement(

@@ -67,6 +67,30 @@ def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
     assert np.all(np.abs(rho[iu] - rho_lin[iu]) <= 4.5 * (1 - rho_lin[iu] ** 2) / np.sqrt(n) + 1e-9)
 
 
+@pytest.mark.parametrize("kind", ["fds", "ids"])
+def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2, kind):
+    """The sensitivities' sparse path (each direction moves one branch; the response to the 9
+    explicit components combined) against linearised with the 24 unit directions as given,
+    for a geometry per problem and a shared one."""
+    from rpsjax import solve as S
+
+    problem = S.problem(kind)
+    rng = np.random.default_rng(3)
+    x = Q + rng.uniform(-0.05, 0.05, (5, 3)) if kind == "fds" else np.array([1.85, 0.05, -0.08]) + rng.uniform(-0.05, 0.05, (5, 3))
+    per_problem = testing.random_errors(rng, 5)
+    eye = np.eye(24)
+    units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3]) for i, f in enumerate(rpsjax.geometry.FIELDS)})
+    for g in (case2, per_problem):
+        sol = problem.solve(x, g)
+        known, flat_g = S.prepare(problem.known, x, g, None)[:2]
+        u = problem.pack(sol.pose, sol.q, sol.lam)
+        du, da = S.parameter_tangents(problem, u, sol.converged, known, flat_g)
+        ref_du, ref_da = S.linearised(problem, u, sol.converged, known, flat_g, jnp.zeros((24, 3)), units)
+        for got, ref in ((du, ref_du), (da, ref_da)):
+            ref = np.stack(ref, 1)  # (24, 9, B)
+            np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))
+
+
 @pytest.mark.parametrize("kind, x", [("fds", Q), ("ids", jnp.array([1.85, 0.05, -0.08]))])
 def test_the_ascents_gradient_against_reverse_mode_and_finite_differences(case2, kind, x):
     """The worst-case ascent's gradient (the adjoint of the reduced system, no derivative through
