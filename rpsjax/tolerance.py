@@ -67,10 +67,10 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
       kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
-      joints: also the joints' Jacobian (``False``: the pose's only, 1.3-1.5x faster).
+      joints: also the joints' Jacobian (``False``: the pose's only, about 1.8x faster).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
-    configuration (:func:`rpsjax.solve.tangent_solve`).
+    configuration (:func:`rpsjax.solve.parameter_tangents`).
     """
     problem = S.problem(kind)
     sol = problem.solve(x, geometry)
