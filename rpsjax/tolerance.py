@@ -236,7 +236,7 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
     # w = (dr/dv)^-T dm/dv by cofactors: with rows a_i of dr/dv, w_i = (a_j x a_k) . dm/dv / det
     w = jnp.linalg.solve(jnp.swapaxes(jac[:, 1:, :3], -1, -2), jac[:, 0, :3, None])[..., 0]
     implicit = jac[:, 0, 3:] - jnp.einsum("kr,krd->kd", w, jac[:, 1:, 3:])
-    explicit = jax.vmap(jax.grad(lambda pose, d: kin.joint_displacement(
+    explicit = jax.vmap(jax.jacfwd(lambda pose, d: kin.joint_displacement(
         kin.spherical_joints(pose, add_errors(geometry, d)), a0), 1))(pose, delta)
     ok = converged & jnp.all(jnp.isfinite(implicit), -1)
     return vals, jnp.where(ok[:, None], implicit, explicit)
@@ -309,7 +309,7 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     known = S.device_array(np.broadcast_to(x, (lanes, 3)))
     for _ in range(steps + 1):
         pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
-        carry, g = _ascent_step(problem, x, geometry, carry, pose, q, lam, status == Status.CONVERGED)
+        carry, g = _ascent_step(problem, x, geometry, carry, pose, q, lam, status)
     best_val, best_delta, ok = jax.device_get(carry[-3:])
     return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
 
@@ -360,13 +360,13 @@ def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
 
 
 @functools.partial(jax.jit, static_argnames=("problem",))
-def _ascent_step(problem, x, geometry, carry, pose, q, lam, converged):
+def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     """One step of the ascent: the metric and its gradient at ``z`` from the solves there
     (``(lanes,)`` problems), the best point so far (the start points, step 0, do not count), then
     the projected Adam step. Returns the state and the geometries of the next solves."""
     box, scale, a0, i, z, state, best_val, best_delta, all_ok = carry
     lanes, k = pose.shape[0], z.shape[0]
-    pose, q, lam, converged = (a[:k] for a in (pose, q, lam, converged))
+    pose, q, lam, converged = (a[:k] for a in (pose, q, lam, status == Status.CONVERGED))
     delta = z * scale
     vals, grad = _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converged)
     counts = i > 0
