@@ -476,6 +476,8 @@ def _cmd_tolerance(args) -> int:
     spec = load_spec(args.spec)
     if (args.q is None) == (args.task is None):
         raise InputError("give exactly one of --q (forward) or --task (inverse)")
+    if args.starts < 1 or args.steps < 0:
+        raise InputError(f"--starts must be at least 1 and --steps at least 0, got {args.starts} and {args.steps}")
     kind, x = ("fds", _triple(args.q, "q")) if args.q is not None else ("ids", _triple(args.task, "task"))
     if kind == "ids" and args.degrees:
         x[1:] = np.deg2rad(x[1:])

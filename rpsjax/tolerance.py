@@ -300,6 +300,8 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     one that solved the nominal configuration) and runs one compiled ascent step.
     """
     problem = S.problem(kind)
+    if not (isinstance(starts, (int, np.integer)) and starts >= 1 and isinstance(steps, (int, np.integer)) and steps >= 0):
+        raise ValueError(f"starts must be an integer >= 1 and steps one >= 0, got starts={starts!r}, steps={steps!r}")
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
     sens = _own_sensitivity(problem, x, geometry)
     lanes = S.bucket_size(starts)
@@ -317,6 +319,9 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
 def _own_sensitivity(problem, x, geometry: Geometry) -> Sensitivity:
     """:func:`sensitivity` at one configuration ``x (3,)``, the geometry given per problem: its
     solve is then the compiled program of the worst-case search's solves."""
+    if x.shape != (3,) or not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError(f"one configuration (3,) and one Geometry (batch shape ()) expected, got {problem.known} of shape "
+                         f"{x.shape} and {type(geometry).__name__} {getattr(geometry, 'batch_shape', '')}")
     one = Geometry(**{f: np.broadcast_to(np.asarray(getattr(geometry, f), x.dtype), (1, 3)) for f in FIELDS})
     sens = sensitivity(problem, x[None], one)
     first = lambda a: S.device_array(np.asarray(a)[0])  # noqa: E731

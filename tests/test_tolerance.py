@@ -208,6 +208,19 @@ def test_tolerance_command(tmp_path, capsys):
         assert row["contribution_m"] == pytest.approx(row["per_unit"] * box[row["parameter"]], rel=1e-12)
     assert "worst case joint displacement" in capsys.readouterr().out
     assert main(["tolerance", "--spec", str(tmp_path / "missing.json"), "--q", "1,2,3"]) == 2
+    capsys.readouterr()
+    assert main(["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--starts", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "rpsjax tolerance: --starts must be at least 1 and --steps at least 0, got 0 and 100"
+
+
+def test_worst_case_refuses_what_it_cannot_search(case2):
+    spec = tol.tolerance_spec(SPEC)
+    with pytest.raises(ValueError, match="starts must be an integer >= 1"):
+        tol.worst_case("fds", Q, case2, spec, starts=0)
+    with pytest.raises(ValueError, match=r"one configuration \(3,\) and one Geometry"):
+        tol.worst_case("fds", jnp.stack([Q, Q]), case2, spec)
+    with pytest.raises(ValueError, match=r"one configuration \(3,\) and one Geometry"):
+        tol.report("fds", Q, jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), case2), spec)
 
 
 def test_sensitivity_with_an_error_set_per_problem(case2):
