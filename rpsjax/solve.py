@@ -605,7 +605,6 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry):
 class _Linearisation(NamedTuple):
     """What every direction of :func:`linearised` shares (see :func:`_linearisation`)."""
 
-    brs: tuple
     dbrs: object  # the Branch tangents, as ``branch_tangents`` made them
     e: Elimination
     ok: jax.Array  # (B,) converged and the 3x3 matrix invertible
@@ -670,7 +669,7 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
         dplat = vec.add(vec.mv(t, (db.a[0], db.a[1], 0.0)), dplat_known)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (dl, vec.sub(dl, dplat)))
 
-    return _Linearisation(brs, dbrs, e, ok, solve3, store, explicit)
+    return _Linearisation(dbrs, e, ok, solve3, store, explicit)
 
 
 def tangent_solve(problem: Problem, u, converged, known, geometry, dknown, dgeometry):

@@ -155,7 +155,7 @@ def _sweeps_and_case2(points):
         pred = np.linalg.norm(a0 + da0 * (s[sl] - s0)[:, None, None] - ref, axis=-1).sum(-1)
         out[sw] = dict(values=s[sl], metric=metric, slope=slope, prediction=pred, current=s0,
                        converged=bool(np.all(status[sl] == 0) and status[n + k] == 0))
-    return out, dict(pose=pose[-1], joints=a[-1], converged=bool(status[-1] == 0))
+    return out, dict(pose=pose[-1], joints=a[-1])
 
 
 @jax.jit
@@ -246,8 +246,9 @@ def compute(quick: bool = False, verbose: bool = True) -> dict:
     """Run the whole study: the Fig. 3 accuracy tests, both cases' sweeps and the verdicts.
 
     ``quick``: 200 poses and 41 points per curve instead of 1000 and 201. With ``verbose``,
-    one line per stage on stderr. Returns ``accuracy``, ``curves``, ``conclusions`` and
-    ``seconds`` (per stage, compile included). Files: :func:`rpsjax.plots.run_study`.
+    one line per stage on stderr. Returns ``accuracy``, ``curves``, ``conclusions``, ``case2``
+    (Case 2's solution, ``pose`` and ``joints``, for Fig. 5a) and ``seconds`` (per stage, compile
+    included). Files: :func:`rpsjax.plots.run_study`.
     """
     import sys
 
