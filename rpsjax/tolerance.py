@@ -7,6 +7,7 @@ The error parameters are the 24 per-branch Geometry entries less branch 1's ``al
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
 from typing import NamedTuple
@@ -299,29 +300,69 @@ def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts:
     Each of the ``steps + 1`` steps solves the batch with the solver's own compiled program (the
     one that solved the nominal configuration) and runs one compiled ascent step.
     """
-    problem = S.problem(kind)
+    problem, x, geometry = _one_configuration(kind, x, geometry, starts, steps)
+    return _search(problem, x, geometry, spec, starts, steps, seed, _search_programs(problem, x, geometry, starts))
+
+
+def _one_configuration(kind, x, geometry, starts, steps):
+    """The problem, ``x (3,)`` and the geometry (float64 NumPy leaves) of a worst-case search,
+    after a one-line ValueError for what it cannot search."""
     if not (isinstance(starts, (int, np.integer)) and starts >= 1 and isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"starts must be an integer >= 1 and steps one >= 0, got starts={starts!r}, steps={steps!r}")
+    problem = S.problem(kind)
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
+    if x.shape != (3,) or not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError(f"one configuration (3,) and one Geometry (batch shape ()) expected, got {problem.known} of shape "
+                         f"{x.shape} and {type(geometry).__name__} {getattr(geometry, 'batch_shape', '')}")
+    return problem, x, Geometry(**{f: np.asarray(getattr(geometry, f), x.dtype) for f in FIELDS})
+
+
+def _search(problem, x, geometry, spec, starts, steps, seed, programs) -> WorstCase:
+    """:func:`worst_case` with its two compiled programs (a future of them, :func:`_search_programs`)."""
     sens = _own_sensitivity(problem, x, geometry)
     lanes = S.bucket_size(starts)
     box = S.device_array(np.asarray(spec.box, x.dtype))
-    first, first_delta, carry, g = _search_start(problem, x, geometry, sens.solution.pose, box, sens.joints,
-                                                 np.uint32(seed), starts, lanes)
+    search_start, ascent_step = programs.result()
+    first, first_delta, carry, g = search_start(x, geometry, sens.solution.pose, box, sens.joints, np.uint32(seed))
     known = S.device_array(np.broadcast_to(x, (lanes, 3)))
     for _ in range(steps + 1):
         pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
-        carry, g = _ascent_step(problem, x, geometry, carry, pose, q, lam, status)
+        carry, g = ascent_step(x, geometry, carry, pose, q, lam, status)
     best_val, best_delta, ok = jax.device_get(carry[-3:])
     return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
+
+
+_PROGRAMS: dict = {}
+_COMPILER = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpsjax-compile")
+
+
+def _search_programs(problem, x, geometry: Geometry, starts: int):
+    """A future of the search's compiled first-order search and ascent step for these shapes.
+
+    They are compiled in a background thread, while the caller solves the nominal configuration
+    and its sensitivities: one XLA compile does not fill a CPU's cores (on 2 cores the two run
+    1.4 s faster side by side than one after the other), and JAX's persistent cache, when on,
+    serves the thread too. Kept for later searches of the same shapes.
+    """
+    key = (problem, starts, x.dtype, tuple(getattr(geometry, f).shape for f in FIELDS))
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = _COMPILER.submit(_compile_search, problem, x, geometry, starts, S.bucket_size(starts))
+    return _PROGRAMS[key]
+
+
+def _compile_search(problem, x, geometry, starts, lanes):
+    sd, f = jax.ShapeDtypeStruct, x.dtype
+    lowered = _search_start.lower(problem, x, geometry, sd((6,), f), sd((len(NAMES),), f), sd((3, 3, len(NAMES)), f),
+                                  sd((), np.uint32), starts, lanes)
+    carry = lowered.out_info[2]
+    step = _ascent_step.lower(problem, x, geometry, carry, sd((lanes, 6), f), sd((lanes, 3), f), sd((lanes, 3), f),
+                              sd((lanes,), np.int32))
+    return lowered.compile(), step.compile()
 
 
 def _own_sensitivity(problem, x, geometry: Geometry) -> Sensitivity:
     """:func:`sensitivity` at one configuration ``x (3,)``, the geometry given per problem: its
     solve is then the compiled program of the worst-case search's solves."""
-    if x.shape != (3,) or not isinstance(geometry, Geometry) or geometry.batch_shape != ():
-        raise ValueError(f"one configuration (3,) and one Geometry (batch shape ()) expected, got {problem.known} of shape "
-                         f"{x.shape} and {type(geometry).__name__} {getattr(geometry, 'batch_shape', '')}")
     one = Geometry(**{f: np.broadcast_to(np.asarray(getattr(geometry, f), x.dtype), (1, 3)) for f in FIELDS})
     sens = sensitivity(problem, x[None], one)
     first = lambda a: S.device_array(np.asarray(a)[0])  # noqa: E731
@@ -387,9 +428,11 @@ def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
 
 def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:
     """Everything the tolerance analysis says at one configuration, JSON-ready."""
-    sens = _own_sensitivity(S.problem(kind), np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64)), geometry)
+    problem, x, geometry = _one_configuration(kind, x, geometry, starts, steps)
+    programs = _search_programs(problem, x, geometry, starts)  # compiled while the sensitivities are
+    sens = _own_sensitivity(problem, x, geometry)
     cov_pose, cov_joints = linear_covariance(sens, spec)
-    wc = worst_case(kind, x, geometry, spec, starts=starts, steps=steps)
+    wc = _search(problem, x, geometry, spec, starts, steps, 0, programs)
     return {
         "kind": kind,
         "input": np.asarray(x).tolist(),
