@@ -234,7 +234,7 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
 
     v = problem.reduced_unknowns(problem.pack(pose, q, lam))
     jac = jax.vmap(jax.jacfwd(parts))(jnp.concatenate([v, delta], -1))  # (K, 4, 25)
-    # w = (dr/dv)^-T dm/dv by cofactors: with rows a_i of dr/dv, w_i = (a_j x a_k) . dm/dv / det
+    # w = (dr/dv)^-T dm/dv
     w = jnp.linalg.solve(jnp.swapaxes(jac[:, 1:, :3], -1, -2), jac[:, 0, :3, None])[..., 0]
     implicit = jac[:, 0, 3:] - jnp.einsum("kr,krd->kd", w, jac[:, 1:, 3:])
     explicit = jax.vmap(jax.jacfwd(lambda pose, d: kin.joint_displacement(
