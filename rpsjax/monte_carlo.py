@@ -529,11 +529,15 @@ def _configurations(kind, q, task, geometry):
     return task_arr, task_arr
 
 
+#: The spherical joints as one program (called eagerly, each of their operations would dispatch alone).
+_joints = jax.jit(kin.spherical_joints)
+
+
 def _nominal(kind, x, geometry, spec, max_steps):
     """The nominal solution (with the samples' step limit), its pose and joints ``(C, 15)`` and
     the first-order covariance of the errors ``(C, 15, 15)``."""
     ref = S.problem(kind).solve(x, geometry, max_steps=max_steps)
-    reference = np.concatenate([np.asarray(ref.pose), np.asarray(kin.spherical_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
+    reference = np.concatenate([np.asarray(ref.pose), np.asarray(_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
     sens = tol.sensitivity(kind, x, geometry)
     jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(len(x), 9, -1)], -2)  # (C, 15, 22)
     return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
