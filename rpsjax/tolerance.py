@@ -201,11 +201,16 @@ def ranking(sens: Sensitivity, spec: ToleranceSpec):
     return [(NAMES[k], float(contrib[k]), float(per_unit[k])) for k in order]
 
 
-def _metric(problem, x, geometry, p0, a0, delta):
-    """Joint displacement from ``a0`` with parameters ``p0 + delta`` ``(K, 22)``, and convergence."""
-    g = with_parameters(geometry, p0 + delta)
-    sol = problem.solve(x, g)
-    return kin.joint_displacement(kin.spherical_joints(sol.pose, g), a0), sol.converged
+def _displacement(pose, geometry, a0, delta):
+    """The metric at poses ``(K, 6)`` of the geometry with errors ``delta (K, 22)``:
+    ``sum_i |A_i - A_i0|`` (m) from the joints ``a0 (3, 3)``, ``(K,)``."""
+    return kin.joint_displacement(kin.spherical_joints(pose, add_errors(geometry, delta)), a0)
+
+
+def _metric(problem, x, geometry, a0, delta):
+    """:func:`_displacement` at the solves with errors ``delta (K, 22)``, and their convergence."""
+    sol = problem.solve(x, add_errors(geometry, delta))
+    return _displacement(sol.pose, geometry, a0, delta), sol.converged
 
 
 _metric_jit = jax.jit(_metric, static_argnames=("problem",))
@@ -222,7 +227,7 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
     metric's explicit dependence on the geometry at the returned pose counts (as the solve's
     tangent is zero there).
     """
-    vals = kin.joint_displacement(kin.spherical_joints(pose, add_errors(geometry, delta)), a0)
+    vals = _displacement(pose, geometry, a0, delta)
     k = tuple(x[i] for i in range(3))
 
     def parts(w):  # one problem, w = (v, delta) (25,) -> (metric, the 3 reduced residuals)
@@ -237,15 +242,14 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
     # w = (dr/dv)^-T dm/dv
     w = jnp.linalg.solve(jnp.swapaxes(jac[:, 1:, :3], -1, -2), jac[:, 0, :3, None])[..., 0]
     implicit = jac[:, 0, 3:] - jnp.einsum("kr,krd->kd", w, jac[:, 1:, 3:])
-    explicit = jax.vmap(jax.jacfwd(lambda pose, d: kin.joint_displacement(
-        kin.spherical_joints(pose, add_errors(geometry, d)), a0), 1))(pose, delta)
+    explicit = jax.vmap(jax.jacfwd(lambda p, d: _displacement(p, geometry, a0, d), 1))(pose, delta)
     ok = converged & jnp.all(jnp.isfinite(implicit), -1)
     return vals, jnp.where(ok[:, None], implicit, explicit)
 
 
 def _reference(problem, x, geometry):
-    """The parameters and the spherical joint centres of the geometry's own solution at ``x``."""
-    return parameters(geometry), kin.spherical_joints(problem.solve(x, geometry).pose, geometry)
+    """The spherical joint centres of the geometry's own solution at ``x``."""
+    return kin.spherical_joints(problem.solve(x, geometry).pose, geometry)
 
 
 def displacement_metric(kind: str, x, geometry: Geometry):
@@ -254,7 +258,7 @@ def displacement_metric(kind: str, x, geometry: Geometry):
     from the geometry's own solution ``(K,)``, FDS/IDS convergence ``(K,)``)."""
     problem = S.problem(kind)
     x = jnp.asarray(x)
-    return functools.partial(_metric_jit, problem, x, geometry, *_reference(problem, x, geometry))
+    return functools.partial(_metric_jit, problem, x, geometry, _reference(problem, x, geometry))
 
 
 _metric_and_gradient_jit = jax.jit(_metric_and_gradient, static_argnames=("problem",))
@@ -266,7 +270,7 @@ def displacement_gradient(kind: str, x, geometry: Geometry):
     deltas ``(K, 22)`` (m per m or rad), convergence ``(K,)``)."""
     problem = S.problem(kind)
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
-    a0 = _reference(problem, x, geometry)[1]
+    a0 = _reference(problem, x, geometry)
 
     def fn(delta):
         delta = S.device_array(np.asarray(delta, x.dtype))
