@@ -45,11 +45,16 @@ def with_parameters(geometry: Geometry, p) -> Geometry:
 
 
 def add_errors(geometry: Geometry, delta) -> Geometry:
-    """``geometry`` with parameter errors ``delta`` ``(..., 22)`` added (a gather, no scatter)."""
+    """``geometry`` with parameter errors ``delta`` ``(..., 22)`` added (slices: a gather or a
+    scatter of columns runs several times slower on the CPU)."""
     delta = jnp.asarray(delta)
-    pad = jnp.concatenate([delta, jnp.zeros_like(delta[..., :1])], -1)  # column 22 is zero
-    cols = {f: [NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else len(NAMES) for b in range(3)] for f in FIELDS}
-    return Geometry(**{f: jnp.asarray(getattr(geometry, f)) + pad[..., cols[f]] for f in FIELDS})
+    zero = jnp.zeros_like(delta[..., :1])
+    fields = {}
+    for f in FIELDS:
+        cols = [delta[..., i:i + 1] if i >= 0 else zero
+                for i in (NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else -1 for b in range(3))]
+        fields[f] = jnp.asarray(getattr(geometry, f)) + jnp.concatenate(cols, -1)
+    return Geometry(**fields)
 
 
 class Sensitivity(NamedTuple):
