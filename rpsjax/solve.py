@@ -440,27 +440,31 @@ def reduced_system(problem: Problem, known, geometry, start=None) -> System:
     return System(problem.reduced_residual, problem.start(k, gl, brs, start), args, axes, atol, k, brs)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
-def _solve_flat(problem: Problem, known, geometry, start, max_steps):
+def _solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool):
     """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), start None or (B, 6).
 
-    Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,) and the
-    condition number of the reduced Jacobian (B,).
+    Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,), the
+    condition number of the reduced Jacobian (B,) and, with ``joints``, the pose and the
+    spherical joint centres batch-last ``(15, B)`` as the recovery computes them (else None).
     """
     dtype = known.dtype
     sy = reduced_system(problem, known, geometry, start)
     k, brs = sy.known, sy.branches
     res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps)
 
-    def finish(v, jac):  # the full unknowns, their loop residual, the condition number
+    def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
         pose, q, lam = problem.recover(v, k, brs)
         eqs = kin.loop_equations(pose, q, lam, brs)
         resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
         u = problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
-        return u, resid, jnp.broadcast_to(_cond1([list(row) for row in jac]), resid.shape)
+        out = (u, resid, jnp.broadcast_to(_cond1([list(row) for row in jac]), resid.shape))
+        if joints:  # batch-last pose and joints, the same expressions as inside the recovery
+            a = [c for p in problem.joint_centres(v, k, brs) for c in p]
+            out = out + (jnp.stack([jnp.broadcast_to(c, resid.shape) for c in pose + a]),)
+        return out
 
     # Stored: each status test below would otherwise recompute the residual or the condition.
-    u, resid, cond = stored(known, finish, res.u, res.jac)
+    u, resid, cond, *a = stored(known, finish, res.u, res.jac)
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
     # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).
@@ -470,7 +474,14 @@ def _solve_flat(problem: Problem, known, geometry, start, max_steps):
     status = jnp.where(degenerate, Status.DEGENERATE, status)
     u = jnp.where(degenerate[:, None], jnp.nan, u)
     resid = jnp.where(degenerate, jnp.nan, resid)
-    return u, status.astype(jnp.int32), res.steps, resid, cond
+    a = jnp.where(degenerate, jnp.nan, a[0]) if joints else None
+    return u, status.astype(jnp.int32), res.steps, resid, cond, a
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
+def _solve_flat(problem: Problem, known, geometry, start, max_steps):
+    """:func:`_solve_core` without the joints: u, status, steps, residual, cond."""
+    return _solve_core(problem, known, geometry, start, max_steps, False)[:5]
 
 
 @_solve_flat.defjvp
@@ -786,6 +797,16 @@ def solve_batch(problem: Problem, known, geometry, start, max_steps):
     u, status, steps, resid, cond = _solve_flat(problem, known, geometry, start, max_steps)
     pose, q, lam = problem.unpack(u, known)
     return pose, q, lam, status, resid, steps, cond
+
+
+def solve_batch_joints(problem: Problem, known, geometry, max_steps):
+    """For sampling: the pose and the spherical joint centres batch-last, ``(15, B)`` as
+    ``(x, y, z, psi, theta, phi, A_1x, A_1y, ..., A_3z)``, and the status ``(B,)`` of a flat
+    batch solved from the default start (as :func:`solve_batch`); the joints are the solver's
+    own recovery, not a second evaluation at the pose. Not differentiable."""
+    known, geometry = jax.lax.stop_gradient((known, geometry))
+    _, status, _, _, _, a = _solve_core(problem, known, geometry, None, max_steps, True)
+    return a, status
 
 
 #: Batch sizes are served by compiled programs for powers of two from BUCKET_MIN to BUCKET_MAX
