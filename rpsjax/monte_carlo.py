@@ -1,10 +1,10 @@
 """Monte Carlo tolerance studies: sampled error sets, streamed in chunks, sharded over devices.
 
-Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn from the
-Threefry hash of ``(i, j)`` under ``PRNGKey(seed)`` alone (normal with ``sigma`` or uniform
-within ``+-bound``, per the tolerance spec; :func:`sample_errors`), so the samples do not
-depend on the chunk size or the device count. Each
-sample is solved at every configuration; its errors are the pose and spherical-joint centres
+Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn from
+random words that depend on ``i`` and ``PRNGKey(seed)`` alone (a Threefry hash of ``i``
+expanded by SplitMix64, :func:`sample_words`; normal with ``sigma`` or uniform within
+``+-bound``, per the tolerance spec, :func:`sample_errors`), so the samples do not depend on
+the chunk size or the device count. Each sample is solved at every configuration; its errors are the pose and spherical-joint centres
 minus those of the geometry as given (the nominal).
 
 A run goes chunk by chunk. A chunk's samples are split over the devices of a
@@ -64,15 +64,31 @@ def bin_edges() -> np.ndarray:
 
 
 def sample_words(key, index, words: int):
-    """``(n, words)`` random 32-bit words of samples ``index (n,)``: word ``2j`` and ``2j + 1`` of
-    sample ``i`` are the Threefry-2x32 hash, under ``key``, of the counter pair ``(i, j)``. One hash
-    per pair of words, and each sample's words depend only on its index (not on the chunk or
-    device that draws it)."""
-    pairs = -(-words // 2)
-    i = jnp.broadcast_to(index.astype(jnp.uint32)[:, None], (index.shape[0], pairs))
-    j = jnp.broadcast_to(jnp.arange(pairs, dtype=jnp.uint32), i.shape)
-    out = threefry_2x32(jax.random.key_data(key), jnp.concatenate([i.ravel(), j.ravel()]))
-    return jnp.stack([out[: i.size], out[i.size:]], -1).reshape(index.shape[0], 2 * pairs)[:, :words]
+    """``(n, words)`` random 32-bit words of samples ``index (n,)``, each sample's depending only
+    on its index (not on the chunk or device that draws it).
+
+    Sample ``i``'s 64-bit seed is the Threefry-2x32 hash, under ``key``, of the counter pair
+    ``(i, 0)`` (high word first); its words are the outputs of SplitMix64 (Steele et al.,
+    OOPSLA 2014) from that seed, high word then low word of each: ``z_j = seed + j * gamma``
+    (``j = 1, 2, ...``, ``gamma = 0x9E3779B97F4A7C15``), mixed by SplitMix64's finaliser. One
+    Threefry hash per sample (instead of one per pair of words) and a few 64-bit multiplies per
+    pair of words.
+    """
+    if not jax.config.read("jax_enable_x64"):
+        raise ValueError("sample_words needs JAX's 64-bit types (jax_enable_x64, which importing rpsjax turns on)")
+    n, pairs = index.shape[0], -(-words // 2)
+    i = index.astype(jnp.uint32)
+    h = threefry_2x32(jax.random.key_data(key), jnp.concatenate([i, jnp.zeros_like(i)]))
+    seed = (h[:n].astype(jnp.uint64) << 32) | h[n:].astype(jnp.uint64)
+    z = seed[:, None] + jnp.arange(1, pairs + 1, dtype=jnp.uint64) * jnp.uint64(SPLITMIX_GAMMA)
+    z = (z ^ (z >> 30)) * jnp.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> 27)) * jnp.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> 31)
+    return jnp.stack([(z >> 32).astype(jnp.uint32), z.astype(jnp.uint32)], -1).reshape(n, 2 * pairs)[:, :words]
+
+
+#: SplitMix64's increment, the odd integer nearest 2**64 / golden ratio.
+SPLITMIX_GAMMA = 0x9E3779B97F4A7C15
 
 
 def sample_errors(key, index, bound, sigma, normal=None):
@@ -98,24 +114,34 @@ def sample_errors(key, index, bound, sigma, normal=None):
 
 
 def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, normal=None):
-    """Per-sample errors ``(n, C, 15)``, status ``(n, C)`` and the error sets ``(n, 22)``."""
+    """Per-sample errors place-major ``(C, 15, n)``, status ``(C, n)`` and the error sets ``(n, 22)``."""
     n, c = index.shape[0], x.shape[0]
     delta = sample_errors(key, index, bound, sigma, normal)
     g = tol.add_errors(geometry, delta)  # leaves (n, 3)
-    g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), g)  # sample-major (n * c, 3)
-    pose, _, _, status, _, _, _ = S.solve_batch(S.problem(kind), jnp.tile(x, (n, 1)), g, None, max_steps)
-    # Barriers keep XLA from fusing what follows into the solver's loop (several times slower).
-    pose, status = jax.lax.optimization_barrier((pose, status))
-    joints = kin.spherical_joints(pose, g).reshape(n * c, 9)
-    e = jnp.concatenate([pose, joints], -1).reshape(n, c, 15) - reference
-    return jax.lax.optimization_barrier((e, status.reshape(n, c), delta))
+    g = jax.tree_util.tree_map(lambda a: jnp.tile(a, (c, 1)), g)  # place-major (c * n, 3)
+    pj, status = S.solve_batch_joints(S.problem(kind), jnp.repeat(x, n, axis=0), g, max_steps)
+    # A barrier keeps XLA from fusing what follows into the solver's loop (several times slower).
+    pj, status = jax.lax.optimization_barrier((pj, status))
+    e = jnp.swapaxes(pj.reshape(15, c, n), 0, 1) - reference[:, :, None]
+    return e, status.reshape(c, n), delta
 
 
-def magnitudes(e):
-    """The :data:`QUANTITIES` of errors ``(..., 15) -> (..., 8)``: the six components' absolute
-    values, the norm of the first three, the sum of the norms of the three joints' (each 3)."""
-    joint = sum(kin.safe_norm(e[..., 6 + 3 * i: 9 + 3 * i]) for i in range(3))
-    return jnp.concatenate([jnp.abs(e[..., :6]), kin.safe_norm(e[..., :3])[..., None], joint[..., None]], -1)
+def _counted(status, valid, usable):
+    """Which samples count, ``(C, n)``: valid ``(n,)``, converged, at a usable configuration ``(C,)``."""
+    return valid & (status == Status.CONVERGED) & usable[:, None]
+
+
+def magnitudes(e, axis=-1):
+    """The :data:`QUANTITIES` of errors, their 15 components along ``axis`` (-> 8 there): the six
+    components' absolute values, the norm of the first three, the sum of the norms of the three
+    joints' (each 3). Component by component: one elementwise loop whichever the axis."""
+    x = [jax.lax.index_in_dim(e, k, axis, keepdims=False) for k in range(15)]
+
+    def norm(k):  # as kin.safe_norm of components k, k + 1, k + 2
+        sq = x[k] * x[k] + x[k + 1] * x[k + 1] + x[k + 2] * x[k + 2]
+        return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+    return jnp.stack([jnp.abs(v) for v in x[:6]] + [norm(0), norm(6) + norm(9) + norm(12)], axis)
 
 
 def moment_stats(e, mags, w, status, valid) -> dict:
@@ -124,38 +150,68 @@ def moment_stats(e, mags, w, status, valid) -> dict:
     ``e (n, C, K)`` signed errors and ``mags (n, C, Q)`` magnitudes, counted where ``w (n, C)``;
     ``status (n, C)`` codes counted where ``valid (n,)``. Returns ``count (C,)``, ``mean (C, K)``,
     centred second moments ``m2 (C, K, K)``, ``max (C, Q)``, log-binned ``hist (C, Q, NBINS)``
-    and ``status (C, N_STATUS)``, to fold with :func:`combine`.
+    and ``status (C, N_STATUS)``, to fold with :func:`combine`. :func:`place_stats` of the
+    arrays place-major.
     """
-    c = e.shape[1]
-    e = jnp.where(w[..., None], e, 0.0)
-    mags = jnp.where(w[..., None], mags, 0.0)
-    count = jnp.sum(w, 0)
-    mean = jnp.sum(e, 0) / jnp.maximum(count, 1).astype(e.dtype)[:, None]
-    d = jnp.where(w[..., None], e - mean, 0.0)
-    m2 = jnp.einsum("nci,ncj->cij", d, d)
-    top = jnp.max(mags, 0)
-    bins = jnp.floor((jnp.log10(jnp.maximum(mags, 10.0**LOG_LO)) - LOG_LO) * BINS_PER_DECADE)
-    bins = jnp.clip(bins, 0, NBINS - 1).astype(jnp.int32)
-    hist = _counts(bins, jnp.broadcast_to(w[..., None], bins.shape), NBINS).reshape(c, mags.shape[-1], NBINS)
+    d, shift = centred(jnp.moveaxis(e, 0, -1), w.T)
+    return place_stats(d, shift, jnp.moveaxis(mags, 0, -1), w.T, status.T, valid)
+
+
+def centred(e, w):
+    """``(d, s)``: errors ``e (C, K, n)`` less a shift ``s (C, K)`` (each place's first sample
+    where it counts, else 0), and zero where ``w (C, n)`` is False."""
+    shift = jnp.where(w[:, :1], e[..., 0], 0.0)
+    return jnp.where(w[:, None, :], e - shift[..., None], 0.0), shift
+
+
+def place_stats(d, shift, mags, w, status, valid, bins=None) -> dict:
+    """:func:`moment_stats` of place-major arrays, the samples last: ``d, shift = centred(e, w)``
+    of errors ``e (C, K, n)``; ``mags (C, Q, n)``, ``w (C, n)``, ``status (C, n)``, ``valid (n,)``;
+    ``bins``: ``log_bins(mags)`` if computed already.
+
+    The moments are sums about the shift, one pass over ``d``: ``mean = s + S1 / count``,
+    ``m2 = S2 - S1 S1^T / count`` with ``S1`` and ``S2`` the sums of ``d`` and ``d d^T``. Their
+    rounding grows with ``|mean - s|^2 / variance``, of order 1 with a sample as the shift.
+    """
+    c, q = d.shape[0], mags.shape[1]
+    count = jnp.sum(w, -1)
+    n = jnp.maximum(count, 1).astype(d.dtype)[:, None]
+    s1 = jnp.sum(d, -1)
+    m2 = jnp.einsum("cin,cjn->cij", d, d) - s1[:, :, None] * (s1 / n)[:, None, :]
+    mags = jnp.where(w[:, None, :], mags, 0.0)
+    top = jnp.max(mags, -1)
+    bins = log_bins(mags) if bins is None else bins
+    hist = _counts(bins.reshape(c * q, -1), jnp.broadcast_to(w[:, None, :], bins.shape).reshape(c * q, -1), NBINS)
     codes = jnp.clip(status, 0, N_STATUS - 1)
-    status_counts = _counts(codes, jnp.broadcast_to(valid[:, None], codes.shape), N_STATUS)
-    out = dict(count=count.astype(jnp.int32), mean=mean, m2=m2, max=top, hist=hist, status=status_counts)
+    status_counts = _counts(codes, jnp.broadcast_to(valid, codes.shape), N_STATUS)
+    out = dict(count=count.astype(jnp.int32), mean=shift + s1 / n, m2=m2, max=top, hist=hist.reshape(c, q, NBINS),
+               status=status_counts)
     return {k: v[None] for k, v in out.items()}
 
 
+def log_bins(m):
+    """The histogram bin of each magnitude ``m`` (int32, in ``[0, NBINS)``): ``floor((log10 m -
+    LOG_LO) * BINS_PER_DECADE)``, clipped. The logarithm is ``frexp`` and a series of atanh
+    (``ln f = 2 atanh((f - 1) / (f + 1))`` for ``f`` in ``[1/sqrt 2, sqrt 2)``, to 1e-13): about
+    twice as fast on the CPU as ``jnp.log10``; a magnitude within 1e-12 of a bin edge may fall
+    on either side of it."""
+    f, k = jnp.frexp(jnp.clip(m, 10.0**LOG_LO, 10.0**LOG_HI))  # m = f 2**k, f in [1/2, 1)
+    low = f < math.sqrt(0.5)
+    f, k = jnp.where(low, 2.0 * f, f), jnp.where(low, k - 1, k)
+    s = (f - 1.0) / (f + 1.0)
+    s2 = s * s
+    series = functools.reduce(lambda acc, c: acc * s2 + c, [1.0 / (2 * j + 1) for j in range(7, -1, -1)])
+    log10 = (k.astype(m.dtype) * math.log(2.0) + 2.0 * s * series) / math.log(10.0)
+    return jnp.clip(jnp.floor((log10 - LOG_LO) * BINS_PER_DECADE), 0, NBINS - 1).astype(jnp.int32)
+
+
 def _counts(bins, weight, nbins):
-    """Counts of ``bins (n, ...)`` (in ``[0, nbins)``) where ``weight``, one histogram per trailing
-    entry: ``(prod(...), nbins)`` int32. One scatter-add on flat indices (about twice as fast on
-    the CPU as one indexed by a tuple of arrays)."""
-    places = math.prod(bins.shape[1:])
-    flat = (jnp.arange(places, dtype=jnp.int32).reshape(bins.shape[1:]) * nbins + bins).ravel()
+    """Counts of ``bins (P, n)`` (in ``[0, nbins)``) where ``weight``, one histogram per row:
+    ``(P, nbins)`` int32. One scatter-add on flat indices (about twice as fast on the CPU as one
+    indexed by a tuple of arrays)."""
+    places = bins.shape[0]
+    flat = (jnp.arange(places, dtype=jnp.int32)[:, None] * nbins + bins).ravel()
     return jnp.zeros(places * nbins, jnp.int32).at[flat].add(weight.astype(jnp.int32).ravel()).reshape(places, nbins)
-
-
-def _chunk_stats(e, status, valid, usable):
-    """Statistics of one device's share (only converged samples at usable configurations count)."""
-    w = valid[:, None] & (status == Status.CONVERGED) & usable  # (n, C)
-    return moment_stats(e, magnitudes(e), w, status, valid)
 
 
 @functools.lru_cache(maxsize=None)
@@ -167,16 +223,23 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
     """
     mesh = Mesh(np.array(devices), ("samples",))
     shard, rep = PartitionSpec("samples"), PartitionSpec()
+    last, last2 = PartitionSpec(None, None, "samples"), PartitionSpec(None, "samples")  # place-major e, status
 
     def errors(index, key, bound, sigma, x, geometry, reference):
-        return _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, normal)
+        # The magnitudes and their bins in the solve's last pass, beside the errors (there they
+        # cost next to nothing; in the statistics' program, a pass each).
+        e, status, delta = _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, normal)
+        mags = magnitudes(e, axis=1)
+        return e, mags, log_bins(mags), status, (delta if keep else None)  # an unused output is still written
 
-    def stats(index, n_valid, e, status, usable):
-        return _chunk_stats(e, status, index < n_valid, usable)
+    def stats(index, n_valid, e, mags, bins, status, usable):
+        valid = index < n_valid
+        w = _counted(status, valid, usable)
+        return place_stats(*centred(e, w), mags, w, status, valid, bins)
 
     errors_sharded = jax.jit(jax.shard_map(errors, mesh=mesh, in_specs=(shard,) + (rep,) * 6,
-                                           out_specs=(shard, shard, shard), check_vma=False))
-    stats_sharded = jax.jit(jax.shard_map(stats, mesh=mesh, in_specs=(shard, rep, shard, shard, rep),
+                                           out_specs=(last, last, last, last2, shard if keep else None), check_vma=False))
+    stats_sharded = jax.jit(jax.shard_map(stats, mesh=mesh, in_specs=(shard, rep, last, last, last, last2, rep),
                                           out_specs={k: shard for k in ("count", "mean", "m2", "max", "hist", "status")},
                                           check_vma=False))
     indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32),
@@ -184,8 +247,8 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
 
     def run(start, n_valid, key, bound, sigma, x, geometry, reference, usable):
         index = indices(start)
-        e, status, delta = errors_sharded(index, key, bound, sigma, x, geometry, reference)
-        return stats_sharded(index, n_valid, e, status, usable), ((delta, e, status) if keep else None)
+        e, mags, bins, status, delta = errors_sharded(index, key, bound, sigma, x, geometry, reference)
+        return stats_sharded(index, n_valid, e, mags, bins, status, usable), ((delta, e, status) if keep else None)
 
     return run
 
@@ -536,9 +599,9 @@ _joints = jax.jit(kin.spherical_joints)
 def _nominal(kind, x, geometry, spec, max_steps):
     """The nominal solution (with the samples' step limit), its pose and joints ``(C, 15)`` and
     the first-order covariance of the errors ``(C, 15, 15)``."""
-    ref = S.problem(kind).solve(x, geometry, max_steps=max_steps)
+    sens = tol.sensitivity(kind, x, geometry)  # solves with the default step limit
+    ref = sens.solution if max_steps == S.DEFAULT_MAX_STEPS else S.problem(kind).solve(x, geometry, max_steps=max_steps)
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
-    sens = tol.sensitivity(kind, x, geometry)
     jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(len(x), 9, -1)], -2)  # (C, 15, 22)
     return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
 
@@ -612,7 +675,8 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
             combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
         if keep_samples and out and state.writer:
             n_here = min(chunk, samples - i * chunk)
-            delta, e, status = (np.asarray(a)[:n_here] for a in raw)
+            delta, e, status = (np.asarray(a) for a in raw)  # e, status place-major
+            delta, e, status = delta[:n_here], e.transpose(2, 0, 1)[:n_here], status.T[:n_here]
             save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
 
     totals = state.run(lambda i: run(i * chunk, samples, *args), collect)

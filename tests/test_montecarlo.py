@@ -70,6 +70,10 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
         mags = np.asarray(mc.magnitudes(e))
         # the same magnitudes, computed here in another program: equal to an ulp or two
         np.testing.assert_allclose(res.max[c], mags.max(0), rtol=4 * np.finfo(float).eps, atol=0)
+        edges = mc.bin_edges()  # every magnitude in its bin, those beyond the ends in the end bins
+        for q in range(len(mc.QUANTITIES)):
+            want = np.histogram(np.clip(mags[:, q], edges[0], edges[-1]), bins=edges)[0]
+            np.testing.assert_array_equal(res.hist[c, q], want)
         for k, p in enumerate(mc.PERCENTILES):  # histogram percentiles: within half a bin
             exact = np.percentile(mags, p, axis=0)
             np.testing.assert_allclose(res.percentiles[k, c], exact, rtol=0.012)
@@ -215,17 +219,38 @@ def _threefry_2x32(key, counter):
     return x
 
 
-def test_sample_words_are_threefry_of_the_sample_and_word_pair():
+def _splitmix64(seed, j):
+    """Output ``j`` (1-based) of SplitMix64 from ``seed`` (Steele et al., OOPSLA 2014), in Python integers."""
+    mask = (1 << 64) - 1
+    z = (seed + j * 0x9E3779B97F4A7C15) & mask
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+    return z ^ (z >> 31)
+
+
+def _words(key_data, i, words):
+    """Sample ``i``'s words as documented: SplitMix64 from the Threefry hash of ``(i, 0)``."""
+    hi, lo = _threefry_2x32(key_data, (i, 0))
+    out = []
+    for j in range(1, -(-words // 2) + 1):
+        z = _splitmix64((hi << 32) | lo, j)
+        out += [z >> 32, z & 0xFFFFFFFF]
+    return out[:words]
+
+
+def test_sample_words_are_splitmix64_from_threefry_of_the_sample():
     import jax
     import jax.numpy as jnp
 
     assert _threefry_2x32((0, 0), (0, 0)) == [0x6B200159, 0x99BA4EFE]  # Random123's known answer
+    assert _splitmix64(0, 1) == 0xE220A8397B1DCDAF  # SplitMix64's first output from seed 0
+    assert [_splitmix64(1234567, j) for j in (1, 2)] == [6457827717110365317, 3203168211198807973]
     key = jax.random.PRNGKey(11)
-    words = np.asarray(mc.sample_words(key, jnp.asarray([0, 5, 2**31 - 1], jnp.int32), 5))
+    index = [0, 5, 2**31 - 1]
+    words = np.asarray(mc.sample_words(key, jnp.asarray(index, jnp.int32), 23))
     kd = np.asarray(jax.random.key_data(key))
-    for row, i in enumerate((0, 5, 2**31 - 1)):
-        expect = [w for j in range(3) for w in _threefry_2x32(kd, (i, j))][:5]
-        assert words[row].tolist() == expect
+    for row, i in enumerate(index):
+        assert words[row].tolist() == _words(kd, i, 23)
 
 
 def test_inverse_cdf_only_where_normal_gives_the_same_draws():
@@ -241,8 +266,8 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
     normal = tuple(int(i) for i in np.nonzero(sigma > 0)[0])
     full = mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma))
     np.testing.assert_array_equal(mc.sample_errors(key, index, jnp.asarray(bound), jnp.asarray(sigma), normal), full)
-    # Independently: u from the sample's own words (Threefry-2x32 in NumPy), then bound (2u - 1) or sigma ndtri(u).
-    words = np.array([_threefry_2x32(np.asarray(jax.random.key_data(key)), (7, j)) for j in range(11)]).ravel()
+    # Independently: u from the sample's own words (in Python, as documented), then bound (2u - 1) or sigma ndtri(u).
+    words = np.array(_words(np.asarray(jax.random.key_data(key)), 7, 22))
     u = (words.astype(float) + 0.5) * 2.0**-32
     np.testing.assert_allclose(full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0)
     assert np.all(full[:, 3] == 0) and np.all(np.abs(full[:, bound > 0]) < bound[bound > 0])
