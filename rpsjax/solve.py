@@ -98,6 +98,7 @@ class Problem:
     name: str  #: "ids" or "fds"
     known: str  #: the argument's name in messages
     regular_known: tuple  #: a known value the nominal manipulator reaches (for sanitising)
+    pose_unknowns: tuple  #: per pose entry, its index in ``u`` (None: a known variable)
 
     def __repr__(self):
         return self.name.upper()
@@ -177,6 +178,7 @@ class _IDS(Problem):
     """IDS: unknowns ``(x, y, phi, q1, q2, q3, lam1, lam2, lam3)``, known ``(z, psi, theta)``."""
 
     name, known, regular_known = "ids", "task", (2.0, 0.0, 0.0)
+    pose_unknowns = (0, 1, None, None, None, 2)
 
     def unpack(self, u, k):
         pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
@@ -241,6 +243,7 @@ class _FDS(Problem):
     """FDS: unknowns ``(x, y, z, psi, theta, phi, lam1, lam2, lam3)``, known ``(q1, q2, q3)``."""
 
     name, known, regular_known = "fds", "q", (2.0, 2.0, 2.0)
+    pose_unknowns = (0, 1, 2, 3, 4, 5)
 
     def unpack(self, u, k):
         return u[..., 0:6], k, u[..., 6:9]
@@ -568,17 +571,23 @@ def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometr
     return jax.vmap(one)(dks, lin.dbrs)
 
 
-def parameter_tangents(problem: Problem, u, converged, known, geometry):
+def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entries=None, unknowns=None,
+                       joints: bool = True):
     """Tangents of the solution and of the joints for a unit change of each of the 24 geometry
     entries: ``(24, 9, B)`` each (entry ``3 * FIELDS.index(field) + branch``; the batch last, as
-    computed).
+    computed). ``entries`` and ``unknowns`` (static tuples of indices) keep only those entries
+    and components of ``u``, in that order: ``(len(entries), len(unknowns), B)``; the joints'
+    ``(len(entries), 9, B)``, or None without ``joints``.
 
-    The same as :func:`linearised` with those 24 unit directions, using that each moves one
+    The same as :func:`linearised` with those unit directions, using that each moves one
     branch: only that branch's factors and explicit parts are differentiated, and the unknowns'
     response is computed once per problem for each of the 9 explicit components (3 per
-    branch), then combined (the response is linear in them).
+    branch), then combined (the response is linear in them). What is not kept is not computed:
+    the outputs, written once, are most of the cost.
     """
     dtype = u.dtype
+    entries = tuple(range(3 * len(FIELDS))) if entries is None else tuple(entries)
+    unknowns = tuple(range(9)) if unknowns is None else tuple(unknowns)
 
     def branch_tangents(gl):  # per branch, its factors' tangents by each of its 8 fields (leaves (8, B or 1))
         eye = jnp.eye(len(FIELDS), dtype=dtype)
@@ -592,25 +601,34 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry):
     lin = _linearisation(problem, u, converged, known, geometry, branch_tangents)
     shape = lin.e.tl[0].shape
 
-    def response(x):  # the unknowns' and the joints' tangents for explicit parts x (9,)
+    def response(x):  # the kept unknowns' (and the joints') tangents for explicit parts x (9,)
         du, z = problem.unknowns_tangent([tuple(x[3 * i + r] for r in range(3)) for i in range(3)],
                                          lin.e, lin.solve3, lin.store)
-        return (jnp.stack(jnp.broadcast_arrays(*du, jnp.zeros(shape, dtype))[:-1]),
-                jnp.stack(jnp.broadcast_arrays(*[c for v in z for c in v], jnp.zeros(shape, dtype))[:-1]))
+        stack = lambda xs: jnp.stack(jnp.broadcast_arrays(*xs, jnp.zeros(shape, dtype))[:-1])  # noqa: E731
+        return stack([du[k] for k in unknowns]), (stack([c for v in z for c in v]) if joints else None)
 
-    r_du, r_da = lin.store(lambda: jax.vmap(response)(jnp.eye(9, dtype=dtype)))  # (9 components, 9, B)
+    r_du, r_da = lin.store(lambda: jax.vmap(response)(jnp.eye(9, dtype=dtype)))  # (9 components, ., B)
     zero = (0.0, 0.0, 0.0)
+    parts = [lin.store(lambda db, b=b: jax.vmap(lambda d: jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, shape), lin.explicit(b, zero, d)))(db), lin.dbrs[b]) for b in range(3)]
     du, da = [], []
-    for b in range(3):
-        dl, ex = lin.store(lambda db, b=b: jax.vmap(lambda d: jax.tree_util.tree_map(
-            lambda x: jnp.broadcast_to(x, shape), lin.explicit(b, zero, d)))(db), lin.dbrs[b])  # 3-tuples of (8, B)
-        # Each output as a linear combination of the branch's explicit parts (8 fields, 9, B);
-        # the joints of branch b also move with its leg side's explicit part.
+    for b in range(3):  # each output as a linear combination of the branch's explicit parts (8 fields, ., B)
+        dl, ex = parts[b]  # 3-tuples of (8 fields, B)
         du.append(sum(r_du[3 * b + r][None] * ex[r][:, None] for r in range(3)))
-        legs = jnp.stack([dl[k - 3 * b] if 3 * b <= k < 3 * b + 3 else jnp.zeros_like(dl[0]) for k in range(9)], 1)
-        da.append(sum(r_da[3 * b + r][None] * ex[r][:, None] for r in range(3)) + legs)
-    order = lambda xs: jnp.where(lin.ok, jnp.stack(xs, 1).reshape(3 * len(FIELDS), 9, -1), 0.0)  # noqa: E731
-    return order(du), order(da)
+        if joints:  # the joints of branch b also move with its leg side's explicit part
+            legs = jnp.stack([dl[k - 3 * b] if 3 * b <= k < 3 * b + 3 else jnp.zeros_like(dl[0]) for k in range(9)], 1)
+            da.append(sum(r_da[3 * b + r][None] * ex[r][:, None] for r in range(3)) + legs)
+
+    def order(xs):  # (24 entries, ., B) -> the kept entries, by runs of consecutive ones (slices, not a gather)
+        xs = jnp.stack(xs, 1).reshape((3 * len(FIELDS),) + xs[0].shape[1:])
+        runs, start = [], 0
+        for i in range(1, len(entries) + 1):
+            if i == len(entries) or entries[i] != entries[i - 1] + 1:
+                runs.append(xs[entries[start]:entries[i - 1] + 1])
+                start = i
+        return jnp.where(lin.ok, jnp.concatenate(runs), 0.0)
+
+    return order(du), (order(da) if joints else None)
 
 
 class _Linearisation(NamedTuple):
@@ -822,47 +840,69 @@ def bucket_size(n: int) -> int:
     return max(BUCKET_MIN, 1 << max(n - 1, 0).bit_length())
 
 
-def chunks(n: int) -> list:
+def chunks(n: int, largest: int | None = None) -> list:
     """``(start, problems, compiled size)`` of each chunk of a batch of ``n``: while the rest would
-    need more than a quarter of padding (or more than BUCKET_MAX), the largest power of two that
-    fits is solved exactly; the rest is padded to :func:`bucket_size`."""
+    need more than a quarter of padding (or more than ``largest``, a power of two, default
+    BUCKET_MAX), the largest power of two that fits is solved exactly; the rest is padded to
+    :func:`bucket_size`."""
+    largest = BUCKET_MAX if largest is None else largest
     out, lo = [], 0
     while lo < n:
         rest = n - lo
         size = bucket_size(rest)
-        if size <= BUCKET_MAX and (size == BUCKET_MIN or 4 * size <= 5 * rest):
+        if size <= largest and (size == BUCKET_MIN or 4 * size <= 5 * rest):
             out.append((lo, rest, size))
             break
-        m = min(BUCKET_MAX, 1 << (rest.bit_length() - 1))
+        m = min(largest, 1 << (rest.bit_length() - 1))
         out.append((lo, m, m))
         lo += m
     return out
 
 
-def bucketed(fn, n: int, *args):
-    """``fn(*args)`` on a flat batch of ``n`` problems, run in compiled sizes of :func:`bucket_size`.
+def aligned_empty(shape, dtype) -> np.ndarray:
+    """``np.empty`` on a 64-byte boundary: ``jax.device_put`` of such an array on the CPU uses its
+    memory instead of copying it (about 80 ms for 160 MB here)."""
+    dtype = np.dtype(dtype)
+    size = math.prod(shape) * dtype.itemsize
+    raw = np.empty(size + 64, np.uint8)
+    start = -raw.ctypes.data % 64
+    return raw[start:start + size].view(dtype).reshape(shape)
+
+
+def bucketed(fn, n: int, *args, largest: int | None = None):
+    """``fn(*args)`` on a flat batch of ``n`` problems, run in compiled sizes of :func:`bucket_size`
+    up to ``largest`` (default BUCKET_MAX).
 
     Leaves of ``args`` with two or more dimensions have the batch as their leading axis (a
     geometry's shared ``(3,)`` leaves and None pass unchanged); the :func:`chunks` are solved in
     turn, the last padded with copies of its first problem, whose results are dropped.
-    Every leaf ``fn`` returns has the batch as its leading axis; the results are concatenated
-    as NumPy arrays (reshaping them then compiles nothing). Traced inputs are not cut.
+    Every leaf ``fn`` returns has the batch as its leading axis; the results are NumPy arrays
+    (reshaping them then compiles nothing), each chunk's copied in as the next one runs, so
+    that its buffers are freed and reused. Traced inputs are not cut.
     """
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
         return fn(*args)  # inside a trace the caller's program is compiled for its shape anyway
-    # Cut and padded in NumPy: a jnp slice of each new size would compile.
-    outs = []
-    for lo, m, size in chunks(n):
+    plan = chunks(n, largest)
 
-        def piece(x, lo=lo, m=m, size=size):
+    def launch(lo, m, size):  # cut and padded in NumPy: a jnp slice of each new size would compile
+        def piece(x):
             if x is None or jnp.ndim(x) < 2:
                 return x
             x = np.asarray(x)[lo:lo + m]
             return x if size == m else np.concatenate([x, np.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
 
-        out = fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
-        outs.append(jax.tree_util.tree_map(lambda y, m=m: np.asarray(y)[:m], out))
-    return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *outs)
+        return fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
+
+    if len(plan) == 1:
+        return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], launch(*plan[0]))
+    result, pending = None, launch(*plan[0])
+    for i, (lo, m, _) in enumerate(plan):
+        out, pending = pending, (launch(*plan[i + 1]) if i + 1 < len(plan) else None)
+        if result is None:
+            result = jax.tree_util.tree_map(lambda y: aligned_empty((n,) + y.shape[1:], y.dtype), out)
+        jax.tree_util.tree_map(lambda r, y: r.__setitem__(slice(lo, lo + m), np.asarray(y)[:m]), result, out)
+        del out
+    return result
 
 
 def _solve_public(problem: Problem, x, geometry, start, max_steps):

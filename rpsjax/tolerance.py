@@ -81,10 +81,22 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
     problem = S.problem(kind)
     sol = problem.solve(x, geometry)
     flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
-    flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape):]) for a in (sol.pose, sol.q, sol.lam, sol.converged)]
-    dpose, djoints = _sensitivity_flat(problem, *flat, flat_x, flat_g, joints)
+    flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape):]) for a in (sol.pose, sol.q, sol.lam)]
+    converged = _reshaped(sol.converged, (-1, 1))  # 2-D: bucketed cuts the batch of leaves with two or more axes
+
+    def blocks(pose, q, lam, converged, known, geometry):
+        return _sensitivity_flat(problem, pose, q, lam, converged[:, 0], known, geometry, joints)
+
+    dpose, djoints = S.bucketed(blocks, flat_x.shape[0], *flat, converged, flat_x, flat_g,
+                                largest=SENSITIVITY_BLOCK if jax.default_backend() == "cpu" else None)
     return Sensitivity(NAMES, _reshaped(dpose, batch_shape + (6, len(NAMES))),
                        None if djoints is None else _reshaped(djoints, batch_shape + (3, 3, len(NAMES))), sol)
+
+
+#: Problems per sensitivity program on the CPU: its buffers then stay small enough (about 12 MB
+#: at 4,096) to be reused from call to call instead of mapped afresh, and in cache; 100,000
+#: problems with the joints took 270 ms in one program, 130-140 ms in blocks of 4,096 here.
+SENSITIVITY_BLOCK = 4096
 
 
 def _reshaped(a, shape):
@@ -95,11 +107,13 @@ def _reshaped(a, shape):
 @functools.partial(jax.jit, static_argnames=("problem", "joints"))
 def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.solve.parameter_tangents`)."""
-    du, da = S.parameter_tangents(problem, problem.pack(pose, q, lam), converged, known, geometry)
-    du, da = du[_INDEX], da[_INDEX]  # (22, 9, B): the error parameters
-    du = jnp.moveaxis(du, 1, -1)
-    dpose = problem.unpack(du, jnp.zeros(du.shape[:-1] + (3,), du.dtype))[0]  # (22, B, 6), the known variables held
-    return jnp.transpose(dpose, (1, 2, 0)), jnp.transpose(da, (2, 1, 0)).reshape(-1, 3, 3, len(NAMES)) if joints else None
+    slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
+    kept = tuple(k for k in slots if k is not None)
+    du, da = S.parameter_tangents(problem, problem.pack(pose, q, lam), converged, known, geometry,
+                                  entries=tuple(_INDEX.tolist()), unknowns=kept, joints=joints)  # (22, ., B)
+    zero = jnp.zeros_like(du[:, 0])
+    dpose = jnp.stack([zero if k is None else du[:, kept.index(k)] for k in slots], 1)  # (22, 6, B)
+    return jnp.transpose(dpose, (2, 1, 0)), jnp.transpose(da, (2, 1, 0)).reshape(-1, 3, 3, len(NAMES)) if joints else None
 
 
 # ---------------------------------------------------------------------------- tolerance specs

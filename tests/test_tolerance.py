@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import rpsjax
+from rpsjax import solve as S
 from rpsjax import testing
 from rpsjax import tolerance as tol
 from rpsjax.cli import main
@@ -221,6 +222,21 @@ def test_worst_case_refuses_what_it_cannot_search(case2):
         tol.worst_case("fds", jnp.stack([Q, Q]), case2, spec)
     with pytest.raises(ValueError, match=r"one configuration \(3,\) and one Geometry"):
         tol.report("fds", Q, jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), case2), spec)
+
+
+def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2):
+    """A batch over several blocks (cut, the last padded, copied into one output) gives each
+    problem's own numbers, bit for bit (the same compiled size), with an error set per problem."""
+    n = 40  # blocks of 32 and 8 (padded to 32)
+    rng = np.random.default_rng(5)
+    qs = jnp.asarray(Q + rng.uniform(-0.02, 0.02, (n, 3)))
+    g = jax.tree_util.tree_map(lambda a: jnp.asarray(a * (1 + 1e-3 * rng.uniform(-1, 1, (n, 3)))), case2)
+    assert S.chunks(n, tol.SENSITIVITY_BLOCK) == [(0, 32, 32), (32, 8, 32)]
+    batched = tol.sensitivity("fds", qs, g)
+    for i in (0, 31, 32, 39):  # a batch of one with its own error set: the same program
+        one = tol.sensitivity("fds", qs[i:i + 1], jax.tree_util.tree_map(lambda a: a[i:i + 1], g))
+        np.testing.assert_array_equal(batched.pose[i], one.pose[0])
+        np.testing.assert_array_equal(batched.joints[i], one.joints[0])
 
 
 def test_sensitivity_with_an_error_set_per_problem(case2):
