@@ -4,8 +4,8 @@ Sample ``i`` is one manufactured manipulator: its 22 parameter errors are drawn 
 random words that depend on ``i`` and ``PRNGKey(seed)`` alone (a Threefry hash of ``i``
 expanded by SplitMix64, :func:`sample_words`; normal with ``sigma`` or uniform within
 ``+-bound``, per the tolerance spec, :func:`sample_errors`), so the samples do not depend on
-the chunk size or the device count. Each sample is solved at every configuration; its errors are the pose and spherical-joint centres
-minus those of the geometry as given (the nominal).
+the chunk size or the device count. Each sample is solved at every configuration; its errors
+are the pose and spherical-joint centres minus those of the geometry as given (the nominal).
 
 A run goes chunk by chunk. A chunk's samples are split over the devices of a
 :class:`jax.sharding.Mesh` (``shard_map``: each device runs the batched LM on its own share) and

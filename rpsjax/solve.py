@@ -859,7 +859,7 @@ def chunks(n: int, largest: int | None = None) -> list:
     return out
 
 
-def aligned_empty(shape, dtype) -> np.ndarray:
+def _aligned_empty(shape, dtype) -> np.ndarray:
     """``np.empty`` on a 64-byte boundary: ``jax.device_put`` of such an array on the CPU uses its
     memory instead of copying it (about 80 ms for 160 MB here)."""
     dtype = np.dtype(dtype)
@@ -899,7 +899,7 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
     for i, (lo, m, _) in enumerate(plan):
         out, pending = pending, (launch(*plan[i + 1]) if i + 1 < len(plan) else None)
         if result is None:
-            result = jax.tree_util.tree_map(lambda y: aligned_empty((n,) + y.shape[1:], y.dtype), out)
+            result = jax.tree_util.tree_map(lambda y: _aligned_empty((n,) + y.shape[1:], y.dtype), out)
         jax.tree_util.tree_map(lambda r, y: r.__setitem__(slice(lo, lo + m), np.asarray(y)[:m]), result, out)
         del out
     return result
