@@ -87,8 +87,12 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
     def blocks(pose, q, lam, converged, known, geometry):
         return _sensitivity_flat(problem, pose, q, lam, converged[:, 0], known, geometry, joints)
 
-    dpose, djoints = S.bucketed(blocks, flat_x.shape[0], *flat, converged, flat_x, flat_g,
-                                largest=SENSITIVITY_BLOCK if jax.default_backend() == "cpu" else None)
+    if flat_x.shape[0] == 0:  # nothing to compile
+        z = lambda *s: np.zeros((0,) + s, np.asarray(sol.pose).dtype)  # noqa: E731
+        dpose, djoints = z(6, len(NAMES)), (z(9, len(NAMES)) if joints else None)
+    else:
+        dpose, djoints = S.bucketed(blocks, flat_x.shape[0], *flat, converged, flat_x, flat_g,
+                                    largest=SENSITIVITY_BLOCK if jax.default_backend() == "cpu" else None)
     return Sensitivity(NAMES, _reshaped(dpose, batch_shape + (6, len(NAMES))),
                        None if djoints is None else _reshaped(djoints, batch_shape + (3, 3, len(NAMES))), sol)
 

@@ -233,6 +233,8 @@ def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2):
     g = jax.tree_util.tree_map(lambda a: jnp.asarray(a * (1 + 1e-3 * rng.uniform(-1, 1, (n, 3)))), case2)
     assert S.chunks(n, tol.SENSITIVITY_BLOCK) == [(0, 32, 32), (32, 8, 32)]
     batched = tol.sensitivity("fds", qs, g)
+    empty = tol.sensitivity("fds", qs[:0], case2)
+    assert empty.pose.shape == (0, 6, 22) and empty.joints.shape == (0, 3, 3, 22)
     for i in (0, 31, 32, 39):  # a batch of one with its own error set: the same program
         one = tol.sensitivity("fds", qs[i:i + 1], jax.tree_util.tree_map(lambda a: a[i:i + 1], g))
         np.testing.assert_array_equal(batched.pose[i], one.pose[0])
