@@ -900,8 +900,9 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
         out, pending = pending, (launch(*plan[i + 1]) if i + 1 < len(plan) else None)
         if result is None:
             result = jax.tree_util.tree_map(lambda y: _aligned_empty((n,) + y.shape[1:], y.dtype), out)
-        jax.tree_util.tree_map(lambda r, y: r.__setitem__(slice(lo, lo + m), np.asarray(y)[:m]), result, out)
-        del out
+        for r, y in zip(jax.tree_util.tree_leaves(result), jax.tree_util.tree_leaves(out)):
+            r[lo:lo + m] = np.asarray(y)[:m]
+        del out, y  # the chunk's buffers, free for the next
     return result
 
 
