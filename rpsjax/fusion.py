@@ -26,16 +26,17 @@ def _skip(like):
 def stored(like, fn, *args):
     """``fn(*args)``, computed once and stored; ``like`` is any array of the batch.
 
-    The predicate is a constant False that an optimization barrier hides from the compiler:
-    ``fn`` always runs, and the other branch (zeros) never does, so the program holds ``fn``
-    once. Were the compiler to see through it, it would compute ``fn`` unstored: still correct.
+    Both branches of the conditional are ``fn``; the data-dependent predicate only hides the
+    choice from the compiler. The program holds ``fn`` twice, which costs a little compile time
+    (a branch of zeros behind a constant predicate holds it once, but its solves ran 4-6 %
+    slower in the batched solve). Under ``vmap`` with a
+    batched predicate the conditional becomes a select of two equal values: still correct,
+    merely not stored.
     """
     if _skip(like):
         return fn(*args)
-    pred = jax.lax.optimization_barrier(jnp.zeros((), bool))
-    shapes = jax.eval_shape(fn, *args)
-    never = lambda *a: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-    return jax.lax.cond(pred, never, fn, *args)
+    pred = jnp.isnan(jnp.ravel(like)[:1]).any()
+    return jax.lax.cond(pred, fn, fn, *args)
 
 
 def cos_sin(x):

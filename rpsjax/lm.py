@@ -147,32 +147,35 @@ def _fun_and_jac(fun, u, a):
     return r, tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
 
 
-def _initial_state(fun, u0, args) -> LMState:
-    """The state before the first step: the start point is the trial the loop decides on first.
+def _initial_state(fun, u0, args, tol) -> LMState:
+    """The state before the first trip of the loop, with the decision on the start point made.
 
-    Its residual and Jacobian are evaluated here (stored), and nothing else: the program holds
-    one more copy of them, not a first proposal too. The current point has a huge residual
-    (finfo.max, so that the start point's cost is below it) and ``nu = 0`` marks that first
-    decision, which sets the damping and the status and counts no step.
+    The start's residual and Jacobian are evaluated here (stored), and nothing else: the
+    program holds one more copy of them, not a first proposal too. The start point sets the
+    status (NONFINITE, CONVERGED or RUNNING) and the damping; the first trip's decision is then
+    made neutral (the carried trial is the current point, which it rejects, so that ``nu = 1``
+    leaves the damping as it is and ``steps = -1`` counts no step), so that the loop's decision
+    needs no case for the start (every trip of the loop runs it).
     """
     n, batch = u0.shape
     dtype = u0.dtype
     u0 = tuple(u0[k] for k in range(n))
     r0, j0 = stored(u0[0], functools.partial(_fun_and_jac, fun), u0, args)
-    zeros = jnp.zeros((batch,), dtype)
+    finite = _all_finite(u0, r0, j0)
+    status = jnp.where(~finite, Status.NONFINITE, jnp.where(_max_abs(r0) <= tol, Status.CONVERGED, RUNNING))
     return LMState(
         u=u0,
-        r=(jnp.full((batch,), jnp.finfo(dtype).max, dtype),) * len(r0),
+        r=tuple(jnp.where(finite, x, jnp.finfo(dtype).max) for x in r0),
         jac=j0,
         u_trial=u0,
         r_trial=r0,
         jac_trial=j0,
-        predicted=zeros,
-        mu=jnp.ones((batch,), dtype),
-        nu=zeros,
+        predicted=jnp.zeros((batch,), dtype),
+        mu=1e-6 * jnp.where(finite, _jtj_diag_max(j0), 1.0),
+        nu=jnp.ones((batch,), dtype),
         stall=jnp.zeros((batch,), jnp.int32),
-        steps=jnp.zeros((batch,), jnp.int32),
-        status=jnp.full((batch,), RUNNING, jnp.int32),
+        steps=jnp.where(status == RUNNING, -1, 0).astype(jnp.int32),
+        status=status.astype(jnp.int32),
     )
 
 
@@ -207,14 +210,6 @@ def _verdict(s: LMState, tol, max_steps: int):
     unpromising = (stall >= 4) | (mu > 1e16 * (1.0 + _jtj_diag_max(s.jac)))
     later = jnp.where(unpromising, Status.STATIONARY, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING))
     status = jnp.where(active, jnp.where(converged, Status.CONVERGED, later), s.status)
-    # The decision on the start point (nu = 0, see _initial_state) sets the damping and the
-    # status, and counts no step.
-    first = s.nu == 0
-    status = jnp.where(first, jnp.where(~finite, Status.NONFINITE, jnp.where(converged, Status.CONVERGED, RUNNING)), status)
-    mu = jnp.where(first, 1e-6 * jnp.where(finite, _jtj_diag_max(s.jac_trial), 1.0), mu)
-    nu = jnp.where(first, 2.0, nu)
-    stall = jnp.where(first, 0, stall)
-    steps = jnp.where(first, s.steps, steps)
     return accept, mu, nu, stall.astype(jnp.int32), steps, status.astype(jnp.int32)
 
 
@@ -285,7 +280,7 @@ def least_squares(
         return jax.lax.while_loop(lambda c: jnp.sum(c[0].status == RUNNING) > small, body, (s, jnp.int32(0)))
 
     small = batch // compact_ratio if batch >= 2 * compact_ratio else 0
-    final, trips = loop(_initial_state(fun, u0, args), args, atol, small)
+    final, trips = loop(_initial_state(fun, u0, args, atol), args, atol, small)
     small_trips = jnp.int32(0)
     if small:
         finish = lambda sub, sub_args, idx: loop(sub, sub_args, atol[idx], 0)  # noqa: E731
