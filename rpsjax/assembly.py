@@ -31,7 +31,7 @@ from . import kinematics as kin
 from . import vec
 from .geometry import Geometry
 from .lm import Status
-from .solve import FDS, bucketed, device_array, fds_start_angles, prepare, solve_batch
+from .solve import FDS, as_batch, bucketed, fds_start_angles, prepare, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
 _SAMPLES = MODES + 1
@@ -427,8 +427,7 @@ def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assembl
         return Assemblies(z(MODES, 6), z(MODES, 3), z(MODES, t=bool), z(t=jnp.int32), z(MODES), z(MODES),
                           z(MODES, t=jnp.int32), z(MODES, t=bool), z(t=jnp.int32))
     out = bucketed(lambda x, g: _all_flat(x, g, max_steps), flat_q.shape[0], flat_q, flat_g)
-    shape = lambda a: device_array(a.reshape(batch_shape + a.shape[1:]))  # noqa: E731
-    return Assemblies(*(shape(x) for x in out))
+    return Assemblies(*(as_batch(x, batch_shape + x.shape[1:]) for x in out))
 
 
 __all__ = ["Assemblies", "MODES", "fds_all"]

@@ -746,12 +746,25 @@ def _flatten(v, batch_shape, size):
     program; jax.device_put does not)."""
     if isinstance(v, jax.core.Tracer):
         return jnp.broadcast_to(v, batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])
+    if isinstance(v, jax.Array) and v.shape == (size, v.shape[-1]) and batch_shape == (size,):
+        return v  # already flat on the device: no copy
     return jax.device_put(np.ascontiguousarray(np.broadcast_to(np.asarray(v), batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])))
 
 
 def device_array(a):
     """A NumPy result as a JAX array (``jax.device_put``: no compile); traced values pass through."""
     return a if isinstance(a, jax.core.Tracer) else jax.device_put(np.asarray(a, order="C"))
+
+
+def as_batch(a, shape):
+    """A flat result ``a`` (a JAX or NumPy array) as a JAX array of ``shape``: a JAX array of that
+    shape (or a traced one) as it is, anything else reshaped in NumPy and put on the device
+    (an eager reshape of each new shape would compile)."""
+    if isinstance(a, jax.core.Tracer):
+        return a.reshape(shape)
+    if isinstance(a, jax.Array) and a.shape == shape:
+        return a
+    return device_array(np.asarray(a).reshape(shape))
 
 
 def prepare(name, x, geometry, start, start_name="start"):
@@ -827,24 +840,40 @@ def solve_batch_joints(problem: Problem, known, geometry, max_steps):
     return a, status
 
 
-#: Batch sizes are served by compiled programs for powers of two from BUCKET_MIN to BUCKET_MAX
-#: (12 per problem kind): a batch is split into power-of-two chunks, the last padded up by at
-#: most a quarter (see :func:`chunks`). Batches of up to 32 compile in about 2.5 s on a 2-core
-#: CPU (no compaction stage), 256 in about 4 s.
+#: Batch sizes are served by compiled programs of the sizes :func:`bucket` lists, from BUCKET_MIN
+#: up to BUCKET_MAX (12 per problem kind): a batch is split into chunks of those sizes, the last
+#: padded up by at most a quarter (see :func:`chunks`). From ALIAS_FREE up a bucket is a power of
+#: two less 64 problems: the solver's many arrays of one batch then do not start at the same
+#: offsets within a page, which on the CPU cost 15-40 % of the solve's speed at powers of two
+#: (their accesses compete for the same cache sets; ``benchmarks/bench_buckets.py`` measures both).
 BUCKET_MIN = 32
 BUCKET_MAX = 65536
+ALIAS_FREE = 512
+
+
+def bucket(k: int) -> int:
+    """The ``k``-th compiled batch size: ``2**k``, less 64 from ALIAS_FREE up."""
+    size = 1 << k
+    return size - 64 if size >= ALIAS_FREE else size
+
+
+def _level(n: int) -> int:
+    """The smallest ``k`` (at least that of BUCKET_MIN) whose :func:`bucket` holds ``n`` problems."""
+    k = max(BUCKET_MIN.bit_length() - 1, max(n - 1, 0).bit_length())
+    return k if bucket(k) >= n else k + 1
 
 
 def bucket_size(n: int) -> int:
-    """The compiled batch size that serves ``n`` problems in one chunk: the next power of two, at least BUCKET_MIN."""
-    return max(BUCKET_MIN, 1 << max(n - 1, 0).bit_length())
+    """The compiled batch size that serves ``n`` problems in one chunk: the smallest :func:`bucket`
+    that holds them."""
+    return bucket(_level(n))
 
 
 def chunks(n: int, largest: int | None = None) -> list:
     """``(start, problems, compiled size)`` of each chunk of a batch of ``n``: while the rest would
-    need more than a quarter of padding (or more than ``largest``, a power of two, default
-    BUCKET_MAX), the largest power of two that fits is solved exactly; the rest is padded to
-    :func:`bucket_size`."""
+    need more than a quarter of padding (or a size over ``largest``, default BUCKET_MAX), the
+    largest :func:`bucket` that fits in it (and in ``largest``) is solved exactly; the rest is
+    padded to :func:`bucket_size`."""
     largest = BUCKET_MAX if largest is None else largest
     out, lo = [], 0
     while lo < n:
@@ -853,7 +882,8 @@ def chunks(n: int, largest: int | None = None) -> list:
         if size <= largest and (size == BUCKET_MIN or 4 * size <= 5 * rest):
             out.append((lo, rest, size))
             break
-        m = min(largest, 1 << (rest.bit_length() - 1))
+        k = _level(min(rest, largest))
+        m = bucket(k) if bucket(k) <= min(rest, largest) else bucket(k - 1)
         out.append((lo, m, m))
         lo += m
     return out
@@ -876,9 +906,10 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
     Leaves of ``args`` with two or more dimensions have the batch as their leading axis (a
     geometry's shared ``(3,)`` leaves and None pass unchanged); the :func:`chunks` are solved in
     turn, the last padded with copies of its first problem, whose results are dropped.
-    Every leaf ``fn`` returns has the batch as its leading axis; the results are NumPy arrays
-    (reshaping them then compiles nothing), each chunk's copied in as the next one runs, so
-    that its buffers are freed and reused. Traced inputs are not cut.
+    Every leaf ``fn`` returns has the batch as its leading axis. A batch that is one exact chunk
+    returns ``fn``'s results as they are; otherwise the results are NumPy arrays (reshaping
+    them then compiles nothing), each chunk's copied in as the next one runs, so that its
+    buffers are freed and reused (:func:`as_batch` takes either). Traced inputs are not cut.
     """
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
         return fn(*args)  # inside a trace the caller's program is compiled for its shape anyway
@@ -893,6 +924,8 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
 
         return fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
 
+    if plan == [(0, n, n)]:  # one exact chunk: its results as they are
+        return launch(*plan[0])
     if len(plan) == 1:
         return jax.tree_util.tree_map(lambda y: np.asarray(y)[:n], launch(*plan[0]))
     result, pending = None, launch(*plan[0])
@@ -915,13 +948,13 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps):
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
     pose, q, lam, status, resid, steps, cond = bucketed(
         lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
-    shape = lambda a, n: device_array(a.reshape(batch_shape + ((n,) if n else ())))  # noqa: E731
+    shape = lambda a, n: as_batch(a, batch_shape + ((n,) if n else ()))  # noqa: E731
     return Solution(
         pose=shape(pose, 6),
         q=shape(q, 3),
         lam=shape(lam, 3),
         status=shape(status, 0),
-        converged=shape(status == Status.CONVERGED, 0),
+        converged=shape((status if isinstance(status, jax.core.Tracer) else np.asarray(status)) == Status.CONVERGED, 0),
         residual=shape(resid, 0),
         iterations=shape(steps, 0),
         cond=shape(cond, 0),
