@@ -1,5 +1,6 @@
 """Compiled batch sizes: how many programs a process compiles for many batch sizes, and what the
-padding to a bucket costs against a program compiled for the exact size.
+padding to a bucket costs against a program compiled for the exact size, and exact-size programs
+at powers of two against sizes 64 short of them (the buckets from 512 up).
 
     python benchmarks/bench_buckets.py [--sizes 1000] [--repeats 5]
 """
@@ -46,14 +47,23 @@ def main() -> None:
     many = {"sizes": int(len(sizes)), "largest": int(sizes.max()), "problems": int(sizes.sum()),
             "compiled_programs": int(solve.solve_batch._cache_size() - before), "seconds": time.perf_counter() - t}
     padding = []
-    for n in (257, 1025, 4097, 16385, 50_000, 100_000):
+    for n in (257, 1025, 4097, 16384, 16385, 20_000, 50_000, 100_000):
         x = q[:n]
         flat_x, flat_g, _, _, _ = solve.prepare("q", x, g, None)
         exact = median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
         bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
         padding.append({"n": n, "solved_as": [size for _, _, size in solve.chunks(n)],
                         "exact_size_s": exact, "bucketed_s": bucket, "ratio": bucket / exact})
-    result = {"command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
+    # Exact-size programs at a power of two and 64 short of it (see solve.bucket).
+    aliasing = []
+    for k in (10, 13, 15):
+        row = {}
+        for n in (1 << k, (1 << k) - 64):
+            flat_x, flat_g, _, _, _ = solve.prepare("q", q[:n], g, None)
+            row[str(n)] = n / median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS),
+                                          args.repeats)
+        aliasing.append(row)
+    result = {"aliasing_solves_per_s": aliasing, "command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
               "device": f"{jax.devices()[0].platform}, {os.cpu_count()} cores", "bucket_min": solve.BUCKET_MIN,
               "bucket_max": solve.BUCKET_MAX, "many_sizes": many, "padding": padding}
     with open(args.output, "w") as f:

@@ -22,7 +22,11 @@ Times are medians over the repeats; the scipy loops' over as many passes over th
 The JAX peers evaluate the loop equations with jnp.cos and jnp.sin, as a residual written
 without rpsjax would (rpsjax.fusion.plain_cos_sin).
 
-    python benchmarks/bench_solve.py [--n 100000] [--repeats 3] [--scipy 200] [--check 5000]
+The size sweep times rpsjax alone at sizes that are and are not its compiled buckets, from
+NumPy and from jnp inputs (``--sizes-only`` runs just that, for a quick check of a change; the
+JSON records the commit).
+
+    python benchmarks/bench_solve.py [--n 100000] [--repeats 3] [--scipy 200] [--check 5000] [--sizes-only]
 """
 
 from __future__ import annotations
@@ -267,7 +271,9 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
     if kind == "fds":
         assert np.max(np.abs(np.asarray(truth.pose)[check] - reference[check])) <= 1e-9
         reference = np.asarray(truth.pose)
-    call = (lambda: rpsjax.ids(known, geom)) if kind == "ids" else (lambda: rpsjax.fds(known, geom))
+    # rpsjax is called as users call it: with NumPy arrays.
+    known_np, geom_np = np.asarray(known), jax.tree_util.tree_map(np.asarray, geom)
+    call = (lambda: rpsjax.ids(known_np, geom_np)) if kind == "ids" else (lambda: rpsjax.fds(known_np, geom_np))
     sol, t, compile_s = timed(call, repeats)
     row = {"kind": kind, "errors": "per problem" if per_problem else "shared", "n": n, "checked": len(check)}
     it = np.asarray(sol.iterations)
@@ -334,6 +340,48 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
                 cost_ratio=t_rand / t_clean)
 
 
+#: Batch sizes of the size sweep: exact buckets (16,320, 65,472), powers of two (16,384, 65,536,
+#: each one bucket and a small chunk) and sizes users pick (1,000, 20,000, 50,000, 100,000).
+SIZES = (1000, 16320, 16384, 20000, 50000, 65472, 65536, 100000)
+
+
+def bench_sizes(sizes, repeats, seed=2):
+    """rpsjax's FDS and IDS alone over ``sizes``, from NumPy and from jnp inputs, with a shared
+    and a per-problem error set: solves per second (median of ``repeats`` calls after a warm-up)
+    and the chunks each size is solved in."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n in sizes:
+        for per_problem in (False, True):
+            task, geom = random_problems(rng, n, per_problem)
+            q = np.asarray(rpsjax.ids(task, geom).q)
+            for kind, known in (("fds", q), ("ids", np.asarray(task))):
+                fn = rpsjax.fds if kind == "fds" else rpsjax.ids
+                row = {"kind": kind, "n": n, "errors": "per problem" if per_problem else "shared",
+                       "chunks": [size for _, _, size in S.chunks(n)]}
+                for inputs, convert in (("numpy", np.asarray), ("jnp", jnp.asarray)):
+                    k, g = convert(known), jax.tree_util.tree_map(convert, geom)
+                    sol, t, _ = timed(lambda: fn(k, g), repeats)
+                    row[inputs] = dict(per_s=n / t, converged=float(np.mean(np.asarray(sol.converged))))
+                out.append(row)
+                print(f"sizes {kind} {n:>7} {row['errors']:>11}: numpy {row['numpy']['per_s']:,.0f}/s, "
+                      f"jnp {row['jnp']['per_s']:,.0f}/s, chunks {row['chunks']}", flush=True)
+    return out
+
+
+def commit():
+    """The commit the benchmark runs on (with ``+`` if the work tree has changes), or None."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        sha = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return sha + ("+" if dirty else "")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=100_000)
@@ -342,7 +390,16 @@ def main():
     p.add_argument("--check", type=int, default=5000, help="problems judged by the NumPy loop equations")
     p.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json"),
                    help="write the results here")
+    p.add_argument("--sizes", default=",".join(map(str, SIZES)), help="batch sizes of the size sweep ('' for none)")
+    p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
     args = p.parse_args()
+    sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
+    if args.sizes_only:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(dict(sizes=sizes, device=jax.devices()[0].platform, commit=commit(),
+                               command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
+        return
     rows = []
     for kind in ("fds", "ids"):
         for per_problem in (False, True):
@@ -358,7 +415,7 @@ def main():
     print(f"stragglers: {s}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(rows=rows, stragglers=s, device=jax.devices()[0].platform,
+            json.dump(dict(rows=rows, stragglers=s, sizes=sizes, device=jax.devices()[0].platform, commit=commit(),
                            command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
 
 

@@ -31,3 +31,11 @@ s = r["stragglers"]
 print(f"\nStragglers: {s['n']:,} random leg lengths with per-problem errors and injected folded-away problems: "
       f"{s['stragglers']} end {', '.join(k for k in s['statuses'] if k != 'CONVERGED')}, the rest converge; the batch costs "
       f"{s['cost_ratio']:.2f}x the same batch with the stragglers replaced by reachable problems.")
+if r.get("sizes"):
+    print(f"\nrpsjax alone at batch sizes that are and are not its compiled buckets (commit {r.get('commit')}; solves per "
+          "second, median; inputs as NumPy arrays and as jnp arrays; the chunks each size is solved in):\n")
+    print("| problem | errors | problems per call | chunks | NumPy inputs | jnp inputs |")
+    print("|---|---|---|---|---|---|")
+    for row in r["sizes"]:
+        print(f"| {row['kind'].upper()} | {row['errors']} | {row['n']:,} | {' + '.join(f'{c:,}' for c in row['chunks'])} | "
+              f"{row['numpy']['per_s']:,.0f}/s | {row['jnp']['per_s']:,.0f}/s |")
