@@ -787,11 +787,12 @@ def prepare(name, x, geometry, start, start_name="start"):
         raise ValueError(f"{name} must have shape (..., 3), got {x.shape}")
     dtype = x.dtype
     leaves = {}
-    for f in FIELDS:
-        v = jnp.asarray(getattr(geometry, f))
+    for f in FIELDS:  # checked in NumPy (a jnp.asarray of each leaf costs a dispatch per call)
+        v = getattr(geometry, f)
+        v = v if isinstance(v, jax.Array) else np.asarray(v)
         if v.ndim < 1 or v.shape[-1] != 3:
             raise ValueError(f"geometry.{f} must have shape (..., 3), got {v.shape}")
-        leaves[f] = v.astype(dtype)
+        leaves[f] = v if v.dtype == dtype else v.astype(dtype)
     shapes = [x.shape[:-1]] + [v.shape[:-1] for v in leaves.values()]
     try:
         batch_shape = np.broadcast_shapes(*shapes)
@@ -842,7 +843,7 @@ def solve_batch_joints(problem: Problem, known, geometry, max_steps):
 
 #: Batch sizes are served by compiled programs of the sizes :func:`bucket` lists, from BUCKET_MIN
 #: up to BUCKET_MAX (12 per problem kind): a batch is split into chunks of those sizes, the last
-#: padded up by at most a quarter (see :func:`chunks`). From ALIAS_FREE up a bucket is a power of
+#: padded up by at most a quarter or 32 problems (see :func:`chunks`). From ALIAS_FREE up a bucket is a power of
 #: two less 64 problems: the solver's many arrays of one batch then do not start at the same
 #: offsets within a page, which on the CPU cost 15-40 % of the solve's speed at powers of two
 #: (their accesses compete for the same cache sets; ``benchmarks/bench_buckets.py`` measures both).
@@ -871,15 +872,16 @@ def bucket_size(n: int) -> int:
 
 def chunks(n: int, largest: int | None = None) -> list:
     """``(start, problems, compiled size)`` of each chunk of a batch of ``n``: while the rest would
-    need more than a quarter of padding (or a size over ``largest``, default BUCKET_MAX), the
-    largest :func:`bucket` that fits in it (and in ``largest``) is solved exactly; the rest is
-    padded to :func:`bucket_size`."""
+    need more than a quarter of padding and more than BUCKET_MIN padded problems (or a size over
+    ``largest``, default BUCKET_MAX), the largest :func:`bucket` that fits in it (and in
+    ``largest``) is solved exactly; the rest is padded to :func:`bucket_size`. (A chunk of
+    BUCKET_MIN problems costs more than padding by as many.)"""
     largest = BUCKET_MAX if largest is None else largest
     out, lo = [], 0
     while lo < n:
         rest = n - lo
         size = bucket_size(rest)
-        if size <= largest and (size == BUCKET_MIN or 4 * size <= 5 * rest):
+        if size <= largest and (size - rest <= BUCKET_MIN or 4 * size <= 5 * rest):
             out.append((lo, rest, size))
             break
         k = _level(min(rest, largest))

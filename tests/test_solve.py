@@ -178,7 +178,7 @@ def test_repeated_calls_do_not_recompile(batch):
 def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nominal, monkeypatch):
     """Sizes within one bucket share a compiled program; the padded lanes do not change any real
     problem's result or iterations; a batch over BUCKET_MAX is solved in chunks with the same answers;
-    chunks pad by at most a quarter."""
+    chunks pad by at most a quarter or BUCKET_MIN problems."""
     from rpsjax import solve
 
     q = np.random.default_rng(3).uniform(1.75, 2.15, (732, 3))
@@ -201,4 +201,4 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
     for n in range(1, 300_000, 997):
         plan = solve.chunks(n)
         assert sum(m for _, m, _ in plan) == n and all(size == m for _, m, size in plan[:-1])
-        assert plan[-1][1] <= plan[-1][2] <= max(solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
+        assert plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
