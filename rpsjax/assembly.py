@@ -427,7 +427,7 @@ def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assembl
         return Assemblies(z(MODES, 6), z(MODES, 3), z(MODES, t=bool), z(t=jnp.int32), z(MODES), z(MODES),
                           z(MODES, t=jnp.int32), z(MODES, t=bool), z(t=jnp.int32))
     out = bucketed(lambda x, g: _all_flat(x, g, max_steps), flat_q.shape[0], flat_q, flat_g)
-    return Assemblies(*(as_batch(x, batch_shape + x.shape[1:]) for x in out))
+    return Assemblies(*as_batch(out, [batch_shape + x.shape[1:] for x in out]))
 
 
 __all__ = ["Assemblies", "MODES", "fds_all"]

@@ -741,14 +741,15 @@ def warn_low_precision(dtype_name):
 
 
 def _flatten(v, batch_shape, size):
-    """``v (..., k)`` broadcast to ``batch_shape + (k,)`` and flattened to ``(size, k)``; in NumPy
-    for concrete arrays (a jnp broadcast, even a jnp.asarray, of each new shape compiles a small
-    program; jax.device_put does not)."""
+    """``v (..., k)`` broadcast to ``batch_shape + (k,)`` and flattened to ``(size, k)``: a
+    contiguous NumPy array for concrete input (a jnp broadcast, even a jnp.asarray, of each new
+    shape compiles a small program; the jitted solve takes NumPy arguments in one transfer);
+    flat JAX arrays and traced values stay as they are."""
     if isinstance(v, jax.core.Tracer):
         return jnp.broadcast_to(v, batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])
     if isinstance(v, jax.Array) and v.shape == (size, v.shape[-1]) and batch_shape == (size,):
         return v  # already flat on the device: no copy
-    return jax.device_put(np.ascontiguousarray(np.broadcast_to(np.asarray(v), batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])))
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(v), batch_shape + v.shape[-1:]).reshape(size, v.shape[-1]))
 
 
 def device_array(a):
@@ -756,15 +757,19 @@ def device_array(a):
     return a if isinstance(a, jax.core.Tracer) else jax.device_put(np.asarray(a, order="C"))
 
 
-def as_batch(a, shape):
-    """A flat result ``a`` (a JAX or NumPy array) as a JAX array of ``shape``: a JAX array of that
-    shape (or a traced one) as it is, anything else reshaped in NumPy and put on the device
-    (an eager reshape of each new shape would compile)."""
-    if isinstance(a, jax.core.Tracer):
-        return a.reshape(shape)
-    if isinstance(a, jax.Array) and a.shape == shape:
-        return a
-    return device_array(np.asarray(a).reshape(shape))
+def as_batch(arrays, shapes):
+    """Flat results (JAX or NumPy arrays) as JAX arrays of ``shapes``: a JAX array of its shape
+    (or a traced one) as it is, the others reshaped in NumPy (an eager reshape of each new
+    shape would compile) and put on the device in one call."""
+    out, put = list(arrays), {}
+    for i, (a, shape) in enumerate(zip(arrays, shapes)):
+        if isinstance(a, jax.core.Tracer):
+            out[i] = a.reshape(shape)
+        elif not (isinstance(a, jax.Array) and a.shape == shape):
+            put[i] = np.asarray(a, order="C").reshape(shape)
+    for i, a in zip(put, jax.device_put(list(put.values()))):
+        out[i] = a
+    return tuple(out)
 
 
 def prepare(name, x, geometry, start, start_name="start"):
@@ -950,17 +955,10 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps):
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
     pose, q, lam, status, resid, steps, cond = bucketed(
         lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
-    shape = lambda a, n: as_batch(a, batch_shape + ((n,) if n else ()))  # noqa: E731
-    return Solution(
-        pose=shape(pose, 6),
-        q=shape(q, 3),
-        lam=shape(lam, 3),
-        status=shape(status, 0),
-        converged=shape((status if isinstance(status, jax.core.Tracer) else np.asarray(status)) == Status.CONVERGED, 0),
-        residual=shape(resid, 0),
-        iterations=shape(steps, 0),
-        cond=shape(cond, 0),
-    )
+    converged = (status if isinstance(status, jax.core.Tracer) else np.asarray(status)) == Status.CONVERGED
+    widths = (6, 3, 3, 0, 0, 0, 0, 0)
+    return Solution(*as_batch((pose, q, lam, status, converged, resid, steps, cond),
+                              [batch_shape + ((w,) if w else ()) for w in widths]))
 
 
 def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:

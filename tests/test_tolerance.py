@@ -224,9 +224,10 @@ def test_worst_case_refuses_what_it_cannot_search(case2):
         tol.report("fds", Q, jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), case2), spec)
 
 
-def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2):
+def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2, monkeypatch):
     """A batch over several blocks (cut, the last padded, copied into one output) gives each
     problem's own numbers, bit for bit (the same compiled size), with an error set per problem."""
+    monkeypatch.setattr(tol, "SENSITIVITY_BLOCK", 32)  # 40 problems would otherwise be one block of 64
     n = 40  # blocks of 32 and 8 (padded to 32)
     rng = np.random.default_rng(5)
     qs = jnp.asarray(Q + rng.uniform(-0.02, 0.02, (n, 3)))
