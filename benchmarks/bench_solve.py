@@ -257,7 +257,7 @@ def judge(kind, u, known, geom, reference_pose, check):
     return float(np.mean(ok))
 
 
-def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
+def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), theseus=0, seed=0):
     rng = np.random.default_rng(seed)
     task, geom = random_problems(rng, n, per_problem)
     truth = rpsjax.ids(task, geom)
@@ -282,6 +282,7 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
                          iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())))
     # Peers start where rpsjax starts.
     u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, geom)
+    chosen = {}
     for name, configs in peer_solvers(kind, known, geom, u0).items():
         tried = {}
         for label, fn in configs.items():
@@ -294,6 +295,16 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
         good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
         best = max(good, key=lambda k: good[k]["per_s"])
         row[name] = dict(tried[best], configuration=best, tried=tried)
+        chosen[name] = configs[best]
+    if theseus:
+        row["theseus"], chosen["theseus"] = theseus_rows(kind, known_np, geom_np, np.asarray(u0), reference, check,
+                                                         repeats, theseus)
+    if kind == "ids":  # the small batches are checked whole: their references too
+        first = np.arange(min(n, 1000))
+        missing = first[~np.isfinite(reference[first, 0])]
+        reference[missing] = ids_reference(np.asarray(task), geom, missing)[missing]
+    row["batch_sizes"] = [batch_size_row(kind, m, known_np, geom_np, u0, reference, check, repeats, chosen)
+                          for m in sizes if m <= n]
     sub = lambda x: x[:scipy_count]  # noqa: E731
     gsub = geom if not per_problem else jax.tree_util.tree_map(sub, geom)
     first = np.arange(scipy_count)
@@ -315,6 +326,69 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, seed=0):
                                    configuration='least_squares(method="lm") on a jitted JAX residual and jacfwd',
                                    success=judge(kind, u, sub(known), gsub, sub(reference), first))
     return row
+
+
+def _first(m, known, geom, u0):
+    """The first ``m`` problems of a batch (a shared geometry stays shared)."""
+    cut = lambda x: x if np.ndim(x) < 2 else x[:m]  # noqa: E731
+    return cut(known), jax.tree_util.tree_map(cut, geom), cut(u0)
+
+
+def _checked(m, check, count, reference):
+    """The checked problems among the first ``m`` (all of them in a small batch) that have a reference."""
+    idx = np.arange(m) if m <= count else check[check < m]
+    return idx[np.isfinite(reference[idx, 0])]
+
+
+def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
+    """Theseus: every configuration of ``theseus_peer.CONFIGS`` on the first ``search`` problems,
+    then the fastest that succeeds on the whole batch. Returns its row and its configuration."""
+    import theseus_peer as tp
+
+    fields = lambda g: {f: np.asarray(getattr(g, f)) for f in FIELDS}  # noqa: E731
+    k_s, g_s, u_s = _first(search, known, geom, u0)
+    chk = _checked(search, check, search, reference)
+    tried = {}
+    for config in tp.CONFIGS:
+        label = ", ".join(f"{k}={v}" for k, v in config.items())
+        (u, it), t, c = tp.timed(tp.solver(kind, k_s, fields(g_s), config), u_s, repeats)
+        tried[label] = dict(config=config, per_s=search / t, compile_s=c,
+                            success=judge(kind, u, k_s, g_s, reference[:search], chk),
+                            iterations=dict(median=float(np.median(it)), max=int(it.max())))
+        print(f"  theseus {kind} {label}: {tried[label]['per_s']:,.0f}/s ok {tried[label]['success']:.4f}", flush=True)
+    good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
+    best = max(good, key=lambda k: good[k]["per_s"])
+    config = tried[best]["config"]
+    (u, it), t, c = tp.timed(tp.solver(kind, known, fields(geom), config), u0, repeats)
+    row = dict(per_s=len(known) / t, compile_s=c, success=judge(kind, u, known, geom, reference, check),
+               iterations=dict(median=float(np.median(it)), max=int(it.max())), configuration=best,
+               tried_on=search, tried=tried)
+    return row, config
+
+
+def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
+    """Every solver in its chosen configuration on the first ``m`` problems: solves per second and success."""
+    k, g, u_m = _first(m, known, geom, np.asarray(u0))
+    chk = _checked(m, check, 1000, reference)
+    fn = rpsjax.ids if kind == "ids" else rpsjax.fds
+    reps = max(repeats, 50 if m <= 32 else 5 if m <= 10_000 else 1)
+    sol, t, _ = timed(lambda: fn(k, g), reps)
+    u = S.problem(kind).pack(sol.pose, sol.q, sol.lam)
+    out = {"n": m, "rpsjax": dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))}
+    for name in ("optimistix", "jaxopt"):
+        if name in chosen:
+            with plain_cos_sin():
+                (u, _), t, _ = timed(lambda: chosen[name](jnp.asarray(u_m), jnp.asarray(k), g), reps)
+            out[name] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
+    if "theseus" in chosen:
+        import theseus_peer as tp
+
+        (u, _), t, _ = tp.timed(tp.solver(kind, k, {f: np.asarray(getattr(g, f)) for f in FIELDS}, chosen["theseus"]),
+                                u_m, reps)
+        out["theseus"] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
+    print(f"  {kind} {m:>7}: " + ", ".join(f"{s} {v['per_s']:,.0f}/s ok {v['success']:.3f}" for s, v in out.items()
+                                           if s != "n"), flush=True)
+    return out
 
 
 def bench_stragglers(n, repeats, seed=1, injected=5):
@@ -391,6 +465,10 @@ def main():
     p.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json"),
                    help="write the results here")
     p.add_argument("--sizes", default=",".join(map(str, SIZES)), help="batch sizes of the size sweep ('' for none)")
+    p.add_argument("--batch-sizes", default="1,32,1000,10000,100000",
+                   help="problems per call at which every solver runs in its chosen configuration")
+    p.add_argument("--theseus", type=int, default=1000,
+                   help="problems on which Theseus's configurations are tried (0: no Theseus)")
     p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
     args = p.parse_args()
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
@@ -403,14 +481,15 @@ def main():
     rows = []
     for kind in ("fds", "ids"):
         for per_problem in (False, True):
-            row = bench(kind, per_problem, args.n, args.repeats, args.scipy, args.check)
+            row = bench(kind, per_problem, args.n, args.repeats, args.scipy, args.check,
+                        [int(m) for m in args.batch_sizes.split(",") if m], args.theseus)
             rows.append(row)
             r = row["rpsjax"]["per_s"]
             print(f"{kind} errors {row['errors']:>11}: " + "  ".join(
                 f"{k} {row[k]['per_s']:,.0f}/s (x{r / row[k]['per_s']:.1f}, ok {row[k]['success']:.4f}, "
                 f"compile {row[k]['compile_s']:.1f}s, it med {row[k].get('iterations', {}).get('median', '-')} "
                 f"max {row[k].get('iterations', {}).get('max', '-')})"
-                for k in ("rpsjax", "optimistix", "jaxopt", "scipy", "scipy_as_written")), flush=True)
+                for k in ("rpsjax", "optimistix", "jaxopt", "theseus", "scipy", "scipy_as_written") if k in row), flush=True)
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
     if args.json:
