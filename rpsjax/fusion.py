@@ -28,10 +28,9 @@ def stored(like, fn, *args):
 
     Both branches of the conditional are ``fn``; the data-dependent predicate only hides the
     choice from the compiler. The program holds ``fn`` twice, which costs a little compile time
-    (a branch of zeros behind a constant predicate holds it once, but its solves ran 4-6 %
-    slower in the batched solve). Under ``vmap`` with a
-    batched predicate the conditional becomes a select of two equal values: still correct,
-    merely not stored.
+    (a branch of zeros behind a constant predicate holds it once, but the batched solve ran
+    slower with it). Under ``vmap`` with a batched predicate the conditional becomes a select
+    of two equal values: still correct, merely not stored.
     """
     if _skip(like):
         return fn(*args)

@@ -848,10 +848,10 @@ def solve_batch_joints(problem: Problem, known, geometry, max_steps):
 
 #: Batch sizes are served by compiled programs of the sizes :func:`bucket` lists, from BUCKET_MIN
 #: up to BUCKET_MAX (12 per problem kind): a batch is split into chunks of those sizes, the last
-#: padded up by at most a quarter or 32 problems (see :func:`chunks`). From ALIAS_FREE up a bucket is a power of
-#: two less 64 problems: the solver's many arrays of one batch then do not start at the same
-#: offsets within a page, which on the CPU cost 15-40 % of the solve's speed at powers of two
-#: (their accesses compete for the same cache sets; ``benchmarks/bench_buckets.py`` measures both).
+#: padded up by at most a quarter or BUCKET_MIN problems (see :func:`chunks`). From ALIAS_FREE up
+#: a bucket is a power of two less 64 problems: at a power of two the solver's many arrays of one
+#: batch start at the same offset within a page and their accesses compete for the same cache
+#: sets (``benchmarks/bench_buckets.py`` measures both kinds of size).
 BUCKET_MIN = 32
 BUCKET_MAX = 65536
 ALIAS_FREE = 512
