@@ -14,7 +14,7 @@ print("|---|---|---|---|---|")
 for r in d["padding"]:
     print(f"| {r['n']:,} | {' + '.join(f'{s:,}' for s in r['solved_as'])} | {r['exact_size_s']:.4f} | {r['bucketed_s']:.4f} | {r['ratio']:.2f} |")
 if d.get("aliasing_solves_per_s"):
-    print("\nExact-size programs (FDS solves per second, median) at a power of two and 64 short of it:\n")
+    print("\nExact-size programs (FDS solves per second, median, an error set per problem) at a power of two and 64 short of it:\n")
     print("| power of two | solves/s | 64 fewer | solves/s | ratio |")
     print("|---|---|---|---|---|")
     for row in d["aliasing_solves_per_s"]:
