@@ -351,7 +351,8 @@ def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
     tried = {}
     for config in tp.CONFIGS:
         label = ", ".join(f"{k}={v}" for k, v in config.items())
-        (u, it), t, c = tp.timed(tp.solver(kind, k_s, fields(g_s), config), u_s, repeats)
+        solve = tp.solver(kind, k_s, fields(g_s), config)
+        (u, it), t, c = timed(lambda: solve(u_s), repeats)
         tried[label] = dict(config=config, per_s=search / t, compile_s=c,
                             success=judge(kind, u, k_s, g_s, reference[:search], chk),
                             iterations=dict(median=float(np.median(it)), max=int(it.max())))
@@ -359,7 +360,8 @@ def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
     good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
     best = max(good, key=lambda k: good[k]["per_s"])
     config = tried[best]["config"]
-    (u, it), t, c = tp.timed(tp.solver(kind, known, fields(geom), config), u0, repeats)
+    solve = tp.solver(kind, known, fields(geom), config)
+    (u, it), t, c = timed(lambda: solve(u0), repeats)
     row = dict(per_s=len(known) / t, compile_s=c, success=judge(kind, u, known, geom, reference, check),
                iterations=dict(median=float(np.median(it)), max=int(it.max())), configuration=best,
                tried_on=search, tried=tried)
@@ -383,8 +385,8 @@ def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
     if "theseus" in chosen:
         import theseus_peer as tp
 
-        (u, _), t, _ = tp.timed(tp.solver(kind, k, {f: np.asarray(getattr(g, f)) for f in FIELDS}, chosen["theseus"]),
-                                u_m, reps)
+        solve = tp.solver(kind, k, {f: np.asarray(getattr(g, f)) for f in FIELDS}, chosen["theseus"])
+        (u, _), t, _ = timed(lambda: solve(u_m), reps)
         out["theseus"] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
     print(f"  {kind} {m:>7}: " + ", ".join(f"{s} {v['per_s']:,.0f}/s ok {v['success']:.3f}" for s, v in out.items()
                                            if s != "n"), flush=True)

@@ -12,7 +12,6 @@ axis) are computed once per batch, outside the cost, as a user tuning Theseus wo
 from __future__ import annotations
 
 import itertools
-import time
 
 import numpy as np
 
@@ -154,16 +153,3 @@ def solver(kind, known, geom: dict, config: dict, tol: float = 1e-12, max_iterat
 
     return solve
 
-
-def timed(solve, u0, repeats):
-    """Solutions, iterations, median seconds over ``repeats`` calls after a warm-up, first call's extra seconds."""
-    t0 = time.perf_counter()
-    out = solve(u0)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = solve(u0)
-        times.append(time.perf_counter() - t0)
-    med = float(np.median(times))
-    return out, med, max(first - med, 0.0)

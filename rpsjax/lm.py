@@ -60,7 +60,7 @@ class LMState(NamedTuple):
     mu: jax.Array  # (B,) damping
     nu: jax.Array  # (B,) damping growth factor after a rejected step
     stall: jax.Array  # (B,) int32, consecutive accepted steps that barely reduced the cost
-    steps: jax.Array  # (B,) int32, trial steps taken
+    steps: jax.Array  # (B,) int32, trial steps taken (-1 before the loop's neutral first trip)
     status: jax.Array  # (B,) int32, RUNNING or a Status
 
 
