@@ -147,6 +147,38 @@ def _fun_and_jac(fun, u, a):
     return r, tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
 
 
+# ---------------------------------------------------------------------------- the policy
+# Damping, acceptance and damping update, shared by every fit of rpsjax (these square systems
+# and the calibrations' dense least squares, rpsjax.calibration).
+
+#: The damping starts at this fraction of the largest diagonal entry of ``J^T J``.
+DAMPING_START = 1e-9
+
+
+def initial_damping(jtj_diag_max):
+    """The starting damping ``mu``, per problem."""
+    return DAMPING_START * jtj_diag_max
+
+
+def gain_ratio(cost, cost_trial, predicted):
+    """``rho``: the cost's decrease over the decrease the linear model predicted (0 where it predicted none)."""
+    return jnp.where(predicted > 0, (cost - cost_trial) / jnp.where(predicted > 0, predicted, 1.0), 0.0)
+
+
+def accepted(active, finite, cost, cost_trial):
+    """A trial is taken when it is finite and lowers the cost."""
+    return active & finite & (cost_trial < cost)
+
+
+def damping_update(mu, nu, active, accept, rho):
+    """After a taken step, ``mu`` shrinks by 3 when the linear model predicted the decrease well
+    (``rho > 0.25``), else by Nielsen's ``max(1/3, 1 - (2 rho - 1)^3)``, and ``nu = 2``; after a
+    rejected step ``mu *= nu`` and ``nu *= 2``. Returns ``(mu, nu)``."""
+    factor = jnp.where(rho > 0.25, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3))
+    return (jnp.where(accept, mu * factor, jnp.where(active, mu * nu, mu)),
+            jnp.where(accept, 2.0, jnp.where(active, 2.0 * nu, nu)))
+
+
 def _initial_state(fun, u0, args, tol) -> LMState:
     """The state before the first trip of the loop, with the decision on the start point made.
 
@@ -171,7 +203,7 @@ def _initial_state(fun, u0, args, tol) -> LMState:
         r_trial=r0,
         jac_trial=j0,
         predicted=jnp.zeros((batch,), dtype),
-        mu=1e-6 * jnp.where(finite, _jtj_diag_max(j0), 1.0),
+        mu=initial_damping(jnp.where(finite, _jtj_diag_max(j0), 1.0)),
         nu=jnp.ones((batch,), dtype),
         stall=jnp.zeros((batch,), jnp.int32),
         steps=jnp.where(status == RUNNING, -1, 0).astype(jnp.int32),
@@ -196,11 +228,8 @@ def _verdict(s: LMState, tol, max_steps: int):
     cost = 0.5 * _sq(s.r)
     cost_trial = 0.5 * _sq(s.r_trial)
     finite = _all_finite(s.u_trial, s.r_trial, s.jac_trial)
-    accept = active & finite & (cost_trial < cost)
-    rho = jnp.where(accept, (cost - cost_trial) / jnp.where(s.predicted > 0, s.predicted, 1.0), 0.0)
-    mu_accept = s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-    mu = jnp.where(accept, mu_accept, jnp.where(active, s.mu * s.nu, s.mu))
-    nu = jnp.where(accept, 2.0, jnp.where(active, 2.0 * s.nu, s.nu))
+    accept = accepted(active, finite, cost, cost_trial)
+    mu, nu = damping_update(s.mu, s.nu, active, accept, gain_ratio(cost, cost_trial, s.predicted))
     steps = s.steps + active.astype(jnp.int32)
     converged = accept & (_max_abs(s.r_trial) <= tol)
     # A stationary point: accepted steps keep reducing the cost by a vanishing fraction while

@@ -50,7 +50,9 @@ def test_inconsistent_linear_system_stops_stationary_at_the_least_squares_soluti
 
     res = lm.least_squares(fun, jnp.zeros((2, 1)), jnp.zeros(1), -1, atol=1e-12, max_steps=100)
     assert int(res.status[0]) == Status.STATIONARY
-    np.testing.assert_allclose(np.asarray(res.u)[:, 0], np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-10)
+    # Steps are judged by the cost, which near a minimum with a non-zero residual changes by
+    # (du)^2: it places the point to about sqrt(eps) ~ 1.5e-8, relative.
+    np.testing.assert_allclose(np.asarray(res.u)[:, 0], np.linalg.lstsq(a, b, rcond=None)[0], rtol=1.5e-8)
 
 
 def test_step_limit_and_a_nonfinite_start():
