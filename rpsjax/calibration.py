@@ -8,10 +8,10 @@ The parameters are the paper's Table 1: the 22 per-branch error parameters
 Formulation: the FDS inside the residual. For encoder readings ``q_n`` the model predicts the
 instrument's reading ``h(fds(q_n, g), frames)``; the Jacobian with respect to the 22 geometry
 parameters is the implicit derivative of the FDS (:func:`rpsjax.sensitivity`, one 3x3 inverse
-per configuration), the frames' and targets' columns are differentiated directly. Each
-calibration is then a dense least-squares problem in at most ``34 + 3K`` unknowns, solved by
-Levenberg's method batched over calibrations (one FDS solve of all configurations of all
-calibrations per iteration).
+per configuration), the frames' and targets' columns in closed form. Each calibration is then a
+dense least-squares problem in at most ``34 + 3K`` unknowns, solved by Levenberg's method
+(:func:`fit`: the whole loop over a batch of calibrations in one compiled program, with the
+damping and acceptance policy of :mod:`rpsjax.lm`).
 
 Units for comparing parameters: an angle is scaled by a length ``L`` (the largest base radius,
 1 m for the paper's manipulator), so that 1 rad counts as ``L`` metres, in the columns of the
@@ -32,8 +32,8 @@ from . import kinematics as kin
 from . import vec
 from .frames import FRAME_NAMES, Frames, matrix_pose, measure, measure_points, pose_matrix
 from .geometry import FIELDS, LENGTH_FIELDS, Geometry
-from .lm import Status
-from .solve import fds
+from .lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
+from .solve import Solution, fds
 from .tolerance import NAMES as ERROR_NAMES
 from .tolerance import parameters, sensitivity, with_parameters
 
@@ -126,57 +126,113 @@ def points_residual(pose, base, targets, measured):
     return (pred - measured).reshape(pred.shape[:-2] + (-1,))
 
 
-def _jacobians(fn, args):
-    """``fn``'s Jacobian with respect to each argument's trailing axis, ``(..., m, n_arg)`` each.
+def _columns(m):
+    """The columns of a matrix given by rows."""
+    return tuple(tuple(m[i][j] for i in range(3)) for j in range(3))
 
-    Forward mode with the directions as one vmapped axis, each a one-hot tangent over the batch:
-    the per-problem derivatives stay elementwise loops (``jacfwd`` under ``vmap`` would make
-    tiny batched matrix products).
+
+def _stack_jacobian(cols, shape):
+    """``(..., m, len(cols))`` from columns, each ``m`` entries (arrays or floats)."""
+    rows = [jnp.stack([jnp.broadcast_to(c[i], shape) for c in cols], -1) for i in range(len(cols[0]))]
+    return jnp.stack(rows, -2)
+
+
+def pose_residual_jacobians(pose, base, platform, measured):
+    """:func:`pose_residual`'s Jacobians with respect to ``pose``, ``base`` and ``platform``,
+    ``(..., 6, 6)`` each, in closed form.
+
+    A rotation ``w`` (rad, in {W}) of the predicted orientation moves the residual's rotation
+    vector by ``G w``, ``G = (tr(E) I - E) / 2`` with ``E = R_pred R_meas^T``; an angle of a
+    frame turns everything after it by its rate (:func:`rpsjax.kinematics.rotation_rates`).
     """
-    out = []
-    for a, x in enumerate(args):
-        n = x.shape[-1]
-        eye = jnp.broadcast_to(jnp.eye(n, dtype=x.dtype).reshape((n,) + (1,) * (x.ndim - 1) + (n,)), (n,) + x.shape)
+    (rb, tb), (rt, tt), (rp, tp), (rm, _) = (_rot(x) for x in (base, pose, platform, measured))
+    rbt = _mm(rb, rt)
+    rot = _mm(rbt, rp)
+    e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
+    tr = e[0][0] + e[1][1] + e[2][2]
+    g = tuple(tuple(0.5 * ((tr if i == j else 0.0) - e[i][j]) for j in range(3)) for i in range(3))
+    tool = vec.mv(rbt, tp)  # {O'}'s origin to {P}'s, in {W}
+    arm = vec.add(vec.mv(rb, tt), tool)  # {W}'s base frame origin to {P}'s
+    zero = (0.0, 0.0, 0.0)
+    col = lambda dpos, w: dpos + vec.mv(g, w)  # noqa: E731
+    turn = lambda w, lever: col(vec.cross(w, lever), w)  # noqa: E731
+    rates = lambda a: kin.rotation_rates(a[..., 3], a[..., 4])  # noqa: E731
+    j_pose = [col(c, zero) for c in _columns(rb)] + [turn(vec.mv(rb, w), tool) for w in rates(pose)]
+    j_base = [col(c, zero) for c in _columns(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))]
+    j_base += [turn(w, arm) for w in rates(base)]
+    j_plat = [col(c, zero) for c in _columns(rbt)] + [col(zero, vec.mv(rbt, w)) for w in rates(platform)]
+    shape = jnp.broadcast_shapes(*(x.shape[:-1] for x in (pose, base, platform, measured)))
+    return tuple(_stack_jacobian(c, shape) for c in (j_pose, j_base, j_plat))
 
-        def one(t, a=a):
-            return jax.jvp(fn, args, tuple(t if b == a else jnp.zeros_like(y) for b, y in enumerate(args)))[1]
 
-        out.append(jnp.moveaxis(jax.vmap(one)(eye), 0, -1))
-    return out
+def points_residual_jacobians(pose, base, targets, measured):
+    """:func:`points_residual`'s Jacobians with respect to ``pose`` ``(..., 3K, 6)``, ``base``
+    ``(..., 3K, 6)`` and ``targets`` ``(..., 3K, 3K)``, in closed form."""
+    (rb, tb), (rt, tt) = _rot(base), _rot(pose)
+    rbt = _mm(rb, rt)
+    k = targets.shape[-1] // 3
+    rates_b, rates_t = kin.rotation_rates(base[..., 3], base[..., 4]), kin.rotation_rates(pose[..., 3], pose[..., 4])
+    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    shape = jnp.broadcast_shapes(pose.shape[:-1], base.shape[:-1], targets.shape[:-1], measured.shape[:-2])
+    blocks = []
+    for t in range(k):
+        lever = vec.mv(rbt, tuple(targets[..., 3 * t + c] for c in range(3)))  # the target from {O'}, in {W}
+        arm = vec.add(vec.mv(rb, tt), lever)
+        j_pose = list(_columns(rb)) + [vec.cross(vec.mv(rb, w), lever) for w in rates_t]
+        j_base = list(_columns(eye)) + [vec.cross(w, arm) for w in rates_b]
+        j_targ = [c if s == t else (0.0, 0.0, 0.0) for s in range(k) for c in _columns(rbt)]
+        blocks.append([_stack_jacobian(c, shape) for c in (j_pose, j_base, j_targ)])
+    return tuple(jnp.concatenate([b[i] for b in blocks], -2) for i in range(3))
+
+
+def _residual_of_pose(theta, measured, nominal, measurement, targets):
+    """The readings' residual ``fn(pose, *args)``, its Jacobians ``jac(pose, *args)`` and ``args``
+    (the frames or targets of each calibration, and the readings)."""
+    _, fr, tg = unpack(theta, nominal, targets)
+    base = fr.base[:, None, :]  # one per calibration, over N
+    if measurement == "pose":
+        return pose_residual, pose_residual_jacobians, (base, fr.platform[:, None, :], measured)
+    return points_residual, points_residual_jacobians, (base, tg.reshape(tg.shape[0], 1, -1), measured)
+
+
+def _row_geometry(theta, nominal):
+    """The geometry of each calibration, leaves ``(C, 1, 3)`` (one per calibration, over N)."""
+    return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(theta, nominal)[0])
+
+
+def readings(theta, q, measured, nominal, measurement, targets):
+    """The model's residuals at parameters ``theta (C, P)`` (:func:`pack`) and encoder readings
+    ``q (C, N, 3)``: prediction minus ``measured``, ``(C, N, m)``, zero where the FDS did not
+    converge, and the FDS :class:`rpsjax.Solution` ``(C, N)``. ``targets``: the number of targets
+    (0 for poses).
+    """
+    sol = fds(q, _row_geometry(theta, nominal))
+    fn, _, args = _residual_of_pose(theta, measured, nominal, measurement, targets)
+    ok = sol.converged[..., None]
+    return jnp.where(ok, fn(jnp.where(ok, sol.pose, 0.0), *args), 0.0), sol
+
+
+def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
+    """The Jacobian ``(C, N, m, P)`` (natural units) of :func:`readings` at its solution ``sol``;
+    zero where the FDS did not converge. The pose's by the implicit derivative of the FDS."""
+    ok = sol.converged
+    sens = sensitivity("fds", q, _row_geometry(theta, nominal), joints=False, solution=sol)
+    _, jac, args = _residual_of_pose(theta, measured, nominal, measurement, targets)
+    jp, j1, j2 = jac(jnp.where(ok[..., None], sol.pose, 0.0), *args)
+    shape = jp.shape[:-1]
+    dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
+    jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
+    cols = [jgeom, j1, j2] if measurement == "pose" else [jgeom, j1, jnp.zeros(shape + (6,), jp.dtype), j2]
+    return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
 
 
 @functools.partial(jax.jit, static_argnames=("measurement", "targets", "jacobian"))
 def evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
-    """The calibration model at parameters ``theta (C, P)`` (:func:`pack`) and encoder readings
-    ``q (C, N, 3)``: residuals (prediction minus ``measured``) ``(C, N, m)``, their Jacobian
-    ``(C, N, m, P)`` in natural units (None without ``jacobian``) and reachability ``(C, N)``;
-    unreachable rows are zero. ``targets``: the number of targets (0 for poses).
-    """
-    g, fr, tg = unpack(theta, nominal, targets)
-    g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)
-    if jacobian:
-        sens = sensitivity("fds", q, g, joints=False)
-        sol = sens.solution
-    else:
-        sol = fds(q, g)
-    pose, ok = sol.pose, sol.converged
-    safe_pose = jnp.where(ok[..., None], pose, 0.0)
-    base, plat = fr.base[:, None, :], fr.platform[:, None, :]  # one per calibration, over N
-    if measurement == "pose":
-        fn = lambda p, b, pl: pose_residual(p, b, pl, measured)  # noqa: E731
-        args = (safe_pose, base, plat)
-    else:
-        fn = lambda p, b, t: points_residual(p, b, t, measured)  # noqa: E731
-        args = (safe_pose, base, tg.reshape(tg.shape[0], 1, -1))
-    r = jnp.where(ok[..., None], fn(*args), 0.0)
-    if not jacobian:
-        return r, None, ok
-    jp, j1, j2 = (jnp.broadcast_to(x, r.shape + x.shape[-1:]) for x in _jacobians(fn, args))
-    dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
-    jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
-    cols = [jgeom, j1, j2] if measurement == "pose" else [jgeom, j1, jnp.zeros(r.shape + (6,), r.dtype), j2]
-    jac = jnp.concatenate(cols, -1)
-    return r, jnp.where(ok[..., None, None], jac, 0.0), ok
+    """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
+    (:func:`readings_jacobian`; None without ``jacobian``) and reachability ``(C, N)``."""
+    r, sol = readings(theta, q, measured, nominal, measurement, targets)
+    jac = readings_jacobian(theta, q, measured, nominal, measurement, targets, sol) if jacobian else None
+    return r, jac, sol.converged
 
 
 def row_weights(measurement, sigma, length, targets):
@@ -478,6 +534,14 @@ def _validate(q, measured, measurement):
     return q, measured
 
 
+def _start(nominal, frames: Frames, targets, c):
+    """``(C, P)`` start parameters: the nominal geometry, ``frames`` (one or ``(C, 6)`` leaves) and targets."""
+    base = np.broadcast_to(np.asarray(frames.base, float), (c, 6))
+    plat = np.broadcast_to(np.asarray(frames.platform, float), (c, 6))
+    tg = None if targets is None else np.broadcast_to(targets, (c,) + np.shape(targets))
+    return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
+
+
 def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
               targets=None, free=None, sigma=None, loss: str = "linear", max_steps: int = 50) -> Calibration:
     """Identify the geometry and measurement frames from readings at configurations ``q``.
@@ -513,31 +577,33 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     w = row_weights(measurement, sigma, length, k)
     m = len(w)
 
+    p = len(names)
+    qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
+
+    def run(theta, steps, reachable=None, sw=None, free_f=None, null=None) -> FitState:
+        """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
+        d = FitData(qj, mj, nominal, jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
+                    jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw), scale_j,
+                    jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
+                    jnp.zeros((c, p, p)) if null is None else jnp.asarray(null))
+        return jax.tree_util.tree_map(np.asarray, fit(jnp.asarray(theta), d, steps, measurement, k))
+
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
+    given = Frames.identity() if frames is None else frames
+    theta0 = _start(nominal, given, targets, c)
     if frames is None:
-        sol0 = fds(jnp.asarray(qf), nominal)
-        pose0, ok0 = np.asarray(sol0.pose), np.asarray(sol0.converged)
+        sol0 = run(theta0, 0).sol
+        pose0, ok0 = sol0.pose, sol0.converged
         est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
-        base = np.stack([np.asarray(e.base) for e in est])
-        plat = np.stack([np.asarray(e.platform) for e in est])
-    else:
-        base = np.broadcast_to(np.asarray(frames.base, float), (c, 6))
-        plat = np.broadcast_to(np.asarray(frames.platform, float), (c, 6))
-    theta0 = np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)),
-                             None if targets is None else np.broadcast_to(targets, (c, k, 3))))
-    theta0 = np.broadcast_to(theta0, (c, len(names))).copy()
-
-    def ev(th, idx=slice(None), jacobian=True):
-        out = evaluate(jnp.asarray(th), jnp.asarray(qf[idx]), jnp.asarray(mf[idx]), nominal, measurement, k, jacobian)
-        return tuple(None if x is None else np.asarray(x) for x in out)
-
-    r0, j0, ok0 = ev(theta0)
+        theta0 = _start(nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
+    start = run(theta0, 0)
+    r0, ok0 = start.r, start.sol.converged
     reachable = ok0
     if reachable.sum(-1).min() * m < 1:
         raise ValueError("no configuration can be assembled by the starting model")
 
     # Free parameters and the directions the data do not determine.
-    jw0 = (j0 * w[:, None] * scale).reshape(c, n * m, -1)  # (rows of unreachable configurations are zero)
+    jw0 = start.jw  # (rows of unreachable configurations are zero)
     ident = _analyse(jw0[0], names, scale, length)
     if free is None:
         free_mask = np.array([nm in ident.identifiable for nm in names])
@@ -563,7 +629,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
 
     rw = np.ones((c, n, m))  # robust weights
     wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
-    theta, r, jac = theta0, r0, j0
+    theta, r = theta0, r0
     iterations = np.zeros(c, np.int32)
     rounds = (1 if loss == "linear" else 8) + (sigma is None)
     for rnd in range(rounds):
@@ -572,7 +638,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
             if np.max(np.abs(new - rw)) < 1e-6:
                 break
             rw = new
-        theta, r, jac, status, its = _levenberg(ev, theta, r, jac, reachable, wc, scale, rw, free_f, null, max_steps)
+        out = run(theta, max_steps, reachable, wc * np.sqrt(rw), free_f, null)
+        theta, r, status, its = out.theta, out.r, out.status, out.steps
         iterations = iterations + its
         if rnd == 0 and sigma is None:  # estimate sigma per kind of component, then refit with it
             wc = 1.0 / _estimate_sigma(r, reachable, measurement, loss, free_mask.sum())
@@ -581,7 +648,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         sigma_used[:, 1] = np.nan
 
     # Covariance of the free parameters, from the final (weighted) Jacobian.
-    jw = (jac * wc[..., None] * scale * np.sqrt(rw)[..., None]).reshape(c, n * m, -1)
+    jw = out.jw
     _, sv, vt = np.linalg.svd(jw[:, :, free_mask], full_matrices=False)
     inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
     cov = np.zeros((c, len(names), len(names)))
@@ -641,93 +708,187 @@ def _rms(r, reachable, measurement):
     return out
 
 
-def _levenberg(ev, theta, r, jac, reachable, w, scale, rw, free, null, max_steps):
-    """Batched Levenberg iterations from ``theta (C, P)``; returns the final state, status, iterations.
+class FitData(NamedTuple):
+    """What a fit of ``C`` calibrations holds fixed (``N`` configurations, ``m`` components, ``P`` parameters)."""
 
-    ``ev(theta, idx, jacobian)`` evaluates the calibrations ``idx``. Once at most an eighth of a
-    large batch (256 or more) is still iterating, they are gathered into a batch of that size
-    (one more compiled shape), so that a few slow calibrations do not make the whole batch pay.
+    q: jax.Array  # (C, N, 3) encoder readings (m)
+    measured: jax.Array  # (C, N, 6) or (C, N, K, 3) readings
+    nominal: Geometry
+    reachable: jax.Array  # (C, N) bool: the rows used
+    sw: jax.Array  # (C, N, m) row weights: 1 / sigma times the root of the robust weight
+    scale: jax.Array  # (P,) column scaling (1 for lengths, L for angles)
+    free: jax.Array  # (C, P) 1.0 for a fitted parameter, 0.0 for a held one
+    null: jax.Array  # (C, P, P) projector on the undetermined directions of the free columns
+
+
+class FitState(NamedTuple):
+    """The Levenberg loop's state over ``C`` calibrations."""
+
+    theta: jax.Array  # (C, P) parameters
+    r: jax.Array  # (C, N, m) residuals at theta (natural units)
+    jw: jax.Array  # (C, N m, P) their Jacobian weighted by rows, scaled by columns, free columns only
+    sol: Solution  # (C, N) the FDS at theta
+    cost: jax.Array  # (C,) half the weighted sum of squares (inf before the first evaluation)
+    mu: jax.Array  # (C,) damping
+    nu: jax.Array  # (C,) damping growth after a rejected step
+    steps: jax.Array  # (C,) int32, trial steps taken (-1 before the first trip, which evaluates theta)
+    status: jax.Array  # (C,) int32, RUNNING or a Status
+
+
+def _weighted(r, jac, d: FitData):
+    """Residuals ``(C, M)`` and Jacobian ``(C, M, P)`` weighted by rows, scaled by columns, free columns only."""
+    c = r.shape[0]
+    use = d.reachable[..., None]
+    rr = jnp.where(use, r * d.sw, 0.0).reshape(c, -1)
+    if jac is None:
+        return rr, None
+    jw = jnp.where(use[..., None], jac * d.sw[..., None] * d.scale, 0.0).reshape(c, rr.shape[1], -1)
+    return rr, jw * d.free[:, None, :]
+
+
+def _reaches(ok, d: FitData):
+    """``(C,)`` every used configuration assembled."""
+    return jnp.all(ok | ~d.reachable, -1)
+
+
+def _damped_solver(mu, d: FitData, jw):
+    """``rhs (C, M) -> -(J^T J + mu I)^-1 J^T rhs (C, P)`` without the undetermined directions."""
+    p = jw.shape[-1]
+    eye = jnp.eye(p, dtype=jw.dtype)
+    a = jnp.einsum("cmp,cmq->cpq", jw, jw) + mu[:, None, None] * eye + (1.0 - d.free)[:, :, None] * eye
+    chol = jnp.linalg.cholesky(a)
+
+    def solve(rhs):
+        dz = -jax.scipy.linalg.cho_solve((chol, True), jnp.einsum("cmp,cm->cp", jw, rhs)[..., None])[..., 0]
+        return dz - jnp.einsum("cpq,cq->cp", d.null, dz)
+
+    return solve
+
+
+def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
+    """The Levenberg step with geodesic acceleration (Transtrum & Sethna 2012), evaluated.
+
+    The second directional derivative along the velocity ``v``, by a finite difference of the
+    residual at ``theta + _PROBE v``, bends the step along the curved valleys that weakly
+    identified combinations make; it is kept where it is small against ``v``. The probe and the
+    trial are the two trips of one loop, so that the program holds one FDS. Returns the step
+    ``(C, P)`` (scaled units), the residuals and the FDS at the trial, and the decrease the
+    linear model predicts for the velocity ``(C,)``.
     """
-    c, n, m = r.shape
-    sw = w * np.sqrt(rw)  # (C, N, m) row weights; w (C, 1, m)
-    theta, r, jac = theta.copy(), r.copy(), jac.copy()
-    small = -(-c // 8) if c >= 256 else c  # (below, the second compiled shape costs more than it saves)
-    eye = np.eye(theta.shape[1])
+    solve = _damped_solver(s.mu, d, jw)
+    v = solve(rr)
+    jv = jnp.einsum("cmp,cp->cm", jw, v)
+    norm = lambda x: jnp.sqrt(jnp.sum(x * x, -1))  # noqa: E731
 
-    def weighted(r, jac, act):  # residuals (k, M) and Jacobian (k, M, P) scaled, free columns only
-        use = reachable[act][..., None]
-        rr = np.where(use, r * sw[act], 0.0).reshape(len(act), -1)
-        if jac is None:
-            return rr, None
-        jj = np.where(use[..., None], jac * sw[act][..., None] * scale, 0.0).reshape(len(act), n * m, -1)
-        return rr, jj * free[act][:, None, :]
+    def evaluation(i, carry):  # i = 0: the probe theta + _PROBE v; 1: the trial, bent by the probe
+        r_h, sol_h, _ = carry
+        acc = solve((2 / _PROBE) * ((_weighted(r_h, None, d)[0] - rr) / _PROBE - jv))
+        bend = (i == 1) & _reaches(sol_h.converged, d) & (2 * norm(acc) <= 0.75 * norm(v))
+        dz = jnp.where(i == 0, _PROBE * v, jnp.where(bend[:, None], v + 0.5 * acc, v))
+        return evaluate_at(s.theta + dz * d.scale) + (dz,)
 
-    def solve(act, rhs):  # Levenberg step for right-hand sides (k, M): -(H + mu I)^-1 J^T rhs, null-projected
-        a = hess[act] + mu[act][:, None, None] * eye + (1.0 - free[act])[:, :, None] * eye
-        g = np.matmul(np.swapaxes(jj[act], 1, 2), rhs[..., None])
-        dz = -np.linalg.solve(a, g)[..., 0]
-        return dz - np.matmul(null[act], dz[..., None])[..., 0]
+    r_t, sol_t, dz = jax.lax.fori_loop(0, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.theta)))
+    return dz, r_t, sol_t, -(jnp.sum(jv * rr, -1) + 0.5 * jnp.sum(jv * jv, -1))
 
-    rr, jj = weighted(r, jac, np.arange(c))
-    hess = np.matmul(np.swapaxes(jj, 1, 2), jj)
-    cost = 0.5 * np.sum(rr * rr, -1)
-    mu = 1e-9 * np.max(np.diagonal(hess, axis1=1, axis2=2), -1)
-    nu = np.full(c, 2.0)
-    done = np.zeros(c, bool)
-    status = np.full(c, Status.MAX_STEPS, np.int32)
-    its = np.zeros(c, np.int32)
-    for _ in range(max_steps):
-        act = np.flatnonzero(~done)
-        if not len(act):
-            break
-        k = len(act)
-        if k <= small < c:  # gather the active ones (padded with the first) into the small batch
-            idx, pos = np.concatenate([act, np.full(small - k, act[0])]), np.arange(k)
-        else:
-            idx, pos = np.arange(c), act
-        # Levenberg step with geodesic acceleration (Transtrum & Sethna 2012): the second
-        # directional derivative along the step bends it along the curved valleys that weakly
-        # identifiable combinations make; kept when it is small against the step.
-        v = solve(act, rr[act])
-        probe = theta[idx].copy()
-        probe[pos] += _PROBE * v * scale
-        r_h, _, ok_h = ev(probe, idx, False)
-        jv = np.matmul(jj[act], v[..., None])[..., 0]
-        rvv = (2 / _PROBE) * ((weighted(np.asarray(r_h)[pos], None, act)[0] - rr[act]) / _PROBE - jv)
-        a = solve(act, rvv)
-        bend = np.all(np.asarray(ok_h)[pos] | ~reachable[act], -1) & (
-            2 * np.linalg.norm(a, axis=-1) <= 0.75 * np.linalg.norm(v, axis=-1))
-        dz = np.where(bend[:, None], v + 0.5 * a, v)
-        pred = -(np.sum(jv * rr[act], -1) + 0.5 * np.sum(jv * jv, -1))  # the linear model's, for the velocity (>= 0)
-        trial = theta[idx].copy()
-        trial[pos] += dz * scale
-        r_t, j_t, ok_t = (np.asarray(x)[pos] for x in ev(trial, idx, True))
-        rr_t, jj_t = weighted(r_t, j_t, act)
-        cost_t = 0.5 * np.sum(rr_t * rr_t, -1)
-        reach_ok = np.all(ok_t | ~reachable[act], -1) & np.isfinite(cost_t)
-        rho = (cost[act] - cost_t) / np.where(pred > 0, pred, np.inf)
-        accept = reach_ok & (cost_t <= cost[act]) & (rho > 1e-4)
-        its[act] += 1
-        # Converged: the residual is orthogonal to the Jacobian's columns (MINPACK's gtol, for a
-        # well-modelled step), or a step changed the parameters or the cost only at rounding level.
-        tiny = np.max(np.abs(dz), -1) <= 1e-12 * (1.0 + np.max(np.abs(theta[act] / scale), -1))
-        good = accept & (rho > 0.25)
-        tiny_gain = (cost[act] - cost_t) <= 1e-15 * cost[act]
-        col = np.sqrt(np.sum(jj_t * jj_t, 1)) * np.sqrt(2 * cost_t)[:, None]
-        cosine = np.max(np.abs(np.matmul(np.swapaxes(jj_t, 1, 2), rr_t[..., None])[..., 0]) / np.where(col > 0, col, np.inf), -1)
-        conv = (accept & (tiny | tiny_gain)) | (good & (cosine <= 1e-10)) | (~accept & reach_ok & (tiny | (pred <= 1e-16 * cost[act])))
-        up = act[accept]
-        theta[up], r[up], jac[up] = trial[pos][accept], r_t[accept], j_t[accept]
-        rr[up], jj[up], cost[up] = rr_t[accept], jj_t[accept], cost_t[accept]
-        hess[up] = np.matmul(np.swapaxes(jj_t[accept], 1, 2), jj_t[accept])
-        factor = np.where(rho > 0.25, 1 / 3, np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3))
-        mu[act] = np.where(accept, mu[act] * factor, mu[act] * nu[act])
-        nu[act] = np.where(accept, 2.0, nu[act] * 2)
-        status[act[conv]] = Status.CONVERGED
-        bad = ~conv & ~np.isfinite(cost[act])
-        status[act[bad]] = Status.NONFINITE
-        done[act[conv | bad]] = True
-    return theta, r, jac, status, its
+
+def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
+    """One iteration for every running calibration: step, evaluate, accept or reject, decide."""
+    first = s.steps < 0
+    active = s.status == RUNNING
+    rr, jw = _weighted(s.r, None, d)[0], s.jw
+    # Each evaluation from the FDS's own start, not the last solution: a long step would carry
+    # a warm start into another assembly mode.
+    model = lambda theta: readings(theta, d.q, d.measured, d.nominal, measurement, targets)  # noqa: E731
+    dz, r_t, sol_t, predicted = _trial(s, d, rr, jw, model)
+    trial = s.theta + dz * d.scale
+    j_t = readings_jacobian(trial, d.q, d.measured, d.nominal, measurement, targets, sol_t)
+    rr_t, jw_t = _weighted(r_t, j_t, d)
+    cost_t = 0.5 * jnp.sum(rr_t * rr_t, -1)
+    reach_ok = _reaches(sol_t.converged, d) & jnp.isfinite(cost_t)
+    rho = gain_ratio(s.cost, cost_t, predicted)
+    # The first trip takes theta as it is (its unassembled rows are zero, as evaluate gives them).
+    accept = (first & active & jnp.isfinite(cost_t)) | (~first & accepted(active, reach_ok, s.cost, cost_t))
+    # Converged: the residual is orthogonal to the Jacobian's columns (MINPACK's gtol, for a
+    # well-modelled step), or a step changed the parameters or the cost only at rounding level.
+    tiny = jnp.max(jnp.abs(dz), -1) <= 1e-12 * (1.0 + jnp.max(jnp.abs(s.theta / d.scale), -1))
+    tiny_gain = (s.cost - cost_t) <= 1e-15 * s.cost
+    col = jnp.sqrt(jnp.sum(jw_t * jw_t, 1)) * jnp.sqrt(2 * cost_t)[:, None]
+    cosine = jnp.max(jnp.abs(jnp.einsum("cmp,cm->cp", jw_t, rr_t)) / jnp.where(col > 0, col, jnp.inf), -1)
+    conv = ~first & ((accept & (tiny | tiny_gain)) | (accept & (rho > 0.25) & (cosine <= 1e-10))
+                     | (~accept & reach_ok & (tiny | (predicted <= 1e-16 * s.cost))))
+    mu, nu = damping_update(s.mu, s.nu, active & ~first, accept & ~first, rho)
+    mu = jnp.where(first, initial_damping(jnp.max(jnp.sum(jw_t * jw_t, 1), -1)), mu)
+    steps = s.steps + active.astype(jnp.int32)
+    cost = jnp.where(accept, cost_t, s.cost)
+    later = jnp.where(~jnp.isfinite(cost), Status.NONFINITE, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING))
+    status = jnp.where(active, jnp.where(conv, Status.CONVERGED, later), s.status).astype(jnp.int32)
+    keep = lambda new, old: jnp.where(accept.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+    return FitState(keep(trial, s.theta), keep(r_t, s.r), keep(jw_t, s.jw), jax.tree_util.tree_map(keep, sol_t, s.sol),
+                    cost, mu, nu, steps, status)
+
+
+def _fresh(theta, d: FitData) -> FitState:
+    """The state of calibrations about to start: their first trip evaluates ``theta (S, P)``."""
+    c, n = d.q.shape[:2]
+    dtype = theta.dtype
+    zf, zi = jnp.zeros((c, n), dtype), jnp.zeros((c, n), jnp.int32)
+    sol = Solution(jnp.zeros((c, n, 6), dtype), d.q, jnp.zeros((c, n, 3), dtype), zi, zi.astype(bool), zf, zi, zf)
+    r = jnp.zeros(d.sw.shape, dtype)
+    return FitState(theta, r, jnp.zeros((c, r[0].size, theta.shape[-1]), dtype), sol, jnp.full((c,), jnp.inf, dtype),
+                    jnp.ones((c,), dtype), jnp.full((c,), 2.0, dtype), jnp.full((c,), -1, jnp.int32),
+                    jnp.full((c,), RUNNING, jnp.int32))
+
+
+def _per_calibration(d: FitData):
+    """``d`` with its shared leaves (the nominal geometry, the column scaling) replaced by None."""
+    return d._replace(nominal=None, scale=None)
+
+
+def _refill(lanes: FitState, ids, queue, theta0, d: FitData, out: FitState):
+    """Hand each lane whose calibration has finished to the next one waiting; write the finished
+    ones into ``out``. ``ids (S,)`` are the lanes' calibrations (``C``: none), ``queue`` the next."""
+    c = theta0.shape[0]
+    done = lanes.status != RUNNING
+    out = jax.tree_util.tree_map(lambda o, x: o.at[jnp.where(done, ids, c)].set(x, mode="drop"), out, lanes)
+    new = queue + jnp.cumsum(done, dtype=jnp.int32) - 1  # the finished lanes take the next calibrations in order
+    ids = jnp.where(done, jnp.where(new < c, new, c), ids).astype(jnp.int32)
+    take = jnp.minimum(ids, c - 1)
+    sub = _per_calibration(d)
+    d_lanes = jax.tree_util.tree_map(lambda x: x[take], sub)._replace(nominal=d.nominal, scale=d.scale)
+    fresh = _fresh(theta0[take], d_lanes)
+    fresh = fresh._replace(status=jnp.where(ids < c, fresh.status, Status.MAX_STEPS).astype(jnp.int32))
+    lanes = jax.tree_util.tree_map(lambda f, x: jnp.where(done.reshape((-1,) + (1,) * (x.ndim - 1)), f, x), fresh, lanes)
+    return lanes, ids, queue + jnp.sum(done, dtype=jnp.int32), d_lanes, out
+
+
+@functools.partial(jax.jit, static_argnames=("measurement", "targets", "lanes"))
+def fit(theta, d: FitData, max_steps, measurement, targets, lanes: int = 64):
+    """Levenberg's method for every calibration of a batch, from parameters ``theta (C, P)``.
+
+    The calibrations run in ``lanes`` slots (at most ``C``): a slot whose calibration has
+    finished takes the next one waiting, so that slow calibrations do not hold the others'
+    slots and the program holds one copy of the loop. The first trip of a calibration evaluates
+    its start, so that ``max_steps = 0`` returns the model at ``theta`` (one compiled program for
+    both). Returns the final :class:`FitState` of every calibration.
+    """
+    c = theta.shape[0]
+    s = min(lanes, c)
+    out = _fresh(theta, d)
+    ids = jnp.full((s,), c, jnp.int32)
+    start = jax.tree_util.tree_map(lambda x: x[:s], out)._replace(status=jnp.full((s,), Status.MAX_STEPS, jnp.int32))
+    d_first = jax.tree_util.tree_map(lambda x: x[:s], _per_calibration(d))._replace(nominal=d.nominal, scale=d.scale)
+
+    def body(carry):
+        lanes_, ids, queue, _, out = carry
+        lanes_, ids, queue, d_lanes, out = _refill(lanes_, ids, queue, theta, d, out)
+        return _trip(lanes_, d_lanes, measurement, targets, max_steps), ids, queue, d_lanes, out
+
+    def more(carry):
+        lanes_, ids, queue, _, _ = carry
+        return jnp.any(lanes_.status == RUNNING) | (queue < c)
+
+    lanes_, ids, _, _, out = jax.lax.while_loop(more, body, (start, ids, jnp.int32(0), d_first, out))
+    return jax.tree_util.tree_map(lambda o, x: o.at[ids].set(x, mode="drop"), out, lanes_)
 
 
 # ---------------------------------------------------------------------------- reports

@@ -46,6 +46,13 @@ def rotation_entries(psi, theta, phi):
     return rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
 
 
+def rotation_rates(psi, theta):
+    """The angular velocities of ``T = Ry(theta) Rx(psi) Rz(phi)`` per unit rate of ``psi, theta,
+    phi`` (three 3-tuples), in the frame ``T`` maps into: ``dT / d angle = [w]x T``."""
+    (cps, sps), (cth, sth) = cos_sin(psi), cos_sin(theta)
+    return (cth, 0.0, -sth), (0.0, 1.0, 0.0), (sth * cps, -sps, cth * cps)
+
+
 def rotation_from(cps, sps, cth, sth, cph, sph):
     # T from the cosines and sines of psi, theta, phi, as written out in paper eq. 1.
     return (

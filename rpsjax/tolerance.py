@@ -66,7 +66,8 @@ class Sensitivity(NamedTuple):
     solution: Solution  # the solve at the nominal parameters
 
 
-def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sensitivity:
+def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True,
+                solution: Solution | None = None) -> Sensitivity:
     """Jacobian of the pose and of the spherical joint centres with respect to every error parameter.
 
     Args:
@@ -74,12 +75,13 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True) -> Sen
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
       joints: also the joints' Jacobian (``False``: the pose's only, about 1.8x faster).
+      solution: the solve's result at ``x`` and ``geometry``, when the caller has it (then no solve).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.parameter_tangents`).
     """
     problem = S.problem(kind)
-    sol = problem.solve(x, geometry)
+    sol = problem.solve(x, geometry) if solution is None else solution
     flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
     flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape):]) for a in (sol.pose, sol.q, sol.lam)]
     converged = _reshaped(sol.converged, (-1, 1))  # 2-D: bucketed cuts the batch of leaves with two or more axes

@@ -268,3 +268,21 @@ def test_calibrate_errors_are_one_line_with_exit_2(tmp_path, capsys):
     assert "row(s) 2 (0-based" in capsys.readouterr().err
     assert main(["calibrate", "--measurements", str(m), "--sigma", "1e-5", "--output", str(tmp_path / "x.json")]) == 2
     assert "--sigma must be position_m,angle_rad" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("measurement", ["pose", "points"])
+def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
+    import jax
+
+    rng = np.random.default_rng(5)
+    pose, base, other = (jnp.asarray(rng.normal(size=(4, 6)) * s) for s in (1.0, 1.0, 0.3))
+    if measurement == "pose":
+        fn, jac, measured = cal.pose_residual, cal.pose_residual_jacobians, jnp.asarray(rng.normal(size=(4, 6)))
+    else:
+        other = jnp.asarray(rng.normal(size=(4, 9)) * 0.1)  # three targets
+        fn, jac, measured = cal.points_residual, cal.points_residual_jacobians, jnp.asarray(rng.normal(size=(4, 3, 3)))
+    closed = jac(pose, base, other, measured)
+    for i in range(4):
+        forward = jax.jacfwd(lambda *a: fn(*a, measured[i]), argnums=(0, 1, 2))(pose[i], base[i], other[i])
+        for c, f in zip(closed, forward):
+            np.testing.assert_allclose(c[i], f, rtol=0, atol=1e-14)
