@@ -126,6 +126,9 @@ def points_residual(pose, base, targets, measured):
     return (pred - measured).reshape(pred.shape[:-2] + (-1,))
 
 
+_EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
 def _columns(m):
     """The columns of a matrix given by rows."""
     return tuple(tuple(m[i][j] for i in range(3)) for j in range(3))
@@ -145,7 +148,7 @@ def pose_residual_jacobians(pose, base, platform, measured):
     vector by ``G w``, ``G = (tr(E) I - E) / 2`` with ``E = R_pred R_meas^T``; an angle of a
     frame turns everything after it by its rate (:func:`rpsjax.kinematics.rotation_rates`).
     """
-    (rb, tb), (rt, tt), (rp, tp), (rm, _) = (_rot(x) for x in (base, pose, platform, measured))
+    (rb, _), (rt, tt), (rp, tp), (rm, _) = (_rot(x) for x in (base, pose, platform, measured))
     rbt = _mm(rb, rt)
     rot = _mm(rbt, rp)
     e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
@@ -158,7 +161,7 @@ def pose_residual_jacobians(pose, base, platform, measured):
     turn = lambda w, lever: col(vec.cross(w, lever), w)  # noqa: E731
     rates = lambda a: kin.rotation_rates(a[..., 3], a[..., 4])  # noqa: E731
     j_pose = [col(c, zero) for c in _columns(rb)] + [turn(vec.mv(rb, w), tool) for w in rates(pose)]
-    j_base = [col(c, zero) for c in _columns(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))]
+    j_base = [col(c, zero) for c in _columns(_EYE)]
     j_base += [turn(w, arm) for w in rates(base)]
     j_plat = [col(c, zero) for c in _columns(rbt)] + [col(zero, vec.mv(rbt, w)) for w in rates(platform)]
     shape = jnp.broadcast_shapes(*(x.shape[:-1] for x in (pose, base, platform, measured)))
@@ -168,18 +171,17 @@ def pose_residual_jacobians(pose, base, platform, measured):
 def points_residual_jacobians(pose, base, targets, measured):
     """:func:`points_residual`'s Jacobians with respect to ``pose`` ``(..., 3K, 6)``, ``base``
     ``(..., 3K, 6)`` and ``targets`` ``(..., 3K, 3K)``, in closed form."""
-    (rb, tb), (rt, tt) = _rot(base), _rot(pose)
+    (rb, _), (rt, tt) = _rot(base), _rot(pose)
     rbt = _mm(rb, rt)
     k = targets.shape[-1] // 3
     rates_b, rates_t = kin.rotation_rates(base[..., 3], base[..., 4]), kin.rotation_rates(pose[..., 3], pose[..., 4])
-    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     shape = jnp.broadcast_shapes(pose.shape[:-1], base.shape[:-1], targets.shape[:-1], measured.shape[:-2])
     blocks = []
     for t in range(k):
         lever = vec.mv(rbt, tuple(targets[..., 3 * t + c] for c in range(3)))  # the target from {O'}, in {W}
         arm = vec.add(vec.mv(rb, tt), lever)
         j_pose = list(_columns(rb)) + [vec.cross(vec.mv(rb, w), lever) for w in rates_t]
-        j_base = list(_columns(eye)) + [vec.cross(w, arm) for w in rates_b]
+        j_base = list(_columns(_EYE)) + [vec.cross(w, arm) for w in rates_b]
         j_targ = [c if s == t else (0.0, 0.0, 0.0) for s in range(k) for c in _columns(rbt)]
         blocks.append([_stack_jacobian(c, shape) for c in (j_pose, j_base, j_targ)])
     return tuple(jnp.concatenate([b[i] for b in blocks], -2) for i in range(3))
