@@ -228,13 +228,12 @@ def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
     return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("measurement", "targets", "jacobian"))
-def evaluate(theta, q, measured, nominal, measurement, targets, jacobian=True):
+@functools.partial(jax.jit, static_argnames=("measurement", "targets"))
+def evaluate(theta, q, measured, nominal, measurement, targets):
     """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
-    (:func:`readings_jacobian`; None without ``jacobian``) and reachability ``(C, N)``."""
+    (:func:`readings_jacobian`) and reachability ``(C, N)``."""
     r, sol = readings(theta, q, measured, nominal, measurement, targets)
-    jac = readings_jacobian(theta, q, measured, nominal, measurement, targets, sol) if jacobian else None
-    return r, jac, sol.converged
+    return r, readings_jacobian(theta, q, measured, nominal, measurement, targets, sol), sol.converged
 
 
 def row_weights(measurement, sigma, length, targets):
@@ -878,18 +877,17 @@ def fit(theta, d: FitData, max_steps, measurement, targets, lanes: int = 64):
     out = _fresh(theta, d)
     ids = jnp.full((s,), c, jnp.int32)
     start = jax.tree_util.tree_map(lambda x: x[:s], out)._replace(status=jnp.full((s,), Status.MAX_STEPS, jnp.int32))
-    d_first = jax.tree_util.tree_map(lambda x: x[:s], _per_calibration(d))._replace(nominal=d.nominal, scale=d.scale)
 
     def body(carry):
-        lanes_, ids, queue, _, out = carry
+        lanes_, ids, queue, out = carry
         lanes_, ids, queue, d_lanes, out = _refill(lanes_, ids, queue, theta, d, out)
-        return _trip(lanes_, d_lanes, measurement, targets, max_steps), ids, queue, d_lanes, out
+        return _trip(lanes_, d_lanes, measurement, targets, max_steps), ids, queue, out
 
     def more(carry):
-        lanes_, ids, queue, _, _ = carry
+        lanes_, _, queue, _ = carry
         return jnp.any(lanes_.status == RUNNING) | (queue < c)
 
-    lanes_, ids, _, _, out = jax.lax.while_loop(more, body, (start, ids, jnp.int32(0), d_first, out))
+    lanes_, ids, _, out = jax.lax.while_loop(more, body, (start, ids, jnp.int32(0), out))
     return jax.tree_util.tree_map(lambda o, x: o.at[ids].set(x, mode="drop"), out, lanes_)
 
 
