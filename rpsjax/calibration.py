@@ -35,10 +35,11 @@ from .geometry import FIELDS, LENGTH_FIELDS, Geometry
 from .lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
 from .solve import Solution, fds
 from .tolerance import NAMES as ERROR_NAMES
-from .tolerance import parameters, sensitivity, with_parameters
+from .tolerance import PAPER_SPEC, ToleranceSpec, parameters, sensitivity, tolerance_spec, with_parameters
 
 MEASUREMENTS = ("pose", "points")
-LOSSES = ("linear", "huber", "cauchy")
+LOSSES = ("auto", "linear", "huber", "cauchy")
+ROBUST_LOSSES = ("huber", "cauchy")
 #: Singular values of the scaled identification Jacobian below this fraction of the largest
 #: count as zero (the structural null directions sit at 1e-13 and below, see the README).
 RANK_RTOL = 1e-8
@@ -407,7 +408,7 @@ def _free_mask(free, names):
 def _rows(mask, limit=8):
     idx = np.flatnonzero(np.asarray(mask).reshape(-1))
     text = ", ".join(str(i) for i in idx[:limit])
-    return text + (f" and {len(idx) - limit} more" if len(idx) > limit else "")
+    return text + (f" and {len(idx) - limit} more" if limit is not None and len(idx) > limit else "")
 
 
 # ---------------------------------------------------------------------------- frames from the data
@@ -469,12 +470,16 @@ class Calibration(NamedTuple):
       frames: the identified Frames (leaves ``(..., 6)``).
       targets: ``(..., K, 3)`` identified targets in {O'} (m), or None for pose measurements.
       parameters: ``(..., P)`` the identified parameter vector; ``start`` the one it started from.
-      covariance: ``(..., P, P)`` of the free identifiable parameters (zero rows for held ones),
-        from ``sigma`` or, without it, from the residuals.
+      covariance: ``(..., P, P)`` of the free parameters (zero rows for held ones): the
+        posterior one with a prior, from ``sigma`` or, without it, from the residuals.
       std: ``(..., P)`` square root of its diagonal.
+      prior_std: ``(P,)`` the prior's standard deviation of each free parameter (0: none).
+      box: ``(P,)`` the tolerance box each std is checked against (the prior's, or without a
+        prior the paper's error box; 0 for frames and targets).
       sigma: ``(..., 2)`` measurement standard deviations used (position m, angle rad; NaN for
         points): ``sigma`` as given, or estimated from the residuals per kind of component
         (their RMS corrected for the parameters fitted, or 1.4826 MAD with a robust loss).
+      robust: ``(...)`` bool, a robust loss was used (asked for, or ``"auto"`` met outliers).
       free: ``(P,)`` bool, the parameters identified; the rest were held at their start values.
       rms_before, rms_after: ``(..., 2)`` RMS residual of positions (m) and angles (rad, NaN for
         points) at the start and at the result.
@@ -497,7 +502,10 @@ class Calibration(NamedTuple):
     start: np.ndarray
     covariance: np.ndarray
     std: np.ndarray
+    prior_std: np.ndarray
+    box: np.ndarray
     sigma: np.ndarray
+    robust: np.ndarray
     free: np.ndarray
     rms_before: np.ndarray
     rms_after: np.ndarray
@@ -519,7 +527,30 @@ def _robust_weights(loss, z):
     return np.ones_like(z)
 
 
+#: Readings beyond these are no instrument's: positions and legs (m), angles (rad; beyond 2 pi
+#: they are most likely degrees).
+PLAUSIBLE_POSITION, PLAUSIBLE_ANGLE = 1e3, 2 * np.pi
+
+
+def reading_problems(q, measured, measurement) -> list:
+    """``[(rows (..., N) bool, what)]``: the measurements a calibration cannot use, by reason
+    (NaN or inf, positions or legs beyond :data:`PLAUSIBLE_POSITION`, angles beyond
+    :data:`PLAUSIBLE_ANGLE`). ``q (..., N, 3)``, ``measured`` as for :func:`calibrate`."""
+    flat = measured.reshape(q.shape[:-1] + (-1,))
+    bad = ~np.isfinite(q).all(-1) | ~np.isfinite(flat).all(-1)
+    with np.errstate(invalid="ignore"):
+        pos = flat if measurement == "points" else flat[..., :3]
+        far = ~bad & ((np.abs(pos) > PLAUSIBLE_POSITION).any(-1) | (np.abs(q) > PLAUSIBLE_POSITION).any(-1))
+        out = [(bad, "contain NaN or inf"), (far, f"have a position or leg beyond {PLAUSIBLE_POSITION:g} m")]
+        if measurement == "pose":
+            out.append((~bad & (np.abs(flat[..., 3:]) > PLAUSIBLE_ANGLE).any(-1),
+                        "have an angle beyond 2 pi rad (degrees? the angles are in rad)"))
+    return out
+
+
 def _validate(q, measured, measurement):
+    if np.iscomplexobj(q) or np.iscomplexobj(measured):
+        raise ValueError("q and measured must be real numbers, got a complex array")
     q = np.asarray(q, float)
     measured = np.asarray(measured, float)
     if q.ndim < 2 or q.shape[-1] != 3:
@@ -529,9 +560,9 @@ def _validate(q, measured, measurement):
     if measured.ndim < tail + 1 or measured.shape[:q.ndim - 1] != q.shape[:-1] or (
             measurement == "pose" and measured.shape[-1] != 6) or (measurement == "points" and measured.shape[-1] != 3):
         raise ValueError(f"measured must have shape {want} matching q {q.shape}, got {measured.shape}")
-    bad = ~np.isfinite(q).all(-1) | ~np.isfinite(measured.reshape(q.shape[:-1] + (-1,))).all(-1)
-    if bad.any():
-        raise ValueError(f"measurement row(s) {_rows(bad)} (0-based, flattened) contain NaN or inf")
+    for rows, what in reading_problems(q, measured, measurement):
+        if rows.any():
+            raise ValueError(f"measurement row(s) {_rows(rows)} (0-based, flattened) {what}")
     return q, measured
 
 
@@ -543,8 +574,60 @@ def _start(nominal, frames: Frames, targets, c):
     return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
 
 
+def _prior_std(prior, names) -> np.ndarray:
+    """``(P,)`` the prior's standard deviation of each parameter (0: none): the spec's std
+    (sigma, or bound / sqrt(3)) for the 22 error parameters, none for frames and targets."""
+    out = np.zeros(len(names))
+    if prior is None:
+        return out
+    if isinstance(prior, dict):
+        prior = tolerance_spec(prior)
+    if not isinstance(prior, ToleranceSpec):
+        raise ValueError(f"prior must be a ToleranceSpec, a spec dictionary or None, got {type(prior).__name__}")
+    if not np.any(prior.std > 0):
+        raise ValueError("prior gives no parameter a bound or sigma; pass prior=None for the plain least-squares fit")
+    out[:len(ERROR_NAMES)] = prior.std
+    return out
+
+
+def _prior_box(prior, names) -> np.ndarray:
+    """``(P,)`` the tolerance box a parameter's standard deviation is checked against (0: none):
+    the prior's, or the paper's error box without a prior."""
+    spec = PAPER_SPEC if prior is None else (tolerance_spec(prior) if isinstance(prior, dict) else prior)
+    out = np.zeros(len(names))
+    out[:len(ERROR_NAMES)] = spec.box
+    return out
+
+
+def _null_projector(jw, free_mask, extra=None):
+    """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
+    the diagonal rows ``extra (C, P)``) do not determine."""
+    c, _, p = jw.shape
+    j = jw[:, :, free_mask]
+    if extra is not None:
+        j = np.concatenate([j, np.stack([np.diag(e[free_mask]) for e in extra])], 1)
+    _, sv, vt = np.linalg.svd(j, full_matrices=False)
+    nullity = (sv <= RANK_RTOL * sv[:, :1]).astype(float)
+    null = np.zeros((c, p, p))
+    null[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, nullity, vt)
+    return null
+
+
+def _posterior_covariance(jw, free_mask, prior_rows, scale):
+    """``(C, P, P)`` covariance of the free parameters from the weighted, scaled Jacobian and the
+    prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters)."""
+    c, _, p = jw.shape
+    j = np.concatenate([jw[:, :, free_mask], np.stack([np.diag(e[free_mask]) for e in prior_rows])], 1)
+    _, sv, vt = np.linalg.svd(j, full_matrices=False)
+    inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
+    cov = np.zeros((c, p, p))
+    cov[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, inv2, vt)
+    return cov * np.outer(scale, scale)
+
+
 def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
-              targets=None, free=None, sigma=None, loss: str = "linear", max_steps: int = 50) -> Calibration:
+              targets=None, free=None, sigma=None, prior=PAPER_SPEC, loss: str = "auto",
+              max_steps: int = 50) -> Calibration:
     """Identify the geometry and measurement frames from readings at configurations ``q``.
 
     Args:
@@ -555,10 +638,16 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
       frames: starting frames; None estimates them from the data (:func:`estimate_frames`).
       measurement: ``"pose"`` or ``"points"``.
       targets: ``(K, 3)`` starting positions of the targets in {O'} (m), for points.
-      free: names of the parameters to identify (default: the identifiable subset).
+      free: names of the parameters to identify (default: with a prior, every parameter it
+        covers and the frames; without, the identifiable subset).
       sigma: measurement standard deviation: ``(position m, angle rad)`` for poses, metres for
         points; without it, it is estimated from the residuals (the fit is then repeated with it).
-      loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
+      prior: what is known of the errors before measuring, a :class:`ToleranceSpec` or its
+        dictionary: a Gaussian prior around ``nominal`` with each parameter's std (sigma, or
+        bound / sqrt(3)), so that the fit is a maximum a posteriori one; parameters the spec
+        leaves out are held. Default: the paper's error box. None: the plain least-squares fit.
+      loss: ``"auto"`` (linear; a calibration with outliers is refitted with the Huber loss, with
+        a warning), ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
       max_steps: Levenberg iterations allowed per calibration (per reweighting).
     """
     _check_measurement(measurement)
@@ -567,95 +656,95 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     targets = _check_targets(measurement, targets)
     k = 0 if targets is None else len(targets)
     q, measured = _validate(q, measured, measurement)
-    batch = q.shape[:-2]
-    n = q.shape[-2]
+    batch, n = q.shape[:-2], q.shape[-2]
     qf = q.reshape((-1, n, 3))
     mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1:])
     c = qf.shape[0]
+    _check_variation(qf)
     names = parameter_names(measurement, k)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
+    prior_std, box = _prior_std(prior, names), _prior_box(prior, names)
     w = row_weights(measurement, sigma, length, k)
-    m = len(w)
-
-    p = len(names)
+    m, p = len(w), len(names)
     qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
+    prior_w_all = np.where(prior_std > 0, 1.0 / np.where(prior_std > 0, prior_std, 1.0), 0.0)
 
-    def run(theta, steps, reachable=None, sw=None, free_f=None, null=None) -> FitState:
+    def run(theta, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
         """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
         d = FitData(qj, mj, nominal, jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
                     jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw), scale_j,
                     jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
-                    jnp.zeros((c, p, p)) if null is None else jnp.asarray(null))
+                    jnp.zeros((c, p, p)) if null is None else jnp.asarray(null), jnp.asarray(theta0_prior),
+                    jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))))
         return jax.tree_util.tree_map(np.asarray, fit(jnp.asarray(theta), d, steps, measurement, k))
 
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
     given = Frames.identity() if frames is None else frames
-    theta0 = _start(nominal, given, targets, c)
+    theta0 = theta0_prior = _start(nominal, given, targets, c)  # the prior's mean: the nominal geometry
     if frames is None:
         sol0 = run(theta0, 0).sol
         pose0, ok0 = sol0.pose, sol0.converged
         est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
         theta0 = _start(nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
     start = run(theta0, 0)
-    r0, ok0 = start.r, start.sol.converged
-    reachable = ok0
+    r0, reachable = start.r, start.sol.converged
     if reachable.sum(-1).min() * m < 1:
         raise ValueError("no configuration can be assembled by the starting model")
 
-    # Free parameters and the directions the data do not determine.
+    # Free parameters and the directions neither the data nor the prior determine.
     jw0 = start.jw  # (rows of unreachable configurations are zero)
     ident = _analyse(jw0[0], names, scale, length)
-    if free is None:
-        free_mask = np.array([nm in ident.identifiable for nm in names])
-    else:
+    if free is not None:
         free_mask = _free_mask(free, names)
+    else:  # the identifiable subset of the data and the prior (a prior's parameters always are)
+        held = (prior_std == 0) & (np.arange(p) < len(ERROR_NAMES)) if prior is not None else np.zeros(p, bool)
+        both = _analyse(np.concatenate([jw0[0], np.diag(prior_w_all * scale)]), names, scale, length, ~held)
+        free_mask = np.array([nm in both.identifiable for nm in names])
+    prior_w = prior_w_all * free_mask
+    prior_rows = np.broadcast_to(prior_w * scale, (c, p))
     counts = reachable.sum(-1) * m
-    if counts.min() < free_mask.sum() or counts.min() <= ident.rank:
-        what = (f"fewer than the {int(free_mask.sum())} free parameters" if counts.min() < free_mask.sum() else
+    few = counts.min() + int((prior_w > 0).sum()) < free_mask.sum()
+    if few or counts.min() <= ident.rank:
+        what = (f"fewer than the {int(free_mask.sum())} free parameters" if few else
                 f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
         raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
                          f"measurements) are {what}; measure more configurations")
-    null = np.zeros((c, len(names), len(names)))
-    sub = _analyse(jw0[0], names, scale, length, free_mask)
+    aug = np.concatenate([jw0[0][:, free_mask], np.diag(prior_rows[0][free_mask])], 0)
+    sub = _analyse(aug, [nm for nm, f in zip(names, free_mask) if f], scale[free_mask], length)
     if sub.rank < free_mask.sum():
         mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
         warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
                       "they are not moved along the undetermined direction(s)", stacklevel=2)
-    # Per calibration, the projector on the null space of its free columns (zero when full rank).
-    _, sv, vt = np.linalg.svd(jw0[:, :, free_mask], full_matrices=False)
-    nullity = (sv <= RANK_RTOL * sv[:, :1]).astype(float)
-    null[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, nullity, vt)
-    free_f = np.broadcast_to(free_mask.astype(float), (c, len(names)))
+    free_f = np.broadcast_to(free_mask.astype(float), (c, p))
+    null_map = _null_projector(jw0, free_mask, prior_rows)
+    null_data = _null_projector(jw0, free_mask)
 
-    rw = np.ones((c, n, m))  # robust weights
     wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
-    theta, r = theta0, r0
-    iterations = np.zeros(c, np.int32)
-    rounds = (1 if loss == "linear" else 8) + (sigma is None)
-    for rnd in range(rounds):
-        if rnd and (sigma is not None or rnd > 1):
-            new = _robust_weights(loss, r * wc)
-            if np.max(np.abs(new - rw)) < 1e-6:
-                break
-            rw = new
-        out = run(theta, max_steps, reachable, wc * np.sqrt(rw), free_f, null)
-        theta, r, status, its = out.theta, out.r, out.status, out.steps
-        iterations = iterations + its
-        if rnd == 0 and sigma is None:  # estimate sigma per kind of component, then refit with it
-            wc = 1.0 / _estimate_sigma(r, reachable, measurement, loss, free_mask.sum())
+    if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
+        out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, null_data)
+        fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
+        wc = 1.0 / _estimate_sigma(out.r, reachable, measurement, loss != "linear", fitted)
+        iterations = out.steps
+    else:
+        iterations = np.zeros(c, np.int32)
+    fitter = lambda theta, sw: run(theta, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
+    rescale = None if sigma is not None else lambda r: 1.0 / _estimate_sigma(r, reachable, measurement, True, fitted)  # noqa: E731
+    out, robust, its, wc = _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale)
+    iterations = iterations + its
+    theta, r = out.theta, out.r
+    if loss == "auto" and robust.any():
+        rows = [f"{_rows(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
+        warnings.warn(f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
+                      f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
+                      stacklevel=2)
     sigma_used = 1.0 / wc[:, 0, [0, -1]]
     if measurement == "points":
         sigma_used[:, 1] = np.nan
-
-    # Covariance of the free parameters, from the final (weighted) Jacobian.
-    jw = out.jw
-    _, sv, vt = np.linalg.svd(jw[:, :, free_mask], full_matrices=False)
-    inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
-    cov = np.zeros((c, len(names), len(names)))
-    cov[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, inv2, vt)
-    cov *= np.outer(scale, scale)
-    outliers = np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
+    cov = _posterior_covariance(out.jw, free_mask, prior_rows, scale)
+    outliers = np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)])
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
+    _warn_undetermined(std, cov, box, names, prior is not None)
 
     g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
     shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
@@ -664,26 +753,86 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
         frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
         targets=None if tg is None else jnp.reshape(tg, batch + (k, 3)),
-        parameters=shape(theta, (len(names),)),
-        start=shape(theta0, (len(names),)),
-        covariance=shape(cov, (len(names), len(names))),
-        std=shape(np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0)), (len(names),)),
+        parameters=shape(theta, (p,)),
+        start=shape(theta0, (p,)),
+        covariance=shape(cov, (p, p)),
+        std=shape(std, (p,)),
+        prior_std=np.where(free_mask, prior_std, 0.0),
+        box=box,
         free=free_mask,
         sigma=shape(sigma_used, (2,)),
+        robust=shape(robust | (loss in ROBUST_LOSSES), ()),
         rms_before=shape(_rms(r0, reachable, measurement), (2,)),
         rms_after=shape(_rms(r, reachable, measurement), (2,)),
         residuals=shape(r, (n, m)),
         residuals_before=shape(r0, (n, m)),
         outliers=shape(outliers, (n,)),
         reachable=shape(reachable, (n,)),
-        status=shape(status, ()),
+        status=shape(out.status, ()),
         iterations=shape(iterations, ()),
         identifiability=ident,
     )
 
 
-def _estimate_sigma(r, reachable, measurement, loss, fitted):
-    """``(C, 1, m)`` standard deviations per kind of component (positions, angles) from residuals."""
+def _outliers(r, wc, reachable):
+    """``(N,)`` the usable measurements with a component beyond :data:`OUTLIER_SIGMAS` sigma."""
+    return np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
+
+
+def _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale=None, rounds: int = 8):
+    """Fit, then for a robust loss reweight and refit until the weights settle (at most
+    ``rounds`` fits). With ``"auto"``, the calibrations whose linear fit flags outliers start
+    again from ``theta0`` with the Huber loss. ``rescale(r) -> (C, 1, m)``, where sigma is
+    estimated, gives the robust calibrations' weights afresh from each fit's residuals.
+    Returns the last FitState, which calibrations used a robust loss ``(C,)``, the iterations
+    taken ``(C,)`` and the final ``wc``."""
+    c, n = reachable.shape
+    robust = np.full(c, loss in ROBUST_LOSSES)
+    kind = "huber" if loss == "auto" else loss
+    rw = np.ones((c, n, wc.shape[-1]))
+    theta, its = theta0, np.zeros(c, np.int32)
+    for rnd in range(rounds):
+        out = fitter(theta, wc * np.sqrt(rw))
+        theta, its = out.theta, its + out.steps
+        if loss == "auto" and rnd == 0:
+            robust = np.array([_outliers(out.r[i], wc[i], reachable[i]).any() for i in range(c)])
+            theta = np.where(robust[:, None], theta0, theta)
+        if not robust.any():
+            break
+        new_wc = wc if rescale is None else np.where(robust[:, None, None], rescale(out.r), wc)
+        new = np.where(robust[:, None, None], _robust_weights(kind, out.r * new_wc), 1.0)
+        if rnd and np.max(np.abs(new - rw)) < 1e-6 and np.max(np.abs(new_wc / wc - 1)) < 1e-6:
+            break
+        rw, wc = new, new_wc
+    return out, robust, its, wc
+
+
+def _check_variation(q):
+    """A ValueError when a calibration's configurations do not vary (the same legs in every row)."""
+    for i in range(q.shape[0]):
+        if np.ptp(q[i], 0).max() <= 1e-9 * (1.0 + np.abs(q[i]).max()):
+            raise ValueError(f"the {q.shape[1]} configurations{'' if q.shape[0] == 1 else f' of calibration {i}'} have "
+                             "the same leg lengths; measure different configurations")
+
+
+def _warn_undetermined(std, cov, box, names, with_prior):
+    """Warn about the parameters and combinations whose standard deviation exceeds their tolerance box."""
+    found = [undetermined(sd, cv, box, names) for sd, cv in zip(std, cov)]
+    hit = [i for i, (over, combos) in enumerate(found) if over or combos]
+    if hit:
+        which = sorted({nm for over, _ in found for nm in over}, key=names.index)
+        combos = sum(len(cmb) for _, cmb in found)
+        what = "the prior's box" if with_prior else "the paper's error box"
+        warnings.warn(f"the data do not determine {', '.join(which) or 'any single parameter'} "
+                      f"({combos} combination(s) in all) to within {what} (in {len(hit)} of {len(std)} calibration(s)): "
+                      "do not command the machine with them; plan configurations with `rpsjax design-calibration`, "
+                      "measure more, or give a prior", stacklevel=3)
+
+
+def _estimate_sigma(r, reachable, measurement, robust, fitted):
+    """``(C, 1, m)`` standard deviations per kind of component (positions, angles) from residuals
+    of a fit of ``fitted`` parameters: their RMS, or (``robust``) 1.4826 times their median
+    absolute value, corrected for the share of the residual the fit removed."""
     c, n, m = r.shape
     groups = [slice(0, 3), slice(3, 6)] if measurement == "pose" else [slice(0, m)]
     out = np.ones((c, 1, m))
@@ -692,7 +841,7 @@ def _estimate_sigma(r, reachable, measurement, loss, fitted):
         dof = max(1.0 - fitted / ri.size, 1e-3)  # share of the residual left after the fit
         for g in groups:
             x = ri[:, g]
-            est = 1.4826 * np.median(np.abs(x)) if loss != "linear" else np.sqrt(np.mean(x * x) / dof)
+            est = (1.4826 * np.median(np.abs(x)) if robust else np.sqrt(np.mean(x * x))) / np.sqrt(dof)
             out[i, 0, g] = max(est, 1e-300)
     return out
 
@@ -720,6 +869,8 @@ class FitData(NamedTuple):
     scale: jax.Array  # (P,) column scaling (1 for lengths, L for angles)
     free: jax.Array  # (C, P) 1.0 for a fitted parameter, 0.0 for a held one
     null: jax.Array  # (C, P, P) projector on the undetermined directions of the free columns
+    prior_mean: jax.Array  # (C, P) the prior's mean (natural units)
+    prior_w: jax.Array  # (C, P) 1 / the prior's standard deviation (0: no prior on the parameter)
 
 
 class FitState(NamedTuple):
@@ -747,20 +898,28 @@ def _weighted(r, jac, d: FitData):
     return rr, jw * d.free[:, None, :]
 
 
+def _prior(theta, d: FitData):
+    """The prior's residuals ``(theta - mean) / std (C, P)`` and their Jacobian's diagonal in
+    scaled units, free columns only ``(C, P)``: the rows a maximum a posteriori fit adds."""
+    return (theta - d.prior_mean) * d.prior_w, d.prior_w * d.scale * d.free
+
+
 def _reaches(ok, d: FitData):
     """``(C,)`` every used configuration assembled."""
     return jnp.all(ok | ~d.reachable, -1)
 
 
-def _damped_solver(mu, d: FitData, jw):
-    """``rhs (C, M) -> -(J^T J + mu I)^-1 J^T rhs (C, P)`` without the undetermined directions."""
+def _damped_solver(mu, d: FitData, jw, pj):
+    """``(rhs (C, M), g (C, P)) -> -(J^T J + D^2 + mu I)^-1 (J^T rhs + g) (C, P)`` without the
+    undetermined directions (``D = diag(pj)``: the prior's rows)."""
     p = jw.shape[-1]
     eye = jnp.eye(p, dtype=jw.dtype)
-    a = jnp.einsum("cmp,cmq->cpq", jw, jw) + mu[:, None, None] * eye + (1.0 - d.free)[:, :, None] * eye
+    a = jnp.einsum("cmp,cmq->cpq", jw, jw) + (pj * pj + mu[:, None] + 1.0 - d.free)[:, :, None] * eye
     chol = jnp.linalg.cholesky(a)
 
-    def solve(rhs):
-        dz = -jax.scipy.linalg.cho_solve((chol, True), jnp.einsum("cmp,cm->cp", jw, rhs)[..., None])[..., 0]
+    def solve(rhs, g=0.0):
+        grad = jnp.einsum("cmp,cm->cp", jw, rhs) + g
+        dz = -jax.scipy.linalg.cho_solve((chol, True), grad[..., None])[..., 0]
         return dz - jnp.einsum("cpq,cq->cp", d.null, dz)
 
     return solve
@@ -776,9 +935,10 @@ def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
     ``(C, P)`` (scaled units), the residuals and the FDS at the trial, and the decrease the
     linear model predicts for the velocity ``(C,)``.
     """
-    solve = _damped_solver(s.mu, d, jw)
-    v = solve(rr)
-    jv = jnp.einsum("cmp,cp->cm", jw, v)
+    pr, pj = _prior(s.theta, d)
+    solve = _damped_solver(s.mu, d, jw, pj)
+    v = solve(rr, jnp.where((s.steps < 0)[:, None], 0.0, pj * pr))  # the first trip evaluates theta as it is
+    jv, pv = jnp.einsum("cmp,cp->cm", jw, v), pj * v
     norm = lambda x: jnp.sqrt(jnp.sum(x * x, -1))  # noqa: E731
 
     def evaluation(i, carry):  # i = 0: the probe theta + _PROBE v; 1: the trial, bent by the probe
@@ -789,7 +949,8 @@ def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
         return evaluate_at(s.theta + dz * d.scale) + (dz,)
 
     r_t, sol_t, dz = jax.lax.fori_loop(0, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.theta)))
-    return dz, r_t, sol_t, -(jnp.sum(jv * rr, -1) + 0.5 * jnp.sum(jv * jv, -1))
+    predicted = -(jnp.sum(jv * rr, -1) + jnp.sum(pv * pr, -1) + 0.5 * (jnp.sum(jv * jv, -1) + jnp.sum(pv * pv, -1)))
+    return dz, r_t, sol_t, predicted
 
 
 def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
@@ -804,7 +965,8 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     trial = s.theta + dz * d.scale
     j_t = readings_jacobian(trial, d.q, d.measured, d.nominal, measurement, targets, sol_t)
     rr_t, jw_t = _weighted(r_t, j_t, d)
-    cost_t = 0.5 * jnp.sum(rr_t * rr_t, -1)
+    pr_t, pj = _prior(trial, d)
+    cost_t = 0.5 * (jnp.sum(rr_t * rr_t, -1) + jnp.sum(pr_t * pr_t, -1))
     reach_ok = _reaches(sol_t.converged, d) & jnp.isfinite(cost_t)
     rho = gain_ratio(s.cost, cost_t, predicted)
     # The first trip takes theta as it is (its unassembled rows are zero, as evaluate gives them).
@@ -813,12 +975,14 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     # well-modelled step), or a step changed the parameters or the cost only at rounding level.
     tiny = jnp.max(jnp.abs(dz), -1) <= 1e-12 * (1.0 + jnp.max(jnp.abs(s.theta / d.scale), -1))
     tiny_gain = (s.cost - cost_t) <= 1e-15 * s.cost
-    col = jnp.sqrt(jnp.sum(jw_t * jw_t, 1)) * jnp.sqrt(2 * cost_t)[:, None]
-    cosine = jnp.max(jnp.abs(jnp.einsum("cmp,cm->cp", jw_t, rr_t)) / jnp.where(col > 0, col, jnp.inf), -1)
+    diag = jnp.sum(jw_t * jw_t, 1) + pj * pj  # (C, P) the diagonal of J^T J with the prior's rows
+    col = jnp.sqrt(diag) * jnp.sqrt(2 * cost_t)[:, None]
+    grad = jnp.einsum("cmp,cm->cp", jw_t, rr_t) + pj * pr_t
+    cosine = jnp.max(jnp.abs(grad) / jnp.where(col > 0, col, jnp.inf), -1)
     conv = ~first & ((accept & (tiny | tiny_gain)) | (accept & (rho > 0.25) & (cosine <= 1e-10))
                      | (~accept & reach_ok & (tiny | (predicted <= 1e-16 * s.cost))))
     mu, nu = damping_update(s.mu, s.nu, active & ~first, accept & ~first, rho)
-    mu = jnp.where(first, initial_damping(jnp.max(jnp.sum(jw_t * jw_t, 1), -1)), mu)
+    mu = jnp.where(first, initial_damping(jnp.max(diag, -1)), mu)
     steps = s.steps + active.astype(jnp.int32)
     cost = jnp.where(accept, cost_t, s.cost)
     later = jnp.where(~jnp.isfinite(cost), Status.NONFINITE, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING))
@@ -909,22 +1073,55 @@ def identifiability_report(ident: Identifiability) -> dict:
     }
 
 
+def undetermined(std, covariance, box, names) -> tuple:
+    """What the data do not determine to within the tolerance box: the parameters whose std
+    exceeds their box, and the combinations (unit vectors in box units, largest first, with
+    their std in boxes) whose std exceeds one box. One calibration: ``std (P,)``,
+    ``covariance (P, P)``, ``box (P,)`` (0: not checked)."""
+    names = tuple(names)
+    checked = np.flatnonzero(box > 0)
+    over = [names[i] for i in checked if std[i] > box[i]]
+    scaled = covariance[np.ix_(checked, checked)] / np.outer(box[checked], box[checked])
+    val, vec_ = np.linalg.eigh(scaled)
+    combos = []
+    for lam, v in sorted(zip(val, vec_.T), key=lambda t: -t[0]):
+        if lam <= 1.0:
+            break
+        order = [k for k in np.argsort(-np.abs(v)) if abs(v[k]) > 0.1 * np.max(np.abs(v))]
+        combos.append({"std_in_boxes": float(np.sqrt(lam)),
+                       "terms": [{"parameter": names[checked[k]], "coefficient": float(v[k])} for k in order[:6]]})
+    return over, combos
+
+
 def report(result: Calibration, index: int | None = None) -> dict:
-    """JSON-ready summary of one calibration (``index`` into a batch; None for an unbatched one)."""
+    """JSON-ready summary of one calibration (``index`` into a batch; None for an unbatched one).
+    Rows (``outlier_rows``) are data rows counted from 1."""
     pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
-    theta, std, start = pick(result.parameters), pick(result.std), pick(result.start)
+    theta, std, start, cov = pick(result.parameters), pick(result.std), pick(result.start), pick(result.covariance)
     units = ["rad" if _is_angle(n) else "m" for n in result.names]
+    over, combos = undetermined(std, cov, result.box, result.names)
+    with_prior = bool(np.any(result.prior_std > 0))
+    share = lambda sd, ps: float(1.0 - (sd / ps) ** 2) if ps > 0 else None  # noqa: E731
     return {
         "status": int(pick(result.status)),
         "iterations": int(pick(result.iterations)),
         "measurements": int(pick(result.reachable).size),
         "usable_measurements": int(np.sum(pick(result.reachable))),
-        "outliers": np.flatnonzero(pick(result.outliers)).tolist(),
+        "outlier_rows": (np.flatnonzero(pick(result.outliers)) + 1).tolist(),
+        "loss": "robust (Huber's, or as asked)" if bool(pick(result.robust)) else "linear",
+        "prior": ("a Gaussian around the nominal, std per parameter in prior_std (the spec's sigma, or bound / sqrt(3)): "
+                  "a maximum a posteriori fit; from_data is the share of the prior's variance the data removed"
+                  if with_prior else None),
         "rms_before": {"position_m": float(pick(result.rms_before)[0]), "angle_rad": _nan_none(pick(result.rms_before)[1])},
         "rms_after": {"position_m": float(pick(result.rms_after)[0]), "angle_rad": _nan_none(pick(result.rms_after)[1])},
         "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
-                        "std": float(sd) if f else None, "free": bool(f)}
-                       for n, u, v, s0, sd, f in zip(result.names, units, theta, start, std, result.free)],
+                        "std": float(sd) if f else None, "free": bool(f),
+                        "prior_std": float(ps) if ps > 0 else None, "box": float(bx) if bx > 0 else None,
+                        "from_data": share(sd, ps) if f else None}
+                       for n, u, v, s0, sd, f, ps, bx in zip(result.names, units, theta, start, std, result.free,
+                                                             result.prior_std, result.box)],
+        "undetermined_parameters": over,
+        "undetermined_combinations": combos,
         "identifiability": identifiability_report(result.identifiability),
     }
 
@@ -938,22 +1135,36 @@ def report_markdown(rep: dict) -> str:
     ident = rep["identifiability"]
     lines = ["# rpsjax calibration report", ""]
     lines += [f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
-              f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used"
-              + (f"; outliers (0-based rows): {rep['outliers']}" if rep["outliers"] else "") + ".", ""]
-    lines += ["| RMS residual | before | after |", "|---|---|---|",
+              f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used; "
+              f"{rep['loss']} loss" + (f"; outliers (data rows from 1): {rep['outlier_rows']}" if rep["outlier_rows"] else "")
+              + ".", ""]
+    lines += [f"Prior: {rep['prior']}." if rep["prior"] else "No prior: a plain least-squares fit.", ""]
+    if rep["undetermined_parameters"] or rep["undetermined_combinations"]:
+        lines += ["## Warning: what these measurements do not determine", "",
+                  "Standard deviation above the tolerance box "
+                  + ("of the prior" if rep["prior"] else "(the paper's error box)") + ": "
+                  + (", ".join(rep["undetermined_parameters"]) or "no single parameter") + ". Combinations:", ""]
+        for cmb in rep["undetermined_combinations"]:
+            lines.append(f"- std {cmb['std_in_boxes']:.3g} boxes: "
+                         + " ".join(f"{t['coefficient']:+.2f} {t['parameter']}" for t in cmb["terms"]))
+        lines += ["", "Do not rely on these values (commanding the machine with them may make it worse): plan "
+                  "configurations with `rpsjax design-calibration`, measure more, or give a prior (`--prior`).", ""]
+    lines += ["| RMS residual component | before | after |", "|---|---|---|",
               f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |"]
     if rep["rms_before"]["angle_rad"] is not None:
         lines.append(f"| angle (mrad) | {rep['rms_before']['angle_rad'] * 1e3:.4g} | {rep['rms_after']['angle_rad'] * 1e3:.4g} |")
     lines += ["", "## Parameters", "",
               "Values in mm and mrad (absolute values for r_b, r_p, alpha, beta; errors for zeta, kappa, gamma, dq); "
-              "held parameters kept their starting values.", "",
-              "| parameter | value | start | change | std | |", "|---|---|---|---|---|---|"]
+              "held parameters kept their starting values. From data: the share of the prior's variance the "
+              "measurements removed (0 %: the value is the prior's).", "",
+              "| parameter | value | start | change | std | prior std | from data | |", "|---|---|---|---|---|---|---|---|"]
     for p in rep["parameters"]:
         f = 1e3
-        std = f"{p['std'] * f:.4g}" if p["std"] is not None else ""
-        lines.append(f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {std} | "
-                     f"{'identified' if p['free'] else 'held'} |")
-    lines += ["", "## Identifiability at the measured configurations", "",
+        num = lambda x, fmt=".4g": "" if x is None else format(x * f, fmt)  # noqa: E731
+        share = "" if p["from_data"] is None else f"{100 * p['from_data']:.0f} %"
+        lines.append(f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {num(p['std'])} | "
+                     f"{num(p['prior_std'])} | {share} | {'identified' if p['free'] else 'held'} |")
+    lines += ["", "## Identifiability at the measured configurations (the data alone)", "",
               f"Rank {ident['rank']} of {len(ident['parameters'])} (singular values above "
               f"{ident['rank_threshold_relative']:g} of the largest; {ident['column_scaling']}, "
               f"{ident['length_scale_m_per_rad']:g} m/rad). Observability: "

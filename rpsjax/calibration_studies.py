@@ -336,6 +336,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets ``state.npz`` and
         ``results.json``).
       max_steps: Levenberg iterations per calibration.
+
+    Each sample is calibrated by plain least squares (``prior=None``, ``loss="linear"`` in
+    :func:`rpsjax.calibrate`): the fit whose first-order covariance the study reports beside the
+    sampled spread.
     """
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
@@ -379,7 +383,8 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
-                                free=free_names, sigma=noise if measurement == "pose" else noise[0], max_steps=max_steps)
+                                free=free_names, sigma=noise if measurement == "pose" else noise[0], prior=None,
+                                loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
         e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 from .cache import cache_disabled_by_environment, enable_compilation_cache
-from .files import OutputError, write_text
+from .files import OutputError, check_writable, write_text
 
 OUTPUT_COLUMNS = (
     "x", "y", "z", "psi", "theta", "phi", "q1", "q2", "q3",
@@ -243,21 +243,33 @@ def _sigma(text, measurement, option="--sigma"):
 
 
 def _measurements(path, measurement, degrees):
-    """``q (N, 3)`` and readings ``(N, 6)`` or ``(N, K, 3)`` from a measurement CSV."""
+    """``q (N, 3)``, readings ``(N, 6)`` or ``(N, K, 3)`` and the ``id`` column (or None) of a
+    measurement CSV; unusable rows are an InputError naming them."""
+    from .calibration import reading_problems
+
     if measurement == "pose":
-        data = read_columns(path, ("q1", "q2", "q3", "x", "y", "z", "psi", "theta", "phi"))
-        if degrees:
-            data[:, 6:] = np.deg2rad(data[:, 6:])
-        return data[:, :3], data[:, 3:]
-    header = _header(path)
-    k = 0
-    while f"t{k + 1}_x" in header:
-        k += 1
-    if k == 0:
-        raise InputError(f"{path}: line 1: point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); header is {','.join(header)}")
-    cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
-    data = read_columns(path, cols)
-    return data[:, :3], data[:, 3:].reshape(len(data), k, 3)
+        cols = ("q1", "q2", "q3", "x", "y", "z", "psi", "theta", "phi")
+    else:
+        header = _header(path)
+        k = 0
+        while f"t{k + 1}_x" in header:
+            k += 1
+        if k == 0:
+            raise InputError(f"{path}: line 1: point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); "
+                             f"header is {','.join(header)}")
+        cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
+    data, names, extra = read_columns(path, cols, extra=True)
+    if not len(data):
+        raise InputError(f"{path}: no measurements after the header")
+    ids = [row[names.index("id")] for row in extra] if "id" in names else None
+    if measurement == "pose" and degrees:
+        data[:, 6:] = np.deg2rad(data[:, 6:])
+    q, measured = data[:, :3], (data[:, 3:] if measurement == "pose" else data[:, 3:].reshape(len(data), -1, 3))
+    for rows, what in reading_problems(q, measured, measurement):
+        if rows.any():
+            hint = " (or --degrees)" if "degrees" in what else ""
+            raise InputError(f"{path}: row(s) {_named_rows(np.flatnonzero(rows), ids)} {what}{hint}")
+    return q, measured, ids
 
 
 def _load_frames(path):
@@ -267,65 +279,90 @@ def _load_frames(path):
     return None if path is None else _read_json(path, Frames.from_json)
 
 
+def _prior(text):
+    """``--prior``: "paper" (the paper's error box), "none", or a tolerance spec JSON file."""
+    from .tolerance import PAPER_SPEC
+
+    if text == "paper":
+        return PAPER_SPEC
+    return None if text == "none" else load_spec(text)
+
+
 def _cmd_calibrate(args) -> int:
     import json
+    import warnings
 
     from . import calibration, plots
 
     nominal = load_geometry(args.geometry)
     frames = _load_frames(args.frames)
-    q, measured = _measurements(args.measurements, args.measurement, args.degrees)
+    q, measured, ids = _measurements(args.measurements, args.measurement, args.degrees)
     targets = _targets(args.targets)
     if args.measurement == "points" and targets is not None and len(targets) != measured.shape[1]:
         raise InputError(f"--targets has {len(targets)} targets but {args.measurements} has {measured.shape[1]}")
     free = None if args.free is None else [f.strip() for f in args.free.split(",")]
-    try:
-        res = calibration.calibrate(q, measured, nominal, frames, measurement=args.measurement, targets=targets,
-                                    free=free, sigma=_sigma(args.sigma, args.measurement), loss=args.loss,
-                                    max_steps=args.max_steps)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            res = calibration.calibrate(q, measured, nominal, frames, measurement=args.measurement, targets=targets,
+                                        free=free, sigma=_sigma(args.sigma, args.measurement), prior=_prior(args.prior),
+                                        loss=args.loss, max_steps=args.max_steps)
+        except ValueError as e:
+            raise InputError(str(e)) from None
     rep = calibration.report(res)
     identified = {"geometry": res.geometry.to_dict(),
                   "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()}}
     if res.targets is not None:
         identified["targets"] = np.asarray(res.targets).tolist()
-    identified["calibration"] = {k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after")}
+    identified["calibration"] = {k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after", "prior",
+                                                      "undetermined_parameters")}
     write_text(args.output, json.dumps(identified, indent=1) + "\n")
     if args.report:
-        os.makedirs(args.report, exist_ok=True)
         write_text(os.path.join(args.report, "report.json"), json.dumps(rep, indent=1) + "\n")
         write_text(os.path.join(args.report, "report.md"), calibration.report_markdown(rep))
-        write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res))
+        write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res, ids))
         plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
         plots.singular_values(res.identifiability, os.path.join(args.report, "singular_values.png"))
     before, after = rep["rms_before"], rep["rms_after"]
     angle = (f", angle {before['angle_rad'] * 1e3:.4g} -> {after['angle_rad'] * 1e3:.4g} mrad"
              if before["angle_rad"] is not None else "")
     print(f"rpsjax calibrate: {'converged' if rep['status'] == 0 else 'NOT converged'} in {rep['iterations']} iterations; "
-          f"RMS position {before['position_m'] * 1e3:.4g} -> {after['position_m'] * 1e3:.4g} mm{angle}; "
-          f"{int(res.free.sum())} parameters identified (rank {res.identifiability.rank} of {len(res.names)}); "
-          f"wrote {args.output}" + (f" and {args.report}/" if args.report else ""), file=sys.stderr)
-    if rep["outliers"]:
-        print(f"rpsjax calibrate: outlier rows (0-based): {rep['outliers'][:10]}", file=sys.stderr)
+          f"RMS per component, position {before['position_m'] * 1e3:.4g} -> {after['position_m'] * 1e3:.4g} mm{angle}; "
+          f"{int(res.free.sum())} parameters identified, " + ("with the prior " + ("(" + args.prior + ")" if args.prior != "paper"
+                                                              else "(the paper's error box)") if rep["prior"] else "no prior")
+          + f"; wrote {args.output}" + (f" and {args.report}/" if args.report else ""), file=sys.stderr)
+    for w in caught:
+        text = str(w.message)
+        if "0-based rows" in text:  # the command names rows as its input counts them
+            text = text.split(" (0-based rows")[0] + " (rows " + _named_rows(np.flatnonzero(res.outliers), ids) + ")" + text.split(")", 1)[1]
+        print(f"rpsjax calibrate: warning: {text}", file=sys.stderr)
+    if rep["outlier_rows"]:
+        print(f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s): {_named_rows(np.flatnonzero(res.outliers), ids)}",
+              file=sys.stderr)
     if not res.reachable.all():
-        print(f"rpsjax calibrate: rows {np.flatnonzero(~res.reachable)[:10].tolist()} (0-based) could not be assembled "
+        print(f"rpsjax calibrate: row(s) {_named_rows(np.flatnonzero(~res.reachable), ids)} could not be assembled "
               "by the model and were not used", file=sys.stderr)
     return 0 if rep["status"] == 0 else 1
 
 
-def calibration_residuals_csv(res) -> str:
-    """One row per measurement: reachability, outlier flag, residuals before and after (m; the
-    orientation error as a rotation vector in {W}, rad)."""
+def _named_rows(index, ids) -> str:
+    """Data rows (counted from 1) for 0-based indices, with the input's id where it has one."""
+    return ", ".join(f"{i + 1}" + (f" ({ids[i]})" if ids is not None else "") for i in index)
+
+
+def calibration_residuals_csv(res, ids=None) -> str:
+    """One row per measurement (data rows counted from 1, and the input's ``id`` where it has
+    one): reachability, outlier flag, residuals before and after (m; the orientation error as a
+    rotation vector in {W}, rad)."""
     m = res.residuals.shape[-1]
     names = (["x", "y", "z", "rot_x", "rot_y", "rot_z"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)])
     unit = lambda n: "rad" if n.startswith("rot") else "m"  # noqa: E731
-    header = ["row", "reachable", "outlier"] + [f"before_{n}_{unit(n)}" for n in names] + [f"after_{n}_{unit(n)}" for n in names]
+    header = ["row"] + (["id"] if ids is not None else []) + ["reachable", "outlier"] + [f"before_{n}_{unit(n)}" for n in names] + [f"after_{n}_{unit(n)}" for n in names]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     for i in range(len(res.residuals)):
-        w.writerow([i, int(res.reachable[i]), int(res.outliers[i])]
+        w.writerow([i + 1] + ([ids[i]] if ids is not None else []) + [int(res.reachable[i]), int(res.outliers[i])]
                    + [repr(float(x)) for x in res.residuals_before[i]] + [repr(float(x)) for x in res.residuals[i]])
     return buf.getvalue()
 
@@ -662,11 +699,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--measurements", required=True, help="CSV: q1,q2,q3,x,y,z,psi,theta,phi (pose) or q1,q2,q3,t1_x,t1_y,t1_z,... (points); m, rad")
     _measurement_arguments(s, "starting ", "estimated from the data")
     s.add_argument("--sigma", help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals")
-    s.add_argument("--free", help="comma-separated parameters to identify (default: the identifiable subset)")
-    s.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss for outliers (default: linear)")
+    s.add_argument("--free", help="comma-separated parameters to identify (default: those the prior covers and the frames; "
+                                  "with --prior none, the identifiable subset)")
+    s.add_argument("--prior", default="paper",
+                   help="what is known before measuring: 'paper' (the paper's error box, +-2.5 deg and +-1.3 mm, the default), "
+                        "a tolerance spec JSON (as for 'rpsjax tolerance'), or 'none' (plain least squares)")
+    s.add_argument("--loss", choices=("auto", "linear", "huber", "cauchy"), default="auto",
+                   help="auto (default): linear, refitted with the Huber loss when outliers are found; or a fixed loss")
     s.add_argument("--degrees", action="store_true", help="psi, theta, phi columns in degrees")
     s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed")
-    s.add_argument("--output", required=True, help="identified JSON: geometry (usable as --geometry), frames (usable as --frames), fit summary")
+    s.add_argument("--output", required=True, help="identified JSON: geometry (a --geometry file for every command), frames (a --frames file for "
+                                             "the commands that take one), fit summary")
     s.add_argument("--report", help="folder for report.md, report.json, residuals.csv and figures")
     s.set_defaults(func=_cmd_calibrate)
     s = sub.add_parser("identifiability", help="rank, observability and unidentifiable combinations for planned configurations",
@@ -720,6 +763,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Each command's output arguments (True: a folder), checked writable before any work starts.
+OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"output": False, "plot": False},
+           "montecarlo": {"out": True}, "calibrate": {"output": False, "report": True},
+           "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
+           "design-calibration": {"output": False, "report": False}, "study": {"out": True}}
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "max_steps", 1) < 1:
@@ -728,6 +778,8 @@ def main(argv=None) -> int:
     if not (args.no_cache or cache_disabled_by_environment()):
         enable_compilation_cache()
     try:
+        for name, folder in OUTPUTS.get(args.command, {}).items():
+            check_writable(getattr(args, name, None), folder)
         return args.func(args)
     except (InputError, OutputError) as e:
         print(f"rpsjax {args.command}: {e}", file=sys.stderr)

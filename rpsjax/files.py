@@ -50,6 +50,33 @@ def write_bytes(path, data: bytes) -> None:
         raise
 
 
+def check_writable(path, folder: bool = False) -> None:
+    """An OutputError now, before any work, when ``path`` cannot be written: a file (its folder
+    must exist and take a new file) or, with ``folder``, a folder (created when missing).
+    ``None`` and ``-`` (standard output) pass."""
+    if path in (None, "-"):
+        return
+    path = os.fspath(path)
+    if folder:
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"{path}: cannot create the folder: {e.strerror}") from None
+        directory = path
+    else:
+        if os.path.isdir(path):
+            raise OutputError(f"{path}: is a folder; expected a file name")
+        directory = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(directory):
+            raise OutputError(f"{path}: cannot write: folder {directory} does not exist")
+    try:
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".rpsjax-", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write{' into the folder' if folder else ''}: {e.strerror}") from None
+
+
 def write_text(path, text: str) -> None:
     """Write text to ``path`` atomically; ``None`` or ``-`` is standard output."""
     if path in (None, "-"):

@@ -18,7 +18,7 @@ import numpy as np
 import optax
 
 from . import kinematics as kin
-from .geometry import FIELDS, Geometry, read_json_object
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, Geometry, read_json_object
 from . import solve as S
 from .lm import Status
 from .solve import Solution
@@ -184,6 +184,11 @@ def tolerance_spec(data: dict) -> ToleranceSpec:
             (bound if kind == "bound" else sigma)[i] = value
             (sigma if kind == "bound" else bound)[i] = 0.0
     return ToleranceSpec(bound, sigma)
+
+
+#: The paper's error box as a spec: every error parameter uniform within +-2.5 deg or +-1.3 mm.
+PAPER_SPEC = ToleranceSpec(np.array([ERROR_LENGTH if f in LENGTH_FIELDS else ERROR_ANGLE for f, _ in PARAMETERS]),
+                           np.zeros(len(PARAMETERS)))
 
 
 def load_tolerance_spec(path) -> ToleranceSpec:

@@ -117,7 +117,8 @@ C = 128  # simulated calibrations in one batch
 
 @pytest.fixture(scope="module")
 def noisy(setup):
-    """C noisy calibrations of one manipulator at the same configurations, and the noise-free one."""
+    """C noisy calibrations of one manipulator at the same configurations, and the noise-free one
+    (plain least squares, prior=None: its reported covariance is the sampling one)."""
     true, frames, q, _ = setup
     rng = np.random.default_rng(11)
     # Tiny noise: the weakest combinations (singular values ~1e-3 of the largest) are nonlinear
@@ -126,7 +127,8 @@ def noisy(setup):
     clean, _ = testing.simulate(q, true, frames)
     qs = np.broadcast_to(q, (C,) + q.shape)
     noisy, _ = testing.simulate(qs, true, frames, noise=sigma, rng=rng)
-    return cal.calibrate(qs, noisy, NOMINAL, frames, sigma=sigma), cal.calibrate(q, clean, NOMINAL, frames, sigma=sigma), noisy
+    fit = lambda readings: cal.calibrate(q if readings.ndim == 2 else qs, readings, NOMINAL, frames, sigma=sigma, prior=None)  # noqa: E731
+    return fit(noisy), fit(clean), noisy
 
 
 def test_noise_errors_follow_the_reported_covariance(noisy):
@@ -148,7 +150,7 @@ def test_batch_equals_each_calibration_alone(noisy, setup):
     res, _, readings = noisy
     _, frames, q, _ = setup
     for i in (0, C - 1):
-        one = cal.calibrate(q, readings[i], NOMINAL, frames, sigma=(1e-8, 5e-8))
+        one = cal.calibrate(q, readings[i], NOMINAL, frames, sigma=(1e-8, 5e-8), prior=None)
         # Alone and in the batch the LM takes different rounding paths; the FDS's own rounding
         # (residuals ~1e-15 m) leaves the weakest combinations flat to ~1e-9: compare against
         # the statistical uncertainty, and the readings the two models predict.
@@ -170,7 +172,7 @@ def test_bad_data(setup):
     few = q.copy()
     few[4:] = [0.2, 0.2, 4.0]  # 4 usable configurations (the others cannot be assembled), one compiled shape
     with pytest.raises(ValueError, match=r"24 measured values \(from 4 usable measurements\) are fewer than the 30 free"):
-        cal.calibrate(few, measured, NOMINAL, frames, free=free)
+        cal.calibrate(few, measured, NOMINAL, frames, free=free, prior=None)
     with pytest.raises(ValueError, match="24 measured values .* no more than the 24 parameters they determine"):
         cal.calibrate(few, measured, NOMINAL, frames)
     with pytest.raises(ValueError, match="shape"):
@@ -182,7 +184,7 @@ def test_unidentifiable_free_parameters_warn_and_do_not_move(setup):
     measured, _ = testing.simulate(q, true, frames)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = cal.calibrate(q, measured, NOMINAL, frames, free=cal.parameter_names())
+        res = cal.calibrate(q, measured, NOMINAL, frames, free=cal.parameter_names(), prior=None)
     text = " ".join(str(w.message) for w in caught)
     assert "alpha_2" in text and "beta_3" in text and "not identifiable" in text
     ident = cal.identifiability(q, NOMINAL, frames)
@@ -209,12 +211,19 @@ def test_robust_loss_flags_an_outlier(setup):
     rng = np.random.default_rng(3)
     measured, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
     measured[7, :3] += 5e-3  # a 5 mm blunder
-    plain = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4))
+    plain = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
     robust = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="huber")
     assert robust.outliers[7] and robust.outliers.sum() <= 2
     truth = _predicted(q_check, true, frames, "pose")
     err = lambda r: np.abs(_predicted(q_check, r.geometry, r.frames, "pose") - truth)[:, :3].max()  # noqa: E731
     assert err(robust) < 0.5 * err(plain)
+    # The default loss fits linearly, finds the blunder and refits with Huber's, saying so;
+    # without sigma it flags with the robust estimate of the noise.
+    for given in ((2e-5, 1e-4), None):
+        with pytest.warns(UserWarning, match=r"beyond 4 sigma \(0-based rows: 7\): refitted with the Huber loss"):
+            auto = cal.calibrate(q, measured, NOMINAL, frames, sigma=given)
+        assert bool(auto.robust) and auto.outliers[7] and err(auto) < 0.5 * err(plain)
+    np.testing.assert_allclose(auto.sigma, (2e-5, 1e-4), rtol=0.3)  # MAD of 180 components: ~7 % sd
 
 
 # ---------------------------------------------------------------------------- the command (same worker: compiled shapes shared)
@@ -265,7 +274,7 @@ def test_calibrate_errors_are_one_line_with_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines[:3] + [lines[3].replace(lines[3].split(",")[4], "nan", 1)] + lines[4:]) + "\n")
     assert main(["calibrate", "--measurements", str(bad), "--output", str(tmp_path / "x.json")]) == 2
-    assert "row(s) 2 (0-based" in capsys.readouterr().err
+    assert "bad.csv: row(s) 3 contain NaN" in capsys.readouterr().err  # data rows count from 1, as in fds and ids
     assert main(["calibrate", "--measurements", str(m), "--sigma", "1e-5", "--output", str(tmp_path / "x.json")]) == 2
     assert "--sigma must be position_m,angle_rad" in capsys.readouterr().err
 
@@ -286,3 +295,83 @@ def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
         forward = jax.jacfwd(lambda *a: fn(*a, measured[i]), argnums=(0, 1, 2))(pose[i], base[i], other[i])
         for c, f in zip(closed, forward):
             np.testing.assert_allclose(c[i], f, rtol=0, atol=1e-14)
+
+
+# ---------------------------------------------------------------------------- a machine hidden from the code
+
+@pytest.fixture(scope="module")
+def hidden():
+    """A true manipulator simulated in NumPy/scipy (errors ~1 mm, 1 deg; instrument at random),
+    40 random configurations with tracker noise, and a grid of tasks inside the measured range."""
+    import hidden_machine as hm
+
+    rng = np.random.default_rng(2)
+    m = hm.machine(rng)
+    q = testing.random_q(rng, 40)
+    poses = np.array([hm.fds(qi, m["geometry"])[0] for qi in q])
+    lo, hi = np.percentile(poses[:, 2:5], [15, 85], 0)
+    grid = np.stack(np.meshgrid(*[np.linspace(a, b, 3) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    return m, q, hm.measure(rng, m, q), grid
+
+
+def test_default_calibration_of_a_hidden_machine_can_be_trusted(hidden):
+    import hidden_machine as hm
+
+    m, q, measured, grid = hidden
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = cal.calibrate(q, measured, NOMINAL)  # the defaults: the paper's box as prior, sigma estimated
+    text = " ".join(str(w.message) for w in caught)
+    assert int(res.status) == 0
+    # every identified error inside its tolerance box, or named in a warning
+    change = np.abs(res.parameters[:22] - np.asarray(rpsjax.tolerance.parameters(NOMINAL)))
+    outside = [n for n, d, b in zip(res.names, change, res.box) if d > b]
+    assert all(n in text for n in outside), (outside, text)
+    # commanded through the calibrated model, the true machine lands no worse than through the nominal one
+    err = {name: hm.commanded_error(np.asarray(rpsjax.ids(grid, g).q), grid, m).max(0)
+           for name, g in (("calibrated", res.geometry), ("nominal", NOMINAL))}
+    assert np.all(err["calibrated"] <= err["nominal"]), err
+
+
+def test_plain_least_squares_on_random_configurations_warns(hidden):
+    """Without the prior the weak combinations are fitted to noise: the fit must say so."""
+    m, q, measured, _ = hidden
+    with pytest.warns(UserWarning, match=r"the data do not determine .*dq_.* do not command the machine with them"):
+        res = cal.calibrate(q, measured, NOMINAL, prior=None)
+    rep = cal.report(res)
+    assert rep["undetermined_parameters"] and rep["undetermined_combinations"]
+    assert "Warning: what these measurements do not determine" in cal.report_markdown(rep)
+
+
+def test_prior_weights_the_parameters_the_data_leave_open(hidden):
+    """The posterior std: at most the prior's; near it where the data say little, far below
+    where they determine the parameter (the share of variance removed, in the report)."""
+    _, q, measured, _ = hidden
+    res = cal.calibrate(q, measured, NOMINAL, sigma=hidden_noise())
+    sd, prior_sd = res.std[:22], res.prior_std[:22]
+    assert np.all(sd <= prior_sd * (1 + 1e-9))
+    rep = cal.report(res)
+    share = np.array([p["from_data"] for p in rep["parameters"][:22]])
+    assert share.max() > 0.99 and share.min() < 0.5
+    with pytest.raises(ValueError, match="prior=None for the plain"):
+        cal.calibrate(q, measured, NOMINAL, prior={})
+
+
+def hidden_noise():
+    import hidden_machine as hm
+
+    return hm.NOISE
+
+
+def test_readings_no_instrument_gives_are_refused(setup):
+    true, frames, q, _ = setup
+    measured, _ = testing.simulate(q, true, frames)
+    for row, col, value, needle in ((4, 1, 1e200, r"row\(s\) 4 .* beyond 1000 m"), (6, 3, 30.0, r"row\(s\) 6 .* beyond 2 pi")):
+        bad = measured.copy()
+        bad[row, col] = value
+        with pytest.raises(ValueError, match=needle):
+            cal.calibrate(q, bad, NOMINAL)
+    with pytest.raises(ValueError, match="real numbers"):
+        cal.calibrate(q + 0j, measured, NOMINAL)
+    with pytest.raises(ValueError, match="same leg lengths"):
+        cal.calibrate(np.broadcast_to(q[0], q.shape), measured, NOMINAL)

@@ -166,3 +166,25 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     out = subprocess.run([sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
                          env=_clean_env(), capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "None"
+
+
+@pytest.mark.parametrize("args", [
+    ["montecarlo", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--samples", "8", "--out", "BLOCKED"],
+    ["study", "--quick", "--out", "BLOCKED"],
+    ["calibration-study", "--spec", "SPEC", "--q", "Q", "--noise", "1e-5,1e-5", "--samples", "4", "--out", "BLOCKED"],
+    ["calibrate", "--measurements", "M", "--output", "OK", "--report", "BLOCKED"],
+    ["fds", "--input", "Q", "--output", "BLOCKED/x.csv"],
+])
+def test_outputs_are_checked_before_any_work(tmp_path, capsys, args):
+    """An output that cannot be written (here under a file: refused to root as well) is a
+    one-line error before anything is computed or written."""
+    (tmp_path / "file").write_text("")
+    (tmp_path / "spec.json").write_text('{"zeta": {"bound": 1e-3}}')
+    (tmp_path / "q.csv").write_text("q1,q2,q3\n1.9,1.9,1.9\n")
+    (tmp_path / "m.csv").write_text("q1,q2,q3,x,y,z,psi,theta,phi\n1.9,1.9,1.9,0,0,1.8,0,0,0\n")
+    names = {"SPEC": "spec.json", "Q": "q.csv", "M": "m.csv", "OK": "identified.json", "BLOCKED": "file/out"}
+    argv = [str(tmp_path / names[a]) if a in names else a.replace("BLOCKED", str(tmp_path / "file/out")) for a in args]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "file/out" in err and ("Not a directory" in err or "does not exist" in err)
+    assert sorted(os.listdir(tmp_path)) == ["file", "m.csv", "q.csv", "spec.json"]
