@@ -581,6 +581,8 @@ def _prior_std(prior, names) -> np.ndarray:
     if prior is None:
         return out
     if isinstance(prior, dict):
+        if not prior:
+            raise ValueError("prior gives no parameter a bound or sigma; pass prior=None for the plain least-squares fit")
         prior = tolerance_spec(prior)
     if not isinstance(prior, ToleranceSpec):
         raise ValueError(f"prior must be a ToleranceSpec, a spec dictionary or None, got {type(prior).__name__}")

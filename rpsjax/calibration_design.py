@@ -158,6 +158,10 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     rng = np.random.default_rng(seed)
     y = rng.uniform(size=(starts, n, 3))
     names = cal.parameter_names(measurement, k)
+    m = len(cal.row_weights(measurement, None, 1.0, k))
+    if n * m <= len(names):
+        raise ValueError(f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
+                         f"a calibration needs more (n >= {len(names) // m + 1})")
     length = cal.length_scale(nominal)
     scale = cal.parameter_scale(names, length)
     w = cal.row_weights(measurement, None, length, k)

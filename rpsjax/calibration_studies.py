@@ -32,7 +32,7 @@ from . import calibration as cal
 from . import kinematics as kin
 from . import monte_carlo as mc
 from . import tolerance as tol
-from .files import write_text
+from .files import json_text, write_text
 from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
 from .geometry import Geometry
 from .lm import Status
@@ -410,5 +410,5 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
                 "free": list(free_names), "chunk": chunk, "max_steps": int(max_steps), "rpsjax_version": mc.version()}
     result = _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings)
     if out and state.writer:
-        write_text(os.path.join(out, mc.RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
+        write_text(os.path.join(out, mc.RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result

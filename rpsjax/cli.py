@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 from .cache import cache_disabled_by_environment, enable_compilation_cache
-from .files import OutputError, check_writable, write_text
+from .files import OutputError, check_writable, json_text, write_text
 
 OUTPUT_COLUMNS = (
     "x", "y", "z", "psi", "theta", "phi", "q1", "q2", "q3",
@@ -65,6 +65,8 @@ def read_columns(path, columns, extra: bool = False):
             except ValueError:
                 raise InputError(f"{name}: line {lineno}, column {j + 1} ({c}): not a number: {row[j]!r}") from None
         values.append(out)
+    if not values:
+        raise InputError(f"{name}: no data rows after the header")
     values = np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
     return (values, [header[j] for j in others], kept) if extra else values
 
@@ -123,18 +125,31 @@ def load_spec(path):
     return _read_json(path, load_tolerance_spec)
 
 
+def tilt_radians(values, degrees: bool, where: str):
+    """psi, theta values (any shape) in rad: converted from degrees with ``--degrees``, else
+    checked: a 3-RPS platform never tilts beyond pi/2, so larger values are degrees given
+    without ``--degrees`` (an InputError naming ``where``). The one angle check of every command."""
+    values = np.asarray(values, float)
+    if degrees:
+        return np.deg2rad(values)
+    with np.errstate(invalid="ignore"):
+        bad = np.abs(values) > math.pi / 2
+    if bad.any():
+        rows = "" if values.ndim < 2 else " row(s) " + ", ".join(str(i + 1) for i in np.flatnonzero(bad.any(-1))[:5])
+        raise InputError(f"{where}{rows}: |psi| or |theta| above pi/2 rad: degrees? add --degrees")
+    return values
+
+
 def _cmd_solve(args) -> int:
     from . import solve
 
     geometry = load_geometry(args.geometry)
     x, extra_names, extra_rows = read_columns(args.input, INPUT_COLUMNS[args.command], extra=True)
-    if args.degrees and args.command == "ids":
-        x[:, 1:] = np.deg2rad(x[:, 1:])
     if args.command == "ids":
+        x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.input)
         _warn_rows(args.command, x[:, 0] <= 0, "have z <= 0 (m)")
-        if not args.degrees:
-            _warn_rows(args.command, np.any(np.abs(x[:, 1:]) > math.pi / 2, -1),
-                       "have |psi| or |theta| above pi/2: degrees given without --degrees?")
+    else:
+        _warn_rows(args.command, np.any(x <= 0, -1), "have a leg length <= 0 (m): no physical leg")
     if getattr(args, "all", False):
         return _write_assemblies(args, x, geometry, extra_names, extra_rows)
     fn = solve.ids if args.command == "ids" else solve.fds
@@ -191,7 +206,9 @@ def _write_assemblies(args, q, geometry, extra_names, extra_rows) -> int:
 
     asm = fds_all(q, geometry)
     write_text(args.output, assemblies_csv(asm, q, args.degrees, extra_names, extra_rows))
-    _warn_rows("fds", np.asarray(asm.count) == 0, "cannot be assembled: no real solution (mode -1 in the output)")
+    finite = np.isfinite(q).all(-1)
+    _warn_rows("fds", ~finite, "contain NaN or inf legs (mode -1 in the output)")
+    _warn_rows("fds", (np.asarray(asm.count) == 0) & finite, "cannot be assembled: no real solution (mode -1 in the output)")
     _warn_rows("fds", np.any(np.asarray(asm.near_double), -1), "have two assembly modes about to merge (near_double = 1)")
     return 0
 
@@ -259,8 +276,6 @@ def _measurements(path, measurement, degrees):
                              f"header is {','.join(header)}")
         cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
     data, names, extra = read_columns(path, cols, extra=True)
-    if not len(data):
-        raise InputError(f"{path}: no measurements after the header")
     ids = [row[names.index("id")] for row in extra] if "id" in names else None
     if measurement == "pose" and degrees:
         data[:, 6:] = np.deg2rad(data[:, 6:])
@@ -316,9 +331,9 @@ def _cmd_calibrate(args) -> int:
         identified["targets"] = np.asarray(res.targets).tolist()
     identified["calibration"] = {k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after", "prior",
                                                       "undetermined_parameters")}
-    write_text(args.output, json.dumps(identified, indent=1) + "\n")
+    write_text(args.output, json_text(identified, indent=1))
     if args.report:
-        write_text(os.path.join(args.report, "report.json"), json.dumps(rep, indent=1) + "\n")
+        write_text(os.path.join(args.report, "report.json"), json_text(rep, indent=1))
         write_text(os.path.join(args.report, "report.md"), calibration.report_markdown(rep))
         write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res, ids))
         plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
@@ -381,7 +396,7 @@ def _cmd_identifiability(args) -> int:
         raise InputError(str(e)) from None
     rep = calibration.identifiability_report(ident)
     if args.output:
-        write_text(args.output, json.dumps(rep, indent=1) + "\n")
+        write_text(args.output, json_text(rep, indent=1))
     if args.plot:
         plots.singular_values(ident, args.plot)
     idx = ", ".join(f"{k} {v:.4g}" for k, v in ident.indices.items())
@@ -451,8 +466,8 @@ def _bounds(text, degrees):
             lo, hi = (float(v) for v in rng.split(":"))
         except ValueError:
             raise InputError(f"--bounds must be q=lo:hi or z=lo:hi,psi=lo:hi,theta=lo:hi, got {text!r}") from None
-        scale = math.pi / 180.0 if degrees and key.strip() in ("psi", "theta") else 1.0
-        out[key.strip()] = (lo * scale, hi * scale)
+        pair = (lo, hi)
+        out[key.strip()] = tuple(tilt_radians(pair, degrees, f"--bounds {key.strip()}")) if key.strip() in ("psi", "theta") else pair
     return out
 
 
@@ -481,7 +496,7 @@ def _cmd_design_calibration(args) -> int:
     if args.report:
         rep = {"index": d.index_name, "value": d.index, "indices": d.indices, "start_values": d.start_index.tolist(),
                "final_values": d.final_index.tolist(), "free": list(d.free), "n": len(d.q), "bounds": bounds}
-        write_text(args.report, json.dumps(rep, indent=1) + "\n")
+        write_text(args.report, json_text(rep, indent=1))
     print(f"rpsjax design-calibration: {d.index_name} {d.index:.4g} (random starts: {np.min(d.start_index):.4g} to "
           f"{np.max(d.start_index):.4g}); {len(d.q)} configurations written to {args.output}", file=sys.stderr)
     return 0
@@ -516,20 +531,21 @@ def _cmd_tolerance(args) -> int:
     if args.starts < 1 or args.steps < 0:
         raise InputError(f"--starts must be at least 1 and --steps at least 0, got {args.starts} and {args.steps}")
     kind, x = ("fds", _triple(args.q, "q")) if args.q is not None else ("ids", _triple(args.task, "task"))
-    if kind == "ids" and args.degrees:
-        x[1:] = np.deg2rad(x[1:])
+    if kind == "ids":
+        x[1:] = tilt_radians(x[1:], args.degrees, "--task")
+    _check_assembles(kind, x, geometry)
+    factors = _factors(args.shrink) if args.shrink else None
     rep = tolerance.report(kind, x, geometry, spec, starts=args.starts, steps=args.steps)
     if args.shrink:
         from . import plots
 
-        factors = [float(f) for f in args.shrink.split(",")]
         cases = [tolerance.worst_case(kind, x, geometry, spec.scaled(f), starts=args.starts, steps=args.steps)
                  for f in factors]
         rep["shrink"] = [{"factor": f, "first_order_m": w.first_order, "nonlinear_m": w.nonlinear,
                           "ratio": w.nonlinear / w.first_order} for f, w in zip(factors, cases)]
         if args.plot:
             plots.worst_case_ratio(rep["shrink"], args.plot)
-    text = json.dumps(rep, indent=1) + "\n"
+    text = json_text(rep, indent=1)
     if args.output in (None, "-"):
         sys.stdout.write(text)
     else:
@@ -543,10 +559,37 @@ def _cmd_tolerance(args) -> int:
     return 0 if rep["converged"] else 1
 
 
+def _check_assembles(kind, x, geometry) -> None:
+    """An InputError naming the status when the nominal problem at ``x (3,)`` has no solution."""
+    from . import solve
+    from .lm import Status
+
+    status = int(np.asarray((solve.fds if kind == "fds" else solve.ids)(x[None], geometry).status)[0])
+    if status != Status.CONVERGED:
+        what = "the legs cannot be assembled" if kind == "fds" else "the task has no inverse solution"
+        raise InputError(f"--{'q' if kind == 'fds' else 'task'} {','.join(f'{v:g}' for v in x)}: {what} "
+                         f"by this geometry (status {Status(status).name}); nothing to tolerance")
+
+
+def _factors(text):
+    """``--shrink``: comma-separated factors, each > 0."""
+    try:
+        factors = [float(f) for f in text.split(",")]
+    except ValueError:
+        raise InputError(f"--shrink must be comma-separated numbers, got {text!r}") from None
+    if not all(f > 0 and math.isfinite(f) for f in factors):
+        raise InputError(f"--shrink factors must be finite and > 0, got {text!r}")
+    return factors
+
+
 def _configurations(text, columns, name):
     """A CSV file with ``columns``, or one inline triple ``a,b,c``: ``(C, 3)``."""
     if os.path.exists(text):
-        return read_columns(text, columns)
+        x = read_columns(text, columns)
+        bad = np.flatnonzero(~np.isfinite(x).all(-1))
+        if len(bad):
+            raise InputError(f"{text}: row(s) {', '.join(str(i + 1) for i in bad[:5])} contain NaN or inf")
+        return x
     try:
         return _triple(text, name)[None]
     except InputError:
@@ -567,8 +610,8 @@ def _grid(text, degrees):
             raise InputError(f"--grid: {label} must be lo:hi:n, got {part!r}") from None
         if n < 1:
             raise InputError(f"--grid: {label} needs n >= 1, got {n}")
-        scale = math.pi / 180.0 if degrees and label != "z" else 1.0
-        axes.append(np.linspace(lo * scale, hi * scale, n))
+        axis = np.linspace(lo, hi, n)
+        axes.append(axis if label == "z" else tilt_radians(axis, degrees, f"--grid {label}"))
     return axes
 
 
@@ -587,8 +630,7 @@ def _cmd_montecarlo(args) -> int:
         where = {"q": _configurations(args.q, INPUT_COLUMNS["fds"], "q")}
     elif args.task is not None:
         task = _configurations(args.task, INPUT_COLUMNS["ids"], "task")
-        if args.degrees:
-            task[:, 1:] = np.deg2rad(task[:, 1:])
+        task[:, 1:] = tilt_radians(task[:, 1:], args.degrees, f"--task {args.task}")
         where = {"task": task}
     else:
         axes = _grid(args.grid, args.degrees)
@@ -619,12 +661,12 @@ def _cmd_montecarlo(args) -> int:
         worst = int(np.argmax(res.percentiles[2, :, -1])) if np.any(res.count) else 0
         print(f"scale {factor:g}: {res.samples:,} samples x {len(res.x)} configurations, converged "
               f"{np.sum(res.count) / (res.samples * len(res.x)):.4%}; joint error p95 "
-              f"{np.nanmax(res.percentiles[2, :, -1]) * 1e3:.4f} mm (configuration {worst + 1}), "
+              f"{np.nanmax(res.percentiles[2, :, -1]) * 1e3:.4f} mm (row {worst + 1}), "
               f"max {np.max(res.max[:, -1]) * 1e3:.4f} mm; wrote {out}/")
     if args.scales is not None:
         plots.linear_gap(scales, results, os.path.join(args.out, "linear_vs_sampled.png"))
-        write_text(os.path.join(args.out, "linear_vs_sampled.json"), json.dumps(
-            {"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}) + "\n")
+        write_text(os.path.join(args.out, "linear_vs_sampled.json"), json_text(
+            {"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}))
     return 0
 
 
@@ -784,6 +826,14 @@ def main(argv=None) -> int:
     except (InputError, OutputError) as e:
         print(f"rpsjax {args.command}: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        out = getattr(args, "out", None)
+        if args.command in ("montecarlo", "calibration-study") and out:
+            print(f"\nrpsjax {args.command}: interrupted; the run is checkpointed in {out}/ (up to its last "
+                  "checkpoint): run the same command with --resume to continue it", file=sys.stderr)
+        else:
+            print(f"\nrpsjax {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ survive the rename otherwise). Failures are :class:`OutputError`, one line namin
 from __future__ import annotations
 
 import io
+import json
+import math
 import os
 import sys
 import tempfile
@@ -75,6 +77,22 @@ def check_writable(path, folder: bool = False) -> None:
         os.unlink(probe)
     except OSError as e:
         raise OutputError(f"{path}: cannot write{' into the folder' if folder else ''}: {e.strerror}") from None
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def json_text(obj, indent: int = 1) -> str:
+    """Standard JSON (NaN and infinities written as null) with a final newline."""
+    return json.dumps(_finite(obj), indent=indent, allow_nan=False) + "\n"
 
 
 def write_text(path, text: str) -> None:

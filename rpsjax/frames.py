@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .files import write_text
+from .files import json_text, write_text
 from .geometry import read_json_object
 
 #: The six pose coordinates, in order.
@@ -141,7 +141,7 @@ class Frames:
 
     def to_json(self, path) -> None:
         """Write the frames to a JSON file (m, rad)."""
-        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        write_text(path, json_text(self.to_dict(), indent=2))
 
     @property
     def batch_shape(self) -> tuple:

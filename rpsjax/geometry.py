@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import json_text, write_text
+
 #: The eight per-branch fields, in the order the paper's Table 1 lists them.
 FIELDS = ("r_b", "r_p", "alpha", "beta", "zeta", "kappa", "gamma", "dq")
 
@@ -79,6 +81,7 @@ class Geometry:
                              f"({FIELD_KINDS})")
         for key, value in data.items():
             _check_file_value(key, value)
+            _check_plausible(key, np.asarray(value, float))
         return cls.nominal(**data)
 
     @classmethod
@@ -95,10 +98,8 @@ class Geometry:
         return {k: np.asarray(getattr(self, k)).tolist() for k in FIELDS}
 
     def to_json(self, path) -> None:
-        """Write the eight fields to a JSON file (SI units)."""
-        with open(path, "w") as f:
-            json.dump(self.to_dict(), f, indent=2)
-            f.write("\n")
+        """Write the eight fields to the JSON file ``path`` (SI units), atomically."""
+        write_text(path, json_text(self.to_dict(), indent=2))
 
     @property
     def batch_shape(self) -> tuple:
@@ -124,6 +125,14 @@ def _check_file_value(key, value) -> None:
         return
     raise ValueError(f"geometry {key!r} must have shape (..., 3): one finite number or a list of 3 finite numbers "
                      f"(a file holds one manipulator), got {json.dumps(value)}; {FIELD_KINDS}")
+
+
+def _check_plausible(key, value) -> None:
+    """Radii are positive lengths (m); an angle beyond 2 pi is a value in degrees (the files hold rad)."""
+    if key in ("r_b", "r_p") and np.any(value <= 0):
+        raise ValueError(f"geometry {key!r} is a radius and must be > 0 m, got {value.tolist()}; {FIELD_KINDS}")
+    if key not in LENGTH_FIELDS and np.any(np.abs(value) > 2 * math.pi):
+        raise ValueError(f"geometry {key!r} has values beyond 2 pi rad, got {value.tolist()}: degrees? the file is in radians")
 
 
 def read_json_object(path, parse, expected: str):

@@ -38,7 +38,7 @@ from jax.sharding import Mesh, PartitionSpec
 from . import kinematics as kin
 from . import solve as S
 from . import tolerance as tol
-from .files import save_npz, write_text
+from .files import json_text, save_npz, write_text
 from .geometry import Geometry
 from .lm import Status
 
@@ -688,5 +688,5 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
         max=totals["max"], percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
         hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": version()})
     if out and state.writer:
-        write_text(os.path.join(out, RESULTS_FILE), json.dumps(result.to_json(), indent=1) + "\n")
+        write_text(os.path.join(out, RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result

@@ -167,6 +167,8 @@ class ToleranceSpec(NamedTuple):
 def tolerance_spec(data: dict) -> ToleranceSpec:
     """Parse ``{name: {"bound": b} | {"sigma": s}}``; a name is a parameter (``zeta_3``) or a
     field (``zeta``: every branch's parameter). SI units. Unknown names are a ValueError."""
+    if not data:
+        raise ValueError("the tolerance spec names no parameter; give at least one, e.g. {\"zeta\": {\"bound\": 1e-3}}")
     bound, sigma = np.zeros(len(NAMES)), np.zeros(len(NAMES))
     for key, entry in data.items():
         if key in NAMES:

@@ -153,6 +153,8 @@ def test_designed_configurations_beat_their_starts_and_random_sets():
 def test_bad_design_arguments():
     with pytest.raises(ValueError, match="index must be"):
         cd.design_calibration(NOMINAL, n=10, index="banana")
+    with pytest.raises(ValueError, match=r"n = 2 configurations give 12 measured values, no more than the 34 parameters"):
+        cd.design_calibration(NOMINAL, n=2)
     with pytest.raises(ValueError, match="bounds keys"):
         cd.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
     with pytest.raises(ValueError, match="lo < hi"):

@@ -120,12 +120,31 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     assert "two platform or base joints coincide" in err and "alpha, beta (rad) are absolute values" in err
     task = tmp_path / "t.csv"
     task.write_text("z,psi,theta\n1.9,5,-3\n-1.0,0,0\n")
-    assert main(["ids", "--input", str(task), "--output", str(tmp_path / "ids.csv")]) == 0
-    err = capsys.readouterr().err
-    assert "row(s) 1 have |psi| or |theta| above pi/2: degrees given without --degrees?" in err
-    assert "row(s) 2 have z <= 0 (m)" in err
+    assert main(["ids", "--input", str(task), "--output", str(tmp_path / "ids.csv")]) == 2
+    assert "t.csv row(s) 1: |psi| or |theta| above pi/2 rad: degrees? add --degrees" in capsys.readouterr().err
     assert main(["ids", "--input", str(task), "--degrees", "--output", str(tmp_path / "ids.csv")]) == 0
-    assert "without --degrees" not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "row(s) 2 have z <= 0 (m)" in err and "degrees" not in err
+    legs = tmp_path / "legs.csv"
+    legs.write_text("q1,q2,q3\n-1,-1,-1\n")
+    assert main(["fds", "--input", str(legs), "--output", str(tmp_path / "fds.csv")]) == 0
+    assert "row(s) 1 have a leg length <= 0 (m)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args", [
+    ["montecarlo", "--spec", "SPEC", "--grid", "1.8:1.9:2,-10:10:3,-10:10:3", "--samples", "4", "--out", "OUT"],
+    ["montecarlo", "--spec", "SPEC", "--task", "1.9,5,5", "--samples", "4", "--out", "OUT"],
+    ["calibration-study", "--spec", "SPEC", "--q", "Q", "--noise", "1e-5,1e-5", "--samples", "4", "--out", "OUT",
+     "--grid", "1.8:1.9:2,-10:10:3,-10:10:3"],
+    ["tolerance", "--spec", "SPEC", "--task", "1.9,5,5"],
+    ["design-calibration", "--n", "8", "--bounds", "z=1.8:1.9,psi=-10:10,theta=-10:10", "--output", "OUT"],
+])
+def test_degree_sized_angles_without_degrees_are_refused_by_every_command(tmp_path, capsys, args):
+    (tmp_path / "spec.json").write_text('{"zeta": {"bound": 1e-3}}')
+    (tmp_path / "q.csv").write_text("q1,q2,q3\n1.9,1.9,1.9\n")
+    names = {"SPEC": "spec.json", "Q": "q.csv", "OUT": "out"}
+    assert main([str(tmp_path / names[a]) if a in names else a for a in args]) == 2
+    assert "above pi/2 rad: degrees? add --degrees" in capsys.readouterr().err
 
 
 def test_extra_columns_are_carried_through_in_order(tmp_path):
@@ -188,3 +207,18 @@ def test_outputs_are_checked_before_any_work(tmp_path, capsys, args):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "file/out" in err and ("Not a directory" in err or "does not exist" in err)
     assert sorted(os.listdir(tmp_path)) == ["file", "m.csv", "q.csv", "spec.json"]
+
+
+def test_ctrl_c_in_a_long_run_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    from rpsjax import monte_carlo
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(monte_carlo, "montecarlo", interrupted)
+    (tmp_path / "spec.json").write_text('{"zeta": {"bound": 1e-3}}')
+    out = tmp_path / "run"
+    argv = ["montecarlo", "--spec", str(tmp_path / "spec.json"), "--q", "1.9,1.9,1.9", "--samples", "8", "--out", str(out)]
+    assert main(argv) == 130
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"checkpointed in {out}/" in err and "--resume" in err
