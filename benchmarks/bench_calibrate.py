@@ -114,12 +114,12 @@ def main():
     assert ok.all()
 
     t0 = time.perf_counter()
-    res = cal.calibrate(q, measured, nominal, sigma=NOISE)
+    res = cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear")
     first = time.perf_counter() - t0
     times = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        res = cal.calibrate(q, measured, nominal, sigma=NOISE)
+        res = cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear")
         times.append(time.perf_counter() - t0)
     t_rpsjax = float(np.median(times))
     rate = args.calibrations / t_rpsjax

@@ -83,8 +83,8 @@ def main():
         fn()
         return time.perf_counter() - t
 
-    plain_first = timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE))
-    plain = [timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE)) for _ in range(args.repeats)]
+    plain_first = timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear"))
+    plain = [timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear")) for _ in range(args.repeats)]
     samples = 4 * c
     with tempfile.TemporaryDirectory() as tmp:
         study_first = timed(lambda: _study(c, c, os.path.join(tmp, "s")))
