@@ -14,6 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker as mticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import kinematics as kin  # noqa: E402
@@ -302,6 +303,7 @@ def worst_case_ratio(rows, path) -> None:
     axes[1].semilogx(f, nonlin / first, "o-")
     axes[1].axhline(1.0, color="k", lw=0.8)
     axes[1].set_ylabel("nonlinear / first-order")
+    axes[1].yaxis.set_major_formatter(mticker.ScalarFormatter(useOffset=False))  # ratios near 1, written out
     for ax in axes:
         ax.set_xlabel("tolerance box scale (x the spec)")
         ax.grid(alpha=0.3, which="both")
@@ -318,26 +320,31 @@ def calibration_residuals(result, path, index=None) -> None:
     pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
     before, after, ok = pick(result.residuals_before), pick(result.residuals), pick(result.reachable)
     pose = before.shape[-1] == 6
-    n = np.arange(len(before))
+    n = np.arange(1, len(before) + 1)
     panels = [("position", slice(0, 3) if pose else slice(None), 1e3, "mm")] + ([("angle", slice(3, 6), 1e3, "mrad")] if pose else [])
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), constrained_layout=True, squeeze=False)
     for ax, (what, sl, f, unit) in zip(axes[0], panels):
         for data, label, style in ((before, "before", "o"), (after, "after", "s")):
-            norm = np.linalg.norm(data[:, sl].reshape(len(data), -1), axis=-1) * f
+            comp = data[:, sl].reshape(len(data), -1) * f
+            norm = np.linalg.norm(comp, axis=-1)
             ax.semilogy(n[ok], np.maximum(norm[ok], 1e-12), style, ms=4,
-                        label=f"{label} (RMS of |residual| {np.sqrt(np.mean(norm[ok] ** 2)):.3g} {unit})")
+                        label=f"{label} (RMS per component {np.sqrt(np.mean(comp[ok] ** 2)):.3g} {unit}, as in the report)")
         if (~ok).any():
             ax.plot(n[~ok], np.full((~ok).sum(), ax.get_ylim()[0]), "x", color="C3", label="unreachable (not used)")
         out = pick(result.outliers)
         if out.any():
             ax.plot(n[out], np.linalg.norm(after[out][:, sl].reshape(out.sum(), -1), axis=-1) * f, "o", mfc="none",
                     ms=10, color="C3", label="outlier")
-        ax.set_xlabel("measurement (row, 0-based)")
+        ax.set_xlabel("measurement (data row, from 1)")
         ax.set_ylabel(f"|{what} residual| ({unit})")
         ax.set_title(f"{what}: model minus measurement")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
         ax.grid(alpha=0.3)
     save_figure(fig, path)
+
+
+#: Singular values above the rank threshold but below this fraction of the largest are marked weak.
+WEAK_RTOL = 1e-3
 
 
 def singular_values(ident, path) -> None:
@@ -345,9 +352,17 @@ def singular_values(ident, path) -> None:
     s = np.asarray(ident.singular_values)
     fig, ax = plt.subplots(figsize=(7, 3.8), constrained_layout=True)
     k = np.arange(1, len(s) + 1)
-    ax.semilogy(k[:ident.rank], s[:ident.rank], "o", label=f"identifiable ({ident.rank})")
-    ax.semilogy(k[ident.rank:], np.maximum(s[ident.rank:], 1e-17), "x", color="C3",
-                label=f"not identifiable ({len(s) - ident.rank}; zeros drawn at 1e-17)")
+    strong = s[:ident.rank] >= WEAK_RTOL * s[0]
+    ax.semilogy(k[:ident.rank][strong], s[:ident.rank][strong], "o", label=f"identifiable ({int(strong.sum())})")
+    if (~strong).any():
+        ax.semilogy(k[:ident.rank][~strong], s[:ident.rank][~strong], "o", mfc="none", color="C1",
+                    label=f"weakly identifiable ({int((~strong).sum())}; below {WEAK_RTOL:g} x largest: "
+                          "fitted to noise without a prior or planned configurations)")
+    rest = s[ident.rank:]
+    floor = 1e-3 * ident.threshold * s[0]
+    ax.semilogy(k[ident.rank:], np.maximum(rest, floor), "x", color="C3",
+                label=f"not identifiable ({len(rest)}; below the rank threshold"
+                      + (f", exact zeros drawn at {floor:.0e})" if np.any(rest < floor) else ")"))
     ax.axhline(ident.threshold * s[0], color="0.5", ls="--", lw=1, label=f"rank threshold {ident.threshold:g} x largest")
     ax.set_xlabel("index")
     ax.set_ylabel("singular value (scaled units)")
@@ -437,7 +452,8 @@ def calibration_study_errors(result, path) -> None:
             ax.plot(v, p95 * 1e6, "k_", ms=8, label="first-order 95th percentile")
         ax.set_yscale("log")
         ax.set_xlabel("validation configuration (sorted by 95th percentile)")
-        ax.set_ylabel(f"{title} (um)")
+        ax.set_ylabel("error (um)")
+        ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     fig.suptitle(f"Accuracy of the calibrated model: {result.used:,} simulated calibrations", fontsize=10)
