@@ -1095,9 +1095,10 @@ def undetermined(std, covariance, box, names) -> tuple:
     return over, combos
 
 
-def report(result: Calibration, index: int | None = None) -> dict:
+def report(result: Calibration, index: int | None = None, ids=None) -> dict:
     """JSON-ready summary of one calibration (``index`` into a batch; None for an unbatched one).
-    Rows (``outlier_rows``) are data rows counted from 1."""
+    Rows (``outlier_rows``) are data rows counted from 1; ``ids`` (one per measurement, e.g. the
+    input's id column) are listed beside them as ``outlier_ids``."""
     pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
     theta, std, start, cov = pick(result.parameters), pick(result.std), pick(result.start), pick(result.covariance)
     units = ["rad" if _is_angle(n) else "m" for n in result.names]
@@ -1110,6 +1111,7 @@ def report(result: Calibration, index: int | None = None) -> dict:
         "measurements": int(pick(result.reachable).size),
         "usable_measurements": int(np.sum(pick(result.reachable))),
         "outlier_rows": (np.flatnonzero(pick(result.outliers)) + 1).tolist(),
+        "outlier_ids": None if ids is None else [ids[i] for i in np.flatnonzero(pick(result.outliers))],
         "loss": "robust (Huber's, or as asked)" if bool(pick(result.robust)) else "linear",
         "prior": ("a Gaussian around the nominal, std per parameter in prior_std (the spec's sigma, or bound / sqrt(3)): "
                   "a maximum a posteriori fit; from_data is the share of the prior's variance the data removed"
@@ -1138,8 +1140,9 @@ def report_markdown(rep: dict) -> str:
     lines = ["# rpsjax calibration report", ""]
     lines += [f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
               f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used; "
-              f"{rep['loss']} loss" + (f"; outliers (data rows from 1): {rep['outlier_rows']}" if rep["outlier_rows"] else "")
-              + ".", ""]
+              f"{rep['loss']} loss" + (f"; {len(rep['outlier_rows'])} outlier(s), data rows from 1: " + ", ".join(
+                  f"{r}" + (f" ({i})" if rep["outlier_ids"] else "") for r, i in zip(rep["outlier_rows"], rep["outlier_ids"] or rep["outlier_rows"]))
+                  if rep["outlier_rows"] else "") + ".", ""]
     lines += [f"Prior: {rep['prior']}." if rep["prior"] else "No prior: a plain least-squares fit.", ""]
     if rep["undetermined_parameters"] or rep["undetermined_combinations"]:
         lines += ["## Warning: what these measurements do not determine", "",

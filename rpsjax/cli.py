@@ -324,7 +324,7 @@ def _cmd_calibrate(args) -> int:
                                         loss=args.loss, max_steps=args.max_steps)
         except ValueError as e:
             raise InputError(str(e)) from None
-    rep = calibration.report(res)
+    rep = calibration.report(res, ids=ids)
     identified = {"geometry": res.geometry.to_dict(),
                   "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()}}
     if res.targets is not None:
@@ -583,15 +583,16 @@ def _factors(text):
 
 
 def _configurations(text, columns, name):
-    """A CSV file with ``columns``, or one inline triple ``a,b,c``: ``(C, 3)``."""
+    """A CSV file with ``columns`` (and maybe an ``id`` column), or one inline triple ``a,b,c``:
+    ``(C, 3)`` and the ids (or None)."""
     if os.path.exists(text):
-        x = read_columns(text, columns)
+        x, names, extra = read_columns(text, columns, extra=True)
         bad = np.flatnonzero(~np.isfinite(x).all(-1))
         if len(bad):
             raise InputError(f"{text}: row(s) {', '.join(str(i + 1) for i in bad[:5])} contain NaN or inf")
-        return x
+        return x, ([row[names.index("id")] for row in extra] if "id" in names else None)
     try:
-        return _triple(text, name)[None]
+        return _triple(text, name)[None], None
     except InputError:
         raise InputError(f"--{name}: {text!r} is neither a CSV file nor three comma-separated numbers") from None
 
@@ -625,11 +626,12 @@ def _cmd_montecarlo(args) -> int:
     spec = load_spec(args.spec)
     if sum(a is not None for a in (args.q, args.task, args.grid)) != 1:
         raise InputError("give exactly one of --q, --task or --grid")
-    axes = None
+    axes = ids = None
     if args.q is not None:
-        where = {"q": _configurations(args.q, INPUT_COLUMNS["fds"], "q")}
+        q, ids = _configurations(args.q, INPUT_COLUMNS["fds"], "q")
+        where = {"q": q}
     elif args.task is not None:
-        task = _configurations(args.task, INPUT_COLUMNS["ids"], "task")
+        task, ids = _configurations(args.task, INPUT_COLUMNS["ids"], "task")
         task[:, 1:] = tilt_radians(task[:, 1:], args.degrees, f"--task {args.task}")
         where = {"task": task}
     else:
@@ -652,7 +654,7 @@ def _cmd_montecarlo(args) -> int:
         plots.montecarlo_histograms(res, os.path.join(out, "histograms.png"))
         if axes is not None:
             plots.percentile_map(res, axes, os.path.join(out, "percentile_map.png"))
-        write_text(os.path.join(out, "results.csv"), mc.results_csv(res, degrees=args.degrees))
+        write_text(os.path.join(out, "results.csv"), mc.results_csv(res, degrees=args.degrees, ids=ids))
         results.append(res)
         bad = int(np.sum(res.reference_status != 0))
         if bad:

@@ -18,8 +18,10 @@ exactly the numbers of an uninterrupted one.
 
 from __future__ import annotations
 
+import csv
 import functools
 import hashlib
+import io
 import json
 import math
 import os
@@ -393,10 +395,10 @@ def workspace_grid(z, psi, theta) -> np.ndarray:
 ANGLES = ("psi", "theta", "phi")
 
 
-def results_csv(result: MonteCarloResult, degrees: bool = False) -> str:
-    """One row per configuration: inputs, convergence, mean / std / linear std of every
-    component, percentiles and maximum of every magnitude. Lengths in m; angles in rad, or in
-    deg with ``degrees``; every header names its unit."""
+def results_csv(result: MonteCarloResult, degrees: bool = False, ids=None) -> str:
+    """One row per configuration: its ``ids`` (the input's id column, if given), inputs,
+    convergence, mean / std / linear std of every component, percentiles and maximum of every
+    magnitude. Lengths in m; angles in rad, or in deg with ``degrees``; every header names its unit."""
     angle = ("deg", 180.0 / math.pi) if degrees else ("rad", 1.0)
 
     def unit(name):
@@ -425,10 +427,13 @@ def results_csv(result: MonteCarloResult, degrees: bool = False) -> str:
             add(f"p{p:g}_", n, result.percentiles[k, :, i])
     for i, n in enumerate(QUANTITIES):
         add("max_", n, result.max[:, i])
-    lines = [",".join(cols)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow((["id"] if ids is not None else []) + list(cols))
     for r in range(len(result.x)):
-        lines.append(",".join(str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()))
-    return "\n".join(lines) + "\n"
+        w.writerow(([ids[r]] if ids is not None else [])
+                   + [str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()])
+    return buf.getvalue()
 
 
 # ---------------------------------------------------------------------------- progress
@@ -472,8 +477,9 @@ def _as_configurations(name, x):
         x = x[None]
     if x.ndim != 2 or x.shape[-1] != 3 or len(x) == 0:
         raise ValueError(f"{name} must have shape (C, 3) or (3,) with C >= 1, got {np.shape(x)}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"{name} must be finite")
+    bad = np.flatnonzero(~np.isfinite(x).all(-1))
+    if len(bad):
+        raise ValueError(f"{name} must be finite: NaN or inf at index {', '.join(str(i) for i in bad[:5])}")
     return x
 
 

@@ -375,3 +375,20 @@ def test_readings_no_instrument_gives_are_refused(setup):
         cal.calibrate(q + 0j, measured, NOMINAL)
     with pytest.raises(ValueError, match="same leg lengths"):
         cal.calibrate(np.broadcast_to(q[0], q.shape), measured, NOMINAL)
+
+
+def test_calibrate_names_every_outlier_by_row_and_id(tmp_path, capsys):
+    m, _, _ = _calibration_files(tmp_path)
+    lines = m.read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:]]
+    for r in (3, 8):
+        rows[r][3] = repr(float(rows[r][3]) + 5e-3)  # 5 mm blunders in x on data rows 4 and 9
+    tagged = tmp_path / "tagged.csv"
+    tagged.write_text("id," + lines[0] + "\n" + "".join(f"m{i + 1}," + ",".join(r) + "\n" for i, r in enumerate(rows)))
+    rep = tmp_path / "rep"
+    assert main(["calibrate", "--measurements", str(tagged), "--output", str(tmp_path / "i.json"), "--report", str(rep)]) == 0
+    err = capsys.readouterr().err
+    assert "2 outlier row(s): 4 (m4), 9 (m9)" in err and "refitted with the Huber loss" in err
+    assert "2 outlier(s), data rows from 1: 4 (m4), 9 (m9)" in (rep / "report.md").read_text()
+    table = (rep / "residuals.csv").read_text().splitlines()
+    assert table[0].startswith("row,id,reachable,outlier") and table[4].startswith("4,m4,1,1")

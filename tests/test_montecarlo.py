@@ -169,6 +169,9 @@ def test_results_csv_names_units_and_converts_angles(run):
             np.testing.assert_allclose(float(d[other]), float(r[name]) * factor, rtol=1e-15)
     assert [float(r["q1_m"]) for r in rad] == Q[:, 0].tolist()
     assert {"mean_psi_deg", "p95_joints_m", "max_phi_deg"} <= set(deg[0])
+    tagged = list(csv.DictReader(io.StringIO(mc.results_csv(res, ids=[f"c,{i}" for i in range(len(Q))]))))
+    assert [r["id"] for r in tagged] == [f"c,{i}" for i in range(len(Q))]  # the input's ids, quoted where needed
+    assert [r["q1_m"] for r in tagged] == [r["q1_m"] for r in rad]
 
 
 def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
