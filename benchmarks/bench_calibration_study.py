@@ -40,7 +40,7 @@ def _study(samples, chunk, out=None):
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     q = testing.random_q(np.random.default_rng(0), N)
     return cs.calibration_study(spec, rpsjax.Geometry.nominal(), q, noise=NOISE, samples=samples, chunk=chunk,
-                                seed=2, out=out, overwrite=out is not None, progress=False)
+                                seed=2, out=out, overwrite=out is not None, progress=False, prior=None)
 
 
 def memory(samples, chunk):

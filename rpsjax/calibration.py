@@ -363,7 +363,7 @@ def _scaled_jacobian(q, geometry, frames, measurement, targets):
 
 
 def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
-                    targets=None, free=None) -> Identifiability:
+                    targets=None, free=None, prior=None) -> Identifiability:
     """Identifiability of the calibration parameters from measurements at configurations ``q (N, 3)``.
 
     Args:
@@ -372,7 +372,10 @@ def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, meas
       frames: the measurement frames (default: identity).
       measurement: ``"pose"`` (6-DOF readings) or ``"points"`` (targets' positions).
       targets: ``(K, 3)`` targets in {O'} (m), for point measurements.
-      free: optional parameter names to analyse (default: all).
+      free: optional parameter names to analyse (default: all; with a prior, those it covers
+        and the frames and targets).
+      prior: a tolerance spec as for :func:`calibrate`: what the measurements and the prior
+        together determine (its rows ``1 / std`` on the parameters it covers).
 
     The Jacobian's rows are weighted as in :func:`calibrate` without ``sigma`` (angles times
     ``L``) and its columns scaled by :func:`parameter_scale`; ranks use :data:`RANK_RTOL`.
@@ -383,8 +386,31 @@ def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, meas
     jac, names, scale, length, ok = _scaled_jacobian(q, geometry, frames, measurement, targets)
     if not np.all(ok):
         raise ValueError(f"configuration(s) {_rows(~ok)} (0-based) have no FDS solution for this geometry")
-    mask = None if free is None else _free_mask(free, names)
-    return _analyse(jac, names, scale, length, mask)
+    prior_w = prior_precision(prior, names)
+    mask = _free_mask(free, names) if free is not None else (None if prior is None else ~_held_by(prior_w))
+    return _analyse(_with_prior_rows(jac, prior_w, scale), names, scale, length, mask)
+
+
+def _precision(std):
+    """``1 / std`` where ``std > 0``, else 0 (no prior)."""
+    return np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 0.0)
+
+
+def prior_precision(prior, names) -> np.ndarray:
+    """``(P,)`` 1 / the prior's standard deviation of each named parameter (0: no prior), as
+    :func:`calibrate` uses a prior (a tolerance spec, its dictionary, or None)."""
+    return _precision(_prior_std(prior, names))
+
+
+def _held_by(prior_w):
+    """``(P,)`` the error parameters a prior leaves out (held at their nominal values)."""
+    return (prior_w == 0) & (np.arange(len(prior_w)) < len(ERROR_NAMES))
+
+
+def _with_prior_rows(jac, prior_w, scale):
+    """A scaled Jacobian ``(M, P)`` with the prior's rows (``scale / std`` on the diagonal) appended."""
+    rows = np.diag(prior_w * scale)[prior_w > 0]
+    return np.concatenate([jac, rows], 0)
 
 
 def _check_targets(measurement, targets):
@@ -601,30 +627,59 @@ def _prior_box(prior, names) -> np.ndarray:
     return out
 
 
-def _null_projector(jw, free_mask, extra=None):
-    """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
-    the diagonal rows ``extra (C, P)``) do not determine."""
+def _spectral(jw, free_mask, extra, f):
+    """``(C, P, P)``: ``V f(s) V^T`` of the free columns of ``jw (C, M, P)`` with the diagonal
+    rows ``extra (C, P)`` (or None) appended, ``f`` of the singular values ``(C, K)`` and the
+    rank threshold ``(C, 1)``; zero rows and columns for held parameters."""
     c, _, p = jw.shape
     j = jw[:, :, free_mask]
     if extra is not None:
         j = np.concatenate([j, np.stack([np.diag(e[free_mask]) for e in extra])], 1)
     _, sv, vt = np.linalg.svd(j, full_matrices=False)
-    nullity = (sv <= RANK_RTOL * sv[:, :1]).astype(float)
-    null = np.zeros((c, p, p))
-    null[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, nullity, vt)
-    return null
+    out = np.zeros((c, p, p))
+    out[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, f(sv, RANK_RTOL * sv[:, :1]), vt)
+    return out
+
+
+def _null_projector(jw, free_mask, extra=None):
+    """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
+    the diagonal rows ``extra (C, P)``) do not determine."""
+    return _spectral(jw, free_mask, extra, lambda sv, tol: (sv <= tol).astype(float))
 
 
 def _posterior_covariance(jw, free_mask, prior_rows, scale):
     """``(C, P, P)`` covariance of the free parameters from the weighted, scaled Jacobian and the
     prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters)."""
-    c, _, p = jw.shape
-    j = np.concatenate([jw[:, :, free_mask], np.stack([np.diag(e[free_mask]) for e in prior_rows])], 1)
-    _, sv, vt = np.linalg.svd(j, full_matrices=False)
-    inv2 = np.where(sv > RANK_RTOL * sv[:, :1], 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
-    cov = np.zeros((c, p, p))
-    cov[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, inv2, vt)
-    return cov * np.outer(scale, scale)
+    inv2 = lambda sv, tol: np.where(sv > tol, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)  # noqa: E731
+    return _spectral(jw, free_mask, prior_rows, inv2) * np.outer(scale, scale)
+
+
+def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, length):
+    """The free mask ``(P,)`` (given, or the identifiable subset of the data and the prior: a
+    prior's parameters always are) and the data's own Identifiability, after checking that the
+    measured values can determine them; a warning names free parameters that stay undetermined.
+    ``jw (M, P)``: one calibration's weighted, scaled Jacobian; ``prior_w (P,)``."""
+    ident = _analyse(jw, names, scale, length)
+    if free is not None:
+        free_mask = _free_mask(free, names)
+    else:
+        held = _held_by(prior_w) if prior is not None else np.zeros(len(names), bool)
+        both = _analyse(_with_prior_rows(jw, prior_w, scale), names, scale, length, ~held)
+        free_mask = np.array([nm in both.identifiable for nm in names])
+    counts = reachable.sum(-1) * m
+    few = counts.min() + int((prior_w * free_mask > 0).sum()) < free_mask.sum()
+    if few or counts.min() <= ident.rank:
+        what = (f"fewer than the {int(free_mask.sum())} free parameters" if few else
+                f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
+        raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
+                         f"measurements) are {what}; measure more configurations")
+    aug = np.concatenate([jw[:, free_mask], np.diag((prior_w * scale)[free_mask])], 0)
+    sub = _analyse(aug, [nm for nm, f in zip(names, free_mask) if f], scale[free_mask], length)
+    if sub.rank < free_mask.sum():
+        mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
+        warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
+                      "they are not moved along the undetermined direction(s)", stacklevel=3)
+    return free_mask, ident
 
 
 def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
@@ -670,7 +725,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     w = row_weights(measurement, sigma, length, k)
     m, p = len(w), len(names)
     qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
-    prior_w_all = np.where(prior_std > 0, 1.0 / np.where(prior_std > 0, prior_std, 1.0), 0.0)
+    prior_w_all = _precision(prior_std)
 
     def run(theta, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
         """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
@@ -696,28 +751,9 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
 
     # Free parameters and the directions neither the data nor the prior determine.
     jw0 = start.jw  # (rows of unreachable configurations are zero)
-    ident = _analyse(jw0[0], names, scale, length)
-    if free is not None:
-        free_mask = _free_mask(free, names)
-    else:  # the identifiable subset of the data and the prior (a prior's parameters always are)
-        held = (prior_std == 0) & (np.arange(p) < len(ERROR_NAMES)) if prior is not None else np.zeros(p, bool)
-        both = _analyse(np.concatenate([jw0[0], np.diag(prior_w_all * scale)]), names, scale, length, ~held)
-        free_mask = np.array([nm in both.identifiable for nm in names])
+    free_mask, ident = _free_parameters(free, prior, prior_w_all, jw0[0], reachable, m, names, scale, length)
     prior_w = prior_w_all * free_mask
     prior_rows = np.broadcast_to(prior_w * scale, (c, p))
-    counts = reachable.sum(-1) * m
-    few = counts.min() + int((prior_w > 0).sum()) < free_mask.sum()
-    if few or counts.min() <= ident.rank:
-        what = (f"fewer than the {int(free_mask.sum())} free parameters" if few else
-                f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
-        raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
-                         f"measurements) are {what}; measure more configurations")
-    aug = np.concatenate([jw0[0][:, free_mask], np.diag(prior_rows[0][free_mask])], 0)
-    sub = _analyse(aug, [nm for nm, f in zip(names, free_mask) if f], scale[free_mask], length)
-    if sub.rank < free_mask.sum():
-        mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
-        warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
-                      "they are not moved along the undetermined direction(s)", stacklevel=2)
     free_f = np.broadcast_to(free_mask.astype(float), (c, p))
     null_map = _null_projector(jw0, free_mask, prior_rows)
     null_data = _null_projector(jw0, free_mask)

@@ -209,10 +209,11 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
 _moments = jax.jit(mc.moment_stats)
 
 
-def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k, held):
-    """The true parameters ``(n, P)`` moved along the directions the measurements cannot see
-    until the ``held`` ones (not identified) are at their nominal values: what a perfect
-    calibration of the free parameters returns, and what their errors are measured against.
+def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k, held, prior_w):
+    """The true parameters ``(n, P)`` moved along the directions the measurements (and the
+    prior's rows, ``prior_w (P,)`` 1 / std) cannot see until the ``held`` ones (not identified)
+    are at their nominal values: what a perfect calibration of the free parameters returns, and
+    what their errors are measured against.
 
     The null directions come from each sample's identification Jacobian at ``theta0``, the
     nominal geometry with its true frames (first order: exact up to products of errors).
@@ -227,6 +228,8 @@ def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k,
     length = cal.length_scale(nominal)
     scale = cal.parameter_scale(names, length)
     j = (np.asarray(jac) * cal.row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
+    rows = np.diag(prior_w * scale)[prior_w > 0]
+    j = np.concatenate([j, np.broadcast_to(rows, (n,) + rows.shape)], 1)
     _, sv, vt = np.linalg.svd(j, full_matrices=False)
     rank = np.sum(sv > cal.RANK_RTOL * sv[:, :1], -1)
     out = np.array(theta_true)
@@ -317,7 +320,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
                       measurement: str = "pose", seed: int = 0, validation=None, frames: Frames | None = None,
                       targets=None, free=None, chunk: int | None = None, out: str | None = None,
                       resume: bool = False, overwrite: bool = False, progress: bool | None = None,
-                      checkpoint_every: float = 2.0, max_steps: int = 50) -> CalibrationStudy:
+                      checkpoint_every: float = 2.0, max_steps: int = 50, prior=tol.PAPER_SPEC) -> CalibrationStudy:
     """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
 
     Args:
@@ -331,23 +334,28 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         grid :data:`VALIDATION_GRID`, 75 configurations).
       frames: the instrument's frames, the same for every sample (default: random per sample in
         :data:`rpsjax.frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
-      free: parameters to identify (default: the identifiable subset at the nominal).
+      free: parameters to identify (default: the identifiable subset at the nominal, of the
+        measurements and the prior).
       chunk: calibrations per batch (default 256); out, resume, overwrite, progress,
         checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets ``state.npz`` and
         ``results.json``).
       max_steps: Levenberg iterations per calibration.
 
-    Each sample is calibrated by plain least squares (``prior=None``, ``loss="linear"`` in
-    :func:`rpsjax.calibrate`): the fit whose first-order covariance the study reports beside the
-    sampled spread.
+      prior: the calibrations' prior, as for :func:`rpsjax.calibrate` (default, as there, the
+        paper's error box; None: plain least squares). The first-order covariance the study
+        reports beside the sampled spread is the mean of what the calibrations report (with a
+        prior, the posterior): it matches the spread where the prior's std is the spec's.
+
+    Each sample is fitted with the linear loss (the simulated readings have no outliers).
     """
+    prior = tol.tolerance_spec(prior) if isinstance(prior, dict) else prior
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
     chunk = min(int(chunk or 256), samples)
     k = 0 if targets is None else len(targets)
     names = cal.parameter_names(measurement, k)
-    ident = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets)
+    ident = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
     free_names = ident.identifiable if free is None else tuple(free)
     free_mask = np.array([n in free_names for n in names])
     v, p = len(validation), len(names)
@@ -355,6 +363,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
               "samples": int(samples), "seed": int(seed), "chunk": chunk, "bound": spec.bound.tolist(),
               "sigma": spec.sigma.tolist(), "nominal": nominal.to_dict(), "free": list(free_names),
               "frames": None if frames is None else frames.to_dict(), "max_steps": int(max_steps),
+              "prior": None if prior is None else prior.to_dict(),
               "targets": None if targets is None else targets.tolist(), "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE]}
     state = mc.ChunkedRun(out, config, _empty(v, p), samples=samples, chunk=chunk, resume=resume, overwrite=overwrite,
                           progress=progress, checkpoint_every=checkpoint_every, label="rpsjax calibration-study")
@@ -383,14 +392,15 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
-                                free=free_names, sigma=noise if measurement == "pose" else noise[0], prior=None,
+                                free=free_names, sigma=noise if measurement == "pose" else noise[0], prior=prior,
                                 loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
         e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
         _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask)
+        reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask,
+                                      cal.prior_precision(prior, names) * free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
                                            jnp.asarray(valid)))

@@ -438,7 +438,8 @@ def _cmd_calibration_study(args) -> int:
         res = cs.calibration_study(spec, nominal, q, noise=noise, samples=args.samples, measurement=args.measurement,
                                    seed=args.seed, validation=validation, frames=frames, targets=_targets(args.targets),
                                    free=free, chunk=args.chunk, out=args.out, resume=args.resume, overwrite=args.overwrite,
-                                   progress=args.progress, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps)
+                                   progress=args.progress, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps,
+                                   prior=_prior(args.prior))
     except ValueError as e:
         raise InputError(str(e)) from None
     if task is not None:
@@ -682,6 +683,8 @@ def _measurement_arguments(s, starting, frames_default) -> None:
 
 
 NOMINAL_NUMBERS = "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg, zero errors)"
+PRIOR_HELP = ("what is known of the errors before measuring: 'paper' (the paper's error box, +-2.5 deg and +-1.3 mm, "
+              "the default), a tolerance spec JSON (as for 'rpsjax tolerance'), or 'none' (plain least squares)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -745,9 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sigma", help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals")
     s.add_argument("--free", help="comma-separated parameters to identify (default: those the prior covers and the frames; "
                                   "with --prior none, the identifiable subset)")
-    s.add_argument("--prior", default="paper",
-                   help="what is known before measuring: 'paper' (the paper's error box, +-2.5 deg and +-1.3 mm, the default), "
-                        "a tolerance spec JSON (as for 'rpsjax tolerance'), or 'none' (plain least squares)")
+    s.add_argument("--prior", default="paper", help=PRIOR_HELP)
     s.add_argument("--loss", choices=("auto", "linear", "huber", "cauchy"), default="auto",
                    help="auto (default): linear, refitted with the Huber loss when outliers are found; or a fixed loss")
     s.add_argument("--degrees", action="store_true", help="psi, theta, phi columns in degrees")
@@ -776,6 +777,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--degrees", action="store_true", help="psi, theta of --grid in degrees")
     _measurement_arguments(s, "", "random per sample (the calibrations estimate them)")
     s.add_argument("--free", help="comma-separated parameters to identify (default: the identifiable subset)")
+    s.add_argument("--prior", default="paper", help=PRIOR_HELP)
     s.add_argument("--seed", type=int, default=0, help="seed of the draws: the same seed gives the same samples (default: 0)")
     s.add_argument("--chunk", type=int, help="calibrations per batch (default: 256)")
     s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")

@@ -32,7 +32,8 @@ NOMINAL = rpsjax.Geometry.nominal()
 
 
 def _study(**kw):
-    args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False)
+    args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False,
+                prior=None)
     return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, **{**args, **kw})
 
 
@@ -60,6 +61,19 @@ def test_identified_parameters_spread_as_the_first_order_covariance(study):
     m = 6 * N
     mean_square = np.mean((r.rms_mean / np.array(NOISE)) ** 2)
     assert abs(mean_square / (1 - free.sum() / m) - 1) <= 4 * np.sqrt(2 / (m - free.sum()) / s) + 1 / (m - free.sum())
+
+
+def test_with_the_spec_as_prior_the_posterior_covariance_is_the_spread(study):
+    """A maximum a posteriori fit whose prior has the spec's std: in the first-order regime its
+    error about the truth has the posterior covariance it reports (prior and noise both count)."""
+    r = _study(prior=tol.tolerance_spec(SPEC))
+    assert r.used == SAMPLES
+    free = r.free
+    var, post = np.diag(r.parameter_cov)[free], np.diag(r.parameter_linear_cov)[free]
+    z = (var / post - 1) / np.sqrt(2 / (r.used - 1))
+    assert np.all(np.abs(z) <= 4.5), np.round(z, 2)
+    plain = np.diag(study.parameter_linear_cov)[free]
+    assert np.any(post < 0.5 * plain)  # the prior carries weight: without it some std are more than 1.4x larger
 
 
 def test_numbers_do_not_depend_on_the_chunk_size(study):
@@ -92,7 +106,7 @@ def _cmd(tmp_path, out, *extra):
     return [sys.executable, "-m", "rpsjax.cli", "calibration-study", "--spec", str(tmp_path / "spec.json"),
             "--q", str(tmp_path / "q.csv"), "--validation", str(tmp_path / "v.csv"), "--frames", str(tmp_path / "frames.json"),
             "--noise", ",".join(map(str, NOISE)), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
-            "--out", str(out), "--no-progress", *extra]
+            "--out", str(out), "--no-progress", "--prior", "none", *extra]
 
 
 def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path):

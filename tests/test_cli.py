@@ -222,3 +222,47 @@ def test_ctrl_c_in_a_long_run_says_how_to_resume(tmp_path, capsys, monkeypatch):
     assert main(argv) == 130
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"checkpointed in {out}/" in err and "--resume" in err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["tolerance", "--spec", "SPEC", "--q", "0.3,0.3,0.3"], "--q 0.3,0.3,0.3: the legs cannot be assembled by this geometry (status STATIONARY)"),
+    (["tolerance", "--spec", "SPEC", "--q", "nan,1.9,1.9"], "(status NONFINITE)"),
+    (["tolerance", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--shrink", "0,-1"], "--shrink factors must be finite and > 0"),
+    (["tolerance", "--spec", "EMPTY", "--q", "1.9,1.9,1.9"], "the tolerance spec names no parameter"),
+    (["identifiability", "--q", "HEADER"], "header.csv: no data rows after the header"),
+    (["fds", "--input", "HEADER"], "header.csv: no data rows after the header"),
+    (["fds", "--input", "Q", "--geometry", "NEGATIVE"], "geometry 'r_b' is a radius and must be > 0 m"),
+    (["fds", "--input", "Q", "--geometry", "DEGREES"], "geometry 'alpha' has values beyond 2 pi rad"),
+    (["montecarlo", "--spec", "SPEC", "--q", "NAN", "--samples", "4", "--out", "OUT"], "nan.csv: row(s) 2 contain NaN or inf"),
+])
+def test_bad_input_is_one_line_naming_it(tmp_path, capsys, args, needle):
+    files = {"SPEC": ("spec.json", '{"zeta": {"bound": 1e-3}}'), "EMPTY": ("empty.json", "{}"),
+             "HEADER": ("header.csv", "q1,q2,q3\n"), "Q": ("q.csv", "q1,q2,q3\n1.9,1.9,1.9\n"),
+             "NEGATIVE": ("neg.json", '{"r_b": -1}'), "DEGREES": ("deg.json", '{"alpha": [0, 120, 240]}'),
+             "NAN": ("nan.csv", "q1,q2,q3\n1.9,1.9,1.9\nnan,1.9,1.9\n"), "OUT": ("out", None)}
+    argv = []
+    for a in args:
+        if a in files:
+            name, text = files[a]
+            if text is not None:
+                (tmp_path / name).write_text(text)
+            a = str(tmp_path / name)
+        argv.append(a)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+
+
+def test_fds_all_names_non_finite_rows_apart_from_unassemblable_ones(tmp_path, capsys):
+    inp = tmp_path / "q.csv"
+    inp.write_text("q1,q2,q3\n1.9,1.9,1.9\nnan,1.9,1.9\n0.1,0.1,5.0\n")
+    assert main(["fds", "--all", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "row(s) 2 contain NaN or inf legs" in err and "row(s) 3 cannot be assembled" in err
+
+
+def test_result_files_are_standard_json():
+    from rpsjax.files import json_text
+
+    text = json_text({"a": float("inf"), "b": [1.0, float("nan")], "c": {"d": -float("inf")}})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard {c}")) == {"a": None, "b": [1.0, None], "c": {"d": None}}
