@@ -35,6 +35,7 @@ from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
 from .tolerance import (  # noqa: E402
     NAMES as PARAMETER_NAMES,
+    PAPER_SPEC,
     Sensitivity,
     ToleranceSpec,
     linear_covariance,
@@ -71,6 +72,7 @@ __all__ = [
     "MESSAGES",
     "MonteCarloResult",
     "PARAMETER_NAMES",
+    "PAPER_SPEC",
     "Sensitivity",
     "Solution",
     "Status",

@@ -1154,6 +1154,7 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
                   if with_prior else None),
         "rms_before": {"position_m": float(pick(result.rms_before)[0]), "angle_rad": _nan_none(pick(result.rms_before)[1])},
         "rms_after": {"position_m": float(pick(result.rms_after)[0]), "angle_rad": _nan_none(pick(result.rms_after)[1])},
+        "rms_after_other_rows": _rms_of(pick(result.residuals), pick(result.reachable) & ~pick(result.outliers)),
         "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
                         "std": float(sd) if f else None, "free": bool(f),
                         "prior_std": float(ps) if ps > 0 else None, "box": float(bx) if bx > 0 else None,
@@ -1164,6 +1165,13 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
         "undetermined_combinations": combos,
         "identifiability": identifiability_report(result.identifiability),
     }
+
+
+def _rms_of(r, rows) -> dict:
+    """RMS per component of the residuals ``r (N, m)`` in ``rows``: position (m), angle (rad, None for points)."""
+    r = r[rows]
+    return {"position_m": float(np.sqrt(np.mean(r[:, :3] ** 2))) if len(r) else None,
+            "angle_rad": float(np.sqrt(np.mean(r[:, 3:] ** 2))) if len(r) and r.shape[1] == 6 else None}
 
 
 def _nan_none(x):
@@ -1194,6 +1202,10 @@ def report_markdown(rep: dict) -> str:
               f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |"]
     if rep["rms_before"]["angle_rad"] is not None:
         lines.append(f"| angle (mrad) | {rep['rms_before']['angle_rad'] * 1e3:.4g} | {rep['rms_after']['angle_rad'] * 1e3:.4g} |")
+    other = rep["rms_after_other_rows"]
+    if rep["outlier_rows"] and other["position_m"] is not None:
+        lines += ["", f"Without the outlier rows, after: position {other['position_m'] * 1e3:.4g} mm"
+                  + (f", angle {other['angle_rad'] * 1e3:.4g} mrad" if other["angle_rad"] is not None else "") + "."]
     lines += ["", "## Parameters", "",
               "Values in mm and mrad (absolute values for r_b, r_p, alpha, beta; errors for zeta, kappa, gamma, dq); "
               "held parameters kept their starting values. From data: the share of the prior's variance the "

@@ -347,12 +347,13 @@ def _cmd_calibrate(args) -> int:
                                                               else "(the paper's error box)") if rep["prior"] else "no prior")
           + f"; wrote {args.output}" + (f" and {args.report}/" if args.report else ""), file=sys.stderr)
     for w in caught:
-        text = str(w.message)
-        if "0-based rows" in text:  # the command names rows as its input counts them
-            text = text.split(" (0-based rows")[0] + " (rows " + _named_rows(np.flatnonzero(res.outliers), ids) + ")" + text.split(")", 1)[1]
-        print(f"rpsjax calibrate: warning: {text}", file=sys.stderr)
+        if "0-based rows" not in str(w.message):  # (the outliers are named below, as the input counts rows)
+            print(f"rpsjax calibrate: warning: {w.message}", file=sys.stderr)
     if rep["outlier_rows"]:
-        print(f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s): {_named_rows(np.flatnonzero(res.outliers), ids)}",
+        clean = rep["rms_after_other_rows"]["position_m"] * 1e3
+        switched = "; refitted with the Huber loss (--loss linear keeps the linear fit)" if args.loss == "auto" and res.robust else ""
+        print(f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s), beyond {calibration.OUTLIER_SIGMAS:g} sigma: "
+              f"{_named_rows(np.flatnonzero(res.outliers), ids)}{switched}; RMS position of the other rows {clean:.4g} mm",
               file=sys.stderr)
     if not res.reachable.all():
         print(f"rpsjax calibrate: row(s) {_named_rows(np.flatnonzero(~res.reachable), ids)} could not be assembled "

@@ -388,7 +388,7 @@ def test_calibrate_names_every_outlier_by_row_and_id(tmp_path, capsys):
     rep = tmp_path / "rep"
     assert main(["calibrate", "--measurements", str(tagged), "--output", str(tmp_path / "i.json"), "--report", str(rep)]) == 0
     err = capsys.readouterr().err
-    assert "2 outlier row(s): 4 (m4), 9 (m9)" in err and "refitted with the Huber loss" in err
+    assert "2 outlier row(s), beyond 4 sigma: 4 (m4), 9 (m9); refitted with the Huber loss" in err and "0-based" not in err
     assert "2 outlier(s), data rows from 1: 4 (m4), 9 (m9)" in (rep / "report.md").read_text()
     table = (rep / "residuals.csv").read_text().splitlines()
     assert table[0].startswith("row,id,reachable,outlier") and table[4].startswith("4,m4,1,1")
