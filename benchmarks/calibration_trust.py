@@ -6,7 +6,10 @@ of 0.5-1 mm and 0.5-1 deg, the instrument anywhere), 40 random leg-length sets, 
 as the prior) and with ``prior=None`` (plain least squares); then the legs the identified model's
 IDS gives for a 3 x 3 x 3 grid of tasks inside the measured range (15th to 85th percentile of the
 true poses' z, psi, theta) are set on the true machine, and its platform's height and tilt are
-compared with the task, beside the same with the nominal model's legs.
+compared with the task, beside the same with the nominal model's legs. Then the tool (the
+measured frame) is commanded in {W} by ``rpsjax.compensate`` to a 3 x 3 x 3 grid inside the
+measured range of the readings, through each identified model and through the nominal one in
+the frames estimated from the data, and its true z, psi, theta in {W} compared with the target.
 
     python benchmarks/calibration_trust.py [--machines 3]
 """
@@ -43,6 +46,17 @@ def one(seed: int) -> dict:
     true_p = np.asarray(parameters(rpsjax.Geometry(**{k: np.asarray(v) for k, v in m["geometry"].items()})))
     commanded = lambda g: hm.commanded_error(np.asarray(rpsjax.ids(grid, g).q), grid, m).max(0)  # noqa: E731
     row = {"seed": seed, "nominal": dict(zip(("height_mm", "tilt_deg"), commanded(nominal) * [1e3, np.degrees(1)]))}
+    # Commanding the tool in {W} (rpsjax.compensate): targets inside the measured range of the readings.
+    lo_w, hi_w = np.percentile(np.array([hm.reading(p, m) for p in poses])[:, 2:5], [15, 85], 0)
+    targets = np.stack(np.meshgrid(*[np.linspace(a, b, 3) for a, b in zip(lo_w, hi_w)], indexing="ij"), -1).reshape(-1, 3)
+
+    def landed(geometry, frames):  # worst tool error in z (mm) and psi, theta (mrad) over the targets
+        err = []
+        for qi, t in zip(np.asarray(rpsjax.compensate(targets, geometry, frames).q), targets):
+            tool = hm.reading(hm.fds(qi, m["geometry"])[0], m)
+            err.append([abs(tool[2] - t[0]), np.max(np.abs(tool[3:5] - t[1:]))])
+        return dict(zip(("z_mm", "tilt_mrad"), (np.max(err, 0) * 1e3).tolist()))
+
     for name, prior in (("prior_paper_box", cal.PAPER_SPEC), ("plain_least_squares", None)):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -55,7 +69,11 @@ def one(seed: int) -> dict:
                      "max_length_error_mm": float(np.abs(err[lengths]).max() * 1e3),
                      "max_angle_error_mrad": float(np.abs(err[~lengths]).max() * 1e3),
                      "commanded": dict(zip(("height_mm", "tilt_deg"), commanded(res.geometry) * [1e3, np.degrees(1)])),
-                     "warned": any("do not determine" in str(w.message) for w in caught)}
+                     "warned": any("do not determine" in str(w.message) for w in caught),
+                     "compensated_in_W": landed(res.geometry, res.frames)}
+        if prior is not None:
+            estimated = rpsjax.Frames(res.start[22:28], res.start[28:34])
+            row["nominal_compensated_in_W"] = landed(nominal, estimated)
     return row
 
 
@@ -70,7 +88,9 @@ def main():
     for r in rows:
         print(r["seed"], "nominal", r["nominal"])
         for k in ("prior_paper_box", "plain_least_squares"):
-            print("   ", k, {x: r[k][x] for x in ("commanded", "max_length_error_mm", "max_angle_error_mrad", "warned")})
+            print("   ", k, {x: r[k][x] for x in ("commanded", "max_length_error_mm", "max_angle_error_mrad", "warned",
+                                             "compensated_in_W")})
+        print("    nominal in {W}", r["nominal_compensated_in_W"])
 
 
 if __name__ == "__main__":

@@ -46,6 +46,9 @@ RANK_RTOL = 1e-8
 #: A measurement is flagged an outlier when a component exceeds this many standard deviations.
 OUTLIER_SIGMAS = 4.0  # (3 would flag about 1 in 370 Gaussian components)
 _HUBER_C, _CAUCHY_C = 1.345, 2.385
+#: The smallest standard deviation an estimate from the residuals gives (m or rad): readings
+#: that the model fits to rounding level (simulated, noise-free) are not weighted beyond it.
+_SIGMA_FLOOR = 1e-12
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
 
 
@@ -880,7 +883,7 @@ def _estimate_sigma(r, reachable, measurement, robust, fitted):
         for g in groups:
             x = ri[:, g]
             est = (1.4826 * np.median(np.abs(x)) if robust else np.sqrt(np.mean(x * x))) / np.sqrt(dof)
-            out[i, 0, g] = max(est, 1e-300)
+            out[i, 0, g] = max(est, _SIGMA_FLOOR)
     return out
 
 

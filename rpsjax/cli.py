@@ -504,6 +504,71 @@ def _cmd_design_calibration(args) -> int:
     return 0
 
 
+COMPENSATION_COLUMNS = ("q1", "q2", "q3", "tool_x", "tool_y", "tool_z", "tool_psi", "tool_theta", "tool_phi",
+                        "status", "residual", "iterations", "cond")
+
+
+def _tool(path):
+    """``--tool``: a JSON list of 6 numbers or ``{"tool": [6 numbers]}``, the pose of {T} in {O'} (m, rad)."""
+    import json
+
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
+    value = data.get("tool") if isinstance(data, dict) else data
+    if not (isinstance(value, list) and len(value) == 6 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                                and math.isfinite(v) for v in value)):
+        raise InputError(f"{path}: 'tool' must be 6 finite numbers x, y, z (m), psi, theta, phi (rad) of {{T}} in {{O'}}, "
+                         f"got {json.dumps(value)}")
+    return np.asarray(value, float)
+
+
+def _cmd_compensate(args) -> int:
+    from .compensation import compensate
+    from .lm import Status
+
+    geometry = load_geometry(args.identified)
+    frames = _load_frames(args.identified)
+    tool = None if args.tool is None else _tool(args.tool)
+    x, extra_names, extra_rows = read_columns(args.targets, ("z", "psi", "theta"), extra=True)
+    bad = np.flatnonzero(~np.isfinite(x).all(-1))
+    if len(bad):
+        raise InputError(f"{args.targets}: row(s) {', '.join(str(i + 1) for i in bad[:5])} contain NaN or inf")
+    if args.degrees:
+        x[:, 1:] = np.deg2rad(x[:, 1:])
+    elif np.any(np.abs(x[:, 1:]) > math.pi):
+        rows = np.flatnonzero(np.any(np.abs(x[:, 1:]) > math.pi, -1))
+        raise InputError(f"{args.targets}: row(s) {', '.join(str(i + 1) for i in rows[:5])}: |psi| or |theta| above "
+                         "pi rad: degrees? add --degrees")
+    c = compensate(x, geometry, frames, tool=tool, max_steps=args.max_steps)
+    tool_w = np.asarray(c.tool)
+    if args.degrees:
+        tool_w = np.concatenate([tool_w[:, :3], np.rad2deg(tool_w[:, 3:])], -1)
+    unit = "deg" if args.degrees else "rad"
+    header = [f"{n}_m" for n in COMPENSATION_COLUMNS[:6]] + [f"{n}_{unit}" for n in COMPENSATION_COLUMNS[6:9]]
+    header += ["status", "residual_m", "iterations", "cond"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*_carried_names(extra_names, header), *header])
+    status = np.asarray(c.status)
+    for i in range(len(x)):
+        carried = list(extra_rows[i]) if len(extra_names) else []
+        w.writerow(carried + [repr(float(v)) for v in (*np.asarray(c.q)[i], *tool_w[i])]
+                   + [int(status[i]), repr(float(c.residual[i])), int(c.iterations[i]), repr(float(c.cond[i]))])
+    write_text(args.output, buf.getvalue())
+    failed = np.flatnonzero(status != 0)
+    if len(failed):
+        rows = ", ".join(f"{i + 1} ({Status(int(status[i])).name})" for i in failed[:5])
+        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+        print(f"rpsjax compensate: {len(failed)} of {len(x)} targets have no commands: row(s) {rows}{more} "
+              "(see the status column)", file=sys.stderr)
+    return 0 if not len(failed) else 1
+
+
 def _cmd_study(args) -> int:
     from . import plots
 
@@ -802,6 +867,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", required=True, help="CSV of the chosen configurations: q1,q2,q3 (m) and their z, psi, theta")
     s.add_argument("--report", help="JSON with the index reached, per start, and all four indices")
     s.set_defaults(func=_cmd_design_calibration)
+    what = "leg commands that put the tool at targets given in the instrument's frame, through an identified model"
+    s = sub.add_parser("compensate", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--identified", required=True, help="identified.json from 'rpsjax calibrate' (geometry and frames)")
+    s.add_argument("--targets", required=True, help="CSV with z,psi,theta of the tool frame {T} in {W} (m, rad; other "
+                                                    "columns carried through)")
+    s.add_argument("--tool", help="JSON: the pose of {T} in {O'}, 6 numbers or {\"tool\": [...]} (m, rad); "
+                                  "default: the measured frame of the calibration")
+    s.add_argument("--degrees", action="store_true", help="psi, theta (input) and the tool's angles (output) in degrees")
+    s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per target")
+    s.add_argument("--output", default="-", help="CSV: q1,q2,q3 (the commands), the tool's predicted pose in {W} "
+                                                 "(tool_x, tool_y, tool_phi: the parasitic motion), status, residual, "
+                                                 "iterations, cond (default: stdout)")
+    s.set_defaults(func=_cmd_compensate)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
@@ -814,7 +892,8 @@ def build_parser() -> argparse.ArgumentParser:
 OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"output": False, "plot": False},
            "montecarlo": {"out": True}, "calibrate": {"output": False, "report": True},
            "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
-           "design-calibration": {"output": False, "report": False}, "study": {"out": True}}
+           "design-calibration": {"output": False, "report": False}, "study": {"out": True},
+           "compensate": {"output": False}}
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,142 @@
+"""Compensation against independent references: the IDS where the frames are the identity, a
+machine hidden from the code (NumPy and scipy) calibrated from its simulated readings and then
+commanded, and central differences of the commands."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hidden_machine as hm
+import rpsjax
+from rpsjax import testing
+
+NOMINAL = rpsjax.Geometry.nominal()
+
+
+@pytest.fixture(scope="module")
+def machine():
+    """The hidden machine, 40 random configurations' readings (noise-free and noisy), and a
+    3 x 3 x 3 grid of targets inside the measured range of the tool's z, psi, theta in {W}."""
+    rng = np.random.default_rng(4)
+    m = hm.machine(rng)
+    q = testing.random_q(rng, 40)
+    clean = np.array([hm.reading(hm.fds(qi, m["geometry"])[0], m) for qi in q])
+    noisy = hm.measure(rng, m, q)
+    lo, hi = np.percentile(clean[:, 2:5], [15, 85], 0)
+    grid = np.stack(np.meshgrid(*[np.linspace(a, b, 3) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    return m, q, clean, noisy, grid
+
+
+def _landed(c, m, grid):
+    """The true machine's tool error in the commanded components at the commanded legs: ``(27, 2)``
+    worst of z (m) and of psi, theta (rad) per target."""
+    out = []
+    for qi, t in zip(np.asarray(c.q), grid):
+        pose, ok = hm.fds(qi, m["geometry"])
+        tool = hm.reading(pose, m) if ok else np.full(6, np.inf)
+        out.append([abs(tool[2] - t[0]), np.max(np.abs(tool[3:5] - t[1:]))])
+    return np.array(out)
+
+
+def test_with_identity_frames_it_is_the_ids(machine):
+    *_, grid = machine
+    g = rpsjax.paper_case2()
+    task = testing.random_tasks(np.random.default_rng(1), len(grid))
+    c = rpsjax.compensate(task, g, rpsjax.Frames.identity(), tool=np.zeros(6))
+    ref = rpsjax.ids(task, g)
+    assert np.all(np.asarray(c.status) == 0) and float(np.max(c.residual)) <= 1e-13
+    np.testing.assert_allclose(c.q, ref.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(c.pose, ref.pose, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(c.tool[:, 2:5], task, rtol=0, atol=1e-12)
+
+
+def test_a_calibrated_machine_lands_where_it_is_commanded(machine):
+    m, q, clean, noisy, grid = machine
+    # Noise-free readings, plain least squares: any model that predicts the readings commands exactly.
+    cal = rpsjax.calibrate(q, clean, NOMINAL, prior=None)
+    err = _landed(rpsjax.compensate(grid, cal.geometry, cal.frames), m, grid)
+    assert err.max() <= 1e-9, err.max()
+    # Tracker noise, calibrate's defaults, against the nominal model in the frames estimated from the data.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cal = rpsjax.calibrate(q, noisy, NOMINAL)
+    c = rpsjax.compensate(grid, cal.geometry, cal.frames)
+    assert np.all(np.asarray(c.status) == 0)
+    calibrated = _landed(c, m, grid)
+    estimated = rpsjax.Frames(jnp.asarray(cal.start[22:28]), jnp.asarray(cal.start[28:34]))
+    nominal = _landed(rpsjax.compensate(grid, NOMINAL, estimated), m, grid)
+    # 20 um and 0.1 mrad of noise on 40 readings: commanded to tens of um and a fraction of a mrad,
+    # where the nominal model misses by millimetres and milliradians.
+    assert calibrated[:, 0].max() < 0.1 * nominal[:, 0].max() and calibrated[:, 1].max() < 0.1 * nominal[:, 1].max()
+    assert calibrated[:, 0].max() <= 2e-4 and calibrated[:, 1].max() <= 1e-3, calibrated.max(0)
+
+
+def test_commands_differentiate_as_central_differences(machine):
+    *_, grid = machine
+    g, fr = rpsjax.paper_case2(), testing.random_frames(np.random.default_rng(3))
+    target = np.asarray(rpsjax.compensate(grid, g, fr, tool=np.zeros(6)).tool)[:, 2:5]  # reachable targets
+    rng = np.random.default_rng(5)
+    dt, dbase = rng.normal(size=target.shape) * 1e-2, rng.normal(size=6) * 1e-2
+
+    def q(t, base):
+        return rpsjax.compensate(t, g, rpsjax.Frames(base, fr.platform), tool=np.zeros(6)).q
+
+    h = 1e-5
+    fd = (q(target + h * dt, fr.base + h * dbase) - q(target - h * dt, fr.base - h * dbase)) / (2 * h)
+    _, jvp = jax.jvp(q, (jnp.asarray(target), fr.base), (jnp.asarray(dt), jnp.asarray(dbase)))
+    np.testing.assert_allclose(jvp, fd, rtol=0, atol=1e-8 * np.abs(fd).max())
+    w = rng.normal(size=(len(grid), 3))
+    _, vjp = jax.vjp(q, jnp.asarray(target), fr.base)
+    ct, cb = vjp(jnp.asarray(w))
+    np.testing.assert_allclose(np.sum(ct * dt) + np.sum(cb * dbase), np.sum(w * jvp), rtol=1e-10)
+
+
+def test_a_target_without_a_solution_gets_its_status_and_bad_input_an_error(machine):
+    """Without joint limits every finite target has legs (as for the IDS); a NaN one gets
+    NONFINITE, alone: the other problems of its batch are solved."""
+    *_, grid = machine
+    fr = rpsjax.Frames.identity()
+    task = testing.random_tasks(np.random.default_rng(2), len(grid))  # the grid's shape: one compiled program
+    task[5, 1] = np.nan
+    c = rpsjax.compensate(task, NOMINAL, fr, tool=np.zeros(6))
+    status = np.asarray(c.status)
+    assert status[5] == rpsjax.Status.NONFINITE and np.all(np.delete(status, 5) == 0)
+    np.testing.assert_allclose(np.delete(np.asarray(c.q), 5, 0), np.delete(np.asarray(rpsjax.ids(task, NOMINAL).q), 5, 0),
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"target must be real with shape \(\.\.\., 3\)"):
+        rpsjax.compensate(np.zeros((2, 2)), NOMINAL, fr)
+
+
+def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_path, capsys):
+    import json
+
+    from rpsjax.cli import main
+
+    *_, grid = machine
+    g, fr = rpsjax.paper_case2(), testing.random_frames(np.random.default_rng(6))
+    ident = tmp_path / "identified.json"
+    ident.write_text(json.dumps({"geometry": g.to_dict(), "frames": fr.to_dict(), "calibration": {"status": 0}}))
+    targets = tmp_path / "targets.csv"
+    target = np.asarray(rpsjax.compensate(grid, g, fr).tool)[:, 2:5]
+    targets.write_text("id,z,psi,theta\n" + "".join(f"t{i}," + ",".join(repr(float(v)) for v in row) + "\n" for i, row in enumerate(target)))
+    out = tmp_path / "commands.csv"
+    assert main(["compensate", "--identified", str(ident), "--targets", str(targets), "--output", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:4] == ["id", "q1_m", "q2_m", "q3_m"] and "tool_phi_rad" in header and "residual_m" in header
+    rows = [line.split(",") for line in lines[1:]]
+    assert [r[0] for r in rows] == [f"t{i}" for i in range(len(grid))]
+    q = np.array([[float(v) for v in r[1:4]] for r in rows])
+    np.testing.assert_allclose(q, rpsjax.compensate(target, g, fr).q, rtol=0, atol=1e-12)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("z,psi,theta\n1.9,0,0\n1.9,nan,0\n")
+    tool = tmp_path / "tool.json"
+    tool.write_text('{"tool": [0, 0, 0.1]}')
+    for argv, needle in ((["--targets", str(bad)], "bad.csv: row(s) 2 contain NaN or inf"),
+                         (["--targets", str(targets), "--tool", str(tool)], "'tool' must be 6 finite numbers")):
+        assert main(["compensate", "--identified", str(ident), *argv, "--output", str(tmp_path / "x.csv")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err, err
