@@ -5,7 +5,7 @@ of its rotation in the pose convention): the three components a 3-RPS commands. 
 the other three, ``v = (x, y, phi)`` of {T} in {W}: with the target they give ``T_W``, hence the
 platform pose in {O}, ``T(base)^-1 T_W T(tool)^-1``, and the residual is the IDS's three
 constraint equations at that pose (each leg vector in its revolute plane). The legs then follow
-in closed form, as in the IDS. The start comes from the ideal IDS by a few fixed-point passes;
+in closed form, as in the IDS. The start solves the same problem for the ideal model (Newton);
 the solve is :func:`rpsjax.lm.least_squares`; derivatives are implicit (forward and reverse
 mode, with respect to the target, the geometry and both frames).
 """
@@ -25,7 +25,7 @@ from .geometry import FIELDS, Geometry
 from .lm import Status, least_squares
 from .solve import DEFAULT_MAX_STEPS, IDS
 
-_START_PASSES = 4  # fixed-point passes of the ideal IDS for the start (each contracts the error)
+_START_PASSES, _START_STEP = 12, 0.1  # Newton steps of the ideal model for the start, their largest size
 
 
 class Compensation(NamedTuple):
@@ -89,18 +89,23 @@ def _residual(v, target, g, base, tool):
 
 
 def _start(target, g, base, tool):
-    """``v (3,)`` from the ideal IDS: the platform's ``(x, y, phi)`` for its own ``(z, psi, theta)``,
-    repeated ``_START_PASSES`` times from the platform level at the target's height."""
+    """``v (3,)`` from the ideal IDS: Newton's method on the platform's ``(z, psi, theta)`` in {O},
+    the platform on the ideal IDS's solution, until its tool meets the target; from the level
+    platform at a height of twice the base radius, so that the start is in the working mode
+    however the instrument is placed."""
     geometry = Geometry(**g)
 
-    def one_pass(_, v):
-        pose = platform_pose(v, target, base, tool)
-        ideal = kin.ideal_pose(pose[2:5], geometry)
-        t = _tool_pose(ideal, base, tool)
-        return jnp.stack([t[0], t[1], t[5]])
+    def tool_of(s):  # the tool's pose in {W} with the platform at the ideal IDS of task s
+        return _tool_pose(kin.ideal_pose(s, geometry), base, tool)
 
-    level = _tool_pose(jnp.array([0.0, 0.0, target[0], 0.0, 0.0, 0.0]), base, tool)
-    return jax.lax.fori_loop(0, _START_PASSES, one_pass, jnp.stack([level[0], level[1], level[5]]))
+    def newton(_, s):  # a step of at most _START_STEP (m and rad): the angles' map is far from linear
+        f = lambda s: tool_of(s)[2:5]  # noqa: E731
+        step = jnp.linalg.solve(jax.jacfwd(f)(s), f(s) - target)
+        return s - step * jnp.minimum(1.0, _START_STEP / jnp.max(jnp.abs(step)))
+
+    s0 = jnp.stack([2.0 * jnp.mean(jnp.asarray(g["r_b"])), 0.0, 0.0]).astype(target.dtype)
+    t = tool_of(jax.lax.fori_loop(0, _START_PASSES, newton, s0))
+    return jnp.stack([t[0], t[1], t[5]])
 
 
 def _batched(fn):
