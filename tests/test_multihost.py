@@ -31,16 +31,27 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def _two_processes(script, env, out):
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, str(script), "2", str(pid), port, str(out / f"p{pid}")], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for pid in (0, 1)]
+    return procs, [p.communicate(timeout=400)[0] for p in procs]
+
+
 def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)
     env = {**os.environ, "XLA_FLAGS": ""}
-    port = str(_free_port())
-    procs = [subprocess.Popen([sys.executable, str(script), "2", str(pid), port, str(tmp_path / f"p{pid}")], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for pid in (0, 1)]
-    outs = [p.communicate(timeout=400)[0] for p in procs]
+    procs, outs = _two_processes(script, env, tmp_path)
+    if any("Gloo context initialization failed" in o for o in outs):
+        # jaxlib's Gloo rendezvous waits 30 s (not configurable) for the other process to reach
+        # the first collective; on 2 cores shared with another test worker one process can lag
+        # more while compiling. One more try, in fresh folders; the numbers are checked as ever.
+        tmp_path = tmp_path / "again"
+        tmp_path.mkdir()
+        procs, outs = _two_processes(script, env, tmp_path)
     assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outs)
-    one = subprocess.run([sys.executable, str(script), "1", "0", port, str(tmp_path / "single")],
+    one = subprocess.run([sys.executable, str(script), "1", "0", "0", str(tmp_path / "single")],  # (no coordinator)
                          env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
                          capture_output=True, text=True, timeout=400)
     assert one.returncode == 0, one.stderr[-2000:]
