@@ -26,18 +26,9 @@ import rpsjax
 from rpsjax import testing
 from rpsjax.frames import compose, pose_matrix
 from rpsjax.testing import numpy_geometry, numpy_rotation
+from timing import timed  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "compensate_cpu.json")
-
-
-def timed(fn, repeats):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return out, float(np.median(ts))
 
 
 def scipy_compensate(target, g: dict, base, tool, v0):

@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import sys
-import time
 import warnings
 
 import jax
@@ -21,16 +20,7 @@ import numpy as np
 
 import rpsjax
 from rpsjax import testing
-
-
-def timed(fn, repeats):
-    out = jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return out, float(np.median(times))
+from timing import timed  # (benchmarks/, the folder of the script)
 
 
 def main():

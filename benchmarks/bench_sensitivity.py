@@ -23,18 +23,9 @@ import numpy as np
 import rpsjax
 from rpsjax import tolerance as tol
 from rpsjax.solve import FDS
+from timing import timed  # (benchmarks/, the folder of the script)
 
 H = 1e-6
-
-
-def timed(fn, repeats):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return out, float(np.median(ts))
 
 
 def fd_rpsjax(q, g):

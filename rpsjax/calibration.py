@@ -402,7 +402,7 @@ def _precision(std):
 def prior_precision(prior, names) -> np.ndarray:
     """``(P,)`` 1 / the prior's standard deviation of each named parameter (0: no prior), as
     :func:`calibrate` uses a prior (a tolerance spec, its dictionary, or None)."""
-    return _precision(_prior_std(prior, names))
+    return _precision(_prior_std(prior_spec(prior), names))
 
 
 def _held_by(prior_w):
@@ -603,31 +603,37 @@ def _start(nominal, frames: Frames, targets, c):
     return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
 
 
-def _prior_std(prior, names) -> np.ndarray:
-    """``(P,)`` the prior's standard deviation of each parameter (0: none): the spec's std
-    (sigma, or bound / sqrt(3)) for the 22 error parameters, none for frames and targets."""
-    out = np.zeros(len(names))
+def prior_spec(prior) -> ToleranceSpec | None:
+    """A prior as :func:`calibrate` takes it (a :class:`ToleranceSpec`, its dictionary, or None)
+    as a ToleranceSpec or None; a ValueError where it is neither or gives no parameter a std."""
     if prior is None:
-        return out
-    if isinstance(prior, dict):
-        if not prior:
-            raise ValueError("prior gives no parameter a bound or sigma; pass prior=None for the plain least-squares fit")
+        return None
+    if isinstance(prior, dict) and prior:
         prior = tolerance_spec(prior)
+    if isinstance(prior, dict) or (isinstance(prior, ToleranceSpec) and not np.any(prior.std > 0)):
+        raise ValueError("prior gives no parameter a bound or sigma; pass prior=None for the plain least-squares fit")
     if not isinstance(prior, ToleranceSpec):
         raise ValueError(f"prior must be a ToleranceSpec, a spec dictionary or None, got {type(prior).__name__}")
-    if not np.any(prior.std > 0):
-        raise ValueError("prior gives no parameter a bound or sigma; pass prior=None for the plain least-squares fit")
-    out[:len(ERROR_NAMES)] = prior.std
+    return prior
+
+
+def _per_parameter(values, names) -> np.ndarray:
+    """``(P,)``: ``values (22,)`` on the error parameters, 0 on the frames and targets."""
+    out = np.zeros(len(names))
+    out[:len(ERROR_NAMES)] = values
     return out
 
 
-def _prior_box(prior, names) -> np.ndarray:
+def _prior_std(spec, names) -> np.ndarray:
+    """``(P,)`` the prior's standard deviation of each parameter (0: none): the spec's std
+    (sigma, or bound / sqrt(3)) for the 22 error parameters, none for frames and targets."""
+    return np.zeros(len(names)) if spec is None else _per_parameter(spec.std, names)
+
+
+def _prior_box(spec, names) -> np.ndarray:
     """``(P,)`` the tolerance box a parameter's standard deviation is checked against (0: none):
     the prior's, or the paper's error box without a prior."""
-    spec = PAPER_SPEC if prior is None else (tolerance_spec(prior) if isinstance(prior, dict) else prior)
-    out = np.zeros(len(names))
-    out[:len(ERROR_NAMES)] = spec.box
-    return out
+    return _per_parameter((PAPER_SPEC if spec is None else spec).box, names)
 
 
 def _spectral(jw, free_mask, extra, f):
@@ -724,6 +730,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     names = parameter_names(measurement, k)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
+    prior = prior_spec(prior)
     prior_std, box = _prior_std(prior, names), _prior_box(prior, names)
     w = row_weights(measurement, sigma, length, k)
     m, p = len(w), len(names)
@@ -803,8 +810,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         free=free_mask,
         sigma=shape(sigma_used, (2,)),
         robust=shape(robust | (loss in ROBUST_LOSSES), ()),
-        rms_before=shape(_rms(r0, reachable, measurement), (2,)),
-        rms_after=shape(_rms(r, reachable, measurement), (2,)),
+        rms_before=shape(_rms(r0, reachable, measurement == "pose"), (2,)),
+        rms_after=shape(_rms(r, reachable, measurement == "pose"), (2,)),
         residuals=shape(r, (n, m)),
         residuals_before=shape(r0, (n, m)),
         outliers=shape(outliers, (n,)),
@@ -887,15 +894,15 @@ def _estimate_sigma(r, reachable, measurement, robust, fitted):
     return out
 
 
-def _rms(r, reachable, measurement):
-    """``(C, 2)`` RMS of the position and angle residual components of the usable rows."""
+def _rms(r, rows, pose: bool):
+    """``(C, 2)`` RMS of the position and angle components (NaN for points) of the residuals
+    ``r (C, N, m)`` in ``rows (C, N)``; NaN where a calibration has none."""
     out = np.full((r.shape[0], 2), np.nan)
     for i in range(r.shape[0]):
-        ri = r[i][reachable[i]]
-        if measurement == "pose":
-            out[i] = [np.sqrt(np.mean(ri[:, :3] ** 2)), np.sqrt(np.mean(ri[:, 3:] ** 2))]
-        else:
-            out[i, 0] = np.sqrt(np.mean(ri ** 2))
+        ri = r[i][rows[i]]
+        if len(ri):
+            out[i, 0] = np.sqrt(np.mean((ri[:, :3] if pose else ri) ** 2))
+            out[i, 1] = np.sqrt(np.mean(ri[:, 3:] ** 2)) if pose else np.nan
     return out
 
 
@@ -1155,9 +1162,10 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
         "prior": ("a Gaussian around the nominal, std per parameter in prior_std (the spec's sigma, or bound / sqrt(3)): "
                   "a maximum a posteriori fit; from_data is the share of the prior's variance the data removed"
                   if with_prior else None),
-        "rms_before": {"position_m": float(pick(result.rms_before)[0]), "angle_rad": _nan_none(pick(result.rms_before)[1])},
-        "rms_after": {"position_m": float(pick(result.rms_after)[0]), "angle_rad": _nan_none(pick(result.rms_after)[1])},
-        "rms_after_other_rows": _rms_of(pick(result.residuals), pick(result.reachable) & ~pick(result.outliers)),
+        "rms_before": _rms_dict(pick(result.rms_before)),
+        "rms_after": _rms_dict(pick(result.rms_after)),
+        "rms_after_other_rows": _rms_dict(_rms(pick(result.residuals)[None], (pick(result.reachable) & ~pick(result.outliers))[None],
+                                               result.targets is None)[0]),
         "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
                         "std": float(sd) if f else None, "free": bool(f),
                         "prior_std": float(ps) if ps > 0 else None, "box": float(bx) if bx > 0 else None,
@@ -1170,11 +1178,9 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
     }
 
 
-def _rms_of(r, rows) -> dict:
-    """RMS per component of the residuals ``r (N, m)`` in ``rows``: position (m), angle (rad, None for points)."""
-    r = r[rows]
-    return {"position_m": float(np.sqrt(np.mean(r[:, :3] ** 2))) if len(r) else None,
-            "angle_rad": float(np.sqrt(np.mean(r[:, 3:] ** 2))) if len(r) and r.shape[1] == 6 else None}
+def _rms_dict(rms) -> dict:
+    """``{"position_m", "angle_rad"}`` from an RMS pair ``(2,)`` (None where not a number)."""
+    return {"position_m": _nan_none(rms[0]), "angle_rad": _nan_none(rms[1])}
 
 
 def _nan_none(x):

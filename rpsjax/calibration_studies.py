@@ -19,7 +19,6 @@ progress bar.
 from __future__ import annotations
 
 import functools
-import json
 import os
 import warnings
 from typing import NamedTuple
@@ -348,7 +347,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
 
     Each sample is fitted with the linear loss (the simulated readings have no outliers).
     """
-    prior = tol.tolerance_spec(prior) if isinstance(prior, dict) else prior
+    prior = cal.prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)

@@ -125,18 +125,19 @@ def load_spec(path):
     return _read_json(path, load_tolerance_spec)
 
 
-def tilt_radians(values, degrees: bool, where: str):
-    """psi, theta values (any shape) in rad: converted from degrees with ``--degrees``, else
-    checked: a 3-RPS platform never tilts beyond pi/2, so larger values are degrees given
+def tilt_radians(values, degrees: bool, where: str, limit=(math.pi / 2, "pi/2")):
+    """psi, theta values (any shape, rows on the first axis) in rad: converted from degrees with
+    ``--degrees``, else checked: a 3-RPS platform never tilts beyond pi/2 (``limit``: the bound
+    and its name; targets in an instrument's frame go to pi), so larger values are degrees given
     without ``--degrees`` (an InputError naming ``where``). The one angle check of every command."""
     values = np.asarray(values, float)
     if degrees:
         return np.deg2rad(values)
     with np.errstate(invalid="ignore"):
-        bad = np.abs(values) > math.pi / 2
+        bad = np.abs(values) > limit[0]
     if bad.any():
-        rows = "" if values.ndim < 2 else " row(s) " + ", ".join(str(i + 1) for i in np.flatnonzero(bad.any(-1))[:5])
-        raise InputError(f"{where}{rows}: |psi| or |theta| above pi/2 rad: degrees? add --degrees")
+        rows = "" if values.ndim < 2 else " row(s) " + _named_rows(np.flatnonzero(bad.any(-1)), limit=5)
+        raise InputError(f"{where}{rows}: |psi| or |theta| above {limit[1]} rad: degrees? add --degrees")
     return values
 
 
@@ -156,14 +157,10 @@ def _cmd_solve(args) -> int:
     sol = fn(x, geometry, max_steps=args.max_steps)
     write_text(args.output, solution_csv(sol, args.degrees, extra_names, extra_rows))
     status = np.asarray(sol.status)
-    failed = np.flatnonzero(status != 0)
+    failed = _report_unsolved(args.command, status, "problems did not converge", "data rows, 1-based; see the status column")
     if len(failed):
         from .lm import Status
 
-        rows = ", ".join(f"{i + 1} ({Status(int(status[i])).name})" for i in failed[:5])
-        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
-        print(f"rpsjax {args.command}: {len(failed)} of {len(x)} problems did not converge: row(s) {rows}{more} "
-              "(data rows, 1-based; see the status column)", file=sys.stderr)
         if np.any(status[failed] == Status.DEGENERATE):
             from .geometry import FIELD_KINDS
 
@@ -213,12 +210,45 @@ def _write_assemblies(args, q, geometry, extra_names, extra_rows) -> int:
     return 0
 
 
+def _named_rows(index, ids=None, limit=None) -> str:
+    """Data rows (counted from 1) for 0-based indices, with the input's id where it has one;
+    with ``limit``, the first ``limit`` and how many more."""
+    index = np.asarray(index)
+    shown = index if limit is None else index[:limit]
+    more = f" and {len(index) - len(shown)} more" if len(index) > len(shown) else ""
+    return ", ".join(f"{i + 1}" + (f" ({ids[i]})" if ids is not None else "") for i in shown) + more
+
+
 def _warn_rows(command, mask, what) -> None:
     """One warning on stderr naming the first data rows (1-based) in ``mask``."""
     rows = np.flatnonzero(mask)
     if len(rows):
-        more = f" and {len(rows) - 5} more" if len(rows) > 5 else ""
-        print(f"rpsjax {command}: warning: row(s) {', '.join(str(i + 1) for i in rows[:5])}{more} {what}", file=sys.stderr)
+        print(f"rpsjax {command}: warning: row(s) {_named_rows(rows, limit=5)} {what}", file=sys.stderr)
+
+
+def _report_unsolved(command, status, what, note) -> np.ndarray:
+    """Name on stderr the first rows whose ``status (N,)`` is not CONVERGED, with their status
+    names; returns their indices."""
+    from .lm import Status
+
+    failed = np.flatnonzero(status != 0)
+    if len(failed):
+        shown = ", ".join(f"{i + 1} ({Status(int(status[i])).name})" for i in failed[:5])
+        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+        print(f"rpsjax {command}: {len(failed)} of {len(status)} {what}: row(s) {shown}{more} ({note})", file=sys.stderr)
+    return failed
+
+
+def _finite_rows(path, x) -> None:
+    """An InputError naming the rows of ``x (N, k)`` read from ``path`` that hold NaN or inf."""
+    bad = np.flatnonzero(~np.isfinite(x).all(-1))
+    if len(bad):
+        raise InputError(f"{path}: row(s) {_named_rows(bad, limit=5)} contain NaN or inf")
+
+
+def _ids(names, extra):
+    """The input's ``id`` column (a list of strings) from :func:`read_columns`' other columns, or None."""
+    return [row[names.index("id")] for row in extra] if "id" in names else None
 
 
 def _header(path):
@@ -276,7 +306,7 @@ def _measurements(path, measurement, degrees):
                              f"header is {','.join(header)}")
         cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
     data, names, extra = read_columns(path, cols, extra=True)
-    ids = [row[names.index("id")] for row in extra] if "id" in names else None
+    ids = _ids(names, extra)
     if measurement == "pose" and degrees:
         data[:, 6:] = np.deg2rad(data[:, 6:])
     q, measured = data[:, :3], (data[:, 3:] if measurement == "pose" else data[:, 3:].reshape(len(data), -1, 3))
@@ -304,7 +334,6 @@ def _prior(text):
 
 
 def _cmd_calibrate(args) -> int:
-    import json
     import warnings
 
     from . import calibration, plots
@@ -350,20 +379,16 @@ def _cmd_calibrate(args) -> int:
         if "0-based rows" not in str(w.message):  # (the outliers are named below, as the input counts rows)
             print(f"rpsjax calibrate: warning: {w.message}", file=sys.stderr)
     if rep["outlier_rows"]:
-        clean = rep["rms_after_other_rows"]["position_m"] * 1e3
+        other = rep["rms_after_other_rows"]["position_m"]
+        clean = f"; RMS position of the other rows {other * 1e3:.4g} mm" if other is not None else ""
         switched = "; refitted with the Huber loss (--loss linear keeps the linear fit)" if args.loss == "auto" and res.robust else ""
         print(f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s), beyond {calibration.OUTLIER_SIGMAS:g} sigma: "
-              f"{_named_rows(np.flatnonzero(res.outliers), ids)}{switched}; RMS position of the other rows {clean:.4g} mm",
+              f"{_named_rows(np.flatnonzero(res.outliers), ids)}{switched}{clean}",
               file=sys.stderr)
     if not res.reachable.all():
         print(f"rpsjax calibrate: row(s) {_named_rows(np.flatnonzero(~res.reachable), ids)} could not be assembled "
               "by the model and were not used", file=sys.stderr)
     return 0 if rep["status"] == 0 else 1
-
-
-def _named_rows(index, ids) -> str:
-    """Data rows (counted from 1) for 0-based indices, with the input's id where it has one."""
-    return ", ".join(f"{i + 1}" + (f" ({ids[i]})" if ids is not None else "") for i in index)
 
 
 def calibration_residuals_csv(res, ids=None) -> str:
@@ -384,7 +409,6 @@ def calibration_residuals_csv(res, ids=None) -> str:
 
 
 def _cmd_identifiability(args) -> int:
-    import json
 
     from . import calibration, plots
 
@@ -474,7 +498,6 @@ def _bounds(text, degrees):
 
 
 def _cmd_design_calibration(args) -> int:
-    import json
 
     from . import calibration_design as cd
 
@@ -529,21 +552,13 @@ def _tool(path):
 
 def _cmd_compensate(args) -> int:
     from .compensation import compensate
-    from .lm import Status
 
     geometry = load_geometry(args.identified)
     frames = _load_frames(args.identified)
     tool = None if args.tool is None else _tool(args.tool)
     x, extra_names, extra_rows = read_columns(args.targets, ("z", "psi", "theta"), extra=True)
-    bad = np.flatnonzero(~np.isfinite(x).all(-1))
-    if len(bad):
-        raise InputError(f"{args.targets}: row(s) {', '.join(str(i + 1) for i in bad[:5])} contain NaN or inf")
-    if args.degrees:
-        x[:, 1:] = np.deg2rad(x[:, 1:])
-    elif np.any(np.abs(x[:, 1:]) > math.pi):
-        rows = np.flatnonzero(np.any(np.abs(x[:, 1:]) > math.pi, -1))
-        raise InputError(f"{args.targets}: row(s) {', '.join(str(i + 1) for i in rows[:5])}: |psi| or |theta| above "
-                         "pi rad: degrees? add --degrees")
+    _finite_rows(args.targets, x)
+    x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.targets, limit=(math.pi, "pi"))
     c = compensate(x, geometry, frames, tool=tool, max_steps=args.max_steps)
     tool_w = np.asarray(c.tool)
     if args.degrees:
@@ -560,12 +575,7 @@ def _cmd_compensate(args) -> int:
         w.writerow(carried + [repr(float(v)) for v in (*np.asarray(c.q)[i], *tool_w[i])]
                    + [int(status[i]), repr(float(c.residual[i])), int(c.iterations[i]), repr(float(c.cond[i]))])
     write_text(args.output, buf.getvalue())
-    failed = np.flatnonzero(status != 0)
-    if len(failed):
-        rows = ", ".join(f"{i + 1} ({Status(int(status[i])).name})" for i in failed[:5])
-        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
-        print(f"rpsjax compensate: {len(failed)} of {len(x)} targets have no commands: row(s) {rows}{more} "
-              "(see the status column)", file=sys.stderr)
+    failed = _report_unsolved("compensate", status, "targets have no commands", "see the status column")
     return 0 if not len(failed) else 1
 
 
@@ -587,7 +597,6 @@ def _triple(text, name):
 
 
 def _cmd_tolerance(args) -> int:
-    import json
 
     from . import tolerance
 
@@ -654,10 +663,8 @@ def _configurations(text, columns, name):
     ``(C, 3)`` and the ids (or None)."""
     if os.path.exists(text):
         x, names, extra = read_columns(text, columns, extra=True)
-        bad = np.flatnonzero(~np.isfinite(x).all(-1))
-        if len(bad):
-            raise InputError(f"{text}: row(s) {', '.join(str(i + 1) for i in bad[:5])} contain NaN or inf")
-        return x, ([row[names.index("id")] for row in extra] if "id" in names else None)
+        _finite_rows(text, x)
+        return x, _ids(names, extra)
     try:
         return _triple(text, name)[None], None
     except InputError:
@@ -684,7 +691,6 @@ def _grid(text, degrees):
 
 
 def _cmd_montecarlo(args) -> int:
-    import json
 
     from . import monte_carlo as mc
     from . import plots

@@ -11,7 +11,6 @@ in {O'}) at ``T(base) (p + T t_k)``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from typing import Any
 
