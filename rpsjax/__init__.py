@@ -20,7 +20,7 @@ from .calibration import (  # noqa: E402
     parameter_names,
 )
 from .calibration_design import Design, design_calibration  # noqa: E402
-from .compensation import Compensation, compensate  # noqa: E402
+from .compensation import Compensation, compensate, compensate_path, path_problems  # noqa: E402
 from .calibration_studies import CalibrationStudy, calibration_study  # noqa: E402
 from .frames import FRAME_NAMES, Frames, measure, measure_points  # noqa: E402
 from .geometry import FIELDS, Geometry, case2_errors, paper_case2, with_errors  # noqa: E402
@@ -65,6 +65,8 @@ __all__ = [
     "calibrate",
     "Compensation",
     "compensate",
+    "compensate_path",
+    "path_problems",
     "estimate_frames",
     "identifiability",
     "measure",

@@ -2,12 +2,17 @@
 
 A target is ``(z, psi, theta)`` of the tool frame {T} in the instrument's frame {W} (the angles
 of its rotation in the pose convention): the three components a 3-RPS commands. The unknowns are
-the other three, ``v = (x, y, phi)`` of {T} in {W}: with the target they give ``T_W``, hence the
-platform pose in {O}, ``T(base)^-1 T_W T(tool)^-1``, and the residual is the IDS's three
-constraint equations at that pose (each leg vector in its revolute plane). The legs then follow
-in closed form, as in the IDS. The start solves the same problem for the ideal model (Newton);
-the solve is :func:`rpsjax.lm.least_squares`; derivatives are implicit (forward and reverse
-mode, with respect to the target, the geometry and both frames).
+the other three, ``v = (x, y, phi)`` of {T} in {W}. The problem is the IDS's, written in {W}:
+with ``T(base)`` placing {O} in {W} and ``T(tool)`` {T} in {O'}, the platform joint ``A_i`` is
+at ``P_i = (x, y, z) + R_T w_i`` in {W}, ``w_i = R_tool^T (a'_i - t_tool)``, and each leg
+vector ``P_i - B_i`` (``B_i`` and the revolute axis carried into {W} by the base frame) makes
+the angle ``gamma_i`` with its revolute plane: three equations in ``v``. Written in the frame
+of the target's ``Ry(theta) Rx(psi)``, each is linear in ``x, y`` and turns ``w_i`` about z by
+``phi``: a step reads little more than the IDS's.
+The legs then follow from the platform pose ``T(base)^-1 T_W T(tool)^-1`` in closed form. The
+start is the ideal model's solution (closed form up to a short fixed point on ``phi``); the
+solve is the displacement solver's (:func:`rpsjax.solve.solve_core`); derivatives are implicit
+(forward and reverse mode, with respect to the target, the geometry and both frames).
 """
 
 from __future__ import annotations
@@ -20,12 +25,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
-from .frames import Frames, matrix_pose, pose_matrix
-from .geometry import FIELDS, Geometry
-from .lm import Status, least_squares
-from .solve import DEFAULT_MAX_STEPS, IDS
+from . import solve as S
+from . import vec
+from .fusion import cos_sin, stored
+from .frames import Frames
+from .lm import MESSAGES, Status
 
-_START_PASSES, _START_STEP = 12, 0.1  # Newton steps of the ideal model for the start, their largest size
+_PHI_PASSES = 3  # fixed-point passes on the ideal model's parasitic phi in the start
+#: The condition number above which :func:`path_problems` names a path's row as near a singularity.
+NEAR_SINGULAR = 1e6
 
 
 class Compensation(NamedTuple):
@@ -51,123 +59,216 @@ class Compensation(NamedTuple):
     cond: jax.Array
 
 
-def _compose(rot_a, t_a, rot_b, t_b):
-    return rot_a @ rot_b, t_a + rot_a @ t_b
+def _frames(f):
+    """Rotation rows and translations of the base frame and the tool frame from their poses
+    ``f (12, B)`` (or ``(12,)``: shared by the batch)."""
+    return (kin.rotation_entries(f[3], f[4], f[5]), (f[0], f[1], f[2]),
+            kin.rotation_entries(f[9], f[10], f[11]), (f[6], f[7], f[8]))
 
 
-def _invert(rot, t):
-    return rot.T, -rot.T @ t
+class _Compensation(S.Problem):
+    """Compensation: unknowns ``u`` the platform pose in {O}, ``q``, ``lam`` (12); known the
+    target ``(z, psi, theta)`` of {T} in {W} ``(B, 3)`` and the frames ``(B, 12)`` or ``(12,)``
+    (the base frame's pose in {W}, then the tool's in {O'}), as a pair; reduced unknowns
+    ``(x, y, phi)`` of {T} in {W}. Its derivatives are :func:`_solution`'s."""
+
+    name, known = "compensate", "target"
+    regular_known = (2.0, 0.0, 0.0)  # the target's part: the level platform
+    pose_unknowns = None
+
+    def solve(self, x, geometry, *, frames: Frames, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS):
+        """:func:`compensate`."""
+        return compensate(x, geometry, frames, tool=tool, start=start, max_steps=max_steps)
+
+    def known_last(self, known):
+        target, frames = known
+        return target.T, (frames.T if frames.ndim == 2 else frames)
+
+    def unpack(self, u, k):
+        return u[..., 0:6], u[..., 6:9], u[..., 9:12]
+
+    def pack(self, pose, q, lam):
+        return jnp.concatenate([pose, q, lam], -1)
+
+    def atol_scale(self, known):  # the residual is formed in {W}: its coordinates set the rounding
+        (t, f) = known
+        return functools.reduce(jnp.maximum, [jnp.abs(x) for x in (t[0], f[0], f[1], f[2])])
+
+    def residual_args(self, k, brs):
+        # In the frame A^T {W}, A = Ry(theta) Rx(psi) of the target, P_i - B_i is
+        # x e_x + y e_y + c_i + Rz(phi) w_i: per problem the rows e_x, e_y of A, and per branch
+        # c_i = A^T ((0, 0, z) - B_i), the revolute axis A^T R_base axis_i, w_i and sin gamma_i.
+        def args(t, f, brs):  # stored: every consumer would recompute them
+            rb, tb, rt, tt = _frames(f)
+            a = kin.rotation_from(*cos_sin(t[1]), *cos_sin(t[2]), 1.0, 0.0)
+            legs = []
+            for br in brs:
+                b = vec.add(vec.mv(rb, (br.b[0], br.b[1], 0.0)), tb)
+                c = vec.mtv(a, vec.sub((0.0, 0.0, t[0]), b))
+                axis = vec.mtv(a, vec.mv(rb, tuple(row[2] for row in br.frame)))
+                w = vec.mtv(rt, vec.sub((br.a[0], br.a[1], 0.0), tt))
+                legs.append((c, axis, w, br.sin_gamma))
+            return (a[0], a[1]), tuple(legs)
+
+        return stored(k[0][0], args, *k, brs)
+
+    def reduced_residual(self, v, args):
+        (ex, ey), legs = args
+        cph, sph = cos_sin(v[2])
+        out = []
+        for c, axis, w, sin_gamma in legs:
+            turned = (cph * w[0] - sph * w[1], sph * w[0] + cph * w[1], w[2])
+            d = tuple(v[0] * ex[r] + v[1] * ey[r] + c[r] + turned[r] for r in range(3))
+            out.append(vec.dot(axis, d) + vec.norm(d) * sin_gamma)
+        return tuple(jnp.broadcast_arrays(*out))
+
+    def platform(self, v, k):
+        """The platform pose in {O} (6 arrays) where {T} is at ``(v0, v1, z, psi, theta, v2)`` in {W}."""
+        (t, f) = k
+        rb, tb, rt, tt = _frames(f)
+        r = vec.mm(vec.transpose(rb), vec.mm(kin.rotation_entries(t[1], t[2], v[2]), vec.transpose(rt)))
+        p = vec.sub(vec.mtv(rb, vec.sub((v[0], v[1], t[0]), tb)), vec.mv(r, tt))
+        return jnp.broadcast_arrays(*p, *kin.euler_angles(r))
+
+    def recover(self, v, k, brs):
+        p = stored(v[0], self.platform, v, k)  # read by every leg
+        return S.IDS.recover((p[0], p[1], p[5]), (p[2], p[3], p[4]), brs)
+
+    def joint_centres(self, v, k, brs):
+        p = stored(v[0], self.platform, v, k)
+        return S.IDS.joint_centres((p[0], p[1], p[5]), (p[2], p[3], p[4]), brs)
+
+    def default_start(self, k, gl, brs):
+        return jnp.stack(jnp.broadcast_arrays(*_ideal_start(*k, brs)))
+
+    def start_from(self, s, brs):  # (x, y, phi) of {T} in {W}
+        return s
 
 
-def platform_pose(v, target, base, tool):
-    """The pose of {O'} in {O} ``(6,)`` where {T} is at ``(v0, v1, target..., v2)`` in {W}: one problem."""
-    rw, tw = pose_matrix(jnp.stack([v[0], v[1], target[0], target[1], target[2], v[2]]))
-    rot, t = _compose(*_invert(*pose_matrix(base)), *_compose(rw, tw, *_invert(*pose_matrix(tool))))
-    return matrix_pose(rot, t)
+#: The compensation problem, solved beside the IDS and the FDS by the same solver.
+COMPENSATION = _Compensation()
 
 
-def _tool_pose(pose, base, tool):
-    """The pose of {T} in {W} ``(6,)`` for a platform pose ``(6,)``: ``T(base) T(pose) T(tool)``."""
-    rot, t = _compose(*pose_matrix(base), *_compose(*pose_matrix(pose), *pose_matrix(tool)))
-    return matrix_pose(rot, t)
+def _ideal_start(t, f, brs):
+    """``(x, y, phi)`` of {T} in {W} for the ideal model, in closed form but for a few passes on
+    the platform's parasitic ``phi'``. The tool's axis ``n = R_T e_z`` is fixed by the target;
+    the platform's ``(psi', theta')`` turn ``c = Rz(phi') R_tool e_z`` onto ``m = R_base^T n``:
+    ``c_y cos psi' - c_z sin psi' = m_y`` (of its two roots the one of larger cosine: the
+    working mode), then ``theta'`` turns ``(c_x, (Rx(psi') c)_z)`` onto ``(m_x, m_z)``; the ideal
+    IDS gives ``x', y', phi'`` of them, and the target's height ``z'``. Cosines and sines
+    throughout (stored: each is read many times)."""
+    rb, tb, rt, tt = _frames(f)
+    (cps, sps), (cth, sth) = cos_sin(t[1]), cos_sin(t[2])
+    m, u = stored(t[0], lambda rb, rt: (vec.mtv(rb, (cps * sth, -sps, cps * cth)), tuple(row[2] for row in rt)), rb, rt)
+    cph, sph = jnp.ones_like(t[0]), jnp.zeros_like(t[0])
+
+    def orientation(cph, sph):  # (psi', theta', phi') of the platform as cosines and sines, one pass
+        c = (cph * u[0] - sph * u[1], sph * u[0] + cph * u[1], u[2])
+        r0 = jnp.hypot(c[1], c[2])
+        cy, cz, mu = c[1] / r0, c[2] / r0, jnp.clip(m[1] / r0, -1.0, 1.0)
+        root = jnp.sqrt(1.0 - mu * mu) * jnp.where(cz < 0, -1.0, 1.0)
+        cps_p, sps_p = mu * cy + root * cz, -mu * cz + root * cy
+        wz = sps_p * c[1] + cps_p * c[2]
+        h = jnp.hypot(wz * m[2] + c[0] * m[0], wz * m[0] - c[0] * m[2])
+        cth_p, sth_p = (wz * m[2] + c[0] * m[0]) / h, (wz * m[0] - c[0] * m[2]) / h
+        return (cps_p, sps_p, cth_p, sth_p, *kin.ideal_platform(cps_p, sps_p, cth_p, sth_p, brs))
+
+    for _ in range(_PHI_PASSES):
+        cps_p, sps_p, cth_p, sth_p, x, y, cph, sph = stored(t[0], orientation, cph, sph)
+    r = kin.rotation_from(cps_p, sps_p, cth_p, sth_p, cph, sph)
+    offset = vec.add(vec.mv(rb, vec.add((x, y, 0.0), vec.mv(r, tt))), tb)  # the tool's origin at z' = 0
+    z = (t[0] - offset[2]) / rb[2][2]
+    rot = vec.mm(rb, vec.mm(r, rt))
+    return offset[0] + rb[0][2] * z, offset[1] + rb[1][2] * z, jnp.arctan2(rot[1][0], rot[1][1])
 
 
-def _branches(g: dict):
-    return kin.branches(Geometry(**g))
+def _reduced(v, k, gl):
+    """The three reduced equations (m) at ``v`` (3 arrays), known ``k`` batch-last, geometry batch-last."""
+    return COMPENSATION.reduced_residual(v, COMPENSATION.residual_args(k, kin.branches(gl, axis=0)))
 
 
-def _residual(v, target, g, base, tool):
-    """The IDS's three constraint equations (m) of one problem at ``v`` (3,)."""
-    pose = platform_pose(v, target, base, tool)
-    t = kin.rotation_entries(pose[3], pose[4], pose[5])
-    out = []
-    for br in _branches(g):
-        w = [pi - bi for pi, bi in zip(kin.platform_point(br, pose[:3], t), (br.b[0], br.b[1], 0.0))]
-        axis = tuple(row[2] for row in br.frame)
-        out.append(sum(a * x for a, x in zip(axis, w)) + jnp.sqrt(sum(x * x for x in w)) * br.sin_gamma)
-    return jnp.stack(out)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _solution(known, geometry, start, max_steps):
+    """``u (B, 12)``, ``v (3, B)``, status, steps, residual, cond of a flat batch; ``known`` the
+    pair (target, frames)."""
+    u, status, steps, resid, cond, _, v = S.solve_core(COMPENSATION, known, geometry, start, max_steps, False)
+    return u, v, status, steps, resid, cond
 
 
-def _start(target, g, base, tool):
-    """``v (3,)`` from the ideal IDS: Newton's method on the platform's ``(z, psi, theta)`` in {O},
-    the platform on the ideal IDS's solution, until its tool meets the target; from the level
-    platform at a height of twice the base radius, so that the start is in the working mode
-    however the instrument is placed."""
-    geometry = Geometry(**g)
-
-    def tool_of(s):  # the tool's pose in {W} with the platform at the ideal IDS of task s
-        return _tool_pose(kin.ideal_pose(s, geometry), base, tool)
-
-    def newton(_, s):  # a step of at most _START_STEP (m and rad): the angles' map is far from linear
-        f = lambda s: tool_of(s)[2:5]  # noqa: E731
-        step = jnp.linalg.solve(jax.jacfwd(f)(s), f(s) - target)
-        return s - step * jnp.minimum(1.0, _START_STEP / jnp.max(jnp.abs(step)))
-
-    s0 = jnp.stack([2.0 * jnp.mean(jnp.asarray(g["r_b"])), 0.0, 0.0]).astype(target.dtype)
-    t = tool_of(jax.lax.fori_loop(0, _START_PASSES, newton, s0))
-    return jnp.stack([t[0], t[1], t[5]])
-
-
-def _batched(fn):
-    """``fn`` of one problem over problems stacked on the last axis of every argument."""
-    return jax.vmap(fn, in_axes=-1, out_axes=-1)
-
-
-def _solve_v(target, g, base, tool, start, max_steps):
-    """``v (3, B)``, status, steps and the reduced Jacobian of a batch (arguments batch-last)."""
-    fun = lambda u, a: tuple(_batched(_residual)(jnp.stack(u), *a))  # noqa: E731
-    v0 = _batched(_start)(target, g, base, tool) if start is None else start
-    atol = 16 * jnp.finfo(target.dtype).eps * jnp.maximum(jnp.abs(target[0]), 1.0)
-    args = (target, g, base, tool)
-    res = least_squares(fun, v0, args, jax.tree_util.tree_map(lambda _: -1, args), atol=atol, max_steps=max_steps)
-    return res.u, res.status, res.steps, res.jac
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
-def _solution(target, g, base, tool, start, max_steps):
-    return _solve_v(target, g, base, tool, start, max_steps)[:3]
+def _regular(converged, geometry, v, known):
+    """Batch-last geometry, ``v`` and known with unconverged problems replaced by a regular one
+    (see :func:`rpsjax.solve.sanitized`): the target's part by the level platform, the frames by
+    the identity."""
+    target, frames = known
+    gl, vs, ts = S.sanitized(COMPENSATION, converged, S.batch_last(geometry, columns=True), v.T, target)
+    keep = (converged[:, None] if frames.ndim == 2 else jnp.all(jnp.isfinite(frames))) & jnp.isfinite(frames)
+    return gl, tuple(vs.T), COMPENSATION.known_last((ts, jnp.where(keep, frames, 0.0)))
 
 
 @_solution.defjvp
 def _solution_jvp(max_steps, primals, tangents):
-    target, g, base, tool, start = primals
-    dtarget, dg, dbase, dtool, _ = tangents
-    v, status, steps = _solution(target, g, base, tool, start, max_steps)
-
-    def one(v, a, da):  # the implicit function theorem for one problem: J_v dv = -J_a da
-        jv = jax.jacfwd(_residual)(v, *a)
-        _, rhs = jax.jvp(lambda *b: _residual(v, *b), a, da)
-        return -jnp.linalg.solve(jv, rhs)
-
-    a, da = (target, g, base, tool), (dtarget, dg, dbase, dtool)
-    dv = jax.vmap(one, in_axes=-1, out_axes=-1)(v, a, da)
-    dv = jnp.where(status == Status.CONVERGED, dv, 0.0)
+    """The implicit function theorem on the reduced equations, ``J_v dv = -J_k dk - J_g dg``, then
+    ``du`` by differentiating the closed-form recovery. Unconverged problems (and a singular
+    ``J_v``) get zero tangents, their values first replaced by a regular problem so that no NaN
+    enters the transposed map."""
+    known, geometry, start = primals
+    dknown, dgeometry, _ = tangents
+    out = _solution(known, geometry, start, max_steps)
+    u, v, status = out[:3]
+    gl, v3, k = _regular(status == Status.CONVERGED, geometry, v, known)
+    dk, dgl = COMPENSATION.known_last(dknown), S.batch_last(dgeometry, columns=True)
+    one, zero = jnp.ones_like(v3[0]), jnp.zeros_like(v3[0])
+    cols = [jax.jvp(lambda *w: _reduced(w, k, gl), v3, tuple(one if j == i else zero for j in range(3)))[1] for i in range(3)]
+    jv = [[cols[c][r] for c in range(3)] for r in range(3)]
+    _, det = vec.inverse3(jv)
+    ok = (status == Status.CONVERGED) & (det != 0) & jnp.isfinite(det)
+    inv = vec.inverse3([[jnp.where(ok, jv[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0]
+    rhs = jax.jvp(lambda k, g: _reduced(v3, k, g), (k, gl), (dk, dgl))[1]
+    dv = tuple(jnp.where(ok, -x, 0.0) for x in vec.mv(inv, rhs))
+    recover = lambda w, k, g: COMPENSATION.pack(  # noqa: E731
+        *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, k, kin.branches(g, axis=0))))
+    du = jax.jvp(recover, (v3, k, gl), (dv, dk, dgl))[1]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    return (v, status, steps), (dv, zeros(status), zeros(steps))
-
-
-def _recover(v, target, g, base, tool):
-    """Platform pose, legs, revolute angles, tool pose and the 9 equations' residual of one problem."""
-    pose = platform_pose(v, target, base, tool)
-    brs = _branches(g)
-    p, q, lam = IDS.recover((pose[0], pose[1], pose[5]), (pose[2], pose[3], pose[4]), brs)
-    resid = jnp.max(jnp.abs(jnp.stack(kin.loop_equations(p, q, lam, brs))))
-    return jnp.stack(p), jnp.stack(q), jnp.stack(lam), _tool_pose(pose, base, tool), resid
+    tangent_out = (jnp.where(ok[:, None], du, 0.0), jnp.stack(dv), zeros(status), zeros(out[3]),
+                   jnp.zeros_like(out[4]), jnp.zeros_like(out[5]))
+    return out, tangent_out
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps",))
-def _compensate_flat(target, g, base, tool, start, max_steps):
-    v, status, steps = _solution(target, g, base, tool, start, max_steps)
-    pose, q, lam, tool_w, resid = _batched(_recover)(v, target, g, base, tool)
-    jac = _batched(lambda *a: jax.jacfwd(_residual)(*a))(jax.lax.stop_gradient(v), target, g, base, tool)
-    cond = jnp.linalg.cond(jnp.moveaxis(jax.lax.stop_gradient(jac), -1, 0), p=1)
-    atol = 16 * jnp.finfo(target.dtype).eps * jnp.maximum(jnp.abs(target[0]), 1.0)
-    status = jnp.where((status == Status.CONVERGED) & ~(resid <= 4 * atol), Status.MAX_STEPS, status)
-    return q.T, tool_w.T, pose.T, lam.T, status, resid, steps, cond
+def _compensate_batch(target, frames, geometry, start, max_steps):
+    """The jitted flat batch: ``target (B, 3)``, ``frames (B, 12)`` or ``(12,)`` (base, then tool),
+    geometry leaves ``(B, 3)`` or ``(3,)``, start None or ``(B, 3)``; returns q, tool, pose, lam,
+    status, residual, iterations, cond (batch-first)."""
+    u, v, status, steps, resid, cond = _solution((target, frames), geometry, start, max_steps)
+    pose, q, lam = COMPENSATION.unpack(u, None)
+    tool = jnp.stack([v[0], v[1], target[:, 0], target[:, 1], target[:, 2], v[2]], -1)
+    return q, tool, pose, lam, status, resid, steps, cond
 
 
-def compensate(target, geometry: Geometry, frames: Frames, *, tool=None, start=None,
-               max_steps: int = DEFAULT_MAX_STEPS) -> Compensation:
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def _compensate_one(target, frames, geometry, start, max_steps):
+    """:func:`_compensate_batch` of one problem (``target (3,)``, ``frames (12,)``, start None or
+    ``(3,)``): the fields of a :class:`Compensation` without a batch axis, in one program."""
+    out = _compensate_batch(target[None], frames[None] if frames.ndim == 2 else frames, geometry,
+                            None if start is None else start[None], max_steps)
+    return tuple(a[0] for a in out)
+
+
+def _poses(name, a, size=6):
+    """A pose argument checked: real, ``(..., size)``."""
+    a = a if isinstance(a, jax.core.Tracer) else np.asarray(a)
+    if a.ndim < 1 or a.shape[-1] != size or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+        raise ValueError(f"{name} must be a real array of shape (..., {size}), got shape {np.shape(a)} and dtype {a.dtype}")
+    return a
+
+
+def _broadcast(a, shape):
+    xp = jnp if isinstance(a, jax.core.Tracer) else np
+    return xp.broadcast_to(a, shape + a.shape[-1:])
+
+
+def compensate(target, geometry, frames: Frames, *, tool=None, start=None,
+               max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
     """The leg commands that put the tool frame {T} at ``target`` in the instrument's frame {W}.
 
     Args:
@@ -176,20 +277,92 @@ def compensate(target, geometry: Geometry, frames: Frames, *, tool=None, start=N
       frames: the (identified) measurement frames: ``frames.base`` places {O} in {W}.
       tool: ``(6,)`` or ``(..., 6)`` pose of {T} in {O'} (default: the measured frame ``frames.platform``).
       start: optional ``(..., 3)`` ``(x, y, phi)`` of {T} in {W} to start from (e.g. the previous
-        solution's ``tool[..., [0, 1, 5]]`` along a path), default from the ideal IDS.
+        solution's ``tool[..., [0, 1, 5]]`` along a path, see :func:`compensate_path`); default
+        the ideal model's solution.
       max_steps: Levenberg-Marquardt steps allowed per problem.
     """
-    target = jnp.asarray(target, float)
-    if target.shape[-1:] != (3,) or not jnp.issubdtype(target.dtype, jnp.floating):
-        raise ValueError(f"target must be real with shape (..., 3): z, psi, theta of the tool in {{W}}, got {target.shape}")
+    if not isinstance(frames, Frames):
+        raise ValueError(f"frames must be an rpsjax.Frames, got {type(frames).__name__}")
+    base = _poses("frames.base", frames.base)
+    tool = _poses("tool", frames.platform if tool is None else tool)
+    target = _poses("target", target, 3)
+    start = None if start is None else _poses("start", start, 3)
+    try:
+        shape = np.broadcast_shapes(target.shape[:-1], base.shape[:-1], tool.shape[:-1])
+    except ValueError:
+        raise ValueError(f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, "
+                         f"tool {tool.shape}") from None
+    flat_x, flat_g, _, batch, dtype = S.prepare("target", _broadcast(target, shape), geometry, None)
+    S.warn_low_precision(str(dtype)) if dtype != jnp.float64 else None
+    size = flat_x.shape[0]
+    traced = any(isinstance(a, jax.core.Tracer) for a in (base, tool))
+    if base.ndim == 1 and tool.ndim == 1 and not traced:  # one instrument and tool: shared by the batch
+        frames = np.concatenate([base, tool]).astype(dtype)
+    else:
+        flat = [S.flatten(a.astype(dtype), batch, size) for a in (base, tool)]
+        frames = (jnp if traced or isinstance(flat_x, jax.core.Tracer) else np).concatenate(flat, -1)
+    if start is not None:
+        try:
+            start = S.flatten(start.astype(dtype), batch, size)
+        except ValueError:
+            raise ValueError(f"start shape {start.shape} does not broadcast to the batch shape {batch}") from None
+    widths = (3, 6, 6, 3, 0, 0, 0, 0)
+    shapes = [batch + ((w,) if w else ()) for w in widths]
+    if size == 0:
+        return Compensation(*(jnp.zeros(s, jnp.int32 if i in (4, 6) else dtype) for i, s in enumerate(shapes)))
+    one = S.one_problem((flat_x, frames, flat_g, start), batch)
+    if one is not None:
+        return Compensation(*S.reshaped(_compensate_one(*one, max_steps), batch))
+    return Compensation(*S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), size,
+                                       (flat_x, frames, flat_g, start), shapes))
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def _path_batch(target, frames, geometry, start, max_steps):
+    """A path's targets ``(N, 3)`` in order on one manipulator (leaves ``(3,)``, frames ``(12,)``),
+    each started from the previous converged solution, the first from ``start (3,)``: a scan."""
+    def step(prev, x):
+        out = _compensate_batch(x[None], frames, geometry, prev[None], max_steps)
+        nxt = jnp.where(out[4][0] == Status.CONVERGED, out[1][0, jnp.array([0, 1, 5])], prev)
+        return nxt, jax.tree_util.tree_map(lambda a: a[0], out)
+
+    return jax.lax.scan(step, start, target)[1]
+
+
+def compensate_path(targets, geometry, frames: Frames, *, tool=None, start=None,
+                    max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
+    """:func:`compensate` along a path: ``targets (N, 3)`` in order, each started from the previous
+    converged solution (the first from ``start (3,)`` or the ideal model), so that the commands
+    stay in one working mode as long as the path does. One manipulator and one pair of frames
+    (no batch axes). :func:`path_problems` names the rows that need attention."""
+    targets = _poses("targets", targets, 3)
+    if targets.ndim != 2:
+        raise ValueError(f"targets must have shape (N, 3), got {targets.shape}")
     tool = frames.platform if tool is None else tool
-    batch = target.shape[:-1]
-    b = int(np.prod(batch, dtype=int))
-    flat = lambda a, k: jnp.broadcast_to(jnp.asarray(a, target.dtype), batch + (k,)).reshape(b, k).T  # noqa: E731
-    g = {f: flat(getattr(geometry, f), 3) for f in FIELDS}
-    s = None if start is None else flat(start, 3)
-    out = _compensate_flat(flat(target, 3), g, flat(frames.base, 6), flat(tool, 6), s, max_steps)
-    shape = lambda a, tail: a.reshape(batch + tail)  # noqa: E731
-    q, tool_w, pose, lam, status, resid, steps, cond = out
-    return Compensation(shape(q, (3,)), shape(tool_w, (6,)), shape(pose, (6,)), shape(lam, (3,)),
-                        shape(status, ()), shape(resid, ()), shape(steps, ()), shape(cond, ()))
+    if np.shape(frames.base) != (6,) or np.shape(tool) != (6,) or getattr(geometry, "batch_shape", ()) != ():
+        raise ValueError("compensate_path takes one manipulator: geometry leaves (3,), frames.base and tool (6,)")
+    n = targets.shape[0]
+    if n == 0:
+        return compensate(targets, geometry, frames, tool=tool, max_steps=max_steps)
+    if start is None:  # the first target on its own
+        start = compensate(targets[:1], geometry, frames, tool=tool, max_steps=max_steps).tool[0, jnp.array([0, 1, 5])]
+    flat_x, flat_g, _, _, dtype = S.prepare("targets", targets, geometry, None)
+    size = S.bucket_size(n)  # padded with the last target: one program per bucket
+    flat_x = np.concatenate([flat_x, np.broadcast_to(flat_x[-1:], (size - n, 3))]) if n else flat_x
+    frames = np.concatenate([np.asarray(frames.base, dtype), np.asarray(tool, dtype)])
+    out = _path_batch(flat_x, frames, flat_g, jnp.asarray(start, dtype), max_steps)
+    return Compensation(*(np.asarray(a)[:n] for a in out))
+
+
+def path_problems(c: Compensation, near_singular: float = NEAR_SINGULAR) -> list:
+    """The rows of a compensated path (or batch) that need attention, as ``(row, reason)`` (0-based):
+    the target not reached (its status), or reached near a singularity (``cond`` above
+    ``near_singular``)."""
+    status, cond = np.asarray(c.status).ravel(), np.asarray(c.cond).ravel()
+    out = []
+    for i, (s, k) in enumerate(zip(status, cond)):
+        if s != Status.CONVERGED:
+            out.append((i, MESSAGES[Status(int(s))]))
+        elif not k <= near_singular:
+            out.append((i, f"near a singularity: the reduced Jacobian's condition number is {k:.3g}"))
+    return out

@@ -62,6 +62,13 @@ def rotation_from(cps, sps, cth, sth, cph, sph):
     )
 
 
+def euler_angles(t):
+    """``(psi, theta, phi)`` of a rotation given by rows, ``T = Ry(theta) Rx(psi) Rz(phi)`` with
+    ``psi`` in ``[-pi/2, pi/2]``: ``T_23 = -sin psi``, ``T_13 / T_33 = tan theta``, ``T_21 / T_22 = tan phi``."""
+    psi = jnp.arctan2(-t[1][2], jnp.hypot(t[0][2], t[2][2]))
+    return psi, jnp.arctan2(t[0][2], t[2][2]), jnp.arctan2(t[1][0], t[1][1])
+
+
 class Branch(NamedTuple):
     """Geometry-only factors of one branch's loop equation (entries: arrays over the batch)."""
 

@@ -115,6 +115,10 @@ class Problem:
         """The reduced unknowns ``v (..., 3)`` in the unknowns ``u (..., 9)``."""
         raise NotImplementedError
 
+    def known_last(self, known):
+        """The known variables of a flat batch, batch-last: ``(B, 3) -> (3, B)``."""
+        return known.T
+
     def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
         """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
         return _solve_public(self, x, geometry, start, max_steps)
@@ -379,7 +383,7 @@ def fds_start_angles(q, geometry: Geometry):
 
     Geometry leaves ``(B, 3)`` or ``(3,)``. The same start as :func:`fds` without ``start``.
     """
-    gl, k = _batch_last(geometry), q.T
+    gl, k = batch_last(geometry), q.T
     brs = kin.branches(gl, axis=0)
     return FDS.default_start(k, gl, brs).T
 
@@ -413,7 +417,7 @@ def _degenerate(brs, dtype):
 
 def _cond1(a):
     """1-norm condition number of 3x3 ``a`` (nested lists of (B,) arrays); inf if singular."""
-    inv, det = _inverse3(a)
+    inv, det = vec.inverse3(a)
     norm1 = lambda m: functools.reduce(jnp.maximum, [sum(jnp.abs(m[i][j]) for i in range(3)) for j in range(3)])  # noqa: E731
     c = norm1(a) * norm1(inv)
     return jnp.where((det != 0) & jnp.isfinite(c), c, jnp.inf)
@@ -435,22 +439,27 @@ def reduced_system(problem: Problem, known, geometry, start=None) -> System:
     """The reduced system of ``problem`` for a flat batch: ``known (B, 3)``, geometry leaves
     ``(B, 3)`` or ``(3,)``, start as for :func:`solve_batch`."""
     # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
-    gl, k = stored(known, lambda g, x: (_batch_last(g), x.T), geometry, known)
+    like = jax.tree_util.tree_leaves(known)[0]
+    gl, k = stored(like, lambda g, x: (batch_last(g), problem.known_last(x)), geometry, known)
     brs = kin.branches(gl, axis=0)
     args = problem.residual_args(k, brs)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
-    atol = default_atol(k, gl, problem, known.dtype)
+    atol = default_atol(k, gl, problem, like.dtype)
     return System(problem.reduced_residual, problem.start(k, gl, brs, start), args, axes, atol, k, brs)
 
 
-def _solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool):
-    """Flat batch solve. known (B, 3), geometry leaves (B, 3) or (3,), start None or (B, 6).
+def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool):
+    """Flat batch solve of any :class:`Problem`: known (B, k), geometry leaves (B, 3) or (3,),
+    start None or as the problem's :meth:`Problem.start_from` takes it (batch-first).
 
-    Returns the full unknowns u (B, 9), status, steps, the 9-equation residual (B,), the
-    condition number of the reduced Jacobian (B,) and, with ``joints``, the pose and the
-    spherical joint centres batch-last ``(15, B)`` as the recovery computes them (else None).
+    Returns the full unknowns u (B, n), status, steps, the 9-equation residual (B,), the
+    condition number of the reduced Jacobian (B,), with ``joints`` the pose and the spherical
+    joint centres batch-last ``(15, B)`` as the recovery computes them (else None), and the
+    reduced unknowns ``v (3, B)`` (NaN where the geometry is degenerate). Not differentiable by
+    itself: :func:`ids` and :func:`fds` wrap it in their implicit derivative.
     """
-    dtype = known.dtype
+    like = jax.tree_util.tree_leaves(known)[0]
+    dtype = like.dtype
     sy = reduced_system(problem, known, geometry, start)
     k, brs = sy.known, sy.branches
     res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps)
@@ -467,7 +476,7 @@ def _solve_core(problem: Problem, known, geometry, start, max_steps, joints: boo
         return out
 
     # Stored: each status test below would otherwise recompute the residual or the condition.
-    u, resid, cond, *a = stored(known, finish, res.u, res.jac)
+    u, resid, cond, *a = stored(like, finish, res.u, res.jac)
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
     # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).
@@ -478,13 +487,14 @@ def _solve_core(problem: Problem, known, geometry, start, max_steps, joints: boo
     u = jnp.where(degenerate[:, None], jnp.nan, u)
     resid = jnp.where(degenerate, jnp.nan, resid)
     a = jnp.where(degenerate, jnp.nan, a[0]) if joints else None
-    return u, status.astype(jnp.int32), res.steps, resid, cond, a
+    v = jnp.where(degenerate, jnp.nan, res.u)
+    return u, status.astype(jnp.int32), res.steps, resid, cond, a, v
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
 def _solve_flat(problem: Problem, known, geometry, start, max_steps):
-    """:func:`_solve_core` without the joints: u, status, steps, residual, cond."""
-    return _solve_core(problem, known, geometry, start, max_steps, False)[:5]
+    """:func:`solve_core` without the joints: u, status, steps, residual, cond."""
+    return solve_core(problem, known, geometry, start, max_steps, False)[:5]
 
 
 @_solve_flat.defjvp
@@ -499,22 +509,16 @@ def _solve_flat_jvp(problem, max_steps, primals, tangents):
     return (u, status, steps, resid, cond), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(cond))
 
 
-def _batch_last(geometry, columns=False):
+def batch_last(geometry, columns=False):
     """Leaves ``(B, 3)`` -> ``(3, B)``; shared ``(3,)`` leaves stay, or become ``(3, 1)`` with ``columns``."""
     col = lambda a: a[:, None] if columns and a.ndim == 1 else a.T  # noqa: E731
     return Geometry(**{f: col(getattr(geometry, f)) for f in FIELDS})
 
 
-def _inverse3(a):
-    """Inverse and determinant of 3x3 ``a`` (nested lists of arrays), by cofactors."""
-    c = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3]
-          - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
-    det = a[0][0] * c[0][0] + a[0][1] * c[0][1] + a[0][2] * c[0][2]
-    return [[c[j][i] / det for j in range(3)] for i in range(3)], det
-
-
-def _sanitized(problem: Problem, converged, gl, u, known):
-    """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate)."""
+def sanitized(problem: Problem, converged, gl, u, known):
+    """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate):
+    ``gl`` batch-last with ``(3, 1)`` shared leaves, ``u (B, n)``, ``known (B, k)``; an unconverged
+    problem gets the nominal manipulator, ``problem.regular_known`` and ``u = 0``."""
     keep = converged & jnp.all(jnp.isfinite(u), -1) & jnp.all(jnp.isfinite(known), -1)
     for f in FIELDS:
         a = getattr(gl, f)
@@ -650,7 +654,7 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
     """The factors of the linearised loop equations at the solutions (see :func:`linearised`);
     ``branch_tangents(gl)`` gives the Branch tangents of the directions from the geometry
     batch-last (computed and stored with the Branch factors)."""
-    gl, u, known = _sanitized(problem, converged, _batch_last(geometry, columns=True), u, known)
+    gl, u, known = sanitized(problem, converged, batch_last(geometry, columns=True), u, known)
     pose, q, lam = (tuple(x.T) for x in problem.unpack(u, known))
     store = functools.partial(stored, u)  # (u is not batched over the directions)
 
@@ -680,9 +684,9 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
     e = Elimination(*store(stage2, brs, t, t_rate, cl, sl, q), angles)
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
-        _, det = _inverse3(a)
+        _, det = vec.inverse3(a)
         ok = converged & (det != 0) & jnp.isfinite(det)
-        return _inverse3([[jnp.where(ok, a[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0], ok
+        return vec.inverse3([[jnp.where(ok, a[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0], ok
 
     inv, ok = store(inverse, store(lambda e: problem.eliminated_matrix(e), e), converged)
     solve3 = lambda b: tuple(inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] for i in range(3))  # noqa: E731
@@ -740,7 +744,7 @@ def warn_low_precision(dtype_name):
     )
 
 
-def _flatten(v, batch_shape, size):
+def flatten(v, batch_shape, size):
     """``v (..., k)`` broadcast to ``batch_shape + (k,)`` and flattened to ``(size, k)``: a
     contiguous NumPy array for concrete input (a jnp broadcast, even a jnp.asarray, of each new
     shape compiles a small program; the jitted solve takes NumPy arguments in one transfer);
@@ -777,38 +781,41 @@ def prepare(name, x, geometry, start, start_name="start"):
     if not isinstance(geometry, Geometry):
         raise ValueError(f"geometry must be an rpsjax.Geometry, got {type(geometry).__name__}")
     given = type(x).__name__
-    try:  # concrete input stays in NumPy until it is flattened (see _flatten)
+    try:  # concrete input stays in NumPy until it is flattened (see flatten)
         x = x if isinstance(x, jax.core.Tracer) else np.asarray(x)
         if x.dtype.kind not in "biufc":
             raise TypeError
         x = x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a real array of shape (..., 3), got {given}") from None
-    if jnp.issubdtype(x.dtype, jnp.complexfloating) or x.dtype == jnp.bool_:
+    kind = np.dtype(x.dtype).kind  # (the dtype checks of NumPy: jnp.issubdtype costs microseconds each)
+    if kind in "cb":
         raise ValueError(f"{name} must be a real array of shape (..., 3), got dtype {x.dtype}")
-    if not jnp.issubdtype(x.dtype, jnp.floating):
+    if kind != "f":
         x = x.astype(jnp.result_type(float))
     if x.ndim < 1 or x.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (..., 3), got {x.shape}")
     dtype = x.dtype
-    leaves = {}
+    leaves, shapes = {}, [x.shape[:-1]]
     for f in FIELDS:  # checked in NumPy (a jnp.asarray of each leaf costs a dispatch per call)
         v = getattr(geometry, f)
         v = v if isinstance(v, jax.Array) else np.asarray(v)
-        if v.ndim < 1 or v.shape[-1] != 3:
-            raise ValueError(f"geometry.{f} must have shape (..., 3), got {v.shape}")
+        shape = v.shape
+        if not shape or shape[-1] != 3:
+            raise ValueError(f"geometry.{f} must have shape (..., 3), got {shape}")
         leaves[f] = v if v.dtype == dtype else v.astype(dtype)
-    shapes = [x.shape[:-1]] + [v.shape[:-1] for v in leaves.values()]
+        if len(shape) > 1:
+            shapes.append(shape[:-1])
     try:
-        batch_shape = np.broadcast_shapes(*shapes)
+        batch_shape = shapes[0] if len(shapes) == 1 else np.broadcast_shapes(*shapes)
     except ValueError:
         detail = ", ".join(f"geometry.{f}: {v.shape}" for f, v in leaves.items())
         raise ValueError(f"batch shapes do not broadcast: {name}: {x.shape}, {detail}") from None
     size = math.prod(batch_shape)
-    flat_x = _flatten(x, batch_shape, size)
+    flat_x = flatten(x, batch_shape, size)
     flat_g = Geometry(
         **{
-            f: (v if v.ndim == 1 else _flatten(v, batch_shape, size))
+            f: (v if len(v.shape) == 1 else flatten(v, batch_shape, size))
             for f, v in leaves.items()
         }
     )
@@ -820,7 +827,7 @@ def prepare(name, x, geometry, start, start_name="start"):
         if start.ndim < 1 or start.shape[-1] != 6:
             raise ValueError(f"{start_name} must be a pose of shape (..., 6) or a Solution, got {start.shape}")
         try:
-            flat_start = _flatten(start, batch_shape, size)
+            flat_start = flatten(start, batch_shape, size)
         except ValueError:
             raise ValueError(f"{start_name} shape {start.shape} does not broadcast to the batch shape {batch_shape}") from None
     return flat_x, flat_g, flat_start, batch_shape, dtype
@@ -836,13 +843,22 @@ def solve_batch(problem: Problem, known, geometry, start, max_steps):
     return pose, q, lam, status, resid, steps, cond
 
 
+@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
+def _solve_one(problem, known, geometry, start, max_steps):
+    """:func:`solve_batch` of one problem, ``known (3,)``, start None or ``(6,)``: the fields of a
+    :class:`Solution` without a batch axis, in one program."""
+    pose, q, lam, status, resid, steps, cond = solve_batch(problem, known[None], geometry,
+                                                           None if start is None else start[None], max_steps)
+    return pose[0], q[0], lam[0], status[0], status[0] == Status.CONVERGED, resid[0], steps[0], cond[0]
+
+
 def solve_batch_joints(problem: Problem, known, geometry, max_steps):
     """For sampling: the pose and the spherical joint centres batch-last, ``(15, B)`` as
     ``(x, y, z, psi, theta, phi, A_1x, A_1y, ..., A_3z)``, and the status ``(B,)`` of a flat
     batch solved from the default start (as :func:`solve_batch`); the joints are the solver's
     own recovery, not a second evaluation at the pose. Not differentiable."""
     known, geometry = jax.lax.stop_gradient((known, geometry))
-    _, status, _, _, _, a = _solve_core(problem, known, geometry, None, max_steps, True)
+    _, status, _, _, _, a, _ = solve_core(problem, known, geometry, None, max_steps, True)
     return a, status
 
 
@@ -906,6 +922,65 @@ def _aligned_empty(shape, dtype) -> np.ndarray:
     return raw[start:start + size].view(dtype).reshape(shape)
 
 
+def _cut(args, lo, m, size):
+    """Problems ``lo .. lo + m`` of the batch leaves of ``args`` (two or more axes), padded to
+    ``size`` with copies of the first; cut and padded in NumPy (a jnp slice of each new size
+    would compile)."""
+    def piece(x):
+        if x is None or jnp.ndim(x) < 2:
+            return x
+        x = np.asarray(x)[lo:lo + m]
+        return x if size == m else np.concatenate([x, np.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
+
+    return jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "shapes"))
+def _rows(arrays, n, shapes):
+    """The first ``n`` rows of each array, reshaped to ``shapes``: a small program per batch shape."""
+    return tuple(a[:n].reshape(shape) for a, shape in zip(arrays, shapes))
+
+
+def run_batched(fn, n: int, args: tuple, shapes, largest: int | None = None) -> tuple:
+    """:func:`bucketed` then :func:`as_batch`: ``fn(*args)`` on a flat batch of ``n`` problems, its
+    results as JAX arrays of ``shapes``. A batch of at most BUCKET_MIN problems is one padded
+    chunk whose results are cut and shaped on the device: copies through the host would cost
+    more than the solve of a few problems. (One problem alone: see :func:`one_problem`.)"""
+    shapes = tuple(tuple(s) for s in shapes)
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+    if 0 < n <= BUCKET_MIN and not traced:
+        return _rows(tuple(fn(*_cut(args, 0, n, BUCKET_MIN))), n, shapes)
+    return as_batch(bucketed(fn, n, *args, largest=largest), shapes)
+
+
+def one_problem(args, batch_shape):
+    """The flat arguments of a batch of one problem for a program that solves it alone (as a
+    controller asks, one at a time): the batch axis dropped; None where the batch is not one
+    concrete problem. The program's results have no batch axis; :func:`reshaped` gives them
+    the batch shape."""
+    if math.prod(batch_shape) != 1:
+        return None
+
+    def drop(x):
+        if isinstance(x, Geometry):
+            return Geometry(**{f: drop(getattr(x, f)) for f in FIELDS})
+        if isinstance(x, jax.core.Tracer):
+            raise TypeError
+        return x if x is None or x.ndim < 2 else np.asarray(x)[0]
+
+    try:
+        return tuple(drop(x) for x in args)
+    except TypeError:  # traced: the caller's program is compiled for its shape anyway
+        return None
+
+
+def reshaped(arrays, batch_shape):
+    """One problem's results (no batch axis) with the batch shape of the call (``()`` as they are)."""
+    if batch_shape == ():
+        return tuple(arrays)
+    return tuple(a.reshape(batch_shape + a.shape) for a in arrays)
+
+
 def bucketed(fn, n: int, *args, largest: int | None = None):
     """``fn(*args)`` on a flat batch of ``n`` problems, run in compiled sizes of :func:`bucket_size`
     up to ``largest`` (default BUCKET_MAX).
@@ -922,14 +997,8 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
         return fn(*args)  # inside a trace the caller's program is compiled for its shape anyway
     plan = chunks(n, largest)
 
-    def launch(lo, m, size):  # cut and padded in NumPy: a jnp slice of each new size would compile
-        def piece(x):
-            if x is None or jnp.ndim(x) < 2:
-                return x
-            x = np.asarray(x)[lo:lo + m]
-            return x if size == m else np.concatenate([x, np.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
-
-        return fn(*jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None))
+    def launch(lo, m, size):
+        return fn(*_cut(args, lo, m, size))
 
     if plan == [(0, n, n)]:  # one exact chunk: its results as they are
         return launch(*plan[0])
@@ -953,12 +1022,14 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps):
         z = lambda n: jnp.zeros(batch_shape + ((n,) if n else ()), dtype)  # noqa: E731
         i = jnp.zeros(batch_shape, jnp.int32)
         return Solution(z(6), z(3), z(3), i, i.astype(bool), z(0), i, z(0))
-    pose, q, lam, status, resid, steps, cond = bucketed(
-        lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], flat_x, flat_g, flat_start)
-    converged = (status if isinstance(status, jax.core.Tracer) else np.asarray(status)) == Status.CONVERGED
-    widths = (6, 3, 3, 0, 0, 0, 0, 0)
-    return Solution(*as_batch((pose, q, lam, status, converged, resid, steps, cond),
-                              [batch_shape + ((w,) if w else ()) for w in widths]))
+    one = one_problem((flat_x, flat_g, flat_start), batch_shape)
+    if one is not None:
+        return Solution(*reshaped(_solve_one(problem, *one, max_steps), batch_shape))
+    widths = (6, 3, 3, 0, 0, 0, 0)
+    pose, q, lam, status, resid, steps, cond = run_batched(
+        lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], (flat_x, flat_g, flat_start),
+        [batch_shape + ((w,) if w else ()) for w in widths])
+    return Solution(pose, q, lam, status, status == Status.CONVERGED, resid, steps, cond)
 
 
 def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:

@@ -16,6 +16,15 @@ def mtv(m, v):
     return tuple(m[0][j] * v[0] + m[1][j] * v[1] + m[2][j] * v[2] for j in range(3))
 
 
+def mm(a, b):
+    """``a b`` for matrices given by rows."""
+    return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+
+
+def transpose(a):
+    return tuple(tuple(a[j][i] for j in range(3)) for i in range(3))
+
+
 def sub(u, v):
     return tuple(x - y for x, y in zip(u, v))
 
@@ -44,3 +53,11 @@ def norm(u):
 def unit(u):
     n = norm(u)
     return tuple(x / n for x in u)
+
+
+def inverse3(a):
+    """Inverse and determinant of a 3x3 matrix given by rows, by cofactors."""
+    c = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3]
+          - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
+    det = a[0][0] * c[0][0] + a[0][1] * c[0][1] + a[0][2] * c[0][2]
+    return [[c[j][i] / det for j in range(3)] for i in range(3)], det
