@@ -236,8 +236,9 @@ def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2, monkeypatch):
     batched = tol.sensitivity("fds", qs, g)
     empty = tol.sensitivity("fds", qs[:0], case2)
     assert empty.pose.shape == (0, 6, 22) and empty.joints.shape == (0, 3, 3, 22)
-    for i in (0, 31, 32, 39):  # a batch of one with its own error set: the same program
-        one = tol.sensitivity("fds", qs[i:i + 1], jax.tree_util.tree_map(lambda a: a[i:i + 1], g))
+    for i in (0, 31, 32, 39):  # the problem twice, with its own error set: the same compiled size
+        # (a single problem alone is solved by a program of its own, of size 1)
+        one = tol.sensitivity("fds", qs[jnp.array([i, i])], jax.tree_util.tree_map(lambda a: a[jnp.array([i, i])], g))
         np.testing.assert_array_equal(batched.pose[i], one.pose[0])
         np.testing.assert_array_equal(batched.joints[i], one.joints[0])
 
