@@ -551,7 +551,7 @@ def _tool(path):
 
 
 def _cmd_compensate(args) -> int:
-    from .compensation import compensate
+    from .compensation import compensate, compensate_path, path_problems
 
     geometry = load_geometry(args.identified)
     frames = _load_frames(args.identified)
@@ -559,7 +559,12 @@ def _cmd_compensate(args) -> int:
     x, extra_names, extra_rows = read_columns(args.targets, ("z", "psi", "theta"), extra=True)
     _finite_rows(args.targets, x)
     x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.targets, limit=(math.pi, "pi"))
-    c = compensate(x, geometry, frames, tool=tool, max_steps=args.max_steps)
+    if args.path:
+        c = compensate_path(x, geometry, frames, tool=tool, max_steps=args.max_steps)
+        for i, why in path_problems(c, args.near_singular)[:10]:
+            print(f"rpsjax compensate: path row {i + 1}: {why}", file=sys.stderr)
+    else:
+        c = compensate(x, geometry, frames, tool=tool, max_steps=args.max_steps)
     tool_w = np.asarray(c.tool)
     if args.degrees:
         tool_w = np.concatenate([tool_w[:, :3], np.rad2deg(tool_w[:, 3:])], -1)
@@ -577,6 +582,29 @@ def _cmd_compensate(args) -> int:
     write_text(args.output, buf.getvalue())
     failed = _report_unsolved("compensate", status, "targets have no commands", "see the status column")
     return 0 if not len(failed) else 1
+
+
+def _cmd_verify(args) -> int:
+    t, extra_names, extra_rows = read_columns(args.targets, ("z", "psi", "theta"), extra=True)
+    m = read_columns(args.measured, ("z", "psi", "theta"))
+    if len(m) != len(t):
+        raise InputError(f"{args.measured}: {len(m)} data rows, but {args.targets} has {len(t)}: one measurement per target, in order")
+    for path, x in ((args.targets, t), (args.measured, m)):
+        _finite_rows(path, x)
+        x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, path, limit=(math.pi, "pi"))
+    err = m - t
+    tilt = np.max(np.abs(err[:, 1:]), -1)
+    header = ["dz_m", "dpsi_rad", "dtheta_rad", "tilt_rad"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*_carried_names(extra_names, header), *header])
+    for i in range(len(t)):
+        w.writerow((list(extra_rows[i]) if len(extra_names) else []) + [repr(float(v)) for v in (*err[i], tilt[i])])
+    write_text(args.output, buf.getvalue())
+    stats = lambda a: f"median {np.median(a):.3g}, 95 % {np.percentile(a, 95):.3g}, max {np.max(a):.3g}"  # noqa: E731
+    print(f"rpsjax verify: {len(t)} targets: |dz| (m) {stats(np.abs(err[:, 0]))}; tilt max(|dpsi|, |dtheta|) (rad) "
+          f"{stats(tilt)}", file=sys.stderr)
+    return 0
 
 
 def _cmd_study(args) -> int:
@@ -881,11 +909,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tool", help="JSON: the pose of {T} in {O'}, 6 numbers or {\"tool\": [...]} (m, rad); "
                                   "default: the measured frame of the calibration")
     s.add_argument("--degrees", action="store_true", help="psi, theta (input) and the tool's angles (output) in degrees")
+    s.add_argument("--path", action="store_true", help="the targets are a path: each started from the previous "
+                                                       "solution (one working mode); rows unreached or near a "
+                                                       "singularity are named on stderr")
+    s.add_argument("--near-singular", type=float, default=1e6, help="with --path: the condition number above which a "
+                                                                     "row is named as near a singularity (default 1e6)")
     s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per target")
     s.add_argument("--output", default="-", help="CSV: q1,q2,q3 (the commands), the tool's predicted pose in {W} "
                                                  "(tool_x, tool_y, tool_phi: the parasitic motion), status, residual, "
                                                  "iterations, cond (default: stdout)")
     s.set_defaults(func=_cmd_compensate)
+    what = "compare the tool's measured pose with the commanded targets (after compensate)"
+    s = sub.add_parser("verify", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--targets", required=True, help="CSV with z,psi,theta: the targets as given to 'rpsjax compensate' "
+                                                    "(other columns carried through)")
+    s.add_argument("--measured", required=True, help="CSV with z,psi,theta of the tool frame {T} in {W} as measured at "
+                                                     "the commands, one row per target, in order (other columns ignored)")
+    s.add_argument("--degrees", action="store_true", help="psi, theta of both files in degrees (the errors stay in rad)")
+    s.add_argument("--output", default="-", help="CSV: dz (m), dpsi, dtheta and the tilt error max(|dpsi|, |dtheta|) "
+                                                 "(rad), measured minus target (default: stdout)")
+    s.set_defaults(func=_cmd_verify)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
@@ -899,7 +942,7 @@ OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"ou
            "montecarlo": {"out": True}, "calibrate": {"output": False, "report": True},
            "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
            "design-calibration": {"output": False, "report": False}, "study": {"out": True},
-           "compensate": {"output": False}}
+           "compensate": {"output": False}, "verify": {"output": False}}
 
 
 def main(argv=None) -> int:

@@ -106,8 +106,30 @@ def test_a_target_without_a_solution_gets_its_status_and_bad_input_an_error(mach
     assert status[5] == rpsjax.Status.NONFINITE and np.all(np.delete(status, 5) == 0)
     np.testing.assert_allclose(np.delete(np.asarray(c.q), 5, 0), np.delete(np.asarray(rpsjax.ids(task, NOMINAL).q), 5, 0),
                                rtol=0, atol=1e-12)
-    with pytest.raises(ValueError, match=r"target must be real with shape \(\.\.\., 3\)"):
-        rpsjax.compensate(np.zeros((2, 2)), NOMINAL, fr)
+    for args, needle in (((np.zeros((2, 2)), NOMINAL, fr), r"target must be a real array of shape \(\.\.\., 3\)"),
+                         ((task, NOMINAL, rpsjax.Frames(np.zeros(5), np.zeros(6))), r"frames.base must be .* \(\.\.\., 6\)"),
+                         ((task, NOMINAL, rpsjax.Frames(np.zeros((4, 6)), np.zeros(6))), "batch shapes do not broadcast")):
+        with pytest.raises(ValueError, match=needle):
+            rpsjax.compensate(*args)
+
+
+def test_a_path_keeps_its_mode_and_names_the_rows_it_cannot_reach(machine):
+    """Along a path each target starts from the previous solution: the commands are the batch's
+    (the same working mode), a NaN target is named with its status and the path goes on past it."""
+    *_, grid = machine
+    g, fr = rpsjax.paper_case2(), testing.random_frames(np.random.default_rng(3))
+    target = np.array(rpsjax.compensate(grid, g, fr).tool)[:, 2:5]
+    target[7] = np.nan
+    c = rpsjax.compensate_path(target, g, fr)
+    batch = rpsjax.compensate(target, g, fr)
+    ok = np.arange(len(grid)) != 7
+    assert np.all(np.asarray(c.status)[ok] == 0) and np.asarray(c.status)[7] == rpsjax.Status.NONFINITE
+    np.testing.assert_allclose(np.asarray(c.q)[ok], np.asarray(batch.q)[ok], rtol=0, atol=1e-12)
+    named = rpsjax.path_problems(c)
+    assert [i for i, _ in named] == [7] and "non-finite" in named[0][1]
+    k = np.sort(np.asarray(c.cond)[ok])[len(grid) // 2]  # a threshold some rows exceed
+    assert [i for i, _ in rpsjax.path_problems(c, near_singular=k)] == sorted(
+        [7] + [i for i in np.flatnonzero(ok) if c.cond[i] > k])
 
 
 def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_path, capsys):
@@ -131,6 +153,14 @@ def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_
     assert [r[0] for r in rows] == [f"t{i}" for i in range(len(grid))]
     q = np.array([[float(v) for v in r[1:4]] for r in rows])
     np.testing.assert_allclose(q, rpsjax.compensate(target, g, fr).q, rtol=0, atol=1e-12)
+    # As a path, every condition number above the threshold: the rows are named on stderr.
+    capsys.readouterr()
+    assert main(["compensate", "--identified", str(ident), "--targets", str(targets), "--path", "--near-singular", "1",
+                 "--output", str(out)]) == 0
+    named = [line for line in capsys.readouterr().err.splitlines() if "near a singularity" in line]
+    assert named[0].startswith("rpsjax compensate: path row 1:") and len(named) == 10
+    np.testing.assert_allclose(np.array([[float(v) for v in r.split(",")[1:4]] for r in out.read_text().splitlines()[1:]]),
+                               q, rtol=0, atol=1e-12)
     bad = tmp_path / "bad.csv"
     bad.write_text("z,psi,theta\n1.9,0,0\n1.9,nan,0\n")
     tool = tmp_path / "tool.json"
@@ -140,3 +170,23 @@ def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_
         assert main(["compensate", "--identified", str(ident), *argv, "--output", str(tmp_path / "x.csv")]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and needle in err, err
+
+
+def test_verify_compares_the_measured_tool_with_the_targets(tmp_path, capsys):
+    """Measured minus target per row, in the targets' order, with the ids carried; a measurement
+    file with a row missing is a one-line error."""
+    from rpsjax.cli import main
+
+    targets, measured, out = tmp_path / "targets.csv", tmp_path / "measured.csv", tmp_path / "errors.csv"
+    targets.write_text("id,z,psi,theta\na,0.5,0.1,-0.2\nb,0.6,-0.3,0.25\n")
+    measured.write_text("x,y,z,psi,theta,phi\n1,2,0.50002,0.1001,-0.2,9\n1,2,0.59999,-0.3,0.2497,9\n")
+    assert main(["verify", "--targets", str(targets), "--measured", str(measured), "--output", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "id,dz_m,dpsi_rad,dtheta_rad,tilt_rad" and [r.split(",")[0] for r in lines[1:]] == ["a", "b"]
+    err = np.array([[float(v) for v in r.split(",")[1:]] for r in lines[1:]])
+    np.testing.assert_allclose(err, [[2e-5, 1e-4, 0.0, 1e-4], [-1e-5, 0.0, -3e-4, 3e-4]], rtol=0, atol=1e-12)
+    assert "2 targets" in capsys.readouterr().err
+    measured.write_text("z,psi,theta\n0.5,0.1,-0.2\n")
+    assert main(["verify", "--targets", str(targets), "--measured", str(measured), "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "1 data rows, but" in err, err
