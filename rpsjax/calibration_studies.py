@@ -35,6 +35,7 @@ from .files import json_text, write_text
 from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
 from .geometry import Geometry
 from .lm import Status
+from .compensation import compensate
 from .solve import fds, ids
 
 #: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
@@ -44,6 +45,10 @@ COMPONENTS = ("x", "y", "z", "rx", "ry", "rz") + tuple(f"A{i}{c}" for i in (1, 2
 QUANTITIES = ("x", "y", "z", "rx", "ry", "rz", "position", "joints")
 #: The residual RMS after calibration: positions (m), angles (rad).
 RMS = ("position", "angle")
+#: The tool's error after compensation: height (m) and tool axis (unit vector), signed; their
+#: magnitudes, the height error and the axis angle (rad).
+COMPENSATED = ("z", "nx", "ny", "nz")
+COMPENSATED_QUANTITIES = ("z", "axis")
 #: The default validation grid, as tasks (z m, psi rad, theta rad) commanded by the nominal IDS.
 VALIDATION_GRID = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 5)), np.radians(np.linspace(-12, 12, 5)))
 
@@ -61,7 +66,13 @@ class CalibrationStudy(NamedTuple):
     averaged; zero for parameters not identified). Residual RMS after calibration (:data:`RMS`):
     ``rms_mean (2,)``, ``rms_percentiles (4, 2)``, ``rms_max (2,)``. ``status (N_STATUS,)``:
     calibrations per status code; ``used``: samples that count (calibration converged, every
-    measured configuration reachable).
+    measured configuration reachable). After compensation (:data:`COMPENSATED`): the true
+    machine's tool error when the reading at each validation configuration is commanded through
+    the identified model (:func:`rpsjax.compensate`): ``compensated_mean (V, 4)`` and
+    ``compensated_rms (V, 4)`` of the signed errors ``(dz, dn)`` (height m, tool axis ``n``
+    unit vector), ``compensated_percentiles (4, V, 2)`` and ``compensated_max (V, 2)`` of
+    ``|dz|`` and the axis angle (rad), ``compensated_linear_rms (V, 2)`` the first-order RMS of
+    both from the calibrations' covariance (the model's error at the target, commanded away).
     """
 
     samples: int
@@ -88,6 +99,11 @@ class CalibrationStudy(NamedTuple):
     rms_mean: np.ndarray
     rms_percentiles: np.ndarray
     rms_max: np.ndarray
+    compensated_mean: np.ndarray
+    compensated_rms: np.ndarray
+    compensated_percentiles: np.ndarray
+    compensated_max: np.ndarray
+    compensated_linear_rms: np.ndarray
     settings: dict
 
     @property
@@ -102,6 +118,12 @@ class CalibrationStudy(NamedTuple):
     def kind(self) -> str:  # for the figures shared with Monte Carlo results
         return "calibrated"
 
+    def _compensated_json(self, v: int) -> dict:
+        q = lambda a: dict(zip(COMPENSATED_QUANTITIES, a.tolist()))  # noqa: E731
+        return {"mean": dict(zip(COMPENSATED, self.compensated_mean[v].tolist())), "rms": q(self.compensated_rms[v]),
+                "linear_rms": q(self.compensated_linear_rms[v]), "max": q(self.compensated_max[v]),
+                "percentiles": {f"{p:g}": q(self.compensated_percentiles[k, v]) for k, p in enumerate(mc.PERCENTILES)}}
+
     def to_json(self) -> dict:
         """JSON-ready summary (floats round-trip exactly)."""
         rows = []
@@ -111,6 +133,7 @@ class CalibrationStudy(NamedTuple):
                 **({"task": self.validation_task[v].tolist()} if self.validation_task is not None else {}),
                 "samples_used": int(self.count[v]),
                 **mc.place_json(self, v, COMPONENTS, QUANTITIES),  # linear_std: the reading's 6 only
+                "after_compensation": self._compensated_json(v),
             })
         par = {n: {"mean": float(self.parameter_mean[k]), "std": float(np.sqrt(self.parameter_cov[k, k])),
                    "linear_std": float(np.sqrt(self.parameter_linear_cov[k, k])), "identified": bool(self.free[k]),
@@ -122,7 +145,8 @@ class CalibrationStudy(NamedTuple):
                 **self.settings,
                 "units": {"q": "m", "task": "z in m, psi, theta in rad",
                           "errors": "x, y, z, A_i, position, joints in m; rx, ry, rz (rotation vector in {W}) in rad",
-                          "parameters": "m for lengths, rad for angles", "rms": "position m, angle rad"},
+                          "parameters": "m for lengths, rad for angles", "rms": "position m, angle rad",
+                          "after_compensation": "z in m; nx, ny, nz of the tool axis (unit vector, ~rad); axis: its angle in rad"},
                 "measured_q": self.q.tolist(), "components": list(COMPONENTS), "quantities": list(QUANTITIES),
                 "residual_rms": {"mean": dict(zip(RMS, self.rms_mean.tolist())), "max": dict(zip(RMS, self.rms_max.tolist())),
                                  "percentiles": {f"{p:g}": dict(zip(RMS, self.rms_percentiles[k].tolist()))
@@ -144,6 +168,10 @@ def results_csv(result: CalibrationStudy) -> str:
     for k, p in enumerate(mc.PERCENTILES):
         cols.update({f"p{p:g}_{n}_{unit(n)}": result.percentiles[k, :, i] for i, n in enumerate(QUANTITIES)})
     cols.update({f"max_{n}_{unit(n)}": result.max[:, i] for i, n in enumerate(QUANTITIES)})
+    cunit = lambda n: "m" if n == "z" else "rad"  # noqa: E731
+    for label, a in (("rms", result.compensated_rms), ("linear_rms", result.compensated_linear_rms),
+                     ("p95", result.compensated_percentiles[list(mc.PERCENTILES).index(95)]), ("max", result.compensated_max)):
+        cols.update({f"compensated_{label}_{n}_{cunit(n)}": a[:, i] for i, n in enumerate(COMPENSATED_QUANTITIES)})
     lines = [",".join(cols)]
     for r in range(len(result.validation)):
         lines.append(",".join(str(int(v[r])) if k == "samples_used" else repr(float(v[r])) for k, v in cols.items()))
@@ -202,7 +230,45 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
     r, jac, ok = cal.evaluate(theta, qb, reading, nominal, "pose", 0)
     both = ok & ok_t
     e = jnp.concatenate([r, joints_i - joints_t], -1)
-    return jnp.where(both[..., None], e, 0.0), both, jac
+    return jnp.where(both[..., None], e, 0.0), both, jac, reading
+
+
+def _tool_axis(psi, theta):
+    """The tool's z axis ``R e_z`` in {W} from the angles of its pose (3 arrays)."""
+    return jnp.sin(theta) * jnp.cos(psi), -jnp.sin(psi), jnp.cos(theta) * jnp.cos(psi)
+
+
+def _compensated_errors(theta, theta_true, reading, nominal):
+    """The true machine's tool error after compensation: the targets are its own noise-free
+    readings ``reading (n, V, 6)`` at the validation configurations, commanded through the
+    identified model ``theta (n, P)``; the true machine's FDS at the commands, read by its
+    instrument. Signed ``(dz, dn) (n, V, 4)``, magnitudes ``(|dz|, axis angle) (n, V, 2)``, and
+    where both solves succeeded ``(n, V)``."""
+    per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
+    g, fr, _ = cal.unpack(jnp.asarray(theta)[:, :34], nominal, 0)
+    g_t, fr_t, _ = cal.unpack(jnp.asarray(theta_true)[:, :34], nominal, 0)
+    target = jnp.asarray(reading)[..., 2:5]
+    c = compensate(target, per(g), per(fr))
+    sol = fds(c.q, per(g_t))
+    landed = measure(sol.pose, per(fr_t))
+    dn = [a - b for a, b in zip(_tool_axis(landed[..., 3], landed[..., 4]), _tool_axis(target[..., 1], target[..., 2]))]
+    e = jnp.stack([landed[..., 2] - target[..., 0], *dn], -1)
+    angle = 2.0 * jnp.arcsin(jnp.minimum(0.5 * jnp.sqrt(dn[0] ** 2 + dn[1] ** 2 + dn[2] ** 2), 1.0))
+    ok = (c.status == Status.CONVERGED) & sol.converged
+    return jnp.where(ok[..., None], e, 0.0), jnp.where(ok[..., None], jnp.stack([jnp.abs(e[..., 0]), angle], -1), 0.0), ok
+
+
+def _compensated_linear(jv, cv, reading):
+    """Per sample and validation configuration, the first-order mean squares of ``(dz, |dn|)``
+    ``(n, V, 2)``: the model's error at the target ``e`` (covariance ``J C J^T``) is what the
+    compensation leaves, ``dz = -e_z`` and ``dn = n x omega``."""
+    s = np.einsum("nvip,npq,nvjq->nvij", jv, cv, jv)
+    n = np.stack([np.asarray(a) for a in _tool_axis(reading[..., 3], reading[..., 4])], -1)  # (n, V, 3)
+    cross = np.zeros(n.shape + (3,))  # [n]x
+    cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = -n[..., 2], n[..., 1], -n[..., 0]
+    cross -= np.swapaxes(cross, -1, -2)
+    axis = np.einsum("nvij,nvjk,nvik->nv", cross, s[..., 3:6, 3:6], cross)
+    return np.stack([s[..., 2, 2], axis], -1)
 
 
 _moments = jax.jit(mc.moment_stats)
@@ -244,7 +310,8 @@ def _empty(v, p):
     out = {f"v_{k}": a for k, a in mc.empty_totals(v).items()}
     out.update({f"p_{k}": a for k, a in mc.empty_totals(1, p, p).items()})
     out.update({f"r_{k}": a for k, a in mc.empty_totals(1, 2, 2).items()})
-    out.update(lin_v=np.zeros((v, 6, 6)), lin_p=np.zeros((p, p)), lin_n=np.zeros((), np.int64))
+    out.update({f"c_{k}": a for k, a in mc.empty_totals(v, len(COMPENSATED), len(COMPENSATED_QUANTITIES)).items()})
+    out.update(lin_v=np.zeros((v, 6, 6)), lin_p=np.zeros((p, p)), lin_c=np.zeros((v, 2)), lin_n=np.zeros((), np.int64))
     return out
 
 
@@ -297,11 +364,14 @@ def _validation_set(validation, nominal):
 
 def _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings) -> CalibrationStudy:
     """The statistics of a finished run's running totals."""
-    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_")}
+    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_", "c_")}
     mean, cov = mc.covariance(t["v_"])
     p_mean, p_cov = mc.covariance(t["p_"])
     r_mean, _ = mc.covariance(t["r_"])
     n_lin = max(int(totals["lin_n"]), 1)
+    c_mean, c_cov = mc.covariance(t["c_"])
+    c_sq = c_mean ** 2 + np.diagonal(c_cov, axis1=-2, axis2=-1)  # mean squares of dz, dnx, dny, dnz
+    c_rms = np.sqrt(np.stack([c_sq[:, 0], c_sq[:, 1:].sum(-1)], -1))
     return CalibrationStudy(
         samples=int(samples), seed=int(seed), q=q, validation=validation, validation_task=task,
         parameter_names=names, free=free_mask, used=int(t["p_"]["count"][0]), status=t["p_"]["status"][0],
@@ -311,7 +381,9 @@ def _study_result(totals, samples, seed, q, validation, task, names, free_mask, 
         parameter_max=t["p_"]["max"][0],
         parameter_percentiles=mc.percentiles(t["p_"]["hist"], t["p_"]["count"], t["p_"]["max"])[:, 0],
         rms_mean=r_mean[0], rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
-        rms_max=t["r_"]["max"][0],
+        rms_max=t["r_"]["max"][0], compensated_mean=c_mean, compensated_rms=c_rms,
+        compensated_percentiles=mc.percentiles(t["c_"]["hist"], t["c_"]["count"], t["c_"]["max"]),
+        compensated_max=t["c_"]["max"], compensated_linear_rms=np.sqrt(totals["lin_c"] / n_lin),
         settings=settings)
 
 
@@ -395,9 +467,11 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
                                 loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
-        e, both, jac = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
+        e, both, jac, reading = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
         _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
+        ec, mags, ok_c = _compensated_errors(res.parameters, true_theta, reading, nominal)
+        _fold(state.totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask,
                                       cal.prior_precision(prior, names) * free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
@@ -411,6 +485,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         cv = cov[:, :34, :34] if measurement == "points" else cov
         state.totals["lin_v"] = state.totals["lin_v"] + np.einsum("nvip,npq,nvjq->vij", jv, cv, jv)
         state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)
+        state.totals["lin_c"] = state.totals["lin_c"] + _compensated_linear(jv, cv, np.asarray(reading)[used]).sum(0)
         state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
 
     totals = state.run(lambda i: i, collect)

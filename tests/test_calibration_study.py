@@ -63,6 +63,19 @@ def test_identified_parameters_spread_as_the_first_order_covariance(study):
     assert abs(mean_square / (1 - free.sum() / m) - 1) <= 4 * np.sqrt(2 / (m - free.sum()) / s) + 1 / (m - free.sum())
 
 
+def test_after_compensation_the_tool_errs_by_the_models_error_at_the_target(study):
+    """Commanding the machine's own readings through the identified model leaves the model's
+    error there: the sampled mean squares of the height and tool-axis errors match the
+    first-order ones from the calibrations' covariance (the mean of s squares of a normal
+    variable has relative sd sqrt(2 / s); for the axis, two components, at most that), and no
+    sample lands far off (another assembly mode would be metres or radians off)."""
+    r = study
+    s = r.count[:, None]
+    ratio = r.compensated_rms**2 / r.compensated_linear_rms**2
+    assert np.all(np.abs(ratio - 1) <= 4.5 * np.sqrt(2 / (s - 1))), np.round(ratio, 2)
+    assert np.all(r.compensated_max[:, 0] <= 20 * np.max(r.compensated_linear_rms[:, 0]))
+
+
 def test_with_the_spec_as_prior_the_posterior_covariance_is_the_spread(study):
     """A maximum a posteriori fit whose prior has the spec's std: in the first-order regime its
     error about the truth has the posterior covariance it reports (prior and noise both count)."""
