@@ -249,22 +249,47 @@ def _compensate_batch(target, frames, geometry, start, max_steps):
 def _compensate_one(target, frames, geometry, start, max_steps):
     """:func:`_compensate_batch` of one problem (``target (3,)``, ``frames (12,)``, start None or
     ``(3,)``): the fields of a :class:`Compensation` without a batch axis, in one program."""
-    out = _compensate_batch(target[None], frames[None] if frames.ndim == 2 else frames, geometry,
-                            None if start is None else start[None], max_steps)
+    out = _compensate_batch(target[None], frames, geometry, None if start is None else start[None], max_steps)
     return tuple(a[0] for a in out)
 
 
 def _poses(name, a, size=6):
     """A pose argument checked: real, ``(..., size)``."""
     a = a if isinstance(a, jax.core.Tracer) else np.asarray(a)
-    if a.ndim < 1 or a.shape[-1] != size or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+    if a.ndim < 1 or a.shape[-1] != size or np.dtype(a.dtype).kind not in "iuf":
         raise ValueError(f"{name} must be a real array of shape (..., {size}), got shape {np.shape(a)} and dtype {a.dtype}")
     return a
 
 
-def _broadcast(a, shape):
-    xp = jnp if isinstance(a, jax.core.Tracer) else np
-    return xp.broadcast_to(a, shape + a.shape[-1:])
+def _flat_arguments(target, geometry, frames: Frames, tool, start):
+    """The arguments checked and flattened: target ``(B, 3)``, the frames ``(12,)`` when one
+    instrument and tool serve the batch (else ``(B, 12)``), geometry leaves ``(B, 3)`` or ``(3,)``,
+    start None or ``(B, 3)``; the batch shape and the dtype."""
+    if not isinstance(frames, Frames):
+        raise ValueError(f"frames must be an rpsjax.Frames, got {type(frames).__name__}")
+    base = _poses("frames.base", frames.base)
+    tool = _poses("tool", frames.platform if tool is None else tool)
+    target = _poses("target", target, 3)
+    try:
+        shape = np.broadcast_shapes(target.shape[:-1], base.shape[:-1], tool.shape[:-1])
+    except ValueError:
+        raise ValueError(f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, "
+                         f"tool {tool.shape}") from None
+    xp = jnp if isinstance(target, jax.core.Tracer) else np
+    flat_x, flat_g, _, batch, dtype = S.prepare("target", xp.broadcast_to(target, shape + (3,)), geometry, None)
+    size = flat_x.shape[0]
+    traced = any(isinstance(a, jax.core.Tracer) for a in (flat_x, base, tool))
+    if base.ndim == 1 and tool.ndim == 1 and not traced:  # one instrument and tool: shared by the batch
+        pair = np.concatenate([base, tool]).astype(dtype)
+    else:
+        pair = (jnp if traced else np).concatenate([S.flatten(a.astype(dtype), batch, size) for a in (base, tool)], -1)
+    if start is not None:
+        start = _poses("start", start, 3)
+        try:
+            start = S.flatten(start.astype(dtype), batch, size)
+        except ValueError:
+            raise ValueError(f"start shape {start.shape} does not broadcast to the batch shape {batch}") from None
+    return flat_x, pair, flat_g, start, batch, dtype
 
 
 def compensate(target, geometry, frames: Frames, *, tool=None, start=None,
@@ -281,40 +306,18 @@ def compensate(target, geometry, frames: Frames, *, tool=None, start=None,
         the ideal model's solution.
       max_steps: Levenberg-Marquardt steps allowed per problem.
     """
-    if not isinstance(frames, Frames):
-        raise ValueError(f"frames must be an rpsjax.Frames, got {type(frames).__name__}")
-    base = _poses("frames.base", frames.base)
-    tool = _poses("tool", frames.platform if tool is None else tool)
-    target = _poses("target", target, 3)
-    start = None if start is None else _poses("start", start, 3)
-    try:
-        shape = np.broadcast_shapes(target.shape[:-1], base.shape[:-1], tool.shape[:-1])
-    except ValueError:
-        raise ValueError(f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, "
-                         f"tool {tool.shape}") from None
-    flat_x, flat_g, _, batch, dtype = S.prepare("target", _broadcast(target, shape), geometry, None)
-    S.warn_low_precision(str(dtype)) if dtype != jnp.float64 else None
-    size = flat_x.shape[0]
-    traced = any(isinstance(a, jax.core.Tracer) for a in (base, tool))
-    if base.ndim == 1 and tool.ndim == 1 and not traced:  # one instrument and tool: shared by the batch
-        frames = np.concatenate([base, tool]).astype(dtype)
-    else:
-        flat = [S.flatten(a.astype(dtype), batch, size) for a in (base, tool)]
-        frames = (jnp if traced or isinstance(flat_x, jax.core.Tracer) else np).concatenate(flat, -1)
-    if start is not None:
-        try:
-            start = S.flatten(start.astype(dtype), batch, size)
-        except ValueError:
-            raise ValueError(f"start shape {start.shape} does not broadcast to the batch shape {batch}") from None
-    widths = (3, 6, 6, 3, 0, 0, 0, 0)
-    shapes = [batch + ((w,) if w else ()) for w in widths]
-    if size == 0:
+    args = _flat_arguments(target, geometry, frames, tool, start)
+    batch, dtype = args[4:]
+    if dtype != jnp.float64:
+        S.warn_low_precision(str(dtype))
+    shapes = [batch + ((w,) if w else ()) for w in (3, 6, 6, 3, 0, 0, 0, 0)]
+    if args[0].shape[0] == 0:
         return Compensation(*(jnp.zeros(s, jnp.int32 if i in (4, 6) else dtype) for i, s in enumerate(shapes)))
-    one = S.one_problem((flat_x, frames, flat_g, start), batch)
+    one = S.one_problem(args[:4], batch)
     if one is not None:
         return Compensation(*S.reshaped(_compensate_one(*one, max_steps), batch))
-    return Compensation(*S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), size,
-                                       (flat_x, frames, flat_g, start), shapes))
+    return Compensation(*S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), args[0].shape[0],
+                                       args[:4], shapes))
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps",))

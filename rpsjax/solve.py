@@ -91,8 +91,9 @@ class Elimination(NamedTuple):
 class Problem:
     """A displacement problem: 9 unknowns ``u``, 3 known variables ``k``, 3 reduced unknowns ``v``.
 
-    Instances are immutable singletons (:data:`IDS`, :data:`FDS`), usable as static arguments of
-    jitted functions; :func:`problem` looks one up by name.
+    Instances are immutable singletons (:data:`IDS`, :data:`FDS`, and
+    :data:`rpsjax.compensation.COMPENSATION`, whose known variables include the frames), usable as
+    static arguments of jitted functions; :func:`problem` looks up the first two by name.
     """
 
     name: str  #: "ids" or "fds"
