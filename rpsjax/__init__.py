@@ -31,9 +31,11 @@ from .kinematics import (  # noqa: E402
     platform_rotation,
     spherical_joints,
 )
+from .limits import LimitCheck, Limits, check_limits  # noqa: E402
 from .lm import MESSAGES, Status  # noqa: E402
 from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
+from .workspace import Workspace, workspace  # noqa: E402
 from .tolerance import (  # noqa: E402
     NAMES as PARAMETER_NAMES,
     PAPER_SPEC,
@@ -66,6 +68,11 @@ __all__ = [
     "Compensation",
     "compensate",
     "compensate_path",
+    "Limits",
+    "LimitCheck",
+    "check_limits",
+    "Workspace",
+    "workspace",
     "path_problems",
     "estimate_frames",
     "identifiability",

@@ -607,6 +607,44 @@ def _cmd_verify(args) -> int:
     return 0
 
 
+def _grid_axes(text, degrees):
+    """``z0:z1:n,psi0:psi1:n,theta0:theta1:n`` as three increasing 1-D axes (m, rad)."""
+    parts = text.split(",")
+    axes = []
+    for name, part in zip(("z", "psi", "theta"), parts):
+        bits = part.split(":")
+        try:
+            lo, hi, n = float(bits[0]), float(bits[1]), int(bits[2])
+            if len(bits) != 3 or n < 1 or not (hi > lo or n == 1):
+                raise ValueError
+        except (ValueError, IndexError):
+            raise InputError(f"--grid: {name} must be lo:hi:n with lo < hi and n >= 1, got {part!r}") from None
+        axes.append(np.linspace(lo, hi, n))
+    if len(parts) != 3:
+        raise InputError(f"--grid must be z0:z1:n,psi0:psi1:n,theta0:theta1:n, got {text!r}")
+    axes[1:] = [tilt_radians(a, degrees, "--grid") for a in axes[1:]]
+    return axes
+
+
+def _cmd_workspace(args) -> int:
+    from . import plots
+    from .limits import Limits
+    from .workspace import points_csv, summary, workspace
+
+    geometry = load_geometry(args.geometry)
+    limits = _read_json(args.limits, Limits.from_json)
+    axes = _grid_axes(args.grid, args.degrees)
+    w = workspace(geometry, limits, *axes, threshold=args.threshold)
+    os.makedirs(args.out, exist_ok=True)
+    write_text(os.path.join(args.out, "workspace.json"), json_text(summary(w, limits), indent=1))
+    write_text(os.path.join(args.out, "workspace.csv"), points_csv(w))
+    plots.workspace_slices(w, os.path.join(args.out, "workspace.png"))
+    print(f"rpsjax workspace: {int(w.reachable.sum())} of {len(w.tasks)} points reachable ({w.volume:.4g} m rad^2), "
+          f"{int(w.connected.sum())} in the singularity-free region of the home point ({w.free_volume:.4g} m rad^2); "
+          f"{args.out}/workspace.json, workspace.csv, workspace.png", file=sys.stderr)
+    return 0
+
+
 def _cmd_study(args) -> int:
     from . import plots
 
@@ -929,6 +967,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", default="-", help="CSV: dz (m), dpsi, dtheta and the tilt error max(|dpsi|, |dtheta|) "
                                                  "(rad), measured minus target (default: stdout)")
     s.set_defaults(func=_cmd_verify)
+    what = "the workspace within joint limits over a task grid, with the distances to both kinds of singularity"
+    s = sub.add_parser("workspace", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--limits", required=True, help="JSON: q_min, q_max (m), lam_min, lam_max, cone (rad), per leg "
+                                                   "(3 numbers or one), leg_diameter (m); each optional")
+    s.add_argument("--geometry", help="geometry JSON (default: the nominal manipulator)")
+    s.add_argument("--grid", required=True, help="z0:z1:n,psi0:psi1:n,theta0:theta1:n (m, rad; degrees with --degrees)")
+    s.add_argument("--degrees", action="store_true", help="the grid's psi, theta in degrees")
+    s.add_argument("--threshold", type=float, default=1e-3, help="inverse condition number counted as near a singularity")
+    s.add_argument("--out", required=True, help="folder for workspace.json, workspace.csv and workspace.png")
+    s.set_defaults(func=_cmd_workspace)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
@@ -942,7 +990,8 @@ OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"ou
            "montecarlo": {"out": True}, "calibrate": {"output": False, "report": True},
            "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
            "design-calibration": {"output": False, "report": False}, "study": {"out": True},
-           "compensate": {"output": False}, "verify": {"output": False}}
+           "compensate": {"output": False}, "verify": {"output": False},
+           "workspace": {"out": True}}
 
 
 def main(argv=None) -> int:

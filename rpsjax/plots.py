@@ -458,3 +458,40 @@ def calibration_study_errors(result, path) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(f"Accuracy of the calibrated model: {result.used:,} simulated calibrations", fontsize=10)
     save_figure(fig, path)
+
+
+def workspace_slices(w, path, heights: int = 4) -> None:
+    """psi-theta slices of a workspace at up to ``heights`` heights: the binding limit coloured
+    (white: unreachable), the loci where either inverse condition number falls to the threshold
+    (red contours), the connected singularity-free region outlined (black)."""
+    nz, npsi, nth = w.shape
+    picks = np.unique(np.linspace(0, nz - 1, min(heights, nz)).round().astype(int))
+    names = w.limits.names
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.2), squeeze=False, constrained_layout=True)
+    colours = [c for i, c in enumerate(plt.get_cmap("tab20").colors) if i not in (14, 15)]  # no greys
+    cmap = matplotlib.colors.ListedColormap((colours * 2)[:max(len(names), 1)])
+    extent = np.degrees([w.axes[2][0], w.axes[2][-1], w.axes[1][0], w.axes[1][-1]])
+    shape = (nz, npsi, nth)
+    binding = np.asarray(w.limits.binding).reshape(shape).astype(float)
+    binding[~w.reachable.reshape(shape)] = np.nan
+    th, ps = np.meshgrid(np.degrees(w.axes[2]), np.degrees(w.axes[1]))
+    for ax, k in zip(axes[0], picks):
+        ax.set_facecolor("white")
+        im = ax.imshow(binding[k], origin="lower", extent=extent, aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(names) - 0.5,
+                       interpolation="nearest")
+        for field, style in ((w.inverse, "-"), (w.direct, "--")):
+            data = field.reshape(shape)[k]
+            if np.nanmin(data) < w.threshold < np.nanmax(data):
+                ax.contour(th, ps, data, levels=[w.threshold], colors="r", linestyles=style, linewidths=1.2)
+        if w.connected.reshape(shape)[k].any():
+            ax.contour(th, ps, w.connected.reshape(shape)[k].astype(float), levels=[0.5], colors="k", linewidths=1.5)
+        ax.set_title(f"z = {w.axes[0][k]:.3f} m")
+        ax.set_xlabel("theta (deg)")
+        ax.set_ylabel("psi (deg)")
+    if names:
+        bar = fig.colorbar(im, ax=axes[0].tolist(), ticks=range(len(names)))
+        bar.ax.set_yticklabels(names, fontsize=7)
+        bar.set_label("binding limit (white: not reachable)")
+    fig.suptitle(f"Workspace: the binding limit; red: inverse condition number {w.threshold:g} (solid: IDS, dashed: "
+                 "direct); black: the singularity-free region connected to the home point", fontsize=9)
+    save_figure(fig, path)

@@ -1,0 +1,156 @@
+"""Joint limits of a real manipulator, and the margin of a solution to each.
+
+A 3-RPS has, per leg, a stroke ``q_min <= q <= q_max`` (m), a revolute joint with a range
+``lam_min <= lam <= lam_max`` (rad, about the revolute frame's x axis, as ``lam``), a spherical
+joint whose leg may lean at most ``cone`` (rad, half angle) from the joint's platform-side axis
+(the platform normal), and legs of a diameter that must not touch (the shortest distance
+between two legs' axes, the segments ``B_i A_i``). Each limit is optional. A margin is positive
+inside, in the limit's unit; the binding limit is the one of least margin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import kinematics as kin
+from .files import json_text, write_text
+from .geometry import Geometry, read_json_object
+
+#: The per-leg limits (three numbers each) and the one shared by the legs.
+PER_LEG = ("q_min", "q_max", "lam_min", "lam_max", "cone")
+SHARED = ("leg_diameter",)
+UNITS = {"q_min": "m", "q_max": "m", "lam_min": "rad", "lam_max": "rad", "cone": "rad", "leg_diameter": "m"}
+_PAIRS = ((0, 1), (1, 2), (2, 0))
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Joint limits, each None (no limit) or, per leg, 3 numbers (SI units; see the module)."""
+
+    q_min: Any = None
+    q_max: Any = None
+    lam_min: Any = None
+    lam_max: Any = None
+    cone: Any = None
+    leg_diameter: Any = None
+
+    def __post_init__(self):
+        for key in PER_LEG + SHARED:
+            value = getattr(self, key)
+            if value is not None:
+                object.__setattr__(self, key, _checked(key, value))
+        for lo, hi in (("q_min", "q_max"), ("lam_min", "lam_max")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if a is not None and b is not None and np.any(a >= b):
+                raise ValueError(f"limits {lo!r} must be below {hi!r} for every leg, got {a.tolist()} and {b.tolist()}")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Limits":
+        """From ``{"q_min": [3 numbers] or a number, ...}`` (SI units; a missing key is no limit; a
+        ``"units"`` entry, as :meth:`to_json` writes, is ignored)."""
+        data = {k: v for k, v in data.items() if k != "units"}
+        unknown = sorted(set(data) - set(PER_LEG + SHARED))
+        if unknown:
+            raise ValueError(f"unknown limits key(s) {unknown}; expected some of {list(PER_LEG + SHARED)}")
+        return cls(**data)
+
+    @classmethod
+    def from_json(cls, path) -> "Limits":
+        return read_json_object(path, cls.from_dict, "a JSON object of limits (q_min, q_max, lam_min, lam_max, cone, leg_diameter)")
+
+    def to_dict(self) -> dict:
+        return {k: np.asarray(getattr(self, k)).tolist() for k in PER_LEG + SHARED if getattr(self, k) is not None}
+
+    def to_json(self, path) -> None:
+        write_text(path, json_text({**self.to_dict(), "units": {k: UNITS[k] for k in self.to_dict()}}, indent=2))
+
+    def names(self) -> tuple:
+        """The margins' names, in :func:`check_limits`' order: ``q_min_1 .. cone_3``, ``legs_12 ..``."""
+        out = tuple(f"{k}_{i + 1}" for k in PER_LEG if getattr(self, k) is not None for i in range(3))
+        return out + (tuple(f"legs_{i + 1}{j + 1}" for i, j in _PAIRS) if self.leg_diameter is not None else ())
+
+
+def _checked(key, value):
+    """A limit as a float array: 3 finite numbers per leg (one number for all), or one
+    non-negative number for the leg diameter; a one-line ValueError naming the key."""
+    shape = (3,) if key in PER_LEG else ()
+    try:
+        a = np.broadcast_to(np.asarray(value, np.float64), shape).copy()
+    except (TypeError, ValueError):
+        raise ValueError(f"limits {key!r} must be {'3 numbers (or one)' if shape else 'one number'} in "
+                         f"{UNITS[key]}, got {value!r}") from None
+    if not np.all(np.isfinite(a)) or (key in ("cone", "leg_diameter") and np.any(a < 0)):
+        raise ValueError(f"limits {key!r} must be finite{' and not negative' if key in ('cone', 'leg_diameter') else ''} "
+                         f"({UNITS[key]}), got {np.asarray(value).tolist()}")
+    return a
+
+
+class LimitCheck(NamedTuple):
+    """Margins of solutions to limits, batch shape ``...``.
+
+    Attributes:
+      names: ``(K,)`` the margins' names (:meth:`Limits.names`).
+      margins: ``(..., K)`` positive inside, in each limit's unit (m or rad); NaN for an unsolved problem.
+      binding: ``(...)`` int, the index of the least margin (-1: no limits given).
+      inside: ``(...)`` bool: solved and every margin positive.
+    """
+
+    names: tuple
+    margins: Any
+    binding: Any
+    inside: Any
+
+
+def segment_distance(p0, p1, q0, q1):
+    """The shortest distance between segments ``p0 p1`` and ``q0 q1`` (points ``(..., 3)``), m."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = (d1 * d1).sum(-1), (d2 * d2).sum(-1), (d2 * r).sum(-1)
+    b, c = (d1 * d2).sum(-1), (d1 * r).sum(-1)
+    denom = a * e - b * b
+    s = jnp.clip(jnp.where(denom > 1e-30, (b * f - c * e) / jnp.where(denom > 1e-30, denom, 1.0), 0.0), 0.0, 1.0)
+    t = (b * s + f) / e
+    s = jnp.where(t < 0, jnp.clip(-c / a, 0.0, 1.0), jnp.where(t > 1, jnp.clip((b - c) / a, 0.0, 1.0), s))
+    t = jnp.clip(t, 0.0, 1.0)
+    gap = p0 + s[..., None] * d1 - q0 - t[..., None] * d2
+    return jnp.sqrt((gap * gap).sum(-1))
+
+
+def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
+    """The margin of each solution of ``ids``, ``fds`` or ``compensate`` to each of ``limits``.
+
+    ``solution`` has ``pose (..., 6)``, ``q (..., 3)``, ``lam (..., 3)`` and ``status``;
+    ``geometry`` broadcasts against it. Margins in the order of :meth:`Limits.names`.
+    """
+    if not isinstance(limits, Limits):
+        raise ValueError(f"limits must be an rpsjax.Limits, got {type(limits).__name__}")
+    pose, q, lam = (jnp.asarray(a) for a in (solution.pose, solution.q, solution.lam))
+    out = []
+    if limits.q_min is not None:
+        out.append(q - limits.q_min)
+    if limits.q_max is not None:
+        out.append(limits.q_max - q)
+    if limits.lam_min is not None:
+        out.append(lam - limits.lam_min)
+    if limits.lam_max is not None:
+        out.append(limits.lam_max - lam)
+    a, b = kin.spherical_joints(pose, geometry), kin.base_points(geometry)  # (..., 3 legs, 3)
+    if limits.cone is not None:
+        normal = kin.platform_rotation(pose[..., 3], pose[..., 4], pose[..., 5])[..., :, 2]
+        leg = (a - b) / jnp.linalg.norm(a - b, axis=-1, keepdims=True)
+        out.append(limits.cone - jnp.arccos(jnp.clip((leg * normal[..., None, :]).sum(-1), -1.0, 1.0)))
+    if limits.leg_diameter is not None:
+        gaps = [segment_distance(b[..., i, :], a[..., i, :], b[..., j, :], a[..., j, :]) for i, j in _PAIRS]
+        out.append(jnp.stack(gaps, -1) - limits.leg_diameter)
+    batch = jnp.shape(solution.status)
+    solved = jnp.asarray(solution.status) == 0
+    if not out:
+        return LimitCheck((), jnp.zeros(batch + (0,)), jnp.full(batch, -1), solved)
+    margins = jnp.concatenate([jnp.broadcast_to(m, batch + m.shape[-1:]) for m in out], -1)
+    margins = jnp.where(solved[..., None], margins, jnp.nan)
+    return LimitCheck(limits.names(), margins, jnp.argmin(jnp.where(jnp.isnan(margins), math.inf, margins), -1),
+                      solved & jnp.all(margins > 0, -1))

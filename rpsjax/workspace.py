@@ -1,0 +1,169 @@
+"""The workspace of a manipulator over a grid of tasks ``(z, psi, theta)``: what it reaches
+within its joint limits, and how far each point is from the two kinds of singularity.
+
+Per grid point: the extended IDS, its margins to the limits (:func:`rpsjax.check_limits`), and
+two inverse condition numbers (1-norm, lengths in m and angles in rad):
+- ``inverse``: of the IDS's reduced Jacobian, the 3 constraint equations by the platform's
+  parasitic ``(x, y, phi)``: near 0 the task no longer fixes the platform (the IDS's solution
+  stops being locally unique);
+- ``direct``: of the task-to-legs Jacobian ``dq / d(z, psi, theta)``: near 0 a motion of the
+  platform leaves the legs unchanged to first order, the motion the locked legs cannot stop
+  (where the FDS's Jacobian degenerates).
+A point is reachable when the IDS converged and every margin is positive, singularity-free
+when both measures also exceed ``threshold``; the singularity-free points connected to the home
+point (6-neighbours on the grid) are the region a machine can be moved through from there.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import solve as S
+from .geometry import FIELDS, Geometry
+from .limits import LimitCheck, Limits, check_limits
+from .monte_carlo import workspace_grid
+
+#: The inverse condition number below which a point counts as near a singularity.
+NEAR_SINGULAR = 1e-3
+
+
+class Workspace(NamedTuple):
+    """Result of :func:`workspace`, ``N = nz * npsi * ntheta`` grid points, z slowest.
+
+    Attributes:
+      axes: the grid's ``(z, psi, theta)`` values (m, rad); ``tasks``: ``(N, 3)``.
+      solution: the IDS at every point; ``limits``: its :class:`rpsjax.LimitCheck`.
+      reachable, singularity_free, connected: ``(N,)`` bool.
+      inverse, direct: ``(N,)`` the inverse condition numbers (see the module).
+      volume, free_volume: reachable and connected singularity-free volume (m rad^2).
+      threshold: the inverse condition number that counts as near a singularity.
+    """
+
+    axes: tuple
+    tasks: np.ndarray
+    solution: S.Solution
+    limits: LimitCheck
+    reachable: np.ndarray
+    inverse: np.ndarray
+    direct: np.ndarray
+    singularity_free: np.ndarray
+    connected: np.ndarray
+    volume: float
+    free_volume: float
+    threshold: float
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(len(a) for a in self.axes)
+
+
+@jax.jit
+def _legs_jacobian(u, converged, task, geometry):
+    """``dq / d(z, psi, theta)`` ``(B, 3, 3)`` at IDS solutions ``u (B, 9)`` (implicit derivatives)."""
+    zero = Geometry(**{f: jnp.zeros((3, 3), u.dtype) for f in FIELDS})
+    du = S.tangent_solve(S.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
+    return jnp.moveaxis(du[:, :, 3:6], 0, -1)
+
+
+def _inverse_cond(j):
+    """``1 / cond_1`` of ``(..., 3, 3)`` matrices (0 where singular or not finite)."""
+    ok = np.all(np.isfinite(j), (-2, -1)) & (np.abs(np.linalg.det(np.where(np.isfinite(j), j, 0.0))) > 0)
+    safe = np.where(ok[..., None, None], j, np.eye(3))
+    norm1 = lambda m: np.abs(m).sum(-2).max(-1)  # noqa: E731
+    return np.where(ok, 1.0 / (norm1(safe) * norm1(np.linalg.inv(safe))), 0.0)
+
+
+def connected_to(mask, start) -> np.ndarray:
+    """The points of a boolean grid ``mask`` connected to ``start`` (an index tuple) through
+    6-neighbours in ``mask``; all False where ``start`` is not in it."""
+    out = np.zeros_like(mask)
+    if not mask[start]:
+        return out
+    out[start] = True
+    while True:
+        grown = out.copy()
+        for axis in range(mask.ndim):
+            for shift in (1, -1):
+                grown |= np.roll(out, shift, axis) & _not_wrapped(tuple(mask.shape), axis, shift)
+        grown &= mask
+        if (grown == out).all():
+            return out
+        out = grown
+
+
+@functools.lru_cache(maxsize=16)
+def _not_wrapped(shape, axis, shift):
+    """False on the slice ``np.roll`` wraps round along ``axis``."""
+    keep = np.ones(shape, bool)
+    keep[(slice(None),) * axis + ((0 if shift > 0 else -1),)] = False
+    return keep
+
+
+def _cell(axes) -> float:
+    """The volume of a grid cell (m rad^2): the product of the axes' spacings (0 for a single value)."""
+    return float(np.prod([(a[-1] - a[0]) / (len(a) - 1) if len(a) > 1 else 0.0 for a in axes]))
+
+
+def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: float = NEAR_SINGULAR,
+              home=None, max_steps: int = S.DEFAULT_MAX_STEPS) -> Workspace:
+    """The workspace of one manipulator on the grid of axis values ``z, psi, theta`` (1-D, m, rad).
+
+    ``home``: the task ``(z, psi, theta)`` the connected region grows from (default: the grid
+    point nearest to the middle height with the platform level).
+    """
+    if not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError("geometry must be one rpsjax.Geometry (batch shape ())")
+    axes = tuple(np.atleast_1d(np.asarray(a, np.float64)) for a in (z, psi, theta))
+    if any(a.ndim != 1 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0) for a in axes):
+        raise ValueError("the grid's z, psi, theta must be finite and increasing 1-D values")
+    tasks = workspace_grid(*axes)
+    sol = S.ids(tasks, geometry, max_steps=max_steps)
+    check = check_limits(sol, geometry, limits)
+    reachable = np.asarray(check.inside)
+    u = S.IDS.pack(sol.pose, sol.q, sol.lam)
+    flat_g = S.prepare("task", tasks, geometry, None)[1]
+    jac = S.bucketed(lambda u, c, t, g: _legs_jacobian(u, c[:, 0], t, g), len(tasks), u, np.asarray(sol.converged)[:, None],
+                     tasks, flat_g)
+    inverse = np.where(np.asarray(sol.converged), 1.0 / np.asarray(sol.cond), 0.0)
+    direct = _inverse_cond(np.asarray(jac))
+    free = reachable & (inverse > threshold) & (direct > threshold)
+    shape = tuple(len(a) for a in axes)
+    home = (axes[0][len(axes[0]) // 2], 0.0, 0.0) if home is None else home
+    start = tuple(int(np.argmin(np.abs(a - h))) for a, h in zip(axes, home))
+    connected = connected_to(free.reshape(shape), start).ravel()
+    cell = _cell(axes)
+    return Workspace(axes, tasks, sol, check, reachable, inverse, direct, free, connected,
+                     float(reachable.sum() * cell), float(connected.sum() * cell), float(threshold))
+
+
+def summary(w: Workspace, limits: Limits) -> dict:
+    """``workspace.json``: the volumes, the grid and the settings, with their units."""
+    return {"volume": w.volume, "free_volume": w.free_volume, "points": len(w.tasks),
+            "reachable_points": int(w.reachable.sum()), "free_points": int(w.connected.sum()),
+            "grid": {k: a.tolist() for k, a in zip(("z", "psi", "theta"), w.axes)},
+            "threshold": w.threshold, "limits": limits.to_dict(),
+            "binding_counts": {n: int((np.asarray(w.limits.binding) == i).sum()) for i, n in enumerate(w.limits.names)},
+            "units": {"volume": "m rad^2 (z, psi, theta)", "grid": "z in m, psi, theta in rad",
+                      "inverse, direct": "inverse 1-norm condition numbers (m and rad)", "margins": "m or rad, positive inside"}}
+
+
+def points_csv(w: Workspace) -> str:
+    """``workspace.csv``: one row per grid point: the task, reachable, the binding limit and its
+    margin, both inverse condition numbers, singularity-free and connected."""
+    names = w.limits.names
+    margins, binding = np.asarray(w.limits.margins), np.asarray(w.limits.binding)
+    lines = ["z_m,psi_rad,theta_rad,status,reachable,binding_limit,binding_margin,inverse_cond_ids,inverse_cond_direct,"
+             "singularity_free,connected"]
+    status = np.asarray(w.solution.status)
+    for i, t in enumerate(w.tasks):
+        k = int(binding[i])
+        limit, margin = (names[k], repr(float(margins[i, k]))) if k >= 0 and np.isfinite(margins[i, k]) else ("", "")
+        lines.append(",".join([repr(float(v)) for v in t] + [str(int(status[i])), str(int(w.reachable[i])), limit, margin,
+                                                              repr(float(w.inverse[i])), repr(float(w.direct[i])),
+                                                              str(int(w.singularity_free[i])), str(int(w.connected[i]))]))
+    return "\n".join(lines) + "\n"
