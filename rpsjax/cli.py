@@ -971,7 +971,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("workspace", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--limits", required=True, help="JSON: q_min, q_max (m), lam_min, lam_max, cone (rad), per leg "
                                                    "(3 numbers or one), leg_diameter (m); each optional")
-    s.add_argument("--geometry", help="geometry JSON (default: the nominal manipulator)")
+    s.add_argument("--geometry", help=f"geometry JSON (default: the nominal manipulator {NOMINAL_NUMBERS})")
     s.add_argument("--grid", required=True, help="z0:z1:n,psi0:psi1:n,theta0:theta1:n (m, rad; degrees with --degrees)")
     s.add_argument("--degrees", action="store_true", help="the grid's psi, theta in degrees")
     s.add_argument("--threshold", type=float, default=1e-3, help="inverse condition number counted as near a singularity")

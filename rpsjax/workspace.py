@@ -23,10 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import monte_carlo as mc
 from . import solve as S
+from . import tolerance as tol
 from .geometry import FIELDS, Geometry
 from .limits import LimitCheck, Limits, check_limits
-from .monte_carlo import workspace_grid
 
 #: The inverse condition number below which a point counts as near a singularity.
 NEAR_SINGULAR = 1e-3
@@ -121,7 +122,7 @@ def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: f
     axes = tuple(np.atleast_1d(np.asarray(a, np.float64)) for a in (z, psi, theta))
     if any(a.ndim != 1 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0) for a in axes):
         raise ValueError("the grid's z, psi, theta must be finite and increasing 1-D values")
-    tasks = workspace_grid(*axes)
+    tasks = mc.workspace_grid(*axes)
     sol = S.ids(tasks, geometry, max_steps=max_steps)
     check = check_limits(sol, geometry, limits)
     reachable = np.asarray(check.inside)
@@ -167,3 +168,63 @@ def points_csv(w: Workspace) -> str:
                                                               repr(float(w.inverse[i])), repr(float(w.direct[i])),
                                                               str(int(w.singularity_free[i])), str(int(w.connected[i]))]))
     return "\n".join(lines) + "\n"
+
+
+#: How the sampled manipulators are commanded: at the nominal model's legs (an uncalibrated
+#: machine: its FDS at those legs) or by their own IDS (a calibrated one).
+COMMANDS = ("nominal", "own")
+
+
+class WorkspaceStudy(NamedTuple):
+    """Result of :func:`workspace_study` over ``N`` grid points.
+
+    Attributes:
+      nominal: the nominal manipulator's :class:`Workspace`.
+      fraction: ``(N,)`` the share of the sampled manipulators that reach each point within the
+        limits and away from singularity (their solve's inverse condition number above the threshold).
+      reached: ``(N,)`` bool, ``fraction >= p``; volume: its volume (m rad^2); p: that share.
+      samples, seed, commands: as given.
+    """
+
+    nominal: Workspace
+    fraction: np.ndarray
+    reached: np.ndarray
+    volume: float
+    p: float
+    samples: int
+    seed: int
+    commands: str
+
+
+def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, samples: int, seed: int = 0,
+                    commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR, chunk: int = 32,
+                    max_steps: int = S.DEFAULT_MAX_STEPS) -> WorkspaceStudy:
+    """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
+    of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
+    :class:`rpsjax.ToleranceSpec`), commanded as ``commands`` says (:data:`COMMANDS`); a point
+    counts for a sample when its solve converged, every margin to the limits is positive and the
+    solve's inverse condition number (the FDS's for ``"nominal"``, the IDS's for ``"own"``) is above
+    ``threshold``. ``chunk`` samples are solved at once."""
+    if commands not in COMMANDS:
+        raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
+    if not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if not 0 < p <= 1:
+        raise ValueError(f"p must be in (0, 1], got {p!r}")
+    nominal = workspace(geometry, limits, z, psi, theta, threshold=threshold, max_steps=max_steps)
+    key, bound, sigma = jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
+    count = np.zeros(len(nominal.tasks))
+    for lo in range(0, samples, chunk):
+        index = jnp.arange(lo, min(lo + chunk, samples), dtype=jnp.int32)
+        g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma))
+        g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (samples, 1, 3) against the grid
+        if commands == "nominal":
+            sol = S.fds(np.asarray(nominal.solution.q)[None], g, max_steps=max_steps)
+        else:
+            sol = S.ids(nominal.tasks[None], g, max_steps=max_steps)
+        ok = np.asarray(check_limits(sol, g, limits).inside) & (1.0 / np.asarray(sol.cond) > threshold)
+        count += ok.sum(0)
+    fraction = count / samples
+    reached = fraction >= p
+    return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
+                          int(samples), int(seed), commands)

@@ -125,3 +125,23 @@ def test_the_command_writes_the_workspace_files(tmp_path, capsys):
     assert main(["workspace", "--limits", str(bad), "--grid", "1.7:2.1:3,-30:30:7,-30:30:7", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.json" in err[0] and "'q_min'" in err[0], err
+
+
+def test_the_share_of_manufactured_machines_that_reach_a_point_is_the_closed_form_one():
+    """Errors in dq alone, uniform within +-b, and a stroke limit q_max: a machine commanded by
+    its own IDS needs q_i = q_nominal_i - dq_i, within the stroke with probability
+    clip((b - q_nominal_i + q_max) / 2b, 0, 1) per leg, independently (binomial band from the
+    sample count); commanded at the nominal legs, it never leaves the stroke."""
+    b, q_max, samples = 0.01, 2.0, 640
+    spec = rpsjax.tolerance_spec({"dq": {"bound": b}})
+    lim = rpsjax.Limits(q_max=q_max)
+    axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))  # 63 points
+    own = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="own", chunk=64)
+    q = np.asarray(own.nominal.solution.q)
+    expected = np.prod(np.clip((b - q + q_max) / (2 * b), 0.0, 1.0), -1)
+    assert 0.1 < np.mean((expected > 0.05) & (expected < 0.95))  # points inside the transition
+    band = 4.5 * np.sqrt(expected * (1 - expected) / samples) + 1.0 / samples
+    assert np.all(np.abs(own.fraction - expected) <= band), np.round(own.fraction - expected, 3)
+    assert own.volume == pytest.approx(np.sum(own.fraction >= 0.99) * 0.035 / 6 * np.radians(2.0) ** 2, rel=1e-12)
+    uncalibrated = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="nominal", chunk=64)
+    np.testing.assert_array_equal(uncalibrated.fraction, own.nominal.reachable.astype(float))
