@@ -629,7 +629,7 @@ def _grid_axes(text, degrees):
 def _cmd_workspace(args) -> int:
     from . import plots
     from .limits import Limits
-    from .workspace import points_csv, summary, workspace
+    from .workspaces import points_csv, summary, workspace
 
     geometry = load_geometry(args.geometry)
     limits = _read_json(args.limits, Limits.from_json)

@@ -14,6 +14,7 @@ import dataclasses
 import math
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -128,29 +129,37 @@ def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
     """
     if not isinstance(limits, Limits):
         raise ValueError(f"limits must be an rpsjax.Limits, got {type(limits).__name__}")
-    pose, q, lam = (jnp.asarray(a) for a in (solution.pose, solution.q, solution.lam))
+    values = tuple(getattr(limits, k) for k in PER_LEG + SHARED)
+    args = (jnp.asarray(solution.pose), jnp.asarray(solution.q), jnp.asarray(solution.lam), jnp.asarray(solution.status))
+    margins, binding, inside = _margins(*args, geometry, values)
+    return LimitCheck(limits.names(), margins, binding, inside)
+
+
+@jax.jit
+def _margins(pose, q, lam, status, geometry, values):
+    """Margins ``(..., K)``, the binding index and inside, for limits ``values`` (None: not given)."""
+    q_min, q_max, lam_min, lam_max, cone, diameter = values
     out = []
-    if limits.q_min is not None:
-        out.append(q - limits.q_min)
-    if limits.q_max is not None:
-        out.append(limits.q_max - q)
-    if limits.lam_min is not None:
-        out.append(lam - limits.lam_min)
-    if limits.lam_max is not None:
-        out.append(limits.lam_max - lam)
+    if q_min is not None:
+        out.append(q - q_min)
+    if q_max is not None:
+        out.append(q_max - q)
+    if lam_min is not None:
+        out.append(lam - lam_min)
+    if lam_max is not None:
+        out.append(lam_max - lam)
     a, b = kin.spherical_joints(pose, geometry), kin.base_points(geometry)  # (..., 3 legs, 3)
-    if limits.cone is not None:
+    if cone is not None:
         normal = kin.platform_rotation(pose[..., 3], pose[..., 4], pose[..., 5])[..., :, 2]
         leg = (a - b) / jnp.linalg.norm(a - b, axis=-1, keepdims=True)
-        out.append(limits.cone - jnp.arccos(jnp.clip((leg * normal[..., None, :]).sum(-1), -1.0, 1.0)))
-    if limits.leg_diameter is not None:
+        out.append(cone - jnp.arccos(jnp.clip((leg * normal[..., None, :]).sum(-1), -1.0, 1.0)))
+    if diameter is not None:
         gaps = [segment_distance(b[..., i, :], a[..., i, :], b[..., j, :], a[..., j, :]) for i, j in _PAIRS]
-        out.append(jnp.stack(gaps, -1) - limits.leg_diameter)
-    batch = jnp.shape(solution.status)
-    solved = jnp.asarray(solution.status) == 0
+        out.append(jnp.stack(gaps, -1) - diameter)
+    batch = status.shape
+    solved = status == 0
     if not out:
-        return LimitCheck((), jnp.zeros(batch + (0,)), jnp.full(batch, -1), solved)
+        return jnp.zeros(batch + (0,)), jnp.full(batch, -1), solved
     margins = jnp.concatenate([jnp.broadcast_to(m, batch + m.shape[-1:]) for m in out], -1)
     margins = jnp.where(solved[..., None], margins, jnp.nan)
-    return LimitCheck(limits.names(), margins, jnp.argmin(jnp.where(jnp.isnan(margins), math.inf, margins), -1),
-                      solved & jnp.all(margins > 0, -1))
+    return margins, jnp.argmin(jnp.where(jnp.isnan(margins), math.inf, margins), -1), solved & jnp.all(margins > 0, -1)

@@ -26,6 +26,7 @@ import numpy as np
 from . import monte_carlo as mc
 from . import solve as S
 from . import tolerance as tol
+from . import vec
 from .geometry import FIELDS, Geometry
 from .limits import LimitCheck, Limits, check_limits
 
@@ -64,19 +65,16 @@ class Workspace(NamedTuple):
 
 
 @jax.jit
-def _legs_jacobian(u, converged, task, geometry):
-    """``dq / d(z, psi, theta)`` ``(B, 3, 3)`` at IDS solutions ``u (B, 9)`` (implicit derivatives)."""
+def _direct_measure(u, converged, task, geometry):
+    """``1 / cond_1`` of ``dq / d(z, psi, theta)`` ``(B,)`` at IDS solutions ``u (B, 9)`` (implicit
+    derivatives; 0 where singular, not finite or not converged)."""
     zero = Geometry(**{f: jnp.zeros((3, 3), u.dtype) for f in FIELDS})
     du = S.tangent_solve(S.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
-    return jnp.moveaxis(du[:, :, 3:6], 0, -1)
-
-
-def _inverse_cond(j):
-    """``1 / cond_1`` of ``(..., 3, 3)`` matrices (0 where singular or not finite)."""
-    ok = np.all(np.isfinite(j), (-2, -1)) & (np.abs(np.linalg.det(np.where(np.isfinite(j), j, 0.0))) > 0)
-    safe = np.where(ok[..., None, None], j, np.eye(3))
-    norm1 = lambda m: np.abs(m).sum(-2).max(-1)  # noqa: E731
-    return np.where(ok, 1.0 / (norm1(safe) * norm1(np.linalg.inv(safe))), 0.0)
+    j = [[du[c, :, 3 + r] for c in range(3)] for r in range(3)]  # rows: legs, columns: task components
+    inv, det = vec.inverse3(j)
+    norm1 = lambda m: functools.reduce(jnp.maximum, [sum(jnp.abs(m[r][c]) for r in range(3)) for c in range(3)])  # noqa: E731
+    measure = 1.0 / (norm1(j) * norm1(inv))
+    return jnp.where(converged & (det != 0) & jnp.isfinite(measure), measure, 0.0)
 
 
 def connected_to(mask, start) -> np.ndarray:
@@ -128,10 +126,9 @@ def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: f
     reachable = np.asarray(check.inside)
     u = S.IDS.pack(sol.pose, sol.q, sol.lam)
     flat_g = S.prepare("task", tasks, geometry, None)[1]
-    jac = S.bucketed(lambda u, c, t, g: _legs_jacobian(u, c[:, 0], t, g), len(tasks), u, np.asarray(sol.converged)[:, None],
-                     tasks, flat_g)
+    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(tasks), u,
+                                   np.asarray(sol.converged)[:, None], tasks, flat_g))
     inverse = np.where(np.asarray(sol.converged), 1.0 / np.asarray(sol.cond), 0.0)
-    direct = _inverse_cond(np.asarray(jac))
     free = reachable & (inverse > threshold) & (direct > threshold)
     shape = tuple(len(a) for a in axes)
     home = (axes[0][len(axes[0]) // 2], 0.0, 0.0) if home is None else home
