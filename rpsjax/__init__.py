@@ -35,7 +35,7 @@ from .limits import LimitCheck, Limits, check_limits  # noqa: E402
 from .lm import MESSAGES, Status  # noqa: E402
 from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
-from .workspaces import Workspace, WorkspaceStudy, workspace, workspace_study  # noqa: E402
+from .workspaces import PathCheck, Workspace, WorkspaceStudy, check_path, workspace, workspace_study  # noqa: E402
 from .tolerance import (  # noqa: E402
     NAMES as PARAMETER_NAMES,
     PAPER_SPEC,
@@ -75,6 +75,8 @@ __all__ = [
     "WorkspaceStudy",
     "workspace",
     "workspace_study",
+    "PathCheck",
+    "check_path",
     "path_problems",
     "estimate_frames",
     "identifiability",

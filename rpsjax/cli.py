@@ -629,19 +629,61 @@ def _grid_axes(text, degrees):
 def _cmd_workspace(args) -> int:
     from . import plots
     from .limits import Limits
-    from .workspaces import points_csv, summary, workspace
+    from .workspaces import points_csv, summary, workspace, workspace_study
 
     geometry = load_geometry(args.geometry)
     limits = _read_json(args.limits, Limits.from_json)
     axes = _grid_axes(args.grid, args.degrees)
-    w = workspace(geometry, limits, *axes, threshold=args.threshold)
+    if (args.spec is None) != (args.samples is None):
+        raise InputError("--spec and --samples go together (the tolerance-aware workspace)")
+    study = None
+    if args.spec is not None:
+        study = workspace_study(load_spec(args.spec), geometry, limits, *axes, samples=args.samples, seed=args.seed,
+                                commands=args.commands, p=args.p, threshold=args.threshold)
+        w = study.nominal
+    else:
+        w = workspace(geometry, limits, *axes, threshold=args.threshold)
     os.makedirs(args.out, exist_ok=True)
-    write_text(os.path.join(args.out, "workspace.json"), json_text(summary(w, limits), indent=1))
-    write_text(os.path.join(args.out, "workspace.csv"), points_csv(w))
-    plots.workspace_slices(w, os.path.join(args.out, "workspace.png"))
+    write_text(os.path.join(args.out, "workspace.json"), json_text(summary(w, limits, study), indent=1))
+    write_text(os.path.join(args.out, "workspace.csv"), points_csv(w, study))
+    plots.workspace_slices(w, os.path.join(args.out, "workspace.png"), study=study)
+    reached = "" if study is None else (f"; {int(study.reached.sum())} reached by {100 * study.p:g} % of {study.samples} "
+                                        f"sampled machines ({study.volume:.4g} m rad^2)")
     print(f"rpsjax workspace: {int(w.reachable.sum())} of {len(w.tasks)} points reachable ({w.volume:.4g} m rad^2), "
-          f"{int(w.connected.sum())} in the singularity-free region of the home point ({w.free_volume:.4g} m rad^2); "
-          f"{args.out}/workspace.json, workspace.csv, workspace.png", file=sys.stderr)
+          f"{int(w.connected.sum())} in the singularity-free region of the home point ({w.free_volume:.4g} m rad^2)"
+          f"{reached}; {args.out}/workspace.json, workspace.csv, workspace.png", file=sys.stderr)
+    return 0
+
+
+def _cmd_check_path(args) -> int:
+    from .limits import Limits
+    from .workspaces import check_path
+
+    geometry = load_geometry(args.geometry)
+    limits = _read_json(args.limits, Limits.from_json)
+    x, extra_names, extra_rows = read_columns(args.path, ("z", "psi", "theta"), extra=True)
+    _finite_rows(args.path, x)
+    x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.path)
+    c = check_path(geometry, limits, x, threshold=args.threshold)
+    reasons = {}
+    for k, why in c.problems:
+        reasons.setdefault(k, []).append(why)
+    header = ["status", "inside", "binding_limit", "binding_margin", "inverse_cond_ids", "inverse_cond_direct", "problem"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*_carried_names(extra_names, header), *header])
+    margins, binding = np.asarray(c.limits.margins), np.asarray(c.limits.binding)
+    for k in range(len(x)):
+        b = int(binding[k])
+        limit, margin = (c.limits.names[b], repr(float(margins[k, b]))) if b >= 0 and np.isfinite(margins[k, b]) else ("", "")
+        w.writerow((list(extra_rows[k]) if len(extra_names) else [])
+                   + [int(c.solution.status[k]), int(bool(c.limits.inside[k])), limit, margin, repr(float(c.inverse[k])),
+                      repr(float(c.direct[k])), "; ".join(reasons.get(k, []))])
+    write_text(args.output, buf.getvalue())
+    if c.first >= 0:
+        print(f"rpsjax check-path: row {c.first + 1} {c.reason} ({len(reasons)} rows need attention)", file=sys.stderr)
+        return 1
+    print(f"rpsjax check-path: all {len(x)} rows inside the workspace, away from singularity, in one mode", file=sys.stderr)
     return 0
 
 
@@ -975,8 +1017,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", required=True, help="z0:z1:n,psi0:psi1:n,theta0:theta1:n (m, rad; degrees with --degrees)")
     s.add_argument("--degrees", action="store_true", help="the grid's psi, theta in degrees")
     s.add_argument("--threshold", type=float, default=1e-3, help="inverse condition number counted as near a singularity")
+    s.add_argument("--spec", help="tolerance spec JSON: also the share of sampled manipulators reaching each point")
+    s.add_argument("--samples", type=int, help="with --spec: manipulators to sample")
+    s.add_argument("--seed", type=int, default=0, help="with --spec: the samples' seed (as for montecarlo)")
+    s.add_argument("--commands", choices=("nominal", "own"), default="nominal",
+                   help="with --spec: command each machine at the nominal legs (uncalibrated) or by its own IDS (calibrated)")
+    s.add_argument("--p", type=float, default=0.99, help="with --spec: the share of machines a point must be reached by")
     s.add_argument("--out", required=True, help="folder for workspace.json, workspace.csv and workspace.png")
     s.set_defaults(func=_cmd_workspace)
+    what = "check a task path: the first row that leaves the workspace, nears a singularity or switches assembly mode"
+    s = sub.add_parser("check-path", help=what, description=what[0].upper() + what[1:] + ".")
+    s.add_argument("--limits", required=True, help="JSON of joint limits (as for 'rpsjax workspace')")
+    s.add_argument("--geometry", help=f"geometry JSON (default: the nominal manipulator {NOMINAL_NUMBERS})")
+    s.add_argument("--path", required=True, help="CSV with z,psi,theta per sample, in order (m, rad; other columns carried)")
+    s.add_argument("--degrees", action="store_true", help="psi, theta in degrees")
+    s.add_argument("--threshold", type=float, default=1e-3, help="inverse condition number counted as near a singularity")
+    s.add_argument("--output", default="-", help="CSV per row: status, inside, the binding limit and its margin, both "
+                                                 "inverse condition numbers, the problem (default: stdout)")
+    s.set_defaults(func=_cmd_check_path)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--out", default="figures", help="output folder (default: figures/)")
@@ -991,7 +1049,7 @@ OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"ou
            "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
            "design-calibration": {"output": False, "report": False}, "study": {"out": True},
            "compensate": {"output": False}, "verify": {"output": False},
-           "workspace": {"out": True}}
+           "workspace": {"out": True}, "check-path": {"output": False}}
 
 
 def main(argv=None) -> int:

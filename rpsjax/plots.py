@@ -460,10 +460,11 @@ def calibration_study_errors(result, path) -> None:
     save_figure(fig, path)
 
 
-def workspace_slices(w, path, heights: int = 4) -> None:
+def workspace_slices(w, path, heights: int = 4, study=None) -> None:
     """psi-theta slices of a workspace at up to ``heights`` heights: the binding limit coloured
     (white: unreachable), the loci where either inverse condition number falls to the threshold
-    (red contours), the connected singularity-free region outlined (black)."""
+    (red contours), the connected singularity-free region outlined (black), and with a
+    :class:`rpsjax.WorkspaceStudy` the region its share of the sampled machines reach (blue, dashed)."""
     nz, npsi, nth = w.shape
     picks = np.unique(np.linspace(0, nz - 1, min(heights, nz)).round().astype(int))
     names = w.limits.names
@@ -485,6 +486,9 @@ def workspace_slices(w, path, heights: int = 4) -> None:
                 ax.contour(th, ps, data, levels=[w.threshold], colors="r", linestyles=style, linewidths=1.2)
         if w.connected.reshape(shape)[k].any():
             ax.contour(th, ps, w.connected.reshape(shape)[k].astype(float), levels=[0.5], colors="k", linewidths=1.5)
+        if study is not None and study.reached.reshape(shape)[k].any():
+            ax.contour(th, ps, study.reached.reshape(shape)[k].astype(float), levels=[0.5], colors="b", linestyles="--",
+                       linewidths=1.5)
         ax.set_title(f"z = {w.axes[0][k]:.3f} m")
         ax.set_xlabel("theta (deg)")
         ax.set_ylabel("psi (deg)")
@@ -493,5 +497,7 @@ def workspace_slices(w, path, heights: int = 4) -> None:
         bar.ax.set_yticklabels(names, fontsize=7)
         bar.set_label("binding limit (white: not reachable)")
     fig.suptitle(f"Workspace: the binding limit; red: inverse condition number {w.threshold:g} (solid: IDS, dashed: "
-                 "direct); black: the singularity-free region connected to the home point", fontsize=9)
+                 "direct); black: the singularity-free region connected to the home point"
+                 + ("" if study is None else f"; blue dashed: reached by {100 * study.p:g} % of {study.samples} sampled machines"),
+                 fontsize=9)
     save_figure(fig, path)

@@ -29,6 +29,7 @@ from . import tolerance as tol
 from . import vec
 from .geometry import FIELDS, Geometry
 from .limits import LimitCheck, Limits, check_limits
+from .lm import Status
 
 #: The inverse condition number below which a point counts as near a singularity.
 NEAR_SINGULAR = 1e-3
@@ -139,9 +140,12 @@ def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: f
                      float(reachable.sum() * cell), float(connected.sum() * cell), float(threshold))
 
 
-def summary(w: Workspace, limits: Limits) -> dict:
-    """``workspace.json``: the volumes, the grid and the settings, with their units."""
-    return {"volume": w.volume, "free_volume": w.free_volume, "points": len(w.tasks),
+def summary(w: Workspace, limits: Limits, study: "WorkspaceStudy | None" = None) -> dict:
+    """``workspace.json``: the volumes, the grid and the settings, with their units (and a
+    :class:`WorkspaceStudy`'s volume reached by its share of the sampled machines)."""
+    extra = {} if study is None else {"study": {"samples": study.samples, "seed": study.seed, "commands": study.commands,
+                                                "p": study.p, "volume": study.volume, "points": int(study.reached.sum())}}
+    return {**extra, "volume": w.volume, "free_volume": w.free_volume, "points": len(w.tasks),
             "reachable_points": int(w.reachable.sum()), "free_points": int(w.connected.sum()),
             "grid": {k: a.tolist() for k, a in zip(("z", "psi", "theta"), w.axes)},
             "threshold": w.threshold, "limits": limits.to_dict(),
@@ -150,20 +154,22 @@ def summary(w: Workspace, limits: Limits) -> dict:
                       "inverse, direct": "inverse 1-norm condition numbers (m and rad)", "margins": "m or rad, positive inside"}}
 
 
-def points_csv(w: Workspace) -> str:
+def points_csv(w: Workspace, study: "WorkspaceStudy | None" = None) -> str:
     """``workspace.csv``: one row per grid point: the task, reachable, the binding limit and its
-    margin, both inverse condition numbers, singularity-free and connected."""
+    margin, both inverse condition numbers, singularity-free and connected (and the share of a
+    study's sampled machines that reach it)."""
     names = w.limits.names
     margins, binding = np.asarray(w.limits.margins), np.asarray(w.limits.binding)
     lines = ["z_m,psi_rad,theta_rad,status,reachable,binding_limit,binding_margin,inverse_cond_ids,inverse_cond_direct,"
-             "singularity_free,connected"]
+             "singularity_free,connected" + ("" if study is None else ",fraction_reached")]
     status = np.asarray(w.solution.status)
     for i, t in enumerate(w.tasks):
         k = int(binding[i])
         limit, margin = (names[k], repr(float(margins[i, k]))) if k >= 0 and np.isfinite(margins[i, k]) else ("", "")
         lines.append(",".join([repr(float(v)) for v in t] + [str(int(status[i])), str(int(w.reachable[i])), limit, margin,
                                                               repr(float(w.inverse[i])), repr(float(w.direct[i])),
-                                                              str(int(w.singularity_free[i])), str(int(w.connected[i]))]))
+                                                              str(int(w.singularity_free[i])), str(int(w.connected[i]))]
+                              + ([] if study is None else [repr(float(study.fraction[i]))])))
     return "\n".join(lines) + "\n"
 
 
@@ -225,3 +231,68 @@ def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, 
     reached = fraction >= p
     return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
                           int(samples), int(seed), commands)
+
+
+class PathCheck(NamedTuple):
+    """Result of :func:`check_path` along ``N`` samples.
+
+    Attributes:
+      first: the first sample that needs attention (-1: none); reason: why (empty if none).
+      problems: every such sample as ``(sample, reason)`` (0-based, in order; a sample near a
+        singularity that also switches mode is named for both).
+      solution: the IDS along the path; limits: its :class:`rpsjax.LimitCheck`;
+      inverse, direct: ``(N,)`` the two singularity measures (see the module).
+    """
+
+    first: int
+    reason: str
+    problems: list
+    solution: S.Solution
+    limits: LimitCheck
+    inverse: np.ndarray
+    direct: np.ndarray
+
+
+def check_path(geometry: Geometry, limits: Limits, path, *, threshold: float = NEAR_SINGULAR,
+               max_steps: int = S.DEFAULT_MAX_STEPS) -> PathCheck:
+    """Along a sampled task path ``(N, 3)`` (z, psi, theta; m, rad) of one manipulator: the samples
+    that leave the workspace (the IDS fails or a margin is not positive: the binding limit named),
+    come near a singularity (either measure at most ``threshold``), or switch assembly mode (the
+    FDS at the sample's legs, started from the previous sample's pose as the machine moves,
+    lands away from the commanded pose: the commanded legs lead to another branch)."""
+    if not isinstance(geometry, Geometry) or geometry.batch_shape != ():
+        raise ValueError("geometry must be one rpsjax.Geometry (batch shape ())")
+    path = np.asarray(path, np.float64)
+    if path.ndim != 2 or path.shape[1] != 3 or len(path) < 1:
+        raise ValueError(f"path must have shape (N, 3) with N >= 1, got {path.shape}")
+    sol = S.ids(path, geometry, max_steps=max_steps)
+    check = check_limits(sol, geometry, limits)
+    converged = np.asarray(sol.converged)
+    u = S.IDS.pack(sol.pose, sol.q, sol.lam)
+    flat_g = S.prepare("path", path, geometry, None)[1]
+    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(path), u, converged[:, None],
+                                   path, flat_g))
+    inverse = np.where(converged, 1.0 / np.asarray(sol.cond), 0.0)
+    pose = np.asarray(sol.pose)
+    switched = np.zeros(len(path), bool)
+    if len(path) > 1:
+        moved = S.fds(np.asarray(sol.q)[1:], geometry, start=pose[:-1], max_steps=max_steps)
+        size = max(float(np.max(np.abs(np.asarray(geometry.r_b)))), 1.0)
+        off = np.max(np.abs(np.asarray(moved.pose) - pose[1:]), -1)
+        switched[1:] = converged[1:] & converged[:-1] & ~(off <= 1e-6 * size)
+    margins, binding = np.asarray(check.margins), np.asarray(check.binding)
+    problems = []
+    for k in range(len(path)):
+        if not converged[k]:
+            problems.append((k, f"leaves the workspace: the IDS did not converge ({Status(int(sol.status[k])).name})"))
+            continue
+        if not check.inside[k]:
+            problems.append((k, f"leaves the workspace: {check.names[binding[k]]} margin {margins[k, binding[k]]:.3g}"))
+            continue
+        if min(inverse[k], direct[k]) <= threshold:
+            which = "IDS" if inverse[k] <= direct[k] else "direct"
+            problems.append((k, f"near a singularity: {which} inverse condition number {min(inverse[k], direct[k]):.3g}"))
+        if switched[k]:
+            problems.append((k, "switches assembly mode: the FDS from the previous pose lands on another branch"))
+    first, reason = problems[0] if problems else (-1, "")
+    return PathCheck(first, reason, problems, sol, check, inverse, direct)

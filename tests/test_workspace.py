@@ -145,3 +145,53 @@ def test_the_share_of_manufactured_machines_that_reach_a_point_is_the_closed_for
     assert own.volume == pytest.approx(np.sum(own.fraction >= 0.99) * 0.035 / 6 * np.radians(2.0) ** 2, rel=1e-12)
     uncalibrated = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="nominal", chunk=64)
     np.testing.assert_array_equal(uncalibrated.fraction, own.nominal.reachable.astype(float))
+
+
+def test_a_path_through_a_singularity_is_named_where_the_machine_switches_mode():
+    """Tilting in theta at psi = 0 through the singularity of the test above: the sample where
+    the determinant of dq / d(z, psi, theta) (central differences of the NumPy IDS) has changed
+    sign is the one named as switching assembly mode, and nothing before it; a stroke limit
+    ends the workspace at the sample where the NumPy legs first exceed it."""
+    theta = np.radians(np.linspace(0, 80, 81))
+    path = np.stack([np.full(81, 2.0), np.zeros(81), theta], -1)
+    c = rpsjax.check_path(NOMINAL, rpsjax.Limits(), path)
+    switched = [k for k, why in c.problems if why.startswith("switches assembly mode")]
+
+    def det(t, h=1e-6):
+        return np.linalg.det(np.stack([(_ideal_legs(t + h * e) - _ideal_legs(t - h * e)) / (2 * h) for e in np.eye(3)], -1))
+
+    signs = np.sign([det(p) for p in path])
+    crossing = int(np.flatnonzero(signs != signs[0])[0])
+    assert switched[:1] == [crossing] and c.first >= crossing - 3, c.problems[:4]
+    legs = np.array([_ideal_legs(p) for p in path])
+    limited = rpsjax.check_path(NOMINAL, rpsjax.Limits(q_max=2.2), path)
+    beyond = int(np.flatnonzero(legs.max(-1) > 2.2)[0])
+    assert limited.first == beyond and "q_max" in limited.reason, limited.reason
+
+
+def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
+    """workspace --spec --samples adds each point's share (as workspace_study gives it);
+    check-path writes a row per sample and names the first that needs attention (exit 1)."""
+    limits, spec = tmp_path / "limits.json", tmp_path / "spec.json"
+    limits.write_text(json.dumps({"q_max": 2.0}))
+    spec.write_text(json.dumps({"dq": {"bound": 0.01}}))
+    out = tmp_path / "ws"
+    assert main(["workspace", "--limits", str(limits), "--grid", "1.92:1.955:7,-2:2:3,-2:2:3", "--degrees", "--spec", str(spec),
+                 "--samples", "64", "--commands", "own", "--out", str(out)]) == 0
+    rows = (out / "workspace.csv").read_text().splitlines()
+    axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))
+    st = rpsjax.workspace_study(rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), NOMINAL, rpsjax.Limits(q_max=2.0), *axes,
+                                samples=64, commands="own")
+    assert rows[0].endswith(",fraction_reached")
+    np.testing.assert_allclose([float(r.split(",")[-1]) for r in rows[1:]], st.fraction, rtol=0, atol=0)
+    path = tmp_path / "path.csv"
+    theta = np.linspace(0, 80, 81)
+    path.write_text("id,z,psi,theta\n" + "".join(f"p{k},2.0,0,{float(t)!r}\n" for k, t in enumerate(theta)))
+    checked = tmp_path / "checked.csv"
+    capsys.readouterr()
+    assert main(["check-path", "--limits", str(limits), "--path", str(path), "--degrees", "--output", str(checked)]) == 1
+    ref = rpsjax.check_path(NOMINAL, rpsjax.Limits(q_max=2.0), np.stack([np.full(81, 2.0), np.zeros(81), np.radians(theta)], -1))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"row {ref.first + 1} " in err[0] and ref.reason in err[0], err
+    lines = checked.read_text().splitlines()
+    assert lines[0].split(",")[0] == "id" and len(lines) == 82 and lines[ref.first + 1].split(",")[-1] != ""
