@@ -201,33 +201,45 @@ class WorkspaceStudy(NamedTuple):
 
 def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, samples: int, seed: int = 0,
                     commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR, chunk: int = 32,
-                    max_steps: int = S.DEFAULT_MAX_STEPS) -> WorkspaceStudy:
+                    out: str | None = None, resume: bool = False, overwrite: bool = False, progress: bool | None = None,
+                    checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
     of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
     :class:`rpsjax.ToleranceSpec`), commanded as ``commands`` says (:data:`COMMANDS`); a point
     counts for a sample when its solve converged, every margin to the limits is positive and the
     solve's inverse condition number (the FDS's for ``"nominal"``, the IDS's for ``"own"``) is above
-    ``threshold``. ``chunk`` samples are solved at once."""
+    ``threshold``. ``chunk`` samples are solved at once; ``out``, ``resume``, ``overwrite``,
+    ``progress``, ``checkpoint_every`` as for :func:`rpsjax.montecarlo` (the counts are
+    checkpointed in ``out/state.npz``; a resumed run gives the uninterrupted numbers)."""
     if commands not in COMMANDS:
         raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
     if not isinstance(samples, (int, np.integer)) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
     if not 0 < p <= 1:
         raise ValueError(f"p must be in (0, 1], got {p!r}")
+    mc.ChunkedRun.check_folder(out, resume, overwrite)
     nominal = workspace(geometry, limits, z, psi, theta, threshold=threshold, max_steps=max_steps)
     key, bound, sigma = jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
-    count = np.zeros(len(nominal.tasks))
-    for lo in range(0, samples, chunk):
-        index = jnp.arange(lo, min(lo + chunk, samples), dtype=jnp.int32)
+    config = {"spec": spec.to_dict(), "geometry": geometry.to_dict(), "limits": limits.to_dict(), "samples": int(samples),
+              "seed": int(seed), "commands": commands, "threshold": float(threshold), "chunk": int(chunk),
+              "grid": [a.tolist() for a in nominal.axes], "max_steps": int(max_steps)}
+    state = mc.ChunkedRun(out, config, {"count": np.zeros(len(nominal.tasks))}, samples=samples, chunk=chunk,
+                          resume=resume, overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
+                          label="rpsjax workspace-study")
+    q_nominal = np.asarray(nominal.solution.q)[None]
+
+    def dispatch(i):  # chunk i's machines at every grid point: points inside, (chunk, N)
+        index = jnp.arange(i * chunk, min((i + 1) * chunk, samples), dtype=jnp.int32)
         g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma))
         g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (samples, 1, 3) against the grid
-        if commands == "nominal":
-            sol = S.fds(np.asarray(nominal.solution.q)[None], g, max_steps=max_steps)
-        else:
-            sol = S.ids(nominal.tasks[None], g, max_steps=max_steps)
-        ok = np.asarray(check_limits(sol, g, limits).inside) & (1.0 / np.asarray(sol.cond) > threshold)
-        count += ok.sum(0)
-    fraction = count / samples
+        sol = (S.fds(q_nominal, g, max_steps=max_steps) if commands == "nominal"
+               else S.ids(nominal.tasks[None], g, max_steps=max_steps))
+        return check_limits(sol, g, limits).inside & (1.0 / sol.cond > threshold)
+
+    def collect(i, inside):
+        state.totals["count"] = state.totals["count"] + np.asarray(inside).sum(0)
+
+    fraction = state.run(dispatch, collect)["count"] / samples
     reached = fraction >= p
     return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
                           int(samples), int(seed), commands)

@@ -2,6 +2,7 @@
 machine hidden from the code (NumPy and scipy) calibrated from its simulated readings and then
 commanded, and central differences of the commands."""
 
+import dataclasses
 import warnings
 
 import jax
@@ -75,23 +76,30 @@ def test_a_calibrated_machine_lands_where_it_is_commanded(machine):
 
 
 def test_commands_differentiate_as_central_differences(machine):
+    """Forward and reverse mode through the target, the base frame, the tool frame and the
+    geometry (gamma, r_p) at once, against central differences of the commands."""
     *_, grid = machine
     g, fr = rpsjax.paper_case2(), testing.random_frames(np.random.default_rng(3))
-    target = np.asarray(rpsjax.compensate(grid, g, fr, tool=np.zeros(6)).tool)[:, 2:5]  # reachable targets
+    tool0 = np.asarray(fr.platform)
+    target = np.asarray(rpsjax.compensate(grid, g, fr).tool)[:, 2:5]  # reachable targets
     rng = np.random.default_rng(5)
-    dt, dbase = rng.normal(size=target.shape) * 1e-2, rng.normal(size=6) * 1e-2
+    x0 = (jnp.asarray(target), jnp.asarray(fr.base), jnp.asarray(tool0), g.gamma, g.r_p)
+    dx = (rng.normal(size=target.shape) * 1e-2, rng.normal(size=6) * 1e-2, rng.normal(size=6) * 1e-2,
+          rng.normal(size=3) * 1e-3, rng.normal(size=3) * 1e-3)
+    dx = tuple(jnp.asarray(d) for d in dx)
 
-    def q(t, base):
-        return rpsjax.compensate(t, g, rpsjax.Frames(base, fr.platform), tool=np.zeros(6)).q
+    def q(t, base, tool, gamma, r_p):
+        geometry = dataclasses.replace(g, gamma=gamma, r_p=r_p)
+        return rpsjax.compensate(t, geometry, rpsjax.Frames(base, fr.platform), tool=tool).q
 
     h = 1e-5
-    fd = (q(target + h * dt, fr.base + h * dbase) - q(target - h * dt, fr.base - h * dbase)) / (2 * h)
-    _, jvp = jax.jvp(q, (jnp.asarray(target), fr.base), (jnp.asarray(dt), jnp.asarray(dbase)))
+    fd = (q(*(x + h * d for x, d in zip(x0, dx))) - q(*(x - h * d for x, d in zip(x0, dx)))) / (2 * h)
+    _, jvp = jax.jvp(q, x0, dx)
     np.testing.assert_allclose(jvp, fd, rtol=0, atol=1e-8 * np.abs(fd).max())
-    w = rng.normal(size=(len(grid), 3))
-    _, vjp = jax.vjp(q, jnp.asarray(target), fr.base)
-    ct, cb = vjp(jnp.asarray(w))
-    np.testing.assert_allclose(np.sum(ct * dt) + np.sum(cb * dbase), np.sum(w * jvp), rtol=1e-10)
+    w = jnp.asarray(rng.normal(size=(len(grid), 3)))
+    _, vjp = jax.vjp(q, *x0)
+    cts = vjp(w)
+    np.testing.assert_allclose(sum(float(np.sum(c * d)) for c, d in zip(cts, dx)), float(np.sum(w * jvp)), rtol=1e-10)
 
 
 def test_a_target_without_a_solution_gets_its_status_and_bad_input_an_error(machine):

@@ -195,3 +195,18 @@ def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
     assert len(err) == 1 and f"row {ref.first + 1} " in err[0] and ref.reason in err[0], err
     lines = checked.read_text().splitlines()
     assert lines[0].split(",")[0] == "id" and len(lines) == 82 and lines[ref.first + 1].split(",")[-1] != ""
+
+
+def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path):
+    spec, lim = rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), rpsjax.Limits(q_max=2.0)
+    axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))
+    run = lambda **kw: rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=128, chunk=64, commands="own",  # noqa: E731
+                                              progress=False, **kw)
+    plain, saved = run(), run(out=str(tmp_path / "run"))
+    np.testing.assert_array_equal(saved.fraction, plain.fraction)
+    with pytest.raises(ValueError, match="already holds a run"):
+        run(out=str(tmp_path / "run"))
+    np.testing.assert_array_equal(run(out=str(tmp_path / "run"), resume=True).fraction, plain.fraction)
+    with pytest.raises(ValueError, match="different settings"):
+        rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=128, chunk=64, commands="nominal", progress=False,
+                               out=str(tmp_path / "run"), resume=True)
