@@ -416,7 +416,7 @@ def _degenerate(brs, dtype):
     return bad
 
 
-def _cond1(a):
+def cond1(a):
     """1-norm condition number of 3x3 ``a`` (nested lists of (B,) arrays); inf if singular."""
     inv, det = vec.inverse3(a)
     norm1 = lambda m: functools.reduce(jnp.maximum, [sum(jnp.abs(m[i][j]) for i in range(3)) for j in range(3)])  # noqa: E731
@@ -470,7 +470,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
         eqs = kin.loop_equations(pose, q, lam, brs)
         resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
         u = problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
-        out = (u, resid, jnp.broadcast_to(_cond1([list(row) for row in jac]), resid.shape))
+        out = (u, resid, jnp.broadcast_to(cond1([list(row) for row in jac]), resid.shape))
         if joints:  # batch-last pose and joints, the same expressions as inside the recovery
             a = [c for p in problem.joint_centres(v, k, brs) for c in p]
             out = out + (jnp.stack([jnp.broadcast_to(c, resid.shape) for c in pose + a]),)

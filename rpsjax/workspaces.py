@@ -26,7 +26,6 @@ import numpy as np
 from . import monte_carlo as mc
 from . import solve as S
 from . import tolerance as tol
-from . import vec
 from .geometry import FIELDS, Geometry
 from .limits import LimitCheck, Limits, check_limits
 from .lm import Status
@@ -72,10 +71,7 @@ def _direct_measure(u, converged, task, geometry):
     zero = Geometry(**{f: jnp.zeros((3, 3), u.dtype) for f in FIELDS})
     du = S.tangent_solve(S.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
     j = [[du[c, :, 3 + r] for c in range(3)] for r in range(3)]  # rows: legs, columns: task components
-    inv, det = vec.inverse3(j)
-    norm1 = lambda m: functools.reduce(jnp.maximum, [sum(jnp.abs(m[r][c]) for r in range(3)) for c in range(3)])  # noqa: E731
-    measure = 1.0 / (norm1(j) * norm1(inv))
-    return jnp.where(converged & (det != 0) & jnp.isfinite(measure), measure, 0.0)
+    return jnp.where(converged, 1.0 / S.cond1(j), 0.0)
 
 
 def connected_to(mask, start) -> np.ndarray:
