@@ -70,6 +70,10 @@ class Limits:
     def to_json(self, path) -> None:
         write_text(path, json_text({**self.to_dict(), "units": {k: UNITS[k] for k in self.to_dict()}}, indent=2))
 
+    def values(self) -> tuple:
+        """The limits in the order of :data:`PER_LEG` and :data:`SHARED` (None: not given)."""
+        return tuple(getattr(self, k) for k in PER_LEG + SHARED)
+
     def names(self) -> tuple:
         """The margins' names, in :func:`check_limits`' order: ``q_min_1 .. cone_3``, ``legs_12 ..``."""
         out = tuple(f"{k}_{i + 1}" for k in PER_LEG if getattr(self, k) is not None for i in range(3))
@@ -129,15 +133,15 @@ def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
     """
     if not isinstance(limits, Limits):
         raise ValueError(f"limits must be an rpsjax.Limits, got {type(limits).__name__}")
-    values = tuple(getattr(limits, k) for k in PER_LEG + SHARED)
     args = (jnp.asarray(solution.pose), jnp.asarray(solution.q), jnp.asarray(solution.lam), jnp.asarray(solution.status))
-    margins, binding, inside = _margins(*args, geometry, values)
+    margins, binding, inside = limit_margins(*args, geometry, limits.values())
     return LimitCheck(limits.names(), margins, binding, inside)
 
 
 @jax.jit
-def _margins(pose, q, lam, status, geometry, values):
-    """Margins ``(..., K)``, the binding index and inside, for limits ``values`` (None: not given)."""
+def limit_margins(pose, q, lam, status, geometry, values):
+    """:func:`check_limits` on arrays, for use inside a program: margins ``(..., K)``, the binding
+    index and inside, for limits ``values`` (:meth:`Limits.values`; None: not given)."""
     q_min, q_max, lam_min, lam_max, cone, diameter = values
     out = []
     if q_min is not None:

@@ -27,7 +27,7 @@ from . import monte_carlo as mc
 from . import solve as S
 from . import tolerance as tol
 from .geometry import FIELDS, Geometry
-from .limits import LimitCheck, Limits, check_limits
+from .limits import LimitCheck, Limits, check_limits, limit_margins
 from .lm import Status
 
 #: The inverse condition number below which a point counts as near a singularity.
@@ -195,6 +195,14 @@ class WorkspaceStudy(NamedTuple):
     commands: str
 
 
+@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
+def _inside(problem, known, geometry, values, threshold, max_steps):
+    """Solved within the limits ``values`` and with an inverse condition number above
+    ``threshold``, ``(B,)``: a flat batch's solve and margins in one program."""
+    pose, q, lam, status, _, _, cond = S.solve_batch(problem, known, geometry, None, max_steps)
+    return limit_margins(pose, q, lam, status, geometry, values)[2] & (1.0 / cond > threshold)
+
+
 def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, samples: int, seed: int = 0,
                     commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR, chunk: int = 32,
                     out: str | None = None, resume: bool = False, overwrite: bool = False, progress: bool | None = None,
@@ -224,16 +232,19 @@ def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, 
                           label="rpsjax workspace-study")
     q_nominal = np.asarray(nominal.solution.q)[None]
 
-    def dispatch(i):  # chunk i's machines at every grid point: points inside, (chunk, N)
+    problem = S.FDS if commands == "nominal" else S.IDS
+    known = q_nominal[0] if commands == "nominal" else nominal.tasks
+    values = limits.values()
+
+    def dispatch(i):  # chunk i's machines at every grid point: points inside, (chunk * N,)
         index = jnp.arange(i * chunk, min((i + 1) * chunk, samples), dtype=jnp.int32)
         g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma))
         g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (samples, 1, 3) against the grid
-        sol = (S.fds(q_nominal, g, max_steps=max_steps) if commands == "nominal"
-               else S.ids(nominal.tasks[None], g, max_steps=max_steps))
-        return check_limits(sol, g, limits).inside & (1.0 / sol.cond > threshold)
+        flat_x, flat_g = S.prepare(problem.known, known[None], g, None)[:2]
+        return S.bucketed(lambda x, g: _inside(problem, x, g, values, threshold, max_steps), len(flat_x), flat_x, flat_g)
 
     def collect(i, inside):
-        state.totals["count"] = state.totals["count"] + np.asarray(inside).sum(0)
+        state.totals["count"] = state.totals["count"] + np.asarray(inside).reshape(-1, len(known)).sum(0)
 
     fraction = state.run(dispatch, collect)["count"] / samples
     reached = fraction >= p
