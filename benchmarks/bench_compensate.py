@@ -13,7 +13,6 @@ The targets: the paper's Case 2 manipulator, an instrument placed at random
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -26,7 +25,7 @@ import rpsjax
 from rpsjax import testing
 from rpsjax.frames import compose, pose_matrix
 from rpsjax.testing import numpy_geometry, numpy_rotation
-from timing import timed  # (benchmarks/, the folder of the script)
+from timing import timed, write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "compensate_cpu.json")
 
@@ -96,10 +95,7 @@ def main():
         "compensate_success": float(ok.mean()), "first_call_s": first,
         "scipy_per_s": 1.0 / t_scipy, "scipy_success": float(ok_scipy.mean()), "rpsjax_over_scipy": t_scipy * args.n / t_comp,
     }
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        json.dump(result, f, indent=1)
-    print(json.dumps(result, indent=1))
+    write_result(OUT, result)
 
 
 if __name__ == "__main__":

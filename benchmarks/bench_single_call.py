@@ -12,7 +12,6 @@ falls on both; medians of ``--repeats`` rounds. Target: the public call within 3
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -23,6 +22,7 @@ import rpsjax
 from rpsjax import testing
 from bench_compensate import scipy_compensate  # (benchmarks/, the folder of the script)
 from rpsjax.testing import numpy_geometry
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "single_call_cpu.json")
 
@@ -65,10 +65,7 @@ def main():
     for _ in range(50):
         scipy_compensate(target, gn, np.asarray(fr.base), np.asarray(fr.platform), tool_w[[0, 1, 5]] + np.array([1e-3, 1e-3, 1e-2]))
     result["calls"]["compensate"]["scipy_root_us"] = 1e6 * (time.perf_counter() - t0) / 50
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        json.dump(result, f, indent=1)
-    print(json.dumps(result, indent=1))
+    write_result(OUT, result)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ singularity measures, the connected region), after a warm-up call on the same gr
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -16,6 +15,7 @@ import jax
 import numpy as np
 
 import rpsjax
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "workspace_cpu.json")
 LIMITS = rpsjax.Limits(q_min=1.6, q_max=2.3, lam_min=0.6, lam_max=2.6, cone=0.6, leg_diameter=0.05)
@@ -41,10 +41,7 @@ def main():
               "device": jax.devices()[0].device_kind, "points": len(w.tasks), "seconds": t, "points_per_s": len(w.tasks) / t,
               "first_call_s": first, "target_s": 2.0, "limits": LIMITS.to_dict(),
               "volume_m_rad2": w.volume, "free_volume_m_rad2": w.free_volume, "reachable_fraction": float(w.reachable.mean())}
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        json.dump(result, f, indent=1)
-    print(json.dumps(result, indent=1))
+    write_result(OUT, result)
 
 
 if __name__ == "__main__":

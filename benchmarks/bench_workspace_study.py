@@ -9,7 +9,6 @@ batched solves of the same problems (``rpsjax.fds`` / ``rpsjax.ids`` on the same
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -19,6 +18,7 @@ import numpy as np
 import rpsjax
 from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results", "workspace_study_cpu.json")
@@ -54,10 +54,7 @@ def main():
                             "nominal_volume_m_rad2": st.nominal.volume, "volume_99_m_rad2": st.volume,
                             "nominal_points": int(st.nominal.reachable.sum()), "points_99": int(st.reached.sum()),
                             "points_50": int((st.fraction >= 0.5).sum())}
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT, "w") as f:
-        json.dump(result, f, indent=1)
-    print(json.dumps(result, indent=1))
+    write_result(OUT, result)
 
 
 if __name__ == "__main__":

@@ -672,12 +672,9 @@ def _cmd_check_path(args) -> int:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([*_carried_names(extra_names, header), *header])
-    margins, binding = np.asarray(c.limits.margins), np.asarray(c.limits.binding)
     for k in range(len(x)):
-        b = int(binding[k])
-        limit, margin = (c.limits.names[b], repr(float(margins[k, b]))) if b >= 0 and np.isfinite(margins[k, b]) else ("", "")
         w.writerow((list(extra_rows[k]) if len(extra_names) else [])
-                   + [int(c.solution.status[k]), int(bool(c.limits.inside[k])), limit, margin, repr(float(c.inverse[k])),
+                   + [int(c.solution.status[k]), int(bool(c.limits.inside[k])), *c.limits.binding_cells(k), repr(float(c.inverse[k])),
                       repr(float(c.direct[k])), "; ".join(reasons.get(k, []))])
     write_text(args.output, buf.getvalue())
     if c.first >= 0:

@@ -110,6 +110,13 @@ class LimitCheck(NamedTuple):
     binding: Any
     inside: Any
 
+    def binding_cells(self, i: int) -> tuple:
+        """Problem ``i`` of a flat check: its binding limit's name and margin as text for a CSV
+        (``repr`` of the float), both empty where none binds (no limits, or unsolved)."""
+        k = int(np.asarray(self.binding)[i])
+        margin = float(np.asarray(self.margins)[i, k]) if k >= 0 else math.nan
+        return (self.names[k], repr(margin)) if math.isfinite(margin) else ("", "")
+
 
 def segment_distance(p0, p1, q0, q1):
     """The shortest distance between segments ``p0 p1`` and ``q0 q1`` (points ``(..., 3)``), m."""

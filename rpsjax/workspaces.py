@@ -74,6 +74,15 @@ def _direct_measure(u, converged, task, geometry):
     return jnp.where(converged, 1.0 / S.cond1(j), 0.0)
 
 
+def _singularity_measures(sol, tasks, geometry):
+    """The inverse and direct measures ``(N,)`` at the IDS solutions ``sol`` of ``tasks (N, 3)``."""
+    converged = np.asarray(sol.converged)
+    flat_g = S.prepare("task", tasks, geometry, None)[1]
+    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(tasks),
+                                   S.IDS.pack(sol.pose, sol.q, sol.lam), converged[:, None], tasks, flat_g))
+    return np.where(converged, 1.0 / np.asarray(sol.cond), 0.0), direct
+
+
 def connected_to(mask, start) -> np.ndarray:
     """The points of a boolean grid ``mask`` connected to ``start`` (an index tuple) through
     6-neighbours in ``mask``; all False where ``start`` is not in it."""
@@ -121,11 +130,7 @@ def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: f
     sol = S.ids(tasks, geometry, max_steps=max_steps)
     check = check_limits(sol, geometry, limits)
     reachable = np.asarray(check.inside)
-    u = S.IDS.pack(sol.pose, sol.q, sol.lam)
-    flat_g = S.prepare("task", tasks, geometry, None)[1]
-    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(tasks), u,
-                                   np.asarray(sol.converged)[:, None], tasks, flat_g))
-    inverse = np.where(np.asarray(sol.converged), 1.0 / np.asarray(sol.cond), 0.0)
+    inverse, direct = _singularity_measures(sol, tasks, geometry)
     free = reachable & (inverse > threshold) & (direct > threshold)
     shape = tuple(len(a) for a in axes)
     home = (axes[0][len(axes[0]) // 2], 0.0, 0.0) if home is None else home
@@ -154,15 +159,12 @@ def points_csv(w: Workspace, study: "WorkspaceStudy | None" = None) -> str:
     """``workspace.csv``: one row per grid point: the task, reachable, the binding limit and its
     margin, both inverse condition numbers, singularity-free and connected (and the share of a
     study's sampled machines that reach it)."""
-    names = w.limits.names
-    margins, binding = np.asarray(w.limits.margins), np.asarray(w.limits.binding)
     lines = ["z_m,psi_rad,theta_rad,status,reachable,binding_limit,binding_margin,inverse_cond_ids,inverse_cond_direct,"
              "singularity_free,connected" + ("" if study is None else ",fraction_reached")]
     status = np.asarray(w.solution.status)
     for i, t in enumerate(w.tasks):
-        k = int(binding[i])
-        limit, margin = (names[k], repr(float(margins[i, k]))) if k >= 0 and np.isfinite(margins[i, k]) else ("", "")
-        lines.append(",".join([repr(float(v)) for v in t] + [str(int(status[i])), str(int(w.reachable[i])), limit, margin,
+        lines.append(",".join([repr(float(v)) for v in t] + [str(int(status[i])), str(int(w.reachable[i])),
+                                                              *w.limits.binding_cells(i),
                                                               repr(float(w.inverse[i])), repr(float(w.direct[i])),
                                                               str(int(w.singularity_free[i])), str(int(w.connected[i]))]
                               + ([] if study is None else [repr(float(study.fraction[i]))])))
@@ -287,11 +289,7 @@ def check_path(geometry: Geometry, limits: Limits, path, *, threshold: float = N
     sol = S.ids(path, geometry, max_steps=max_steps)
     check = check_limits(sol, geometry, limits)
     converged = np.asarray(sol.converged)
-    u = S.IDS.pack(sol.pose, sol.q, sol.lam)
-    flat_g = S.prepare("path", path, geometry, None)[1]
-    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(path), u, converged[:, None],
-                                   path, flat_g))
-    inverse = np.where(converged, 1.0 / np.asarray(sol.cond), 0.0)
+    inverse, direct = _singularity_measures(sol, path, geometry)
     pose = np.asarray(sol.pose)
     switched = np.zeros(len(path), bool)
     if len(path) > 1:
@@ -299,14 +297,14 @@ def check_path(geometry: Geometry, limits: Limits, path, *, threshold: float = N
         size = max(float(np.max(np.abs(np.asarray(geometry.r_b)))), 1.0)
         off = np.max(np.abs(np.asarray(moved.pose) - pose[1:]), -1)
         switched[1:] = converged[1:] & converged[:-1] & ~(off <= 1e-6 * size)
-    margins, binding = np.asarray(check.margins), np.asarray(check.binding)
     problems = []
     for k in range(len(path)):
         if not converged[k]:
             problems.append((k, f"leaves the workspace: the IDS did not converge ({Status(int(sol.status[k])).name})"))
             continue
         if not check.inside[k]:
-            problems.append((k, f"leaves the workspace: {check.names[binding[k]]} margin {margins[k, binding[k]]:.3g}"))
+            limit, margin = check.binding_cells(k)
+            problems.append((k, f"leaves the workspace: {limit} margin {float(margin):.3g}"))
             continue
         if min(inverse[k], direct[k]) <= threshold:
             which = "IDS" if inverse[k] <= direct[k] else "direct"
