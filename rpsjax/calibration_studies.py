@@ -258,11 +258,10 @@ def _compensated_errors(theta, theta_true, reading, nominal):
     return jnp.where(ok[..., None], e, 0.0), jnp.where(ok[..., None], jnp.stack([jnp.abs(e[..., 0]), angle], -1), 0.0), ok
 
 
-def _compensated_linear(jv, cv, reading):
+def _compensated_linear(s, reading):
     """Per sample and validation configuration, the first-order mean squares of ``(dz, |dn|)``
-    ``(n, V, 2)``: the model's error at the target ``e`` (covariance ``J C J^T``) is what the
-    compensation leaves, ``dz = -e_z`` and ``dn = n x omega``."""
-    s = np.einsum("nvip,npq,nvjq->nvij", jv, cv, jv)
+    ``(n, V, 2)``: the model's error at the target ``e`` (covariance ``s = J C J^T``, ``(n, V, 6,
+    6)``) is what the compensation leaves, ``dz = -e_z`` and ``dn = n x omega``."""
     n = np.stack([np.asarray(a) for a in _tool_axis(reading[..., 3], reading[..., 4])], -1)  # (n, V, 3)
     cross = np.zeros(n.shape + (3,))  # [n]x
     cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = -n[..., 2], n[..., 1], -n[..., 0]
@@ -483,9 +482,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         cov = np.asarray(res.covariance)[used]
         jv = np.asarray(jac)[used][..., :34] if measurement == "points" else np.asarray(jac)[used]
         cv = cov[:, :34, :34] if measurement == "points" else cov
-        state.totals["lin_v"] = state.totals["lin_v"] + np.einsum("nvip,npq,nvjq->vij", jv, cv, jv)
+        reading_cov = np.einsum("nvip,npq,nvjq->nvij", jv, cv, jv)  # per sample: the reading's first-order covariance
+        state.totals["lin_v"] = state.totals["lin_v"] + reading_cov.sum(0)
         state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)
-        state.totals["lin_c"] = state.totals["lin_c"] + _compensated_linear(jv, cv, np.asarray(reading)[used]).sum(0)
+        state.totals["lin_c"] = state.totals["lin_c"] + _compensated_linear(reading_cov, np.asarray(reading)[used]).sum(0)
         state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
 
     totals = state.run(lambda i: i, collect)
