@@ -636,10 +636,16 @@ def _cmd_workspace(args) -> int:
     axes = _grid_axes(args.grid, args.degrees)
     if (args.spec is None) != (args.samples is None):
         raise InputError("--spec and --samples go together (the tolerance-aware workspace)")
+    if args.spec is None and (args.resume or args.overwrite or args.chunk is not None):
+        raise InputError("--chunk, --resume and --overwrite are for a study (--spec and --samples)")
     study = None
     if args.spec is not None:
-        study = workspace_study(load_spec(args.spec), geometry, limits, *axes, samples=args.samples, seed=args.seed,
-                                commands=args.commands, p=args.p, threshold=args.threshold)
+        try:
+            study = workspace_study(load_spec(args.spec), geometry, limits, *axes, samples=args.samples,
+                                    seed=args.seed, commands=args.commands, p=args.p, threshold=args.threshold,
+                                    chunk=args.chunk, out=args.out, resume=args.resume, overwrite=args.overwrite)
+        except ValueError as e:
+            raise InputError(str(e)) from None
         w = study.nominal
     else:
         w = workspace(geometry, limits, *axes, threshold=args.threshold)
@@ -1020,7 +1026,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--commands", choices=("nominal", "own"), default="nominal",
                    help="with --spec: command each machine at the nominal legs (uncalibrated) or by its own IDS (calibrated)")
     s.add_argument("--p", type=float, default=0.99, help="with --spec: the share of machines a point must be reached by")
-    s.add_argument("--out", required=True, help="folder for workspace.json, workspace.csv and workspace.png")
+    s.add_argument("--chunk", type=int, help="with --spec: machines per chunk (default: about 65,536 solves)")
+    s.add_argument("--out", required=True, help="folder for workspace.json, workspace.csv and workspace.png "
+                                                "(with --spec also the study's checkpoint, state.npz)")
+    s.add_argument("--resume", action="store_true", help="with --spec: continue the study checkpointed in --out")
+    s.add_argument("--overwrite", action="store_true", help="with --spec: start again in an --out that holds a study")
     s.set_defaults(func=_cmd_workspace)
     what = "check a task path: the first row that leaves the workspace, nears a singularity or switches assembly mode"
     s = sub.add_parser("check-path", help=what, description=what[0].upper() + what[1:] + ".")
@@ -1065,7 +1075,7 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         out = getattr(args, "out", None)
-        if args.command in ("montecarlo", "calibration-study") and out:
+        if args.command in ("montecarlo", "calibration-study", "workspace") and out and getattr(args, "samples", None):
             print(f"\nrpsjax {args.command}: interrupted; the run is checkpointed in {out}/ (up to its last "
                   "checkpoint): run the same command with --resume to continue it", file=sys.stderr)
         else:

@@ -598,6 +598,14 @@ def _configurations(kind, q, task, geometry):
     return task_arr, task_arr
 
 
+def gather_function():
+    """How a chunk's sharded outputs reach the host: on several processes every process gets the
+    whole global arrays (per-device results stacked along the devices, in the order of one host)."""
+    if jax.process_count() > 1:
+        return functools.partial(multihost_utils.process_allgather, tiled=True)
+    return jax.device_get
+
+
 #: The spherical joints as one program (called eagerly, each of their operations would dispatch alone).
 _joints = jax.jit(kin.spherical_joints)
 
@@ -670,10 +678,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     key = jax.random.PRNGKey(seed)
     args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
             jnp.asarray(reference), jnp.asarray(usable))
-    # Several processes: every process gets the whole global arrays (per-device statistics
-    # stacked along the devices), in the same order as on one host.
-    gather = (functools.partial(multihost_utils.process_allgather, tiled=True) if jax.process_count() > 1
-              else jax.device_get)
+    gather = gather_function()
 
     def collect(i, pending):
         stats, raw = gather(pending)

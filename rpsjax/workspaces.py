@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import monte_carlo as mc
 from . import solve as S
@@ -197,7 +198,6 @@ class WorkspaceStudy(NamedTuple):
     commands: str
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
 def _inside(problem, known, geometry, values, threshold, max_steps):
     """Solved within the limits ``values`` and with an inverse condition number above
     ``threshold``, ``(B,)``: a flat batch's solve and margins in one program."""
@@ -205,50 +205,74 @@ def _inside(problem, known, geometry, values, threshold, max_steps):
     return limit_margins(pose, q, lam, status, geometry, values)[2] & (1.0 / cond > threshold)
 
 
+@functools.lru_cache(maxsize=None)
+def _chunk_fn(problem, chunk, max_steps, devices, normal):
+    """A chunk of the study: ``chunk`` sample indices from ``start`` split over a 1-D mesh of
+    ``devices`` (as :func:`rpsjax.montecarlo` splits its chunks); each device draws its samples'
+    errors (:func:`rpsjax.monte_carlo.sample_errors`), solves them at every grid point and returns
+    how many of its valid samples (index below ``n_valid``) are inside at each point: ``(devices, N)``."""
+    mesh = Mesh(np.array(devices), ("samples",))
+    shard, rep = PartitionSpec("samples"), PartitionSpec()
+
+    def count(index, n_valid, key, bound, sigma, known, geometry, values, threshold):
+        n, m = index.shape[0], known.shape[0]
+        g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma, normal))  # leaves (n, 3)
+        g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, m, axis=0), g)  # sample-major (n * m, 3)
+        inside = _inside(problem, jnp.tile(known, (n, 1)), g, values, threshold, max_steps).reshape(n, m)
+        return (inside & (index < n_valid)[:, None]).sum(0, dtype=jnp.int32)[None]
+
+    counted = jax.jit(jax.shard_map(count, mesh=mesh, in_specs=(shard,) + (rep,) * 8, out_specs=shard,
+                                    check_vma=False))
+    indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=NamedSharding(mesh, shard))
+    return lambda start, *args: counted(indices(start), *args)
+
+
 def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, samples: int, seed: int = 0,
-                    commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR, chunk: int = 32,
-                    out: str | None = None, resume: bool = False, overwrite: bool = False, progress: bool | None = None,
-                    checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS) -> WorkspaceStudy:
+                    commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR,
+                    chunk: int | None = None, out: str | None = None, resume: bool = False, overwrite: bool = False,
+                    progress: bool | None = None, checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS,
+                    devices=None) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
     of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
     :class:`rpsjax.ToleranceSpec`), commanded as ``commands`` says (:data:`COMMANDS`); a point
     counts for a sample when its solve converged, every margin to the limits is positive and the
     solve's inverse condition number (the FDS's for ``"nominal"``, the IDS's for ``"own"``) is above
-    ``threshold``. ``chunk`` samples are solved at once; ``out``, ``resume``, ``overwrite``,
-    ``progress``, ``checkpoint_every`` as for :func:`rpsjax.montecarlo` (the counts are
-    checkpointed in ``out/state.npz``; a resumed run gives the uninterrupted numbers)."""
+    ``threshold``. ``chunk`` samples are solved at once (default: about 65,536 solves), split over
+    ``devices`` (default ``jax.devices()``; on several processes, every process's); ``out``,
+    ``resume``, ``overwrite``, ``progress``, ``checkpoint_every`` as for :func:`rpsjax.montecarlo`
+    (the counts are checkpointed in ``out/state.npz`` by process 0; a resumed run gives the
+    uninterrupted numbers, and so does any chunk size or device count)."""
     if commands not in COMMANDS:
         raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
-    if not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if not isinstance(samples, (int, np.integer)) or not 1 <= samples < 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
     if not 0 < p <= 1:
         raise ValueError(f"p must be in (0, 1], got {p!r}")
+    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     nominal = workspace(geometry, limits, z, psi, theta, threshold=threshold, max_steps=max_steps)
-    key, bound, sigma = jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
+    devices = tuple(jax.devices() if devices is None else devices)
+    n_points = len(nominal.tasks)
+    chunk = min(max(1, 65536 // n_points) if chunk is None else int(chunk), samples)
+    chunk = -(-chunk // len(devices)) * len(devices)
     config = {"spec": spec.to_dict(), "geometry": geometry.to_dict(), "limits": limits.to_dict(), "samples": int(samples),
               "seed": int(seed), "commands": commands, "threshold": float(threshold), "chunk": int(chunk),
               "grid": [a.tolist() for a in nominal.axes], "max_steps": int(max_steps)}
-    state = mc.ChunkedRun(out, config, {"count": np.zeros(len(nominal.tasks))}, samples=samples, chunk=chunk,
+    state = mc.ChunkedRun(out, config, {"count": np.zeros(n_points, np.int64)}, samples=samples, chunk=chunk,
                           resume=resume, overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
                           label="rpsjax workspace-study")
-    q_nominal = np.asarray(nominal.solution.q)[None]
+    problem, known = (S.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (S.IDS, nominal.tasks)
+    normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])
+    run = _chunk_fn(problem, chunk, max_steps, devices, normal)
+    args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(known),
+            geometry, limits.values(), float(threshold))
+    gather = mc.gather_function()
 
-    problem = S.FDS if commands == "nominal" else S.IDS
-    known = q_nominal[0] if commands == "nominal" else nominal.tasks
-    values = limits.values()
+    def collect(i, counts):
+        state.totals["count"] = state.totals["count"] + np.asarray(gather(counts)).sum(0)
 
-    def dispatch(i):  # chunk i's machines at every grid point: points inside, (chunk * N,)
-        index = jnp.arange(i * chunk, min((i + 1) * chunk, samples), dtype=jnp.int32)
-        g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma))
-        g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (samples, 1, 3) against the grid
-        flat_x, flat_g = S.prepare(problem.known, known[None], g, None)[:2]
-        return S.bucketed(lambda x, g: _inside(problem, x, g, values, threshold, max_steps), len(flat_x), flat_x, flat_g)
-
-    def collect(i, inside):
-        state.totals["count"] = state.totals["count"] + np.asarray(inside).reshape(-1, len(known)).sum(0)
-
-    fraction = state.run(dispatch, collect)["count"] / samples
+    fraction = state.run(lambda i: run(i * chunk, *args), collect)["count"] / samples
     reached = fraction >= p
     return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
                           int(samples), int(seed), commands)
