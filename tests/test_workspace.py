@@ -5,6 +5,7 @@ differences."""
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from scipy.optimize import fsolve
@@ -108,6 +109,27 @@ def test_a_singularity_it_finds_is_where_the_legs_jacobian_changes_sign():
     assert np.sign(d[1]) != np.sign(d[2]) and np.sign(d[0]) == np.sign(d[1]), d
 
 
+def test_longer_strokes_add_the_volume_a_finite_difference_predicts():
+    """A sampled manipulator (errors in every parameter) with strokes [1.7, Q]: moving q_max by +d
+    adds the points whose only failing margins are q_max ones short by less than d (exactly), and
+    a volume the central difference of V(Q) over +-h predicts, within 4 sd of the grid counts
+    (the slab counts taken as Poisson)."""
+    from rpsjax.testing import random_errors
+
+    g = jax.tree_util.tree_map(lambda a: a[0], random_errors(np.random.default_rng(5), 1))
+    axes = (np.linspace(1.7, 2.1, 9), np.radians(np.linspace(-30, 30, 61)), np.radians(np.linspace(-30, 30, 61)))
+    q_max, d, h = 2.05, 0.005, 0.02
+    w = {s: rpsjax.workspace(g, rpsjax.Limits(q_min=1.7, q_max=q_max + s), *axes) for s in (0.0, d, -h, h)}
+    margins = np.asarray(w[0.0].limits.margins)
+    shifted = margins + d * np.array([name.startswith("q_max") for name in w[0.0].limits.names])
+    converged = np.asarray(w[0.0].solution.converged)
+    np.testing.assert_array_equal(w[d].reachable, converged & np.all(shifted > 0, -1))
+    cell = w[0.0].volume / w[0.0].reachable.sum()
+    added, wide = (w[d].volume - w[0.0].volume) / cell, (w[h].volume - w[-h].volume) / cell  # point counts
+    assert added > 100  # the slab holds enough points for the band below to mean something
+    assert abs(added - d / (2 * h) * wide) < 4 * np.sqrt(added + (d / (2 * h)) ** 2 * wide)
+
+
 def test_the_command_writes_the_workspace_files(tmp_path, capsys):
     limits = tmp_path / "limits.json"
     limits.write_text(json.dumps({"q_min": 1.65, "q_max": 2.15}))
@@ -184,6 +206,11 @@ def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
                                 samples=64, commands="own")
     assert rows[0].endswith(",fraction_reached")
     np.testing.assert_allclose([float(r.split(",")[-1]) for r in rows[1:]], st.fraction, rtol=0, atol=0)
+    again = ["workspace", "--limits", str(limits), "--grid", "1.92:1.955:7,-2:2:3,-2:2:3", "--degrees", "--spec",
+             str(spec), "--samples", "64", "--commands", "own", "--out", str(out)]
+    capsys.readouterr()
+    assert main(again) == 2 and "--resume" in capsys.readouterr().err  # the folder holds the study's checkpoint
+    assert main(again + ["--resume"]) == 0 and (out / "workspace.csv").read_text().splitlines() == rows
     path = tmp_path / "path.csv"
     theta = np.linspace(0, 80, 81)
     path.write_text("id,z,psi,theta\n" + "".join(f"p{k},2.0,0,{float(t)!r}\n" for k, t in enumerate(theta)))
@@ -197,12 +224,27 @@ def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
     assert lines[0].split(",")[0] == "id" and len(lines) == 82 and lines[ref.first + 1].split(",")[-1] != ""
 
 
-def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path):
+def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, monkeypatch):
     spec, lim = rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), rpsjax.Limits(q_max=2.0)
     axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))
     run = lambda **kw: rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=128, chunk=64, commands="own",  # noqa: E731
                                               progress=False, **kw)
-    plain, saved = run(), run(out=str(tmp_path / "run"))
+    plain = run()
+    # Interrupted (Ctrl-C) right after its first checkpoint, then resumed: the uninterrupted numbers.
+    save = rpsjax.monte_carlo.ChunkedRun.save
+
+    def save_then_stop(self, done_chunks):
+        save(self, done_chunks)
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(rpsjax.monte_carlo.ChunkedRun, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            run(out=str(tmp_path / "part"), checkpoint_every=0.0)
+    with np.load(tmp_path / "part" / "state.npz") as st:
+        assert int(st["done"]) == 1  # of 2 chunks
+    np.testing.assert_array_equal(run(out=str(tmp_path / "part"), resume=True).fraction, plain.fraction)
+    saved = run(out=str(tmp_path / "run"))
     np.testing.assert_array_equal(saved.fraction, plain.fraction)
     with pytest.raises(ValueError, match="already holds a run"):
         run(out=str(tmp_path / "run"))
