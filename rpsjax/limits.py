@@ -11,6 +11,7 @@ inside, in the limit's unit; the binding limit is the one of least margin.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
+from . import vec
 from .files import json_text, write_text
 from .geometry import Geometry, read_json_object
 
@@ -119,17 +121,17 @@ class LimitCheck(NamedTuple):
 
 
 def segment_distance(p0, p1, q0, q1):
-    """The shortest distance between segments ``p0 p1`` and ``q0 q1`` (points ``(..., 3)``), m."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a, e, f = (d1 * d1).sum(-1), (d2 * d2).sum(-1), (d2 * r).sum(-1)
-    b, c = (d1 * d2).sum(-1), (d1 * r).sum(-1)
+    """The shortest distance between segments ``p0 p1`` and ``q0 q1`` (points as 3-tuples of
+    arrays over a batch, :mod:`rpsjax.vec`), m."""
+    d1, d2, r = vec.sub(p1, p0), vec.sub(q1, q0), vec.sub(p0, q0)
+    a, e, f = vec.dot(d1, d1), vec.dot(d2, d2), vec.dot(d2, r)
+    b, c = vec.dot(d1, d2), vec.dot(d1, r)
     denom = a * e - b * b
     s = jnp.clip(jnp.where(denom > 1e-30, (b * f - c * e) / jnp.where(denom > 1e-30, denom, 1.0), 0.0), 0.0, 1.0)
     t = (b * s + f) / e
     s = jnp.where(t < 0, jnp.clip(-c / a, 0.0, 1.0), jnp.where(t > 1, jnp.clip((b - c) / a, 0.0, 1.0), s))
     t = jnp.clip(t, 0.0, 1.0)
-    gap = p0 + s[..., None] * d1 - q0 - t[..., None] * d2
-    return jnp.sqrt((gap * gap).sum(-1))
+    return vec.norm(vec.sub(vec.add(r, vec.scale(s, d1)), vec.scale(t, d2)))
 
 
 def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
@@ -146,31 +148,48 @@ def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
 
 
 @jax.jit
-def limit_margins(pose, q, lam, status, geometry, values):
+def limit_margins(pose, q, lam, status, geometry, values, joints=None):
     """:func:`check_limits` on arrays, for use inside a program: margins ``(..., K)``, the binding
-    index and inside, for limits ``values`` (:meth:`Limits.values`; None: not given)."""
+    index and inside, for limits ``values`` (:meth:`Limits.values`; None: not given). ``joints``:
+    the spherical joint centres as three 3-tuples of ``(...)`` arrays where the solver gave them
+    (else computed from the pose). Computed per component (one elementwise loop over the batch
+    each; inside from the columns directly, so a program that keeps only inside builds no
+    margins array)."""
     q_min, q_max, lam_min, lam_max, cone, diameter = values
-    out = []
-    if q_min is not None:
-        out.append(q - q_min)
-    if q_max is not None:
-        out.append(q_max - q)
-    if lam_min is not None:
-        out.append(lam - lam_min)
-    if lam_max is not None:
-        out.append(lam_max - lam)
-    a, b = kin.spherical_joints(pose, geometry), kin.base_points(geometry)  # (..., 3 legs, 3)
+    q, lam = kin.split(q, 3), kin.split(lam, 3)
+    columns = []
+    for low, value, high in ((q_min, q, q_max), (lam_min, lam, lam_max)):
+        if low is not None:
+            columns += [v - lo for v, lo in zip(value, _legs(low))]
+        if high is not None:
+            columns += [hi - v for v, hi in zip(value, _legs(high))]
+    if cone is not None or diameter is not None:
+        brs = kin.branches(geometry)
+        if joints is None:
+            p = kin.split(pose, 6)
+            t = kin.rotation_entries(p[3], p[4], p[5])
+            joints = [kin.platform_point(br, p[:3], t) for br in brs]
+        a = joints
+        b = [(br.b[0], br.b[1], jnp.zeros_like(br.b[0])) for br in brs]
     if cone is not None:
-        normal = kin.platform_rotation(pose[..., 3], pose[..., 4], pose[..., 5])[..., :, 2]
-        leg = (a - b) / jnp.linalg.norm(a - b, axis=-1, keepdims=True)
-        out.append(cone - jnp.arccos(jnp.clip((leg * normal[..., None, :]).sum(-1), -1.0, 1.0)))
+        # The platform normal T e_z, as the normal of the joints' plane (each a'_i has z' = 0, and
+        # the joints go counterclockwise about it).
+        normal = vec.unit(vec.cross(vec.sub(a[1], a[0]), vec.sub(a[2], a[0])))
+        for ai, bi, c in zip(a, b, _legs(cone)):
+            leg = vec.sub(ai, bi)
+            columns.append(c - jnp.arccos(jnp.clip(vec.dot(leg, normal) / vec.norm(leg), -1.0, 1.0)))
     if diameter is not None:
-        gaps = [segment_distance(b[..., i, :], a[..., i, :], b[..., j, :], a[..., j, :]) for i, j in _PAIRS]
-        out.append(jnp.stack(gaps, -1) - diameter)
+        columns += [segment_distance(b[i], a[i], b[j], a[j]) - diameter for i, j in _PAIRS]
     batch = status.shape
     solved = status == 0
-    if not out:
+    if not columns:
         return jnp.zeros(batch + (0,)), jnp.full(batch, -1), solved
-    margins = jnp.concatenate([jnp.broadcast_to(m, batch + m.shape[-1:]) for m in out], -1)
-    margins = jnp.where(solved[..., None], margins, jnp.nan)
-    return margins, jnp.argmin(jnp.where(jnp.isnan(margins), math.inf, margins), -1), solved & jnp.all(margins > 0, -1)
+    columns = [jnp.broadcast_to(c, batch) for c in columns]
+    inside = functools.reduce(jnp.logical_and, [c > 0 for c in columns], solved)
+    margins = jnp.where(solved[..., None], jnp.stack(columns, -1), jnp.nan)
+    return margins, jnp.argmin(jnp.where(jnp.isnan(margins), math.inf, margins), -1), inside
+
+
+def _legs(value):
+    """A per-leg limit's three values (:meth:`Limits.values` holds 3 per leg)."""
+    return tuple(value[i] for i in range(3))

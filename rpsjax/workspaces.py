@@ -200,9 +200,12 @@ class WorkspaceStudy(NamedTuple):
 
 def _inside(problem, known, geometry, values, threshold, max_steps):
     """Solved within the limits ``values`` and with an inverse condition number above
-    ``threshold``, ``(B,)``: a flat batch's solve and margins in one program."""
-    pose, q, lam, status, _, _, cond = S.solve_batch(problem, known, geometry, None, max_steps)
-    return limit_margins(pose, q, lam, status, geometry, values)[2] & (1.0 / cond > threshold)
+    ``threshold``, ``(B,)``: a flat batch's solve and margins in one program, with the joint
+    centres of the solver's recovery."""
+    u, status, _, _, cond, a, _ = S.solve_core(problem, known, geometry, None, max_steps, True)
+    pose, q, lam = problem.unpack(u, known)
+    joints = [tuple(a[6 + 3 * i + c] for c in range(3)) for i in range(3)]
+    return limit_margins(pose, q, lam, status, geometry, values, joints)[2] & (1.0 / cond > threshold)
 
 
 @functools.lru_cache(maxsize=None)
