@@ -1,7 +1,7 @@
 """Compiled batch sizes: how many programs a process compiles for many batch sizes, and what the
 padding to a bucket costs against a program compiled for the exact size, and exact-size programs
-at powers of two against sizes 64 short of them (the buckets from 512 up), with an error set per
-problem.
+at powers of two against sizes 64 either side of them (the buckets from 512 up are 64 over), with
+an error set per problem.
 
     python benchmarks/bench_buckets.py [--sizes 1000] [--repeats 5]
 """
@@ -55,13 +55,13 @@ def main() -> None:
         bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
         padding.append({"n": n, "solved_as": [size for _, _, size in solve.chunks(n)],
                         "exact_size_s": exact, "bucketed_s": bucket, "ratio": bucket / exact})
-    # Exact-size programs at a power of two and 64 short of it (see solve.bucket), with an error
-    # set per problem (the solver's arrays are then all per problem).
+    # Exact-size programs at a power of two and 64 either side of it (see solve.BUCKETS), with an
+    # error set per problem (the solver's arrays are then all per problem).
     aliasing = []
-    per_problem = jax.tree_util.tree_map(np.asarray, testing.random_errors(rng, 1 << 15))
+    per_problem = jax.tree_util.tree_map(np.asarray, testing.random_errors(rng, (1 << 15) + 64))
     for k in (10, 13, 15):
         row = {}
-        for n in (1 << k, (1 << k) - 64):
+        for n in (1 << k, (1 << k) - 64, (1 << k) + 64):
             gn = jax.tree_util.tree_map(lambda a: a[:n], per_problem)
             flat_x, flat_g, _, _, _ = solve.prepare("q", q[:n], gn, None)
             row[str(n)] = n / median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS),

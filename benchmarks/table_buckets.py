@@ -14,9 +14,10 @@ print("|---|---|---|---|---|")
 for r in d["padding"]:
     print(f"| {r['n']:,} | {' + '.join(f'{s:,}' for s in r['solved_as'])} | {r['exact_size_s']:.4f} | {r['bucketed_s']:.4f} | {r['ratio']:.2f} |")
 if d.get("aliasing_solves_per_s"):
-    print("\nExact-size programs (FDS solves per second, median, an error set per problem) at a power of two and 64 short of it:\n")
-    print("| power of two | solves/s | 64 fewer | solves/s | ratio |")
-    print("|---|---|---|---|---|")
+    print("\nExact-size programs (FDS solves per second, median, an error set per problem) at a power of two "
+          "and 64 either side of it:\n")
+    print("| power of two | solves/s | 64 fewer | solves/s | 64 more (the bucket) | solves/s | more / power |")
+    print("|---|---|---|---|---|---|---|")
     for row in d["aliasing_solves_per_s"]:
-        (a, ra), (b, rb) = row.items()
-        print(f"| {int(a):,} | {ra:,.0f} | {int(b):,} | {rb:,.0f} | {rb / ra:.2f} |")
+        (a, ra), (b, rb), (c, rc) = row.items()
+        print(f"| {int(a):,} | {ra:,.0f} | {int(b):,} | {rb:,.0f} | {int(c):,} | {rc:,.0f} | {rc / ra:.2f} |")

@@ -9,6 +9,7 @@ system of 3 equations in 3 unknowns (see below), whose zeros are exactly those o
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 import warnings
@@ -863,41 +864,35 @@ def solve_batch_joints(problem: Problem, known, geometry, max_steps):
     return a, status
 
 
-#: Batch sizes are served by compiled programs of the sizes :func:`bucket` lists, from BUCKET_MIN
-#: up to BUCKET_MAX (12 per problem kind): a batch is split into chunks of those sizes, the last
-#: padded up by at most a quarter or BUCKET_MIN problems (see :func:`chunks`). From ALIAS_FREE up
-#: a bucket is a power of two less 64 problems: at a power of two the solver's many arrays of one
-#: batch start at the same offset within a page and their accesses compete for the same cache
-#: sets (``benchmarks/bench_buckets.py`` measures both kinds of size).
+#: Batch sizes are served by compiled programs of the sizes in BUCKETS (17 per problem kind): a
+#: batch is split into chunks of those sizes, the last padded up by at most a quarter or
+#: BUCKET_MIN problems (see :func:`chunks`). The powers of two up to 256; then one size per
+#: octave to 4,160 and four per octave (1, 1.25, 1.5, 1.75 times a power of two) to 32,832, so
+#: that every batch up to 32,832 is one chunk (each chunk has a fixed cost, and a small chunk
+#: solves at a lower rate; above about 33,000 problems a chunk with an error set per problem
+#: solves at a lower rate again, its arrays outgrowing the caches). From 512 up a size is 64
+#: problems over those: at a power of two the solver's many arrays of one batch start at the
+#: same offset within a page and their accesses compete for the same cache sets
+#: (``benchmarks/bench_buckets.py`` measures both).
 BUCKET_MIN = 32
-BUCKET_MAX = 65536
-ALIAS_FREE = 512
-
-
-def bucket(k: int) -> int:
-    """The ``k``-th compiled batch size: ``2**k``, less 64 from ALIAS_FREE up."""
-    size = 1 << k
-    return size - 64 if size >= ALIAS_FREE else size
-
-
-def _level(n: int) -> int:
-    """The smallest ``k`` (at least that of BUCKET_MIN) whose :func:`bucket` holds ``n`` problems."""
-    k = max(BUCKET_MIN.bit_length() - 1, max(n - 1, 0).bit_length())
-    return k if bucket(k) >= n else k + 1
+BUCKETS = ((32, 64, 128, 256) + tuple((1 << k) + 64 for k in range(9, 13))
+           + tuple(((1 << k) * (4 + j) >> 2) + 64 for k in (13, 14) for j in range(4)) + ((1 << 15) + 64,))
+BUCKET_MAX = BUCKETS[-1]
 
 
 def bucket_size(n: int) -> int:
-    """The compiled batch size that serves ``n`` problems in one chunk: the smallest :func:`bucket`
-    that holds them."""
-    return bucket(_level(n))
+    """The compiled batch size that serves ``n`` problems in one chunk: the smallest of BUCKETS
+    that holds them (beyond them, the next power of two and 64)."""
+    i = bisect.bisect_left(BUCKETS, n)
+    return BUCKETS[i] if i < len(BUCKETS) else (1 << (n - 65).bit_length()) + 64
 
 
 def chunks(n: int, largest: int | None = None) -> list:
     """``(start, problems, compiled size)`` of each chunk of a batch of ``n``: while the rest would
     need more than a quarter of padding and more than BUCKET_MIN padded problems (or a size over
-    ``largest``, default BUCKET_MAX), the largest :func:`bucket` that fits in it (and in
-    ``largest``) is solved exactly; the rest is padded to :func:`bucket_size`. (A chunk of
-    BUCKET_MIN problems costs more than padding by as many.)"""
+    ``largest``, default BUCKET_MAX), the largest of BUCKETS that fits in it (and in ``largest``)
+    is solved exactly; the rest is padded to :func:`bucket_size`. (A chunk of BUCKET_MIN problems
+    costs more than padding by as many.)"""
     largest = BUCKET_MAX if largest is None else largest
     out, lo = [], 0
     while lo < n:
@@ -906,8 +901,7 @@ def chunks(n: int, largest: int | None = None) -> list:
         if size <= largest and (size - rest <= BUCKET_MIN or 4 * size <= 5 * rest):
             out.append((lo, rest, size))
             break
-        k = _level(min(rest, largest))
-        m = bucket(k) if bucket(k) <= min(rest, largest) else bucket(k - 1)
+        m = BUCKETS[bisect.bisect_right(BUCKETS, min(rest, largest)) - 1]
         out.append((lo, m, m))
         lo += m
     return out
