@@ -77,6 +77,15 @@ def test_margins_at_the_level_platform_are_the_hand_computed_ones():
     np.testing.assert_allclose(np.asarray(c.margins)[:15], expected[:15], rtol=0, atol=1e-12)
     assert c.names[int(c.binding)] == lim.names()[int(np.argmin(expected))]
     assert bool(c.inside) == bool(np.all(expected > 0))
+    # Tilted: the cone's margin about the platform normal T e_z, from the pose in NumPy.
+    sol = rpsjax.ids(np.array([h, 0.2, -0.3]), NOMINAL)
+    x, y, z, psi, theta, phi = np.asarray(sol.pose)
+    rot = _rotation(psi, theta, phi)
+    a = np.array([x, y, z]) + np.stack([R_P * np.cos(ANGLES), R_P * np.sin(ANGLES), np.zeros(3)], -1) @ rot.T
+    leg = a - b
+    lean = np.arccos(leg @ rot[:, 2] / np.linalg.norm(leg, axis=-1))
+    np.testing.assert_allclose(np.asarray(rpsjax.check_limits(sol, NOMINAL, lim).margins)[12:15], 0.4 - lean,
+                               rtol=0, atol=1e-12)
 
 
 def test_the_reachable_set_is_the_one_the_ideal_ids_and_the_strokes_give():
