@@ -28,16 +28,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kinematics as kin
-from . import vec
-from .frames import FRAME_NAMES, Frames, matrix_pose, measure, measure_points, pose_matrix
+from . import measurements as meas
+from .frames import FRAME_NAMES, Frames
 from .geometry import FIELDS, LENGTH_FIELDS, Geometry
 from .lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
 from .solve import Solution, fds
 from .tolerance import NAMES as ERROR_NAMES
 from .tolerance import PAPER_SPEC, ToleranceSpec, parameters, sensitivity, tolerance_spec, with_parameters
+from .measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
 
-MEASUREMENTS = ("pose", "points")
+#: The kinds of reading by name (:mod:`rpsjax.measurements`).
+MEASUREMENTS = tuple(meas.MEASUREMENTS)
 LOSSES = ("auto", "linear", "huber", "cauchy")
 ROBUST_LOSSES = ("huber", "cauchy")
 #: Singular values of the scaled identification Jacobian below this fraction of the largest
@@ -54,9 +55,7 @@ _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesi
 
 def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
     """The calibration parameters' names: 22 errors, 12 frame parameters, then ``3 targets`` coordinates."""
-    _check_measurement(measurement)
-    extra = tuple(f"target{k + 1}_{c}" for k in range(targets) for c in "xyz") if measurement == "points" else ()
-    return tuple(ERROR_NAMES) + FRAME_NAMES + extra
+    return tuple(ERROR_NAMES) + FRAME_NAMES + meas.kind(measurement).parameter_names(targets)
 
 
 def _is_angle(name: str) -> bool:
@@ -93,112 +92,15 @@ def unpack(theta, nominal: Geometry, targets: int = 0):
     return g, fr, t
 
 
-def _check_measurement(measurement):
-    if measurement not in MEASUREMENTS:
-        raise ValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}")
-
-
 # ---------------------------------------------------------------------------- the model
-
-
-def _rot(a):
-    """Rows of ``T`` (entries are arrays) and the translation, of poses ``(..., 6)``."""
-    return kin.rotation_entries(a[..., 3], a[..., 4], a[..., 5]), (a[..., 0], a[..., 1], a[..., 2])
-
-
-def _mm(a, b):
-    return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
-
-
-def pose_residual(pose, base, platform, measured):
-    """Pose readings' residual ``(..., 6)``: the position difference (m), and the orientation error
-    as a rotation vector in {W} (rad), the vee of the skew part of ``R_pred R_meas^T``: well
-    defined at every orientation, also where the reported angles have a gimbal lock.
-    Written per component, so that each operation is one elementwise loop over the batch.
-    """
-    (rb, tb), (rt, tt), (rp, tp), (rm, tm) = (_rot(x) for x in (base, pose, platform, measured))
-    rot = _mm(_mm(rb, rt), rp)
-    pos = vec.add(tb, vec.mv(rb, vec.add(tt, vec.mv(rt, tp))))
-    e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
-    rv = (0.5 * (e[2][1] - e[1][2]), 0.5 * (e[0][2] - e[2][0]), 0.5 * (e[1][0] - e[0][1]))
-    return jnp.stack(jnp.broadcast_arrays(*(p - m for p, m in zip(pos, tm)), *rv), -1)
-
-
-def points_residual(pose, base, targets, measured):
-    """Point readings' residual ``(..., K * 3)`` (m) for targets ``(..., K * 3)`` in {O'}."""
-    pred = measure_points(pose, Frames(base, jnp.zeros_like(base)), targets.reshape(targets.shape[:-1] + (-1, 3)))
-    return (pred - measured).reshape(pred.shape[:-2] + (-1,))
-
-
-_EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-
-
-def _columns(m):
-    """The columns of a matrix given by rows."""
-    return tuple(tuple(m[i][j] for i in range(3)) for j in range(3))
-
-
-def _stack_jacobian(cols, shape):
-    """``(..., m, len(cols))`` from columns, each ``m`` entries (arrays or floats)."""
-    rows = [jnp.stack([jnp.broadcast_to(c[i], shape) for c in cols], -1) for i in range(len(cols[0]))]
-    return jnp.stack(rows, -2)
-
-
-def pose_residual_jacobians(pose, base, platform, measured):
-    """:func:`pose_residual`'s Jacobians with respect to ``pose``, ``base`` and ``platform``,
-    ``(..., 6, 6)`` each, in closed form.
-
-    A rotation ``w`` (rad, in {W}) of the predicted orientation moves the residual's rotation
-    vector by ``G w``, ``G = (tr(E) I - E) / 2`` with ``E = R_pred R_meas^T``; an angle of a
-    frame turns everything after it by its rate (:func:`rpsjax.kinematics.rotation_rates`).
-    """
-    (rb, _), (rt, tt), (rp, tp), (rm, _) = (_rot(x) for x in (base, pose, platform, measured))
-    rbt = _mm(rb, rt)
-    rot = _mm(rbt, rp)
-    e = tuple(tuple(sum(rot[i][k] * rm[j][k] for k in range(3)) for j in range(3)) for i in range(3))
-    tr = e[0][0] + e[1][1] + e[2][2]
-    g = tuple(tuple(0.5 * ((tr if i == j else 0.0) - e[i][j]) for j in range(3)) for i in range(3))
-    tool = vec.mv(rbt, tp)  # {O'}'s origin to {P}'s, in {W}
-    arm = vec.add(vec.mv(rb, tt), tool)  # {W}'s base frame origin to {P}'s
-    zero = (0.0, 0.0, 0.0)
-    col = lambda dpos, w: dpos + vec.mv(g, w)  # noqa: E731
-    turn = lambda w, lever: col(vec.cross(w, lever), w)  # noqa: E731
-    rates = lambda a: kin.rotation_rates(a[..., 3], a[..., 4])  # noqa: E731
-    j_pose = [col(c, zero) for c in _columns(rb)] + [turn(vec.mv(rb, w), tool) for w in rates(pose)]
-    j_base = [col(c, zero) for c in _columns(_EYE)]
-    j_base += [turn(w, arm) for w in rates(base)]
-    j_plat = [col(c, zero) for c in _columns(rbt)] + [col(zero, vec.mv(rbt, w)) for w in rates(platform)]
-    shape = jnp.broadcast_shapes(*(x.shape[:-1] for x in (pose, base, platform, measured)))
-    return tuple(_stack_jacobian(c, shape) for c in (j_pose, j_base, j_plat))
-
-
-def points_residual_jacobians(pose, base, targets, measured):
-    """:func:`points_residual`'s Jacobians with respect to ``pose`` ``(..., 3K, 6)``, ``base``
-    ``(..., 3K, 6)`` and ``targets`` ``(..., 3K, 3K)``, in closed form."""
-    (rb, _), (rt, tt) = _rot(base), _rot(pose)
-    rbt = _mm(rb, rt)
-    k = targets.shape[-1] // 3
-    rates_b, rates_t = kin.rotation_rates(base[..., 3], base[..., 4]), kin.rotation_rates(pose[..., 3], pose[..., 4])
-    shape = jnp.broadcast_shapes(pose.shape[:-1], base.shape[:-1], targets.shape[:-1], measured.shape[:-2])
-    blocks = []
-    for t in range(k):
-        lever = vec.mv(rbt, tuple(targets[..., 3 * t + c] for c in range(3)))  # the target from {O'}, in {W}
-        arm = vec.add(vec.mv(rb, tt), lever)
-        j_pose = list(_columns(rb)) + [vec.cross(vec.mv(rb, w), lever) for w in rates_t]
-        j_base = list(_columns(_EYE)) + [vec.cross(w, arm) for w in rates_b]
-        j_targ = [c if s == t else (0.0, 0.0, 0.0) for s in range(k) for c in _columns(rbt)]
-        blocks.append([_stack_jacobian(c, shape) for c in (j_pose, j_base, j_targ)])
-    return tuple(jnp.concatenate([b[i] for b in blocks], -2) for i in range(3))
 
 
 def _residual_of_pose(theta, measured, nominal, measurement, targets):
     """The readings' residual ``fn(pose, *args)``, its Jacobians ``jac(pose, *args)`` and ``args``
     (the frames or targets of each calibration, and the readings)."""
     _, fr, tg = unpack(theta, nominal, targets)
-    base = fr.base[:, None, :]  # one per calibration, over N
-    if measurement == "pose":
-        return pose_residual, pose_residual_jacobians, (base, fr.platform[:, None, :], measured)
-    return points_residual, points_residual_jacobians, (base, tg.reshape(tg.shape[0], 1, -1), measured)
+    frames = Frames(fr.base[:, None, :], fr.platform[:, None, :])  # one per calibration, over N
+    return meas.kind(measurement).residual(frames, None if tg is None else tg[:, None], measured)
 
 
 def _row_geometry(theta, nominal):
@@ -225,10 +127,9 @@ def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
     sens = sensitivity("fds", q, _row_geometry(theta, nominal), joints=False, solution=sol)
     _, jac, args = _residual_of_pose(theta, measured, nominal, measurement, targets)
     jp, j1, j2 = jac(jnp.where(ok[..., None], sol.pose, 0.0), *args)
-    shape = jp.shape[:-1]
     dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
     jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
-    cols = [jgeom, j1, j2] if measurement == "pose" else [jgeom, j1, jnp.zeros(shape + (6,), jp.dtype), j2]
+    cols = meas.kind(measurement).jacobian_columns(jgeom, j1, j2)
     return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
 
 
@@ -241,16 +142,9 @@ def evaluate(theta, q, measured, nominal, measurement, targets):
 
 
 def row_weights(measurement, sigma, length, targets):
-    """The rows' weights as :func:`calibrate` uses them: ``(m,)`` 1 / standard deviation of each residual component of one configuration."""
-    if measurement == "pose":
-        if sigma is None:
-            pos, ang = 1.0, 1.0 / length
-        else:
-            s = np.broadcast_to(np.asarray(sigma, float), (2,))
-            pos, ang = s
-        return np.array([1 / pos] * 3 + [1 / ang] * 3)
-    s = 1.0 if sigma is None else float(np.asarray(sigma).reshape(-1)[0])
-    return np.full(3 * targets, 1.0 / s)
+    """The rows' weights as :func:`calibrate` uses them: ``(m,)`` 1 / standard deviation of each
+    residual component of one configuration (:meth:`rpsjax.measurements.Measurement.row_weights`)."""
+    return meas.kind(measurement).row_weights(sigma, length, targets)
 
 
 # ---------------------------------------------------------------------------- identifiability
@@ -354,11 +248,11 @@ def _scaled_jacobian(q, geometry, frames, measurement, targets):
     names = parameter_names(measurement, k)
     length = length_scale(geometry)
     scale = parameter_scale(names, length)
-    theta = pack(geometry, frames, targets if measurement == "points" else None)[None]
+    theta = pack(geometry, frames, targets)[None]
     q = jnp.asarray(q, float)[None]
     # At the model's own readings (zero residual), where the orientation rows are the angular velocity.
     pose = fds(q, geometry).pose
-    own = measure(pose, frames) if measurement == "pose" else measure_points(pose, frames, targets)
+    own = meas.kind(measurement).model(pose, frames, targets)
     _, jac, ok = evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
     w = row_weights(measurement, None, length, k)
     jac = np.asarray(jac[0]) * w[:, None] * scale
@@ -383,8 +277,7 @@ def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, meas
     The Jacobian's rows are weighted as in :func:`calibrate` without ``sigma`` (angles times
     ``L``) and its columns scaled by :func:`parameter_scale`; ranks use :data:`RANK_RTOL`.
     """
-    _check_measurement(measurement)
-    targets = _check_targets(measurement, targets)
+    targets = meas.kind(measurement).checked_targets(targets)
     frames = Frames.identity() if frames is None else frames
     jac, names, scale, length, ok = _scaled_jacobian(q, geometry, frames, measurement, targets)
     if not np.all(ok):
@@ -416,17 +309,6 @@ def _with_prior_rows(jac, prior_w, scale):
     return np.concatenate([jac, rows], 0)
 
 
-def _check_targets(measurement, targets):
-    if measurement == "pose":
-        return None
-    if targets is None:
-        raise ValueError("point measurements need targets: their (K, 3) positions in {O'} (m), a starting guess")
-    t = np.asarray(targets, float)
-    if t.ndim != 2 or t.shape[1] != 3 or len(t) < 1 or not np.all(np.isfinite(t)):
-        raise ValueError(f"targets must be a finite (K, 3) array (m), got shape {t.shape}")
-    return t
-
-
 def _free_mask(free, names):
     unknown = [n for n in free if n not in names]
     if unknown:
@@ -443,23 +325,6 @@ def _rows(mask, limit=8):
 # ---------------------------------------------------------------------------- frames from the data
 
 
-def _log_rotation(r):
-    """Rotation vectors ``(..., 3)`` of rotations ``(..., 3, 3)``."""
-    c = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(c)
-    w = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
-    s = np.sin(angle)
-    factor = np.where(s > 1e-12, angle / (2 * np.where(s > 1e-12, s, 1.0)), 0.5)
-    return w * factor[..., None]
-
-
-def _project_rotation(m):
-    """The rotation nearest to ``m`` (3, 3); ``_project_rotation(y.T @ x)`` minimises
-    ``sum |y_i - R x_i|^2`` for centred point sets (Kabsch)."""
-    u, _, vt = np.linalg.svd(m)
-    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-
-
 def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=None) -> Frames:
     """Closed-form measurement frames from model poses ``(N, 6)`` and one calibration's readings.
 
@@ -468,23 +333,7 @@ def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=
     vectors; ``R_P`` is the rotation mean of ``R_Tn^T R_B^T R_Mn``; both translations follow by
     linear least squares. Point readings: one rigid fit of all targets (``platform`` identity).
     """
-    rt, tt = pose_matrix(np.asarray(model_pose, float))
-    if measurement == "points":
-        x = (tt[:, None, :] + np.einsum("nij,kj->nki", rt, np.asarray(targets))).reshape(-1, 3)
-        y = np.asarray(measured).reshape(-1, 3)
-        rb = _project_rotation((y - y.mean(0)).T @ (x - x.mean(0)))
-        base = matrix_pose(rb, y.mean(0) - rb @ x.mean(0))
-        return Frames(base, np.zeros(6))
-    rm, tm = pose_matrix(np.asarray(measured, float))
-    alpha = _log_rotation(rm[1:] @ rm[0].T)
-    beta = _log_rotation(rt[1:] @ rt[0].T)
-    rb = _project_rotation(alpha.T @ beta) if len(alpha) else np.eye(3)
-    rp = _project_rotation(np.sum(np.einsum("nji,kj,nkl->nil", rt, rb, rm), 0))
-    # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B]
-    a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
-    b = (tm - tt @ rb.T).reshape(-1)
-    sol = np.linalg.lstsq(a, b, rcond=None)[0]
-    return Frames(matrix_pose(rb, sol[3:]), matrix_pose(rp, sol[:3]))
+    return meas.kind(measurement).estimate_frames(model_pose, measured, targets)
 
 
 # ---------------------------------------------------------------------------- calibrate
@@ -521,6 +370,7 @@ class Calibration(NamedTuple):
       status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
       identifiability: at the measured configurations and the starting model (of the first
         calibration of a batch).
+      measurement: the kind of reading, ``"pose"`` or ``"points"`` (:mod:`rpsjax.measurements`).
     """
 
     names: tuple
@@ -545,6 +395,7 @@ class Calibration(NamedTuple):
     status: np.ndarray
     iterations: np.ndarray
     identifiability: Identifiability
+    measurement: str = "pose"
 
 
 def _robust_weights(loss, z):
@@ -556,23 +407,22 @@ def _robust_weights(loss, z):
     return np.ones_like(z)
 
 
-#: Readings beyond these are no instrument's: positions and legs (m), angles (rad; beyond 2 pi
-#: they are most likely degrees).
-PLAUSIBLE_POSITION, PLAUSIBLE_ANGLE = 1e3, 2 * np.pi
 
 
 def reading_problems(q, measured, measurement) -> list:
     """``[(rows (..., N) bool, what)]``: the measurements a calibration cannot use, by reason
     (NaN or inf, positions or legs beyond :data:`PLAUSIBLE_POSITION`, angles beyond
     :data:`PLAUSIBLE_ANGLE`). ``q (..., N, 3)``, ``measured`` as for :func:`calibrate`."""
+    kind = meas.kind(measurement)
     flat = measured.reshape(q.shape[:-1] + (-1,))
     bad = ~np.isfinite(q).all(-1) | ~np.isfinite(flat).all(-1)
     with np.errstate(invalid="ignore"):
-        pos = flat if measurement == "points" else flat[..., :3]
+        pos = kind.positions(flat)
         far = ~bad & ((np.abs(pos) > PLAUSIBLE_POSITION).any(-1) | (np.abs(q) > PLAUSIBLE_POSITION).any(-1))
         out = [(bad, "contain NaN or inf"), (far, f"have a position or leg beyond {PLAUSIBLE_POSITION:g} m")]
-        if measurement == "pose":
-            out.append((~bad & (np.abs(flat[..., 3:]) > PLAUSIBLE_ANGLE).any(-1),
+        angles = kind.angles(flat)
+        if angles is not None:
+            out.append((~bad & (np.abs(angles) > PLAUSIBLE_ANGLE).any(-1),
                         "have an angle beyond 2 pi rad (degrees? the angles are in rad)"))
     return out
 
@@ -584,11 +434,9 @@ def _validate(q, measured, measurement):
     measured = np.asarray(measured, float)
     if q.ndim < 2 or q.shape[-1] != 3:
         raise ValueError(f"q must have shape (..., N, 3), got {q.shape}")
-    tail = 1 if measurement == "pose" else 2
-    want = "(..., N, 6)" if measurement == "pose" else "(..., N, K, 3)"
-    if measured.ndim < tail + 1 or measured.shape[:q.ndim - 1] != q.shape[:-1] or (
-            measurement == "pose" and measured.shape[-1] != 6) or (measurement == "points" and measured.shape[-1] != 3):
-        raise ValueError(f"measured must have shape {want} matching q {q.shape}, got {measured.shape}")
+    kind = meas.kind(measurement)
+    if not kind.shape_ok(measured.shape, q.shape):
+        raise ValueError(f"measured must have shape {kind.want} matching q {q.shape}, got {measured.shape}")
     for rows, what in reading_problems(q, measured, measurement):
         if rows.any():
             raise ValueError(f"measurement row(s) {_rows(rows)} (0-based, flattened) {what}")
@@ -716,10 +564,10 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         a warning), ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
       max_steps: Levenberg iterations allowed per calibration (per reweighting).
     """
-    _check_measurement(measurement)
+    measurement = meas.kind(measurement)
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    targets = _check_targets(measurement, targets)
+    targets = measurement.checked_targets(targets)
     k = 0 if targets is None else len(targets)
     q, measured = _validate(q, measured, measurement)
     batch, n = q.shape[:-2], q.shape[-2]
@@ -786,9 +634,9 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         warnings.warn(f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
                       f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
                       stacklevel=2)
-    sigma_used = 1.0 / wc[:, 0, [0, -1]]
-    if measurement == "points":
-        sigma_used[:, 1] = np.nan
+    sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
+    for i, g in enumerate(measurement.groups(m)):
+        sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
     cov = _posterior_covariance(out.jw, free_mask, prior_rows, scale)
     outliers = np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)])
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
@@ -810,8 +658,8 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         free=free_mask,
         sigma=shape(sigma_used, (2,)),
         robust=shape(robust | (loss in ROBUST_LOSSES), ()),
-        rms_before=shape(_rms(r0, reachable, measurement == "pose"), (2,)),
-        rms_after=shape(_rms(r, reachable, measurement == "pose"), (2,)),
+        rms_before=shape(_rms(r0, reachable, measurement), (2,)),
+        rms_after=shape(_rms(r, reachable, measurement), (2,)),
         residuals=shape(r, (n, m)),
         residuals_before=shape(r0, (n, m)),
         outliers=shape(outliers, (n,)),
@@ -819,6 +667,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
         status=shape(out.status, ()),
         iterations=shape(iterations, ()),
         identifiability=ident,
+        measurement=measurement.name,
     )
 
 
@@ -882,7 +731,7 @@ def _estimate_sigma(r, reachable, measurement, robust, fitted):
     of a fit of ``fitted`` parameters: their RMS, or (``robust``) 1.4826 times their median
     absolute value, corrected for the share of the residual the fit removed."""
     c, n, m = r.shape
-    groups = [slice(0, 3), slice(3, 6)] if measurement == "pose" else [slice(0, m)]
+    groups = meas.kind(measurement).groups(m)
     out = np.ones((c, 1, m))
     for i in range(c):
         ri = r[i][reachable[i]]
@@ -894,15 +743,14 @@ def _estimate_sigma(r, reachable, measurement, robust, fitted):
     return out
 
 
-def _rms(r, rows, pose: bool):
+def _rms(r, rows, measurement):
     """``(C, 2)`` RMS of the position and angle components (NaN for points) of the residuals
     ``r (C, N, m)`` in ``rows (C, N)``; NaN where a calibration has none."""
     out = np.full((r.shape[0], 2), np.nan)
     for i in range(r.shape[0]):
         ri = r[i][rows[i]]
         if len(ri):
-            out[i, 0] = np.sqrt(np.mean((ri[:, :3] if pose else ri) ** 2))
-            out[i, 1] = np.sqrt(np.mean(ri[:, 3:] ** 2)) if pose else np.nan
+            out[i] = meas.kind(measurement).rms(ri)
     return out
 
 
@@ -1165,7 +1013,7 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
         "rms_before": _rms_dict(pick(result.rms_before)),
         "rms_after": _rms_dict(pick(result.rms_after)),
         "rms_after_other_rows": _rms_dict(_rms(pick(result.residuals)[None], (pick(result.reachable) & ~pick(result.outliers))[None],
-                                               result.targets is None)[0]),
+                                               result.measurement)[0]),
         "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
                         "std": float(sd) if f else None, "free": bool(f),
                         "prior_std": float(ps) if ps > 0 else None, "box": float(bx) if bx > 0 else None,

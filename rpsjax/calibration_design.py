@@ -20,7 +20,8 @@ import numpy as np
 import optax
 
 from . import calibration as cal
-from .frames import Frames, measure, measure_points
+from . import measurements as meas
+from .frames import Frames
 from .geometry import Geometry
 from .solve import fds, ids
 
@@ -82,9 +83,9 @@ def _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task,
         q, ok_ids = x, jnp.ones(x.shape[:-1], bool)
     sol = fds(q, nominal)
     fr = Frames(theta[:, None, 22:28], theta[:, None, 28:34])
-    own = measure(sol.pose, fr) if measurement == "pose" else measure_points(
-        sol.pose, Frames(fr.base, jnp.zeros_like(fr.base)), targets)
-    safe = jnp.where(sol.converged[..., None] if measurement == "pose" else sol.converged[..., None, None], own, 0.0)
+    own = meas.kind(measurement).model(sol.pose, fr, targets)
+    ok = sol.converged.reshape(sol.converged.shape + (1,) * (own.ndim - sol.converged.ndim))
+    safe = jnp.where(ok, own, 0.0)
     _, jac, ok = cal.evaluate(theta, q, safe, nominal, measurement, k)
     j = (jac * w[:, None] * scale).reshape(y.shape[0], -1, scale.shape[0])[..., free_cols]
     s = jnp.linalg.svd(j, compute_uv=False)
@@ -147,13 +148,10 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     if not isinstance(starts, (int, np.integer)) or starts < 1 or steps < 0:
         raise ValueError("starts must be >= 1 and steps >= 0")
-    if measurement not in cal.MEASUREMENTS:
-        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
+    measurement = meas.kind(measurement)
     lo, hi, by_task = _bounds(bounds)
     frames = Frames.identity() if frames is None else frames
-    targets = None if targets is None else np.asarray(targets, float)
-    if (measurement == "points") != (targets is not None):
-        raise ValueError("targets (K, 3) are needed for, and only for, measurement='points'")
+    targets = measurement.checked_targets(targets)
     k = 0 if targets is None else len(targets)
     rng = np.random.default_rng(seed)
     y = rng.uniform(size=(starts, n, 3))

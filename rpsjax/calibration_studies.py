@@ -29,10 +29,11 @@ import numpy as np
 
 from . import calibration as cal
 from . import kinematics as kin
+from . import measurements as meas
 from . import monte_carlo as mc
 from . import tolerance as tol
 from .files import json_text, write_text
-from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
+from .frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from .geometry import Geometry
 from .lm import Status
 from .compensation import compensate
@@ -205,12 +206,9 @@ def _simulate(theta, nominal, qb, z, noise, targets, measurement):
     in {W} ``(n, N, 9)`` and reachability ``(n, N)``."""
     g, fr, _ = cal.unpack(theta[:, :34], nominal, 0)
     sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
-    base, plat = fr.base[:, None, :], fr.platform[:, None, :]
-    if measurement == "pose":
-        out = perturb(measure(sol.pose, Frames(base, plat)), z, noise)
-    else:
-        pts = measure_points(sol.pose, Frames(base, jnp.zeros_like(base)), targets)
-        out = (pts + noise[0] * z[..., None, :3]).reshape(pts.shape[:-2] + (-1,))
+    kind = meas.kind(measurement)
+    out = kind.noisy(kind.model(sol.pose, Frames(fr.base[:, None, :], fr.platform[:, None, :]), targets), z, noise)
+    out = out.reshape(out.shape[:2] + (-1,))
     a = kin.spherical_joints(sol.pose, jax.tree_util.tree_map(lambda x: x[:, None, :], g))  # (n, N, 3, 3)
     rot, t = pose_matrix(fr.base)
     joints = (jnp.einsum("nij,nvkj->nvki", rot, a) + t[:, None, None, :]).reshape(a.shape[:2] + (9,))
@@ -329,24 +327,17 @@ def _checked_arguments(spec, nominal, q, noise, samples, measurement, targets):
         raise ValueError(f"spec must be a ToleranceSpec, got {type(spec).__name__}")
     if not isinstance(nominal, Geometry) or nominal.batch_shape != ():
         raise ValueError("nominal must be one rpsjax.Geometry (batch shape ())")
-    if measurement not in cal.MEASUREMENTS:
-        raise ValueError(f"measurement must be one of {cal.MEASUREMENTS}, got {measurement!r}")
+    kind = meas.kind(measurement)
     if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
         raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
     q = np.asarray(q, np.float64)
     if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
         raise ValueError(f"q must be finite with shape (N, 3), got {q.shape}")
     noise = np.broadcast_to(np.asarray(noise, np.float64), (2,)).copy()
-    needed = noise if measurement == "pose" else noise[:1]
+    needed = noise[:kind.sigma_count]
     if not np.all(np.isfinite(noise)) or np.any(needed <= 0):
         raise ValueError(f"noise must be positive standard deviations (position m, angle rad), got {noise.tolist()}")
-    if measurement == "points":
-        if targets is None:
-            raise ValueError("point measurements need targets (K, 3) in {O'} (m)")
-        targets = np.asarray(targets, np.float64)
-    elif targets is not None:
-        raise ValueError("targets are for measurement='points'")
-    return q, noise, targets
+    return q, noise, kind.checked_targets(targets)
 
 
 def _validation_set(validation, nominal):
@@ -457,12 +448,11 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
             model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
             readings = np.where(reach[..., None], readings, np.asarray(model))
-        if measurement == "points":
-            readings = readings.reshape(readings.shape[:2] + (k, 3))
+        readings = readings.reshape(readings.shape[:2] + meas.kind(measurement).reading_shape(k))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
-                                free=free_names, sigma=noise if measurement == "pose" else noise[0], prior=prior,
+                                free=free_names, sigma=noise[:meas.kind(measurement).sigma_count], prior=prior,
                                 loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
@@ -480,8 +470,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         _fold(state.totals, "r_", _moments(jnp.asarray(rms), jnp.asarray(rms), jnp.asarray(used)[:, None],
                                            jnp.zeros((chunk, 1), jnp.int32), jnp.asarray(valid)))
         cov = np.asarray(res.covariance)[used]
-        jv = np.asarray(jac)[used][..., :34] if measurement == "points" else np.asarray(jac)[used]
-        cv = cov[:, :34, :34] if measurement == "points" else cov
+        jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
         reading_cov = np.einsum("nvip,npq,nvjq->nvij", jv, cv, jv)  # per sample: the reading's first-order covariance
         state.totals["lin_v"] = state.totals["lin_v"] + reading_cov.sum(0)
         state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)

@@ -283,7 +283,9 @@ def _sigma(text, measurement, option="--sigma"):
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise InputError(f"{option} must be numbers, got {text!r}") from None
-    want = 2 if measurement == "pose" else 1
+    from .measurements import kind as measurement_kind
+
+    want = measurement_kind(measurement).sigma_count
     if len(vals) != want or not all(v > 0 and math.isfinite(v) for v in vals):
         raise InputError(f"{option} must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}")
     return tuple(vals) if want == 2 else vals[0]
@@ -293,23 +295,16 @@ def _measurements(path, measurement, degrees):
     """``q (N, 3)``, readings ``(N, 6)`` or ``(N, K, 3)`` and the ``id`` column (or None) of a
     measurement CSV; unusable rows are an InputError naming them."""
     from .calibration import reading_problems
+    from .measurements import kind as measurement_kind
 
-    if measurement == "pose":
-        cols = ("q1", "q2", "q3", "x", "y", "z", "psi", "theta", "phi")
-    else:
-        header = _header(path)
-        k = 0
-        while f"t{k + 1}_x" in header:
-            k += 1
-        if k == 0:
-            raise InputError(f"{path}: line 1: point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); "
-                             f"header is {','.join(header)}")
-        cols = ("q1", "q2", "q3") + tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
+    kind = measurement_kind(measurement)
+    try:
+        cols = ("q1", "q2", "q3") + kind.csv_columns(_header(path))
+    except ValueError as e:
+        raise InputError(f"{path}: line 1: {e}") from None
     data, names, extra = read_columns(path, cols, extra=True)
     ids = _ids(names, extra)
-    if measurement == "pose" and degrees:
-        data[:, 6:] = np.deg2rad(data[:, 6:])
-    q, measured = data[:, :3], (data[:, 3:] if measurement == "pose" else data[:, 3:].reshape(len(data), -1, 3))
+    q, measured = data[:, :3], kind.from_columns(data[:, 3:], degrees)
     for rows, what in reading_problems(q, measured, measurement):
         if rows.any():
             hint = " (or --degrees)" if "degrees" in what else ""
@@ -342,7 +337,7 @@ def _cmd_calibrate(args) -> int:
     frames = _load_frames(args.frames)
     q, measured, ids = _measurements(args.measurements, args.measurement, args.degrees)
     targets = _targets(args.targets)
-    if args.measurement == "points" and targets is not None and len(targets) != measured.shape[1]:
+    if targets is not None and measured.ndim == 3 and len(targets) != measured.shape[1]:
         raise InputError(f"--targets has {len(targets)} targets but {args.measurements} has {measured.shape[1]}")
     free = None if args.free is None else [f.strip() for f in args.free.split(",")]
     with warnings.catch_warnings(record=True) as caught:

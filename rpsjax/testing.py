@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .frames import INSTRUMENT_BOX, Frames, measure, measure_points, perturb, pose_matrix
+from . import measurements as meas
+from .frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from .geometry import ERROR_ANGLE, ERROR_LENGTH, Geometry, with_errors
 from .solve import fds
 
@@ -74,17 +75,10 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
     fr = frames if not frames.batch_shape else Frames(expand(frames.base), expand(frames.platform))
     sol = fds(q, g)
     noise = np.broadcast_to(np.asarray(noise, float), (2,))
-    if measurement == "pose":
-        if rng is not None and noise.any():
-            # position noise, and a small random rotation (noise[1] rad per axis, in {W})
-            clean = np.asarray(measure(sol.pose, fr))
-            out = perturb(clean, rng.normal(size=clean.shape), noise)
-        else:
-            out = np.array(measure(sol.pose, fr))
-    else:
-        out = np.array(measure_points(sol.pose, fr, targets))
-        if rng is not None and noise[0] > 0:
-            out = out + rng.normal(size=out.shape) * noise[0]
+    kind = meas.kind(measurement)
+    out = np.array(kind.model(sol.pose, fr, targets))
+    if rng is not None and noise[:kind.sigma_count].any():
+        out = np.asarray(kind.noisy(out, rng.normal(size=out.shape), noise))
     return out, np.asarray(sol.converged)
 
 

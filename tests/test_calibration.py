@@ -11,6 +11,7 @@ from scipy import stats
 
 import rpsjax
 from rpsjax import calibration as cal
+from rpsjax import measurements as meas
 from rpsjax import testing
 from rpsjax.cli import main
 from rpsjax.frames import FRAME_NAMES, Frames, measure, measure_points
@@ -286,10 +287,10 @@ def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
     rng = np.random.default_rng(5)
     pose, base, other = (jnp.asarray(rng.normal(size=(4, 6)) * s) for s in (1.0, 1.0, 0.3))
     if measurement == "pose":
-        fn, jac, measured = cal.pose_residual, cal.pose_residual_jacobians, jnp.asarray(rng.normal(size=(4, 6)))
+        fn, jac, measured = meas.pose_residual, meas.pose_residual_jacobians, jnp.asarray(rng.normal(size=(4, 6)))
     else:
         other = jnp.asarray(rng.normal(size=(4, 9)) * 0.1)  # three targets
-        fn, jac, measured = cal.points_residual, cal.points_residual_jacobians, jnp.asarray(rng.normal(size=(4, 3, 3)))
+        fn, jac, measured = meas.points_residual, meas.points_residual_jacobians, jnp.asarray(rng.normal(size=(4, 3, 3)))
     closed = jac(pose, base, other, measured)
     for i in range(4):
         forward = jax.jacfwd(lambda *a: fn(*a, measured[i]), argnums=(0, 1, 2))(pose[i], base[i], other[i])
