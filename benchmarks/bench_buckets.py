@@ -41,12 +41,12 @@ def main() -> None:
     q = rng.uniform(1.75, 2.15, (100_000, 3))
     sizes = np.unique(np.round(np.exp(rng.uniform(0, np.log(100_000), 4 * args.sizes))).astype(int))
     sizes = rng.permutation(sizes)[: args.sizes]
-    before = solve.solve_batch._cache_size()
+    before = testing.compiled_solvers()
     t = time.perf_counter()
     for n in sizes:
         jax.block_until_ready(rpsjax.fds(q[:n], g).pose)
     many = {"sizes": int(len(sizes)), "largest": int(sizes.max()), "problems": int(sizes.sum()),
-            "compiled_programs": int(solve.solve_batch._cache_size() - before), "seconds": time.perf_counter() - t}
+            "compiled_programs": int(testing.compiled_solvers() - before), "seconds": time.perf_counter() - t}
     padding = []
     for n in (257, 1025, 4097, 16384, 16385, 20_000, 50_000, 100_000):
         x = q[:n]

@@ -26,6 +26,14 @@ Q_BOX = (1.75, 2.15)
 TARGETS = np.array([[0.4, 0.0, 0.05], [-0.2, 0.35, 0.05], [-0.2, -0.35, 0.05], [0.0, 0.0, 0.25]])
 
 
+def compiled_solvers() -> int:
+    """How many batched FDS/IDS programs this process holds compiled (for tests that a call
+    compiles nothing new: the count before and after)."""
+    from . import solve
+
+    return solve.solve_batch._cache_size()
+
+
 def random_errors(rng, n: int | None = None, scale: float = 1.0, nominal: Geometry | None = None) -> Geometry:
     """Random error sets uniform in ``scale`` times the paper's box; leaves ``(n, 3)`` (``(3,)`` for n None).
 

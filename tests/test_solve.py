@@ -165,14 +165,14 @@ def test_straggler_does_not_slow_the_batch(batch):
 
 
 def test_repeated_calls_do_not_recompile(batch):
-    from rpsjax.solve import solve_batch
+    from rpsjax.testing import compiled_solvers
 
     task, geom, sol = batch
     rpsjax.ids(task + 1e-3, geom)
-    before = solve_batch._cache_size()
+    before = compiled_solvers()
     for k in range(3):
         rpsjax.ids(task + 1e-4 * k, geom)
-    assert solve_batch._cache_size() == before
+    assert compiled_solvers() == before
 
 
 def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nominal, monkeypatch):
@@ -180,19 +180,20 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
     problem's result or iterations; a batch over BUCKET_MAX is solved in chunks with the same answers;
     chunks pad by at most a quarter or BUCKET_MIN problems."""
     from rpsjax import solve
+    from rpsjax.testing import compiled_solvers
 
     q = np.random.default_rng(3).uniform(1.75, 2.15, (732, 3))
     ref = rpsjax.fds(q[:256], nominal)  # exactly one bucket: no padding
-    before = solve.solve_batch._cache_size()
+    before = compiled_solvers()
     for n in (205, 230, 255):  # each one chunk of 256 (padded by at most a quarter)
         s = rpsjax.fds(q[:n], nominal)
         np.testing.assert_array_equal(np.asarray(s.pose), np.asarray(ref.pose)[:n])
         np.testing.assert_array_equal(np.asarray(s.iterations), np.asarray(ref.iterations)[:n])
-    assert solve.solve_batch._cache_size() == before
+    assert compiled_solvers() == before
     monkeypatch.setattr(solve, "BUCKET_MAX", 256)
     assert solve.chunks(732) == [(0, 256, 256), (256, 256, 256), (512, 220, 256)]
     whole = rpsjax.fds(q, nominal)
-    assert solve.solve_batch._cache_size() == before
+    assert compiled_solvers() == before
     for lo in (0, 256, 512):
         part = rpsjax.fds(q[lo:lo + 256], nominal)
         np.testing.assert_array_equal(np.asarray(whole.pose)[lo:lo + 256], np.asarray(part.pose))
