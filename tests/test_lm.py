@@ -106,7 +106,7 @@ def _transformations(fun, start):
     """``{name: (u (n,), status, steps)}`` of the problem under each transformation."""
     import jax
 
-    n, size = len(start), 64
+    size = 64
     switched = lambda u, a: tuple(a * r for r in fun(u, 0.0))  # noqa: E731  (a = 0: a filler, solved at its start)
 
     def solve(u0, a, compact_ratio):
