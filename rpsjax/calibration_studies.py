@@ -269,6 +269,7 @@ def _compensated_linear(s, reading):
 
 
 _moments = jax.jit(mc.moment_stats)
+_magnitudes = jax.jit(mc.magnitudes)
 
 
 def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k, held, prior_w):
@@ -458,7 +459,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
         e, both, jac, reading = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
-        _fold(state.totals, "v_", _moments(e, mc.magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
+        _fold(state.totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         ec, mags, ok_c = _compensated_errors(res.parameters, true_theta, reading, nominal)
         _fold(state.totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask,
@@ -471,7 +472,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
                                            jnp.zeros((chunk, 1), jnp.int32), jnp.asarray(valid)))
         cov = np.asarray(res.covariance)[used]
         jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
-        reading_cov = np.einsum("nvip,npq,nvjq->nvij", jv, cv, jv)  # per sample: the reading's first-order covariance
+        reading_cov = (jv @ cv[:, None]) @ np.swapaxes(jv, -1, -2)  # per sample: the reading's first-order covariance
         state.totals["lin_v"] = state.totals["lin_v"] + reading_cov.sum(0)
         state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)
         state.totals["lin_c"] = state.totals["lin_c"] + _compensated_linear(reading_cov, np.asarray(reading)[used]).sum(0)
