@@ -476,7 +476,8 @@ def main():
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
     if args.sizes_only:
         if args.json:
-            with open(args.json, "w") as f:
+            out = os.path.join(os.path.dirname(args.json), "solve_sizes_cpu.json")  # beside the full run's file
+            with open(out, "w") as f:
                 json.dump(dict(sizes=sizes, device=jax.devices()[0].platform, commit=commit(),
                                command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
         return

@@ -49,9 +49,14 @@ s = r["stragglers"]
 print(f"\nStragglers: {s['n']:,} random leg lengths with per-problem errors and injected folded-away problems: "
       f"{s['stragglers']} end {', '.join(k for k in s['statuses'] if k != 'CONVERGED')}, the rest converge; the batch costs "
       f"{s['cost_ratio']:.2f}x the same batch with the stragglers replaced by reachable problems.")
+# The size sweep: from its own quicker run (bench_solve.py --sizes-only) where there is one.
+sweep = os.path.join(os.path.dirname(path), "solve_sizes_cpu.json")
+if os.path.exists(sweep):
+    r = json.load(open(sweep))
 if r.get("sizes"):
-    print(f"\nrpsjax alone at batch sizes that are and are not its compiled buckets (commit {r.get('commit')}; solves per "
-          "second, median; inputs as NumPy arrays and as jnp arrays; the chunks each size is solved in):\n")
+    print(f"\nrpsjax alone at batch sizes that are and are not its compiled buckets (`{r['command']}`, commit "
+          f"{r.get('commit')}; solves per second, median; inputs as NumPy arrays and as jnp arrays; the chunks each size "
+          "is solved in):\n")
     print("| problem | errors | problems per call | chunks | NumPy inputs | jnp inputs |")
     print("|---|---|---|---|---|---|")
     for row in r["sizes"]:
