@@ -416,9 +416,9 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
                 cost_ratio=t_rand / t_clean)
 
 
-#: Batch sizes of the size sweep: exact buckets (16,448, 65,600), powers of two (16,384, 65,536)
+#: Batch sizes of the size sweep: exact buckets (16,448, 32,832), powers of two (16,384, 65,536)
 #: and sizes users pick (1,000, 20,000, 50,000, 100,000).
-SIZES = (1000, 16384, 16448, 20000, 50000, 65536, 65600, 100000)
+SIZES = (1000, 16384, 16448, 20000, 32832, 50000, 65536, 100000)
 
 
 def bench_sizes(sizes, repeats, seed=2):
