@@ -6,7 +6,7 @@ import os
 path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json")
 r = json.load(open(path))
 peers = ("optimistix", "jaxopt", "theseus", "scipy", "scipy_as_written")
-print(f"`{r['command']}` ({r['device']}; solves per second, median; `xN`: rpsjax's speed over the peer's; "
+print(f"`{r['command']}` ({r['device']}, commit {r.get('commit')}; solves per second, median; `xN`: rpsjax's speed over the peer's; "
       "success on the problems checked by the NumPy loop equations):\n")
 print("| problem | errors | rpsjax | optimistix (best) | jaxopt (best) | Theseus (best) | scipy, NumPy + analytic Jacobian (best) | scipy on a JAX residual, as first written |")
 print("|---|---|---|---|---|---|---|---|")
