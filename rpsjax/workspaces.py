@@ -208,6 +208,21 @@ def _inside(problem, known, geometry, values, threshold, max_steps):
     return limit_margins(pose, q, lam, status, geometry, values, joints)[2] & (1.0 / cond > threshold)
 
 
+#: The most grid points one program of :func:`workspace_study` solves for a machine: a larger
+#: grid is solved in blocks of this many (the last padded with copies of the grid's last point), so
+#: that a program's memory stays bounded.
+POINTS_PER_PROGRAM = 65536
+
+
+def _point_blocks(known, size: int) -> list:
+    """``known (N, 3)`` in blocks of at most ``size`` rows, all of one size (the last padded)."""
+    if len(known) <= size:
+        return [known]
+    n_blocks = -(-len(known) // size)
+    padded = np.concatenate([known, np.broadcast_to(known[-1:], (n_blocks * size - len(known), 3))])
+    return np.split(padded, n_blocks)
+
+
 @functools.lru_cache(maxsize=None)
 def _chunk_fn(problem, chunk, max_steps, devices, normal):
     """A chunk of the study: ``chunk`` sample indices from ``start`` split over a 1-D mesh of
@@ -268,14 +283,19 @@ def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, 
     problem, known = (S.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (S.IDS, nominal.tasks)
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])
     run = _chunk_fn(problem, chunk, max_steps, devices, normal)
-    args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(known),
-            geometry, limits.values(), float(threshold))
+    args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma))
+    rest = (geometry, limits.values(), float(threshold))
+    blocks = [jnp.asarray(b) for b in _point_blocks(known, POINTS_PER_PROGRAM)]
     gather = mc.gather_function()
 
-    def collect(i, counts):
-        state.totals["count"] = state.totals["count"] + np.asarray(gather(counts)).sum(0)
+    def dispatch(i):  # every block of grid points for chunk i's machines
+        return [run(i * chunk, *args, b, *rest) for b in blocks]
 
-    fraction = state.run(lambda i: run(i * chunk, *args), collect)["count"] / samples
+    def collect(i, counts):
+        got = np.concatenate([np.asarray(gather(c)).sum(0) for c in counts])[:n_points]
+        state.totals["count"] = state.totals["count"] + got
+
+    fraction = state.run(dispatch, collect)["count"] / samples
     reached = fraction >= p
     return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
                           int(samples), int(seed), commands)

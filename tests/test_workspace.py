@@ -255,6 +255,9 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
     np.testing.assert_array_equal(run(out=str(tmp_path / "part"), resume=True).fraction, plain.fraction)
     saved = run(out=str(tmp_path / "run"))
     np.testing.assert_array_equal(saved.fraction, plain.fraction)
+    with monkeypatch.context() as m:  # the grid's 63 points in blocks of 20 (the last padded): the same counts
+        m.setattr(rpsjax.workspaces, "POINTS_PER_PROGRAM", 20)
+        np.testing.assert_array_equal(run().fraction, plain.fraction)
     with pytest.raises(ValueError, match="already holds a run"):
         run(out=str(tmp_path / "run"))
     np.testing.assert_array_equal(run(out=str(tmp_path / "run"), resume=True).fraction, plain.fraction)
