@@ -10,7 +10,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -364,7 +364,7 @@ def _search(problem, x, geometry, spec, starts, steps, seed, programs) -> WorstC
     for _ in range(steps + 1):
         pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
         carry, g = ascent_step(x, geometry, carry, pose, q, lam, status)
-    best_val, best_delta, ok = jax.device_get(carry[-3:])
+    best_val, best_delta, ok = jax.device_get((carry.best_value, carry.best_delta, carry.all_converged))
     return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
 
 
@@ -408,6 +408,20 @@ def _own_sensitivity(problem, x, geometry: Geometry) -> Sensitivity:
 _ADAM = optax.adam(0.05)
 
 
+class _Ascent(NamedTuple):
+    """The worst-case ascent's state between its steps (``K`` starts, 22 parameters)."""
+
+    box: jax.Array  # (22,) the tolerance box
+    scale: jax.Array  # (22,) the units the ascent moves in: the box (1 where it is 0)
+    a0: jax.Array  # (3, 3) the nominal spherical joints
+    step: jax.Array  # () int32, steps taken
+    z: jax.Array  # (K, 22) the starts' errors in units of the box
+    adam: Any  # optax's state
+    best_value: jax.Array  # () the largest metric so far
+    best_delta: jax.Array  # (22,) its errors
+    all_converged: jax.Array  # () bool, every solve since the first step converged
+
+
 def _lanes(geometry: Geometry, delta, lanes: int) -> Geometry:
     """The geometry with errors ``delta (K, 22)`` added, leaves ``(lanes, 3)`` (padded with lane 0)."""
     delta = jnp.concatenate([delta, jnp.broadcast_to(delta[:1], (lanes - delta.shape[0],) + delta.shape[1:])])
@@ -436,8 +450,8 @@ def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
     scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
     z = d / scale
     a0 = kin.spherical_joints(pose, geometry)
-    carry = (box, scale, a0, jnp.asarray(0, jnp.int32), z, _ADAM.init(z), jnp.asarray(-jnp.inf, x.dtype), z[0] * scale,
-             jnp.asarray(True))
+    carry = _Ascent(box, scale, a0, jnp.asarray(0, jnp.int32), z, _ADAM.init(z), jnp.asarray(-jnp.inf, x.dtype),
+                    z[0] * scale, jnp.asarray(True))
     return jnp.max(values), first_delta, carry, _lanes(geometry, d, lanes)
 
 
@@ -446,7 +460,7 @@ def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     """One step of the ascent: the metric and its gradient at ``z`` from the solves there
     (``(lanes,)`` problems), the best point so far (the start points, step 0, do not count), then
     the projected Adam step. Returns the state and the geometries of the next solves."""
-    box, scale, a0, i, z, state, best_val, best_delta, all_ok = carry
+    box, scale, a0, i, z, state, best_val, best_delta, all_ok = carry  # (_Ascent)
     lanes, k = pose.shape[0], z.shape[0]
     pose, q, lam, converged = (a[:k] for a in (pose, q, lam, status == Status.CONVERGED))
     delta = z * scale
@@ -459,7 +473,7 @@ def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
         updates, state = _ADAM.update(-grad * scale, state)  # minus the summed metric's gradient, by z
     z = jnp.where(box > 0, jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0), 0.0)
-    return (box, scale, a0, i + 1, z, state, best_val, best_delta, all_ok), _lanes(geometry, z * scale, lanes)
+    return _Ascent(box, scale, a0, i + 1, z, state, best_val, best_delta, all_ok), _lanes(geometry, z * scale, lanes)
 
 
 def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:
