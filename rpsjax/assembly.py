@@ -182,6 +182,17 @@ def _polynomial(c12, c23, c31, dtype):
 # ---------------------------------------------------------------------------- the roots
 
 
+class _Roots(NamedTuple):
+    """The Aberth-Ehrlich iteration's state: the roots ``x + i y`` ``(n, B)``, which have
+    stopped moving, each one's last correction and the iterations taken."""
+
+    x: jax.Array
+    y: jax.Array
+    done: jax.Array
+    last: jax.Array
+    iterations: jax.Array
+
+
 def _aberth(cr, ci):
     """All ``n`` roots of the polynomials with coefficients ``cr + i ci``, each ``(n+1, B)``.
 
@@ -196,7 +207,7 @@ def _aberth(cr, ci):
     y0 = jnp.broadcast_to(jnp.asarray(1.02 * np.sin(angle), dtype)[:, None], (n, cr.shape[1]))
     eye = np.eye(n, dtype=bool)[:, :, None]
 
-    def step(coefs, state):
+    def step(coefs, state: _Roots) -> _Roots:
         cr, ci = coefs
         x, y, done, last, it = state
         pr, pi, dr, di = (jnp.zeros_like(x) for _ in range(4))
@@ -217,17 +228,17 @@ def _aberth(cr, ci):
         # Done: the correction is tiny, or small and no longer shrinking (rounding-limited).
         size = jnp.sqrt(dx * dx + dy * dy)
         done = done | (size <= _ROOT_TOL) | ((size >= last) & (size <= 1e-6))
-        return x - dx, y - dy, done, jnp.where(done, last, size), it + 1
+        return _Roots(x - dx, y - dy, done, jnp.where(done, last, size), it + 1)
 
-    def run(coefs, state, left):
+    def run(coefs, state: _Roots, left) -> _Roots:
         def cond(state):
-            return (state[4] < _ROOT_STEPS) & (jnp.sum(~jnp.all(state[2], 0)) > left)
+            return (state.iterations < _ROOT_STEPS) & (jnp.sum(~jnp.all(state.done, 0)) > left)
 
         return jax.lax.while_loop(cond, functools.partial(step, coefs), state)
 
     batch = cr.shape[1]
     coefs = (cr, ci)
-    state = (x0, y0, jnp.zeros(x0.shape, bool), jnp.full(x0.shape, jnp.inf, dtype), 0)
+    state = _Roots(x0, y0, jnp.zeros(x0.shape, bool), jnp.full(x0.shape, jnp.inf, dtype), jnp.asarray(0, jnp.int32))
     small = batch // 32
     if small == 0:
         return run(coefs, state, 0)[:2]
@@ -236,7 +247,7 @@ def _aberth(cr, ci):
     x, y, done, last, it = state
     (idx,) = jnp.nonzero(~jnp.all(done, 0), size=small, fill_value=batch)
     take = lambda a: a[:, jnp.minimum(idx, batch - 1)]  # noqa: E731
-    sx, sy = run((take(cr), take(ci)), (take(x), take(y), take(done) | (idx >= batch)[None], take(last), it), 0)[:2]
+    sx, sy = run((take(cr), take(ci)), _Roots(take(x), take(y), take(done) | (idx >= batch)[None], take(last), it), 0)[:2]
     return x.at[:, idx].set(sx, mode="drop"), y.at[:, idx].set(sy, mode="drop")
 
 
