@@ -746,11 +746,11 @@ def _estimate_sigma(r, reachable, measurement, robust, fitted):
 def _rms(r, rows, measurement):
     """``(C, 2)`` RMS of the position and angle components (NaN for points) of the residuals
     ``r (C, N, m)`` in ``rows (C, N)``; NaN where a calibration has none."""
-    out = np.full((r.shape[0], 2), np.nan)
+    kind, out = meas.kind(measurement), np.full((r.shape[0], 2), np.nan)
     for i in range(r.shape[0]):
         ri = r[i][rows[i]]
         if len(ri):
-            out[i] = meas.kind(measurement).rms(ri)
+            out[i] = kind.rms(ri)
     return out
 
 

@@ -412,6 +412,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
     """
     prior = cal.prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
+    kind = meas.kind(measurement)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
     chunk = min(int(chunk or 256), samples)
@@ -449,11 +450,11 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
             model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
             readings = np.where(reach[..., None], readings, np.asarray(model))
-        readings = readings.reshape(readings.shape[:2] + meas.kind(measurement).reading_shape(k))
+        readings = readings.reshape(readings.shape[:2] + kind.reading_shape(k))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
-                                free=free_names, sigma=noise[:meas.kind(measurement).sigma_count], prior=prior,
+                                free=free_names, sigma=noise[:kind.sigma_count], prior=prior,
                                 loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
         used = valid & (status == Status.CONVERGED) & reach.all(-1)

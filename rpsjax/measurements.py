@@ -50,11 +50,6 @@ def points_residual(pose, base, targets, measured):
 _EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
-def _columns(m):
-    """The columns of a matrix given by rows."""
-    return vec.transpose(m)
-
-
 def _stack_jacobian(cols, shape):
     """``(..., m, len(cols))`` from columns, each ``m`` entries (arrays or floats)."""
     rows = [jnp.stack([jnp.broadcast_to(c[i], shape) for c in cols], -1) for i in range(len(cols[0]))]
@@ -80,10 +75,10 @@ def pose_residual_jacobians(pose, base, platform, measured):
     col = lambda dpos, w: dpos + vec.mv(g, w)  # noqa: E731
     turn = lambda w, lever: col(vec.cross(w, lever), w)  # noqa: E731
     rates = lambda a: kin.rotation_rates(a[..., 3], a[..., 4])  # noqa: E731
-    j_pose = [col(c, zero) for c in _columns(rb)] + [turn(vec.mv(rb, w), tool) for w in rates(pose)]
-    j_base = [col(c, zero) for c in _columns(_EYE)]
+    j_pose = [col(c, zero) for c in vec.transpose(rb)] + [turn(vec.mv(rb, w), tool) for w in rates(pose)]
+    j_base = [col(c, zero) for c in vec.transpose(_EYE)]
     j_base += [turn(w, arm) for w in rates(base)]
-    j_plat = [col(c, zero) for c in _columns(rbt)] + [col(zero, vec.mv(rbt, w)) for w in rates(platform)]
+    j_plat = [col(c, zero) for c in vec.transpose(rbt)] + [col(zero, vec.mv(rbt, w)) for w in rates(platform)]
     shape = jnp.broadcast_shapes(*(x.shape[:-1] for x in (pose, base, platform, measured)))
     return tuple(_stack_jacobian(c, shape) for c in (j_pose, j_base, j_plat))
 
@@ -100,9 +95,9 @@ def points_residual_jacobians(pose, base, targets, measured):
     for t in range(k):
         lever = vec.mv(rbt, tuple(targets[..., 3 * t + c] for c in range(3)))  # the target from {O'}, in {W}
         arm = vec.add(vec.mv(rb, tt), lever)
-        j_pose = list(_columns(rb)) + [vec.cross(vec.mv(rb, w), lever) for w in rates_t]
-        j_base = list(_columns(_EYE)) + [vec.cross(w, arm) for w in rates_b]
-        j_targ = [c if s == t else (0.0, 0.0, 0.0) for s in range(k) for c in _columns(rbt)]
+        j_pose = list(vec.transpose(rb)) + [vec.cross(vec.mv(rb, w), lever) for w in rates_t]
+        j_base = list(vec.transpose(_EYE)) + [vec.cross(w, arm) for w in rates_b]
+        j_targ = [c if s == t else (0.0, 0.0, 0.0) for s in range(k) for c in vec.transpose(rbt)]
         blocks.append([_stack_jacobian(c, shape) for c in (j_pose, j_base, j_targ)])
     return tuple(jnp.concatenate([b[i] for b in blocks], -2) for i in range(3))
 
@@ -144,8 +139,6 @@ class PoseReadings(Measurement):
     """The pose of the tool frame {P} in {W}, ``(..., N, 6)`` as ``(x, y, z, psi, theta, phi)`` (m, rad)."""
 
     name = "pose"
-    #: The measurement CSV's columns after the legs.
-    columns = ("x", "y", "z", "psi", "theta", "phi")
 
     def parameter_names(self, targets: int) -> tuple:
         """The parameters this kind adds after the 22 errors and the 12 frame parameters: none."""
