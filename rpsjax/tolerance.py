@@ -460,20 +460,21 @@ def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     """One step of the ascent: the metric and its gradient at ``z`` from the solves there
     (``(lanes,)`` problems), the best point so far (the start points, step 0, do not count), then
     the projected Adam step. Returns the state and the geometries of the next solves."""
-    box, scale, a0, i, z, state, best_val, best_delta, all_ok = carry  # (_Ascent)
-    lanes, k = pose.shape[0], z.shape[0]
+    s: _Ascent = carry
+    lanes, k = pose.shape[0], s.z.shape[0]
     pose, q, lam, converged = (a[:k] for a in (pose, q, lam, status == Status.CONVERGED))
-    delta = z * scale
-    vals, grad = _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converged)
-    counts = i > 0
+    delta = s.z * s.scale
+    vals, grad = _metric_and_gradient(problem, x, geometry, s.a0, delta, pose, q, lam, converged)
+    counts = s.step > 0
     best = jnp.argmax(jnp.where(converged, vals, -jnp.inf))
-    better = counts & converged[best] & (vals[best] > best_val)
-    best_val, best_delta = jnp.where(better, vals[best], best_val), jnp.where(better, delta[best], best_delta)
-    all_ok = all_ok & (~counts | jnp.all(converged))
+    better = counts & converged[best] & (vals[best] > s.best_value)
     with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
-        updates, state = _ADAM.update(-grad * scale, state)  # minus the summed metric's gradient, by z
-    z = jnp.where(box > 0, jnp.clip(optax.apply_updates(z, updates), -1.0, 1.0), 0.0)
-    return _Ascent(box, scale, a0, i + 1, z, state, best_val, best_delta, all_ok), _lanes(geometry, z * scale, lanes)
+        updates, adam = _ADAM.update(-grad * s.scale, s.adam)  # minus the summed metric's gradient, by z
+    z = jnp.where(s.box > 0, jnp.clip(optax.apply_updates(s.z, updates), -1.0, 1.0), 0.0)
+    s = s._replace(step=s.step + 1, z=z, adam=adam, best_value=jnp.where(better, vals[best], s.best_value),
+                   best_delta=jnp.where(better, delta[best], s.best_delta),
+                   all_converged=s.all_converged & (~counts | jnp.all(converged)))
+    return s, _lanes(geometry, z * s.scale, lanes)
 
 
 def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100) -> dict:
