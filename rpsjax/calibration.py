@@ -491,10 +491,14 @@ def _spectral(jw, free_mask, extra, f):
     c, _, p = jw.shape
     j = jw[:, :, free_mask]
     if extra is not None:
-        j = np.concatenate([j, np.stack([np.diag(e[free_mask]) for e in extra])], 1)
+        k = j.shape[-1]
+        rows = np.zeros((c, k, k))
+        rows[:, np.arange(k), np.arange(k)] = extra[:, free_mask]
+        j = np.concatenate([j, rows], 1)
     _, sv, vt = np.linalg.svd(j, full_matrices=False)
     out = np.zeros((c, p, p))
-    out[np.ix_(np.arange(c), free_mask, free_mask)] = np.einsum("cki,ck,ckj->cij", vt, f(sv, RANK_RTOL * sv[:, :1]), vt)
+    weighted = vt * f(sv, RANK_RTOL * sv[:, :1])[:, :, None]
+    out[np.ix_(np.arange(c), free_mask, free_mask)] = np.swapaxes(vt, 1, 2) @ weighted
     return out
 
 
@@ -614,11 +618,10 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     prior_rows = np.broadcast_to(prior_w * scale, (c, p))
     free_f = np.broadcast_to(free_mask.astype(float), (c, p))
     null_map = _null_projector(jw0, free_mask, prior_rows)
-    null_data = _null_projector(jw0, free_mask)
 
     wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
     if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
-        out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, null_data)
+        out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
         fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
         wc = 1.0 / _estimate_sigma(out.r, reachable, measurement, loss != "linear", fitted)
         iterations = out.steps
@@ -714,7 +717,12 @@ def _check_variation(q):
 
 def _warn_undetermined(std, cov, box, names, with_prior):
     """Warn about the parameters and combinations whose standard deviation exceeds their tolerance box."""
-    found = [undetermined(sd, cv, box, names) for sd, cv in zip(std, cov)]
+    checked = np.flatnonzero(box > 0)
+    if not len(checked):
+        return
+    scaled = cov[:, checked[:, None], checked] / np.outer(box[checked], box[checked])
+    suspects = np.any(std[:, checked] > box[checked], -1) | (np.linalg.eigvalsh(scaled)[:, -1] > 1.0)
+    found = [undetermined(std[i], cov[i], box, names) if suspects[i] else ([], []) for i in range(len(std))]
     hit = [i for i, (over, combos) in enumerate(found) if over or combos]
     if hit:
         which = sorted({nm for over, _ in found for nm in over}, key=names.index)

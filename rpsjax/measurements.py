@@ -221,7 +221,7 @@ class PoseReadings(Measurement):
         alpha = log_rotation(rm[1:] @ rm[0].T)
         beta = log_rotation(rt[1:] @ rt[0].T)
         rb = project_rotation(alpha.T @ beta) if len(alpha) else np.eye(3)
-        rp = project_rotation(np.sum(np.einsum("nji,kj,nkl->nil", rt, rb, rm), 0))
+        rp = project_rotation(np.sum(np.swapaxes(rt, 1, 2) @ rb.T @ rm, 0))
         # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B]
         a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
         b = (tm - tt @ rb.T).reshape(-1)
