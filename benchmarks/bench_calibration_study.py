@@ -34,7 +34,7 @@ N = 30
 
 def _study(samples, chunk, out=None):
     import rpsjax
-    from rpsjax import calibration_studies as cs
+    from rpsjax import calibration as cs
     from rpsjax import testing, tolerance
 
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
@@ -72,7 +72,7 @@ def main():
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     delta = mc.sample_errors(jax.random.PRNGKey(5), jax.numpy.arange(c), jax.numpy.asarray(spec.bound),
                              jax.numpy.asarray(spec.sigma))
-    true = tolerance.add_errors(rpsjax.Geometry.nominal(), delta)
+    true = rpsjax.geometry.add_errors(rpsjax.Geometry.nominal(), delta)
     frames = testing.random_frames(rng, c)
     q = np.broadcast_to(testing.random_q(np.random.default_rng(0), N), (c, N, 3)).copy()
     measured, _ = testing.simulate(q, true, frames, noise=NOISE, rng=rng)

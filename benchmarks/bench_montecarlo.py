@@ -51,7 +51,7 @@ def throughput(configs, chunks, repeats):
     # Plain batched FDS: the same number of solves per call as one chunk, per-problem error sets.
     rng = np.random.default_rng(0)
     delta = rng.uniform(-1, 1, (chunk, 22)) * spec.box
-    geoms = tol.with_parameters(g, tol.parameters(g) + delta)
+    geoms = rpsjax.with_parameters(g, rpsjax.parameters(g) + delta)
     geoms = jax.tree_util.tree_map(lambda a: jax.numpy.repeat(a, configs, 0), geoms)
     qq = jax.numpy.asarray(np.tile(q, (chunk, 1)))
     jax.block_until_ready(rpsjax.fds(qq, geoms).pose)

@@ -29,11 +29,11 @@ H = 1e-6
 
 
 def fd_rpsjax(q, g):
-    p0 = tol.parameters(g)
+    p0 = rpsjax.parameters(g)
     cols = []
     for k in range(p0.size):
-        plus = rpsjax.fds(q, tol.with_parameters(g, p0.at[k].add(H))).pose
-        minus = rpsjax.fds(q, tol.with_parameters(g, p0.at[k].add(-H))).pose
+        plus = rpsjax.fds(q, rpsjax.with_parameters(g, p0.at[k].add(H))).pose
+        minus = rpsjax.fds(q, rpsjax.with_parameters(g, p0.at[k].add(-H))).pose
         cols.append((plus - minus) / (2 * H))
     return jnp.stack(cols, -1)
 
@@ -41,12 +41,12 @@ def fd_rpsjax(q, g):
 def fd_scipy(q, g, u0):
     from scipy.optimize import least_squares
 
-    p0 = np.asarray(tol.parameters(g))
+    p0 = np.asarray(rpsjax.parameters(g))
     res = jax.jit(FDS.residual)
     out = []
     for i in range(len(q)):
         def solve(p):
-            gg = tol.with_parameters(g, jnp.asarray(p))
+            gg = rpsjax.with_parameters(g, jnp.asarray(p))
             return least_squares(lambda u: np.asarray(res(u, q[i], gg)), u0[i], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x[:6]
         cols = []
         for k in range(p0.size):

@@ -26,7 +26,7 @@ import numpy as np
 
 import rpsjax
 from rpsjax import calibration as cal
-from rpsjax.tolerance import parameters
+from rpsjax.geometry import parameters
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 import hidden_machine as hm  # noqa: E402

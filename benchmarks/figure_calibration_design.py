@@ -31,8 +31,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rpsjax  # noqa: E402
-from rpsjax import calibration_design as cd  # noqa: E402
-from rpsjax import calibration_studies as cs  # noqa: E402
+from rpsjax import calibration as cd  # noqa: E402
+from rpsjax import calibration as cs  # noqa: E402
 from rpsjax import monte_carlo as mc  # noqa: E402
 from rpsjax import plots, tolerance  # noqa: E402
 from rpsjax.files import save_figure  # noqa: E402

@@ -13,17 +13,20 @@ from .assembly import MODES, Assemblies, fds_all  # noqa: E402
 from .cache import default_cache_dir, enable_compilation_cache  # noqa: E402
 from .calibration import (  # noqa: E402
     Calibration,
+    CalibrationStudy,
+    Design,
     Identifiability,
     calibrate,
+    calibration_study,
+    design_calibration,
     estimate_frames,
     identifiability,
     parameter_names,
 )
-from .calibration_design import Design, design_calibration  # noqa: E402
 from .compensation import Compensation, compensate, compensate_path, path_problems  # noqa: E402
-from .calibration_studies import CalibrationStudy, calibration_study  # noqa: E402
 from .frames import FRAME_NAMES, Frames, measure, measure_points  # noqa: E402
-from .geometry import FIELDS, Geometry, case2_errors, paper_case2, with_errors  # noqa: E402
+from .geometry import FIELDS, Geometry, case2_errors, paper_case2, parameters, with_errors, with_parameters  # noqa: E402
+from .geometry import NAMES as PARAMETER_NAMES  # noqa: E402
 from .kinematics import (  # noqa: E402
     joint_displacement,
     leg_joints,
@@ -37,16 +40,13 @@ from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
 from .workspaces import PathCheck, Workspace, WorkspaceStudy, check_path, workspace, workspace_study  # noqa: E402
 from .tolerance import (  # noqa: E402
-    NAMES as PARAMETER_NAMES,
     PAPER_SPEC,
     Sensitivity,
     ToleranceSpec,
     linear_covariance,
-    parameters,
     ranking,
     sensitivity,
     tolerance_spec,
-    with_parameters,
     worst_case,
 )
 

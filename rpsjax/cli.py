@@ -431,7 +431,7 @@ def _cmd_identifiability(args) -> int:
 
 
 def _cmd_calibration_study(args) -> int:
-    from . import calibration_studies as cs
+    from . import calibration as cs
     from . import monte_carlo as mc
     from . import plots
 
@@ -494,7 +494,7 @@ def _bounds(text, degrees):
 
 def _cmd_design_calibration(args) -> int:
 
-    from . import calibration_design as cd
+    from . import calibration as cd
 
     nominal = load_geometry(args.geometry)
     frames = _load_frames(args.frames)

@@ -221,3 +221,40 @@ def case2_errors() -> dict:
 def paper_case2() -> Geometry:
     """The nominal manipulator with the paper's Case 2 error set applied."""
     return with_errors(Geometry.nominal(), **case2_errors())
+
+
+# ---------------------------------------------------------------------------- the error parameters
+
+#: (field, branch) of every error parameter, in a fixed order.
+PARAMETERS = tuple((f, b) for f in FIELDS for b in range(3) if not (f in ("alpha", "beta") and b == 0))
+NAMES = tuple(f"{f}_{b + 1}" for f, b in PARAMETERS)
+#: Each error parameter's entry among the 24 flat Geometry entries (``3 * field index + branch``).
+PARAMETER_ENTRIES = np.array([FIELDS.index(f) * 3 + b for f, b in PARAMETERS])
+
+
+def parameters(geometry: Geometry):
+    """The 22 error parameters of a geometry, ``(..., 22)`` (absolute values: ``r_b``, not ``d r_b``)."""
+    flat = jnp.concatenate(jnp.broadcast_arrays(*(jnp.asarray(getattr(geometry, f)) for f in FIELDS)), -1)
+    return flat[..., PARAMETER_ENTRIES]
+
+
+def with_parameters(geometry: Geometry, p) -> Geometry:
+    """``geometry`` with its 22 error parameters replaced by ``p`` ``(..., 22)``."""
+    p = jnp.asarray(p)
+    shape = jnp.broadcast_shapes(p.shape[:-1], geometry.batch_shape)
+    flat = jnp.concatenate([jnp.broadcast_to(jnp.asarray(getattr(geometry, f)), shape + (3,)) for f in FIELDS], -1)
+    flat = flat.at[..., PARAMETER_ENTRIES].set(jnp.broadcast_to(p, shape + (len(NAMES),)))
+    return Geometry(**{f: flat[..., 3 * i: 3 * i + 3] for i, f in enumerate(FIELDS)})
+
+
+def add_errors(geometry: Geometry, delta) -> Geometry:
+    """``geometry`` with parameter errors ``delta`` ``(..., 22)`` added (slices: a gather or a
+    scatter of columns runs several times slower on the CPU)."""
+    delta = jnp.asarray(delta)
+    zero = jnp.zeros_like(delta[..., :1])
+    fields = {}
+    for f in FIELDS:
+        cols = [delta[..., i:i + 1] if i >= 0 else zero
+                for i in (NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else -1 for b in range(3))]
+        fields[f] = jnp.asarray(getattr(geometry, f)) + jnp.concatenate(cols, -1)
+    return Geometry(**fields)

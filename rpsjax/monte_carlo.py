@@ -41,7 +41,7 @@ from . import kinematics as kin
 from . import solve as S
 from . import tolerance as tol
 from .files import json_text, save_npz, write_text
-from .geometry import Geometry
+from .geometry import Geometry, add_errors
 from .lm import Status
 
 #: The 15 signed error components whose mean and covariance are accumulated.
@@ -119,7 +119,7 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, n
     """Per-sample errors place-major ``(C, 15, n)``, status ``(C, n)`` and the error sets ``(n, 22)``."""
     n, c = index.shape[0], x.shape[0]
     delta = sample_errors(key, index, bound, sigma, normal)
-    g = tol.add_errors(geometry, delta)  # leaves (n, 3)
+    g = add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.tile(a, (c, 1)), g)  # place-major (c * n, 3)
     pj, status = S.solve_batch_joints(S.problem(kind), jnp.repeat(x, n, axis=0), g, max_steps)
     # A barrier keeps XLA from fusing what follows into the solver's loop (several times slower).

@@ -432,7 +432,7 @@ def calibration_study_errors(result, path) -> None:
     """After calibration, per validation configuration: the median, 95th percentile and maximum
     of the position error and of the joint metric, with the first-order 95th percentile of the
     position error beside them."""
-    from .calibration_studies import QUANTITIES
+    from .calibration import QUANTITIES
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
     v = np.arange(len(result.validation))

@@ -132,7 +132,7 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
     vector in rad; columns per m or per rad. Independent of rpsjax's implicit derivatives (only
     its FDS is used), as a reference for the identification Jacobian."""
     from .calibration import pack
-    from .tolerance import with_parameters
+    from .geometry import with_parameters
 
     theta0 = np.asarray(pack(geometry, frames))
 

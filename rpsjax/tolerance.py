@@ -18,44 +18,10 @@ import numpy as np
 import optax
 
 from . import kinematics as kin
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, Geometry, read_json_object
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, NAMES, PARAMETER_ENTRIES, PARAMETERS, Geometry, add_errors, read_json_object
 from . import solve as S
 from .lm import Status
 from .solve import Solution
-
-#: (field, branch) of every error parameter, in a fixed order.
-PARAMETERS = tuple((f, b) for f in FIELDS for b in range(3) if not (f in ("alpha", "beta") and b == 0))
-NAMES = tuple(f"{f}_{b + 1}" for f, b in PARAMETERS)
-_INDEX = np.array([FIELDS.index(f) * 3 + b for f, b in PARAMETERS])
-
-
-def parameters(geometry: Geometry):
-    """The 22 error parameters of a geometry, ``(..., 22)`` (absolute values: ``r_b``, not ``d r_b``)."""
-    flat = jnp.concatenate(jnp.broadcast_arrays(*(jnp.asarray(getattr(geometry, f)) for f in FIELDS)), -1)
-    return flat[..., _INDEX]
-
-
-def with_parameters(geometry: Geometry, p) -> Geometry:
-    """``geometry`` with its 22 error parameters replaced by ``p`` ``(..., 22)``."""
-    p = jnp.asarray(p)
-    shape = jnp.broadcast_shapes(p.shape[:-1], geometry.batch_shape)
-    flat = jnp.concatenate([jnp.broadcast_to(jnp.asarray(getattr(geometry, f)), shape + (3,)) for f in FIELDS], -1)
-    flat = flat.at[..., _INDEX].set(jnp.broadcast_to(p, shape + (len(NAMES),)))
-    return Geometry(**{f: flat[..., 3 * i: 3 * i + 3] for i, f in enumerate(FIELDS)})
-
-
-def add_errors(geometry: Geometry, delta) -> Geometry:
-    """``geometry`` with parameter errors ``delta`` ``(..., 22)`` added (slices: a gather or a
-    scatter of columns runs several times slower on the CPU)."""
-    delta = jnp.asarray(delta)
-    zero = jnp.zeros_like(delta[..., :1])
-    fields = {}
-    for f in FIELDS:
-        cols = [delta[..., i:i + 1] if i >= 0 else zero
-                for i in (NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else -1 for b in range(3))]
-        fields[f] = jnp.asarray(getattr(geometry, f)) + jnp.concatenate(cols, -1)
-    return Geometry(**fields)
-
 
 class Sensitivity(NamedTuple):
     """Jacobians with respect to the 22 error parameters (SI units: m or rad per m or rad)."""
@@ -116,7 +82,7 @@ def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
     kept = tuple(k for k in slots if k is not None)
     du, da = S.parameter_tangents(problem, problem.pack(pose, q, lam), converged, known, geometry,
-                                  entries=tuple(_INDEX.tolist()), unknowns=kept, joints=joints)  # (22, ., B)
+                                  entries=tuple(PARAMETER_ENTRIES.tolist()), unknowns=kept, joints=joints)  # (22, ., B)
     zero = jnp.zeros_like(du[:, 0])
     dpose = jnp.stack([zero if k is None else du[:, kept.index(k)] for k in slots], 1)  # (22, 6, B)
     return jnp.transpose(dpose, (2, 1, 0)), jnp.transpose(da, (2, 1, 0)).reshape(-1, 3, 3, len(NAMES)) if joints else None

@@ -26,8 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import monte_carlo as mc
 from . import solve as S
-from . import tolerance as tol
-from .geometry import FIELDS, Geometry
+from .geometry import FIELDS, Geometry, add_errors
 from .limits import LimitCheck, Limits, check_limits, limit_margins
 from .lm import Status
 
@@ -234,7 +233,7 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
 
     def count(index, n_valid, key, bound, sigma, known, geometry, values, threshold):
         n, m = index.shape[0], known.shape[0]
-        g = tol.add_errors(geometry, mc.sample_errors(key, index, bound, sigma, normal))  # leaves (n, 3)
+        g = add_errors(geometry, mc.sample_errors(key, index, bound, sigma, normal))  # leaves (n, 3)
         g = jax.tree_util.tree_map(lambda a: jnp.repeat(a, m, axis=0), g)  # sample-major (n * m, 3)
         inside = _inside(problem, jnp.tile(known, (n, 1)), g, values, threshold, max_steps).reshape(n, m)
         return (inside & (index < n_valid)[:, None]).sum(0, dtype=jnp.int32)[None]

@@ -325,7 +325,7 @@ def test_default_calibration_of_a_hidden_machine_can_be_trusted(hidden):
     text = " ".join(str(w.message) for w in caught)
     assert int(res.status) == 0
     # every identified error inside its tolerance box, or named in a warning
-    change = np.abs(res.parameters[:22] - np.asarray(rpsjax.tolerance.parameters(NOMINAL)))
+    change = np.abs(res.parameters[:22] - np.asarray(rpsjax.parameters(NOMINAL)))
     outside = [n for n, d, b in zip(res.names, change, res.box) if d > b]
     assert all(n in text for n in outside), (outside, text)
     # commanded through the calibrated model, the true machine lands no worse than through the nominal one

@@ -13,8 +13,8 @@ import pytest
 
 import rpsjax
 from conftest import kill_at_first_checkpoint
-from rpsjax import calibration_design as cd
-from rpsjax import calibration_studies as cs
+from rpsjax import calibration as cd
+from rpsjax import calibration as cs
 from rpsjax import testing
 from rpsjax import tolerance as tol
 from rpsjax.frames import Frames

@@ -146,7 +146,7 @@ def test_a_used_folder_needs_resume_or_overwrite_and_the_settings_are_recorded(r
 def _per_parameter(spec):
     """SPEC written out per parameter (a field's entry applies to each of its parameters)."""
     out = {}
-    for name in tol.NAMES:
+    for name in rpsjax.PARAMETER_NAMES:
         field = name.rsplit("_", 1)[0]
         if field in spec:
             out[name] = spec[field]

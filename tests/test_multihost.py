@@ -9,6 +9,8 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
+
 # The runs, as a process executes them and as this test does in-process (one device): the
 # samples' dq errors straddle the workspace's stroke at some grid points.
 RUNS = textwrap.dedent("""
@@ -81,3 +83,46 @@ def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_pat
         assert json.loads(out.split("REACHED ")[1].splitlines()[0]) == want
     assert os.path.exists(tmp_path / "p0_workspace" / "state.npz")
     assert not os.path.exists(tmp_path / "p1_workspace") or os.listdir(tmp_path / "p1_workspace") == []
+
+
+CALIBRATIONS = textwrap.dedent("""
+    import json, warnings
+    import jax
+    import numpy as np
+    import rpsjax
+    from rpsjax import testing
+    warnings.simplefilter("ignore")
+    rng = np.random.default_rng(3)
+    true, frames = testing.random_errors(rng, 7), testing.random_frames(rng, 7)
+    q = testing.reachable_q(rng, true, 16)
+    measured, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
+    kw = dict(sigma=(2e-5, 1e-4), max_steps=50)
+    one = rpsjax.calibrate(q, measured, rpsjax.Geometry.nominal(), **kw)
+    four = rpsjax.calibrate(q, measured, rpsjax.Geometry.nominal(), devices=jax.devices(), **kw)
+    nominal = np.asarray(rpsjax.parameters(rpsjax.Geometry.nominal()))
+    def cost(r):  # the fitted objective: the weighted data and the prior's rows (on the 22 errors)
+        std = r.prior_std[:22]
+        prior = np.where(std > 0, (r.parameters[:, :22] - nominal) / np.where(std > 0, std, 1.0), 0.0)
+        return 0.5 * (np.sum((r.residuals / np.repeat(kw["sigma"], 3)) ** 2, (-1, -2)) + np.sum(prior ** 2, -1))
+    free = one.free
+    print("RESULT", json.dumps({"devices": len(jax.devices()), "status": [one.status.tolist(), four.status.tolist()],
+        "cost": [cost(one).tolist(), cost(four).tolist()],
+        "in_std": float(np.max(np.abs(one.parameters - four.parameters)[:, free] / one.std[:, free]))}))
+""")
+
+
+def test_calibrations_split_over_four_devices_reach_the_one_device_fits():
+    # 7 calibrations on 4 forced CPU devices (padded to 8, two per device) against one device.
+    out = subprocess.run([sys.executable, "-c", CALIBRATIONS], capture_output=True, text=True, timeout=400,
+                         env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.split("RESULT ")[1])
+    assert got["devices"] == 4
+    assert got["status"][0] == got["status"][1] == [0] * 7
+    # A calibration's iterates depend on its batch at rounding level; the final objectives agree to
+    # their resolution (the FDS solves to 16 ulps of 1 m: 1.8e-10 per weighted component, about
+    # 3e-10 of the cost relative), and a cost difference d moves a parameter by at most
+    # sqrt(2 d) standard deviations along the flattest direction.
+    one, four = np.array(got["cost"])
+    np.testing.assert_allclose(four, one, rtol=1e-9)
+    assert got["in_std"] <= np.sqrt(2 * 1e-9 * one.max())

@@ -27,11 +27,11 @@ def test_sensitivity_matches_finite_differences(case2, kind, x):
     assert s.pose.shape == (6, 22) and s.joints.shape == (3, 3, 22) and len(s.names) == 22
     assert "alpha_1" not in s.names and "beta_1" not in s.names and "r_b_1" in s.names
     solve = rpsjax.fds if kind == "fds" else rpsjax.ids
-    p0 = tol.parameters(case2)
+    p0 = rpsjax.parameters(case2)
     h = np.where(np.isin([f for f, _ in tol.PARAMETERS], ["r_b", "r_p", "dq"]), 1e-6, 1e-5)
-    fd = testing.central_difference(lambda p: solve(x, tol.with_parameters(case2, jnp.asarray(p))).pose, p0, h)
+    fd = testing.central_difference(lambda p: solve(x, rpsjax.with_parameters(case2, jnp.asarray(p))).pose, p0, h)
     testing.assert_matches_differences(s.pose, fd, rtol=1e-6)
-    rev = jax.jacrev(lambda p: solve(x, tol.with_parameters(case2, p)).pose)(p0)
+    rev = jax.jacrev(lambda p: solve(x, rpsjax.with_parameters(case2, p)).pose)(p0)
     np.testing.assert_allclose(rev, s.pose, atol=1e-10, rtol=0)
 
 
@@ -53,7 +53,7 @@ def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
     rng = np.random.default_rng(1)
     n = 4000
     delta = rng.normal(size=(n, 22)) * spec.std
-    g = tol.with_parameters(case2, tol.parameters(case2) + delta)
+    g = rpsjax.with_parameters(case2, rpsjax.parameters(case2) + delta)
     sol = rpsjax.fds(Q, g)
     assert bool(jnp.all(sol.converged))
     sampled = np.cov(np.asarray(sol.pose).T)

@@ -26,18 +26,22 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ._calibrate import calibrate
+from ._identifiability import RANK_RTOL, identifiability
+from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
+from ._prior import prior_precision, prior_spec
 
-from . import calibration as cal
-from . import kinematics as kin
-from . import measurements as meas
-from . import monte_carlo as mc
-from . import tolerance as tol
-from .files import json_text, write_text
-from .frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
-from .geometry import Geometry
-from .lm import Status
-from .compensation import compensate
-from .solve import fds, ids
+
+from .. import kinematics as kin
+from .. import measurements as meas
+from .. import monte_carlo as mc
+from .. import tolerance as tol
+from ..files import json_text, write_text
+from ..frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
+from ..geometry import NAMES, Geometry, add_errors, parameters
+from ..lm import Status
+from ..compensation import compensate
+from ..solve import fds, ids
 
 #: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
 #: {W}, then the joint centres A_i in {W} (m).
@@ -204,7 +208,7 @@ def _simulate(theta, nominal, qb, z, noise, targets, measurement):
     """What an instrument reads for models ``theta (n, P)`` at ``qb (n, N, 3)``, with noise
     ``noise * z`` (``z (n, N, 6)`` standard normal): readings ``(n, N, m)``, the joint centres
     in {W} ``(n, N, 9)`` and reachability ``(n, N)``."""
-    g, fr, _ = cal.unpack(theta[:, :34], nominal, 0)
+    g, fr, _ = unpack(theta[:, :34], nominal, 0)
     sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
     kind = meas.kind(measurement)
     out = kind.noisy(kind.model(sol.pose, Frames(fr.base[:, None, :], fr.platform[:, None, :]), targets), z, noise)
@@ -225,7 +229,7 @@ def _validation_errors(theta, theta_true, qv, nominal, measurement):
     zero = jnp.zeros(qb.shape[:2] + (6,), theta.dtype)
     reading, joints_t, ok_t = _simulate(theta_true, nominal, qb, zero, jnp.zeros(2), None, "pose")
     _, joints_i, _ = _simulate(theta, nominal, qb, zero, jnp.zeros(2), None, "pose")
-    r, jac, ok = cal.evaluate(theta, qb, reading, nominal, "pose", 0)
+    r, jac, ok = evaluate(theta, qb, reading, nominal, "pose", 0)
     both = ok & ok_t
     e = jnp.concatenate([r, joints_i - joints_t], -1)
     return jnp.where(both[..., None], e, 0.0), both, jac, reading
@@ -243,8 +247,8 @@ def _compensated_errors(theta, theta_true, reading, nominal):
     instrument. Signed ``(dz, dn) (n, V, 4)``, magnitudes ``(|dz|, axis angle) (n, V, 2)``, and
     where both solves succeeded ``(n, V)``."""
     per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
-    g, fr, _ = cal.unpack(jnp.asarray(theta)[:, :34], nominal, 0)
-    g_t, fr_t, _ = cal.unpack(jnp.asarray(theta_true)[:, :34], nominal, 0)
+    g, fr, _ = unpack(jnp.asarray(theta)[:, :34], nominal, 0)
+    g_t, fr_t, _ = unpack(jnp.asarray(theta_true)[:, :34], nominal, 0)
     target = jnp.asarray(reading)[..., 2:5]
     c = compensate(target, per(g), per(fr))
     sol = fds(c.q, per(g_t))
@@ -284,17 +288,17 @@ def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k,
     if not held.any():
         return theta_true
     n = theta_true.shape[0]
-    names = cal.parameter_names(measurement, k)
+    names = parameter_names(measurement, k)
     # The Jacobian at the samples' own readings (residuals of the order of the errors: the
     # null directions to first order, which is all this needs).
-    _, jac, _ = cal.evaluate(jnp.asarray(theta0), qb, jnp.asarray(readings), nominal, measurement, k)
-    length = cal.length_scale(nominal)
-    scale = cal.parameter_scale(names, length)
-    j = (np.asarray(jac) * cal.row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
+    _, jac, _ = evaluate(jnp.asarray(theta0), qb, jnp.asarray(readings), nominal, measurement, k)
+    length = length_scale(nominal)
+    scale = parameter_scale(names, length)
+    j = (np.asarray(jac) * row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
     rows = np.diag(prior_w * scale)[prior_w > 0]
     j = np.concatenate([j, np.broadcast_to(rows, (n,) + rows.shape)], 1)
     _, sv, vt = np.linalg.svd(j, full_matrices=False)
-    rank = np.sum(sv > cal.RANK_RTOL * sv[:, :1], -1)
+    rank = np.sum(sv > RANK_RTOL * sv[:, :1], -1)
     out = np.array(theta_true)
     for i in range(n):
         null = vt[i, rank[i]:].T  # (P, P - rank) in scaled units
@@ -410,15 +414,15 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
 
     Each sample is fitted with the linear loss (the simulated readings have no outliers).
     """
-    prior = cal.prior_spec(prior)
+    prior = prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
     kind = meas.kind(measurement)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
     chunk = min(int(chunk or 256), samples)
     k = 0 if targets is None else len(targets)
-    names = cal.parameter_names(measurement, k)
-    ident = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
+    names = parameter_names(measurement, k)
+    ident = identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
     free_names = ident.identifiable if free is None else tuple(free)
     free_mask = np.array([n in free_names for n in names])
     v, p = len(validation), len(names)
@@ -442,10 +446,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         if frames is not None:
             base = jnp.broadcast_to(jnp.asarray(frames.base, base.dtype), base.shape)
             plat = jnp.broadcast_to(jnp.asarray(frames.platform, plat.dtype), plat.shape)
-        true_g = tol.add_errors(nominal, delta)
-        true_theta = np.asarray(cal.pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
+        true_g = add_errors(nominal, delta)
+        true_theta = np.asarray(pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
         nominal_theta = true_theta.copy()  # the nominal geometry, measured by the sample's instrument
-        nominal_theta[:, :len(tol.NAMES)] = np.asarray(tol.parameters(nominal))
+        nominal_theta[:, :len(NAMES)] = np.asarray(parameters(nominal))
         readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement))
         if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
             model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
@@ -453,7 +457,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         readings = readings.reshape(readings.shape[:2] + kind.reading_shape(k))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = cal.calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
+            res = calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
                                 free=free_names, sigma=noise[:kind.sigma_count], prior=prior,
                                 loss="linear", max_steps=max_steps)
         status = np.asarray(res.status)
@@ -464,7 +468,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         ec, mags, ok_c = _compensated_errors(res.parameters, true_theta, reading, nominal)
         _fold(state.totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask,
-                                      cal.prior_precision(prior, names) * free_mask)
+                                      prior_precision(prior, names) * free_mask)
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
                                            jnp.asarray(valid)))

@@ -18,12 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from ._identifiability import identifiability
+from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
 
-from . import calibration as cal
-from . import measurements as meas
-from .frames import Frames
-from .geometry import Geometry
-from .solve import fds, ids
+
+from .. import measurements as meas
+from ..frames import Frames
+from ..geometry import Geometry
+from ..solve import fds, ids
 
 INDICES = ("noise_amplification", "product", "min_singular", "condition")
 #: Default leg strokes (m) of the paper's manipulator, where it has its working mode.
@@ -86,7 +88,7 @@ def _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task,
     own = meas.kind(measurement).model(sol.pose, fr, targets)
     ok = sol.converged.reshape(sol.converged.shape + (1,) * (own.ndim - sol.converged.ndim))
     safe = jnp.where(ok, own, 0.0)
-    _, jac, ok = cal.evaluate(theta, q, safe, nominal, measurement, k)
+    _, jac, ok = evaluate(theta, q, safe, nominal, measurement, k)
     j = (jac * w[:, None] * scale).reshape(y.shape[0], -1, scale.shape[0])[..., free_cols]
     s = jnp.linalg.svd(j, compute_uv=False)
     good = jnp.all(ok & ok_ids, -1)
@@ -155,21 +157,21 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     k = 0 if targets is None else len(targets)
     rng = np.random.default_rng(seed)
     y = rng.uniform(size=(starts, n, 3))
-    names = cal.parameter_names(measurement, k)
-    m = len(cal.row_weights(measurement, None, 1.0, k))
+    names = parameter_names(measurement, k)
+    m = len(row_weights(measurement, None, 1.0, k))
     if n * m <= len(names):
         raise ValueError(f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
                          f"a calibration needs more (n >= {len(names) // m + 1})")
-    length = cal.length_scale(nominal)
-    scale = cal.parameter_scale(names, length)
-    w = cal.row_weights(measurement, None, length, k)
-    theta = np.broadcast_to(np.asarray(cal.pack(nominal, frames, targets)), (starts, len(names)))
+    length = length_scale(nominal)
+    scale = parameter_scale(names, length)
+    w = row_weights(measurement, None, length, k)
+    theta = np.broadcast_to(np.asarray(pack(nominal, frames, targets)), (starts, len(names)))
     args = (jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(theta), nominal, jnp.asarray(w), jnp.asarray(scale))
     static = dict(by_task=by_task, measurement=measurement, k=k, name=index)
     # Starts with unreachable configurations are drawn again (a few tries).
     tg = None if targets is None else jnp.asarray(targets)
     first_q = np.asarray(ids(lo + (hi - lo) * y[0], nominal).q) if by_task else lo + (hi - lo) * y[0]
-    ident = cal.identifiability(first_q, nominal, frames, measurement=measurement, targets=targets)
+    ident = identifiability(first_q, nominal, frames, measurement=measurement, targets=targets)
     free_names = tuple(ident.identifiable if free is None else free)
     free_cols = jnp.asarray(np.flatnonzero([nm in free_names for nm in names]))
     value = lambda y: _objective(jnp.asarray(y), *args, free_cols, tg, **static)  # noqa: E731
@@ -202,7 +204,7 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     to_q = lambda x: np.asarray(ids(x, nominal).q) if by_task else x  # noqa: E731
     q = to_q(x)
     start_q = np.stack([to_q(lo + (hi - lo) * s) for s in start_y])
-    final = cal.identifiability(q, nominal, frames, measurement=measurement, targets=targets, free=free_names)
+    final = identifiability(q, nominal, frames, measurement=measurement, targets=targets, free=free_names)
     return Design(q=q, start_q=start_q, task=x if by_task else None, index_name=index, index=float(index_value(best_v[b], index)),
                   indices=final.indices, start_index=index_value(start_v, index), final_index=index_value(best_v, index),
                   history=index_value(np.array(history), index), free=free_names)

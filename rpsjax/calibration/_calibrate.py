@@ -1,0 +1,442 @@
+""":func:`calibrate`: the data checks, the start (frames from the data), the free parameters,
+the (reweighted) fits and the posterior covariance."""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import measurements as meas
+from ..frames import Frames
+from ..geometry import Geometry
+from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
+from ..tolerance import PAPER_SPEC
+from ._fit import FitData, FitState, fit_on
+from ._identifiability import Identifiability, RANK_RTOL, analyse, undetermined
+from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
+from ._prior import box_of_prior, free_mask_of, held_by, precision_of, prior_spec, std_of_prior, with_prior_rows
+
+
+LOSSES = ("auto", "linear", "huber", "cauchy")
+
+
+ROBUST_LOSSES = ("huber", "cauchy")
+
+
+#: A measurement is flagged an outlier when a component exceeds this many standard deviations.
+OUTLIER_SIGMAS = 4.0  # (3 would flag about 1 in 370 Gaussian components)
+
+
+_HUBER_C, _CAUCHY_C = 1.345, 2.385
+
+
+#: The smallest standard deviation an estimate from the residuals gives (m or rad): readings
+#: that the model fits to rounding level (simulated, noise-free) are not weighted beyond it.
+_SIGMA_FLOOR = 1e-12
+
+
+def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=None) -> Frames:
+    """Closed-form measurement frames from model poses ``(N, 6)`` and one calibration's readings.
+
+    Pose readings (``M_n = B T_n P``, the AX = YB problem): the relative motions
+    ``M_n M_0^-1 = B (T_n T_0^-1) B^-1`` give ``R_B`` by a rotation fit of their rotation
+    vectors; ``R_P`` is the rotation mean of ``R_Tn^T R_B^T R_Mn``; both translations follow by
+    linear least squares. Point readings: one rigid fit of all targets (``platform`` identity).
+    """
+    return meas.kind(measurement).estimate_frames(model_pose, measured, targets)
+
+
+class Calibration(NamedTuple):
+    """Result of :func:`calibrate`, batch shape ``...`` (the leading axes of ``q``).
+
+    Attributes:
+      names: the ``P`` parameter names.
+      geometry: the identified Geometry (leaves ``(..., 3)``).
+      frames: the identified Frames (leaves ``(..., 6)``).
+      targets: ``(..., K, 3)`` identified targets in {O'} (m), or None for pose measurements.
+      parameters: ``(..., P)`` the identified parameter vector; ``start`` the one it started from.
+      covariance: ``(..., P, P)`` of the free parameters (zero rows for held ones): the
+        posterior one with a prior, from ``sigma`` or, without it, from the residuals.
+      std: ``(..., P)`` square root of its diagonal.
+      prior_std: ``(P,)`` the prior's standard deviation of each free parameter (0: none).
+      box: ``(P,)`` the tolerance box each std is checked against (the prior's, or without a
+        prior the paper's error box; 0 for frames and targets).
+      sigma: ``(..., 2)`` measurement standard deviations used (position m, angle rad; NaN for
+        points): ``sigma`` as given, or estimated from the residuals per kind of component
+        (their RMS corrected for the parameters fitted, or 1.4826 MAD with a robust loss).
+      robust: ``(...)`` bool, a robust loss was used (asked for, or ``"auto"`` met outliers).
+      free: ``(P,)`` bool, the parameters identified; the rest were held at their start values.
+      rms_before, rms_after: ``(..., 2)`` RMS residual of positions (m) and angles (rad, NaN for
+        points) at the start and at the result.
+      residuals: ``(..., N, m)`` prediction minus measurement per measurement: positions (m)
+        and, for poses, the orientation error as a rotation vector in {W} (rad).
+      residuals_before: the same at the start.
+      outliers: ``(..., N)`` measurements with a component above :data:`OUTLIER_SIGMAS` times its
+        standard deviation (``sigma`` below).
+      reachable: ``(..., N)`` configurations the model could assemble (the others are not used).
+      status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
+      identifiability: at the measured configurations and the starting model (of the first
+        calibration of a batch).
+      measurement: the kind of reading, ``"pose"`` or ``"points"`` (:mod:`rpsjax.measurements`).
+    """
+
+    names: tuple
+    geometry: Geometry
+    frames: Frames
+    targets: jax.Array | None
+    parameters: np.ndarray
+    start: np.ndarray
+    covariance: np.ndarray
+    std: np.ndarray
+    prior_std: np.ndarray
+    box: np.ndarray
+    sigma: np.ndarray
+    robust: np.ndarray
+    free: np.ndarray
+    rms_before: np.ndarray
+    rms_after: np.ndarray
+    residuals: np.ndarray
+    residuals_before: np.ndarray
+    outliers: np.ndarray
+    reachable: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    identifiability: Identifiability
+    measurement: str = "pose"
+
+
+def _robust_weights(loss, z):
+    a = np.abs(z)
+    if loss == "huber":
+        return np.where(a <= _HUBER_C, 1.0, _HUBER_C / np.maximum(a, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (z / _CAUCHY_C) ** 2)
+    return np.ones_like(z)
+
+
+def reading_problems(q, measured, measurement) -> list:
+    """``[(rows (..., N) bool, what)]``: the measurements a calibration cannot use, by reason
+    (NaN or inf, positions or legs beyond :data:`PLAUSIBLE_POSITION`, angles beyond
+    :data:`PLAUSIBLE_ANGLE`). ``q (..., N, 3)``, ``measured`` as for :func:`calibrate`."""
+    kind = meas.kind(measurement)
+    flat = measured.reshape(q.shape[:-1] + (-1,))
+    bad = ~np.isfinite(q).all(-1) | ~np.isfinite(flat).all(-1)
+    with np.errstate(invalid="ignore"):
+        pos = kind.positions(flat)
+        far = ~bad & ((np.abs(pos) > PLAUSIBLE_POSITION).any(-1) | (np.abs(q) > PLAUSIBLE_POSITION).any(-1))
+        out = [(bad, "contain NaN or inf"), (far, f"have a position or leg beyond {PLAUSIBLE_POSITION:g} m")]
+        angles = kind.angles(flat)
+        if angles is not None:
+            out.append((~bad & (np.abs(angles) > PLAUSIBLE_ANGLE).any(-1),
+                        "have an angle beyond 2 pi rad (degrees? the angles are in rad)"))
+    return out
+
+
+def _validate(q, measured, measurement):
+    if np.iscomplexobj(q) or np.iscomplexobj(measured):
+        raise ValueError("q and measured must be real numbers, got a complex array")
+    q = np.asarray(q, float)
+    measured = np.asarray(measured, float)
+    if q.ndim < 2 or q.shape[-1] != 3:
+        raise ValueError(f"q must have shape (..., N, 3), got {q.shape}")
+    kind = meas.kind(measurement)
+    if not kind.shape_ok(measured.shape, q.shape):
+        raise ValueError(f"measured must have shape {kind.want} matching q {q.shape}, got {measured.shape}")
+    for rows, what in reading_problems(q, measured, measurement):
+        if rows.any():
+            raise ValueError(f"measurement row(s) {row_list(rows)} (0-based, flattened) {what}")
+    return q, measured
+
+
+def _start(nominal, frames: Frames, targets, c):
+    """``(C, P)`` start parameters: the nominal geometry, ``frames`` (one or ``(C, 6)`` leaves) and targets."""
+    base = np.broadcast_to(np.asarray(frames.base, float), (c, 6))
+    plat = np.broadcast_to(np.asarray(frames.platform, float), (c, 6))
+    tg = None if targets is None else np.broadcast_to(targets, (c,) + np.shape(targets))
+    return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
+
+
+def _spectral(jw, free_mask, extra, f):
+    """``(C, P, P)``: ``V f(s) V^T`` of the free columns of ``jw (C, M, P)`` with the diagonal
+    rows ``extra (C, P)`` (or None) appended, ``f`` of the singular values ``(C, K)`` and the
+    rank threshold ``(C, 1)``; zero rows and columns for held parameters."""
+    c, _, p = jw.shape
+    j = jw[:, :, free_mask]
+    if extra is not None:
+        k = j.shape[-1]
+        rows = np.zeros((c, k, k))
+        rows[:, np.arange(k), np.arange(k)] = extra[:, free_mask]
+        j = np.concatenate([j, rows], 1)
+    _, sv, vt = np.linalg.svd(j, full_matrices=False)
+    out = np.zeros((c, p, p))
+    weighted = vt * f(sv, RANK_RTOL * sv[:, :1])[:, :, None]
+    out[np.ix_(np.arange(c), free_mask, free_mask)] = np.swapaxes(vt, 1, 2) @ weighted
+    return out
+
+
+def _null_projector(jw, free_mask, extra=None):
+    """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
+    the diagonal rows ``extra (C, P)``) do not determine."""
+    return _spectral(jw, free_mask, extra, lambda sv, tol: (sv <= tol).astype(float))
+
+
+def _posterior_covariance(jw, free_mask, prior_rows, scale):
+    """``(C, P, P)`` covariance of the free parameters from the weighted, scaled Jacobian and the
+    prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters)."""
+    inv2 = lambda sv, tol: np.where(sv > tol, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)  # noqa: E731
+    return _spectral(jw, free_mask, prior_rows, inv2) * np.outer(scale, scale)
+
+
+def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, length):
+    """The free mask ``(P,)`` (given, or the identifiable subset of the data and the prior: a
+    prior's parameters always are) and the data's own Identifiability, after checking that the
+    measured values can determine them; a warning names free parameters that stay undetermined.
+    ``jw (M, P)``: one calibration's weighted, scaled Jacobian; ``prior_w (P,)``."""
+    ident = analyse(jw, names, scale, length)
+    if free is not None:
+        free_mask = free_mask_of(free, names)
+    else:
+        held = held_by(prior_w) if prior is not None else np.zeros(len(names), bool)
+        both = analyse(with_prior_rows(jw, prior_w, scale), names, scale, length, ~held)
+        free_mask = np.array([nm in both.identifiable for nm in names])
+    counts = reachable.sum(-1) * m
+    few = counts.min() + int((prior_w * free_mask > 0).sum()) < free_mask.sum()
+    if few or counts.min() <= ident.rank:
+        what = (f"fewer than the {int(free_mask.sum())} free parameters" if few else
+                f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
+        raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
+                         f"measurements) are {what}; measure more configurations")
+    aug = np.concatenate([jw[:, free_mask], np.diag((prior_w * scale)[free_mask])], 0)
+    sub = analyse(aug, [nm for nm, f in zip(names, free_mask) if f], scale[free_mask], length)
+    if sub.rank < free_mask.sum():
+        mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
+        warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
+                      "they are not moved along the undetermined direction(s)", stacklevel=3)
+    return free_mask, ident
+
+
+def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
+              targets=None, free=None, sigma=None, prior=PAPER_SPEC, loss: str = "auto",
+              max_steps: int = 50, devices=None) -> Calibration:
+    """Identify the geometry and measurement frames from readings at configurations ``q``.
+
+    Args:
+      q: ``(..., N, 3)`` encoder readings (m); leading axes are independent calibrations.
+      measured: ``(..., N, 6)`` pose readings of {P} in {W} (m, rad), or ``(..., N, K, 3)`` target
+        positions in {W} (m).
+      nominal: the starting geometry (one manipulator).
+      frames: starting frames; None estimates them from the data (:func:`estimate_frames`).
+      measurement: ``"pose"`` or ``"points"``.
+      targets: ``(K, 3)`` starting positions of the targets in {O'} (m), for points.
+      free: names of the parameters to identify (default: with a prior, every parameter it
+        covers and the frames; without, the identifiable subset).
+      sigma: measurement standard deviation: ``(position m, angle rad)`` for poses, metres for
+        points; without it, it is estimated from the residuals (the fit is then repeated with it).
+      prior: what is known of the errors before measuring, a :class:`ToleranceSpec` or its
+        dictionary: a Gaussian prior around ``nominal`` with each parameter's std (sigma, or
+        bound / sqrt(3)), so that the fit is a maximum a posteriori one; parameters the spec
+        leaves out are held. Default: the paper's error box. None: the plain least-squares fit.
+      loss: ``"auto"`` (linear; a calibration with outliers is refitted with the Huber loss, with
+        a warning), ``"linear"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted).
+      max_steps: Levenberg iterations allowed per calibration (per reweighting).
+      devices: devices of this process to split the calibrations over (one compiled loop per
+        device on its share; default: one device). A calibration's iterates depend on the batch
+        it runs in at rounding level (XLA's vectorised arithmetic), so a split changes the
+        result within its convergence tolerance, not beyond.
+    """
+    measurement = meas.kind(measurement)
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    targets = measurement.checked_targets(targets)
+    k = 0 if targets is None else len(targets)
+    q, measured = _validate(q, measured, measurement)
+    batch, n = q.shape[:-2], q.shape[-2]
+    qf = q.reshape((-1, n, 3))
+    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1:])
+    c = qf.shape[0]
+    _check_variation(qf)
+    names = parameter_names(measurement, k)
+    length = length_scale(nominal)
+    scale = parameter_scale(names, length)
+    prior = prior_spec(prior)
+    prior_std, box = std_of_prior(prior, names), box_of_prior(prior, names)
+    w = row_weights(measurement, sigma, length, k)
+    m, p = len(w), len(names)
+    qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
+    prior_w_all = precision_of(prior_std)
+
+    def run(theta, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
+        """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
+        d = FitData(qj, mj, nominal, jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
+                    jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw), scale_j,
+                    jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
+                    jnp.zeros((c, p, p)) if null is None else jnp.asarray(null), jnp.asarray(theta0_prior),
+                    jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))))
+        return jax.tree_util.tree_map(np.asarray, fit_on(devices or (), jnp.asarray(theta), d, steps, measurement, k))
+
+    # Start: nominal geometry, frames given or estimated from the nominal model's poses.
+    given = Frames.identity() if frames is None else frames
+    theta0 = theta0_prior = _start(nominal, given, targets, c)  # the prior's mean: the nominal geometry
+    if frames is None:
+        sol0 = run(theta0, 0).sol
+        pose0, ok0 = sol0.pose, sol0.converged
+        est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
+        theta0 = _start(nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
+    start = run(theta0, 0)
+    r0, reachable = start.r, start.sol.converged
+    if reachable.sum(-1).min() * m < 1:
+        raise ValueError("no configuration can be assembled by the starting model")
+
+    # Free parameters and the directions neither the data nor the prior determine.
+    jw0 = start.jw  # (rows of unreachable configurations are zero)
+    free_mask, ident = _free_parameters(free, prior, prior_w_all, jw0[0], reachable, m, names, scale, length)
+    prior_w = prior_w_all * free_mask
+    prior_rows = np.broadcast_to(prior_w * scale, (c, p))
+    free_f = np.broadcast_to(free_mask.astype(float), (c, p))
+    null_map = _null_projector(jw0, free_mask, prior_rows)
+
+    wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
+    if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
+        out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
+        fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
+        wc = 1.0 / _estimate_sigma(out.r, reachable, measurement, loss != "linear", fitted)
+        iterations = out.steps
+    else:
+        iterations = np.zeros(c, np.int32)
+    fitter = lambda theta, sw: run(theta, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
+    rescale = None if sigma is not None else lambda r: 1.0 / _estimate_sigma(r, reachable, measurement, True, fitted)  # noqa: E731
+    out, robust, its, wc = _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale)
+    iterations = iterations + its
+    theta, r = out.theta, out.r
+    if loss == "auto" and robust.any():
+        rows = [f"{row_list(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
+        warnings.warn(f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
+                      f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
+                      stacklevel=2)
+    sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
+    for i, g in enumerate(measurement.groups(m)):
+        sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
+    cov = _posterior_covariance(out.jw, free_mask, prior_rows, scale)
+    outliers = np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)])
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
+    _warn_undetermined(std, cov, box, names, prior is not None)
+
+    g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
+    shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
+    return Calibration(
+        names=names,
+        geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
+        frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
+        targets=None if tg is None else jnp.reshape(tg, batch + (k, 3)),
+        parameters=shape(theta, (p,)),
+        start=shape(theta0, (p,)),
+        covariance=shape(cov, (p, p)),
+        std=shape(std, (p,)),
+        prior_std=np.where(free_mask, prior_std, 0.0),
+        box=box,
+        free=free_mask,
+        sigma=shape(sigma_used, (2,)),
+        robust=shape(robust | (loss in ROBUST_LOSSES), ()),
+        rms_before=shape(rms_by_group(r0, reachable, measurement), (2,)),
+        rms_after=shape(rms_by_group(r, reachable, measurement), (2,)),
+        residuals=shape(r, (n, m)),
+        residuals_before=shape(r0, (n, m)),
+        outliers=shape(outliers, (n,)),
+        reachable=shape(reachable, (n,)),
+        status=shape(out.status, ()),
+        iterations=shape(iterations, ()),
+        identifiability=ident,
+        measurement=measurement.name,
+    )
+
+
+def _outliers(r, wc, reachable):
+    """``(N,)`` the usable measurements with a component beyond :data:`OUTLIER_SIGMAS` sigma."""
+    return np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
+
+
+def _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale=None, rounds: int = 8):
+    """Fit, then for a robust loss reweight and refit until the weights settle (at most
+    ``rounds`` fits). With ``"auto"``, the calibrations whose linear fit flags outliers start
+    again from ``theta0`` with the Huber loss. ``rescale(r) -> (C, 1, m)``, where sigma is
+    estimated, gives the robust calibrations' weights afresh from each fit's residuals.
+    Returns the last FitState, which calibrations used a robust loss ``(C,)``, the iterations
+    taken ``(C,)`` and the final ``wc``."""
+    c, n = reachable.shape
+    robust = np.full(c, loss in ROBUST_LOSSES)
+    kind = "huber" if loss == "auto" else loss
+    rw = np.ones((c, n, wc.shape[-1]))
+    theta, its = theta0, np.zeros(c, np.int32)
+    for rnd in range(rounds):
+        out = fitter(theta, wc * np.sqrt(rw))
+        theta, its = out.theta, its + out.steps
+        if loss == "auto" and rnd == 0:
+            robust = np.array([_outliers(out.r[i], wc[i], reachable[i]).any() for i in range(c)])
+            theta = np.where(robust[:, None], theta0, theta)
+        if not robust.any():
+            break
+        new_wc = wc if rescale is None else np.where(robust[:, None, None], rescale(out.r), wc)
+        new = np.where(robust[:, None, None], _robust_weights(kind, out.r * new_wc), 1.0)
+        if rnd and np.max(np.abs(new - rw)) < 1e-6 and np.max(np.abs(new_wc / wc - 1)) < 1e-6:
+            break
+        rw, wc = new, new_wc
+    return out, robust, its, wc
+
+
+def _check_variation(q):
+    """A ValueError when a calibration's configurations do not vary (the same legs in every row)."""
+    for i in range(q.shape[0]):
+        if np.ptp(q[i], 0).max() <= 1e-9 * (1.0 + np.abs(q[i]).max()):
+            raise ValueError(f"the {q.shape[1]} configurations{'' if q.shape[0] == 1 else f' of calibration {i}'} have "
+                             "the same leg lengths; measure different configurations")
+
+
+def _warn_undetermined(std, cov, box, names, with_prior):
+    """Warn about the parameters and combinations whose standard deviation exceeds their tolerance box."""
+    checked = np.flatnonzero(box > 0)
+    if not len(checked):
+        return
+    scaled = cov[:, checked[:, None], checked] / np.outer(box[checked], box[checked])
+    suspects = np.any(std[:, checked] > box[checked], -1) | (np.linalg.eigvalsh(scaled)[:, -1] > 1.0)
+    found = [undetermined(std[i], cov[i], box, names) if suspects[i] else ([], []) for i in range(len(std))]
+    hit = [i for i, (over, combos) in enumerate(found) if over or combos]
+    if hit:
+        which = sorted({nm for over, _ in found for nm in over}, key=names.index)
+        combos = sum(len(cmb) for _, cmb in found)
+        what = "the prior's box" if with_prior else "the paper's error box"
+        warnings.warn(f"the data do not determine {', '.join(which) or 'any single parameter'} "
+                      f"({combos} combination(s) in all) to within {what} (in {len(hit)} of {len(std)} calibration(s)): "
+                      "do not command the machine with them; plan configurations with `rpsjax design-calibration`, "
+                      "measure more, or give a prior", stacklevel=3)
+
+
+def _estimate_sigma(r, reachable, measurement, robust, fitted):
+    """``(C, 1, m)`` standard deviations per kind of component (positions, angles) from residuals
+    of a fit of ``fitted`` parameters: their RMS, or (``robust``) 1.4826 times their median
+    absolute value, corrected for the share of the residual the fit removed."""
+    c, n, m = r.shape
+    groups = meas.kind(measurement).groups(m)
+    out = np.ones((c, 1, m))
+    for i in range(c):
+        ri = r[i][reachable[i]]
+        dof = max(1.0 - fitted / ri.size, 1e-3)  # share of the residual left after the fit
+        for g in groups:
+            x = ri[:, g]
+            est = (1.4826 * np.median(np.abs(x)) if robust else np.sqrt(np.mean(x * x))) / np.sqrt(dof)
+            out[i, 0, g] = max(est, _SIGMA_FLOOR)
+    return out
+
+
+def rms_by_group(r, rows, measurement):
+    """``(C, 2)`` RMS of the position and angle components (NaN for points) of the residuals
+    ``r (C, N, m)`` in ``rows (C, N)``; NaN where a calibration has none."""
+    kind, out = meas.kind(measurement), np.full((r.shape[0], 2), np.nan)
+    for i in range(r.shape[0]):
+        ri = r[i][rows[i]]
+        if len(ri):
+            out[i] = kind.rms(ri)
+    return out

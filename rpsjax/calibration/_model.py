@@ -1,0 +1,119 @@
+"""The calibration parameter vector (errors, frames, targets) and the readings' model: residuals
+and their Jacobian at parameters ``theta (C, P)``."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import measurements as meas
+from ..frames import FRAME_NAMES, Frames
+from ..geometry import FIELDS, LENGTH_FIELDS, Geometry
+from ..geometry import NAMES as ERROR_NAMES
+from ..geometry import parameters, with_parameters
+from ..solve import fds
+from ..tolerance import sensitivity
+
+
+#: The kinds of reading by name (:mod:`rpsjax.measurements`).
+MEASUREMENTS = tuple(meas.MEASUREMENTS)
+
+
+def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
+    """The calibration parameters' names: 22 errors, 12 frame parameters, then ``3 targets`` coordinates."""
+    return tuple(ERROR_NAMES) + FRAME_NAMES + meas.kind(measurement).parameter_names(targets)
+
+
+def is_angle(name: str) -> bool:
+    head, tail = name.rsplit("_", 1)
+    return head not in LENGTH_FIELDS if head in FIELDS else tail in ("psi", "theta", "phi")
+
+
+def length_scale(geometry: Geometry) -> float:
+    """``L`` (m per rad) that makes angle parameters comparable with lengths: the largest base radius."""
+    return float(np.max(np.abs(np.asarray(geometry.r_b))))
+
+
+def parameter_scale(names, length: float) -> np.ndarray:
+    """``(P,)`` column scaling: 1 for a length, ``length`` for an angle."""
+    return np.array([length if is_angle(n) else 1.0 for n in names])
+
+
+def pack(geometry: Geometry, frames: Frames, targets=None):
+    """The parameter vector ``(..., P)`` of a geometry, frames and (for points) targets ``(..., K, 3)``."""
+    parts = [parameters(geometry), jnp.asarray(frames.base), jnp.asarray(frames.platform)]
+    if targets is not None:
+        t = jnp.asarray(targets)
+        parts.append(t.reshape(t.shape[:-2] + (-1,)))
+    shape = jnp.broadcast_shapes(*(p.shape[:-1] for p in parts))
+    return jnp.concatenate([jnp.broadcast_to(p, shape + p.shape[-1:]) for p in parts], -1)
+
+
+def unpack(theta, nominal: Geometry, targets: int = 0):
+    """``(geometry, frames, targets or None)`` from parameter vectors ``(..., P)``."""
+    n = len(ERROR_NAMES)
+    g = with_parameters(nominal, theta[..., :n])
+    fr = Frames(theta[..., n:n + 6], theta[..., n + 6:n + 12])
+    t = theta[..., n + 12:].reshape(theta.shape[:-1] + (targets, 3)) if targets else None
+    return g, fr, t
+
+
+def residual_of_pose(theta, measured, nominal, measurement, targets):
+    """The readings' residual ``fn(pose, *args)``, its Jacobians ``jac(pose, *args)`` and ``args``
+    (the frames or targets of each calibration, and the readings)."""
+    _, fr, tg = unpack(theta, nominal, targets)
+    frames = Frames(fr.base[:, None, :], fr.platform[:, None, :])  # one per calibration, over N
+    return meas.kind(measurement).residual(frames, None if tg is None else tg[:, None], measured)
+
+
+def row_geometry(theta, nominal):
+    """The geometry of each calibration, leaves ``(C, 1, 3)`` (one per calibration, over N)."""
+    return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(theta, nominal)[0])
+
+
+def readings(theta, q, measured, nominal, measurement, targets):
+    """The model's residuals at parameters ``theta (C, P)`` (:func:`pack`) and encoder readings
+    ``q (C, N, 3)``: prediction minus ``measured``, ``(C, N, m)``, zero where the FDS did not
+    converge, and the FDS :class:`rpsjax.Solution` ``(C, N)``. ``targets``: the number of targets
+    (0 for poses).
+    """
+    sol = fds(q, row_geometry(theta, nominal))
+    fn, _, args = residual_of_pose(theta, measured, nominal, measurement, targets)
+    ok = sol.converged[..., None]
+    return jnp.where(ok, fn(jnp.where(ok, sol.pose, 0.0), *args), 0.0), sol
+
+
+def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
+    """The Jacobian ``(C, N, m, P)`` (natural units) of :func:`readings` at its solution ``sol``;
+    zero where the FDS did not converge. The pose's by the implicit derivative of the FDS."""
+    ok = sol.converged
+    sens = sensitivity("fds", q, row_geometry(theta, nominal), joints=False, solution=sol)
+    _, jac, args = residual_of_pose(theta, measured, nominal, measurement, targets)
+    jp, j1, j2 = jac(jnp.where(ok[..., None], sol.pose, 0.0), *args)
+    dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
+    jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
+    cols = meas.kind(measurement).jacobian_columns(jgeom, j1, j2)
+    return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("measurement", "targets"))
+def evaluate(theta, q, measured, nominal, measurement, targets):
+    """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
+    (:func:`readings_jacobian`) and reachability ``(C, N)``."""
+    r, sol = readings(theta, q, measured, nominal, measurement, targets)
+    return r, readings_jacobian(theta, q, measured, nominal, measurement, targets, sol), sol.converged
+
+
+def row_weights(measurement, sigma, length, targets):
+    """The rows' weights as :func:`calibrate` uses them: ``(m,)`` 1 / standard deviation of each
+    residual component of one configuration (:meth:`rpsjax.measurements.Measurement.row_weights`)."""
+    return meas.kind(measurement).row_weights(sigma, length, targets)
+
+
+def row_list(mask, limit=8):
+    idx = np.flatnonzero(np.asarray(mask).reshape(-1))
+    text = ", ".join(str(i) for i in idx[:limit])
+    return text + (f" and {len(idx) - limit} more" if limit is not None and len(idx) > limit else "")
