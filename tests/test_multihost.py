@@ -1,6 +1,7 @@
-"""Monte Carlo and the workspace study on several hosts, for real: two JAX processes on localhost
-(``jax.distributed`` with a local coordinator and CPU collectives) give the numbers of one
-process with as many devices, and of one device, and only process 0 writes files."""
+"""Monte Carlo, the workspace study and the calibration study on several hosts, for real: two
+JAX processes on localhost (``jax.distributed`` with a local coordinator and CPU collectives)
+give the numbers of one process with as many devices, and of one device, and only process 0
+writes files; calibrations split over four devices reach the one-device fits."""
 
 import json
 import os
@@ -37,6 +38,16 @@ SCRIPT = textwrap.dedent("""
     rpsjax.montecarlo(spec, rpsjax.Geometry.nominal(), q=np.array([[1.9, 1.9, 1.9], [1.8, 2.0, 1.95]]),
                       samples=2048, chunk=512, out=out, progress=False)
     print("REACHED", json.dumps(workspace_counts(out + "_workspace")))
+    import warnings
+    warnings.simplefilter("ignore")
+    def study(devices, folder):
+        st = rpsjax.calibration_study(rpsjax.tolerance_spec({"r_b": {"bound": 1e-3}, "dq": {"bound": 1e-3}}),
+                                      rpsjax.Geometry.nominal(), np.random.default_rng(0).uniform(1.8, 2.1, (12, 3)),
+                                      noise=(2e-5, 1e-4), samples=4, chunk=4, validation=np.full((2, 3), 1.9),
+                                      out=folder, progress=False, devices=devices)
+        return {"count": st.count.tolist(), "mean": st.mean.tolist(), "cov": st.cov.tolist(),
+                "used": int(st.used), "status": st.status.tolist(), "parameter_mean": st.parameter_mean.tolist()}
+    print("STUDY", json.dumps(study(None, out + "_study")))
 """)
 
 
@@ -83,6 +94,21 @@ def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_pat
         assert json.loads(out.split("REACHED ")[1].splitlines()[0]) == want
     assert os.path.exists(tmp_path / "p0_workspace" / "state.npz")
     assert not os.path.exists(tmp_path / "p1_workspace") or os.listdir(tmp_path / "p1_workspace") == []
+    # The calibration study: each process calibrates its device's half of every chunk and every
+    # process ends with the same numbers (the calibrations gathered); process 1 writes nothing.
+    studies = [json.loads(o.split("STUDY ")[1].splitlines()[0]) for o in outs + [one.stdout]]
+    assert studies[0] == studies[1]
+    assert os.path.exists(tmp_path / "p0_study" / "results.json")
+    assert not os.path.exists(tmp_path / "p1_study") or os.listdir(tmp_path / "p1_study") == []
+    # Against one process with two devices: the same counts. A calibration's iterates depend on
+    # its batch and program at rounding level (each identified parameter within 1e-3 of its std,
+    # test_calibrations_split_over_four_devices_reach_the_one_device_fits), so the means agree
+    # to within 1e-3 of the spread.
+    two = studies[2]
+    assert two["used"] == 4
+    assert [studies[0][k] for k in ("count", "used", "status")] == [two[k] for k in ("count", "used", "status")]
+    sd = np.sqrt(np.diagonal(np.array(two["cov"]), axis1=-2, axis2=-1))
+    assert np.all(np.abs(np.array(two["mean"]) - np.array(studies[0]["mean"])) <= 1e-3 * sd)
 
 
 CALIBRATIONS = textwrap.dedent("""

@@ -382,11 +382,34 @@ def _study_result(totals, samples, seed, q, validation, task, names, free_mask, 
         settings=settings)
 
 
+class _Fitted(NamedTuple):
+    """What a study keeps of a chunk's calibrations (gathered from every process)."""
+
+    parameters: np.ndarray
+    status: np.ndarray
+    rms_after: np.ndarray
+    covariance: np.ndarray
+
+
+def _share(devices, chunk: int):
+    """This process's rows of a chunk split equally over ``devices`` (whose processes' devices
+    must be contiguous, in process order, as ``jax.devices()`` lists them) and its devices."""
+    owners = [d.process_index for d in devices]
+    if owners != sorted(owners):
+        raise ValueError("devices must list each process's devices together, in process order")
+    per = chunk // len(devices)
+    mine = [i for i, o in enumerate(owners) if o == jax.process_index()]
+    if not mine:
+        raise ValueError("devices include none of this process's devices")
+    return slice(mine[0] * per, (mine[-1] + 1) * per), tuple(devices[i] for i in mine)
+
+
 def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, samples: int,
                       measurement: str = "pose", seed: int = 0, validation=None, frames: Frames | None = None,
                       targets=None, free=None, chunk: int | None = None, out: str | None = None,
                       resume: bool = False, overwrite: bool = False, progress: bool | None = None,
-                      checkpoint_every: float = 2.0, max_steps: int = 50, prior=tol.PAPER_SPEC) -> CalibrationStudy:
+                      checkpoint_every: float = 2.0, max_steps: int = 50, prior=tol.PAPER_SPEC,
+                      devices=None) -> CalibrationStudy:
     """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
 
     Args:
@@ -402,9 +425,12 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         :data:`rpsjax.frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
       free: parameters to identify (default: the identifiable subset at the nominal, of the
         measurements and the prior).
-      chunk: calibrations per batch (default 256); out, resume, overwrite, progress,
-        checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets ``state.npz`` and
-        ``results.json``).
+      chunk: calibrations per batch (default 256, rounded up to the device count); out, resume,
+        overwrite, progress, checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets
+        ``state.npz`` and ``results.json``).
+      devices: the devices to split each chunk's calibrations over (default: ``jax.devices()``,
+        on several processes every process's): each process calibrates its devices' share, the
+        results are gathered to every process, and process 0 writes.
       max_steps: Levenberg iterations per calibration.
 
       prior: the calibrations' prior, as for :func:`rpsjax.calibrate` (default, as there, the
@@ -419,7 +445,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
     kind = meas.kind(measurement)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
-    chunk = min(int(chunk or 256), samples)
+    devices = tuple(jax.devices() if devices is None else devices)
+    chunk = -(-min(int(chunk or 256), samples) // len(devices)) * len(devices)
+    rows, local = _share(devices, chunk)
+    gather = mc.gather_function()
     k = 0 if targets is None else len(targets)
     names = parameter_names(measurement, k)
     ident = identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
@@ -457,10 +486,11 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         readings = readings.reshape(readings.shape[:2] + kind.reading_shape(k))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = calibrate(np.asarray(qb), readings, nominal, frames, measurement=measurement, targets=targets,
-                                free=free_names, sigma=noise[:kind.sigma_count], prior=prior,
-                                loss="linear", max_steps=max_steps)
-        status = np.asarray(res.status)
+            res = calibrate(np.asarray(qb)[rows], readings[rows], nominal, frames, measurement=measurement,
+                            targets=targets, free=free_names, sigma=noise[:kind.sigma_count], prior=prior,
+                            loss="linear", max_steps=max_steps, devices=local)
+        res = _Fitted(*(np.asarray(a) for a in gather((res.parameters, res.status, res.rms_after, res.covariance))))
+        status = res.status
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
         e, both, jac, reading = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
         w = jnp.asarray(used)[:, None] & both
