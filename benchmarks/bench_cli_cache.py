@@ -32,6 +32,21 @@ print(time.perf_counter() - t)
 """
 
 
+def _measurements(n: int) -> str:
+    """A CSV of ``n`` simulated pose readings of the paper's Case 2 manipulator (20 um, 0.1 mrad)."""
+    import numpy as np
+
+    import rpsjax
+    from rpsjax import testing
+    rng = np.random.default_rng(0)
+    g = rpsjax.paper_case2()
+    q = testing.reachable_q(rng, g, n)
+    measured, _ = testing.simulate(q, g, rpsjax.Frames.identity(),
+                                   noise=(2e-5, 1e-4), rng=rng)
+    rows = ["q1,q2,q3,x,y,z,psi,theta,phi"] + [",".join(f"{v:.9f}" for v in (*a, *b)) for a, b in zip(q, measured)]
+    return "\n".join(rows) + "\n"
+
+
 def wall(cmd, env):
     t = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, capture_output=True)
@@ -54,12 +69,17 @@ def main() -> None:
         inputs[name] = os.path.join(work, name + ".csv")
         with open(inputs[name], "w") as f:
             f.write(text)
+    inputs["measurements"] = os.path.join(work, "measurements.csv")
+    with open(inputs["measurements"], "w") as f:
+        f.write(_measurements(40))
     out = os.path.join(work, "out")
     commands = {  # name: (arguments, runs)
         "fds, 5 rows": (["fds", "--input", inputs["q"], "--output", out + ".csv"], args.repeats),
         "ids, 5 rows": (["ids", "--input", inputs["task"], "--output", out + ".csv"], args.repeats),
         "fds --all, 5 rows": (["fds", "--all", "--input", inputs["q"], "--output", out + ".csv"], args.repeats),
         "tolerance, one configuration": (TOLERANCE + ["--output", out + ".json"], args.repeats),
+        "calibrate, 40 pose rows": (["calibrate", "--measurements", inputs["measurements"], "--sigma", "2e-5,1e-4",
+                                     "--output", out + ".json"], args.repeats),
         "study, the paper's": (["study", "--out", os.path.join(work, "study")], 1),
     }
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}

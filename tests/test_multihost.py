@@ -47,7 +47,7 @@ SCRIPT = textwrap.dedent("""
                                       out=folder, progress=False, devices=devices)
         return {"count": st.count.tolist(), "mean": st.mean.tolist(), "cov": st.cov.tolist(),
                 "used": int(st.used), "status": st.status.tolist(), "parameter_mean": st.parameter_mean.tolist()}
-    print("STUDY", json.dumps(study(None, out + "_study")))
+    print("STUDY", json.dumps(study(jax.devices(), out + "_study")))
 """)
 
 

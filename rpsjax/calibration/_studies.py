@@ -391,6 +391,14 @@ class _Fitted(NamedTuple):
     covariance: np.ndarray
 
 
+def _first_devices() -> list:
+    """The first device of every process, in process order."""
+    first = {}
+    for d in jax.devices():
+        first.setdefault(d.process_index, d)
+    return [first[p] for p in sorted(first)]
+
+
 def _share(devices, chunk: int):
     """This process's rows of a chunk split equally over ``devices`` (whose processes' devices
     must be contiguous, in process order, as ``jax.devices()`` lists them) and its devices."""
@@ -428,9 +436,11 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
       chunk: calibrations per batch (default 256, rounded up to the device count); out, resume,
         overwrite, progress, checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets
         ``state.npz`` and ``results.json``).
-      devices: the devices to split each chunk's calibrations over (default: ``jax.devices()``,
-        on several processes every process's): each process calibrates its devices' share, the
-        results are gathered to every process, and process 0 writes.
+      devices: the devices to split each chunk's calibrations over, each process's together in
+        process order (default: the first device of every process): each process calibrates
+        its devices' share, the results are gathered to every process, and process 0 writes. A
+        calibration's iterates depend on its batch at rounding level, so another split changes
+        the numbers within the fits' convergence (``jax.devices()`` uses every device).
       max_steps: Levenberg iterations per calibration.
 
       prior: the calibrations' prior, as for :func:`rpsjax.calibrate` (default, as there, the
@@ -445,7 +455,7 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
     kind = meas.kind(measurement)
     mc.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
-    devices = tuple(jax.devices() if devices is None else devices)
+    devices = tuple(_first_devices() if devices is None else devices)
     chunk = -(-min(int(chunk or 256), samples) // len(devices)) * len(devices)
     rows, local = _share(devices, chunk)
     gather = mc.gather_function()
