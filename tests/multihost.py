@@ -1,0 +1,57 @@
+"""Running a script as two JAX processes on localhost (``jax.distributed`` with a local
+coordinator and Gloo CPU collectives), and as one process with two forced CPU devices."""
+
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+#: The start of a script run by :func:`two_processes` / :func:`one_process`: its arguments are
+#: ``processes pid port out``; with two processes it joins the coordinator.
+PROLOGUE = textwrap.dedent("""
+    import sys
+    import jax
+    processes, pid, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    if processes > 1:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=processes, process_id=pid)
+""")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _start_two(script, env, out):
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, str(script), "2", str(pid), port, str(out / f"p{pid}")], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for pid in (0, 1)]
+    return procs, [p.communicate(timeout=400)[0] for p in procs]
+
+
+def two_processes(script, tmp_path):
+    """Run ``script`` as processes 0 and 1 (one CPU device each; outputs under ``tmp_path / "p0"``,
+    ``"p1"``). Returns the folder used and the two outputs; asserts both succeeded."""
+    env = {**os.environ, "XLA_FLAGS": ""}
+    procs, outs = _start_two(script, env, tmp_path)
+    if any("Gloo context initialization failed" in o for o in outs):
+        # jaxlib's Gloo rendezvous waits 30 s (not configurable) for the other process to reach
+        # the first collective; on 2 cores shared with another test worker one process can lag
+        # more while compiling. One more try, in fresh folders; the numbers are checked as ever.
+        tmp_path = tmp_path / "again"
+        tmp_path.mkdir()
+        procs, outs = _start_two(script, env, tmp_path)
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outs)
+    return tmp_path, outs
+
+
+def one_process(script, out, devices: int = 2) -> str:
+    """Run ``script`` as one process with ``devices`` forced CPU devices; returns its stdout."""
+    one = subprocess.run([sys.executable, str(script), "1", "0", "0", str(out)],  # (no coordinator)
+                         env={**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"},
+                         capture_output=True, text=True, timeout=400)
+    assert one.returncode == 0, one.stderr[-2000:]
+    return one.stdout
