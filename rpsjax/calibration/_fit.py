@@ -216,8 +216,7 @@ def _fit(theta, d: FitData, max_steps, measurement, targets, lanes: int = 64):
     return jax.tree_util.tree_map(lambda o, x: o.at[ids].set(x, mode="drop"), out, lanes_)
 
 
-fit = functools.partial(jax.jit, static_argnames=("measurement", "targets", "lanes"))(_fit)
-fit.__doc__ = _fit.__doc__
+fit = jax.jit(_fit, static_argnames=("measurement", "targets", "lanes"))
 
 
 @functools.lru_cache(maxsize=8)
@@ -241,7 +240,7 @@ def fit_on(devices, theta, d: FitData, max_steps, measurement, targets, lanes: i
     c, k = theta.shape[0], len(devices)
     pad = -c % k
     grow = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x  # noqa: E731
-    d = jax.tree_util.tree_map(grow, d._replace(nominal=None, scale=None))._replace(nominal=d.nominal, scale=d.scale)
+    d = jax.tree_util.tree_map(grow, _per_calibration(d))._replace(nominal=d.nominal, scale=d.scale)
     run = _sharded(devices, measurement, targets, min(lanes, (c + pad) // k))
     out = run(grow(theta), d, jnp.asarray(max_steps, jnp.int32))
     return jax.tree_util.tree_map(lambda x: x[:c], out)

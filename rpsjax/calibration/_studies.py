@@ -512,10 +512,10 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
         _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
                                            jnp.asarray(valid)))
-        rms = np.nan_to_num(np.asarray(res.rms_after))[:, None, :]
+        rms = np.nan_to_num(res.rms_after)[:, None, :]
         _fold(state.totals, "r_", _moments(jnp.asarray(rms), jnp.asarray(rms), jnp.asarray(used)[:, None],
                                            jnp.zeros((chunk, 1), jnp.int32), jnp.asarray(valid)))
-        cov = np.asarray(res.covariance)[used]
+        cov = res.covariance[used]
         jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
         reading_cov = (jv @ cv[:, None]) @ np.swapaxes(jv, -1, -2)  # per sample: the reading's first-order covariance
         state.totals["lin_v"] = state.totals["lin_v"] + reading_cov.sum(0)
