@@ -124,3 +124,67 @@ def _poly_cos_sin(x):
     swap = (quadrant == 1.0) | (quadrant == 3.0)
     cos, sin = jnp.where(swap, s, c), jnp.where(swap, c, s)
     return jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos, cos), jnp.where(quadrant >= 2.0, -sin, sin)
+
+
+def arctan2(y, x):
+    """``arctan2(y, x)`` (rad), as :func:`cos_sin` does its pair: on the CPU in float64 from one
+    vectorised polynomial evaluation (within 2 ulp of numpy's; XLA's CPU arctan2 is a scalar
+    call per element) for finite input, from ``jnp.arctan2`` where an input is infinite or NaN;
+    elsewhere ``jnp.arctan2``. The derivative is the exact ``(x dy - y dx) / (x^2 + y^2)``."""
+    y, x = jnp.broadcast_arrays(jnp.asarray(y), jnp.asarray(x))
+    if _PLAIN[0] or jax.default_backend() != "cpu" or x.dtype != jnp.float64:
+        return jnp.arctan2(y, x)
+    return _arctan2(y, x)
+
+
+@jax.custom_jvp
+@jax.jit
+def _arctan2(y, x):
+    a = _poly_arctan2(y, x)
+    return jax.lax.cond(jnp.any(~(jnp.isfinite(x) & jnp.isfinite(y))), _patch_arctan2, lambda y, x, a: a, y, x, a)
+
+
+def _patch_arctan2(y, x, a):
+    return jnp.where(jnp.isfinite(x) & jnp.isfinite(y), a, jnp.arctan2(y, x))
+
+
+@_arctan2.defjvp
+def _arctan2_jvp(primals, tangents):
+    (y, x), (dy, dx) = primals, tangents
+    r2 = x * x + y * y
+    return _arctan2(y, x), (x * dy - y * dx) / jnp.where(r2 > 0, r2, 1.0)
+
+
+# fdlibm's s_atan.c: arctan on [0, 1] reduced to |t| < 7/16 by arctan(t) = arctan(c) +
+# arctan((t - c) / (1 + c t)) with c = 1/2 or 1 (the numerators exact by Sterbenz's lemma), and
+# its minimax polynomial in t^2; the octant from |y| > |x| and the signs.
+_ATAN = (3.33333333333329318027e-01, -1.99999999998764832476e-01, 1.42857142725034663711e-01,
+         -1.11111104054623557880e-01, 9.09088713343650656196e-02, -7.69187620504482999495e-02,
+         6.66107313738753120669e-02, -5.83357013379057348645e-02, 4.97687799461593236017e-02,
+         -3.65315727442169155270e-02, 1.62858201153657823623e-02)
+_ATAN_HI = (4.63647609000806093515e-01, 7.85398163397448278999e-01)  # arctan(1/2), arctan(1)
+_ATAN_LO = (2.26987774529616870924e-17, 3.06161699786838301793e-17)
+_PIO2_HI, _PIO2_LO = 1.57079632679489655800e+00, 6.12323399573676603587e-17
+_PI_HI, _PI_LO = 3.14159265358979311600e+00, 1.22464679914735317720e-16
+
+
+def _poly_arctan2(y, x):
+    """``arctan2(y, x)`` for finite float64 input, within 2 ulp."""
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    swap = ay > ax
+    num, den = jnp.where(swap, ax, ay), jnp.where(swap, ay, ax)  # num / den in [0, 1]
+    small, middle = 16.0 * num < 7.0 * den, 16.0 * num < 11.0 * den
+    t = (jnp.where(small, num, jnp.where(middle, 2.0 * num - den, num - den))
+         / jnp.where(small, den, jnp.where(middle, 2.0 * den + num, num + den)))
+    z = t * t
+    w = z * z
+    s1 = z * (_ATAN[0] + w * (_ATAN[2] + w * (_ATAN[4] + w * (_ATAN[6] + w * (_ATAN[8] + w * _ATAN[10])))))
+    s2 = w * (_ATAN[1] + w * (_ATAN[3] + w * (_ATAN[5] + w * (_ATAN[7] + w * _ATAN[9]))))
+    tail = t * (s1 + s2)
+    hi = jnp.where(middle, _ATAN_HI[0], _ATAN_HI[1])
+    lo = jnp.where(middle, _ATAN_LO[0], _ATAN_LO[1])
+    a = jnp.where(small, t - tail, hi - ((tail - lo) - t))  # arctan(num / den), in [0, pi/4]
+    a = jnp.where(den > 0, a, 0.0)  # x = y = 0 (subnormal input counts as zero, as XLA flushes it)
+    a = jnp.where(swap, (_PIO2_HI - a) + _PIO2_LO, a)
+    a = jnp.where(jnp.signbit(x), (_PI_HI - a) + _PI_LO, a)
+    return jnp.where(jnp.signbit(y), -a, a)

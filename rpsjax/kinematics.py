@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .fusion import cos_sin
+from .fusion import arctan2, cos_sin
 from .geometry import FIELDS, Geometry
 from .vec import cross, dot, mtv, mv, sub, unit
 
@@ -65,8 +65,8 @@ def rotation_from(cps, sps, cth, sth, cph, sph):
 def euler_angles(t):
     """``(psi, theta, phi)`` of a rotation given by rows, ``T = Ry(theta) Rx(psi) Rz(phi)`` with
     ``psi`` in ``[-pi/2, pi/2]``: ``T_23 = -sin psi``, ``T_13 / T_33 = tan theta``, ``T_21 / T_22 = tan phi``."""
-    psi = jnp.arctan2(-t[1][2], jnp.hypot(t[0][2], t[2][2]))
-    return psi, jnp.arctan2(t[0][2], t[2][2]), jnp.arctan2(t[1][0], t[1][1])
+    psi = arctan2(-t[1][2], jnp.sqrt(t[0][2] * t[0][2] + t[2][2] * t[2][2]))
+    return psi, arctan2(t[0][2], t[2][2]), arctan2(t[1][0], t[1][1])
 
 
 class Branch(NamedTuple):
@@ -113,10 +113,18 @@ def branches(geometry: Geometry, axis: int = -1) -> tuple:
 
 def leg_point(br: Branch, q, lam):
     """A_i from the leg side: ``b_i + (q_i + dq_i) M_i (cos lam cos gamma, sin lam cos gamma, -sin gamma)``."""
+    return leg_point_and_rate(br, q, lam)[0]
+
+
+def leg_point_and_rate(br: Branch, q, lam):
+    """:func:`leg_point` and its derivative by ``lam``, ``(q_i + dq_i) M_i (-sin lam cos gamma,
+    cos lam cos gamma, 0)``: two 3-tuples."""
     length = q + br.dq
     c, s = cos_sin(lam)
     d = mv(br.frame, (c * br.cos_gamma, s * br.cos_gamma, -br.sin_gamma))
-    return (br.b[0] + length * d[0], br.b[1] + length * d[1], length * d[2])
+    u, w = -s * br.cos_gamma, c * br.cos_gamma
+    rate = tuple(length * (row[0] * u + row[1] * w) for row in br.frame)
+    return (br.b[0] + length * d[0], br.b[1] + length * d[1], length * d[2]), rate
 
 
 def platform_point(br: Branch, p, t):
@@ -158,8 +166,7 @@ def pose_from_points(points, brs):
     cb = tuple(sum(pt[r] for pt in points) / 3.0 for r in range(3))
     cp = tuple(sum(pt[r] for pt in plat) / 3.0 for r in range(3))
     p = sub(cb, mv(t, cp))
-    psi = jnp.arcsin(jnp.clip(-t[1][2], -1.0, 1.0))
-    return (*p, psi, jnp.arctan2(t[0][2], t[2][2]), jnp.arctan2(t[1][0], t[1][1]))
+    return (*p, *euler_angles(t))
 
 
 def loop_equations(pose, q, lam, brs):

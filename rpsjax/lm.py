@@ -52,7 +52,7 @@ class LMState(NamedTuple):
 
     u: tuple  # n x (B,) current unknowns
     r: tuple  # m x (B,) residual at u
-    jac: tuple  # m x n x (B,) Jacobian at u
+    jac: tuple  # m x n x (B,) Jacobian at u (None: an entry that is zero by the problem's structure)
     u_trial: tuple  # n x (B,) the proposed step's point, decided on in the next iteration
     r_trial: tuple  # m x (B,)
     jac_trial: tuple  # m x n x (B,)
@@ -60,7 +60,7 @@ class LMState(NamedTuple):
     mu: jax.Array  # (B,) damping
     nu: jax.Array  # (B,) damping growth factor after a rejected step
     stall: jax.Array  # (B,) int32, consecutive accepted steps that barely reduced the cost
-    steps: jax.Array  # (B,) int32, trial steps taken (-1 before the loop's neutral first trip)
+    steps: jax.Array  # (B,) int32, trial steps decided on
     status: jax.Array  # (B,) int32, RUNNING or a Status
 
 
@@ -71,7 +71,7 @@ class LMResult(NamedTuple):
     status: jax.Array  # (B,) int32
     jac: tuple  # m x n x (B,) the Jacobian at u (at the start for NONFINITE)
     trips: jax.Array  # (2,) int32: iterations of the loop over the whole batch, then of the compacted
-    # one (the first takes no step: it decides on the start point)
+    # one (each decides on one trial step of every running problem)
 
 
 def cholesky_solve(a, b):
@@ -111,10 +111,12 @@ def cholesky_solve(a, b):
 
 
 def _normal_equations(jac, r):
-    """``J^T J`` (nested lists) and ``J^T r`` (list), unrolled over the rows."""
+    """``J^T J`` (nested lists) and ``J^T r`` (list), unrolled over the rows; None entries of
+    ``jac`` are zeros (no product is formed with them)."""
     m, n = len(jac), len(jac[0])
-    g = [sum(jac[i][a] * r[i] for i in range(m)) for a in range(n)]
-    h = [[sum(jac[i][a] * jac[i][b] for i in range(m)) for b in range(n)] for a in range(n)]
+    g = [sum(jac[i][a] * r[i] for i in range(m) if jac[i][a] is not None) for a in range(n)]
+    h = [[sum(jac[i][a] * jac[i][b] for i in range(m) if jac[i][a] is not None and jac[i][b] is not None)
+          for b in range(n)] for a in range(n)]
     return h, g
 
 
@@ -125,7 +127,8 @@ def _all_finite(*trees):
 
 def _jtj_diag_max(jac):
     """Largest diagonal entry of ``J^T J``, per problem."""
-    return functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in jac) for i in range(len(jac[0]))])
+    return functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in jac if row[i] is not None)
+                                          for i in range(len(jac[0]))])
 
 
 def _sq(v):
@@ -136,7 +139,7 @@ def _max_abs(v):
     return functools.reduce(jnp.maximum, [jnp.abs(x) for x in v])
 
 
-def _fun_and_jac(fun, u, a):
+def forward_jacobian(fun, u, a):
     """The residual (m arrays) and its Jacobian (m rows of n) at ``u`` (n arrays): forward mode,
     one unknown at a time; XLA shares the primal computation between them."""
     n, cols = len(u), []
@@ -145,6 +148,12 @@ def _fun_and_jac(fun, u, a):
         r, col = jax.jvp(f, (u[j],), (jnp.ones_like(u[j]),))
         cols.append(col)
     return r, tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
+
+
+def dense_jacobian(jac):
+    """A Jacobian of :class:`LMResult` with its structural zeros (None) as zero arrays."""
+    like = next(x for row in jac for x in row if x is not None)
+    return tuple(tuple(jnp.zeros_like(like) if x is None else x for x in row) for row in jac)
 
 
 # ---------------------------------------------------------------------------- the policy
@@ -179,20 +188,17 @@ def damping_update(mu, nu, active, accept, rho):
             jnp.where(accept, 2.0, jnp.where(active, 2.0 * nu, nu)))
 
 
-def _initial_state(fun, u0, args, tol) -> LMState:
-    """The state before the first trip of the loop, with the decision on the start point made.
+def _initial_state(fun_and_jac, u0, args, tol) -> LMState:
+    """The state at the start point, before the first trial step is proposed.
 
-    The start's residual and Jacobian are evaluated here (stored), and nothing else: the
-    program holds one more copy of them, not a first proposal too. The start point sets the
-    status (NONFINITE, CONVERGED or RUNNING) and the damping; the first trip's decision is then
-    made neutral (the carried trial is the current point, which it rejects, so that ``nu = 1``
-    leaves the damping as it is and ``steps = -1`` counts no step), so that the loop's decision
-    needs no case for the start (every trip of the loop runs it).
+    The start's residual and Jacobian are evaluated here (stored). The start point sets the
+    status (NONFINITE, CONVERGED or RUNNING) and the damping; the carried trial is a
+    placeholder that :func:`_propose` replaces before the loop.
     """
     n, batch = u0.shape
     dtype = u0.dtype
     u0 = tuple(u0[k] for k in range(n))
-    r0, j0 = stored(u0[0], functools.partial(_fun_and_jac, fun), u0, args)
+    r0, j0 = stored(u0[0], fun_and_jac, u0, args)
     finite = _all_finite(u0, r0, j0)
     status = jnp.where(~finite, Status.NONFINITE, jnp.where(_max_abs(r0) <= tol, Status.CONVERGED, RUNNING))
     return LMState(
@@ -204,20 +210,20 @@ def _initial_state(fun, u0, args, tol) -> LMState:
         jac_trial=j0,
         predicted=jnp.zeros((batch,), dtype),
         mu=initial_damping(jnp.where(finite, _jtj_diag_max(j0), 1.0)),
-        nu=jnp.ones((batch,), dtype),
+        nu=jnp.full((batch,), 2.0, dtype),
         stall=jnp.zeros((batch,), jnp.int32),
-        steps=jnp.where(status == RUNNING, -1, 0).astype(jnp.int32),
+        steps=jnp.zeros((batch,), jnp.int32),
         status=status.astype(jnp.int32),
     )
 
 
-def _propose(fun, s: LMState, a) -> LMState:
+def _propose(fun_and_jac, s: LMState, a) -> LMState:
     """Solve the damped normal equations and evaluate the trial point."""
     n = len(s.u)
     h, g = _normal_equations(s.jac, s.r)
     du = cholesky_solve([[h[i][j] + s.mu if i == j else h[i][j] for j in range(n)] for i in range(n)], [-x for x in g])
     u_trial = tuple(x + d for x, d in zip(s.u, du))
-    r_trial, j_trial = _fun_and_jac(fun, u_trial, a)
+    r_trial, j_trial = fun_and_jac(u_trial, a)
     predicted = 0.5 * sum(d * (s.mu * d - gi) for d, gi in zip(du, g))
     return s._replace(u_trial=u_trial, r_trial=r_trial, jac_trial=j_trial, predicted=predicted)
 
@@ -283,6 +289,7 @@ def least_squares(
     atol,
     max_steps: int,
     compact_ratio: int = 32,
+    jacobian: Callable | None = None,
 ) -> LMResult:
     """Solve ``fun(u, args) = 0`` for every problem of a batch by Levenberg-Marquardt.
 
@@ -298,18 +305,25 @@ def least_squares(
       compact_ratio: once at most ``B / compact_ratio`` problems are still running, the loop
         gathers them into a batch that much smaller and finishes them there (one level of
         compaction: the program holds two copies of the loop).
+      jacobian: ``(u, args) -> (fun(u, args), J)`` with ``J`` m rows of n arrays ``(B,)``, None
+        for an entry that is zero by the problem's structure (XLA does not drop a product with
+        zeros); default :func:`forward_jacobian`.
 
     Returns an LMResult (batch last); ``status`` holds Status codes.
     """
     batch = u0.shape[1]
     atol = jnp.broadcast_to(jnp.asarray(atol, u0.dtype), (batch,))
+    fun_and_jac = functools.partial(forward_jacobian, fun) if jacobian is None else jacobian
 
     def loop(s, a, tol, small):  # iterate while more than ``small`` problems run; trips
-        body = lambda c: (_propose(fun, _decide(c[0], tol, max_steps), a), c[1] + 1)  # noqa: E731
+        body = lambda c: (_propose(fun_and_jac, _decide(c[0], tol, max_steps), a), c[1] + 1)  # noqa: E731
         return jax.lax.while_loop(lambda c: jnp.sum(c[0].status == RUNNING) > small, body, (s, jnp.int32(0)))
 
     small = batch // compact_ratio if batch >= 2 * compact_ratio else 0
-    final, trips = loop(_initial_state(fun, u0, args, atol), args, atol, small)
+    # The first trial is proposed before the loop, which then decides and proposes: a program
+    # one proposal longer than a loop that starts by deciding on the start point itself, but
+    # whose every trip takes a step (benchmarks/ab.py measures the two).
+    final, trips = loop(_propose(fun_and_jac, _initial_state(fun_and_jac, u0, args, atol), args), args, atol, small)
     small_trips = jnp.int32(0)
     if small:
         finish = lambda sub, sub_args, idx: loop(sub, sub_args, atol[idx], 0)  # noqa: E731

@@ -22,8 +22,8 @@ import numpy as np
 from . import kinematics as kin
 from . import vec
 from .geometry import FIELDS, Geometry
-from .fusion import cos_sin, stored
-from .lm import Status, least_squares
+from .fusion import arctan2, cos_sin, stored
+from .lm import Status, dense_jacobian, forward_jacobian, least_squares
 
 DEFAULT_MAX_STEPS = 100
 
@@ -141,6 +141,12 @@ class Problem:
         """The 3 reduced equations (m) at ``v`` (3 arrays ``(B,)``)."""
         raise NotImplementedError
 
+    def residual_and_jacobian(self, v, args):
+        """The reduced equations and their Jacobian (3 rows of 3 arrays, None for an entry that
+        is zero by the problem's structure), as :func:`rpsjax.lm.least_squares` takes them:
+        by default in forward mode."""
+        return forward_jacobian(self.reduced_residual, v, args)
+
     def recover(self, v, k, brs):
         """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
         raise NotImplementedError
@@ -217,7 +223,7 @@ class _IDS(Problem):
         pose = (v[0], v[1], k[0], k[1], k[2], v[2])
         t = kin.rotation_entries(pose[3], pose[4], pose[5])
         legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
-        lam = [jnp.arctan2(w[1], w[0]) for w in legs]
+        lam = [arctan2(w[1], w[0]) for w in legs]
         q = [vec.norm(w) - br.dq for w, br in zip(legs, brs)]
         return list(pose), q, lam
 
@@ -227,7 +233,7 @@ class _IDS(Problem):
 
     def default_start(self, k, gl, brs):  # the ideal closed form
         x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
-        return jnp.stack(jnp.broadcast_arrays(x, y, jnp.arctan2(sph, cph)))
+        return jnp.stack(jnp.broadcast_arrays(x, y, arctan2(sph, cph)))
 
     def start_from(self, s, brs):  # only (x, y, phi): the task gives z, psi, theta
         return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
@@ -269,12 +275,37 @@ class _FDS(Problem):
     def reduced_residual(self, v, args):
         k, brs = args
         pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
-        out = []
-        for i, j in _PAIRS:
-            d2 = sum((pts[i][r] - pts[j][r]) ** 2 for r in range(3))
-            s2 = (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
-            out.append((d2 - s2) / (2.0 * jnp.sqrt(s2)))  # ~ |A_i - A_j| - |a'_i - a'_j|, metres
-        return tuple(jnp.broadcast_arrays(*out))
+        return tuple(jnp.broadcast_arrays(*(self._closure(pts, brs, i, j)[0] for i, j in _PAIRS)))
+
+    def residual_and_jacobian(self, v, args):
+        # In closed form: the pair (i, j)'s equation reads lam_i and lam_j only. With a geometry
+        # per problem the joints and their rates are stored once (each of the nine entries would
+        # otherwise recompute them from the Branch factors, 14 arrays a leg); with one shared
+        # by the batch, recomputing them from q and lam costs less than storing them.
+        k, brs = args
+
+        def joints(v):
+            out = [kin.leg_point_and_rate(br, k[i], v[i]) for i, br in enumerate(brs)]
+            return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, v[0].shape), out)
+
+        shared = not any(jnp.ndim(x) for x in jax.tree_util.tree_leaves(brs))
+        legs = joints(v) if shared else stored(v[0], joints, v)
+        pts = [p for p, _ in legs]
+        r, jac = [], [[None] * 3 for _ in range(3)]
+        for row, (i, j) in enumerate(_PAIRS):
+            res, d, scale = self._closure(pts, brs, i, j)
+            r.append(res)
+            jac[row][i], jac[row][j] = vec.dot(d, legs[i][1]) / scale, -vec.dot(d, legs[j][1]) / scale
+        return tuple(r), tuple(tuple(row) for row in jac)
+
+    @staticmethod
+    def _closure(pts, brs, i, j):
+        """The pair's equation ``(|A_i - A_j|^2 - |a'_i - a'_j|^2) / (2 |a'_i - a'_j|)`` (m, about
+        ``|A_i - A_j| - |a'_i - a'_j|``), ``A_i - A_j`` and ``|a'_i - a'_j|``."""
+        d = vec.sub(pts[i], pts[j])
+        s2 = (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
+        side = jnp.sqrt(s2)
+        return (vec.dot(d, d) - s2) / (2.0 * side), d, side
 
     def recover(self, v, k, brs):
         return list(kin.pose_from_points(self.joint_centres(v, k, brs), brs)), list(k), list(v)
@@ -295,7 +326,7 @@ class _FDS(Problem):
         """``lam`` closing each leg at the pose ``p, cs`` (the angle of ``v_i``, see kinematics.leg_local)."""
         t = kin.rotation_from(*cs)
         legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
-        return jnp.stack(jnp.broadcast_arrays(*(jnp.arctan2(w[1], w[0]) for w in legs)))
+        return jnp.stack(jnp.broadcast_arrays(*(arctan2(w[1], w[0]) for w in legs)))
 
     def eliminated_matrix(self, e):  # dots of branch differences with r_i - r_j remove dp and omega
         a = [[jnp.zeros_like(e.tl[0])] * 3 for _ in range(3)]
@@ -354,7 +385,7 @@ def fds_start_pose(q, geometry: Geometry):
     """
     g = geometry
     p, cs = _fds_start(kin.split(q, 3), kin.split(g.r_b, 3), kin.split(g.r_p, 3), kin.branches(g))
-    angles = [jnp.arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
+    angles = [arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
     return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
 
@@ -464,7 +495,8 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     dtype = like.dtype
     sy = reduced_system(problem, known, geometry, start)
     k, brs = sy.known, sy.branches
-    res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps)
+    res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps,
+                        jacobian=problem.residual_and_jacobian)
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
         pose, q, lam = problem.recover(v, k, brs)
@@ -478,7 +510,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
         return out
 
     # Stored: each status test below would otherwise recompute the residual or the condition.
-    u, resid, cond, *a = stored(like, finish, res.u, res.jac)
+    u, resid, cond, *a = stored(like, finish, res.u, dense_jacobian(res.jac))
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
     # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).

@@ -158,9 +158,9 @@ def test_straggler_does_not_slow_the_batch(batch):
     np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(off.steps))
     np.testing.assert_array_equal(np.asarray(on.u), np.asarray(off.u))
     np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(mixed.iterations))
-    # (one trip before the first step: the decision on the start point)
-    assert int(off.trips[0]) == int(np.max(off.steps)) + 1 and int(off.trips[1]) == 0
-    assert int(on.trips[0]) <= int(np.max(clean.iterations)) + 1 < int(off.trips[0])
+    # (each trip decides on one step of every running problem)
+    assert int(off.trips[0]) == int(np.max(off.steps)) and int(off.trips[1]) == 0
+    assert int(on.trips[0]) <= int(np.max(clean.iterations)) < int(off.trips[0])
     assert int(on.trips[0]) + int(on.trips[1]) == int(off.trips[0])
 
 
