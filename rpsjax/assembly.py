@@ -329,7 +329,7 @@ def _solve_lanes(q, geometry, prob, start, max_steps):
     """The FDS solver on lanes of problems ``prob (L,)`` from start angles ``start (L, 3)``:
     ``(pose, lam in (-pi, pi], converged, residual, cond, steps)``, each ``(L, ...)``."""
     pick = lambda x: x[prob] if x.ndim == 2 else x  # noqa: E731
-    pose, _, lam, status, resid, steps, cond = solve_batch(
+    pose, _, lam, status, _, resid, steps, cond = solve_batch(
         FDS, q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
     return pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps
 

@@ -870,20 +870,19 @@ def prepare(name, x, geometry, start, start_name="start"):
 @functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
 def solve_batch(problem: Problem, known, geometry, start, max_steps):
     """The jitted flat batch solve: ``known (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``, start
-    None, a pose ``(B, 6)`` or (FDS only) start angles ``lam (B, 3)``. Returns pose, q, lam, status,
-    residual, iterations, cond (batch-first)."""
+    None, a pose ``(B, 6)`` or (FDS only) start angles ``lam (B, 3)``. Returns the fields of a
+    :class:`Solution` in order (batch-first)."""
     u, status, steps, resid, cond = _solve_flat(problem, known, geometry, start, max_steps)
     pose, q, lam = problem.unpack(u, known)
-    return pose, q, lam, status, resid, steps, cond
+    return pose, q, lam, status, status == Status.CONVERGED, resid, steps, cond
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
 def _solve_one(problem, known, geometry, start, max_steps):
     """:func:`solve_batch` of one problem, ``known (3,)``, start None or ``(6,)``: the fields of a
     :class:`Solution` without a batch axis, in one program."""
-    pose, q, lam, status, resid, steps, cond = solve_batch(problem, known[None], geometry,
-                                                           None if start is None else start[None], max_steps)
-    return pose[0], q[0], lam[0], status[0], status[0] == Status.CONVERGED, resid[0], steps[0], cond[0]
+    out = solve_batch(problem, known[None], geometry, None if start is None else start[None], max_steps)
+    return tuple(x[0] for x in out)
 
 
 def solve_batch_joints(problem: Problem, known, geometry, max_steps):
@@ -952,12 +951,16 @@ def _aligned_empty(shape, dtype) -> np.ndarray:
 def _cut(args, lo, m, size):
     """Problems ``lo .. lo + m`` of the batch leaves of ``args`` (two or more axes), padded to
     ``size`` with copies of the first; cut and padded in NumPy (a jnp slice of each new size
-    would compile)."""
+    would compile) into aligned buffers, which the solve then reads without a second copy."""
     def piece(x):
-        if x is None or jnp.ndim(x) < 2:
+        if x is None or len(x.shape) < 2:
             return x
-        x = np.asarray(x)[lo:lo + m]
-        return x if size == m else np.concatenate([x, np.broadcast_to(x[:1], (size - m,) + x.shape[1:])])
+        if size == m == len(x):
+            return x
+        x, out = np.asarray(x), _aligned_empty((size,) + x.shape[1:], x.dtype)
+        out[:m] = x[lo:lo + m]
+        out[m:] = x[lo]
+        return out
 
     return jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None)
 
@@ -970,13 +973,16 @@ def _rows(arrays, n, shapes):
 
 def run_batched(fn, n: int, args: tuple, shapes, largest: int | None = None) -> tuple:
     """:func:`bucketed` then :func:`as_batch`: ``fn(*args)`` on a flat batch of ``n`` problems, its
-    results as JAX arrays of ``shapes``. A batch of at most BUCKET_MIN problems is one padded
-    chunk whose results are cut and shaped on the device: copies through the host would cost
-    more than the solve of a few problems. (One problem alone: see :func:`one_problem`.)"""
+    results as JAX arrays of ``shapes``. A batch that is one padded chunk (every batch up to
+    BUCKET_MAX) has its results cut and shaped on the device by :func:`_rows`, a program of a
+    few milliseconds' compile per batch shape: putting the host's views of them back on the
+    device costs more (``benchmarks/ab.py`` measures the public call). (One problem alone: see
+    :func:`one_problem`.)"""
     shapes = tuple(tuple(s) for s in shapes)
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
-    if 0 < n <= BUCKET_MIN and not traced:
-        return _rows(tuple(fn(*_cut(args, 0, n, BUCKET_MIN))), n, shapes)
+    plan = chunks(n, largest)
+    if not traced and len(plan) == 1 and plan[0][2] != n:
+        return _rows(tuple(fn(*_cut(args, 0, n, plan[0][2]))), n, shapes)
     return as_batch(bucketed(fn, n, *args, largest=largest), shapes)
 
 
@@ -1052,11 +1058,10 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps):
     one = one_problem((flat_x, flat_g, flat_start), batch_shape)
     if one is not None:
         return Solution(*reshaped(_solve_one(problem, *one, max_steps), batch_shape))
-    widths = (6, 3, 3, 0, 0, 0, 0)
-    pose, q, lam, status, resid, steps, cond = run_batched(
+    widths = (6, 3, 3, 0, 0, 0, 0, 0)
+    return Solution(*run_batched(
         lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], (flat_x, flat_g, flat_start),
-        [batch_shape + ((w,) if w else ()) for w in widths])
-    return Solution(pose, q, lam, status, status == Status.CONVERGED, resid, steps, cond)
+        [batch_shape + ((w,) if w else ()) for w in widths]))
 
 
 def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
