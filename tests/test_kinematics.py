@@ -107,3 +107,33 @@ def test_cos_sin_against_numpy_per_element():
     ds = jax.jit(lambda a: jax.jvp(lambda b: cos_sin(b)[1], (a,), (jnp.ones_like(a),))[1])(x)
     np.testing.assert_allclose(dc, -np.sin(near[:300]), rtol=0, atol=2e-16)
     np.testing.assert_allclose(ds, np.cos(near[:300]), rtol=0, atol=2e-16)
+
+
+def test_arctan2_against_numpy_per_element():
+    """The polynomial arctan2 of the FDS's start and recovery: within 2 ulp of numpy's at every
+    scale and on the circle, numpy's own values at signed zeros, infinities and NaN (where the
+    library function is patched in), each element independent of its batch, and the exact
+    derivative (x dy - y dx) / (x^2 + y^2) forward and reverse."""
+    import jax
+    import jax.numpy as jnp
+    from rpsjax.fusion import arctan2
+
+    rng = np.random.default_rng(6)
+    scale = 10.0 ** rng.uniform(-300, 300, 20000)
+    y = np.concatenate([rng.standard_normal(20000) * scale, np.sin(np.linspace(-np.pi, np.pi, 20001))])
+    x = np.concatenate([rng.standard_normal(20000) * scale, np.cos(np.linspace(-np.pi, np.pi, 20001))])
+    got, want = np.asarray(arctan2(jnp.asarray(y), jnp.asarray(x))), np.arctan2(y, x)
+    assert np.all(np.abs(got - want) <= 2 * np.spacing(np.abs(want)))
+    special = np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, np.nan])  # (XLA flushes subnormals to zero)
+    sy, sx = (a.ravel() for a in np.meshgrid(special, special))
+    ys, xs = np.concatenate([y[:100], sy]), np.concatenate([x[:100], sx])
+    out = np.asarray(arctan2(jnp.asarray(ys), jnp.asarray(xs)))
+    np.testing.assert_array_equal(out[100:], np.arctan2(sy, sx))
+    np.testing.assert_array_equal(np.signbit(out[100:]), np.signbit(np.arctan2(sy, sx)))
+    np.testing.assert_array_equal(out[:100], got[:100])  # non-finite neighbours change nothing
+    a, b = jnp.asarray(y[20000:20300]), jnp.asarray(x[20000:20300])
+    dy = jax.vmap(jax.grad(lambda p, q: arctan2(p, q)))(a, b)
+    dx = jax.jit(lambda p, q: jax.jvp(lambda r: arctan2(p, r), (q,), (jnp.ones_like(q),))[1])(a, b)
+    r2 = x[20000:20300] ** 2 + y[20000:20300] ** 2
+    np.testing.assert_allclose(dy, x[20000:20300] / r2, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(dx, -y[20000:20300] / r2, rtol=1e-15, atol=0)

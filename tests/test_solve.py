@@ -203,3 +203,25 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
         plan = solve.chunks(n)
         assert sum(m for _, m, _ in plan) == n and all(size == m for _, m, size in plan[:-1])
         assert plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
+
+
+def test_the_fds_jacobian_in_closed_form_is_the_forward_mode_one(batch, nominal):
+    """The FDS's reduced Jacobian as its LM takes it (stored joints with an error set per
+    problem, recomputed with a shared geometry) equals forward-mode autodiff of its reduced
+    equations, and the entries it leaves out are exactly zero there."""
+    from rpsjax import lm, solve
+
+    task, geom, sol = batch
+    tile = lambda x: jnp.concatenate([x] * 5)  # noqa: E731  (320 problems: above fusion.MIN_SIZE, so stored)
+    for g in (jax.tree_util.tree_map(tile, geom), nominal):
+        sy = solve.reduced_system(solve.FDS, tile(sol.q), g)
+        v = tuple(sy.v0 + 0.01 * jnp.sin(jnp.arange(3.0))[:, None])  # off the solution
+        r, jac = jax.jit(solve.FDS.residual_and_jacobian)(v, sy.args)
+        r_ref, jac_ref = jax.jit(lambda v, a: lm.forward_jacobian(solve.FDS.reduced_residual, v, a))(v, sy.args)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=0, atol=1e-15)
+        for row, row_ref in zip(jac, jac_ref):
+            for x, x_ref in zip(row, row_ref):
+                if x is None:
+                    assert np.all(np.asarray(x_ref) == 0.0)
+                else:
+                    np.testing.assert_allclose(np.asarray(x), np.asarray(x_ref), rtol=1e-12, atol=1e-14)
