@@ -121,9 +121,10 @@ class Problem:
         """The known variables of a flat batch, batch-last: ``(B, 3) -> (3, B)``."""
         return known.T
 
-    def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+    def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS,
+              exact_size: bool = False) -> Solution:
         """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
-        return _solve_public(self, x, geometry, start, max_steps)
+        return _solve_public(self, x, geometry, start, max_steps, exact_size)
 
     def residual(self, u, k, geometry):
         """The 9 loop equations (m) at the unknowns ``u (..., 9)``."""
@@ -1048,7 +1049,7 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
     return result
 
 
-def _solve_public(problem: Problem, x, geometry, start, max_steps):
+def _solve_public(problem: Problem, x, geometry, start, max_steps, exact_size=False):
     flat_x, flat_g, flat_start, batch_shape, dtype = prepare(problem.known, x, geometry, start)
     _check_x64(dtype)
     if flat_x.shape[0] == 0:
@@ -1058,13 +1059,15 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps):
     one = one_problem((flat_x, flat_g, flat_start), batch_shape)
     if one is not None:
         return Solution(*reshaped(_solve_one(problem, *one, max_steps), batch_shape))
-    widths = (6, 3, 3, 0, 0, 0, 0, 0)
+    shapes = [batch_shape + ((w,) if w else ()) for w in (6, 3, 3, 0, 0, 0, 0, 0)]
+    if exact_size:  # the solver compiled for this size: no padding, no copies
+        return Solution(*as_batch(solve_batch(problem, flat_x, flat_g, flat_start, max_steps), shapes))
     return Solution(*run_batched(
         lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], (flat_x, flat_g, flat_start),
-        [batch_shape + ((w,) if w else ()) for w in widths]))
+        shapes))
 
 
-def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False) -> Solution:
     """Extended inverse displacement solution: the full pose and joints from ``(z, psi, theta)``.
 
     Args:
@@ -1073,13 +1076,16 @@ def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_ST
       start: optional start pose ``(..., 6)`` (or a Solution), e.g. the previous point of a
         trajectory; its ``z, psi, theta`` are replaced by ``task``. Default: the ideal closed form.
       max_steps: LM trial steps allowed per problem.
+      exact_size: compile the solver for this batch size instead of padding the batch to one of
+        the compiled sizes (see :data:`BUCKETS`): seconds of compile once per size, then no
+        padding and no copies; for many calls with one large batch size from JAX arrays.
 
     Returns a Solution of batch shape ``broadcast(task.shape[:-1], geometry.batch_shape)``.
     """
-    return _solve_public(IDS, task, geometry, start, max_steps)
+    return _solve_public(IDS, task, geometry, start, max_steps, exact_size)
 
 
-def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS) -> Solution:
+def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False) -> Solution:
     """Extended forward displacement solution: the pose and revolute angles from leg lengths.
 
     Args:
@@ -1089,10 +1095,11 @@ def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS
         e.g. the previous point of a trajectory. Default: the working-mode estimate of
         :func:`fds_start_pose`.
       max_steps: LM trial steps allowed per problem.
+      exact_size: as for :func:`ids`.
 
     Returns a Solution of batch shape ``broadcast(q.shape[:-1], geometry.batch_shape)``.
     """
-    return _solve_public(FDS, q, geometry, start, max_steps)
+    return _solve_public(FDS, q, geometry, start, max_steps, exact_size)
 
 
 def ids_ideal(task, geometry: Geometry) -> Solution:

@@ -177,8 +177,9 @@ def test_repeated_calls_do_not_recompile(batch):
 
 def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nominal, monkeypatch):
     """Sizes within one bucket share a compiled program; the padded lanes do not change any real
-    problem's result or iterations; a batch over BUCKET_MAX is solved in chunks with the same answers;
-    chunks pad by at most a quarter or BUCKET_MIN problems."""
+    problem's result or iterations, nor does a solver compiled for the exact size (``exact_size``,
+    one program more); a batch over BUCKET_MAX is solved in chunks with the same answers; chunks
+    pad by at most a quarter or BUCKET_MIN problems."""
     from rpsjax import solve
     from rpsjax.testing import compiled_solvers
 
@@ -190,6 +191,11 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
         np.testing.assert_array_equal(np.asarray(s.pose), np.asarray(ref.pose)[:n])
         np.testing.assert_array_equal(np.asarray(s.iterations), np.asarray(ref.iterations)[:n])
     assert compiled_solvers() == before
+    exact = rpsjax.fds(jnp.asarray(q[:230]), nominal, exact_size=True)  # the solver compiled for 230
+    assert compiled_solvers() == before + 1
+    for field in ("pose", "lam", "status", "iterations", "residual", "cond"):
+        np.testing.assert_array_equal(np.asarray(getattr(exact, field)), np.asarray(getattr(ref, field))[:230])
+    before = compiled_solvers()
     monkeypatch.setattr(solve, "BUCKET_MAX", 256)
     assert solve.chunks(732) == [(0, 256, 256), (256, 256, 256), (512, 220, 256)]
     whole = rpsjax.fds(q, nominal)
