@@ -975,9 +975,9 @@ def _rows(arrays, n, shapes):
 def run_batched(fn, n: int, args: tuple, shapes, largest: int | None = None) -> tuple:
     """:func:`bucketed` then :func:`as_batch`: ``fn(*args)`` on a flat batch of ``n`` problems, its
     results as JAX arrays of ``shapes``. A batch that is one padded chunk (every batch up to
-    BUCKET_MAX) has its results cut and shaped on the device by :func:`_rows`, a program of a
-    few milliseconds' compile per batch shape: putting the host's views of them back on the
-    device costs more (``benchmarks/ab.py`` measures the public call). (One problem alone: see
+    BUCKET_MAX) has its results cut and shaped on the device by :func:`_rows`, a small program
+    compiled once per batch shape: putting the host's views of them back on the device costs
+    more (``benchmarks/ab.py`` measures the public call). (One problem alone: see
     :func:`one_problem`.)"""
     shapes = tuple(tuple(s) for s in shapes)
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
