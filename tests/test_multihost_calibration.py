@@ -4,8 +4,6 @@ process the same numbers, those of one process with two devices, and only proces
 
 import json
 import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -80,12 +78,11 @@ CALIBRATIONS = textwrap.dedent("""
 """)
 
 
-def test_calibrations_split_over_four_devices_reach_the_one_device_fits():
+def test_calibrations_split_over_four_devices_reach_the_one_device_fits(tmp_path):
     # 7 calibrations on 4 forced CPU devices (padded to 8, two per device) against one device.
-    out = subprocess.run([sys.executable, "-c", CALIBRATIONS], capture_output=True, text=True, timeout=400,
-                         env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
-    assert out.returncode == 0, out.stderr[-2000:]
-    got = json.loads(out.stdout.split("RESULT ")[1])
+    script = tmp_path / "calibrations.py"
+    script.write_text(CALIBRATIONS)
+    got = json.loads(one_process(script, tmp_path / "out", devices=4).split("RESULT ")[1])
     assert got["devices"] == 4
     assert got["status"][0] == got["status"][1] == [0] * 7
     # A calibration's iterates depend on its batch at rounding level; the final objectives agree to
