@@ -61,8 +61,14 @@ def git(*args) -> str:
 
 def measure(tree: str, n: int, errors: str, inputs: str, exact_size: bool = False) -> dict:
     env = dict(os.environ, PYTHONPATH=tree)
-    out = subprocess.run([sys.executable, "-c", MEASURE, str(n), errors, inputs, str(int(exact_size))], env=env, check=True,
-                         capture_output=True, text=True, cwd=tree).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", MEASURE, str(n), errors, inputs, str(int(exact_size))],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=tree,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -73,14 +79,23 @@ def main(argv=None):
     p.add_argument("--runs", type=int, default=5, help="fresh processes per commit and row")
     p.add_argument("--rows", default="20000:per,20000:shared,16384:per", help="problems:per|shared, comma-separated")
     p.add_argument("--inputs", choices=("jnp", "numpy"), default="jnp")
-    p.add_argument("--exact-size", action="store_true",
-                   help="call fds(..., exact_size=True) where the commit has it (the solver compiled for the size)")
+    p.add_argument(
+        "--exact-size",
+        action="store_true",
+        help="call fds(..., exact_size=True) where the commit has it (the solver compiled for the size)",
+    )
     p.add_argument("--json", default=os.path.join(HERE, "results", "ab_cpu.json"))
     args = p.parse_args(argv)
     rows = [(int(r.split(":")[0]), r.split(":")[1]) for r in args.rows.split(",")]
     commits = {name: git("rev-parse", "--short", name) for name in (args.a, args.b)}
-    result = {"command": "python benchmarks/ab.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "commits": commits, "inputs": args.inputs, "exact_size": args.exact_size, "runs": args.runs, "rows": []}
+    result = {
+        "command": "python benchmarks/ab.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "commits": commits,
+        "inputs": args.inputs,
+        "exact_size": args.exact_size,
+        "runs": args.runs,
+        "rows": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         trees = {}
         for name, sha in commits.items():
@@ -94,8 +109,13 @@ def main(argv=None):
                         rates[name].append(measure(trees[name], n, errors, args.inputs, args.exact_size)["solves_per_s"])
                         print(f"{n} {errors} run {run + 1} {name}: {rates[name][-1]:,.0f}/s", flush=True)
                 med = {name: statistics.median(v) for name, v in rates.items()}
-                row = {"problems": n, "errors": errors, "solves_per_s": rates, "median": med,
-                       "ratio_b_over_a": med[args.b] / med[args.a]}
+                row = {
+                    "problems": n,
+                    "errors": errors,
+                    "solves_per_s": rates,
+                    "median": med,
+                    "ratio_b_over_a": med[args.b] / med[args.a],
+                }
                 result["rows"].append(row)
                 print(f"{n} {errors}: {args.b} / {args.a} = {row['ratio_b_over_a']:.2f}", flush=True)
         finally:

@@ -39,7 +39,11 @@ def circles(g, q):
     out = []
     for i in range(3):
         b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        m = testing.numpy_rotation(g["beta"][i], "z") @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x") @ testing.numpy_rotation(g["kappa"][i], "y")
+        m = (
+            testing.numpy_rotation(g["beta"][i], "z")
+            @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x")
+            @ testing.numpy_rotation(g["kappa"][i], "y")
+        )
         tx, ty, tz = testing.numpy_rotation(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]])
         out.append((b + m @ np.array([0, 0, tz]), m @ np.array([tx, ty, 0]), m @ np.array([-ty, tx, 0])))
     return out
@@ -118,13 +122,18 @@ def main() -> None:
     count = np.asarray(asm.count)
     lam = np.asarray(asm.lam)
     result = {
-        "command": "python benchmarks/bench_assembly.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-                                                                      if k != "output"),
+        "command": "python benchmarks/bench_assembly.py "
+        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "output"),
         "device": f"{jax.devices()[0].platform} x{len(jax.devices())}, {os.cpu_count()} cores",
         "problems": args.n,
-        "rpsjax": {"seconds_median": sec, "seconds_all": all_times, "first_call_seconds": first,
-                   "problems_per_second": args.n / sec, "solutions_per_problem": np.bincount(count, minlength=17).tolist(),
-                   "max_residual_m": float(np.nanmax(np.asarray(asm.residual)))},
+        "rpsjax": {
+            "seconds_median": sec,
+            "seconds_all": all_times,
+            "first_call_seconds": first,
+            "problems_per_second": args.n / sec,
+            "solutions_per_problem": np.bincount(count, minlength=17).tolist(),
+            "max_residual_m": float(np.nanmax(np.asarray(asm.residual))),
+        },
     }
     ks = [int(k) for k in args.starts.split(",")]
 
@@ -140,18 +149,29 @@ def main() -> None:
             c, extra = completeness(found, mine)
             sp[k]["completeness"].append(c)
             sp[k]["extra"] += extra
-    result["scipy"] = {str(k): {"problems_per_second": 1 / float(np.median(v["seconds"])),
-                                "completeness_mean": float(np.mean(v["completeness"])),
-                                "all_found_fraction": float(np.mean(np.asarray(v["completeness"]) == 1.0)),
-                                "solutions_fds_all_missed": v["extra"]} for k, v in sp.items()}
+    result["scipy"] = {
+        str(k): {
+            "problems_per_second": 1 / float(np.median(v["seconds"])),
+            "completeness_mean": float(np.mean(v["completeness"])),
+            "all_found_fraction": float(np.mean(np.asarray(v["completeness"]) == 1.0)),
+            "solutions_fds_all_missed": v["extra"],
+        }
+        for k, v in sp.items()
+    }
 
     # JAX multi-start with rpsjax.fds from random start poses
     m = min(args.n, 2000)
     jx = {}
     for k in ks:
         r2 = np.random.default_rng(k)
-        starts = np.concatenate([r2.uniform(-0.5, 0.5, (m, k, 2)), r2.choice([-1, 1], (m, k, 1)) * r2.uniform(0.5, 2.2, (m, k, 1)),
-                                 r2.uniform(-np.pi, np.pi, (m, k, 3))], -1)
+        starts = np.concatenate(
+            [
+                r2.uniform(-0.5, 0.5, (m, k, 2)),
+                r2.choice([-1, 1], (m, k, 1)) * r2.uniform(0.5, 2.2, (m, k, 1)),
+                r2.uniform(-np.pi, np.pi, (m, k, 3)),
+            ],
+            -1,
+        )
         qq = np.broadcast_to(q[:m, None], (m, k, 3))
         gg = rpsjax.Geometry(**{f: np.asarray(getattr(g, f))[:m, None] for f in rpsjax.FIELDS})
         sol = jax.block_until_ready(rpsjax.fds(qq, gg, start=starts))
@@ -167,8 +187,12 @@ def main() -> None:
             c, e = completeness(found, lam[p, : count[p]])
             comp.append(c)
             extra += e
-        jx[str(k)] = {"problems_per_second": m / s2, "completeness_mean": float(np.mean(comp)),
-                      "all_found_fraction": float(np.mean(np.asarray(comp) == 1.0)), "solutions_fds_all_missed": extra}
+        jx[str(k)] = {
+            "problems_per_second": m / s2,
+            "completeness_mean": float(np.mean(comp)),
+            "all_found_fraction": float(np.mean(np.asarray(comp) == 1.0)),
+            "solutions_fds_all_missed": extra,
+        }
     result["jax_fds_multistart"] = jx
 
     def at_equal(peer):
@@ -180,8 +204,11 @@ def main() -> None:
 
     for name in ("scipy", "jax_fds_multistart"):
         k, ratio = at_equal(result[name])
-        result[name + "_equal_completeness"] = {"starts": k, "ratio": ratio,
-                                                "note": None if k else f"no K tried reached completeness 1; ratio at K={ks[-1]}"}
+        result[name + "_equal_completeness"] = {
+            "starts": k,
+            "ratio": ratio,
+            "note": None if k else f"no K tried reached completeness 1; ratio at K={ks[-1]}",
+        }
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
     with open(args.output, "w") as f:
         json.dump(result, f, indent=1)

@@ -45,16 +45,28 @@ def main() -> None:
     t = time.perf_counter()
     for n in sizes:
         jax.block_until_ready(rpsjax.fds(q[:n], g).pose)
-    many = {"sizes": int(len(sizes)), "largest": int(sizes.max()), "problems": int(sizes.sum()),
-            "compiled_programs": int(testing.compiled_solvers() - before), "seconds": time.perf_counter() - t}
+    many = {
+        "sizes": int(len(sizes)),
+        "largest": int(sizes.max()),
+        "problems": int(sizes.sum()),
+        "compiled_programs": int(testing.compiled_solvers() - before),
+        "seconds": time.perf_counter() - t,
+    }
     padding = []
     for n in (257, 1025, 4097, 16384, 16385, 20_000, 50_000, 100_000):
         x = q[:n]
         flat_x, flat_g, _, _, _ = solve.prepare("q", x, g, None)
         exact = median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
         bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
-        padding.append({"n": n, "solved_as": [size for _, _, size in solve.chunks(n)],
-                        "exact_size_s": exact, "bucketed_s": bucket, "ratio": bucket / exact})
+        padding.append(
+            {
+                "n": n,
+                "solved_as": [size for _, _, size in solve.chunks(n)],
+                "exact_size_s": exact,
+                "bucketed_s": bucket,
+                "ratio": bucket / exact,
+            }
+        )
     # Exact-size programs at a power of two and 64 either side of it (see solve.BUCKETS), with an
     # error set per problem (the solver's arrays are then all per problem).
     aliasing = []
@@ -64,12 +76,19 @@ def main() -> None:
         for n in (1 << k, (1 << k) - 64, (1 << k) + 64):
             gn = jax.tree_util.tree_map(lambda a: a[:n], per_problem)
             flat_x, flat_g, _, _, _ = solve.prepare("q", q[:n], gn, None)
-            row[str(n)] = n / median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS),
-                                          args.repeats)
+            row[str(n)] = n / median_time(
+                lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats
+            )
         aliasing.append(row)
-    result = {"aliasing_solves_per_s": aliasing, "command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
-              "device": f"{jax.devices()[0].platform}, {os.cpu_count()} cores", "bucket_min": solve.BUCKET_MIN,
-              "bucket_max": solve.BUCKET_MAX, "many_sizes": many, "padding": padding}
+    result = {
+        "aliasing_solves_per_s": aliasing,
+        "command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
+        "device": f"{jax.devices()[0].platform}, {os.cpu_count()} cores",
+        "bucket_min": solve.BUCKET_MIN,
+        "bucket_max": solve.BUCKET_MAX,
+        "many_sizes": many,
+        "padding": padding,
+    }
     with open(args.output, "w") as f:
         json.dump(result, f, indent=1)
     print(json.dumps(result, indent=1))

@@ -87,7 +87,9 @@ class ScipyCalibration:
             self.warm[n] = sol.x
             pos, rot = _measure(sol.x[:6], base, plat)
             e = rot @ _t(self.measured[n]).T  # orientation error as a rotation vector, as rpsjax
-            d = np.concatenate([pos - self.measured[n][:3], 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])])
+            d = np.concatenate(
+                [pos - self.measured[n][:3], 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])]
+            )
             out.append(d * self.w)
         return np.concatenate(out)
 
@@ -125,9 +127,11 @@ def main():
     rate = args.calibrations / t_rpsjax
     w = 1 / np.repeat(NOISE, 3)
     cost = 0.5 * np.sum((res.residuals * w) ** 2, (-1, -2))
-    print(f"rpsjax: {args.calibrations} calibrations x {args.n} poses in {t_rpsjax:.2f} s (median of {args.repeats}; "
-          f"first call {first:.1f} s with compile): {rate:.1f} calibrations/s; converged {np.mean(res.status == 0):.4f}, "
-          f"iterations median {np.median(res.iterations):.0f} max {res.iterations.max()}")
+    print(
+        f"rpsjax: {args.calibrations} calibrations x {args.n} poses in {t_rpsjax:.2f} s (median of {args.repeats}; "
+        f"first call {first:.1f} s with compile): {rate:.1f} calibrations/s; converged {np.mean(res.status == 0):.4f}, "
+        f"iterations median {np.median(res.iterations):.0f} max {res.iterations.max()}"
+    )
 
     scipy_rows = []
     for i in range(args.scipy):
@@ -136,27 +140,48 @@ def main():
         t0 = time.perf_counter()
         theta, out = peer.run()
         dt = time.perf_counter() - t0
-        scipy_cost = 0.5 * np.sum(out.fun ** 2)
-        scipy_rows.append({"seconds": dt, "cost": float(scipy_cost), "rpsjax_cost": float(cost[i]), "nfev": int(out.nfev),
-                           "fds_solves": peer.fds_calls, "status": int(out.status),
-                           "max_parameter_difference_in_std": float(np.max(np.abs(theta - res.parameters[i])[res.free]
-                                                                            / res.std[i][res.free]))})
-        print(f"scipy calibration {i}: {dt:.1f} s, {out.nfev} residual evaluations ({peer.fds_calls} FDS solves), cost "
-              f"{scipy_cost:.6f} vs rpsjax {cost[i]:.6f}; parameters differ by at most "
-              f"{scipy_rows[-1]['max_parameter_difference_in_std']:.2e} std")
+        scipy_cost = 0.5 * np.sum(out.fun**2)
+        scipy_rows.append(
+            {
+                "seconds": dt,
+                "cost": float(scipy_cost),
+                "rpsjax_cost": float(cost[i]),
+                "nfev": int(out.nfev),
+                "fds_solves": peer.fds_calls,
+                "status": int(out.status),
+                "max_parameter_difference_in_std": float(
+                    np.max(np.abs(theta - res.parameters[i])[res.free] / res.std[i][res.free])
+                ),
+            }
+        )
+        print(
+            f"scipy calibration {i}: {dt:.1f} s, {out.nfev} residual evaluations ({peer.fds_calls} FDS solves), cost "
+            f"{scipy_cost:.6f} vs rpsjax {cost[i]:.6f}; parameters differ by at most "
+            f"{scipy_rows[-1]['max_parameter_difference_in_std']:.2e} std"
+        )
     t_scipy = float(np.median([r["seconds"] for r in scipy_rows])) if scipy_rows else float("nan")
     ratio = t_scipy * rate
     print(f"rpsjax / scipy: x{ratio:.0f} (target 1000x); batch of {args.calibrations} in {t_rpsjax:.2f} s (target < 10 s)")
     result = {
-        "benchmark": "calibrate", "device": jax.devices()[0].device_kind, "calibrations": args.calibrations,
-        "poses_per_calibration": args.n, "noise": NOISE, "free_parameters": int(res.free.sum()),
-        "rpsjax": {"seconds_median": t_rpsjax, "seconds_all": times, "first_call_seconds": first,
-                   "calibrations_per_second": rate, "converged": float(np.mean(res.status == 0)),
-                   "iterations_median": float(np.median(res.iterations)), "iterations_max": int(res.iterations.max())},
+        "benchmark": "calibrate",
+        "device": jax.devices()[0].device_kind,
+        "calibrations": args.calibrations,
+        "poses_per_calibration": args.n,
+        "noise": NOISE,
+        "free_parameters": int(res.free.sum()),
+        "rpsjax": {
+            "seconds_median": t_rpsjax,
+            "seconds_all": times,
+            "first_call_seconds": first,
+            "calibrations_per_second": rate,
+            "converged": float(np.mean(res.status == 0)),
+            "iterations_median": float(np.median(res.iterations)),
+            "iterations_max": int(res.iterations.max()),
+        },
         "scipy": {"calibrations": scipy_rows, "seconds_median": t_scipy, "calibrations_per_second": 1 / t_scipy},
         "ratio": ratio,
         "command": f"python benchmarks/bench_calibrate.py --calibrations {args.calibrations} --n {args.n} "
-                   f"--repeats {args.repeats} --scipy {args.scipy}",
+        f"--repeats {args.repeats} --scipy {args.scipy}",
     }
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     with open(args.json, "w") as f:

@@ -39,8 +39,19 @@ def _study(samples, chunk, out=None):
 
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     q = testing.random_q(np.random.default_rng(0), N)
-    return cs.calibration_study(spec, rpsjax.Geometry.nominal(), q, noise=NOISE, samples=samples, chunk=chunk,
-                                seed=2, out=out, overwrite=out is not None, progress=False, prior=None)
+    return cs.calibration_study(
+        spec,
+        rpsjax.Geometry.nominal(),
+        q,
+        noise=NOISE,
+        samples=samples,
+        chunk=chunk,
+        seed=2,
+        out=out,
+        overwrite=out is not None,
+        progress=False,
+        prior=None,
+    )
 
 
 def memory(samples, chunk):
@@ -62,16 +73,15 @@ def main():
         memory(*args.memory_child)
         return
     from rpsjax import calibration as cal
-    from rpsjax import testing
-
     from rpsjax import monte_carlo as mc
-    from rpsjax import tolerance
+    from rpsjax import testing, tolerance
 
     c = args.chunk
     rng = np.random.default_rng(1)
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
-    delta = mc.sample_errors(jax.random.PRNGKey(5), jax.numpy.arange(c), jax.numpy.asarray(spec.bound),
-                             jax.numpy.asarray(spec.sigma))
+    delta = mc.sample_errors(
+        jax.random.PRNGKey(5), jax.numpy.arange(c), jax.numpy.asarray(spec.bound), jax.numpy.asarray(spec.sigma)
+    )
     true = rpsjax.geometry.add_errors(rpsjax.Geometry.nominal(), delta)
     frames = testing.random_frames(rng, c)
     q = np.broadcast_to(testing.random_q(np.random.default_rng(0), N), (c, N, 3)).copy()
@@ -84,7 +94,9 @@ def main():
         return time.perf_counter() - t
 
     plain_first = timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear"))
-    plain = [timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear")) for _ in range(args.repeats)]
+    plain = [
+        timed(lambda: cal.calibrate(q, measured, nominal, sigma=NOISE, prior=None, loss="linear")) for _ in range(args.repeats)
+    ]
     samples = 4 * c
     with tempfile.TemporaryDirectory() as tmp:
         study_first = timed(lambda: _study(c, c, os.path.join(tmp, "s")))
@@ -93,15 +105,24 @@ def main():
     study_rate = samples / float(np.median(study))
     mem = {}
     for s in (c, 8 * c):
-        out = subprocess.run([sys.executable, __file__, "--memory-child", str(s), str(c)], capture_output=True, text=True,
-                             check=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--memory-child", str(s), str(c)], capture_output=True, text=True, check=True
+        )
         mem[s] = float(out.stdout.strip().splitlines()[-1])
     result = {
-        "benchmark": "calibration_study", "device": "cpu", "chunk": c, "configurations": N, "validation": 75,
+        "benchmark": "calibration_study",
+        "device": "cpu",
+        "chunk": c,
+        "configurations": N,
+        "validation": 75,
         "noise": list(NOISE),
         "plain_calibrate": {"seconds_all": plain, "calibrations_per_second": plain_rate, "first_call_seconds": plain_first},
-        "study": {"samples": samples, "seconds_all": study, "calibrations_per_second": study_rate,
-                  "first_call_seconds": study_first},
+        "study": {
+            "samples": samples,
+            "seconds_all": study,
+            "calibrations_per_second": study_rate,
+            "first_call_seconds": study_first,
+        },
         "overhead": plain_rate / study_rate - 1.0,
         "peak_rss_mib": {str(k): v for k, v in mem.items()},
         "command": "python benchmarks/bench_calibration_study.py " + " ".join(sys.argv[1:]),

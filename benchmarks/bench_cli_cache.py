@@ -38,11 +38,11 @@ def _measurements(n: int) -> str:
 
     import rpsjax
     from rpsjax import testing
+
     rng = np.random.default_rng(0)
     g = rpsjax.paper_case2()
     q = testing.reachable_q(rng, g, n)
-    measured, _ = testing.simulate(q, g, rpsjax.Frames.identity(),
-                                   noise=(2e-5, 1e-4), rng=rng)
+    measured, _ = testing.simulate(q, g, rpsjax.Frames.identity(), noise=(2e-5, 1e-4), rng=rng)
     rows = ["q1,q2,q3,x,y,z,psi,theta,phi"] + [",".join(f"{v:.9f}" for v in (*a, *b)) for a, b in zip(q, measured)]
     return "\n".join(rows) + "\n"
 
@@ -78,8 +78,10 @@ def main() -> None:
         "ids, 5 rows": (["ids", "--input", inputs["task"], "--output", out + ".csv"], args.repeats),
         "fds --all, 5 rows": (["fds", "--all", "--input", inputs["q"], "--output", out + ".csv"], args.repeats),
         "tolerance, one configuration": (TOLERANCE + ["--output", out + ".json"], args.repeats),
-        "calibrate, 40 pose rows": (["calibrate", "--measurements", inputs["measurements"], "--sigma", "2e-5,1e-4",
-                                     "--output", out + ".json"], args.repeats),
+        "calibrate, 40 pose rows": (
+            ["calibrate", "--measurements", inputs["measurements"], "--sigma", "2e-5,1e-4", "--output", out + ".json"],
+            args.repeats,
+        ),
         "study, the paper's": (["study", "--out", os.path.join(work, "study")], 1),
     }
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
@@ -96,12 +98,22 @@ def main() -> None:
     first = {}
     for fn, x in (("fds", [[1.9, 2.0, 2.1]] * 5), ("ids", [[1.9, 0.1, 0.0]] * 5)):
         code = FIRST_CALL.format(fn=fn, x=x)
-        first[fn] = median(float(subprocess.run([sys.executable, "-c", code], env=dict(env, RPSJAX_NO_CACHE="1"), check=True,
-                                                capture_output=True, text=True).stdout.split()[-1]) for _ in range(args.repeats))
+        first[fn] = median(
+            float(
+                subprocess.run(
+                    [sys.executable, "-c", code], env=dict(env, RPSJAX_NO_CACHE="1"), check=True, capture_output=True, text=True
+                ).stdout.split()[-1]
+            )
+            for _ in range(args.repeats)
+        )
     shutil.rmtree(work)
-    result = {"command": f"python benchmarks/bench_cli_cache.py --repeats {args.repeats}",
-              "cpu_cores": os.cpu_count(), "import_rpsjax_cli_s": import_s, "rows": rows,
-              "first_call_no_cache_s": first}
+    result = {
+        "command": f"python benchmarks/bench_cli_cache.py --repeats {args.repeats}",
+        "cpu_cores": os.cpu_count(),
+        "import_rpsjax_cli_s": import_s,
+        "rows": rows,
+        "first_call_no_cache_s": first,
+    }
     with open(args.output, "w") as f:
         json.dump(result, f, indent=1)
     print(json.dumps(result, indent=1))

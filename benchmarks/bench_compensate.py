@@ -20,12 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import root
+from timing import timed, write_result  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import testing
 from rpsjax.frames import compose, pose_matrix
 from rpsjax.testing import numpy_geometry, numpy_rotation
-from timing import timed, write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "compensate_cpu.json")
 
@@ -47,7 +47,11 @@ def scipy_compensate(target, g: dict, base, tool, v0):
         for i in range(3):
             b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
             a = g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0])
-            frame = numpy_rotation(g["beta"][i], "z") @ numpy_rotation(np.pi / 2 + g["zeta"][i], "x") @ numpy_rotation(g["kappa"][i], "y")
+            frame = (
+                numpy_rotation(g["beta"][i], "z")
+                @ numpy_rotation(np.pi / 2 + g["zeta"][i], "x")
+                @ numpy_rotation(g["kappa"][i], "y")
+            )
             w = p + rot @ a - b
             out.append(frame[:, 2] @ w + np.linalg.norm(w) * np.sin(g["gamma"][i]))
         return np.array(out)
@@ -90,10 +94,16 @@ def main():
     ok_scipy = np.abs(qs - np.asarray(ref.q)[:k]).max(-1) <= 1e-9
     result = {
         "command": f"python benchmarks/bench_compensate.py --n {args.n} --repeats {args.repeats} --scipy {k}",
-        "device": jax.devices()[0].device_kind, "n": args.n,
-        "compensate_per_s": args.n / t_comp, "ids_per_s": args.n / t_ids, "compensate_over_ids_time": t_comp / t_ids,
-        "compensate_success": float(ok.mean()), "first_call_s": first,
-        "scipy_per_s": 1.0 / t_scipy, "scipy_success": float(ok_scipy.mean()), "rpsjax_over_scipy": t_scipy * args.n / t_comp,
+        "device": jax.devices()[0].device_kind,
+        "n": args.n,
+        "compensate_per_s": args.n / t_comp,
+        "ids_per_s": args.n / t_ids,
+        "compensate_over_ids_time": t_comp / t_ids,
+        "compensate_success": float(ok.mean()),
+        "first_call_s": first,
+        "scipy_per_s": 1.0 / t_scipy,
+        "scipy_success": float(ok_scipy.mean()),
+        "rpsjax_over_scipy": t_scipy * args.n / t_comp,
     }
     write_result(OUT, result)
 

@@ -27,8 +27,10 @@ from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
 
 # The paper's box scaled to a realistic shop tolerance: +-0.25 deg, +-0.13 mm.
-SPEC = {f: {"bound": 0.1 * (rpsjax.geometry.ERROR_LENGTH if f in rpsjax.geometry.LENGTH_FIELDS else rpsjax.geometry.ERROR_ANGLE)}
-        for f in ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b", "dq")}
+SPEC = {
+    f: {"bound": 0.1 * (rpsjax.geometry.ERROR_LENGTH if f in rpsjax.geometry.LENGTH_FIELDS else rpsjax.geometry.ERROR_ANGLE)}
+    for f in ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b", "dq")
+}
 Q = np.array([[1.956, 1.956, 1.956], [1.778, 2.159, 1.956], [1.85, 2.05, 1.9], [2.05, 1.8, 2.0]])
 SOLVES_PER_CHUNK = 65536
 
@@ -66,15 +68,27 @@ def throughput(configs, chunks, repeats):
     with tempfile.TemporaryDirectory() as d:
         for r in range(repeats):
             t_plain.append(median_time(plain_run, 1))
-            t_mc.append(median_time(lambda: mc.montecarlo(spec, g, q=q, samples=samples, chunk=chunk, seed=r,
-                                                          out=os.path.join(d, str(r)), progress=False), 1))
+            t_mc.append(
+                median_time(
+                    lambda: mc.montecarlo(
+                        spec, g, q=q, samples=samples, chunk=chunk, seed=r, out=os.path.join(d, str(r)), progress=False
+                    ),
+                    1,
+                )
+            )
     ratio = float(np.median(np.asarray(t_plain) / np.asarray(t_mc)))
     t_plain, t_mc = float(np.median(t_plain)) / chunks, float(np.median(t_mc))
     plain = chunk * configs / t_plain
     sampled = samples * configs / t_mc
-    return {"configs": configs, "chunk_samples": chunk, "samples_per_run": samples, "plain_fds_solves_per_s": plain,
-            "montecarlo_solves_per_s": sampled, "montecarlo_samples_per_s": samples / t_mc,
-            "overhead": 1.0 - ratio}
+    return {
+        "configs": configs,
+        "chunk_samples": chunk,
+        "samples_per_run": samples,
+        "plain_fds_solves_per_s": plain,
+        "montecarlo_solves_per_s": sampled,
+        "montecarlo_samples_per_s": samples / t_mc,
+        "overhead": 1.0 - ratio,
+    }
 
 
 def rss_child(samples):
@@ -98,12 +112,17 @@ def main():
     args = ap.parse_args()
     if args.rss_child:
         return rss_child(args.rss_child)
-    out = {"device": jax.devices()[0].device_kind, "throughput": throughput(args.configs, args.chunks, args.repeats),
-           "command": "python benchmarks/bench_montecarlo.py " + " ".join(sys.argv[1:])}
+    out = {
+        "device": jax.devices()[0].device_kind,
+        "throughput": throughput(args.configs, args.chunks, args.repeats),
+        "command": "python benchmarks/bench_montecarlo.py " + " ".join(sys.argv[1:]),
+    }
     t = out["throughput"]
-    print(f"plain batched FDS: {t['plain_fds_solves_per_s']:,.0f} solves/s; montecarlo: {t['montecarlo_solves_per_s']:,.0f} "
-          f"solves/s ({t['montecarlo_samples_per_s']:,.0f} samples/s x {t['configs']} configurations); "
-          f"overhead {t['overhead']:.1%}")
+    print(
+        f"plain batched FDS: {t['plain_fds_solves_per_s']:,.0f} solves/s; montecarlo: {t['montecarlo_solves_per_s']:,.0f} "
+        f"solves/s ({t['montecarlo_samples_per_s']:,.0f} samples/s x {t['configs']} configurations); "
+        f"overhead {t['overhead']:.1%}"
+    )
     out["memory"] = []
     for n in (int(s) for s in args.rss.split(",") if s):
         r = subprocess.run([sys.executable, __file__, "--rss-child", str(n)], capture_output=True, text=True, check=True)

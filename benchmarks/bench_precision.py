@@ -17,18 +17,22 @@ import warnings
 
 import jax
 import numpy as np
+from timing import timed  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import testing
-from timing import timed  # (benchmarks/, the folder of the script)
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                   f"precision_{jax.devices()[0].platform}.json"))
+    ap.add_argument(
+        "--json",
+        default=os.path.join(
+            os.path.dirname(os.path.abspath(__file__)), "results", f"precision_{jax.devices()[0].platform}.json"
+        ),
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     task = testing.random_tasks(rng, args.n)
@@ -48,8 +52,12 @@ def main():
         pose_i, pose_f = np.asarray(inv.pose, np.float64), np.asarray(fwd.pose, np.float64)
         if precision == "float64":
             ref = {"q": np.asarray(inv.q), "ids": pose_i, "fds": pose_f}
-        row = {"ids_per_s": args.n / t_ids, "fds_per_s": args.n / t_fds,
-               "ids_converged": float(np.mean(np.asarray(inv.converged))), "fds_converged": float(np.mean(np.asarray(fwd.converged)))}
+        row = {
+            "ids_per_s": args.n / t_ids,
+            "fds_per_s": args.n / t_fds,
+            "ids_converged": float(np.mean(np.asarray(inv.converged))),
+            "fds_converged": float(np.mean(np.asarray(fwd.converged))),
+        }
         if precision == "float32":
             for kind, pose in (("ids", pose_i), ("fds", pose_f)):
                 d = np.abs(pose - ref[kind])
@@ -57,8 +65,13 @@ def main():
                 row[f"{kind}_max_angle_error_rad"] = float(np.nanmax(d[:, 3:]))
         rows[precision] = row
         print(precision, json.dumps(row), flush=True)
-    result = {"benchmark": "precision", "device": jax.devices()[0].platform, "n": args.n, "rows": rows,
-              "command": "python benchmarks/bench_precision.py " + " ".join(sys.argv[1:])}
+    result = {
+        "benchmark": "precision",
+        "device": jax.devices()[0].platform,
+        "n": args.n,
+        "rows": rows,
+        "command": "python benchmarks/bench_precision.py " + " ".join(sys.argv[1:]),
+    }
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:
         json.dump(result, f, indent=1)

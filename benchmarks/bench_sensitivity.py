@@ -19,11 +19,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import timed  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import tolerance as tol
 from rpsjax.solve import FDS
-from timing import timed  # (benchmarks/, the folder of the script)
 
 H = 1e-6
 
@@ -45,9 +45,13 @@ def fd_scipy(q, g, u0):
     res = jax.jit(FDS.residual)
     out = []
     for i in range(len(q)):
+
         def solve(p):
             gg = rpsjax.with_parameters(g, jnp.asarray(p))
-            return least_squares(lambda u: np.asarray(res(u, q[i], gg)), u0[i], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x[:6]
+            return least_squares(
+                lambda u: np.asarray(res(u, q[i], gg)), u0[i], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15
+            ).x[:6]
+
         cols = []
         for k in range(p0.size):
             e = np.zeros_like(p0)
@@ -62,8 +66,11 @@ def main():
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scipy", type=int, default=10)
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "sensitivity_cpu.json"),
-                    help="write the results here")
+    ap.add_argument(
+        "--json",
+        default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "sensitivity_cpu.json"),
+        help="write the results here",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     n = args.n
@@ -75,21 +82,34 @@ def main():
     scale = float(jnp.max(jnp.abs(sens)))
     _, t_pose = timed(lambda: tol.sensitivity("fds", q, g, joints=False).pose, args.repeats)
     print(f"rpsjax implicit: {n / t_ad:,.0f} matrices/s with the joints' Jacobian too, {n / t_pose:,.0f} for the pose's only")
-    print(f"rpsjax central FD (44 batched solves, the pose's): {n / t_fd:,.0f} matrices/s  ratio {t_fd / t_ad:.1f}x, "
-          f"pose only {t_fd / t_pose:.1f}x; max |AD - FD| = {float(jnp.max(jnp.abs(sens - fd))):.2e} (largest entry {scale:.2f})")
+    print(
+        f"rpsjax central FD (44 batched solves, the pose's): {n / t_fd:,.0f} matrices/s  ratio {t_fd / t_ad:.1f}x, "
+        f"pose only {t_fd / t_pose:.1f}x; max |AD - FD| = {float(jnp.max(jnp.abs(sens - fd))):.2e} (largest entry {scale:.2f})"
+    )
     sol = rpsjax.fds(q[: args.scipy], g)
     u0 = np.concatenate([np.asarray(sol.pose), np.asarray(sol.lam)], -1)
     t0 = time.perf_counter()
     fd_s = fd_scipy(np.asarray(q[: args.scipy]), g, u0)
     t_s = (time.perf_counter() - t0) / args.scipy
-    print(f"scipy central FD (loop, {args.scipy} configurations, warm starts at the solution): {1 / t_s:,.1f} matrices/s  "
-          f"ratio {t_s * n / t_ad:,.0f}x; max |AD - FD| = {float(np.max(np.abs(np.asarray(sens[: args.scipy]) - fd_s))):.2e}")
-    result = {"benchmark": "sensitivity", "device": jax.devices()[0].platform, "n": n,
-              "implicit_with_joints_per_s": n / t_ad, "implicit_pose_only_per_s": n / t_pose,
-              "central_fd_rpsjax_per_s": n / t_fd, "ratio_with_joints": t_fd / t_ad, "ratio_pose_only": t_fd / t_pose,
-              "max_abs_difference_fd": float(jnp.max(jnp.abs(sens - fd))), "largest_entry": scale,
-              "scipy_fd_per_s": 1 / t_s, "scipy_configurations": args.scipy,
-              "command": "python benchmarks/bench_sensitivity.py " + " ".join(sys.argv[1:])}
+    print(
+        f"scipy central FD (loop, {args.scipy} configurations, warm starts at the solution): {1 / t_s:,.1f} matrices/s  "
+        f"ratio {t_s * n / t_ad:,.0f}x; max |AD - FD| = {float(np.max(np.abs(np.asarray(sens[: args.scipy]) - fd_s))):.2e}"
+    )
+    result = {
+        "benchmark": "sensitivity",
+        "device": jax.devices()[0].platform,
+        "n": n,
+        "implicit_with_joints_per_s": n / t_ad,
+        "implicit_pose_only_per_s": n / t_pose,
+        "central_fd_rpsjax_per_s": n / t_fd,
+        "ratio_with_joints": t_fd / t_ad,
+        "ratio_pose_only": t_fd / t_pose,
+        "max_abs_difference_fd": float(jnp.max(jnp.abs(sens - fd))),
+        "largest_entry": scale,
+        "scipy_fd_per_s": 1 / t_s,
+        "scipy_configurations": args.scipy,
+        "command": "python benchmarks/bench_sensitivity.py " + " ".join(sys.argv[1:]),
+    }
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:

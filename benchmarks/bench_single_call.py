@@ -17,12 +17,12 @@ import time
 
 import jax
 import numpy as np
+from bench_compensate import scipy_compensate  # (benchmarks/, the folder of the script)
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import testing
-from bench_compensate import scipy_compensate  # (benchmarks/, the folder of the script)
 from rpsjax.testing import numpy_geometry
-from timing import write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "single_call_cpu.json")
 
@@ -54,8 +54,11 @@ def main():
         "ids": (lambda: rpsjax.ids(task, g).pose, jax.jit(lambda x: rpsjax.ids(x, g).pose), task),
         "compensate": (lambda: rpsjax.compensate(target, g, fr).q, jax.jit(lambda x: rpsjax.compensate(x, g, fr).q), target),
     }
-    result = {"command": f"python benchmarks/bench_single_call.py --repeats {args.repeats}",
-              "device": jax.devices()[0].device_kind, "calls": {}}
+    result = {
+        "command": f"python benchmarks/bench_single_call.py --repeats {args.repeats}",
+        "device": jax.devices()[0].device_kind,
+        "calls": {},
+    }
     for name, (public, jitted, x) in calls.items():
         t_public, t_jit = alternating([public, lambda jitted=jitted, x=x: jitted(x)], args.repeats)
         result["calls"][name] = {"public_us": 1e6 * t_public, "jitted_us": 1e6 * t_jit, "public_over_jitted": t_public / t_jit}
@@ -63,7 +66,9 @@ def main():
     tool_w = np.asarray(rpsjax.compensate(target, g, fr).tool)
     t0 = time.perf_counter()
     for _ in range(50):
-        scipy_compensate(target, gn, np.asarray(fr.base), np.asarray(fr.platform), tool_w[[0, 1, 5]] + np.array([1e-3, 1e-3, 1e-2]))
+        scipy_compensate(
+            target, gn, np.asarray(fr.base), np.asarray(fr.platform), tool_w[[0, 1, 5]] + np.array([1e-3, 1e-3, 1e-2])
+        )
     result["calls"]["compensate"]["scipy_root_us"] = 1e6 * (time.perf_counter() - t0) / 50
     write_result(OUT, result)
 

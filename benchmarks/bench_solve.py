@@ -95,17 +95,21 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
     def optx_one(rtol, atol):
         def one(u, k, g):
             fn = lambda v, args: S.problem(kind).residual(v, args[0], args[1])  # noqa: E731
-            sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u, args=(k, g),
-                                     max_steps=max_steps, throw=False)
+            sol = optx.least_squares(
+                fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u, args=(k, g), max_steps=max_steps, throw=False
+            )
             return sol.value, sol.stats["num_steps"]
+
         return one
 
     def jaxopt_one(options):
         def one(u, k, g):
-            lm = jaxopt.LevenbergMarquardt(lambda v, k, g: S.problem(kind).residual(v, k, g), maxiter=max_steps, tol=1e-14,
-                                           xtol=1e-15, gtol=1e-15, **options)
+            lm = jaxopt.LevenbergMarquardt(
+                lambda v, k, g: S.problem(kind).residual(v, k, g), maxiter=max_steps, tol=1e-14, xtol=1e-15, gtol=1e-15, **options
+            )
             res = lm.run(u, k, g)
             return res.params, res.state.iter_num
+
         return one
 
     vm = lambda f: jax.jit(jax.vmap(f, in_axes=(0, 0, axes)))  # noqa: E731
@@ -138,9 +142,13 @@ def _numpy_problem(kind, known, g):
             q = u[3:6]
         lam = u[6:9]
         cps, sps, cth, sth, cph, sph = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-        t = np.array([[cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth],
-                      [cps * sph, cps * cph, -sps],
-                      [-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth]])
+        t = np.array(
+            [
+                [cth * cph + sps * sth * sph, -cth * sph + sps * sth * cph, cps * sth],
+                [cps * sph, cps * cph, -sps],
+                [-sth * cph + sps * cth * sph, sth * sph + sps * cth * cph, cps * cth],
+            ]
+        )
         cl, sl = np.cos(lam), np.sin(lam)
         w = np.stack([cl * axis[:, 0] - sl * axis[:, 1], sl * axis[:, 0] + cl * axis[:, 1], axis[:, 2]], -1)  # Rz(lam) axis
         dw = np.stack([-sl * axis[:, 0] - cl * axis[:, 1], cl * axis[:, 0] - sl * axis[:, 1], np.zeros(3)], -1)
@@ -184,8 +192,10 @@ def numpy_scipy_loop(kind, known, geom, u0, count, repeats, method):
     from scipy.optimize import least_squares, root
 
     shared = getattr(geom, "r_b").ndim == 1
-    problems = [(np.asarray(u0[i]), _numpy_problem(kind, known[i], testing.numpy_geometry(geom, None if shared else i)))
-                for i in range(count)]
+    problems = [
+        (np.asarray(u0[i]), _numpy_problem(kind, known[i], testing.numpy_geometry(geom, None if shared else i)))
+        for i in range(count)
+    ]
     times = []
     for _ in range(max(repeats, 1)):
         out = []
@@ -218,8 +228,15 @@ def scipy_loop(kind, known, geom, u0, count, repeats):
         out = []
         t0 = time.perf_counter()
         for u, k, g in problems:
-            sol = least_squares(lambda u: np.asarray(res_fn(u, k, g)), u, jac=lambda u: np.asarray(jac_fn(u, k, g)),
-                                method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+            sol = least_squares(
+                lambda u: np.asarray(res_fn(u, k, g)),
+                u,
+                jac=lambda u: np.asarray(jac_fn(u, k, g)),
+                method="lm",
+                xtol=1e-15,
+                ftol=1e-15,
+                gtol=1e-15,
+            )
             out.append(sol.x)
         times.append((time.perf_counter() - t0) / count)
     return np.asarray(out), float(np.median(times))
@@ -278,8 +295,12 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), the
     row = {"kind": kind, "errors": "per problem" if per_problem else "shared", "n": n, "checked": len(check)}
     it = np.asarray(sol.iterations)
     u_rpsjax = S.problem(kind).pack(sol.pose, sol.q, sol.lam)
-    row["rpsjax"] = dict(per_s=n / t, compile_s=compile_s, success=judge(kind, u_rpsjax, known, geom, reference, check),
-                         iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())))
+    row["rpsjax"] = dict(
+        per_s=n / t,
+        compile_s=compile_s,
+        success=judge(kind, u_rpsjax, known, geom, reference, check),
+        iterations=dict(median=float(np.median(it)), p99=float(np.percentile(it, 99)), max=int(it.max())),
+    )
     # Peers start where rpsjax starts.
     u0 = jax.jit(lambda k, g: start_unknowns(kind, k, g))(known, geom)
     chosen = {}
@@ -289,22 +310,27 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), the
             with plain_cos_sin():
                 (u, steps), tp, cp = timed(lambda: fn(u0, known, geom), repeats)
             steps = np.asarray(steps)
-            tried[label] = dict(per_s=n / tp, compile_s=cp, success=judge(kind, u, known, geom, reference, check),
-                                iterations=dict(median=float(np.median(steps)), p99=float(np.percentile(steps, 99)),
-                                                max=int(steps.max())))
+            tried[label] = dict(
+                per_s=n / tp,
+                compile_s=cp,
+                success=judge(kind, u, known, geom, reference, check),
+                iterations=dict(median=float(np.median(steps)), p99=float(np.percentile(steps, 99)), max=int(steps.max())),
+            )
         good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
         best = max(good, key=lambda k: good[k]["per_s"])
         row[name] = dict(tried[best], configuration=best, tried=tried)
         chosen[name] = configs[best]
     if theseus:
-        row["theseus"], chosen["theseus"] = theseus_rows(kind, known_np, geom_np, np.asarray(u0), reference, check,
-                                                         repeats, theseus)
+        row["theseus"], chosen["theseus"] = theseus_rows(
+            kind, known_np, geom_np, np.asarray(u0), reference, check, repeats, theseus
+        )
     if kind == "ids":  # the small batches are checked whole: their references too
         first = np.arange(min(n, 1000))
         missing = first[~np.isfinite(reference[first, 0])]
         reference[missing] = ids_reference(np.asarray(task), geom, missing)[missing]
-    row["batch_sizes"] = [batch_size_row(kind, m, known_np, geom_np, u0, reference, check, repeats, chosen)
-                          for m in sizes if m <= n]
+    row["batch_sizes"] = [
+        batch_size_row(kind, m, known_np, geom_np, u0, reference, check, repeats, chosen) for m in sizes if m <= n
+    ]
     sub = lambda x: x[:scipy_count]  # noqa: E731
     gsub = geom if not per_problem else jax.tree_util.tree_map(sub, geom)
     first = np.arange(scipy_count)
@@ -315,16 +341,21 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), the
     for method in ("lm", "hybr"):
         u, per = numpy_scipy_loop(kind, known, geom, u0, scipy_count, repeats, method)
         label = 'least_squares(method="lm")' if method == "lm" else 'root(method="hybr")'
-        tried[label] = dict(per_s=1.0 / per, compile_s=0.0, sample=scipy_count,
-                            success=judge(kind, u, sub(known), gsub, sub(reference), first))
+        tried[label] = dict(
+            per_s=1.0 / per, compile_s=0.0, sample=scipy_count, success=judge(kind, u, sub(known), gsub, sub(reference), first)
+        )
     good = {k: v for k, v in tried.items() if v["success"] >= 0.99} or tried
     best = max(good, key=lambda k: good[k]["per_s"])
     row["scipy"] = dict(tried[best], configuration=best + ", NumPy residual, analytic Jacobian", tried=tried)
     with plain_cos_sin():
         u, per = scipy_loop(kind, known, geom, u0, scipy_count, repeats)
-    row["scipy_as_written"] = dict(per_s=1.0 / per, compile_s=0.0, sample=scipy_count,
-                                   configuration='least_squares(method="lm") on a jitted JAX residual and jacfwd',
-                                   success=judge(kind, u, sub(known), gsub, sub(reference), first))
+    row["scipy_as_written"] = dict(
+        per_s=1.0 / per,
+        compile_s=0.0,
+        sample=scipy_count,
+        configuration='least_squares(method="lm") on a jitted JAX residual and jacfwd',
+        success=judge(kind, u, sub(known), gsub, sub(reference), first),
+    )
     return row
 
 
@@ -353,18 +384,28 @@ def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
         label = ", ".join(f"{k}={v}" for k, v in config.items())
         solve = tp.solver(kind, k_s, fields(g_s), config)
         (u, it), t, c = timed(lambda: solve(u_s), repeats)
-        tried[label] = dict(config=config, per_s=search / t, compile_s=c,
-                            success=judge(kind, u, k_s, g_s, reference[:search], chk),
-                            iterations=dict(median=float(np.median(it)), max=int(it.max())))
+        tried[label] = dict(
+            config=config,
+            per_s=search / t,
+            compile_s=c,
+            success=judge(kind, u, k_s, g_s, reference[:search], chk),
+            iterations=dict(median=float(np.median(it)), max=int(it.max())),
+        )
         print(f"  theseus {kind} {label}: {tried[label]['per_s']:,.0f}/s ok {tried[label]['success']:.4f}", flush=True)
     good = {k: v for k, v in tried.items() if v["success"] >= 0.999} or tried
     best = max(good, key=lambda k: good[k]["per_s"])
     config = tried[best]["config"]
     solve = tp.solver(kind, known, fields(geom), config)
     (u, it), t, c = timed(lambda: solve(u0), repeats)
-    row = dict(per_s=len(known) / t, compile_s=c, success=judge(kind, u, known, geom, reference, check),
-               iterations=dict(median=float(np.median(it)), max=int(it.max())), configuration=best,
-               tried_on=search, tried=tried)
+    row = dict(
+        per_s=len(known) / t,
+        compile_s=c,
+        success=judge(kind, u, known, geom, reference, check),
+        iterations=dict(median=float(np.median(it)), max=int(it.max())),
+        configuration=best,
+        tried_on=search,
+        tried=tried,
+    )
     return row, config
 
 
@@ -388,8 +429,10 @@ def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
         solve = tp.solver(kind, k, {f: np.asarray(getattr(g, f)) for f in FIELDS}, chosen["theseus"])
         (u, _), t, _ = timed(lambda: solve(u_m), reps)
         out["theseus"] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
-    print(f"  {kind} {m:>7}: " + ", ".join(f"{s} {v['per_s']:,.0f}/s ok {v['success']:.3f}" for s, v in out.items()
-                                           if s != "n"), flush=True)
+    print(
+        f"  {kind} {m:>7}: " + ", ".join(f"{s} {v['per_s']:,.0f}/s ok {v['success']:.3f}" for s, v in out.items() if s != "n"),
+        flush=True,
+    )
     return out
 
 
@@ -408,12 +451,25 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
     sol, t_rand, _ = timed(lambda: rpsjax.fds(q, geom), repeats)
     bad = ~np.asarray(sol.converged)
     q_clean = np.where(bad[:, None], 1.95, q)  # replace the stragglers by a reachable problem
-    g_clean = rpsjax.Geometry(**{k: jnp.where(bad[:, None], 0.0 if k not in ("r_b", "r_p", "alpha", "beta") else
-                                              getattr(rpsjax.Geometry.nominal(), k), getattr(geom, k)) for k in FIELDS})
+    g_clean = rpsjax.Geometry(
+        **{
+            k: jnp.where(
+                bad[:, None],
+                0.0 if k not in ("r_b", "r_p", "alpha", "beta") else getattr(rpsjax.Geometry.nominal(), k),
+                getattr(geom, k),
+            )
+            for k in FIELDS
+        }
+    )
     clean, t_clean, _ = timed(lambda: rpsjax.fds(q_clean, g_clean), repeats)
     statuses = {rpsjax.Status(s).name: int(c) for s, c in zip(*np.unique(np.asarray(sol.status), return_counts=True))}
-    return dict(n=n, stragglers=int(bad.sum()), statuses=statuses, clean_converged=bool(np.all(clean.converged)),
-                cost_ratio=t_rand / t_clean)
+    return dict(
+        n=n,
+        stragglers=int(bad.sum()),
+        statuses=statuses,
+        clean_converged=bool(np.all(clean.converged)),
+        cost_ratio=t_rand / t_clean,
+    )
 
 
 #: Batch sizes of the size sweep: exact buckets (16,448, 32,832), powers of two (16,384, 65,536)
@@ -433,15 +489,22 @@ def bench_sizes(sizes, repeats, seed=2):
             q = np.asarray(rpsjax.ids(task, geom).q)
             for kind, known in (("fds", q), ("ids", np.asarray(task))):
                 fn = rpsjax.fds if kind == "fds" else rpsjax.ids
-                row = {"kind": kind, "n": n, "errors": "per problem" if per_problem else "shared",
-                       "chunks": [size for _, _, size in S.chunks(n)]}
+                row = {
+                    "kind": kind,
+                    "n": n,
+                    "errors": "per problem" if per_problem else "shared",
+                    "chunks": [size for _, _, size in S.chunks(n)],
+                }
                 for inputs, convert in (("numpy", np.asarray), ("jnp", jnp.asarray)):
                     k, g = convert(known), jax.tree_util.tree_map(convert, geom)
                     sol, t, _ = timed(lambda: fn(k, g), repeats)
                     row[inputs] = dict(per_s=n / t, converged=float(np.mean(np.asarray(sol.converged))))
                 out.append(row)
-                print(f"sizes {kind} {n:>7} {row['errors']:>11}: numpy {row['numpy']['per_s']:,.0f}/s, "
-                      f"jnp {row['jnp']['per_s']:,.0f}/s, chunks {row['chunks']}", flush=True)
+                print(
+                    f"sizes {kind} {n:>7} {row['errors']:>11}: numpy {row['numpy']['per_s']:,.0f}/s, "
+                    f"jnp {row['jnp']['per_s']:,.0f}/s, chunks {row['chunks']}",
+                    flush=True,
+                )
     return out
 
 
@@ -451,8 +514,12 @@ def commit():
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:
-        sha = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+        sha = subprocess.run(
+            ["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", root, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
     return sha + ("+" if dirty else "")
@@ -464,13 +531,20 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scipy", type=int, default=200)
     p.add_argument("--check", type=int, default=5000, help="problems judged by the NumPy loop equations")
-    p.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json"),
-                   help="write the results here")
+    p.add_argument(
+        "--json",
+        default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json"),
+        help="write the results here",
+    )
     p.add_argument("--sizes", default=",".join(map(str, SIZES)), help="batch sizes of the size sweep ('' for none)")
-    p.add_argument("--batch-sizes", default="1,32,1000,10000,100000",
-                   help="problems per call at which every solver runs in its chosen configuration")
-    p.add_argument("--theseus", type=int, default=1000,
-                   help="problems on which Theseus's configurations are tried (0: no Theseus)")
+    p.add_argument(
+        "--batch-sizes",
+        default="1,32,1000,10000,100000",
+        help="problems per call at which every solver runs in its chosen configuration",
+    )
+    p.add_argument(
+        "--theseus", type=int, default=1000, help="problems on which Theseus's configurations are tried (0: no Theseus)"
+    )
     p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
     args = p.parse_args()
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
@@ -478,27 +552,59 @@ def main():
         if args.json:
             out = os.path.join(os.path.dirname(args.json), "solve_sizes_cpu.json")  # beside the full run's file
             with open(out, "w") as f:
-                json.dump(dict(sizes=sizes, device=jax.devices()[0].platform, commit=commit(),
-                               command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
+                json.dump(
+                    dict(
+                        sizes=sizes,
+                        device=jax.devices()[0].platform,
+                        commit=commit(),
+                        command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:]),
+                    ),
+                    f,
+                    indent=1,
+                )
         return
     rows = []
     for kind in ("fds", "ids"):
         for per_problem in (False, True):
-            row = bench(kind, per_problem, args.n, args.repeats, args.scipy, args.check,
-                        [int(m) for m in args.batch_sizes.split(",") if m], args.theseus)
+            row = bench(
+                kind,
+                per_problem,
+                args.n,
+                args.repeats,
+                args.scipy,
+                args.check,
+                [int(m) for m in args.batch_sizes.split(",") if m],
+                args.theseus,
+            )
             rows.append(row)
             r = row["rpsjax"]["per_s"]
-            print(f"{kind} errors {row['errors']:>11}: " + "  ".join(
-                f"{k} {row[k]['per_s']:,.0f}/s (x{r / row[k]['per_s']:.1f}, ok {row[k]['success']:.4f}, "
-                f"compile {row[k]['compile_s']:.1f}s, it med {row[k].get('iterations', {}).get('median', '-')} "
-                f"max {row[k].get('iterations', {}).get('max', '-')})"
-                for k in ("rpsjax", "optimistix", "jaxopt", "theseus", "scipy", "scipy_as_written") if k in row), flush=True)
+            print(
+                f"{kind} errors {row['errors']:>11}: "
+                + "  ".join(
+                    f"{k} {row[k]['per_s']:,.0f}/s (x{r / row[k]['per_s']:.1f}, ok {row[k]['success']:.4f}, "
+                    f"compile {row[k]['compile_s']:.1f}s, it med {row[k].get('iterations', {}).get('median', '-')} "
+                    f"max {row[k].get('iterations', {}).get('max', '-')})"
+                    for k in ("rpsjax", "optimistix", "jaxopt", "theseus", "scipy", "scipy_as_written")
+                    if k in row
+                ),
+                flush=True,
+            )
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(rows=rows, stragglers=s, sizes=sizes, device=jax.devices()[0].platform, commit=commit(),
-                           command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:])), f, indent=1)
+            json.dump(
+                dict(
+                    rows=rows,
+                    stragglers=s,
+                    sizes=sizes,
+                    device=jax.devices()[0].platform,
+                    commit=commit(),
+                    command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:]),
+                ),
+                f,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

@@ -13,9 +13,9 @@ import time
 
 import jax
 import numpy as np
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 import rpsjax
-from timing import write_result  # (benchmarks/, the folder of the script)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "workspace_cpu.json")
 LIMITS = rpsjax.Limits(q_min=1.6, q_max=2.3, lam_min=0.6, lam_max=2.6, cone=0.6, leg_diameter=0.05)
@@ -37,10 +37,19 @@ def main():
         w = rpsjax.workspace(g, LIMITS, *axes)
         ts.append(time.perf_counter() - t0)
     t = float(np.median(ts))
-    result = {"command": f"python benchmarks/bench_workspace.py --n {args.n} --repeats {args.repeats}",
-              "device": jax.devices()[0].device_kind, "points": len(w.tasks), "seconds": t, "points_per_s": len(w.tasks) / t,
-              "first_call_s": first, "target_s": 2.0, "limits": LIMITS.to_dict(),
-              "volume_m_rad2": w.volume, "free_volume_m_rad2": w.free_volume, "reachable_fraction": float(w.reachable.mean())}
+    result = {
+        "command": f"python benchmarks/bench_workspace.py --n {args.n} --repeats {args.repeats}",
+        "device": jax.devices()[0].device_kind,
+        "points": len(w.tasks),
+        "seconds": t,
+        "points_per_s": len(w.tasks) / t,
+        "first_call_s": first,
+        "target_s": 2.0,
+        "limits": LIMITS.to_dict(),
+        "volume_m_rad2": w.volume,
+        "free_volume_m_rad2": w.free_volume,
+        "reachable_fraction": float(w.reachable.mean()),
+    }
     write_result(OUT, result)
 
 

@@ -17,10 +17,10 @@ import time
 
 import jax
 import numpy as np
+from timing import write_result  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import tolerance as tol
-from timing import write_result  # (benchmarks/, the folder of the script)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results", "workspace_study_cpu.json")
@@ -51,20 +51,28 @@ def main():
     g = rpsjax.paper_case2()
     lim = rpsjax.Limits.from_json(os.path.join(HERE, "..", "figures", "workspace_limits.json"))
     axes = (np.linspace(1.7, 2.15, 4), np.radians(np.linspace(-30, 30, args.n)), np.radians(np.linspace(-30, 30, args.n)))
-    result = {"command": f"python benchmarks/bench_workspace_study.py --samples {args.samples} --n {args.n} "
-                         f"--repeats {args.repeats}",
-              "device": jax.devices()[0].device_kind, "samples": args.samples, "points": 4 * args.n ** 2,
-              "mc_samples_all": args.mc_samples}
+    result = {
+        "command": f"python benchmarks/bench_workspace_study.py --samples {args.samples} --n {args.n} --repeats {args.repeats}",
+        "device": jax.devices()[0].device_kind,
+        "samples": args.samples,
+        "points": 4 * args.n**2,
+        "mc_samples_all": args.mc_samples,
+    }
     for commands in ("nominal", "own"):
         _rates(commands, g, lim, axes, 16, 16)  # warm-up: compiles
         runs = [_rates(commands, g, lim, axes, args.samples, args.mc_samples) for _ in range(args.repeats)]
         st = runs[-1][0]
         rates = {k: float(np.median([r[k] for _, r in runs])) for k in runs[0][1]}
-        result[commands] = {"solves_per_s": rates, "runs": [r for _, r in runs],
-                            "overhead": rates["montecarlo_16"] / rates["study"] - 1,
-                            "nominal_volume_m_rad2": st.nominal.volume, "volume_99_m_rad2": st.volume,
-                            "nominal_points": int(st.nominal.reachable.sum()), "points_99": int(st.reached.sum()),
-                            "points_50": int((st.fraction >= 0.5).sum())}
+        result[commands] = {
+            "solves_per_s": rates,
+            "runs": [r for _, r in runs],
+            "overhead": rates["montecarlo_16"] / rates["study"] - 1,
+            "nominal_volume_m_rad2": st.nominal.volume,
+            "volume_99_m_rad2": st.volume,
+            "nominal_points": int(st.nominal.reachable.sum()),
+            "points_99": int(st.reached.sum()),
+            "points_50": int((st.fraction >= 0.5).sum()),
+        }
     write_result(OUT, result)
 
 

@@ -63,14 +63,18 @@ def one(seed: int) -> dict:
             res = cal.calibrate(q, measured, nominal, prior=prior)
         err = res.parameters[:22] - true_p
         lengths = np.array([n.startswith(("r_", "dq")) for n in res.names[:22]])
-        row[name] = {"status": int(res.status), "iterations": int(res.iterations),
-                     "rms_after_um_urad": (res.rms_after * 1e6).tolist(),
-                     "dq_mm": (res.parameters[19:22] * 1e3).tolist(), "true_dq_mm": (true_p[19:22] * 1e3).tolist(),
-                     "max_length_error_mm": float(np.abs(err[lengths]).max() * 1e3),
-                     "max_angle_error_mrad": float(np.abs(err[~lengths]).max() * 1e3),
-                     "commanded": dict(zip(("height_mm", "tilt_deg"), commanded(res.geometry) * [1e3, np.degrees(1)])),
-                     "warned": any("do not determine" in str(w.message) for w in caught),
-                     "compensated_in_W": landed(res.geometry, res.frames)}
+        row[name] = {
+            "status": int(res.status),
+            "iterations": int(res.iterations),
+            "rms_after_um_urad": (res.rms_after * 1e6).tolist(),
+            "dq_mm": (res.parameters[19:22] * 1e3).tolist(),
+            "true_dq_mm": (true_p[19:22] * 1e3).tolist(),
+            "max_length_error_mm": float(np.abs(err[lengths]).max() * 1e3),
+            "max_angle_error_mrad": float(np.abs(err[~lengths]).max() * 1e3),
+            "commanded": dict(zip(("height_mm", "tilt_deg"), commanded(res.geometry) * [1e3, np.degrees(1)])),
+            "warned": any("do not determine" in str(w.message) for w in caught),
+            "compensated_in_W": landed(res.geometry, res.frames),
+        }
         if prior is not None:
             estimated = rpsjax.Frames(res.start[22:28], res.start[28:34])
             row["nominal_compensated_in_W"] = landed(nominal, estimated)
@@ -88,8 +92,11 @@ def main():
     for r in rows:
         print(r["seed"], "nominal", r["nominal"])
         for k in ("prior_paper_box", "plain_least_squares"):
-            print("   ", k, {x: r[k][x] for x in ("commanded", "max_length_error_mm", "max_angle_error_mrad", "warned",
-                                             "compensated_in_W")})
+            print(
+                "   ",
+                k,
+                {x: r[k][x] for x in ("commanded", "max_length_error_mm", "max_angle_error_mrad", "warned", "compensated_in_W")},
+            )
         print("    nominal in {W}", r["nominal_compensated_in_W"])
 
 

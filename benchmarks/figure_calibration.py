@@ -39,8 +39,7 @@ def reading_errors(q, model, model_frames, truth, true_frames):
     ra, _ = rpsjax.frames.pose_matrix(a)
     rb, _ = rpsjax.frames.pose_matrix(b)
     cos = (jnp.trace(jnp.einsum("...ji,...jk->...ik", ra, rb), axis1=-2, axis2=-1) - 1) / 2
-    return (np.asarray(jnp.linalg.norm(a[..., :3] - b[..., :3], axis=-1)),
-            np.asarray(jnp.arccos(jnp.clip(cos, -1, 1))))
+    return (np.asarray(jnp.linalg.norm(a[..., :3] - b[..., :3], axis=-1)), np.asarray(jnp.arccos(jnp.clip(cos, -1, 1))))
 
 
 def main():
@@ -59,14 +58,25 @@ def main():
     for name, model, fr in (("before", nominal, start), ("after", cal.geometry, cal.frames)):
         pos, ang = reading_errors(q_grid, model, fr, truth, frames)
         out[name] = {"position": pos.reshape(len(psi), len(theta)), "angle": ang.reshape(len(psi), len(theta))}
-    plots.calibration_accuracy((psi, theta), out["before"], out["after"], os.path.join(HERE, "..", "figures", "calibration_accuracy.png"),
-                               title="Case 2 errors, laser tracker 20 um / 0.1 mrad, 40 measured poses; z = 1.85 m, "
-                                     "legs commanded by the nominal IDS")
+    plots.calibration_accuracy(
+        (psi, theta),
+        out["before"],
+        out["after"],
+        os.path.join(HERE, "..", "figures", "calibration_accuracy.png"),
+        title="Case 2 errors, laser tracker 20 um / 0.1 mrad, 40 measured poses; z = 1.85 m, legs commanded by the nominal IDS",
+    )
     summary = {
-        "noise": NOISE, "measurements": len(q), "status": int(cal.status), "iterations": int(cal.iterations),
+        "noise": NOISE,
+        "measurements": len(q),
+        "status": int(cal.status),
+        "iterations": int(cal.iterations),
         "rms_after": {"position_m": float(cal.rms_after[0]), "angle_rad": float(cal.rms_after[1])},
-        **{f"{name}_{key}_{stat}": float(getattr(np, stat)(out[name][key]))
-           for name in out for key in ("position", "angle") for stat in ("median", "max")},
+        **{
+            f"{name}_{key}_{stat}": float(getattr(np, stat)(out[name][key]))
+            for name in out
+            for key in ("position", "angle")
+            for stat in ("median", "max")
+        },
         "units": "position in m, angle in rad",
         "command": "python benchmarks/figure_calibration.py",
     }

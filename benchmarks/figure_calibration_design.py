@@ -56,10 +56,20 @@ def rows_for(n, samples, starts, steps):
         for noise in NOISES:
             res = cs.calibration_study(spec, nominal, q, noise=noise, samples=samples, seed=1, chunk=samples, progress=False)
             p95 = res.percentiles[2, :, qi]
-            rows.append({"n": n, "set": label, "noise": list(noise), "noise_amplification": index,
-                         "p95_position_median_m": float(np.nanmedian(p95)), "p95_position_worst_m": float(np.nanmax(p95)),
-                         "p95_joints_median_m": float(np.nanmedian(res.percentiles[2, :, cs.QUANTITIES.index("joints")])),
-                         "used": res.used, "samples": res.samples, "design_seconds": t_design})
+            rows.append(
+                {
+                    "n": n,
+                    "set": label,
+                    "noise": list(noise),
+                    "noise_amplification": index,
+                    "p95_position_median_m": float(np.nanmedian(p95)),
+                    "p95_position_worst_m": float(np.nanmax(p95)),
+                    "p95_joints_median_m": float(np.nanmedian(res.percentiles[2, :, cs.QUANTITIES.index("joints")])),
+                    "used": res.used,
+                    "samples": res.samples,
+                    "design_seconds": t_design,
+                }
+            )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     return rows, d.q
 
@@ -69,11 +79,24 @@ def workspace_map(q, n, samples):
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     axes_grid = (np.linspace(1.7, 2.05, 3), np.radians(np.linspace(-12, 12, 7)), np.radians(np.linspace(-12, 12, 7)))
     task = mc.workspace_grid(*axes_grid)
-    res = cs.calibration_study(spec, nominal, q, noise=NOISES[0], samples=samples, seed=1,
-                               validation=np.asarray(rpsjax.ids(task, nominal).q), chunk=samples, progress=False)
-    plots.percentile_map(res._replace(validation_task=task), axes_grid, os.path.join(ROOT, "figures", "calibration_study_map.png"),
-                         title=f"Joint metric after calibrating with {n} designed configurations "
-                               f"({NOISES[0][0] * 1e6:g} um / {NOISES[0][1] * 1e3:g} mrad), {res.used} calibrations")
+    res = cs.calibration_study(
+        spec,
+        nominal,
+        q,
+        noise=NOISES[0],
+        samples=samples,
+        seed=1,
+        validation=np.asarray(rpsjax.ids(task, nominal).q),
+        chunk=samples,
+        progress=False,
+    )
+    plots.percentile_map(
+        res._replace(validation_task=task),
+        axes_grid,
+        os.path.join(ROOT, "figures", "calibration_study_map.png"),
+        title=f"Joint metric after calibrating with {n} designed configurations "
+        f"({NOISES[0][0] * 1e6:g} um / {NOISES[0][1] * 1e3:g} mrad), {res.used} calibrations",
+    )
 
 
 def main():
@@ -101,12 +124,34 @@ def main():
     for n in (int(v) for v in args.ns.split(",")):
         # One process per n: every n compiles its own programs, and one process holding them all
         # ran out of code memory.
-        out = subprocess.run([sys.executable, __file__, "--one", str(n), "--samples", str(args.samples), "--starts",
-                              str(args.starts), "--steps", str(args.steps)], stdout=subprocess.PIPE, check=True, text=True)
+        out = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--one",
+                str(n),
+                "--samples",
+                str(args.samples),
+                "--starts",
+                str(args.starts),
+                "--steps",
+                str(args.steps),
+            ],
+            stdout=subprocess.PIPE,
+            check=True,
+            text=True,
+        )
         rows += json.loads(out.stdout.strip().splitlines()[-1])
-    out = {"benchmark": "calibration_design", "spec": "figures/montecarlo/spec.json", "index": "noise_amplification",
-           "strokes_m": list(cd.DEFAULT_STROKE), "starts": args.starts, "steps": args.steps, "rows": rows,
-           "command": "python benchmarks/figure_calibration_design.py " + " ".join(sys.argv[1:])}
+    out = {
+        "benchmark": "calibration_design",
+        "spec": "figures/montecarlo/spec.json",
+        "index": "noise_amplification",
+        "strokes_m": list(cd.DEFAULT_STROKE),
+        "starts": args.starts,
+        "steps": args.steps,
+        "rows": rows,
+        "command": "python benchmarks/figure_calibration_design.py " + " ".join(sys.argv[1:]),
+    }
     os.makedirs(os.path.dirname(results), exist_ok=True)
     with open(results, "w") as f:
         json.dump(out, f, indent=1)
@@ -115,20 +160,30 @@ def main():
 
 def plot(rows, samples):
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.3), constrained_layout=True)
-    for ax, key, what in ((axes[0], "p95_position_median_m", "median over the workspace"),
-                          (axes[1], "p95_position_worst_m", "worst validation configuration")):
+    for ax, key, what in (
+        (axes[0], "p95_position_median_m", "median over the workspace"),
+        (axes[1], "p95_position_worst_m", "worst validation configuration"),
+    ):
         for k, noise in enumerate(NOISES):
             for label, style in (("designed", "o-"), ("random", "s--")):
                 sel = [r for r in rows if r["set"] == label and r["noise"] == list(noise)]
-                ax.loglog([r["n"] for r in sel], [r[key] * 1e6 for r in sel], style, color=f"C{k}",
-                          label=f"{label}, noise {noise[0] * 1e6:g} um / {noise[1] * 1e3:g} mrad")
+                ax.loglog(
+                    [r["n"] for r in sel],
+                    [r[key] * 1e6 for r in sel],
+                    style,
+                    color=f"C{k}",
+                    label=f"{label}, noise {noise[0] * 1e6:g} um / {noise[1] * 1e3:g} mrad",
+                )
         ax.set_xlabel("measured configurations n")
         ax.set_ylabel("95th percentile of the position error (um)")
         ax.set_title(what, fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.suptitle(f"Post-calibration error of the measured frame: designed (noise amplification) vs random "
-                 f"configurations, {samples} calibrations per point", fontsize=10)
+    fig.suptitle(
+        f"Post-calibration error of the measured frame: designed (noise amplification) vs random "
+        f"configurations, {samples} calibrations per point",
+        fontsize=10,
+    )
     save_figure(fig, os.path.join(ROOT, "figures", "calibration_design.png"))
 
 

@@ -57,21 +57,27 @@ def main():
     targets = np.stack([np.full(psi.size, np.median(readings[:, 2])), psi.ravel(), theta.ravel()], -1)
     estimated = rpsjax.Frames(np.asarray(cal.start[22:28]), np.asarray(cal.start[28:34]))
     models = {"nominal model": (rpsjax.Geometry.nominal(), estimated), "calibrated model": (cal.geometry, cal.frames)}
-    errors, summary = {}, {"command": f"python benchmarks/figure_compensation.py --n {args.n} --seed {args.seed}",
-                           "targets": len(targets)}
+    errors, summary = (
+        {},
+        {"command": f"python benchmarks/figure_compensation.py --n {args.n} --seed {args.seed}", "targets": len(targets)},
+    )
     for name, (geometry, frames) in models.items():
         c = rpsjax.compensate(targets, geometry, frames)
         tool = np.array([hm.reading(hm.fds(qi, m["geometry"])[0], m) for qi in np.asarray(c.q)])
         err = np.stack([np.abs(tool[:, 2] - targets[:, 0]), np.max(np.abs(tool[:, 3:5] - targets[:, 1:]), -1)], -1)
         errors[name] = err.reshape(psi.shape + (2,))
-        summary[name] = {"height_m": {"median": float(np.median(err[:, 0])), "max": float(err[:, 0].max())},
-                         "tilt_rad": {"median": float(np.median(err[:, 1])), "max": float(err[:, 1].max())}}
+        summary[name] = {
+            "height_m": {"median": float(np.median(err[:, 0])), "max": float(err[:, 0].max())},
+            "tilt_rad": {"median": float(np.median(err[:, 1])), "max": float(err[:, 1].max())},
+        }
         if name == "calibrated model":
             parasitic = np.asarray(c.tool)[:, [0, 1, 5]].reshape(psi.shape + (3,))
     parasitic = parasitic - parasitic[args.n // 2, args.n // 2]
     fig, ax = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
     extent = np.degrees([lo[1], hi[1], lo[0], hi[0]])
-    for row, (label, unit, scale) in enumerate((("height error |dz|", "m", 1.0), ("tilt error max(|dpsi|, |dtheta|)", "rad", 1.0))):
+    for row, (label, unit, scale) in enumerate(
+        (("height error |dz|", "m", 1.0), ("tilt error max(|dpsi|, |dtheta|)", "rad", 1.0))
+    ):
         both = np.concatenate([e[..., row].ravel() for e in errors.values()])
         norm = LogNorm(max(both.min(), 1e-9), both.max())
         for col, (name, e) in enumerate(errors.items()):
@@ -79,16 +85,22 @@ def main():
             ax[row, col].set_title(f"{label}, {name}")
         fig.colorbar(im, ax=ax[row, :2], label=f"{label} ({unit}, log scale)")
     shift = np.hypot(parasitic[..., 0], parasitic[..., 1]) * 1e3
-    for row, (data, label) in enumerate(((shift, "parasitic |d(x, y)| of the tool in {W} (mm)"),
-                                         (parasitic[..., 2] * 1e3, "parasitic d phi of the tool in {W} (mrad)"))):
+    for row, (data, label) in enumerate(
+        (
+            (shift, "parasitic |d(x, y)| of the tool in {W} (mm)"),
+            (parasitic[..., 2] * 1e3, "parasitic d phi of the tool in {W} (mrad)"),
+        )
+    ):
         im = ax[row, 2].imshow(data, origin="lower", extent=extent, aspect="auto", cmap="magma")
         ax[row, 2].set_title(label.split(" (")[0] + "\n(calibrated model, about the centre)")
         fig.colorbar(im, ax=ax[row, 2], label=label)
     for a in ax.ravel():
         a.set_xlabel("target theta in {W} (deg)")
         a.set_ylabel("target psi in {W} (deg)")
-    fig.suptitle(f"Tool commanded by rpsjax.compensate at z = {targets[0, 0]:.3f} m in {{W}}: "
-                 "a simulated machine (errors 0.5-1 mm, 0.5-1 deg), calibrated from 40 noisy readings")
+    fig.suptitle(
+        f"Tool commanded by rpsjax.compensate at z = {targets[0, 0]:.3f} m in {{W}}: "
+        "a simulated machine (errors 0.5-1 mm, 0.5-1 deg), calibrated from 40 noisy readings"
+    )
     fig.savefig(FIGURE, dpi=110)
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
     with open(OUT, "w") as f:

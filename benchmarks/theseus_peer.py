@@ -18,9 +18,10 @@ import numpy as np
 #: Configurations tried (the documented options that matter for one small dense cost):
 #: cost (analytic Jacobian or autodiff under vmap), linear solver, damping, threads.
 #: ``vectorize`` batches cost functions of one type; with a single cost it changes nothing.
-CONFIGS = [dict(cost=c, solver=s, adaptive=a, threads=t)
-           for c, s, a, t in itertools.product(("analytic", "autodiff"), ("CholeskyDenseSolver", "LUDenseSolver"),
-                                               (True, False), (2, 1))]
+CONFIGS = [
+    dict(cost=c, solver=s, adaptive=a, threads=t)
+    for c, s, a, t in itertools.product(("analytic", "autodiff"), ("CholeskyDenseSolver", "LUDenseSolver"), (True, False), (2, 1))
+]
 
 
 def _rot(angle, axis):
@@ -28,8 +29,11 @@ def _rot(angle, axis):
 
     c, s = torch.cos(angle), torch.sin(angle)
     o, z = torch.ones_like(c), torch.zeros_like(c)
-    rows = {"x": ((o, z, z), (z, c, -s), (z, s, c)), "y": ((c, z, s), (z, o, z), (-s, z, c)),
-            "z": ((c, -s, z), (s, c, z), (z, z, o))}[axis]
+    rows = {
+        "x": ((o, z, z), (z, c, -s), (z, s, c)),
+        "y": ((c, z, s), (z, o, z), (-s, z, c)),
+        "z": ((c, -s, z), (s, c, z), (z, z, o)),
+    }[axis]
     return torch.stack([torch.stack(r, -1) for r in rows], -2)
 
 
@@ -76,9 +80,17 @@ def _jacobian(kind, u, known, consts):
     error, (rx, ry, rz, psi, theta, phi, direction, ddir, length) = _parts(kind, u, known, consts)
     a = consts[1]
     batch = u.shape[0]
-    d = lambda ang, axis: _rot(ang + np.pi / 2, axis) * torch.tensor(  # noqa: E731  derivative of a rotation
-        {"x": [[0, 0, 0], [0, 1, 1], [0, 1, 1]], "y": [[1, 0, 1], [0, 0, 0], [1, 0, 1]],
-         "z": [[1, 1, 0], [1, 1, 0], [0, 0, 0]]}[axis], dtype=torch.float64)
+
+    def d(ang, axis):
+        return _rot(ang + np.pi / 2, axis) * torch.tensor(  # the derivative of a rotation
+            {
+                "x": [[0, 0, 0], [0, 1, 1], [0, 1, 1]],
+                "y": [[1, 0, 1], [0, 0, 0], [1, 0, 1]],
+                "z": [[1, 1, 0], [1, 1, 0], [0, 0, 0]],
+            }[axis],
+            dtype=torch.float64,
+        )
+
     dts = {"psi": ry @ d(psi, "x") @ rz, "theta": d(theta, "y") @ rx @ rz, "phi": ry @ rx @ d(phi, "z")}
     jac = torch.zeros(batch, 3, 3, 9, dtype=torch.float64)
     eye = torch.eye(3, dtype=torch.float64)
@@ -133,23 +145,40 @@ def solver(kind, known, geom: dict, config: dict, tol: float = 1e-12, max_iterat
     else:
         # Under vmap each problem's data must be an auxiliary variable, split with the batch.
         aux = [th.Variable(x, name=f"aux{i}") for i, x in enumerate((k,) + consts)]
-        err = lambda optim_vars, aux_vars: _parts(kind, optim_vars[0].tensor, aux_vars[0].tensor,  # noqa: E731
-                                                  tuple(a.tensor for a in aux_vars[1:]))[0]
+
+        def err(optim_vars, aux_vars):
+            return _parts(
+                kind,
+                optim_vars[0].tensor,
+                aux_vars[0].tensor,
+                tuple(a.tensor for a in aux_vars[1:]),
+            )[0]
+
         cost = th.AutoDiffCostFunction([u], err, 9, aux_vars=aux, cost_weight=weight, autograd_mode="vmap")
     objective = th.Objective(dtype=torch.float64)
     objective.add(cost)
     # The error metric is half the sum of squares: 1e-12 m per equation is about 5e-24.
-    lm = th.LevenbergMarquardt(objective, getattr(th, config["solver"]), max_iterations=max_iterations,
-                               abs_err_tolerance=0.5 * tol * tol, rel_err_tolerance=1e-30)
+    lm = th.LevenbergMarquardt(
+        objective,
+        getattr(th, config["solver"]),
+        max_iterations=max_iterations,
+        abs_err_tolerance=0.5 * tol * tol,
+        rel_err_tolerance=1e-30,
+    )
     layer = th.TheseusLayer(lm)
 
     def solve(u0):
         with torch.no_grad():
-            sol, info = layer.forward({"u": torch.as_tensor(np.asarray(u0), dtype=torch.float64)},
-                                      optimizer_kwargs={"adaptive_damping": config["adaptive"], "damping": 1e-3,
-                                                        "track_best_solution": False, "verbose": False})
+            sol, info = layer.forward(
+                {"u": torch.as_tensor(np.asarray(u0), dtype=torch.float64)},
+                optimizer_kwargs={
+                    "adaptive_damping": config["adaptive"],
+                    "damping": 1e-3,
+                    "track_best_solution": False,
+                    "verbose": False,
+                },
+            )
         iters = np.asarray(info.converged_iter)
         return sol["u"].numpy(), np.where(iters < 0, max_iterations, iters)
 
     return solve
-

@@ -93,8 +93,11 @@ def _circles(brs, q):
         length = q[i] + br.dq
         col = [tuple(br.frame[r][j] for r in range(3)) for j in range(3)]
         radius = length * br.cos_gamma
-        c = (br.b[0] - length * br.sin_gamma * col[2][0], br.b[1] - length * br.sin_gamma * col[2][1],
-             -length * br.sin_gamma * col[2][2])
+        c = (
+            br.b[0] - length * br.sin_gamma * col[2][0],
+            br.b[1] - length * br.sin_gamma * col[2][1],
+            -length * br.sin_gamma * col[2][2],
+        )
         out.append((c, tuple(radius * x for x in col[0]), tuple(radius * x for x in col[1])))
     return out
 
@@ -143,12 +146,12 @@ def _poly_sub(a, b):
 def _homogeneous(g, u, v):
     """``sum_k g_k u^k v^(n-k)`` for a coefficient list ``g`` of degree ``n``."""
     n = len(g) - 1
-    return sum(g[k] * u ** k * v ** (n - k) for k in range(n + 1))
+    return sum(g[k] * u**k * v ** (n - k) for k in range(n + 1))
 
 
 def _eliminated_values(c12, c23, c31, w):
     """The degree-16 polynomial in ``z_1`` at the points ``w (S,)`` (complex), ``(B, S)``."""
-    pw = [w ** a for a in range(3)]
+    pw = [w**a for a in range(3)]
     col = lambda c, b: [x[..., None] for x in (c[0][b], c[1][b], c[2][b])]  # noqa: E731  (poly in t_i)
     at = lambda coefs: sum(x[..., None] * p for x, p in zip(coefs, pw))  # noqa: E731  (value at z_1 = w)
     # E_23 as a quadratic in z_3: coefficients A_b(z_2) = C23[:, b]; E_31 in z_3: B_a(z_1) = C31[a, :].
@@ -164,7 +167,7 @@ def _eliminated_values(c12, c23, c31, w):
     root = jnp.sqrt(f1 * f1 - 4 * f2 * f0)
     root = jnp.where(jnp.real(jnp.conj(f1) * root) >= 0, root, -root)
     qq = -0.5 * (f1 + root)
-    return _homogeneous(r, qq, f2) * _homogeneous(r, f0, qq) / qq ** 4
+    return _homogeneous(r, qq, f2) * _homogeneous(r, f0, qq) / qq**4
 
 
 def _polynomial(c12, c23, c31, dtype):
@@ -303,13 +306,15 @@ def _candidates(re, im, circles, brs):
         d = vec.sub(_point(c2, x2), _point(c3, x3))
         err.append(jnp.abs(vec.dot(d, d) - s23))
     # Rank the four pairs by their error (ties by order): ranked[r] is the r-th closest.
-    rank = [sum(((err[j] < err[k]) | ((err[j] == err[k]) & (j < k))).astype(jnp.int32) for j in range(4) if j != k)
-            for k in range(4)]
+    rank = [
+        sum(((err[j] < err[k]) | ((err[j] == err[k]) & (j < k))).astype(jnp.int32) for j in range(4) if j != k) for k in range(4)
+    ]
     lam1 = jnp.arctan2(im, re)
     ranked = []
     for r in range(4):
         part = lambda leg, c: functools.reduce(  # noqa: E731
-            lambda acc, k: jnp.where(rank[k] == r, pairs[k][leg][c], acc), range(4), pairs[0][leg][c])
+            lambda acc, k: jnp.where(rank[k] == r, pairs[k][leg][c], acc), range(4), pairs[0][leg][c]
+        )
         ranked.append(jnp.stack([lam1, jnp.arctan2(part(0, 1), part(0, 0)), jnp.arctan2(part(1, 1), part(1, 0))], -1))
     reach = (miss2 <= _MISS) & (miss3 <= _MISS)
     return jnp.stack(ranked, -2), real & reach
@@ -330,7 +335,8 @@ def _solve_lanes(q, geometry, prob, start, max_steps):
     ``(pose, lam in (-pi, pi], converged, residual, cond, steps)``, each ``(L, ...)``."""
     pick = lambda x: x[prob] if x.ndim == 2 else x  # noqa: E731
     pose, _, lam, status, _, resid, steps, cond = solve_batch(
-        FDS, q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps)
+        FDS, q[prob], jax.tree_util.tree_map(pick, geometry), start, max_steps
+    )
     return pose, jnp.arctan2(jnp.sin(lam), jnp.cos(lam)), status == Status.CONVERGED, resid, cond, steps
 
 
@@ -360,8 +366,14 @@ def _polish_few(q, geometry, starts, mask, max_steps):
         return remaining.at[idx].set(False, mode="drop"), out
 
     dtype = q.dtype
-    out = (jnp.full((total, 6), jnp.nan, dtype), jnp.full((total, 3), jnp.nan, dtype), jnp.zeros(total, bool),
-           jnp.full(total, jnp.nan, dtype), jnp.full(total, jnp.nan, dtype), jnp.zeros(total, jnp.int32))
+    out = (
+        jnp.full((total, 6), jnp.nan, dtype),
+        jnp.full((total, 3), jnp.nan, dtype),
+        jnp.zeros(total, bool),
+        jnp.full(total, jnp.nan, dtype),
+        jnp.full(total, jnp.nan, dtype),
+        jnp.zeros(total, jnp.int32),
+    )
     _, out = jax.lax.while_loop(lambda s: jnp.any(s[0]), chunk, (mask.reshape(-1), out))
     return tuple(o.reshape((batch, slots) + o.shape[1:]) for o in out)
 
@@ -370,7 +382,7 @@ def _same(lam, ok, within=_SAME):
     """``(B, S, S)``: slots ``a`` and ``b`` hold valid solutions within ``within`` rad in every angle
     (``cos(lam_a - lam_b) >= 1 - within^2 / 2``, from each slot's cosines and sines)."""
     cl, sl = jnp.cos(lam), jnp.sin(lam)
-    close = cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= 1.0 - 0.5 * within ** 2
+    close = cl[:, :, None, :] * cl[:, None, :, :] + sl[:, :, None, :] * sl[:, None, :, :] >= 1.0 - 0.5 * within**2
     return jnp.all(close, -1) & ok[:, :, None] & ok[:, None, :]
 
 
@@ -392,7 +404,9 @@ def _all_flat(q, geometry, max_steps):
     re, im = (x.T for x in _aberth(jnp.real(coefs), jnp.imag(coefs)))
     ranked, real = _candidates(re, im, circles, brs)
     # Slot 0: the working mode from fds's default start; slots 1..16: the roots.
-    starts = jnp.concatenate([fds_start_angles(q, geometry)[:, None, :], jnp.where(real[..., None], ranked[..., 0, :], jnp.nan)], 1)
+    starts = jnp.concatenate(
+        [fds_start_angles(q, geometry)[:, None, :], jnp.where(real[..., None], ranked[..., 0, :], jnp.nan)], 1
+    )
     pose, lam, ok, resid, cond, steps = _polish(q, geometry, starts, max_steps)
     # A root whose candidate polished to a solution another root found, or a root of a cluster
     # that polished to nothing, may belong to a solution that shares lam_1 with another: polish
@@ -403,8 +417,10 @@ def _all_flat(q, geometry, max_steps):
         retry = real & (_copies(lam[:, 1:], ok[:, 1:]) | (cluster & ~ok[:, 1:]))
         again = _polish_few(q, geometry, ranked[..., r, :], retry, max_steps)
         use = pad(retry & again[2])
-        pose, lam, ok, resid, cond, steps = (jnp.where(use.reshape(use.shape + (1,) * (a.ndim - 2)), pad(b_), a)
-                                             for a, b_ in zip((pose, lam, ok, resid, cond, steps), again))
+        pose, lam, ok, resid, cond, steps = (
+            jnp.where(use.reshape(use.shape + (1,) * (a.ndim - 2)), pad(b_), a)
+            for a, b_ in zip((pose, lam, ok, resid, cond, steps), again)
+        )
     keep = ok & ~_copies(lam, ok)  # slot 0 first: the working solution is never dropped for a copy
     # Near-double: another solution within _NEAR in every angle, or a nearly singular Jacobian.
     close = _same(lam, keep, _NEAR) & ~jnp.eye(lam.shape[1], dtype=bool)[None]
@@ -418,8 +434,17 @@ def _all_flat(q, geometry, max_steps):
     working = jnp.where(ok[:, 0], jnp.argmax(rank == 0, axis=1), -1).astype(jnp.int32)
     pose, lam, keep, resid, cond, steps, near = map(take, (pose, lam, keep, resid, cond, steps, near))
     nan = lambda x: jnp.where(keep.reshape(keep.shape + (1,) * (x.ndim - 2)), x, jnp.nan)  # noqa: E731
-    return (nan(pose), nan(lam), keep, jnp.sum(keep, -1).astype(jnp.int32), nan(resid), nan(cond),
-            jnp.where(keep, steps, 0), near, working)
+    return (
+        nan(pose),
+        nan(lam),
+        keep,
+        jnp.sum(keep, -1).astype(jnp.int32),
+        nan(resid),
+        nan(cond),
+        jnp.where(keep, steps, 0),
+        near,
+        working,
+    )
 
 
 def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assemblies:
@@ -435,8 +460,17 @@ def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assembl
     flat_q, flat_g, _, batch_shape, dtype = prepare("q", q, geometry, None)
     if flat_q.shape[0] == 0:
         z = lambda *s, t=dtype: jnp.zeros(batch_shape + s, t)  # noqa: E731
-        return Assemblies(z(MODES, 6), z(MODES, 3), z(MODES, t=bool), z(t=jnp.int32), z(MODES), z(MODES),
-                          z(MODES, t=jnp.int32), z(MODES, t=bool), z(t=jnp.int32))
+        return Assemblies(
+            z(MODES, 6),
+            z(MODES, 3),
+            z(MODES, t=bool),
+            z(t=jnp.int32),
+            z(MODES),
+            z(MODES),
+            z(MODES, t=jnp.int32),
+            z(MODES, t=bool),
+            z(t=jnp.int32),
+        )
     out = bucketed(lambda x, g: _all_flat(x, g, max_steps), flat_q.shape[0], flat_q, flat_g)
     return Assemblies(*as_batch(out, [batch_shape + x.shape[1:] for x in out]))
 

@@ -15,8 +15,22 @@ from .cache import cache_disabled_by_environment, enable_compilation_cache
 from .files import OutputError, check_writable, json_text, write_text
 
 OUTPUT_COLUMNS = (
-    "x", "y", "z", "psi", "theta", "phi", "q1", "q2", "q3",
-    "lambda1", "lambda2", "lambda3", "status", "residual", "iterations", "cond",
+    "x",
+    "y",
+    "z",
+    "psi",
+    "theta",
+    "phi",
+    "q1",
+    "q2",
+    "q3",
+    "lambda1",
+    "lambda2",
+    "lambda3",
+    "status",
+    "residual",
+    "iterations",
+    "cond",
 )
 ANGLE_COLUMNS = {"psi", "theta", "phi", "lambda1", "lambda2", "lambda3"}
 INPUT_COLUMNS = {"ids": ("z", "psi", "theta"), "fds": ("q1", "q2", "q3")}
@@ -97,7 +111,9 @@ def solution_csv(solution, degrees: bool, extra_names=(), extra_rows=()) -> str:
     n = len(cols["status"])
     for i in range(n):
         carried = list(extra_rows[i]) if len(extra_names) else []
-        w.writerow(carried + [int(cols[k][i]) if k in ("status", "iterations") else repr(float(cols[k][i])) for k in OUTPUT_COLUMNS])
+        w.writerow(
+            carried + [int(cols[k][i]) if k in ("status", "iterations") else repr(float(cols[k][i])) for k in OUTPUT_COLUMNS]
+        )
     return buf.getvalue()
 
 
@@ -164,8 +180,10 @@ def _cmd_solve(args) -> int:
         if np.any(status[failed] == Status.DEGENERATE):
             from .geometry import FIELD_KINDS
 
-            print(f"rpsjax {args.command}: DEGENERATE: two platform or base joints coincide in the geometry; "
-                  f"{FIELD_KINDS}", file=sys.stderr)
+            print(
+                f"rpsjax {args.command}: DEGENERATE: two platform or base joints coincide in the geometry; {FIELD_KINDS}",
+                file=sys.stderr,
+            )
     return 0
 
 
@@ -188,13 +206,24 @@ def assemblies_csv(asm, q, degrees: bool, extra_names=(), extra_rows=()) -> str:
     for i in range(len(count)):
         carried = list(extra_rows[i]) if len(extra_names) else []
         if count[i] == 0:
-            w.writerow(carried + ["-1", "0", "0"] + ["nan"] * 6 + [fmt(v) for v in q[i]] + ["nan"] * 3
-                       + [int(Status.STATIONARY), "nan", "0", "nan"])
+            w.writerow(
+                carried
+                + ["-1", "0", "0"]
+                + ["nan"] * 6
+                + [fmt(v) for v in q[i]]
+                + ["nan"] * 3
+                + [int(Status.STATIONARY), "nan", "0", "nan"]
+            )
             continue
         for m in range(count[i]):
-            w.writerow(carried + [m, int(working[i] == m), int(asm.near_double[i, m])] + [fmt(v) for v in pose[i, m]]
-                       + [fmt(v) for v in q[i]] + [fmt(v) for v in lam[i, m]]
-                       + [int(Status.CONVERGED), fmt(asm.residual[i, m]), int(asm.iterations[i, m]), fmt(asm.cond[i, m])])
+            w.writerow(
+                carried
+                + [m, int(working[i] == m), int(asm.near_double[i, m])]
+                + [fmt(v) for v in pose[i, m]]
+                + [fmt(v) for v in q[i]]
+                + [fmt(v) for v in lam[i, m]]
+                + [int(Status.CONVERGED), fmt(asm.residual[i, m]), int(asm.iterations[i, m]), fmt(asm.cond[i, m])]
+            )
     return buf.getvalue()
 
 
@@ -287,7 +316,9 @@ def _sigma(text, measurement, option="--sigma"):
 
     want = measurement_kind(measurement).sigma_count
     if len(vals) != want or not all(v > 0 and math.isfinite(v) for v in vals):
-        raise InputError(f"{option} must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}")
+        raise InputError(
+            f"{option} must be " + ("position_m,angle_rad" if want == 2 else "one position in m") + f" (> 0), got {text!r}"
+        )
     return tuple(vals) if want == 2 else vals[0]
 
 
@@ -343,18 +374,31 @@ def _cmd_calibrate(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            res = calibration.calibrate(q, measured, nominal, frames, measurement=args.measurement, targets=targets,
-                                        free=free, sigma=_sigma(args.sigma, args.measurement), prior=_prior(args.prior),
-                                        loss=args.loss, max_steps=args.max_steps)
+            res = calibration.calibrate(
+                q,
+                measured,
+                nominal,
+                frames,
+                measurement=args.measurement,
+                targets=targets,
+                free=free,
+                sigma=_sigma(args.sigma, args.measurement),
+                prior=_prior(args.prior),
+                loss=args.loss,
+                max_steps=args.max_steps,
+            )
         except ValueError as e:
             raise InputError(str(e)) from None
     rep = calibration.report(res, ids=ids)
-    identified = {"geometry": res.geometry.to_dict(),
-                  "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()}}
+    identified = {
+        "geometry": res.geometry.to_dict(),
+        "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()},
+    }
     if res.targets is not None:
         identified["targets"] = np.asarray(res.targets).tolist()
-    identified["calibration"] = {k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after", "prior",
-                                                      "undetermined_parameters")}
+    identified["calibration"] = {
+        k: rep[k] for k in ("status", "iterations", "rms_before", "rms_after", "prior", "undetermined_parameters")
+    }
     write_text(args.output, json_text(identified, indent=1))
     if args.report:
         write_text(os.path.join(args.report, "report.json"), json_text(rep, indent=1))
@@ -363,26 +407,44 @@ def _cmd_calibrate(args) -> int:
         plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
         plots.singular_values(res.identifiability, os.path.join(args.report, "singular_values.png"))
     before, after = rep["rms_before"], rep["rms_after"]
-    angle = (f", angle {before['angle_rad'] * 1e3:.4g} -> {after['angle_rad'] * 1e3:.4g} mrad"
-             if before["angle_rad"] is not None else "")
-    print(f"rpsjax calibrate: {'converged' if rep['status'] == 0 else 'NOT converged'} in {rep['iterations']} iterations; "
-          f"RMS per component, position {before['position_m'] * 1e3:.4g} -> {after['position_m'] * 1e3:.4g} mm{angle}; "
-          f"{int(res.free.sum())} parameters identified, " + ("with the prior " + ("(" + args.prior + ")" if args.prior != "paper"
-                                                              else "(the paper's error box)") if rep["prior"] else "no prior")
-          + f"; wrote {args.output}" + (f" and {args.report}/" if args.report else ""), file=sys.stderr)
+    angle = (
+        f", angle {before['angle_rad'] * 1e3:.4g} -> {after['angle_rad'] * 1e3:.4g} mrad"
+        if before["angle_rad"] is not None
+        else ""
+    )
+    print(
+        f"rpsjax calibrate: {'converged' if rep['status'] == 0 else 'NOT converged'} in {rep['iterations']} iterations; "
+        f"RMS per component, position {before['position_m'] * 1e3:.4g} -> {after['position_m'] * 1e3:.4g} mm{angle}; "
+        f"{int(res.free.sum())} parameters identified, "
+        + (
+            "with the prior " + ("(" + args.prior + ")" if args.prior != "paper" else "(the paper's error box)")
+            if rep["prior"]
+            else "no prior"
+        )
+        + f"; wrote {args.output}"
+        + (f" and {args.report}/" if args.report else ""),
+        file=sys.stderr,
+    )
     for w in caught:
         if "0-based rows" not in str(w.message):  # (the outliers are named below, as the input counts rows)
             print(f"rpsjax calibrate: warning: {w.message}", file=sys.stderr)
     if rep["outlier_rows"]:
         other = rep["rms_after_other_rows"]["position_m"]
         clean = f"; RMS position of the other rows {other * 1e3:.4g} mm" if other is not None else ""
-        switched = "; refitted with the Huber loss (--loss linear keeps the linear fit)" if args.loss == "auto" and res.robust else ""
-        print(f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s), beyond {calibration.OUTLIER_SIGMAS:g} sigma: "
-              f"{_named_rows(np.flatnonzero(res.outliers), ids)}{switched}{clean}",
-              file=sys.stderr)
+        switched = (
+            "; refitted with the Huber loss (--loss linear keeps the linear fit)" if args.loss == "auto" and res.robust else ""
+        )
+        print(
+            f"rpsjax calibrate: {len(rep['outlier_rows'])} outlier row(s), beyond {calibration.OUTLIER_SIGMAS:g} sigma: "
+            f"{_named_rows(np.flatnonzero(res.outliers), ids)}{switched}{clean}",
+            file=sys.stderr,
+        )
     if not res.reachable.all():
-        print(f"rpsjax calibrate: row(s) {_named_rows(np.flatnonzero(~res.reachable), ids)} could not be assembled "
-              "by the model and were not used", file=sys.stderr)
+        print(
+            f"rpsjax calibrate: row(s) {_named_rows(np.flatnonzero(~res.reachable), ids)} could not be assembled "
+            "by the model and were not used",
+            file=sys.stderr,
+        )
     return 0 if rep["status"] == 0 else 1
 
 
@@ -391,15 +453,26 @@ def calibration_residuals_csv(res, ids=None) -> str:
     one): reachability, outlier flag, residuals before and after (m; the orientation error as a
     rotation vector in {W}, rad)."""
     m = res.residuals.shape[-1]
-    names = (["x", "y", "z", "rot_x", "rot_y", "rot_z"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)])
+    names = ["x", "y", "z", "rot_x", "rot_y", "rot_z"] if m == 6 else [f"t{k // 3 + 1}_{'xyz'[k % 3]}" for k in range(m)]
     unit = lambda n: "rad" if n.startswith("rot") else "m"  # noqa: E731
-    header = ["row"] + (["id"] if ids is not None else []) + ["reachable", "outlier"] + [f"before_{n}_{unit(n)}" for n in names] + [f"after_{n}_{unit(n)}" for n in names]
+    header = (
+        ["row"]
+        + (["id"] if ids is not None else [])
+        + ["reachable", "outlier"]
+        + [f"before_{n}_{unit(n)}" for n in names]
+        + [f"after_{n}_{unit(n)}" for n in names]
+    )
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     for i in range(len(res.residuals)):
-        w.writerow([i + 1] + ([ids[i]] if ids is not None else []) + [int(res.reachable[i]), int(res.outliers[i])]
-                   + [repr(float(x)) for x in res.residuals_before[i]] + [repr(float(x)) for x in res.residuals[i]])
+        w.writerow(
+            [i + 1]
+            + ([ids[i]] if ids is not None else [])
+            + [int(res.reachable[i]), int(res.outliers[i])]
+            + [repr(float(x)) for x in res.residuals_before[i]]
+            + [repr(float(x)) for x in res.residuals[i]]
+        )
     return buf.getvalue()
 
 
@@ -420,8 +493,10 @@ def _cmd_identifiability(args) -> int:
     if args.plot:
         plots.singular_values(ident, args.plot)
     idx = ", ".join(f"{k} {v:.4g}" for k, v in ident.indices.items())
-    print(f"rank {ident.rank} of {len(ident.names)} parameters from {len(q)} {args.measurement} measurements "
-          f"(singular values above {ident.threshold:g} of the largest; angles scaled by {ident.length:g} m/rad)")
+    print(
+        f"rank {ident.rank} of {len(ident.names)} parameters from {len(q)} {args.measurement} measurements "
+        f"(singular values above {ident.threshold:g} of the largest; angles scaled by {ident.length:g} m/rad)"
+    )
     print(f"observability of the identifiable subset: {idx}")
     print("not identifiable (each: a combination the measurements cannot see, scaled units):")
     for d in ident.null_directions:
@@ -455,11 +530,27 @@ def _cmd_calibration_study(args) -> int:
         raise InputError("--samples and --chunk must be at least 1")
     free = None if args.free is None else [f.strip() for f in args.free.split(",")]
     try:
-        res = cs.calibration_study(spec, nominal, q, noise=noise, samples=args.samples, measurement=args.measurement,
-                                   seed=args.seed, validation=validation, frames=frames, targets=_targets(args.targets),
-                                   free=free, chunk=args.chunk, out=args.out, resume=args.resume, overwrite=args.overwrite,
-                                   progress=args.progress, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps,
-                                   prior=_prior(args.prior))
+        res = cs.calibration_study(
+            spec,
+            nominal,
+            q,
+            noise=noise,
+            samples=args.samples,
+            measurement=args.measurement,
+            seed=args.seed,
+            validation=validation,
+            frames=frames,
+            targets=_targets(args.targets),
+            free=free,
+            chunk=args.chunk,
+            out=args.out,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=args.progress,
+            checkpoint_every=args.checkpoint_every,
+            max_steps=args.max_steps,
+            prior=_prior(args.prior),
+        )
     except ValueError as e:
         raise InputError(str(e)) from None
     if task is not None:
@@ -467,14 +558,21 @@ def _cmd_calibration_study(args) -> int:
     write_text(os.path.join(args.out, "results.csv"), cs.results_csv(res))
     plots.calibration_study_errors(res, os.path.join(args.out, "errors_over_validation.png"))
     if axes is not None:
-        plots.percentile_map(res, axes, os.path.join(args.out, "percentile_map.png"),
-                             title=f"Joint error after calibration over the workspace, {res.used:,} calibrations")
+        plots.percentile_map(
+            res,
+            axes,
+            os.path.join(args.out, "percentile_map.png"),
+            title=f"Joint error after calibration over the workspace, {res.used:,} calibrations",
+        )
     qi = cs.QUANTITIES.index
-    print(f"rpsjax calibration-study: {res.used:,} of {res.samples:,} calibrations used; after calibration, over "
-          f"{len(res.validation)} validation configurations: position error p95 "
-          f"{np.nanmax(res.percentiles[2, :, qi('position')]) * 1e3:.4g} mm (worst configuration), joint metric p95 "
-          f"{np.nanmax(res.percentiles[2, :, qi('joints')]) * 1e3:.4g} mm; residual RMS {res.rms_mean[0] * 1e6:.3g} um; "
-          f"wrote {args.out}/", file=sys.stderr)
+    print(
+        f"rpsjax calibration-study: {res.used:,} of {res.samples:,} calibrations used; after calibration, over "
+        f"{len(res.validation)} validation configurations: position error p95 "
+        f"{np.nanmax(res.percentiles[2, :, qi('position')]) * 1e3:.4g} mm (worst configuration), joint metric p95 "
+        f"{np.nanmax(res.percentiles[2, :, qi('joints')]) * 1e3:.4g} mm; residual RMS {res.rms_mean[0] * 1e6:.3g} um; "
+        f"wrote {args.out}/",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -488,7 +586,9 @@ def _bounds(text, degrees):
         except ValueError:
             raise InputError(f"--bounds must be q=lo:hi or z=lo:hi,psi=lo:hi,theta=lo:hi, got {text!r}") from None
         pair = (lo, hi)
-        out[key.strip()] = tuple(tilt_radians(pair, degrees, f"--bounds {key.strip()}")) if key.strip() in ("psi", "theta") else pair
+        out[key.strip()] = (
+            tuple(tilt_radians(pair, degrees, f"--bounds {key.strip()}")) if key.strip() in ("psi", "theta") else pair
+        )
     return out
 
 
@@ -500,9 +600,18 @@ def _cmd_design_calibration(args) -> int:
     frames = _load_frames(args.frames)
     bounds = None if args.bounds is None else _bounds(args.bounds, args.degrees)
     try:
-        d = cd.design_calibration(nominal, frames, args.n, bounds=bounds, index=args.index, starts=args.starts,
-                                  steps=args.steps, seed=args.seed, measurement=args.measurement,
-                                  targets=_targets(args.targets))
+        d = cd.design_calibration(
+            nominal,
+            frames,
+            args.n,
+            bounds=bounds,
+            index=args.index,
+            starts=args.starts,
+            steps=args.steps,
+            seed=args.seed,
+            measurement=args.measurement,
+            targets=_targets(args.targets),
+        )
     except ValueError as e:
         raise InputError(str(e)) from None
     from . import solve
@@ -511,19 +620,44 @@ def _cmd_design_calibration(args) -> int:
     angle = 180.0 / math.pi if args.degrees else 1.0
     unit = "deg" if args.degrees else "rad"
     lines = [f"q1,q2,q3,z,psi_{unit},theta_{unit}"] + [
-        ",".join(repr(float(v)) for v in (*d.q[i], task[i, 0], task[i, 1] * angle, task[i, 2] * angle)) for i in range(len(d.q))]
+        ",".join(repr(float(v)) for v in (*d.q[i], task[i, 0], task[i, 1] * angle, task[i, 2] * angle)) for i in range(len(d.q))
+    ]
     write_text(args.output, "\n".join(lines) + "\n")
     if args.report:
-        rep = {"index": d.index_name, "value": d.index, "indices": d.indices, "start_values": d.start_index.tolist(),
-               "final_values": d.final_index.tolist(), "free": list(d.free), "n": len(d.q), "bounds": bounds}
+        rep = {
+            "index": d.index_name,
+            "value": d.index,
+            "indices": d.indices,
+            "start_values": d.start_index.tolist(),
+            "final_values": d.final_index.tolist(),
+            "free": list(d.free),
+            "n": len(d.q),
+            "bounds": bounds,
+        }
         write_text(args.report, json_text(rep, indent=1))
-    print(f"rpsjax design-calibration: {d.index_name} {d.index:.4g} (random starts: {np.min(d.start_index):.4g} to "
-          f"{np.max(d.start_index):.4g}); {len(d.q)} configurations written to {args.output}", file=sys.stderr)
+    print(
+        f"rpsjax design-calibration: {d.index_name} {d.index:.4g} (random starts: {np.min(d.start_index):.4g} to "
+        f"{np.max(d.start_index):.4g}); {len(d.q)} configurations written to {args.output}",
+        file=sys.stderr,
+    )
     return 0
 
 
-COMPENSATION_COLUMNS = ("q1", "q2", "q3", "tool_x", "tool_y", "tool_z", "tool_psi", "tool_theta", "tool_phi",
-                        "status", "residual", "iterations", "cond")
+COMPENSATION_COLUMNS = (
+    "q1",
+    "q2",
+    "q3",
+    "tool_x",
+    "tool_y",
+    "tool_z",
+    "tool_psi",
+    "tool_theta",
+    "tool_phi",
+    "status",
+    "residual",
+    "iterations",
+    "cond",
+)
 
 
 def _tool(path):
@@ -538,10 +672,15 @@ def _tool(path):
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: line {e.lineno} column {e.colno}: invalid JSON: {e.msg}") from None
     value = data.get("tool") if isinstance(data, dict) else data
-    if not (isinstance(value, list) and len(value) == 6 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                                and math.isfinite(v) for v in value)):
-        raise InputError(f"{path}: 'tool' must be 6 finite numbers x, y, z (m), psi, theta, phi (rad) of {{T}} in {{O'}}, "
-                         f"got {json.dumps(value)}")
+    if not (
+        isinstance(value, list)
+        and len(value) == 6
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    ):
+        raise InputError(
+            f"{path}: 'tool' must be 6 finite numbers x, y, z (m), psi, theta, phi (rad) of {{T}} in {{O'}}, "
+            f"got {json.dumps(value)}"
+        )
     return np.asarray(value, float)
 
 
@@ -572,8 +711,11 @@ def _cmd_compensate(args) -> int:
     status = np.asarray(c.status)
     for i in range(len(x)):
         carried = list(extra_rows[i]) if len(extra_names) else []
-        w.writerow(carried + [repr(float(v)) for v in (*np.asarray(c.q)[i], *tool_w[i])]
-                   + [int(status[i]), repr(float(c.residual[i])), int(c.iterations[i]), repr(float(c.cond[i]))])
+        w.writerow(
+            carried
+            + [repr(float(v)) for v in (*np.asarray(c.q)[i], *tool_w[i])]
+            + [int(status[i]), repr(float(c.residual[i])), int(c.iterations[i]), repr(float(c.cond[i]))]
+        )
     write_text(args.output, buf.getvalue())
     failed = _report_unsolved("compensate", status, "targets have no commands", "see the status column")
     return 0 if not len(failed) else 1
@@ -583,7 +725,9 @@ def _cmd_verify(args) -> int:
     t, extra_names, extra_rows = read_columns(args.targets, ("z", "psi", "theta"), extra=True)
     m = read_columns(args.measured, ("z", "psi", "theta"))
     if len(m) != len(t):
-        raise InputError(f"{args.measured}: {len(m)} data rows, but {args.targets} has {len(t)}: one measurement per target, in order")
+        raise InputError(
+            f"{args.measured}: {len(m)} data rows, but {args.targets} has {len(t)}: one measurement per target, in order"
+        )
     for path, x in ((args.targets, t), (args.measured, m)):
         _finite_rows(path, x)
         x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, path, limit=(math.pi, "pi"))
@@ -597,8 +741,10 @@ def _cmd_verify(args) -> int:
         w.writerow((list(extra_rows[i]) if len(extra_names) else []) + [repr(float(v)) for v in (*err[i], tilt[i])])
     write_text(args.output, buf.getvalue())
     stats = lambda a: f"median {np.median(a):.3g}, 95 % {np.percentile(a, 95):.3g}, max {np.max(a):.3g}"  # noqa: E731
-    print(f"rpsjax verify: {len(t)} targets: |dz| (m) {stats(np.abs(err[:, 0]))}; tilt max(|dpsi|, |dtheta|) (rad) "
-          f"{stats(tilt)}", file=sys.stderr)
+    print(
+        f"rpsjax verify: {len(t)} targets: |dz| (m) {stats(np.abs(err[:, 0]))}; tilt max(|dpsi|, |dtheta|) (rad) {stats(tilt)}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -636,9 +782,21 @@ def _cmd_workspace(args) -> int:
     study = None
     if args.spec is not None:
         try:
-            study = workspace_study(load_spec(args.spec), geometry, limits, *axes, samples=args.samples,
-                                    seed=args.seed, commands=args.commands, p=args.p, threshold=args.threshold,
-                                    chunk=args.chunk, out=args.out, resume=args.resume, overwrite=args.overwrite)
+            study = workspace_study(
+                load_spec(args.spec),
+                geometry,
+                limits,
+                *axes,
+                samples=args.samples,
+                seed=args.seed,
+                commands=args.commands,
+                p=args.p,
+                threshold=args.threshold,
+                chunk=args.chunk,
+                out=args.out,
+                resume=args.resume,
+                overwrite=args.overwrite,
+            )
         except ValueError as e:
             raise InputError(str(e)) from None
         w = study.nominal
@@ -648,11 +806,20 @@ def _cmd_workspace(args) -> int:
     write_text(os.path.join(args.out, "workspace.json"), json_text(summary(w, limits, study), indent=1))
     write_text(os.path.join(args.out, "workspace.csv"), points_csv(w, study))
     plots.workspace_slices(w, os.path.join(args.out, "workspace.png"), study=study)
-    reached = "" if study is None else (f"; {int(study.reached.sum())} reached by {100 * study.p:g} % of {study.samples} "
-                                        f"sampled machines ({study.volume:.4g} m rad^2)")
-    print(f"rpsjax workspace: {int(w.reachable.sum())} of {len(w.tasks)} points reachable ({w.volume:.4g} m rad^2), "
-          f"{int(w.connected.sum())} in the singularity-free region of the home point ({w.free_volume:.4g} m rad^2)"
-          f"{reached}; {args.out}/workspace.json, workspace.csv, workspace.png", file=sys.stderr)
+    reached = (
+        ""
+        if study is None
+        else (
+            f"; {int(study.reached.sum())} reached by {100 * study.p:g} % of {study.samples} "
+            f"sampled machines ({study.volume:.4g} m rad^2)"
+        )
+    )
+    print(
+        f"rpsjax workspace: {int(w.reachable.sum())} of {len(w.tasks)} points reachable ({w.volume:.4g} m rad^2), "
+        f"{int(w.connected.sum())} in the singularity-free region of the home point ({w.free_volume:.4g} m rad^2)"
+        f"{reached}; {args.out}/workspace.json, workspace.csv, workspace.png",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -674,9 +841,17 @@ def _cmd_check_path(args) -> int:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([*_carried_names(extra_names, header), *header])
     for k in range(len(x)):
-        w.writerow((list(extra_rows[k]) if len(extra_names) else [])
-                   + [int(c.solution.status[k]), int(bool(c.limits.inside[k])), *c.limits.binding_cells(k), repr(float(c.inverse[k])),
-                      repr(float(c.direct[k])), "; ".join(reasons.get(k, []))])
+        w.writerow(
+            (list(extra_rows[k]) if len(extra_names) else [])
+            + [
+                int(c.solution.status[k]),
+                int(bool(c.limits.inside[k])),
+                *c.limits.binding_cells(k),
+                repr(float(c.inverse[k])),
+                repr(float(c.direct[k])),
+                "; ".join(reasons.get(k, [])),
+            ]
+        )
     write_text(args.output, buf.getvalue())
     if c.first >= 0:
         print(f"rpsjax check-path: row {c.first + 1} {c.reason} ({len(reasons)} rows need attention)", file=sys.stderr)
@@ -721,10 +896,11 @@ def _cmd_tolerance(args) -> int:
     if args.shrink:
         from . import plots
 
-        cases = [tolerance.worst_case(kind, x, geometry, spec.scaled(f), starts=args.starts, steps=args.steps)
-                 for f in factors]
-        rep["shrink"] = [{"factor": f, "first_order_m": w.first_order, "nonlinear_m": w.nonlinear,
-                          "ratio": w.nonlinear / w.first_order} for f, w in zip(factors, cases)]
+        cases = [tolerance.worst_case(kind, x, geometry, spec.scaled(f), starts=args.starts, steps=args.steps) for f in factors]
+        rep["shrink"] = [
+            {"factor": f, "first_order_m": w.first_order, "nonlinear_m": w.nonlinear, "ratio": w.nonlinear / w.first_order}
+            for f, w in zip(factors, cases)
+        ]
         if args.plot:
             plots.worst_case_ratio(rep["shrink"], args.plot)
     text = json_text(rep, indent=1)
@@ -736,8 +912,10 @@ def _cmd_tolerance(args) -> int:
         print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}   (box: bound, or 3 sigma)")
         for row in rep["ranking"]:
             print(f"{row['parameter']:>10}  {row['contribution_m'] * 1e3:18.4f}  {row['per_unit']:24.4f}")
-        print(f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
-              f"nonlinear {wc['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}")
+        print(
+            f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
+            f"nonlinear {wc['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}"
+        )
     return 0 if rep["converged"] else 1
 
 
@@ -749,8 +927,10 @@ def _check_assembles(kind, x, geometry) -> None:
     status = int(np.asarray((solve.fds if kind == "fds" else solve.ids)(x[None], geometry).status)[0])
     if status != Status.CONVERGED:
         what = "the legs cannot be assembled" if kind == "fds" else "the task has no inverse solution"
-        raise InputError(f"--{'q' if kind == 'fds' else 'task'} {','.join(f'{v:g}' for v in x)}: {what} "
-                         f"by this geometry (status {Status(status).name}); nothing to tolerance")
+        raise InputError(
+            f"--{'q' if kind == 'fds' else 'task'} {','.join(f'{v:g}' for v in x)}: {what} "
+            f"by this geometry (status {Status(status).name}); nothing to tolerance"
+        )
 
 
 def _factors(text):
@@ -824,10 +1004,23 @@ def _cmd_montecarlo(args) -> int:
     for factor in scales:
         out = args.out if args.scales is None else os.path.join(args.out, f"scale_{factor:g}")
         try:
-            res = mc.montecarlo(spec, geometry, kind=kind, samples=args.samples, seed=args.seed, scale=factor,
-                                chunk=args.chunk, out=out, resume=args.resume, overwrite=args.overwrite,
-                                keep_samples=args.keep_samples, progress=args.progress,
-                                checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, **where)
+            res = mc.montecarlo(
+                spec,
+                geometry,
+                kind=kind,
+                samples=args.samples,
+                seed=args.seed,
+                scale=factor,
+                chunk=args.chunk,
+                out=out,
+                resume=args.resume,
+                overwrite=args.overwrite,
+                keep_samples=args.keep_samples,
+                progress=args.progress,
+                checkpoint_every=args.checkpoint_every,
+                max_steps=args.max_steps,
+                **where,
+            )
         except ValueError as e:
             raise InputError(str(e)) from None
         plots.montecarlo_histograms(res, os.path.join(out, "histograms.png"))
@@ -837,44 +1030,64 @@ def _cmd_montecarlo(args) -> int:
         results.append(res)
         bad = int(np.sum(res.reference_status != 0))
         if bad:
-            print(f"rpsjax montecarlo: {bad} configuration(s) have no nominal solution; their statistics are empty",
-                  file=sys.stderr)
+            print(
+                f"rpsjax montecarlo: {bad} configuration(s) have no nominal solution; their statistics are empty", file=sys.stderr
+            )
         worst = int(np.argmax(res.percentiles[2, :, -1])) if np.any(res.count) else 0
-        print(f"scale {factor:g}: {res.samples:,} samples x {len(res.x)} configurations, converged "
-              f"{np.sum(res.count) / (res.samples * len(res.x)):.4%}; joint error p95 "
-              f"{np.nanmax(res.percentiles[2, :, -1]) * 1e3:.4f} mm (row {worst + 1}), "
-              f"max {np.max(res.max[:, -1]) * 1e3:.4f} mm; wrote {out}/")
+        print(
+            f"scale {factor:g}: {res.samples:,} samples x {len(res.x)} configurations, converged "
+            f"{np.sum(res.count) / (res.samples * len(res.x)):.4%}; joint error p95 "
+            f"{np.nanmax(res.percentiles[2, :, -1]) * 1e3:.4f} mm (row {worst + 1}), "
+            f"max {np.max(res.max[:, -1]) * 1e3:.4f} mm; wrote {out}/"
+        )
     if args.scales is not None:
         plots.linear_gap(scales, results, os.path.join(args.out, "linear_vs_sampled.png"))
-        write_text(os.path.join(args.out, "linear_vs_sampled.json"), json_text(
-            {"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}))
+        write_text(
+            os.path.join(args.out, "linear_vs_sampled.json"),
+            json_text({"scales": scales, "std_ratio": [np.nanmedian(r.std / r.linear_std, -1).tolist() for r in results]}),
+        )
     return 0
 
 
 def _measurement_arguments(s, starting, frames_default) -> None:
     """--geometry, --frames, --measurement and --targets of the calibration commands."""
-    s.add_argument("--geometry", help=f"{starting}geometry JSON; default: the paper's nominal manipulator "
-                                      "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg)")
-    s.add_argument("--frames", help=f"{starting}frames JSON {{\"base\": [6], \"platform\": [6]}} (m, rad); default: {frames_default}")
-    s.add_argument("--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures (default: pose)")
+    s.add_argument(
+        "--geometry",
+        help=f"{starting}geometry JSON; default: the paper's nominal manipulator "
+        "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg)",
+    )
+    s.add_argument("--frames", help=f'{starting}frames JSON {{"base": [6], "platform": [6]}} (m, rad); default: {frames_default}')
+    s.add_argument(
+        "--measurement", choices=("pose", "points"), default="pose", help="what the instrument measures (default: pose)"
+    )
     s.add_argument("--targets", help=f"points: {starting}target positions in {{O'}}, a CSV with x,y,z or x,y,z;x,y,z;... (m)")
 
 
 NOMINAL_NUMBERS = "(r_b = 1 m, r_p = 0.5 m, branches at 0/120/240 deg, zero errors)"
-PRIOR_HELP = ("what is known of the errors before measuring: 'paper' (the paper's error box, +-2.5 deg and +-1.3 mm, "
-              "the default), a tolerance spec JSON (as for 'rpsjax tolerance'), or 'none' (plain least squares)")
+PRIOR_HELP = (
+    "what is known of the errors before measuring: 'paper' (the paper's error box, +-2.5 deg and +-1.3 mm, "
+    "the default), a tolerance spec JSON (as for 'rpsjax tolerance'), or 'none' (plain least squares)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    p = argparse.ArgumentParser(prog="rpsjax", description="Kinematics of the 3-RPS parallel manipulator (ideal and extended models).")
+    p = argparse.ArgumentParser(
+        prog="rpsjax", description="Kinematics of the 3-RPS parallel manipulator (ideal and extended models)."
+    )
     p.add_argument("--version", action="version", version=f"rpsjax {__version__}")
-    p.add_argument("--no-cache", action="store_true",
-                   help="do not keep compiled solvers between runs (default: kept in $RPSJAX_CACHE_DIR or "
-                        "~/.cache/rpsjax/xla; RPSJAX_NO_CACHE=1 also turns it off)")
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not keep compiled solvers between runs (default: kept in $RPSJAX_CACHE_DIR or "
+        "~/.cache/rpsjax/xla; RPSJAX_NO_CACHE=1 also turns it off)",
+    )
     sub = p.add_subparsers(dest="command", required=True)
-    for name, what in (("ids", "inverse displacement: z,psi,theta -> pose and joints"), ("fds", "forward displacement: q1,q2,q3 -> pose and joints")):
+    for name, what in (
+        ("ids", "inverse displacement: z,psi,theta -> pose and joints"),
+        ("fds", "forward displacement: q1,q2,q3 -> pose and joints"),
+    ):
         s = sub.add_parser(name, help=what, description=what)
         s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
         s.add_argument("--input", default="-", help=f"CSV with columns {','.join(INPUT_COLUMNS[name])} (default: stdin)")
@@ -882,12 +1095,17 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--degrees", action="store_true", help="angle columns in degrees (input and output)")
         s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
         if name == "fds":
-            s.add_argument("--all", action="store_true",
-                           help="every assembly mode: one output row per real solution, with mode, working and near_double columns")
+            s.add_argument(
+                "--all",
+                action="store_true",
+                help="every assembly mode: one output row per real solution, with mode, working and near_double columns",
+            )
         s.set_defaults(func=_cmd_solve)
     what = "sensitivities, linearised covariance and worst case at one configuration"
     s = sub.add_parser("tolerance", help=what, description=what[0].upper() + what[1:] + ".")
-    s.add_argument("--spec", required=True, help='tolerance JSON: {"zeta": {"bound": 1e-3}, "r_b_2": {"sigma": 1e-4}, ...} (SI units)')
+    s.add_argument(
+        "--spec", required=True, help='tolerance JSON: {"zeta": {"bound": 1e-3}, "r_b_2": {"sigma": 1e-4}, ...} (SI units)'
+    )
     s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
     s.add_argument("--q", help="leg lengths q1,q2,q3 (m): forward problem")
     s.add_argument("--task", help="z,psi,theta (m, rad; deg with --degrees): inverse problem")
@@ -901,14 +1119,22 @@ def build_parser() -> argparse.ArgumentParser:
     what = "sampled error distribution at configurations or over a workspace grid"
     s = sub.add_parser("montecarlo", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--spec", required=True, help="tolerance JSON (as for 'rpsjax tolerance'): sigma -> normal, bound -> uniform")
-    s.add_argument("--geometry", help="nominal geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
+    s.add_argument(
+        "--geometry", help="nominal geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS
+    )
     s.add_argument("--q", help="leg variables: a CSV with q1,q2,q3 or one triple a,b,c (FDS)")
     s.add_argument("--task", help="z,psi,theta: a CSV or one triple (IDS; with --kind fds, legs commanded by the nominal IDS)")
-    s.add_argument("--grid", help="workspace grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (legs commanded by the nominal IDS)")
+    s.add_argument(
+        "--grid", help="workspace grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (legs commanded by the nominal IDS)"
+    )
     s.add_argument("--kind", choices=("fds", "ids"), help="solve per sample (default: fds for --q and --grid, ids for --task)")
-    s.add_argument("--degrees", action="store_true", help="psi, theta of --task / --grid, and every angle in results.csv, in degrees")
+    s.add_argument(
+        "--degrees", action="store_true", help="psi, theta of --task / --grid, and every angle in results.csv, in degrees"
+    )
     s.add_argument("--samples", type=int, required=True, help="error sets to draw")
-    s.add_argument("--seed", type=int, default=0, help="seed of the error-set draws: the same seed gives the same samples (default: 0)")
+    s.add_argument(
+        "--seed", type=int, default=0, help="seed of the error-set draws: the same seed gives the same samples (default: 0)"
+    )
     s.add_argument("--chunk", type=int, help="samples per chunk (default: about 65,536 solves)")
     s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
     s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
@@ -916,27 +1142,53 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--keep-samples", action="store_true", help="also write every sample (--out/samples/chunk_*.npz)")
     s.add_argument("--scales", help="run at these multiples of the spec (e.g. 0.25,1,4) and plot sampled vs linear std")
     s.add_argument("--checkpoint-every", type=float, default=2.0, help="seconds between checkpoints")
-    s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)")
+    s.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)"
+    )
     s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
     s.set_defaults(func=_cmd_montecarlo)
-    s = sub.add_parser("calibrate", help="identify the geometry and measurement frames from measurements",
-                       description="Identify a manipulator's errors and the instrument's frames from measured poses or target points.")
-    s.add_argument("--measurements", required=True, help="CSV: q1,q2,q3,x,y,z,psi,theta,phi (pose) or q1,q2,q3,t1_x,t1_y,t1_z,... (points); m, rad")
+    s = sub.add_parser(
+        "calibrate",
+        help="identify the geometry and measurement frames from measurements",
+        description="Identify a manipulator's errors and the instrument's frames from measured poses or target points.",
+    )
+    s.add_argument(
+        "--measurements",
+        required=True,
+        help="CSV: q1,q2,q3,x,y,z,psi,theta,phi (pose) or q1,q2,q3,t1_x,t1_y,t1_z,... (points); m, rad",
+    )
     _measurement_arguments(s, "starting ", "estimated from the data")
-    s.add_argument("--sigma", help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals")
-    s.add_argument("--free", help="comma-separated parameters to identify (default: those the prior covers and the frames; "
-                                  "with --prior none, the identifiable subset)")
+    s.add_argument(
+        "--sigma",
+        help="measurement standard deviation: position_m,angle_rad (pose) or position_m (points); default: from the residuals",
+    )
+    s.add_argument(
+        "--free",
+        help="comma-separated parameters to identify (default: those the prior covers and the frames; "
+        "with --prior none, the identifiable subset)",
+    )
     s.add_argument("--prior", default="paper", help=PRIOR_HELP)
-    s.add_argument("--loss", choices=("auto", "linear", "huber", "cauchy"), default="auto",
-                   help="auto (default): linear, refitted with the Huber loss when outliers are found; or a fixed loss")
+    s.add_argument(
+        "--loss",
+        choices=("auto", "linear", "huber", "cauchy"),
+        default="auto",
+        help="auto (default): linear, refitted with the Huber loss when outliers are found; or a fixed loss",
+    )
     s.add_argument("--degrees", action="store_true", help="psi, theta, phi columns in degrees")
     s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed")
-    s.add_argument("--output", required=True, help="identified JSON: geometry (a --geometry file for every command), frames (a --frames file for "
-                                             "the commands that take one), fit summary")
+    s.add_argument(
+        "--output",
+        required=True,
+        help="identified JSON: geometry (a --geometry file for every command), frames (a --frames file for "
+        "the commands that take one), fit summary",
+    )
     s.add_argument("--report", help="folder for report.md, report.json, residuals.csv and figures")
     s.set_defaults(func=_cmd_calibrate)
-    s = sub.add_parser("identifiability", help="rank, observability and unidentifiable combinations for planned configurations",
-                       description="Which calibration parameters a set of configurations can identify.")
+    s = sub.add_parser(
+        "identifiability",
+        help="rank, observability and unidentifiable combinations for planned configurations",
+        description="Which calibration parameters a set of configurations can identify.",
+    )
     s.add_argument("--q", required=True, help="CSV with q1,q2,q3 (m): the planned configurations")
     _measurement_arguments(s, "", "identity")
     s.add_argument("--output", help="JSON report")
@@ -944,13 +1196,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_identifiability)
     what = "simulate calibrations of sampled manipulators and measure the identified models' accuracy"
     s = sub.add_parser("calibration-study", help=what, description=what[0].upper() + what[1:] + ".")
-    s.add_argument("--spec", required=True, help="tolerance JSON the true manipulators are drawn from (as for 'rpsjax montecarlo')")
+    s.add_argument(
+        "--spec", required=True, help="tolerance JSON the true manipulators are drawn from (as for 'rpsjax montecarlo')"
+    )
     s.add_argument("--q", required=True, help="CSV with q1,q2,q3 (m): the configurations to measure")
-    s.add_argument("--noise", required=True, help="instrument standard deviations: position_m,angle_rad (pose) or position_m (points)")
+    s.add_argument(
+        "--noise", required=True, help="instrument standard deviations: position_m,angle_rad (pose) or position_m (points)"
+    )
     s.add_argument("--samples", type=int, required=True, help="manipulators to draw and calibrate")
     s.add_argument("--out", required=True, help="output folder: results.json, results.csv, figures, checkpoint")
-    s.add_argument("--validation", help="CSV with q1,q2,q3 (m): where to compare identified and true models "
-                                        "(default: 75 configurations over the workspace)")
+    s.add_argument(
+        "--validation",
+        help="CSV with q1,q2,q3 (m): where to compare identified and true models (default: 75 configurations over the workspace)",
+    )
     s.add_argument("--grid", help="validate on a task grid z0:z1:nz,psi0:psi1:npsi,theta0:theta1:ntheta (also draws a map)")
     s.add_argument("--degrees", action="store_true", help="psi, theta of --grid in degrees")
     _measurement_arguments(s, "", "random per sample (the calibrations estimate them)")
@@ -961,17 +1219,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue the run checkpointed in --out")
     s.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run (its checkpoint goes)")
     s.add_argument("--checkpoint-every", type=float, default=2.0, help="seconds between checkpoints")
-    s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)")
+    s.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)"
+    )
     s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed per calibration")
     s.set_defaults(func=_cmd_calibration_study)
     what = "choose the configurations to measure: maximise an observability index by gradient ascent"
     s = sub.add_parser("design-calibration", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--n", type=int, required=True, help="configurations to choose")
-    s.add_argument("--bounds", help="q=lo:hi (leg strokes, m) or z=lo:hi,psi=lo:hi,theta=lo:hi (m, rad; deg with --degrees); "
-                                    "default: q=1.75:2.15")
+    s.add_argument(
+        "--bounds",
+        help="q=lo:hi (leg strokes, m) or z=lo:hi,psi=lo:hi,theta=lo:hi (m, rad; deg with --degrees); default: q=1.75:2.15",
+    )
     s.add_argument("--degrees", action="store_true", help="psi, theta in --bounds and in the output in degrees")
-    s.add_argument("--index", choices=("noise_amplification", "product", "min_singular", "condition"),
-                   default="noise_amplification", help="observability index to maximise (condition: minimised)")
+    s.add_argument(
+        "--index",
+        choices=("noise_amplification", "product", "min_singular", "condition"),
+        default="noise_amplification",
+        help="observability index to maximise (condition: minimised)",
+    )
     s.add_argument("--starts", type=int, default=8, help="random starting sets climbed at once")
     s.add_argument("--steps", type=int, default=150, help="Adam steps")
     s.add_argument("--seed", type=int, default=0, help="seed of the starting sets (default: 0)")
@@ -982,35 +1248,66 @@ def build_parser() -> argparse.ArgumentParser:
     what = "leg commands that put the tool at targets given in the instrument's frame, through an identified model"
     s = sub.add_parser("compensate", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument("--identified", required=True, help="identified.json from 'rpsjax calibrate' (geometry and frames)")
-    s.add_argument("--targets", required=True, help="CSV with z,psi,theta of the tool frame {T} in {W} (m, rad; other "
-                                                    "columns carried through)")
-    s.add_argument("--tool", help="JSON: the pose of {T} in {O'}, 6 numbers or {\"tool\": [...]} (m, rad); "
-                                  "default: the measured frame of the calibration")
+    s.add_argument(
+        "--targets",
+        required=True,
+        help="CSV with z,psi,theta of the tool frame {T} in {W} (m, rad; other columns carried through)",
+    )
+    s.add_argument(
+        "--tool",
+        help='JSON: the pose of {T} in {O\'}, 6 numbers or {"tool": [...]} (m, rad); '
+        "default: the measured frame of the calibration",
+    )
     s.add_argument("--degrees", action="store_true", help="psi, theta (input) and the tool's angles (output) in degrees")
-    s.add_argument("--path", action="store_true", help="the targets are a path: each started from the previous "
-                                                       "solution (one working mode); rows unreached or near a "
-                                                       "singularity are named on stderr")
-    s.add_argument("--near-singular", type=float, default=1e6, help="with --path: the condition number above which a "
-                                                                     "row is named as near a singularity (default 1e6)")
+    s.add_argument(
+        "--path",
+        action="store_true",
+        help="the targets are a path: each started from the previous "
+        "solution (one working mode); rows unreached or near a "
+        "singularity are named on stderr",
+    )
+    s.add_argument(
+        "--near-singular",
+        type=float,
+        default=1e6,
+        help="with --path: the condition number above which a row is named as near a singularity (default 1e6)",
+    )
     s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per target")
-    s.add_argument("--output", default="-", help="CSV: q1,q2,q3 (the commands), the tool's predicted pose in {W} "
-                                                 "(tool_x, tool_y, tool_phi: the parasitic motion), status, residual, "
-                                                 "iterations, cond (default: stdout)")
+    s.add_argument(
+        "--output",
+        default="-",
+        help="CSV: q1,q2,q3 (the commands), the tool's predicted pose in {W} "
+        "(tool_x, tool_y, tool_phi: the parasitic motion), status, residual, "
+        "iterations, cond (default: stdout)",
+    )
     s.set_defaults(func=_cmd_compensate)
     what = "compare the tool's measured pose with the commanded targets (after compensate)"
     s = sub.add_parser("verify", help=what, description=what[0].upper() + what[1:] + ".")
-    s.add_argument("--targets", required=True, help="CSV with z,psi,theta: the targets as given to 'rpsjax compensate' "
-                                                    "(other columns carried through)")
-    s.add_argument("--measured", required=True, help="CSV with z,psi,theta of the tool frame {T} in {W} as measured at "
-                                                     "the commands, one row per target, in order (other columns ignored)")
+    s.add_argument(
+        "--targets",
+        required=True,
+        help="CSV with z,psi,theta: the targets as given to 'rpsjax compensate' (other columns carried through)",
+    )
+    s.add_argument(
+        "--measured",
+        required=True,
+        help="CSV with z,psi,theta of the tool frame {T} in {W} as measured at "
+        "the commands, one row per target, in order (other columns ignored)",
+    )
     s.add_argument("--degrees", action="store_true", help="psi, theta of both files in degrees (the errors stay in rad)")
-    s.add_argument("--output", default="-", help="CSV: dz (m), dpsi, dtheta and the tilt error max(|dpsi|, |dtheta|) "
-                                                 "(rad), measured minus target (default: stdout)")
+    s.add_argument(
+        "--output",
+        default="-",
+        help="CSV: dz (m), dpsi, dtheta and the tilt error max(|dpsi|, |dtheta|) (rad), measured minus target (default: stdout)",
+    )
     s.set_defaults(func=_cmd_verify)
     what = "the workspace within joint limits over a task grid, with the distances to both kinds of singularity"
     s = sub.add_parser("workspace", help=what, description=what[0].upper() + what[1:] + ".")
-    s.add_argument("--limits", required=True, help="JSON: q_min, q_max (m), lam_min, lam_max, cone (rad), per leg "
-                                                   "(3 numbers or one), leg_diameter (m); each optional")
+    s.add_argument(
+        "--limits",
+        required=True,
+        help="JSON: q_min, q_max (m), lam_min, lam_max, cone (rad), per leg (3 numbers or one), leg_diameter (m); each optional",
+    )
     s.add_argument("--geometry", help=f"geometry JSON (default: the nominal manipulator {NOMINAL_NUMBERS})")
     s.add_argument("--grid", required=True, help="z0:z1:n,psi0:psi1:n,theta0:theta1:n (m, rad; degrees with --degrees)")
     s.add_argument("--degrees", action="store_true", help="the grid's psi, theta in degrees")
@@ -1018,12 +1315,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spec", help="tolerance spec JSON: also the share of sampled manipulators reaching each point")
     s.add_argument("--samples", type=int, help="with --spec: manipulators to sample")
     s.add_argument("--seed", type=int, default=0, help="with --spec: the samples' seed (as for montecarlo)")
-    s.add_argument("--commands", choices=("nominal", "own"), default="nominal",
-                   help="with --spec: command each machine at the nominal legs (uncalibrated) or by its own IDS (calibrated)")
+    s.add_argument(
+        "--commands",
+        choices=("nominal", "own"),
+        default="nominal",
+        help="with --spec: command each machine at the nominal legs (uncalibrated) or by its own IDS (calibrated)",
+    )
     s.add_argument("--p", type=float, default=0.99, help="with --spec: the share of machines a point must be reached by")
     s.add_argument("--chunk", type=int, help="with --spec: machines per chunk (default: about 65,536 solves)")
-    s.add_argument("--out", required=True, help="folder for workspace.json, workspace.csv and workspace.png "
-                                                "(with --spec also the study's checkpoint, state.npz)")
+    s.add_argument(
+        "--out",
+        required=True,
+        help="folder for workspace.json, workspace.csv and workspace.png (with --spec also the study's checkpoint, state.npz)",
+    )
     s.add_argument("--resume", action="store_true", help="with --spec: continue the study checkpointed in --out")
     s.add_argument("--overwrite", action="store_true", help="with --spec: start again in an --out that holds a study")
     s.set_defaults(func=_cmd_workspace)
@@ -1034,8 +1338,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--path", required=True, help="CSV with z,psi,theta per sample, in order (m, rad; other columns carried)")
     s.add_argument("--degrees", action="store_true", help="psi, theta in degrees")
     s.add_argument("--threshold", type=float, default=1e-3, help="inverse condition number counted as near a singularity")
-    s.add_argument("--output", default="-", help="CSV per row: status, inside, the binding limit and its margin, both "
-                                                 "inverse condition numbers, the problem (default: stdout)")
+    s.add_argument(
+        "--output",
+        default="-",
+        help="CSV per row: status, inside, the binding limit and its margin, both "
+        "inverse condition numbers, the problem (default: stdout)",
+    )
     s.set_defaults(func=_cmd_check_path)
     what = "reproduce the paper's parametric study (figures, CSV, summary.md)"
     s = sub.add_parser("study", help=what, description=what[0].upper() + what[1:] + ".")
@@ -1046,12 +1354,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Each command's output arguments (True: a folder), checked writable before any work starts.
-OUTPUTS = {"ids": {"output": False}, "fds": {"output": False}, "tolerance": {"output": False, "plot": False},
-           "montecarlo": {"out": True}, "calibrate": {"output": False, "report": True},
-           "identifiability": {"output": False, "plot": False}, "calibration-study": {"out": True},
-           "design-calibration": {"output": False, "report": False}, "study": {"out": True},
-           "compensate": {"output": False}, "verify": {"output": False},
-           "workspace": {"out": True}, "check-path": {"output": False}}
+OUTPUTS = {
+    "ids": {"output": False},
+    "fds": {"output": False},
+    "tolerance": {"output": False, "plot": False},
+    "montecarlo": {"out": True},
+    "calibrate": {"output": False, "report": True},
+    "identifiability": {"output": False, "plot": False},
+    "calibration-study": {"out": True},
+    "design-calibration": {"output": False, "report": False},
+    "study": {"out": True},
+    "compensate": {"output": False},
+    "verify": {"output": False},
+    "workspace": {"out": True},
+    "check-path": {"output": False},
+}
 
 
 def main(argv=None) -> int:
@@ -1071,8 +1388,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         out = getattr(args, "out", None)
         if args.command in ("montecarlo", "calibration-study", "workspace") and out and getattr(args, "samples", None):
-            print(f"\nrpsjax {args.command}: interrupted; the run is checkpointed in {out}/ (up to its last "
-                  "checkpoint): run the same command with --resume to continue it", file=sys.stderr)
+            print(
+                f"\nrpsjax {args.command}: interrupted; the run is checkpointed in {out}/ (up to its last "
+                "checkpoint): run the same command with --resume to continue it",
+                file=sys.stderr,
+            )
         else:
             print(f"\nrpsjax {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -27,8 +27,8 @@ import numpy as np
 from . import kinematics as kin
 from . import solve as S
 from . import vec
-from .fusion import cos_sin, stored
 from .frames import Frames
+from .fusion import cos_sin, stored
 from .lm import MESSAGES, Status
 
 _PHI_PASSES = 3  # fixed-point passes on the ideal model's parasitic phi in the start
@@ -62,8 +62,12 @@ class Compensation(NamedTuple):
 def _frames(f):
     """Rotation rows and translations of the base frame and the tool frame from their poses
     ``f (12, B)`` (or ``(12,)``: shared by the batch)."""
-    return (kin.rotation_entries(f[3], f[4], f[5]), (f[0], f[1], f[2]),
-            kin.rotation_entries(f[9], f[10], f[11]), (f[6], f[7], f[8]))
+    return (
+        kin.rotation_entries(f[3], f[4], f[5]),
+        (f[0], f[1], f[2]),
+        kin.rotation_entries(f[9], f[10], f[11]),
+        (f[6], f[7], f[8]),
+    )
 
 
 class _Compensation(S.Problem):
@@ -226,11 +230,18 @@ def _solution_jvp(max_steps, primals, tangents):
     rhs = jax.jvp(lambda k, g: _reduced(v3, k, g), (k, gl), (dk, dgl))[1]
     dv = tuple(jnp.where(ok, -x, 0.0) for x in vec.mv(inv, rhs))
     recover = lambda w, k, g: COMPENSATION.pack(  # noqa: E731
-        *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, k, kin.branches(g, axis=0))))
+        *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, k, kin.branches(g, axis=0)))
+    )
     du = jax.jvp(recover, (v3, k, gl), (dv, dk, dgl))[1]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
-    tangent_out = (jnp.where(ok[:, None], du, 0.0), jnp.stack(dv), zeros(status), zeros(out[3]),
-                   jnp.zeros_like(out[4]), jnp.zeros_like(out[5]))
+    tangent_out = (
+        jnp.where(ok[:, None], du, 0.0),
+        jnp.stack(dv),
+        zeros(status),
+        zeros(out[3]),
+        jnp.zeros_like(out[4]),
+        jnp.zeros_like(out[5]),
+    )
     return out, tangent_out
 
 
@@ -273,8 +284,9 @@ def _flat_arguments(target, geometry, frames: Frames, tool, start):
     try:
         shape = np.broadcast_shapes(target.shape[:-1], base.shape[:-1], tool.shape[:-1])
     except ValueError:
-        raise ValueError(f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, "
-                         f"tool {tool.shape}") from None
+        raise ValueError(
+            f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, tool {tool.shape}"
+        ) from None
     xp = jnp if isinstance(target, jax.core.Tracer) else np
     flat_x, flat_g, _, batch, dtype = S.prepare("target", xp.broadcast_to(target, shape + (3,)), geometry, None)
     size = flat_x.shape[0]
@@ -292,8 +304,7 @@ def _flat_arguments(target, geometry, frames: Frames, tool, start):
     return flat_x, pair, flat_g, start, batch, dtype
 
 
-def compensate(target, geometry, frames: Frames, *, tool=None, start=None,
-               max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
+def compensate(target, geometry, frames: Frames, *, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
     """The leg commands that put the tool frame {T} at ``target`` in the instrument's frame {W}.
 
     Args:
@@ -316,14 +327,16 @@ def compensate(target, geometry, frames: Frames, *, tool=None, start=None,
     one = S.one_problem(args[:4], batch)
     if one is not None:
         return Compensation(*S.reshaped(_compensate_one(*one, max_steps), batch))
-    return Compensation(*S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), args[0].shape[0],
-                                       args[:4], shapes))
+    return Compensation(
+        *S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), args[0].shape[0], args[:4], shapes)
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps",))
 def _path_batch(target, frames, geometry, start, max_steps):
     """A path's targets ``(N, 3)`` in order on one manipulator (leaves ``(3,)``, frames ``(12,)``),
     each started from the previous converged solution, the first from ``start (3,)``: a scan."""
+
     def step(prev, x):
         out = _compensate_batch(x[None], frames, geometry, prev[None], max_steps)
         nxt = jnp.where(out[4][0] == Status.CONVERGED, out[1][0, jnp.array([0, 1, 5])], prev)
@@ -332,8 +345,9 @@ def _path_batch(target, frames, geometry, start, max_steps):
     return jax.lax.scan(step, start, target)[1]
 
 
-def compensate_path(targets, geometry, frames: Frames, *, tool=None, start=None,
-                    max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
+def compensate_path(
+    targets, geometry, frames: Frames, *, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS
+) -> Compensation:
     """:func:`compensate` along a path: ``targets (N, 3)`` in order, each started from the previous
     converged solution (the first from ``start (3,)`` or the ideal model), so that the commands
     stay in one working mode as long as the path does. One manipulator and one pair of frames

@@ -71,8 +71,14 @@ def exp_rotation(w):
     w = xp.asarray(w)
     angle = xp.sqrt(xp.sum(w * w, -1))[..., None, None]
     zero = xp.zeros_like(w[..., 0])
-    k = xp.stack([xp.stack([zero, -w[..., 2], w[..., 1]], -1), xp.stack([w[..., 2], zero, -w[..., 0]], -1),
-                  xp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    k = xp.stack(
+        [
+            xp.stack([zero, -w[..., 2], w[..., 1]], -1),
+            xp.stack([w[..., 2], zero, -w[..., 0]], -1),
+            xp.stack([-w[..., 1], w[..., 0], zero], -1),
+        ],
+        -2,
+    )
     safe = xp.where(angle > 0, angle, 1.0)
     return xp.eye(3) + xp.sin(safe) / safe * k + (1 - xp.cos(safe)) / safe**2 * (k @ k)
 
@@ -106,12 +112,12 @@ class Frames:
     platform: Any
 
     @classmethod
-    def identity(cls) -> "Frames":
+    def identity(cls) -> Frames:
         """The instrument at {O} measuring {O'} itself."""
         return cls(jnp.zeros(6), jnp.zeros(6))
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Frames":
+    def from_dict(cls, data: dict) -> Frames:
         """From ``{"base": [6 numbers], "platform": [6 numbers]}`` (a missing key is the identity)."""
         unknown = sorted(set(data) - {"base", "platform"})
         if unknown:
@@ -119,15 +125,17 @@ class Frames:
         out = {}
         for key in ("base", "platform"):
             value = data.get(key, [0.0] * 6)
-            if (not isinstance(value, list) or len(value) != 6
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
-                raise ValueError(f"frames {key!r} must be 6 finite numbers (x, y, z in m, psi, theta, phi in rad), "
-                                 f"got {value!r}")
+            if (
+                not isinstance(value, list)
+                or len(value) != 6
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+            ):
+                raise ValueError(f"frames {key!r} must be 6 finite numbers (x, y, z in m, psi, theta, phi in rad), got {value!r}")
             out[key] = jnp.asarray(value, float)
         return cls(**out)
 
     @classmethod
-    def from_json(cls, path) -> "Frames":
+    def from_json(cls, path) -> Frames:
         """Read ``{"base": [...], "platform": [...]}`` from a JSON file (m, rad).
 
         A file with a ``"frames"`` object (what ``rpsjax calibrate`` writes) is read from it.

@@ -57,7 +57,7 @@ class Geometry:
     dq: Any
 
     @classmethod
-    def nominal(cls, r_b: float = 1.0, r_p: float = 0.5, **errors) -> "Geometry":
+    def nominal(cls, r_b: float = 1.0, r_p: float = 0.5, **errors) -> Geometry:
         """The ideal manipulator (branches at 0/120/240 deg, all errors zero).
 
         ``errors`` sets any field outright, e.g. ``Geometry.nominal(zeta=[0, 0, 0.01])``.
@@ -70,22 +70,21 @@ class Geometry:
         return cls(**{k: _as_branch_array(k, v) for k, v in values.items()})
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Geometry":
+    def from_dict(cls, data: dict) -> Geometry:
         """Build from a mapping of field -> 3 numbers (or a scalar, broadcast).
 
         A missing field takes its value in :meth:`nominal`; an unknown key is a ValueError.
         """
         unknown = sorted(set(data) - set(FIELDS))
         if unknown:
-            raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)} "
-                             f"({FIELD_KINDS})")
+            raise ValueError(f"unknown geometry key(s) {unknown}; expected keys from {list(FIELDS)} ({FIELD_KINDS})")
         for key, value in data.items():
             _check_file_value(key, value)
             _check_plausible(key, np.asarray(value, float))
         return cls.nominal(**data)
 
     @classmethod
-    def from_json(cls, path) -> "Geometry":
+    def from_json(cls, path) -> Geometry:
         """Read a JSON file holding the eight fields, SI units (metres, radians).
 
         A file with a ``"geometry"`` object (what ``rpsjax calibrate`` writes) is read from it.
@@ -106,7 +105,7 @@ class Geometry:
         """The broadcast leading shape of the fields (``()`` for one manipulator)."""
         return jnp.broadcast_shapes(*(jnp.shape(getattr(self, k))[:-1] for k in FIELDS))
 
-    def replace(self, **fields) -> "Geometry":
+    def replace(self, **fields) -> Geometry:
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **fields)
 
@@ -123,8 +122,10 @@ def _check_file_value(key, value) -> None:
     """A geometry file holds one manipulator: a finite number or a list of 3 finite numbers per key."""
     if _is_number(value) or (isinstance(value, list) and len(value) == 3 and all(_is_number(v) for v in value)):
         return
-    raise ValueError(f"geometry {key!r} must have shape (..., 3): one finite number or a list of 3 finite numbers "
-                     f"(a file holds one manipulator), got {json.dumps(value)}; {FIELD_KINDS}")
+    raise ValueError(
+        f"geometry {key!r} must have shape (..., 3): one finite number or a list of 3 finite numbers "
+        f"(a file holds one manipulator), got {json.dumps(value)}; {FIELD_KINDS}"
+    )
 
 
 def _check_plausible(key, value) -> None:
@@ -191,8 +192,10 @@ def with_errors(geometry: Geometry, **deltas) -> Geometry:
         except ValueError:
             shape = None
         if shape is None or (delta.ndim and delta.shape[-1] not in (1, 3)):
-            raise ValueError(f"with_errors: {name} must have shape (..., 3) (one delta per branch) broadcasting "
-                             f"against {jnp.shape(current)}, got {delta.shape}")
+            raise ValueError(
+                f"with_errors: {name} must have shape (..., 3) (one delta per branch) broadcasting "
+                f"against {jnp.shape(current)}, got {delta.shape}"
+            )
         new[name] = current + delta
     return geometry.replace(**new)
 
@@ -212,10 +215,7 @@ _CASE2_TABLE = {
 
 def case2_errors() -> dict:
     """The paper's Case 2 error set as SI deltas (rad, m), keyed by Geometry field."""
-    return {
-        k: [v * (1e-3 if k in LENGTH_FIELDS else math.pi / 180.0) for v in vals]
-        for k, vals in _CASE2_TABLE.items()
-    }
+    return {k: [v * (1e-3 if k in LENGTH_FIELDS else math.pi / 180.0) for v in vals] for k, vals in _CASE2_TABLE.items()}
 
 
 def paper_case2() -> Geometry:
@@ -244,7 +244,7 @@ def with_parameters(geometry: Geometry, p) -> Geometry:
     shape = jnp.broadcast_shapes(p.shape[:-1], geometry.batch_shape)
     flat = jnp.concatenate([jnp.broadcast_to(jnp.asarray(getattr(geometry, f)), shape + (3,)) for f in FIELDS], -1)
     flat = flat.at[..., PARAMETER_ENTRIES].set(jnp.broadcast_to(p, shape + (len(NAMES),)))
-    return Geometry(**{f: flat[..., 3 * i: 3 * i + 3] for i, f in enumerate(FIELDS)})
+    return Geometry(**{f: flat[..., 3 * i : 3 * i + 3] for i, f in enumerate(FIELDS)})
 
 
 def add_errors(geometry: Geometry, delta) -> Geometry:
@@ -254,7 +254,9 @@ def add_errors(geometry: Geometry, delta) -> Geometry:
     zero = jnp.zeros_like(delta[..., :1])
     fields = {}
     for f in FIELDS:
-        cols = [delta[..., i:i + 1] if i >= 0 else zero
-                for i in (NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else -1 for b in range(3))]
+        cols = [
+            delta[..., i : i + 1] if i >= 0 else zero
+            for i in (NAMES.index(f"{f}_{b + 1}") if (f, b) in PARAMETERS else -1 for b in range(3))
+        ]
         fields[f] = jnp.asarray(getattr(geometry, f)) + jnp.concatenate(cols, -1)
     return Geometry(**fields)

@@ -39,8 +39,6 @@ def _rz(a):
     return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
 
 
-
-
 def rotation_entries(psi, theta, phi):
     """The entries of ``T = Ry(theta) Rx(psi) Rz(phi)`` (rows of arrays)."""
     return rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
@@ -100,7 +98,12 @@ def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
     frame = _frame(cb, sb, *cos_sin(zeta), *cos_sin(kappa))
     br = Branch(
-        (r_b * cb, r_b * sb), (cb, sb), frame, *cos_sin(gamma), (r_p * ca, r_p * sa), dq,
+        (r_b * cb, r_b * sb),
+        (cb, sb),
+        frame,
+        *cos_sin(gamma),
+        (r_p * ca, r_p * sa),
+        dq,
     )
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
 
@@ -139,11 +142,6 @@ def leg_local(br: Branch, point):
     -sin gamma)``: ``|v_i|`` is the leg length and ``atan2(v_iy, v_ix)`` is ``lam_i``.
     """
     return mtv(br.frame, (point[0] - br.b[0], point[1] - br.b[1], point[2]))
-
-
-
-
-
 
 
 def _triangle_frame(p0, p1, p2):
@@ -205,7 +203,9 @@ def _stack_matrix(m, like):
     for row in m:
         for x in row:
             shape = jnp.broadcast_shapes(shape, jnp.shape(x))
-    return jnp.stack([jnp.stack([jnp.broadcast_to(jnp.asarray(x, jnp.result_type(like, float)), shape) for x in row], -1) for row in m], -2)
+    return jnp.stack(
+        [jnp.stack([jnp.broadcast_to(jnp.asarray(x, jnp.result_type(like, float)), shape) for x in row], -1) for row in m], -2
+    )
 
 
 def platform_rotation(psi, theta, phi):

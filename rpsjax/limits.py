@@ -53,7 +53,7 @@ class Limits:
                 raise ValueError(f"limits {lo!r} must be below {hi!r} for every leg, got {a.tolist()} and {b.tolist()}")
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Limits":
+    def from_dict(cls, data: dict) -> Limits:
         """From ``{"q_min": [3 numbers] or a number, ...}`` (SI units; a missing key is no limit; a
         ``"units"`` entry, as :meth:`to_json` writes, is ignored)."""
         data = {k: v for k, v in data.items() if k != "units"}
@@ -63,8 +63,10 @@ class Limits:
         return cls(**data)
 
     @classmethod
-    def from_json(cls, path) -> "Limits":
-        return read_json_object(path, cls.from_dict, "a JSON object of limits (q_min, q_max, lam_min, lam_max, cone, leg_diameter)")
+    def from_json(cls, path) -> Limits:
+        return read_json_object(
+            path, cls.from_dict, "a JSON object of limits (q_min, q_max, lam_min, lam_max, cone, leg_diameter)"
+        )
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in PER_LEG + SHARED if getattr(self, k) is not None}
@@ -89,11 +91,14 @@ def _checked(key, value):
     try:
         a = np.broadcast_to(np.asarray(value, np.float64), shape).copy()
     except (TypeError, ValueError):
-        raise ValueError(f"limits {key!r} must be {'3 numbers (or one)' if shape else 'one number'} in "
-                         f"{UNITS[key]}, got {value!r}") from None
+        raise ValueError(
+            f"limits {key!r} must be {'3 numbers (or one)' if shape else 'one number'} in {UNITS[key]}, got {value!r}"
+        ) from None
     if not np.all(np.isfinite(a)) or (key in ("cone", "leg_diameter") and np.any(a < 0)):
-        raise ValueError(f"limits {key!r} must be finite{' and not negative' if key in ('cone', 'leg_diameter') else ''} "
-                         f"({UNITS[key]}), got {np.asarray(value).tolist()}")
+        raise ValueError(
+            f"limits {key!r} must be finite{' and not negative' if key in ('cone', 'leg_diameter') else ''} "
+            f"({UNITS[key]}), got {np.asarray(value).tolist()}"
+        )
     return a
 
 

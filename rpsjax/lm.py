@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import enum
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -115,8 +116,10 @@ def _normal_equations(jac, r):
     ``jac`` are zeros (no product is formed with them)."""
     m, n = len(jac), len(jac[0])
     g = [sum(jac[i][a] * r[i] for i in range(m) if jac[i][a] is not None) for a in range(n)]
-    h = [[sum(jac[i][a] * jac[i][b] for i in range(m) if jac[i][a] is not None and jac[i][b] is not None)
-          for b in range(n)] for a in range(n)]
+    h = [
+        [sum(jac[i][a] * jac[i][b] for i in range(m) if jac[i][a] is not None and jac[i][b] is not None) for b in range(n)]
+        for a in range(n)
+    ]
     return h, g
 
 
@@ -127,8 +130,7 @@ def _all_finite(*trees):
 
 def _jtj_diag_max(jac):
     """Largest diagonal entry of ``J^T J``, per problem."""
-    return functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in jac if row[i] is not None)
-                                          for i in range(len(jac[0]))])
+    return functools.reduce(jnp.maximum, [sum(row[i] * row[i] for row in jac if row[i] is not None) for i in range(len(jac[0]))])
 
 
 def _sq(v):
@@ -144,7 +146,7 @@ def forward_jacobian(fun, u, a):
     one unknown at a time; XLA shares the primal computation between them."""
     n, cols = len(u), []
     for j in range(n):
-        f = lambda x, j=j: tuple(fun(u[:j] + (x,) + u[j + 1:], a))  # noqa: E731
+        f = lambda x, j=j: tuple(fun(u[:j] + (x,) + u[j + 1 :], a))  # noqa: E731
         r, col = jax.jvp(f, (u[j],), (jnp.ones_like(u[j]),))
         cols.append(col)
     return r, tuple(tuple(cols[j][i] for j in range(n)) for i in range(len(r)))
@@ -184,8 +186,10 @@ def damping_update(mu, nu, active, accept, rho):
     (``rho > 0.25``), else by Nielsen's ``max(1/3, 1 - (2 rho - 1)^3)``, and ``nu = 2``; after a
     rejected step ``mu *= nu`` and ``nu *= 2``. Returns ``(mu, nu)``."""
     factor = jnp.where(rho > 0.25, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3))
-    return (jnp.where(accept, mu * factor, jnp.where(active, mu * nu, mu)),
-            jnp.where(accept, 2.0, jnp.where(active, 2.0 * nu, nu)))
+    return (
+        jnp.where(accept, mu * factor, jnp.where(active, mu * nu, mu)),
+        jnp.where(accept, 2.0, jnp.where(active, 2.0 * nu, nu)),
+    )
 
 
 def _initial_state(fun_and_jac, u0, args, tol) -> LMState:
@@ -327,6 +331,10 @@ def least_squares(
     small_trips = jnp.int32(0)
     if small:
         finish = lambda sub, sub_args, idx: loop(sub, sub_args, atol[idx], 0)  # noqa: E731
-        final, small_trips = jax.lax.cond(jnp.any(final.status == RUNNING),
-                                          lambda s: _compact(s, args, args_axes, small, finish), lambda s: (s, small_trips), final)
+        final, small_trips = jax.lax.cond(
+            jnp.any(final.status == RUNNING),
+            lambda s: _compact(s, args, args_axes, small, finish),
+            lambda s: (s, small_trips),
+            final,
+        )
     return LMResult(jnp.stack(final.u), jnp.stack(final.r), final.steps, final.status, final.jac, jnp.stack([trips, small_trips]))

@@ -252,8 +252,11 @@ class PointReadings(Measurement):
     sigma_count = 1
 
     def shape_ok(self, measured_shape, q_shape) -> bool:
-        return (len(measured_shape) == len(q_shape) + 1 and measured_shape[:len(q_shape) - 1] == q_shape[:-1]
-                and measured_shape[-1] == 3)
+        return (
+            len(measured_shape) == len(q_shape) + 1
+            and measured_shape[: len(q_shape) - 1] == q_shape[:-1]
+            and measured_shape[-1] == 3
+        )
 
     def reading_shape(self, targets: int) -> tuple:
         """``(K, 3)``."""
@@ -271,8 +274,7 @@ class PointReadings(Measurement):
         while f"t{k + 1}_x" in header:
             k += 1
         if k == 0:
-            raise ValueError("point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); "
-                             f"header is {','.join(header)}")
+            raise ValueError(f"point measurements need columns t1_x,t1_y,t1_z (and t2_x, ...); header is {','.join(header)}")
         return tuple(f"t{j + 1}_{c}" for j in range(k) for c in "xyz")
 
     def from_columns(self, data, degrees: bool):
@@ -290,8 +292,7 @@ class PointReadings(Measurement):
         return clean + noise[0] * (z if z.shape == clean.shape else z[..., None, :3])
 
     def residual(self, frames: Frames, targets, measured):
-        return points_residual, points_residual_jacobians, (frames.base, targets.reshape(targets.shape[:-2] + (-1,)),
-                                                            measured)
+        return points_residual, points_residual_jacobians, (frames.base, targets.reshape(targets.shape[:-2] + (-1,)), measured)
 
     def jacobian_columns(self, jgeom, j_base, j_other):
         """Errors, base, the platform frame's (zero: points do not see {P}), the targets."""
@@ -306,7 +307,7 @@ class PointReadings(Measurement):
         return [slice(0, m)]
 
     def rms(self, r) -> tuple:
-        return float(np.sqrt(np.mean(r ** 2))), float("nan")
+        return float(np.sqrt(np.mean(r**2))), float("nan")
 
     def estimate_frames(self, model_pose, measured, targets=None) -> Frames:
         """One rigid fit of every target reading (Kabsch); ``platform`` the identity."""

@@ -186,8 +186,9 @@ def place_stats(d, shift, mags, w, status, valid, bins=None) -> dict:
     hist = _counts(bins.reshape(c * q, -1), jnp.broadcast_to(w[:, None, :], bins.shape).reshape(c * q, -1), NBINS)
     codes = jnp.clip(status, 0, N_STATUS - 1)
     status_counts = _counts(codes, jnp.broadcast_to(valid, codes.shape), N_STATUS)
-    out = dict(count=count.astype(jnp.int32), mean=shift + s1 / n, m2=m2, max=top, hist=hist.reshape(c, q, NBINS),
-               status=status_counts)
+    out = dict(
+        count=count.astype(jnp.int32), mean=shift + s1 / n, m2=m2, max=top, hist=hist.reshape(c, q, NBINS), status=status_counts
+    )
     return {k: v[None] for k, v in out.items()}
 
 
@@ -216,7 +217,7 @@ def _counts(bins, weight, nbins):
     return jnp.zeros(places * nbins, jnp.int32).at[flat].add(weight.astype(jnp.int32).ravel()).reshape(places, nbins)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
     """The chunk: global sample indices split over a 1-D mesh of ``devices``.
 
@@ -239,13 +240,27 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
         w = _counted(status, valid, usable)
         return place_stats(*centred(e, w), mags, w, status, valid, bins)
 
-    errors_sharded = jax.jit(jax.shard_map(errors, mesh=mesh, in_specs=(shard,) + (rep,) * 6,
-                                           out_specs=(last, last, last, last2, shard if keep else None), check_vma=False))
-    stats_sharded = jax.jit(jax.shard_map(stats, mesh=mesh, in_specs=(shard, rep, last, last, last, last2, rep),
-                                          out_specs={k: shard for k in ("count", "mean", "m2", "max", "hist", "status")},
-                                          check_vma=False))
-    indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32),
-                      out_shardings=jax.sharding.NamedSharding(mesh, shard))
+    errors_sharded = jax.jit(
+        jax.shard_map(
+            errors,
+            mesh=mesh,
+            in_specs=(shard,) + (rep,) * 6,
+            out_specs=(last, last, last, last2, shard if keep else None),
+            check_vma=False,
+        )
+    )
+    stats_sharded = jax.jit(
+        jax.shard_map(
+            stats,
+            mesh=mesh,
+            in_specs=(shard, rep, last, last, last, last2, rep),
+            out_specs={k: shard for k in ("count", "mean", "m2", "max", "hist", "status")},
+            check_vma=False,
+        )
+    )
+    indices = jax.jit(
+        lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=jax.sharding.NamedSharding(mesh, shard)
+    )
 
     def run(start, n_valid, key, bound, sigma, x, geometry, reference, usable):
         index = indices(start)
@@ -260,9 +275,14 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
 
 def empty_totals(c: int, k: int = len(COMPONENTS), q: int = len(QUANTITIES)) -> dict:
     """Running totals for :func:`moment_stats` at ``c`` places, ``k`` components, ``q`` magnitudes."""
-    return dict(count=np.zeros(c, np.int64), mean=np.zeros((c, k)), m2=np.zeros((c, k, k)),
-                max=np.zeros((c, q)), hist=np.zeros((c, q, NBINS), np.int64),
-                status=np.zeros((c, N_STATUS), np.int64))
+    return dict(
+        count=np.zeros(c, np.int64),
+        mean=np.zeros((c, k)),
+        m2=np.zeros((c, k, k)),
+        max=np.zeros((c, q)),
+        hist=np.zeros((c, q, NBINS), np.int64),
+        status=np.zeros((c, N_STATUS), np.int64),
+    )
 
 
 def combine(t, p) -> None:
@@ -284,9 +304,13 @@ def place_json(result, i: int, components=COMPONENTS, quantities=QUANTITIES) -> 
     """The statistics of place ``i`` (a configuration) of a result with ``mean``, ``std``,
     ``linear_std`` (its first entries named by ``components``), ``max`` and ``percentiles``, JSON-ready."""
     q = lambda a: dict(zip(quantities, a[i].tolist()))  # noqa: E731
-    return {"mean": dict(zip(components, result.mean[i].tolist())), "std": dict(zip(components, result.std[i].tolist())),
-            "linear_std": dict(zip(components, result.linear_std[i].tolist())), "max": q(result.max),
-            "percentiles": {f"{p:g}": q(result.percentiles[k]) for k, p in enumerate(PERCENTILES)}}
+    return {
+        "mean": dict(zip(components, result.mean[i].tolist())),
+        "std": dict(zip(components, result.std[i].tolist())),
+        "linear_std": dict(zip(components, result.linear_std[i].tolist())),
+        "max": q(result.max),
+        "percentiles": {f"{p:g}": q(result.percentiles[k]) for k, p in enumerate(PERCENTILES)},
+    }
 
 
 def standard_deviations(cov) -> np.ndarray:
@@ -364,25 +388,36 @@ class MonteCarloResult(NamedTuple):
         """JSON-ready summary, one entry per configuration (floats round-trip exactly)."""
         rows = []
         for c in range(len(self.x)):
-            rows.append({
-                "input": self.x[c].tolist(),
-                **({"task": self.task[c].tolist()} if self.task is not None else {}),
-                "reference_pose": self.reference_pose[c].tolist(),
-                "reference_status": int(self.reference_status[c]),
-                "samples": self.samples,
-                "converged": int(self.count[c]),
-                "convergence_rate": float(self.convergence_rate[c]),
-                "status_counts": {Status(s).name: int(self.status[c, s]) for s in range(N_STATUS)},
-                **place_json(self, c),
-                "covariance": self.cov[c].tolist(),
-                "linear_covariance": self.linear_cov[c].tolist(),
-            })
-        units = {"input": "q1, q2, q3 in m" if self.kind == "fds" else "z in m, psi, theta in rad",
-                 "task": "z in m, psi, theta in rad", "errors": "x, y, z, A_i and position, joints in m; "
-                 "psi, theta, phi in rad"}
-        return {"kind": self.kind, "samples": self.samples, "seed": self.seed, **(self.settings or {}),
-                "units": units, "components": list(COMPONENTS), "quantities": list(QUANTITIES),
-                "configurations": rows}
+            rows.append(
+                {
+                    "input": self.x[c].tolist(),
+                    **({"task": self.task[c].tolist()} if self.task is not None else {}),
+                    "reference_pose": self.reference_pose[c].tolist(),
+                    "reference_status": int(self.reference_status[c]),
+                    "samples": self.samples,
+                    "converged": int(self.count[c]),
+                    "convergence_rate": float(self.convergence_rate[c]),
+                    "status_counts": {Status(s).name: int(self.status[c, s]) for s in range(N_STATUS)},
+                    **place_json(self, c),
+                    "covariance": self.cov[c].tolist(),
+                    "linear_covariance": self.linear_cov[c].tolist(),
+                }
+            )
+        units = {
+            "input": "q1, q2, q3 in m" if self.kind == "fds" else "z in m, psi, theta in rad",
+            "task": "z in m, psi, theta in rad",
+            "errors": "x, y, z, A_i and position, joints in m; psi, theta, phi in rad",
+        }
+        return {
+            "kind": self.kind,
+            "samples": self.samples,
+            "seed": self.seed,
+            **(self.settings or {}),
+            "units": units,
+            "components": list(COMPONENTS),
+            "quantities": list(QUANTITIES),
+            "configurations": rows,
+        }
 
 
 def workspace_grid(z, psi, theta) -> np.ndarray:
@@ -431,8 +466,10 @@ def results_csv(result: MonteCarloResult, degrees: bool = False, ids=None) -> st
     w = csv.writer(buf, lineterminator="\n")
     w.writerow((["id"] if ids is not None else []) + list(cols))
     for r in range(len(result.x)):
-        w.writerow(([ids[r]] if ids is not None else [])
-                   + [str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()])
+        w.writerow(
+            ([ids[r]] if ids is not None else [])
+            + [str(int(v[r])) if k == "reference_status" else repr(float(v[r])) for k, v in cols.items()]
+        )
     return buf.getvalue()
 
 
@@ -458,8 +495,9 @@ class Progress:
         eta = time.strftime("%H:%M:%S", time.gmtime(left)) if math.isfinite(left) else "--:--:--"
         width = 30
         fill = int(width * done / self.total)
-        sys.stderr.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {done:,}/{self.total:,} samples "
-                         f"{rate:,.0f}/s, {eta} left ")
+        sys.stderr.write(
+            f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {done:,}/{self.total:,} samples {rate:,.0f}/s, {eta} left "
+        )
         sys.stderr.flush()
 
     def close(self, done):
@@ -512,8 +550,20 @@ class ChunkedRun:
     empty running totals (a dict of NumPy arrays), replaced by the checkpoint's on resume.
     """
 
-    def __init__(self, out, config: dict, totals: dict, *, samples: int, chunk: int, resume: bool,
-                 overwrite: bool, progress, checkpoint_every: float, label: str):
+    def __init__(
+        self,
+        out,
+        config: dict,
+        totals: dict,
+        *,
+        samples: int,
+        chunk: int,
+        resume: bool,
+        overwrite: bool,
+        progress,
+        checkpoint_every: float,
+        label: str,
+    ):
         self.check_folder(out, resume, overwrite)
         self.out, self.samples, self.chunk = out, samples, chunk
         self.n_chunks = -(-samples // chunk)
@@ -529,8 +579,10 @@ class ChunkedRun:
             if os.path.exists(self.state_path):
                 with np.load(self.state_path) as st:
                     if str(st["digest"]) != self.digest:
-                        raise ValueError(f"{self.state_path}: the checkpointed run has different settings; resume "
-                                         "with the same spec, geometry, configurations, samples, seed and chunk")
+                        raise ValueError(
+                            f"{self.state_path}: the checkpointed run has different settings; resume "
+                            "with the same spec, geometry, configurations, samples, seed and chunk"
+                        )
                     self.done = int(st["done"])
                     self.totals = {k: st[k] for k in totals}
         enabled = sys.stderr.isatty() if progress is None else progress
@@ -545,8 +597,10 @@ class ChunkedRun:
         if resume and overwrite:
             raise ValueError("give resume or overwrite, not both")
         if out and os.path.exists(os.path.join(out, STATE_FILE)) and not (resume or overwrite):
-            raise ValueError(f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
-                             "start it again with overwrite=True (--overwrite), or choose another folder")
+            raise ValueError(
+                f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
+                "start it again with overwrite=True (--overwrite), or choose another folder"
+            )
 
     def save(self, done_chunks) -> None:
         if self.state_path and self.writer:
@@ -620,11 +674,26 @@ def _nominal(kind, x, geometry, spec, max_steps):
     return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
 
 
-def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None, kind=None,
-               samples: int, seed: int = 0, chunk: int | None = None, out: str | None = None,
-               resume: bool = False, keep_samples: bool = False, progress: bool | None = None,
-               checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS,
-               devices=None, scale: float = 1.0, overwrite: bool = False) -> MonteCarloResult:
+def montecarlo(
+    spec: tol.ToleranceSpec,
+    geometry: Geometry,
+    *,
+    q=None,
+    task=None,
+    kind=None,
+    samples: int,
+    seed: int = 0,
+    chunk: int | None = None,
+    out: str | None = None,
+    resume: bool = False,
+    keep_samples: bool = False,
+    progress: bool | None = None,
+    checkpoint_every: float = 2.0,
+    max_steps: int = S.DEFAULT_MAX_STEPS,
+    devices=None,
+    scale: float = 1.0,
+    overwrite: bool = False,
+) -> MonteCarloResult:
     """Distribution of the pose and joint errors over sampled error sets, per configuration.
 
     Args:
@@ -648,8 +717,7 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     """
     kind = _checked_kind(spec, geometry, q, task, kind, samples, scale)
     ChunkedRun.check_folder(out, resume, overwrite)
-    settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(),
-                "max_steps": int(max_steps)}
+    settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(), "max_steps": int(max_steps)}
     spec = spec.scaled(scale)
     x, task_arr = _configurations(kind, q, task, geometry)
     c = len(x)
@@ -663,21 +731,46 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     ref, reference, linear_cov = _nominal(kind, x, geometry, spec, max_steps)
     usable = np.asarray(ref.converged)
 
-    config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
-              "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
-              "geometry": geometry.to_dict(),
-              "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}
-    state = ChunkedRun(out, config, empty_totals(c), samples=samples, chunk=chunk, resume=resume,
-                       overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
-                       label="rpsjax montecarlo")
+    config = {
+        "kind": kind,
+        "x": x.tolist(),
+        "samples": int(samples),
+        "seed": int(seed),
+        "chunk": chunk,
+        "bound": spec.bound.tolist(),
+        "sigma": spec.sigma.tolist(),
+        "max_steps": max_steps,
+        "geometry": geometry.to_dict(),
+        "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE],
+        "keep_samples": bool(keep_samples),
+    }
+    state = ChunkedRun(
+        out,
+        config,
+        empty_totals(c),
+        samples=samples,
+        chunk=chunk,
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
+        checkpoint_every=checkpoint_every,
+        label="rpsjax montecarlo",
+    )
     if out and keep_samples:
         os.makedirs(os.path.join(out, "samples"), exist_ok=True)
 
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])  # the normally distributed parameters
     run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
     key = jax.random.PRNGKey(seed)
-    args = (key, jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
-            jnp.asarray(reference), jnp.asarray(usable))
+    args = (
+        key,
+        jnp.asarray(spec.bound),
+        jnp.asarray(spec.sigma),
+        jnp.asarray(x),
+        geometry,
+        jnp.asarray(reference),
+        jnp.asarray(usable),
+    )
     gather = gather_function()
 
     def collect(i, pending):
@@ -693,11 +786,23 @@ def montecarlo(spec: tol.ToleranceSpec, geometry: Geometry, *, q=None, task=None
     totals = state.run(lambda i: run(i * chunk, samples, *args), collect)
     mean, cov = covariance(totals)
     result = MonteCarloResult(
-        kind=kind, x=x, task=task_arr, samples=int(samples), seed=int(seed),
-        reference_pose=np.asarray(ref.pose), reference_status=np.asarray(ref.status),
-        count=totals["count"], status=totals["status"], mean=mean, cov=cov, linear_cov=linear_cov,
-        max=totals["max"], percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
-        hist=totals["hist"], settings={**settings, "chunk": chunk, "rpsjax_version": version()})
+        kind=kind,
+        x=x,
+        task=task_arr,
+        samples=int(samples),
+        seed=int(seed),
+        reference_pose=np.asarray(ref.pose),
+        reference_status=np.asarray(ref.status),
+        count=totals["count"],
+        status=totals["status"],
+        mean=mean,
+        cov=cov,
+        linear_cov=linear_cov,
+        max=totals["max"],
+        percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
+        hist=totals["hist"],
+        settings={**settings, "chunk": chunk, "rpsjax_version": version()},
+    )
     if out and state.writer:
         write_text(os.path.join(out, RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result

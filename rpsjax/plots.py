@@ -19,8 +19,8 @@ import numpy as np  # noqa: E402
 
 from . import kinematics as kin  # noqa: E402
 from . import study  # noqa: E402
-from .report import study_summary  # noqa: E402
 from .files import save_figure, write_text  # noqa: E402
+from .report import study_summary  # noqa: E402
 
 
 def _write_csv(path, columns: dict, digits: int = 12) -> None:
@@ -39,15 +39,25 @@ def fig3(out, acc) -> list:
     """Error per sample of the two accuracy tests, log scale; exact zeros marked on the axis."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     fig.subplots_adjust(left=0.075, right=0.99, bottom=0.12, top=0.92, wspace=0.22)
-    for ax, key, title in ((axes[0], "a", "(a) extended IDS vs closed-form ideal IDS"),
-                           (axes[1], "b", "(b) IDS input vs FDS output")):
+    for ax, key, title in (
+        (axes[0], "a", "(a) extended IDS vs closed-form ideal IDS"),
+        (axes[1], "b", "(b) IDS input vs FDS output"),
+    ):
         err = np.asarray(acc[key])
         n = np.arange(len(err))
         zero = err == 0
         ax.semilogy(n[~zero], err[~zero], ".", ms=3, label=f"{np.sum(~zero)} samples")
         if zero.any():  # log axes cannot show 0: a marker on the bottom axis, counted in the legend
-            ax.plot(n[zero], np.zeros(zero.sum()), "v", ms=4, color="C2", clip_on=False,
-                    transform=ax.get_xaxis_transform(), label=f"{zero.sum()} exact zeros (on the axis)")
+            ax.plot(
+                n[zero],
+                np.zeros(zero.sum()),
+                "v",
+                ms=4,
+                color="C2",
+                clip_on=False,
+                transform=ax.get_xaxis_transform(),
+                label=f"{zero.sum()} exact zeros (on the axis)",
+            )
         ax.axhline(np.mean(err), color="C3", lw=1, label=f"mean {np.mean(err):.2e} m")
         ax.set_xlabel("sample")
         ax.set_ylabel("sum of spherical joint errors (m)")
@@ -55,10 +65,16 @@ def fig3(out, acc) -> list:
         ax.legend(fontsize=8)
     png, csv_path = os.path.join(out, "fig3_accuracy.png"), os.path.join(out, "fig3_accuracy.csv")
     save_figure(fig, png, dpi=120)
-    _write_csv(csv_path, {
-        "z_m": acc["task"][:, 0], "psi_rad": acc["task"][:, 1], "theta_rad": acc["task"][:, 2],
-        "error_a_m": acc["a"], "error_b_m": acc["b"],
-    })
+    _write_csv(
+        csv_path,
+        {
+            "z_m": acc["task"][:, 0],
+            "psi_rad": acc["task"][:, 1],
+            "theta_rad": acc["task"][:, 2],
+            "error_a_m": acc["a"],
+            "error_b_m": acc["b"],
+        },
+    )
     return [png, csv_path]
 
 
@@ -74,10 +90,9 @@ def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
         col = 1 if sw.is_length else 0
         x = v["values"] * 1e3 if sw.is_length else np.degrees(v["values"])
         per = 1.0 if sw.is_length else math.pi / 180.0  # slope per mm or per deg
-        line, = axes[0, col].plot(x, v["metric"] * 1e3, label=sw.name)
+        (line,) = axes[0, col].plot(x, v["metric"] * 1e3, label=sw.name)
         every = max(1, len(x) // 20)
-        axes[0, col].plot(x[::every], v["prediction"][::every] * 1e3, "o", mfc="none", ms=4, mew=0.8,
-                          color=line.get_color())
+        axes[0, col].plot(x[::every], v["prediction"][::every] * 1e3, "o", mfc="none", ms=4, mew=0.8, color=line.get_color())
         axes[1, col].plot(x, v["slope"] * 1e3 * (1e-3 if sw.is_length else per), color=line.get_color(), label=sw.name)
         unit = "mm" if sw.is_length else "deg"
         cols.setdefault(f"{sw.name}_error_{unit}", x)
@@ -131,9 +146,12 @@ def fig5a(out, case2) -> str:
     ax.set_zlabel("z (m)")
     ax.set_box_aspect((2, 2, 2))
     ax.set_zlim(0, 2.2)
-    ax.set_title("Case 2: q = (1.778, 2.159, 1.956) m, paper's error set\n"
-                 f"pose x={p[0]*1e3:.1f} mm, y={p[1]*1e3:.1f} mm, z={p[2]:.4f} m, "
-                 f"psi={math.degrees(p[3]):.2f}, theta={math.degrees(p[4]):.2f}, phi={math.degrees(p[5]):.2f} deg", fontsize=9)
+    ax.set_title(
+        "Case 2: q = (1.778, 2.159, 1.956) m, paper's error set\n"
+        f"pose x={p[0] * 1e3:.1f} mm, y={p[1] * 1e3:.1f} mm, z={p[2]:.4f} m, "
+        f"psi={math.degrees(p[3]):.2f}, theta={math.degrees(p[4]):.2f}, phi={math.degrees(p[5]):.2f} deg",
+        fontsize=9,
+    )
     ax.legend(loc="upper left", fontsize=8)
     path = os.path.join(out, "fig5a_case2_configuration.png")
     save_figure(fig, path)
@@ -149,14 +167,22 @@ def _base_and_axes(geometry):
 def write_study(out, acc, curves, conclusions, case2) -> list:
     """All figures and CSVs of the study and ``summary.md``; returns the paths written."""
     files = fig3(out, acc)
-    missing = ("not swept: the paper's Case 2 gives branch 1\nno " + ", ".join(study.CASE2_NOT_SWEPT)
-               + " errors (N/A in its error table)")
+    missing = (
+        "not swept: the paper's Case 2 gives branch 1\nno "
+        + ", ".join(study.CASE2_NOT_SWEPT)
+        + " errors (N/A in its error table)"
+    )
     for case, stem, what in ((1, "fig4_case1", "Case 1 (no errors)"), (2, "fig6_case2", "Case 2 (with errors)")):
         for b in range(3):
             items = [(sw, v) for sw, v in curves.items() if sw.case == case and sw.branch == b]
             png, csv_path = (os.path.join(out, f"{stem}_branch{b + 1}.{ext}") for ext in ("png", "csv"))
-            _sweep_figure(png, csv_path, f"{what}: branch {b + 1} parameter variation", items,
-                          missing=missing if case == 2 and b == 0 else "")
+            _sweep_figure(
+                png,
+                csv_path,
+                f"{what}: branch {b + 1} parameter variation",
+                items,
+                missing=missing if case == 2 and b == 0 else "",
+            )
             files += [png, csv_path]
     files.append(fig5a(out, case2))
     summary = os.path.join(out, "summary.md")
@@ -175,8 +201,10 @@ def run_study(out: str = "figures", quick: bool = False, verbose: bool = True) -
     res["seconds"]["files"] = time.perf_counter() - t0
     if verbose:
         total = sum(res["seconds"].values())
-        print(f"rpsjax study: wrote {len(res['files'])} files in {res['seconds']['files']:.1f} s "
-              f"({total:.1f} s in all):", file=sys.stderr)
+        print(
+            f"rpsjax study: wrote {len(res['files'])} files in {res['seconds']['files']:.1f} s ({total:.1f} s in all):",
+            file=sys.stderr,
+        )
         for f in res["files"]:
             print(f"  {f}", file=sys.stderr)
     return res
@@ -209,8 +237,10 @@ def montecarlo_histograms(result, path) -> None:
     merge = BINS_PER_DECADE // 10  # plot 10 bins per decade
     edges = bin_edges()[::merge] * 1e3
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
-    for ax, qname, title in ((axes[0], "position", "platform centre |d(x, y, z)|"),
-                             (axes[1], "joints", "joint metric sum_i |d A_i|")):
+    for ax, qname, title in (
+        (axes[0], "position", "platform centre |d(x, y, z)|"),
+        (axes[1], "joints", "joint metric sum_i |d A_i|"),
+    ):
         qi = QUANTITIES.index(qname)
         for c in _picked_configurations(result):
             h = result.hist[c, qi].reshape(-1, merge).sum(-1) / max(result.count[c], 1)
@@ -226,10 +256,14 @@ def montecarlo_histograms(result, path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     shown = len(_picked_configurations(result))
-    which = (f"{shown} of {len(result.x)} configurations, from the lowest to the highest 95th percentile of the joint metric"
-             if shown < len(result.x) else f"all {shown} configurations")
-    fig.suptitle(f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()}); {which}",
-                 fontsize=10)
+    which = (
+        f"{shown} of {len(result.x)} configurations, from the lowest to the highest 95th percentile of the joint metric"
+        if shown < len(result.x)
+        else f"all {shown} configurations"
+    )
+    fig.suptitle(
+        f"Monte Carlo error distribution: {result.samples:,} sampled error sets ({result.kind.upper()}); {which}", fontsize=10
+    )
     save_figure(fig, path)
 
 
@@ -244,19 +278,22 @@ def percentile_map(result, axes, path, title=None) -> None:
     finite = p95[np.isfinite(p95)]
     vmin, vmax = (finite.min(), finite.max()) if finite.size else (0, 1)
     for ax, k in zip(axs[0], picks):
+
         def edges(v):
             v = np.degrees(v)
             if len(v) == 1:
                 return np.array([v[0] - 0.5, v[0] + 0.5])
             mid = (v[1:] + v[:-1]) / 2
             return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+
         im = ax.pcolormesh(edges(theta), edges(psi), np.ma.masked_invalid(p95[k]), vmin=vmin, vmax=vmax, cmap="viridis")
         ax.set_title(f"z = {z[k]:.3f} m")
         ax.set_xlabel("theta (deg)")
         ax.set_ylabel("psi (deg)")
     fig.colorbar(im, ax=axs[0].tolist(), label="95th percentile of sum_i |d A_i| (mm)")
-    fig.suptitle((title or f"Joint error over the workspace, {result.samples:,} samples per point")
-                 + "; white: no nominal solution")
+    fig.suptitle(
+        (title or f"Joint error over the workspace, {result.samples:,} samples per point") + "; white: no nominal solution"
+    )
     save_figure(fig, path)
 
 
@@ -270,13 +307,18 @@ def linear_gap(scales, results, path) -> None:
     for name, idx in groups:
         ratio = [np.nanmedian((r.std / r.linear_std)[:, idx]) for r in results]
         bias = [np.nanmedian((np.abs(r.mean) / r.linear_std)[:, idx]) for r in results]
-        line, = axes[0].plot(scales, ratio, "o-", label=name)
+        (line,) = axes[0].plot(scales, ratio, "o-", label=name)
         axes[1].plot(scales, bias, "o-", color=line.get_color(), label=name)
     n = results[0].samples
     axes[0].axhline(1.0, color="k", lw=0.8)
     axes[0].axhspan(1 - 3 / math.sqrt(2 * n), 1 + 3 / math.sqrt(2 * n), color="0.85", label="3 sigma sampling band of a std")
-    axes[1].axhline(3 / math.sqrt(n), color="k", lw=0.8, ls="--",
-                    label="dashed: 3 sigma sampling error of a mean\n(a mean below it is zero within sampling)")
+    axes[1].axhline(
+        3 / math.sqrt(n),
+        color="k",
+        lw=0.8,
+        ls="--",
+        label="dashed: 3 sigma sampling error of a mean\n(a mean below it is zero within sampling)",
+    )
     for ax, label in ((axes[0], "sampled std / first-order std"), (axes[1], "|sampled mean| / first-order std")):
         ax.set_xscale("log")
         ax.set_xlabel("tolerance scale (x the spec)")
@@ -307,8 +349,11 @@ def worst_case_ratio(rows, path) -> None:
     for ax in axes:
         ax.set_xlabel("tolerance box scale (x the spec)")
         ax.grid(alpha=0.3, which="both")
-    fig.suptitle("Worst case within the tolerance box: the first-order value is not a bound,\n"
-                 "the nonlinear worst case exceeds it by a fraction that shrinks with the box", fontsize=10)
+    fig.suptitle(
+        "Worst case within the tolerance box: the first-order value is not a bound,\n"
+        "the nonlinear worst case exceeds it by a fraction that shrinks with the box",
+        fontsize=10,
+    )
     save_figure(fig, path)
 
 
@@ -321,20 +366,34 @@ def calibration_residuals(result, path, index=None) -> None:
     before, after, ok = pick(result.residuals_before), pick(result.residuals), pick(result.reachable)
     pose = before.shape[-1] == 6
     n = np.arange(1, len(before) + 1)
-    panels = [("position", slice(0, 3) if pose else slice(None), 1e3, "mm")] + ([("angle", slice(3, 6), 1e3, "mrad")] if pose else [])
+    panels = [("position", slice(0, 3) if pose else slice(None), 1e3, "mm")] + (
+        [("angle", slice(3, 6), 1e3, "mrad")] if pose else []
+    )
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), constrained_layout=True, squeeze=False)
     for ax, (what, sl, f, unit) in zip(axes[0], panels):
         for data, label, style in ((before, "before", "o"), (after, "after", "s")):
             comp = data[:, sl].reshape(len(data), -1) * f
             norm = np.linalg.norm(comp, axis=-1)
-            ax.semilogy(n[ok], np.maximum(norm[ok], 1e-12), style, ms=4,
-                        label=f"{label} (RMS per component {np.sqrt(np.mean(comp[ok] ** 2)):.3g} {unit}, as in the report)")
+            ax.semilogy(
+                n[ok],
+                np.maximum(norm[ok], 1e-12),
+                style,
+                ms=4,
+                label=f"{label} (RMS per component {np.sqrt(np.mean(comp[ok] ** 2)):.3g} {unit}, as in the report)",
+            )
         if (~ok).any():
             ax.plot(n[~ok], np.full((~ok).sum(), ax.get_ylim()[0]), "x", color="C3", label="unreachable (not used)")
         out = pick(result.outliers)
         if out.any():
-            ax.plot(n[out], np.linalg.norm(after[out][:, sl].reshape(out.sum(), -1), axis=-1) * f, "o", mfc="none",
-                    ms=10, color="C3", label="outlier")
+            ax.plot(
+                n[out],
+                np.linalg.norm(after[out][:, sl].reshape(out.sum(), -1), axis=-1) * f,
+                "o",
+                mfc="none",
+                ms=10,
+                color="C3",
+                label="outlier",
+            )
         ax.set_xlabel("measurement (data row, from 1)")
         ax.set_ylabel(f"|{what} residual| ({unit})")
         ax.set_title(f"{what}: model minus measurement")
@@ -352,17 +411,28 @@ def singular_values(ident, path) -> None:
     s = np.asarray(ident.singular_values)
     fig, ax = plt.subplots(figsize=(7, 3.8), constrained_layout=True)
     k = np.arange(1, len(s) + 1)
-    strong = s[:ident.rank] >= WEAK_RTOL * s[0]
-    ax.semilogy(k[:ident.rank][strong], s[:ident.rank][strong], "o", label=f"identifiable ({int(strong.sum())})")
+    strong = s[: ident.rank] >= WEAK_RTOL * s[0]
+    ax.semilogy(k[: ident.rank][strong], s[: ident.rank][strong], "o", label=f"identifiable ({int(strong.sum())})")
     if (~strong).any():
-        ax.semilogy(k[:ident.rank][~strong], s[:ident.rank][~strong], "o", mfc="none", color="C1",
-                    label=f"weakly identifiable ({int((~strong).sum())}; below {WEAK_RTOL:g} x largest: "
-                          "fitted to noise without a prior or planned configurations)")
-    rest = s[ident.rank:]
+        ax.semilogy(
+            k[: ident.rank][~strong],
+            s[: ident.rank][~strong],
+            "o",
+            mfc="none",
+            color="C1",
+            label=f"weakly identifiable ({int((~strong).sum())}; below {WEAK_RTOL:g} x largest: "
+            "fitted to noise without a prior or planned configurations)",
+        )
+    rest = s[ident.rank :]
     floor = 1e-3 * ident.threshold * s[0]
-    ax.semilogy(k[ident.rank:], np.maximum(rest, floor), "x", color="C3",
-                label=f"not identifiable ({len(rest)}; below the rank threshold"
-                      + (f", exact zeros drawn at {floor:.0e})" if np.any(rest < floor) else ")"))
+    ax.semilogy(
+        k[ident.rank :],
+        np.maximum(rest, floor),
+        "x",
+        color="C3",
+        label=f"not identifiable ({len(rest)}; below the rank threshold"
+        + (f", exact zeros drawn at {floor:.0e})" if np.any(rest < floor) else ")"),
+    )
     ax.axhline(ident.threshold * s[0], color="0.5", ls="--", lw=1, label=f"rank threshold {ident.threshold:g} x largest")
     ax.set_xlabel("index")
     ax.set_ylabel("singular value (scaled units)")
@@ -423,8 +493,12 @@ def assembly_modes(asm, q, geometry, path, title="") -> None:
         if bool(asm.near_double[m]):
             label += "\nnear-double"
         ax.set_title(label, fontsize=8, color="C3" if working else "k")
-    fig.suptitle(title or f"All {count} assembly modes for q = ({', '.join(f'{x:.3f}' for x in np.asarray(q))}) m "
-                 "(base black, platform blue, working mode red; metres)", fontsize=10)
+    fig.suptitle(
+        title
+        or f"All {count} assembly modes for q = ({', '.join(f'{x:.3f}' for x in np.asarray(q))}) m "
+        "(base black, platform blue, working mode red; metres)",
+        fontsize=10,
+    )
     save_figure(fig, path)
 
 
@@ -436,8 +510,10 @@ def calibration_study_errors(result, path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
     v = np.arange(len(result.validation))
-    for ax, qname, title in ((axes[0], "position", "position error |d(x, y, z)| of the measured frame in {W}"),
-                             (axes[1], "joints", "joint metric sum_i |d A_i| in {W}")):
+    for ax, qname, title in (
+        (axes[0], "position", "position error |d(x, y, z)| of the measured frame in {W}"),
+        (axes[1], "joints", "joint metric sum_i |d A_i| in {W}"),
+    ):
         qi = QUANTITIES.index(qname)
         order = np.argsort(result.percentiles[2, :, qi])
         for k, (label, style) in ((0, ("median", "o")), (2, ("95th percentile", "s"))):
@@ -470,7 +546,7 @@ def workspace_slices(w, path, heights: int = 4, study=None) -> None:
     names = w.limits.names
     fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.2), squeeze=False, constrained_layout=True)
     colours = [c for i, c in enumerate(plt.get_cmap("tab20").colors) if i not in (14, 15)]  # no greys
-    cmap = matplotlib.colors.ListedColormap((colours * 2)[:max(len(names), 1)])
+    cmap = matplotlib.colors.ListedColormap((colours * 2)[: max(len(names), 1)])
     extent = np.degrees([w.axes[2][0], w.axes[2][-1], w.axes[1][0], w.axes[1][-1]])
     shape = (nz, npsi, nth)
     binding = np.asarray(w.limits.binding).reshape(shape).astype(float)
@@ -478,8 +554,16 @@ def workspace_slices(w, path, heights: int = 4, study=None) -> None:
     th, ps = np.meshgrid(np.degrees(w.axes[2]), np.degrees(w.axes[1]))
     for ax, k in zip(axes[0], picks):
         ax.set_facecolor("white")
-        im = ax.imshow(binding[k], origin="lower", extent=extent, aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(names) - 0.5,
-                       interpolation="nearest")
+        im = ax.imshow(
+            binding[k],
+            origin="lower",
+            extent=extent,
+            aspect="auto",
+            cmap=cmap,
+            vmin=-0.5,
+            vmax=len(names) - 0.5,
+            interpolation="nearest",
+        )
         for field, style in ((w.inverse, "-"), (w.direct, "--")):
             data = field.reshape(shape)[k]
             if np.nanmin(data) < w.threshold < np.nanmax(data):
@@ -487,8 +571,9 @@ def workspace_slices(w, path, heights: int = 4, study=None) -> None:
         if w.connected.reshape(shape)[k].any():
             ax.contour(th, ps, w.connected.reshape(shape)[k].astype(float), levels=[0.5], colors="k", linewidths=1.5)
         if study is not None and study.reached.reshape(shape)[k].any():
-            ax.contour(th, ps, study.reached.reshape(shape)[k].astype(float), levels=[0.5], colors="b", linestyles="--",
-                       linewidths=1.5)
+            ax.contour(
+                th, ps, study.reached.reshape(shape)[k].astype(float), levels=[0.5], colors="b", linestyles="--", linewidths=1.5
+            )
         ax.set_title(f"z = {w.axes[0][k]:.3f} m")
         ax.set_xlabel("theta (deg)")
         ax.set_ylabel("psi (deg)")
@@ -496,8 +581,10 @@ def workspace_slices(w, path, heights: int = 4, study=None) -> None:
         bar = fig.colorbar(im, ax=axes[0].tolist(), ticks=range(len(names)))
         bar.ax.set_yticklabels(names, fontsize=7)
         bar.set_label("binding limit (white: not reachable)")
-    fig.suptitle(f"Workspace: the binding limit; red: inverse condition number {w.threshold:g} (solid: IDS, dashed: "
-                 "direct); black: the singularity-free region connected to the home point"
-                 + ("" if study is None else f"; blue dashed: reached by {100 * study.p:g} % of {study.samples} sampled machines"),
-                 fontsize=9)
+    fig.suptitle(
+        f"Workspace: the binding limit; red: inverse condition number {w.threshold:g} (solid: IDS, dashed: "
+        "direct); black: the singularity-free region connected to the home point"
+        + ("" if study is None else f"; blue dashed: reached by {100 * study.p:g} % of {study.samples} sampled machines"),
+        fontsize=9,
+    )
     save_figure(fig, path)

@@ -21,8 +21,8 @@ import numpy as np
 
 from . import kinematics as kin
 from . import vec
-from .geometry import FIELDS, Geometry
 from .fusion import arctan2, cos_sin, stored
+from .geometry import FIELDS, Geometry
 from .lm import Status, dense_jacobian, forward_jacobian, least_squares
 
 DEFAULT_MAX_STEPS = 100
@@ -121,8 +121,9 @@ class Problem:
         """The known variables of a flat batch, batch-last: ``(B, 3) -> (3, B)``."""
         return known.T
 
-    def solve(self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS,
-              exact_size: bool = False) -> Solution:
+    def solve(
+        self, x, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False
+    ) -> Solution:
         """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
         return _solve_public(self, x, geometry, start, max_steps, exact_size)
 
@@ -496,8 +497,9 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     dtype = like.dtype
     sy = reduced_system(problem, known, geometry, start)
     k, brs = sy.known, sy.branches
-    res = least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps,
-                        jacobian=problem.residual_and_jacobian)
+    res = least_squares(
+        sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps, jacobian=problem.residual_and_jacobian
+    )
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
         pose, q, lam = problem.recover(v, k, brs)
@@ -538,8 +540,9 @@ def _solve_flat_jvp(problem, max_steps, primals, tangents):
     dknown, dgeometry, _ = tangents  # the solution does not depend on the start point
     u, status, steps, resid, cond = _solve_flat(problem, known, geometry, start, max_steps)
     lead = lambda t: t[None]  # noqa: E731  (one direction)
-    du = tangent_solve(problem, u, status == Status.CONVERGED, known, geometry, lead(dknown),
-                       jax.tree_util.tree_map(lead, dgeometry))[0]
+    du = tangent_solve(
+        problem, u, status == Status.CONVERGED, known, geometry, lead(dknown), jax.tree_util.tree_map(lead, dgeometry)
+    )[0]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
     return (u, status, steps, resid, cond), (du, zeros(status), zeros(steps), jnp.zeros_like(resid), jnp.zeros_like(cond))
 
@@ -610,8 +613,7 @@ def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometr
     return jax.vmap(one)(dks, lin.dbrs)
 
 
-def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entries=None, unknowns=None,
-                       joints: bool = True):
+def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entries=None, unknowns=None, joints: bool = True):
     """Tangents of the solution and of the joints for a unit change of each of the 24 geometry
     entries: ``(24, 9, B)`` each (entry ``3 * FIELDS.index(field) + branch``; the batch last, as
     computed). ``entries`` and ``unknowns`` (static tuples of indices) keep only those entries
@@ -633,23 +635,34 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entri
         out = []
         for b in range(3):
             prim = tuple(getattr(gl, f)[b] for f in FIELDS)
-            out.append(jax.vmap(lambda row, prim=prim: jax.jvp(
-                kin.branch, prim, tuple(row[j] * jnp.ones_like(p) for j, p in enumerate(prim)))[1])(eye))
+            out.append(
+                jax.vmap(
+                    lambda row, prim=prim: jax.jvp(
+                        kin.branch, prim, tuple(row[j] * jnp.ones_like(p) for j, p in enumerate(prim))
+                    )[1]
+                )(eye)
+            )
         return out
 
     lin = _linearisation(problem, u, converged, known, geometry, branch_tangents)
     shape = lin.e.tl[0].shape
 
     def response(x):  # the kept unknowns' (and the joints') tangents for explicit parts x (9,)
-        du, z = problem.unknowns_tangent([tuple(x[3 * i + r] for r in range(3)) for i in range(3)],
-                                         lin.e, lin.solve3, lin.store)
+        du, z = problem.unknowns_tangent([tuple(x[3 * i + r] for r in range(3)) for i in range(3)], lin.e, lin.solve3, lin.store)
         stack = lambda xs: jnp.stack(jnp.broadcast_arrays(*xs, jnp.zeros(shape, dtype))[:-1])  # noqa: E731
         return stack([du[k] for k in unknowns]), (stack([c for v in z for c in v]) if joints else None)
 
     r_du, r_da = lin.store(lambda: jax.vmap(response)(jnp.eye(9, dtype=dtype)))  # (9 components, ., B)
     zero = (0.0, 0.0, 0.0)
-    parts = [lin.store(lambda db, b=b: jax.vmap(lambda d: jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, shape), lin.explicit(b, zero, d)))(db), lin.dbrs[b]) for b in range(3)]
+    parts = [
+        lin.store(
+            lambda db, b=b: jax.vmap(
+                lambda d: jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, shape), lin.explicit(b, zero, d))
+            )(db),
+            lin.dbrs[b],
+        )
+        for b in range(3)
+    ]
     du, da = [], []
     for b in range(3):  # each output as a linear combination of the branch's explicit parts (8 fields, ., B)
         dl, ex = parts[b]  # 3-tuples of (8 fields, B)
@@ -663,7 +676,7 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entri
         runs, start = [], 0
         for i in range(1, len(entries) + 1):
             if i == len(entries) or entries[i] != entries[i - 1] + 1:
-                runs.append(xs[entries[start]:entries[i - 1] + 1])
+                runs.append(xs[entries[start] : entries[i - 1] + 1])
                 start = i
         return jnp.where(lin.ok, jnp.concatenate(runs), 0.0)
 
@@ -767,7 +780,7 @@ def _check_x64(dtype):
         warn_low_precision(str(dtype))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def warn_low_precision(dtype_name):
     """Warn, once per dtype and process (``warn_low_precision.cache_clear()`` re-arms it), that a
     solve runs below float64."""
@@ -848,12 +861,7 @@ def prepare(name, x, geometry, start, start_name="start"):
         raise ValueError(f"batch shapes do not broadcast: {name}: {x.shape}, {detail}") from None
     size = math.prod(batch_shape)
     flat_x = flatten(x, batch_shape, size)
-    flat_g = Geometry(
-        **{
-            f: (v if len(v.shape) == 1 else flatten(v, batch_shape, size))
-            for f, v in leaves.items()
-        }
-    )
+    flat_g = Geometry(**{f: (v if len(v.shape) == 1 else flatten(v, batch_shape, size)) for f, v in leaves.items()})
     flat_start = None
     if start is not None:
         if isinstance(start, Solution):
@@ -907,8 +915,12 @@ def solve_batch_joints(problem: Problem, known, geometry, max_steps):
 #: same offset within a page and their accesses compete for the same cache sets
 #: (``benchmarks/bench_buckets.py`` measures both).
 BUCKET_MIN = 32
-BUCKETS = ((32, 64, 128, 256) + tuple((1 << k) + 64 for k in range(9, 13))
-           + tuple(((1 << k) * (4 + j) >> 2) + 64 for k in (13, 14) for j in range(4)) + ((1 << 15) + 64,))
+BUCKETS = (
+    (32, 64, 128, 256)
+    + tuple((1 << k) + 64 for k in range(9, 13))
+    + tuple(((1 << k) * (4 + j) >> 2) + 64 for k in (13, 14) for j in range(4))
+    + ((1 << 15) + 64,)
+)
 BUCKET_MAX = BUCKETS[-1]
 
 
@@ -946,20 +958,21 @@ def _aligned_empty(shape, dtype) -> np.ndarray:
     size = math.prod(shape) * dtype.itemsize
     raw = np.empty(size + 64, np.uint8)
     start = -raw.ctypes.data % 64
-    return raw[start:start + size].view(dtype).reshape(shape)
+    return raw[start : start + size].view(dtype).reshape(shape)
 
 
 def _cut(args, lo, m, size):
     """Problems ``lo .. lo + m`` of the batch leaves of ``args`` (two or more axes), padded to
     ``size`` with copies of the first; cut and padded in NumPy (a jnp slice of each new size
     would compile) into aligned buffers, which the solve then reads without a second copy."""
+
     def piece(x):
         if x is None or len(x.shape) < 2:
             return x
         if size == m == len(x):
             return x
         x, out = np.asarray(x), _aligned_empty((size,) + x.shape[1:], x.dtype)
-        out[:m] = x[lo:lo + m]
+        out[:m] = x[lo : lo + m]
         out[m:] = x[lo]
         return out
 
@@ -1044,7 +1057,7 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
         if result is None:
             result = jax.tree_util.tree_map(lambda y: _aligned_empty((n,) + y.shape[1:], y.dtype), out)
         for r, y in zip(jax.tree_util.tree_leaves(result), jax.tree_util.tree_leaves(out)):
-            r[lo:lo + m] = np.asarray(y)[:m]
+            r[lo : lo + m] = np.asarray(y)[:m]
         del out, y  # the chunk's buffers, free for the next
     return result
 
@@ -1062,9 +1075,11 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps, exact_size=Fa
     shapes = [batch_shape + ((w,) if w else ()) for w in (6, 3, 3, 0, 0, 0, 0, 0)]
     if exact_size:  # the solver compiled for this size: no padding, no copies
         return Solution(*as_batch(solve_batch(problem, flat_x, flat_g, flat_start, max_steps), shapes))
-    return Solution(*run_batched(
-        lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], (flat_x, flat_g, flat_start),
-        shapes))
+    return Solution(
+        *run_batched(
+            lambda x, g, st: solve_batch(problem, x, g, st, max_steps), flat_x.shape[0], (flat_x, flat_g, flat_start), shapes
+        )
+    )
 
 
 def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False) -> Solution:
@@ -1117,8 +1132,16 @@ def ids_ideal(task, geometry: Geometry) -> Solution:
         out = jax.device_get(out)
         shape = lambda a, n: device_array(a.reshape(batch_shape + ((n,) if n else ())))  # noqa: E731
     pose, q, lam, status, resid, iterations, cond = out
-    return Solution(shape(pose, 6), shape(q, 3), shape(lam, 3), shape(status, 0),
-                    shape(status == Status.CONVERGED, 0), shape(resid, 0), shape(iterations, 0), shape(cond, 0))
+    return Solution(
+        shape(pose, 6),
+        shape(q, 3),
+        shape(lam, 3),
+        shape(status, 0),
+        shape(status == Status.CONVERGED, 0),
+        shape(resid, 0),
+        shape(iterations, 0),
+        shape(cond, 0),
+    )
 
 
 @jax.jit

@@ -109,9 +109,7 @@ def solve_sweep_rows(q, base, mask, s):
     nominal = Geometry.nominal()
 
     def joints(s):
-        fields = {
-            f: jnp.where(mask[:, i], getattr(nominal, f) + s[:, None], base[f]) for i, f in enumerate(FIELDS)
-        }
+        fields = {f: jnp.where(mask[:, i], getattr(nominal, f) + s[:, None], base[f]) for i, f in enumerate(FIELDS)}
         g = Geometry(**fields)
         sol = fds(q, g)
         return kin.spherical_joints(sol.pose, g), (sol.status, sol.pose)
@@ -153,8 +151,14 @@ def _sweeps_and_case2(points):
         metric, slope = _metric_and_slope(a[sl], da[sl], ref)
         s0, a0, da0 = s[n + k], a[n + k], da[n + k]
         pred = np.linalg.norm(a0 + da0 * (s[sl] - s0)[:, None, None] - ref, axis=-1).sum(-1)
-        out[sw] = dict(values=s[sl], metric=metric, slope=slope, prediction=pred, current=s0,
-                       converged=bool(np.all(status[sl] == 0) and status[n + k] == 0))
+        out[sw] = dict(
+            values=s[sl],
+            metric=metric,
+            slope=slope,
+            prediction=pred,
+            current=s0,
+            converged=bool(np.all(status[sl] == 0) and status[n + k] == 0),
+        )
     return out, dict(pose=pose[-1], joints=a[-1])
 
 
@@ -168,11 +172,14 @@ def accuracy_tests(samples: int = 1000, seed: int = 0) -> dict:
     """Fig. 3: (a) extended IDS (errors zero, LM from a crude start) vs the closed form;
     (b) extended IDS -> extended FDS round trip. Errors per sample in metres."""
     rng = np.random.default_rng(seed)
-    task = np.stack([
-        rng.uniform(*BOX["z"], samples),
-        np.deg2rad(rng.uniform(*BOX["psi_deg"], samples)),
-        np.deg2rad(rng.uniform(*BOX["theta_deg"], samples)),
-    ], -1)
+    task = np.stack(
+        [
+            rng.uniform(*BOX["z"], samples),
+            np.deg2rad(rng.uniform(*BOX["psi_deg"], samples)),
+            np.deg2rad(rng.uniform(*BOX["theta_deg"], samples)),
+        ],
+        -1,
+    )
     g = Geometry.nominal()
     exact = ids_ideal(task, g)
     # A crude start (x = y = phi = 0) so that the LM has work to do, as it has with errors.
@@ -181,14 +188,19 @@ def accuracy_tests(samples: int = 1000, seed: int = 0) -> dict:
     back = fds(ext.q, g)
     err_a = np.asarray(_displacement(ext.pose, exact.pose, g))
     err_b = np.asarray(_displacement(back.pose, ext.pose, g))
-    return dict(task=task, a=err_a, b=err_b,
-                converged_a=int(np.sum(ext.converged)), converged_b=int(np.sum(back.converged)),
-                iterations_a=np.asarray(ext.iterations), iterations_b=np.asarray(back.iterations))
+    return dict(
+        task=task,
+        a=err_a,
+        b=err_b,
+        converged_a=int(np.sum(ext.converged)),
+        converged_b=int(np.sum(back.converged)),
+        iterations_a=np.asarray(ext.iterations),
+        iterations_b=np.asarray(back.iterations),
+    )
 
 
 def stats(err) -> dict:
-    return dict(mean=float(np.mean(err)), min=float(np.min(err)), max=float(np.max(err)),
-                range=float(np.max(err) - np.min(err)))
+    return dict(mean=float(np.mean(err)), min=float(np.min(err)), max=float(np.max(err)), range=float(np.max(err) - np.min(err)))
 
 
 def _alike(d: float) -> str:
@@ -226,8 +238,13 @@ def conclusions(curves: dict) -> dict:
         at_zero = float(v["metric"][zero])
         at_current = float(np.interp(v["current"], v["values"], v["metric"]))
         best = int(np.argmin(v["metric"]))
-        case2[sw.name] = dict(current=v["current"], at_current=at_current, at_zero=at_zero,
-                              argmin=float(v["values"][best]), minimum=float(v["metric"][best]))
+        case2[sw.name] = dict(
+            current=v["current"],
+            at_current=at_current,
+            at_zero=at_zero,
+            argmin=float(v["values"][best]),
+            minimum=float(v["metric"][best]),
+        )
     lengths = [peak[n] for n in peak if n.rsplit("_", 1)[0] in ("r_p", "r_b")]
     angles = [peak[n] for n in peak if n.rsplit("_", 1)[0] in ("kappa", "beta", "alpha")]
     increases = [n for n, c in case2.items() if c["at_zero"] > c["at_current"]]
@@ -235,11 +252,21 @@ def conclusions(curves: dict) -> dict:
     verdicts = dict(
         largest={n.rsplit("_", 1)[0] for n in ranked[:2]} == {"gamma", "zeta"},
         significant=min(angles) > max(lengths),
-        gamma_zeta=_alike(gamma_zeta), kappa_beta=_alike(kappa_beta),
+        gamma_zeta=_alike(gamma_zeta),
+        kappa_beta=_alike(kappa_beta),
         symmetric=symmetry <= 1e-12,
-        not_monotone=bool(increases))
-    return dict(peak=peak, ranked=ranked, gamma_vs_zeta=gamma_zeta, kappa_vs_beta=kappa_beta,
-                symmetry=symmetry, case2=case2, increases_when_zeroed=increases, verdicts=verdicts)
+        not_monotone=bool(increases),
+    )
+    return dict(
+        peak=peak,
+        ranked=ranked,
+        gamma_vs_zeta=gamma_zeta,
+        kappa_vs_beta=kappa_beta,
+        symmetry=symmetry,
+        case2=case2,
+        increases_when_zeroed=increases,
+        verdicts=verdicts,
+    )
 
 
 def compute(quick: bool = False, verbose: bool = True) -> dict:

@@ -44,8 +44,14 @@ def random_errors(rng, n: int | None = None, scale: float = 1.0, nominal: Geomet
     frame = np.array([0.0, 1.0, 1.0])
     return with_errors(
         Geometry.nominal() if nominal is None else nominal,
-        zeta=d(ERROR_ANGLE), kappa=d(ERROR_ANGLE), gamma=d(ERROR_ANGLE), alpha=d(ERROR_ANGLE) * frame,
-        beta=d(ERROR_ANGLE) * frame, r_p=d(ERROR_LENGTH), r_b=d(ERROR_LENGTH), dq=d(ERROR_LENGTH),
+        zeta=d(ERROR_ANGLE),
+        kappa=d(ERROR_ANGLE),
+        gamma=d(ERROR_ANGLE),
+        alpha=d(ERROR_ANGLE) * frame,
+        beta=d(ERROR_ANGLE) * frame,
+        r_p=d(ERROR_LENGTH),
+        r_b=d(ERROR_LENGTH),
+        dq=d(ERROR_LENGTH),
     )
 
 
@@ -68,8 +74,7 @@ def random_frames(rng, n: int | None = None) -> Frames:
     return Frames(jnp.asarray(base), jnp.asarray(platform))
 
 
-def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose", targets=None,
-             noise=(0.0, 0.0), rng=None):
+def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose", targets=None, noise=(0.0, 0.0), rng=None):
     """What an instrument reports at configurations ``q (..., N, 3)``, with Gaussian noise.
 
     ``noise``: ``(position m, angle rad)`` standard deviations for poses; its first entry for
@@ -85,7 +90,7 @@ def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose"
     noise = np.broadcast_to(np.asarray(noise, float), (2,))
     kind = meas.kind(measurement)
     out = np.array(kind.model(sol.pose, fr, targets))
-    if rng is not None and noise[:kind.sigma_count].any():
+    if rng is not None and noise[: kind.sigma_count].any():
         out = np.asarray(kind.noisy(out, rng.normal(size=out.shape), noise))
     return out, np.asarray(sol.converged)
 
@@ -158,22 +163,29 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
 def numpy_rotation(a: float, axis: str) -> np.ndarray:
     """The elementary rotation about ``axis`` ("x", "y" or "z") by ``a`` rad, ``(3, 3)``."""
     c, s = np.cos(a), np.sin(a)
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+    return {
+        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+    }[axis]
 
 
 def _numpy_rotation_derivative(a: float, axis: str) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
-    return {"x": np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]]), "y": np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]]),
-            "z": np.array([[-s, -c, 0], [c, -s, 0], [0, 0, 0]])}[axis]
+    return {
+        "x": np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]]),
+        "y": np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]]),
+        "z": np.array([[-s, -c, 0], [c, -s, 0], [0, 0, 0]]),
+    }[axis]
 
 
 def numpy_geometry(geometry: Geometry, k: int | None = None) -> dict:
     """A Geometry's fields as NumPy ``(3,)`` arrays (problem ``k`` of a batched one)."""
     from .geometry import FIELDS
 
-    return {f: np.asarray(getattr(geometry, f), float) if k is None else np.asarray(getattr(geometry, f), float)[k]
-            for f in FIELDS}
+    return {
+        f: np.asarray(getattr(geometry, f), float) if k is None else np.asarray(getattr(geometry, f), float)[k] for f in FIELDS
+    }
 
 
 def numpy_loop(pose, q, lam, g: dict) -> np.ndarray:
@@ -190,8 +202,11 @@ def numpy_loop_jacobian(pose, q, lam, g: dict):
     rot = numpy_rotation
     ry, rx, rz = rot(theta, "y"), rot(psi, "x"), rot(phi, "z")
     t = ry @ rx @ rz
-    dt = (ry @ _numpy_rotation_derivative(psi, "x") @ rz, _numpy_rotation_derivative(theta, "y") @ rx @ rz,
-          ry @ rx @ _numpy_rotation_derivative(phi, "z"))
+    dt = (
+        ry @ _numpy_rotation_derivative(psi, "x") @ rz,
+        _numpy_rotation_derivative(theta, "y") @ rx @ rz,
+        ry @ rx @ _numpy_rotation_derivative(phi, "z"),
+    )
     res, d_pose, d_q, d_lam = np.zeros(9), np.zeros((9, 6)), np.zeros((9, 3)), np.zeros((9, 3))
     for i in range(3):
         rows = slice(3 * i, 3 * i + 3)

@@ -18,10 +18,22 @@ import numpy as np
 import optax
 
 from . import kinematics as kin
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, NAMES, PARAMETER_ENTRIES, PARAMETERS, Geometry, add_errors, read_json_object
 from . import solve as S
+from .geometry import (
+    ERROR_ANGLE,
+    ERROR_LENGTH,
+    FIELDS,
+    LENGTH_FIELDS,
+    NAMES,
+    PARAMETER_ENTRIES,
+    PARAMETERS,
+    Geometry,
+    add_errors,
+    read_json_object,
+)
 from .lm import Status
 from .solve import Solution
+
 
 class Sensitivity(NamedTuple):
     """Jacobians with respect to the 22 error parameters (SI units: m or rad per m or rad)."""
@@ -32,8 +44,7 @@ class Sensitivity(NamedTuple):
     solution: Solution  # the solve at the nominal parameters
 
 
-def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True,
-                solution: Solution | None = None) -> Sensitivity:
+def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True, solution: Solution | None = None) -> Sensitivity:
     """Jacobian of the pose and of the spherical joint centres with respect to every error parameter.
 
     Args:
@@ -49,7 +60,7 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True,
     problem = S.problem(kind)
     sol = problem.solve(x, geometry) if solution is None else solution
     flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
-    flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape):]) for a in (sol.pose, sol.q, sol.lam)]
+    flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape) :]) for a in (sol.pose, sol.q, sol.lam)]
     converged = _reshaped(sol.converged, (-1, 1))  # 2-D: bucketed cuts the batch of leaves with two or more axes
 
     def blocks(pose, q, lam, converged, known, geometry):
@@ -59,10 +70,21 @@ def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True,
         z = lambda *s: np.zeros((0,) + s, np.asarray(sol.pose).dtype)  # noqa: E731
         dpose, djoints = z(6, len(NAMES)), (z(9, len(NAMES)) if joints else None)
     else:
-        dpose, djoints = S.bucketed(blocks, flat_x.shape[0], *flat, converged, flat_x, flat_g,
-                                    largest=SENSITIVITY_BLOCK if jax.default_backend() == "cpu" else None)
-    return Sensitivity(NAMES, _reshaped(dpose, batch_shape + (6, len(NAMES))),
-                       None if djoints is None else _reshaped(djoints, batch_shape + (3, 3, len(NAMES))), sol)
+        dpose, djoints = S.bucketed(
+            blocks,
+            flat_x.shape[0],
+            *flat,
+            converged,
+            flat_x,
+            flat_g,
+            largest=SENSITIVITY_BLOCK if jax.default_backend() == "cpu" else None,
+        )
+    return Sensitivity(
+        NAMES,
+        _reshaped(dpose, batch_shape + (6, len(NAMES))),
+        None if djoints is None else _reshaped(djoints, batch_shape + (3, 3, len(NAMES))),
+        sol,
+    )
 
 
 #: Problems per sensitivity program on the CPU: its buffers then stay small enough (about 12 MB
@@ -81,8 +103,16 @@ def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.solve.parameter_tangents`)."""
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
     kept = tuple(k for k in slots if k is not None)
-    du, da = S.parameter_tangents(problem, problem.pack(pose, q, lam), converged, known, geometry,
-                                  entries=tuple(PARAMETER_ENTRIES.tolist()), unknowns=kept, joints=joints)  # (22, ., B)
+    du, da = S.parameter_tangents(
+        problem,
+        problem.pack(pose, q, lam),
+        converged,
+        known,
+        geometry,
+        entries=tuple(PARAMETER_ENTRIES.tolist()),
+        unknowns=kept,
+        joints=joints,
+    )  # (22, ., B)
     zero = jnp.zeros_like(du[:, 0])
     dpose = jnp.stack([zero if k is None else du[:, kept.index(k)] for k in slots], 1)  # (22, 6, B)
     return jnp.transpose(dpose, (2, 1, 0)), jnp.transpose(da, (2, 1, 0)).reshape(-1, 3, 3, len(NAMES)) if joints else None
@@ -92,8 +122,10 @@ def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=
 
 
 #: How a spec becomes the box of the worst cases and the ranking (recorded in reports).
-BOX_RULE = ("worst cases and ranking use the box +-bound, or +-3 sigma where the spec gives a sigma; "
-            "covariances use the std: sigma, or bound / sqrt(3)")
+BOX_RULE = (
+    "worst cases and ranking use the box +-bound, or +-3 sigma where the spec gives a sigma; "
+    "covariances use the std: sigma, or bound / sqrt(3)"
+)
 
 
 class ToleranceSpec(NamedTuple):
@@ -116,7 +148,7 @@ class ToleranceSpec(NamedTuple):
         """Half-width of the worst-case box: ``bound``, or 3 ``sigma`` for normal errors."""
         return np.where(self.bound > 0, self.bound, 3.0 * self.sigma)
 
-    def scaled(self, factor: float) -> "ToleranceSpec":
+    def scaled(self, factor: float) -> ToleranceSpec:
         return ToleranceSpec(self.bound * factor, self.sigma * factor)
 
     def to_dict(self) -> dict:
@@ -134,7 +166,7 @@ def tolerance_spec(data: dict) -> ToleranceSpec:
     """Parse ``{name: {"bound": b} | {"sigma": s}}``; a name is a parameter (``zeta_3``) or a
     field (``zeta``: every branch's parameter). SI units. Unknown names are a ValueError."""
     if not data:
-        raise ValueError("the tolerance spec names no parameter; give at least one, e.g. {\"zeta\": {\"bound\": 1e-3}}")
+        raise ValueError('the tolerance spec names no parameter; give at least one, e.g. {"zeta": {"bound": 1e-3}}')
     bound, sigma = np.zeros(len(NAMES)), np.zeros(len(NAMES))
     for key, entry in data.items():
         if key in NAMES:
@@ -144,8 +176,8 @@ def tolerance_spec(data: dict) -> ToleranceSpec:
         else:
             raise ValueError(f"unknown tolerance parameter {key!r}; expected a field {list(FIELDS)} or one of {list(NAMES)}")
         if not isinstance(entry, dict) or set(entry) - {"bound", "sigma"} or len(entry) != 1:
-            raise ValueError(f"tolerance {key!r} must be {{\"bound\": number}} or {{\"sigma\": number}}, got {entry!r}")
-        (kind, value), = entry.items()
+            raise ValueError(f'tolerance {key!r} must be {{"bound": number}} or {{"sigma": number}}, got {entry!r}')
+        ((kind, value),) = entry.items()
         if not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
             raise ValueError(f"tolerance {key!r}: {kind} must be a finite number >= 0, got {value!r}")
         for i in idx:
@@ -155,8 +187,9 @@ def tolerance_spec(data: dict) -> ToleranceSpec:
 
 
 #: The paper's error box as a spec: every error parameter uniform within +-2.5 deg or +-1.3 mm.
-PAPER_SPEC = ToleranceSpec(np.array([ERROR_LENGTH if f in LENGTH_FIELDS else ERROR_ANGLE for f, _ in PARAMETERS]),
-                           np.zeros(len(PARAMETERS)))
+PAPER_SPEC = ToleranceSpec(
+    np.array([ERROR_LENGTH if f in LENGTH_FIELDS else ERROR_ANGLE for f, _ in PARAMETERS]), np.zeros(len(PARAMETERS))
+)
 
 
 def load_tolerance_spec(path) -> ToleranceSpec:
@@ -291,8 +324,9 @@ class WorstCase(NamedTuple):
 FIRST_ORDER_STARTS, FIRST_ORDER_ITERATIONS = 256, 50
 
 
-def worst_case(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16,
-               steps: int = 100, seed: int = 0) -> WorstCase:
+def worst_case(
+    kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100, seed: int = 0
+) -> WorstCase:
     """Worst joint displacement within the tolerance box at one configuration ``x`` ``(3,)``.
 
     First order: the linearised metric ``sum_i |J_i delta|`` is convex, so its maximum over the
@@ -314,8 +348,10 @@ def _one_configuration(kind, x, geometry, starts, steps):
     problem = S.problem(kind)
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
     if x.shape != (3,) or not isinstance(geometry, Geometry) or geometry.batch_shape != ():
-        raise ValueError(f"one configuration (3,) and one Geometry (batch shape ()) expected, got {problem.known} of shape "
-                         f"{x.shape} and {type(geometry).__name__} {getattr(geometry, 'batch_shape', '')}")
+        raise ValueError(
+            f"one configuration (3,) and one Geometry (batch shape ()) expected, got {problem.known} of shape "
+            f"{x.shape} and {type(geometry).__name__} {getattr(geometry, 'batch_shape', '')}"
+        )
     return problem, x, Geometry(**{f: np.asarray(getattr(geometry, f), x.dtype) for f in FIELDS})
 
 
@@ -354,11 +390,13 @@ def _search_programs(problem, x, geometry: Geometry, starts: int):
 
 def _compile_search(problem, x, geometry, starts, lanes):
     sd, f = jax.ShapeDtypeStruct, x.dtype
-    lowered = _search_start.lower(problem, x, geometry, sd((6,), f), sd((len(NAMES),), f), sd((3, 3, len(NAMES)), f),
-                                  sd((), np.uint32), starts, lanes)
+    lowered = _search_start.lower(
+        problem, x, geometry, sd((6,), f), sd((len(NAMES),), f), sd((3, 3, len(NAMES)), f), sd((), np.uint32), starts, lanes
+    )
     carry = lowered.out_info[2]
-    step = _ascent_step.lower(problem, x, geometry, carry, sd((lanes, 6), f), sd((lanes, 3), f), sd((lanes, 3), f),
-                              sd((lanes,), np.int32))
+    step = _ascent_step.lower(
+        problem, x, geometry, carry, sd((lanes, 6), f), sd((lanes, 3), f), sd((lanes, 3), f), sd((lanes,), np.int32)
+    )
     return lowered.compile(), step.compile()
 
 
@@ -416,8 +454,17 @@ def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
     scale = jnp.where(box > 0, box, 1.0)  # optimise in units of the box, so every parameter moves alike
     z = d / scale
     a0 = kin.spherical_joints(pose, geometry)
-    carry = _Ascent(box, scale, a0, jnp.asarray(0, jnp.int32), z, _ADAM.init(z), jnp.asarray(-jnp.inf, x.dtype),
-                    z[0] * scale, jnp.asarray(True))
+    carry = _Ascent(
+        box,
+        scale,
+        a0,
+        jnp.asarray(0, jnp.int32),
+        z,
+        _ADAM.init(z),
+        jnp.asarray(-jnp.inf, x.dtype),
+        z[0] * scale,
+        jnp.asarray(True),
+    )
     return jnp.max(values), first_delta, carry, _lanes(geometry, d, lanes)
 
 
@@ -437,9 +484,14 @@ def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
         updates, adam = _ADAM.update(-grad * s.scale, s.adam)  # minus the summed metric's gradient, by z
     z = jnp.where(s.box > 0, jnp.clip(optax.apply_updates(s.z, updates), -1.0, 1.0), 0.0)
-    s = s._replace(step=s.step + 1, z=z, adam=adam, best_value=jnp.where(better, vals[best], s.best_value),
-                   best_delta=jnp.where(better, delta[best], s.best_delta),
-                   all_converged=s.all_converged & (~counts | jnp.all(converged)))
+    s = s._replace(
+        step=s.step + 1,
+        z=z,
+        adam=adam,
+        best_value=jnp.where(better, vals[best], s.best_value),
+        best_delta=jnp.where(better, delta[best], s.best_delta),
+        all_converged=s.all_converged & (~counts | jnp.all(converged)),
+    )
     return s, _lanes(geometry, z * s.scale, lanes)
 
 

@@ -57,7 +57,12 @@ def unit(u):
 
 def inverse3(a):
     """Inverse and determinant of a 3x3 matrix given by rows, by cofactors."""
-    c = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3]
-          - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
+    c = [
+        [
+            a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3] - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3]
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]
     det = a[0][0] * c[0][0] + a[0][1] * c[0][1] + a[0][2] * c[0][2]
     return [[c[j][i] / det for j in range(3)] for i in range(3)], det

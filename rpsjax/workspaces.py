@@ -78,8 +78,16 @@ def _singularity_measures(sol, tasks, geometry):
     """The inverse and direct measures ``(N,)`` at the IDS solutions ``sol`` of ``tasks (N, 3)``."""
     converged = np.asarray(sol.converged)
     flat_g = S.prepare("task", tasks, geometry, None)[1]
-    direct = np.asarray(S.bucketed(lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g), len(tasks),
-                                   S.IDS.pack(sol.pose, sol.q, sol.lam), converged[:, None], tasks, flat_g))
+    direct = np.asarray(
+        S.bucketed(
+            lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g),
+            len(tasks),
+            S.IDS.pack(sol.pose, sol.q, sol.lam),
+            converged[:, None],
+            tasks,
+            flat_g,
+        )
+    )
     return np.where(converged, 1.0 / np.asarray(sol.cond), 0.0), direct
 
 
@@ -114,8 +122,17 @@ def _cell(axes) -> float:
     return float(np.prod([(a[-1] - a[0]) / (len(a) - 1) if len(a) > 1 else 0.0 for a in axes]))
 
 
-def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: float = NEAR_SINGULAR,
-              home=None, max_steps: int = S.DEFAULT_MAX_STEPS) -> Workspace:
+def workspace(
+    geometry: Geometry,
+    limits: Limits,
+    z,
+    psi,
+    theta,
+    *,
+    threshold: float = NEAR_SINGULAR,
+    home=None,
+    max_steps: int = S.DEFAULT_MAX_STEPS,
+) -> Workspace:
     """The workspace of one manipulator on the grid of axis values ``z, psi, theta`` (1-D, m, rad).
 
     ``home``: the task ``(z, psi, theta)`` the connected region grows from (default: the grid
@@ -137,37 +154,84 @@ def workspace(geometry: Geometry, limits: Limits, z, psi, theta, *, threshold: f
     start = tuple(int(np.argmin(np.abs(a - h))) for a, h in zip(axes, home))
     connected = connected_to(free.reshape(shape), start).ravel()
     cell = _cell(axes)
-    return Workspace(axes, tasks, sol, check, reachable, inverse, direct, free, connected,
-                     float(reachable.sum() * cell), float(connected.sum() * cell), float(threshold))
+    return Workspace(
+        axes,
+        tasks,
+        sol,
+        check,
+        reachable,
+        inverse,
+        direct,
+        free,
+        connected,
+        float(reachable.sum() * cell),
+        float(connected.sum() * cell),
+        float(threshold),
+    )
 
 
-def summary(w: Workspace, limits: Limits, study: "WorkspaceStudy | None" = None) -> dict:
+def summary(w: Workspace, limits: Limits, study: WorkspaceStudy | None = None) -> dict:
     """``workspace.json``: the volumes, the grid and the settings, with their units (and a
     :class:`WorkspaceStudy`'s volume reached by its share of the sampled machines)."""
-    extra = {} if study is None else {"study": {"samples": study.samples, "seed": study.seed, "commands": study.commands,
-                                                "p": study.p, "volume": study.volume, "points": int(study.reached.sum())}}
-    return {**extra, "volume": w.volume, "free_volume": w.free_volume, "points": len(w.tasks),
-            "reachable_points": int(w.reachable.sum()), "free_points": int(w.connected.sum()),
-            "grid": {k: a.tolist() for k, a in zip(("z", "psi", "theta"), w.axes)},
-            "threshold": w.threshold, "limits": limits.to_dict(),
-            "binding_counts": {n: int((np.asarray(w.limits.binding) == i).sum()) for i, n in enumerate(w.limits.names)},
-            "units": {"volume": "m rad^2 (z, psi, theta)", "grid": "z in m, psi, theta in rad",
-                      "inverse, direct": "inverse 1-norm condition numbers (m and rad)", "margins": "m or rad, positive inside"}}
+    extra = (
+        {}
+        if study is None
+        else {
+            "study": {
+                "samples": study.samples,
+                "seed": study.seed,
+                "commands": study.commands,
+                "p": study.p,
+                "volume": study.volume,
+                "points": int(study.reached.sum()),
+            }
+        }
+    )
+    return {
+        **extra,
+        "volume": w.volume,
+        "free_volume": w.free_volume,
+        "points": len(w.tasks),
+        "reachable_points": int(w.reachable.sum()),
+        "free_points": int(w.connected.sum()),
+        "grid": {k: a.tolist() for k, a in zip(("z", "psi", "theta"), w.axes)},
+        "threshold": w.threshold,
+        "limits": limits.to_dict(),
+        "binding_counts": {n: int((np.asarray(w.limits.binding) == i).sum()) for i, n in enumerate(w.limits.names)},
+        "units": {
+            "volume": "m rad^2 (z, psi, theta)",
+            "grid": "z in m, psi, theta in rad",
+            "inverse, direct": "inverse 1-norm condition numbers (m and rad)",
+            "margins": "m or rad, positive inside",
+        },
+    }
 
 
-def points_csv(w: Workspace, study: "WorkspaceStudy | None" = None) -> str:
+def points_csv(w: Workspace, study: WorkspaceStudy | None = None) -> str:
     """``workspace.csv``: one row per grid point: the task, reachable, the binding limit and its
     margin, both inverse condition numbers, singularity-free and connected (and the share of a
     study's sampled machines that reach it)."""
-    lines = ["z_m,psi_rad,theta_rad,status,reachable,binding_limit,binding_margin,inverse_cond_ids,inverse_cond_direct,"
-             "singularity_free,connected" + ("" if study is None else ",fraction_reached")]
+    lines = [
+        "z_m,psi_rad,theta_rad,status,reachable,binding_limit,binding_margin,inverse_cond_ids,inverse_cond_direct,"
+        "singularity_free,connected" + ("" if study is None else ",fraction_reached")
+    ]
     status = np.asarray(w.solution.status)
     for i, t in enumerate(w.tasks):
-        lines.append(",".join([repr(float(v)) for v in t] + [str(int(status[i])), str(int(w.reachable[i])),
-                                                              *w.limits.binding_cells(i),
-                                                              repr(float(w.inverse[i])), repr(float(w.direct[i])),
-                                                              str(int(w.singularity_free[i])), str(int(w.connected[i]))]
-                              + ([] if study is None else [repr(float(study.fraction[i]))])))
+        lines.append(
+            ",".join(
+                [repr(float(v)) for v in t]
+                + [
+                    str(int(status[i])),
+                    str(int(w.reachable[i])),
+                    *w.limits.binding_cells(i),
+                    repr(float(w.inverse[i])),
+                    repr(float(w.direct[i])),
+                    str(int(w.singularity_free[i])),
+                    str(int(w.connected[i])),
+                ]
+                + ([] if study is None else [repr(float(study.fraction[i]))])
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -222,7 +286,7 @@ def _point_blocks(known, size: int) -> list:
     return np.split(padded, n_blocks)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _chunk_fn(problem, chunk, max_steps, devices, normal):
     """A chunk of the study: ``chunk`` sample indices from ``start`` split over a 1-D mesh of
     ``devices`` (as :func:`rpsjax.montecarlo` splits its chunks); each device draws its samples'
@@ -238,17 +302,33 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
         inside = _inside(problem, jnp.tile(known, (n, 1)), g, values, threshold, max_steps).reshape(n, m)
         return (inside & (index < n_valid)[:, None]).sum(0, dtype=jnp.int32)[None]
 
-    counted = jax.jit(jax.shard_map(count, mesh=mesh, in_specs=(shard,) + (rep,) * 8, out_specs=shard,
-                                    check_vma=False))
+    counted = jax.jit(jax.shard_map(count, mesh=mesh, in_specs=(shard,) + (rep,) * 8, out_specs=shard, check_vma=False))
     indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=NamedSharding(mesh, shard))
     return lambda start, *args: counted(indices(start), *args)
 
 
-def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, samples: int, seed: int = 0,
-                    commands: str = "nominal", p: float = 0.99, threshold: float = NEAR_SINGULAR,
-                    chunk: int | None = None, out: str | None = None, resume: bool = False, overwrite: bool = False,
-                    progress: bool | None = None, checkpoint_every: float = 2.0, max_steps: int = S.DEFAULT_MAX_STEPS,
-                    devices=None) -> WorkspaceStudy:
+def workspace_study(
+    spec,
+    geometry: Geometry,
+    limits: Limits,
+    z,
+    psi,
+    theta,
+    *,
+    samples: int,
+    seed: int = 0,
+    commands: str = "nominal",
+    p: float = 0.99,
+    threshold: float = NEAR_SINGULAR,
+    chunk: int | None = None,
+    out: str | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    checkpoint_every: float = 2.0,
+    max_steps: int = S.DEFAULT_MAX_STEPS,
+    devices=None,
+) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
     of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
     :class:`rpsjax.ToleranceSpec`), commanded as ``commands`` says (:data:`COMMANDS`); a point
@@ -273,12 +353,30 @@ def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, 
     n_points = len(nominal.tasks)
     chunk = min(max(1, 65536 // n_points) if chunk is None else int(chunk), samples)
     chunk = -(-chunk // len(devices)) * len(devices)
-    config = {"spec": spec.to_dict(), "geometry": geometry.to_dict(), "limits": limits.to_dict(), "samples": int(samples),
-              "seed": int(seed), "commands": commands, "threshold": float(threshold), "chunk": int(chunk),
-              "grid": [a.tolist() for a in nominal.axes], "max_steps": int(max_steps)}
-    state = mc.ChunkedRun(out, config, {"count": np.zeros(n_points, np.int64)}, samples=samples, chunk=chunk,
-                          resume=resume, overwrite=overwrite, progress=progress, checkpoint_every=checkpoint_every,
-                          label="rpsjax workspace-study")
+    config = {
+        "spec": spec.to_dict(),
+        "geometry": geometry.to_dict(),
+        "limits": limits.to_dict(),
+        "samples": int(samples),
+        "seed": int(seed),
+        "commands": commands,
+        "threshold": float(threshold),
+        "chunk": int(chunk),
+        "grid": [a.tolist() for a in nominal.axes],
+        "max_steps": int(max_steps),
+    }
+    state = mc.ChunkedRun(
+        out,
+        config,
+        {"count": np.zeros(n_points, np.int64)},
+        samples=samples,
+        chunk=chunk,
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
+        checkpoint_every=checkpoint_every,
+        label="rpsjax workspace-study",
+    )
     problem, known = (S.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (S.IDS, nominal.tasks)
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])
     run = _chunk_fn(problem, chunk, max_steps, devices, normal)
@@ -296,8 +394,9 @@ def workspace_study(spec, geometry: Geometry, limits: Limits, z, psi, theta, *, 
 
     fraction = state.run(dispatch, collect)["count"] / samples
     reached = fraction >= p
-    return WorkspaceStudy(nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p),
-                          int(samples), int(seed), commands)
+    return WorkspaceStudy(
+        nominal, fraction, reached, float(reached.sum() * _cell(nominal.axes)), float(p), int(samples), int(seed), commands
+    )
 
 
 class PathCheck(NamedTuple):
@@ -320,8 +419,9 @@ class PathCheck(NamedTuple):
     direct: np.ndarray
 
 
-def check_path(geometry: Geometry, limits: Limits, path, *, threshold: float = NEAR_SINGULAR,
-               max_steps: int = S.DEFAULT_MAX_STEPS) -> PathCheck:
+def check_path(
+    geometry: Geometry, limits: Limits, path, *, threshold: float = NEAR_SINGULAR, max_steps: int = S.DEFAULT_MAX_STEPS
+) -> PathCheck:
     """Along a sampled task path ``(N, 3)`` (z, psi, theta; m, rad) of one manipulator: the samples
     that leave the workspace (the IDS fails or a margin is not positive: the binding limit named),
     come near a singularity (either measure at most ``threshold``), or switch assembly mode (the

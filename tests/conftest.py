@@ -24,7 +24,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import rpsjax  # noqa: E402
-
 from rpsjax.testing import random_errors, random_tasks  # noqa: E402,F401  (the tests' sampling box)
 
 

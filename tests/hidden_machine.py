@@ -9,9 +9,16 @@ from rpsjax.testing import numpy_loop_jacobian, numpy_rotation
 
 NOISE = (2e-5, 1e-4)  # tracker: position (m), angle (rad)
 ANGLE, LENGTH = np.radians(1.0), 1e-3
-NOMINAL = {"r_b": np.full(3, 1.0), "r_p": np.full(3, 0.5), "alpha": np.radians([0.0, 120.0, 240.0]),
-           "beta": np.radians([0.0, 120.0, 240.0]), "zeta": np.zeros(3), "kappa": np.zeros(3),
-           "gamma": np.zeros(3), "dq": np.zeros(3)}
+NOMINAL = {
+    "r_b": np.full(3, 1.0),
+    "r_p": np.full(3, 0.5),
+    "alpha": np.radians([0.0, 120.0, 240.0]),
+    "beta": np.radians([0.0, 120.0, 240.0]),
+    "zeta": np.zeros(3),
+    "kappa": np.zeros(3),
+    "gamma": np.zeros(3),
+    "dq": np.zeros(3),
+}
 
 
 def _rotation(psi, theta, phi):
@@ -54,8 +61,9 @@ def reading(pose, m: dict) -> np.ndarray:
     rm = _rotation(*m["platform"][3:])
     t = m["base"][:3] + rb @ (pose[:3] + rp @ m["platform"][:3])
     r = rb @ rp @ rm
-    return np.array([*t, np.arctan2(-r[1, 2], np.hypot(r[0, 2], r[2, 2])), np.arctan2(r[0, 2], r[2, 2]),
-                     np.arctan2(r[1, 0], r[1, 1])])
+    return np.array(
+        [*t, np.arctan2(-r[1, 2], np.hypot(r[0, 2], r[2, 2])), np.arctan2(r[0, 2], r[2, 2]), np.arctan2(r[1, 0], r[1, 1])]
+    )
 
 
 def measure(rng, m: dict, q) -> np.ndarray:
@@ -71,8 +79,14 @@ def measure(rng, m: dict, q) -> np.ndarray:
         k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
         rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
         rr = rot @ r
-        out.append([*(clean[:3] + rng.normal(size=3) * NOISE[0]), np.arctan2(-rr[1, 2], np.hypot(rr[0, 2], rr[2, 2])),
-                    np.arctan2(rr[0, 2], rr[2, 2]), np.arctan2(rr[1, 0], rr[1, 1])])
+        out.append(
+            [
+                *(clean[:3] + rng.normal(size=3) * NOISE[0]),
+                np.arctan2(-rr[1, 2], np.hypot(rr[0, 2], rr[2, 2])),
+                np.arctan2(rr[0, 2], rr[2, 2]),
+                np.arctan2(rr[1, 0], rr[1, 1]),
+            ]
+        )
     return np.array(out)
 
 

@@ -27,8 +27,16 @@ def _free_port():
 
 def _start_two(script, env, out):
     port = str(_free_port())
-    procs = [subprocess.Popen([sys.executable, str(script), "2", str(pid), port, str(out / f"p{pid}")], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for pid in (0, 1)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), "2", str(pid), port, str(out / f"p{pid}")],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for pid in (0, 1)
+    ]
     return procs, [p.communicate(timeout=400)[0] for p in procs]
 
 
@@ -50,8 +58,12 @@ def two_processes(script, tmp_path):
 
 def one_process(script, out, devices: int = 2) -> str:
     """Run ``script`` as one process with ``devices`` forced CPU devices; returns its stdout."""
-    one = subprocess.run([sys.executable, str(script), "1", "0", "0", str(out)],  # (no coordinator)
-                         env={**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"},
-                         capture_output=True, text=True, timeout=400)
+    one = subprocess.run(
+        [sys.executable, str(script), "1", "0", "0", str(out)],  # (no coordinator)
+        env={**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"},
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     assert one.returncode == 0, one.stderr[-2000:]
     return one.stdout

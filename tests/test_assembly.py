@@ -18,10 +18,18 @@ N = 40
 
 def _multistart(g, q, starts, seed):
     """Every solution scipy's LM finds from ``starts`` random revolute angles (the 3 distance equations)."""
+
     def point(i, lam):
         b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
-        return b + (testing.numpy_rotation(g["beta"][i], "z") @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x") @ testing.numpy_rotation(g["kappa"][i], "y")
-                    @ testing.numpy_rotation(lam, "z") @ testing.numpy_rotation(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]]))
+        return b + (
+            testing.numpy_rotation(g["beta"][i], "z")
+            @ testing.numpy_rotation(np.pi / 2 + g["zeta"][i], "x")
+            @ testing.numpy_rotation(g["kappa"][i], "y")
+            @ testing.numpy_rotation(lam, "z")
+            @ testing.numpy_rotation(np.pi / 2 + g["gamma"][i], "y")
+            @ np.array([0, 0, q[i] + g["dq"][i]])
+        )
+
     a = [g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0]) for i in range(3)]
     pairs = ((0, 1), (1, 2), (2, 0))
     side = [np.linalg.norm(a[i] - a[j]) for i, j in pairs]
@@ -45,8 +53,9 @@ def _gap(a, b):
 
 
 def _stack(geometries):
-    return rpsjax.Geometry(**{f: np.concatenate([np.broadcast_to(np.asarray(getattr(g, f)), (n, 3)) for g, n in geometries])
-                              for f in rpsjax.FIELDS})
+    return rpsjax.Geometry(
+        **{f: np.concatenate([np.broadcast_to(np.asarray(getattr(g, f)), (n, 3)) for g, n in geometries]) for f in rpsjax.FIELDS}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -54,11 +63,23 @@ def problems():
     """40 problems: the nominal manipulator (random legs, equal legs, two equal legs: exact double
     roots in lam_1), the paper's Case 2 errors, random error sets (extended), and legs too short."""
     rng = np.random.default_rng(7)
-    q = np.concatenate([
-        testing.random_q(rng, 10), [[1.956] * 3, [1.95, 1.95, 2.1], [1.8, 2.1, 2.1]],
-        testing.random_q(rng, 12), testing.random_q(rng, 14), [[0.2, 0.2, 0.2]]])
-    g = _stack([(rpsjax.Geometry.nominal(), 13), (rpsjax.paper_case2(), 12), (testing.random_errors(rng, 14), 14),
-                (rpsjax.Geometry.nominal(), 1)])
+    q = np.concatenate(
+        [
+            testing.random_q(rng, 10),
+            [[1.956] * 3, [1.95, 1.95, 2.1], [1.8, 2.1, 2.1]],
+            testing.random_q(rng, 12),
+            testing.random_q(rng, 14),
+            [[0.2, 0.2, 0.2]],
+        ]
+    )
+    g = _stack(
+        [
+            (rpsjax.Geometry.nominal(), 13),
+            (rpsjax.paper_case2(), 12),
+            (testing.random_errors(rng, 14), 14),
+            (rpsjax.Geometry.nominal(), 1),
+        ]
+    )
     return q, g, rpsjax.fds_all(q, g)
 
 
@@ -140,8 +161,9 @@ def test_modes_merging_at_a_singularity_are_flagged(problems):
     """Along a line of leg lengths where the count drops from 12 to 16, bisect to the point where
     two pairs of modes appear: just past it the new modes are close and flagged, not doubled."""
     _, g, _ = problems
-    nominal = rpsjax.Geometry(**{f: np.broadcast_to(np.asarray(getattr(rpsjax.Geometry.nominal(), f)), (N, 3))
-                                 for f in rpsjax.FIELDS})
+    nominal = rpsjax.Geometry(
+        **{f: np.broadcast_to(np.asarray(getattr(rpsjax.Geometry.nominal(), f)), (N, 3)) for f in rpsjax.FIELDS}
+    )
     lo, hi = 1.75, 2.15
     for _ in range(5):
         s = np.linspace(lo, hi, N)

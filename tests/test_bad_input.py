@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 import rpsjax
 from rpsjax import Status
 from rpsjax.solve import warn_low_precision
-
 from rpsjax.testing import ERROR_ANGLE as ANGLE
 from rpsjax.testing import ERROR_LENGTH as LENGTH
 
@@ -30,8 +29,16 @@ def _mixed():
 
 
 GOOD_ROWS = [0, 2, 4, 6]
-EXPECTED = [Status.CONVERGED, Status.NONFINITE, Status.CONVERGED, Status.NONFINITE,
-            Status.CONVERGED, Status.STATIONARY, Status.CONVERGED, Status.DEGENERATE]
+EXPECTED = [
+    Status.CONVERGED,
+    Status.NONFINITE,
+    Status.CONVERGED,
+    Status.NONFINITE,
+    Status.CONVERGED,
+    Status.STATIONARY,
+    Status.CONVERGED,
+    Status.DEGENERATE,
+]
 
 
 def test_every_bad_problem_gets_its_documented_status():
@@ -48,15 +55,22 @@ def test_every_bad_problem_gets_its_documented_status():
     r_p[2] = 0.0
     alpha = np.tile(np.deg2rad([0.0, 120.0, 240.0]), (4, 1))
     alpha[3, 1] = 0.0
-    ids = rpsjax.ids(jnp.array([[1.9, 0.1, 0.0], [np.nan, 0.0, 0.0], [1.9, 0.1, 0.0], [1.9, 0.1, 0.0]]),
-                     G.replace(r_p=jnp.asarray(r_p), alpha=jnp.asarray(alpha)))
+    ids = rpsjax.ids(
+        jnp.array([[1.9, 0.1, 0.0], [np.nan, 0.0, 0.0], [1.9, 0.1, 0.0], [1.9, 0.1, 0.0]]),
+        G.replace(r_p=jnp.asarray(r_p), alpha=jnp.asarray(alpha)),
+    )
     assert [int(s) for s in ids.status] == [Status.CONVERGED, Status.NONFINITE, Status.DEGENERATE, Status.DEGENERATE]
 
 
 def _jacobians(q, g):
     """Per-problem d pose / d q ``(8, 6, 3)`` of an 8-problem batch (problems are independent)."""
-    return np.stack([np.asarray(jax.jvp(lambda x: rpsjax.fds(x, g).pose, (jnp.asarray(q),),
-                                        (jnp.zeros((8, 3)).at[:, j].set(1.0),))[1]) for j in range(3)], -1)
+    return np.stack(
+        [
+            np.asarray(jax.jvp(lambda x: rpsjax.fds(x, g).pose, (jnp.asarray(q),), (jnp.zeros((8, 3)).at[:, j].set(1.0),))[1])
+            for j in range(3)
+        ],
+        -1,
+    )
 
 
 def test_good_problems_are_isolated_from_bad_ones():
@@ -118,18 +132,27 @@ def test_step_limit_and_singular_configurations_are_reported():
     assert "singular" in rpsjax.MESSAGES[Status.SINGULAR] and "step limit" in rpsjax.MESSAGES[Status.MAX_STEPS]
 
 
-@pytest.mark.parametrize("call, needle", [
-    (lambda: rpsjax.fds(np.ones((4, 2)), G), r"q must have shape \(\.\.\., 3\), got \(4, 2\)"),
-    (lambda: rpsjax.ids(np.ones(4), G), r"task must have shape \(\.\.\., 3\)"),
-    (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G.replace(zeta=jnp.zeros((5, 3)))), r"batch shapes do not broadcast: q: \(4, 3\)"),
-    (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G.replace(gamma=jnp.zeros((4, 2)))), r"geometry.gamma must have shape \(\.\.\., 3\)"),
-    (lambda: rpsjax.fds(np.ones(3, complex), G), r"q must be a real array.*complex128"),
-    (lambda: rpsjax.fds(np.ones(3, bool), G), r"q must be a real array.*bool"),
-    (lambda: rpsjax.fds("1.9,2,2", G), r"q must be a real array"),
-    (lambda: rpsjax.fds(np.ones(3) * 2, {"r_b": 1.0}), r"geometry must be an rpsjax.Geometry"),
-    (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G, start=np.zeros((4, 5))), r"start must be a pose of shape \(\.\.\., 6\)"),
-    (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G, start=np.zeros((3, 6))), r"start shape \(3, 6\) does not broadcast"),
-])
+@pytest.mark.parametrize(
+    "call, needle",
+    [
+        (lambda: rpsjax.fds(np.ones((4, 2)), G), r"q must have shape \(\.\.\., 3\), got \(4, 2\)"),
+        (lambda: rpsjax.ids(np.ones(4), G), r"task must have shape \(\.\.\., 3\)"),
+        (
+            lambda: rpsjax.fds(np.ones((4, 3)) * 2, G.replace(zeta=jnp.zeros((5, 3)))),
+            r"batch shapes do not broadcast: q: \(4, 3\)",
+        ),
+        (
+            lambda: rpsjax.fds(np.ones((4, 3)) * 2, G.replace(gamma=jnp.zeros((4, 2)))),
+            r"geometry.gamma must have shape \(\.\.\., 3\)",
+        ),
+        (lambda: rpsjax.fds(np.ones(3, complex), G), r"q must be a real array.*complex128"),
+        (lambda: rpsjax.fds(np.ones(3, bool), G), r"q must be a real array.*bool"),
+        (lambda: rpsjax.fds("1.9,2,2", G), r"q must be a real array"),
+        (lambda: rpsjax.fds(np.ones(3) * 2, {"r_b": 1.0}), r"geometry must be an rpsjax.Geometry"),
+        (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G, start=np.zeros((4, 5))), r"start must be a pose of shape \(\.\.\., 6\)"),
+        (lambda: rpsjax.fds(np.ones((4, 3)) * 2, G, start=np.zeros((3, 6))), r"start shape \(3, 6\) does not broadcast"),
+    ],
+)
 def test_malformed_arguments_raise_before_tracing(call, needle):
     with pytest.raises(ValueError, match=needle):
         call()
@@ -159,8 +182,17 @@ def test_property_round_trip_and_honest_status(u):
     scale = np.array([ANGLE] * 9 + [ANGLE] * 6 + [LENGTH] * 9)
     e = u[:, :24] * scale
     frame = np.array([0.0, 1.0, 1.0])
-    g = rpsjax.with_errors(G, zeta=e[:, 0:3], kappa=e[:, 3:6], gamma=e[:, 6:9], alpha=e[:, 9:12] * frame,
-                           beta=e[:, 12:15] * frame, r_p=e[:, 15:18], r_b=e[:, 18:21], dq=e[:, 21:24])
+    g = rpsjax.with_errors(
+        G,
+        zeta=e[:, 0:3],
+        kappa=e[:, 3:6],
+        gamma=e[:, 6:9],
+        alpha=e[:, 9:12] * frame,
+        beta=e[:, 12:15] * frame,
+        r_p=e[:, 15:18],
+        r_b=e[:, 18:21],
+        dq=e[:, 21:24],
+    )
     task = np.stack([1.85 + 0.25 * u[:, 24], np.deg2rad(15) * u[:, 0], np.deg2rad(15) * u[:, 1]], -1)
     inv = rpsjax.ids(task, g)
     fwd = rpsjax.fds(inv.q, g)
@@ -173,8 +205,15 @@ def test_property_round_trip_and_honest_status(u):
     np.testing.assert_allclose(np.asarray(fwd.pose)[ok], np.asarray(inv.pose)[ok], rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("text, key", [('{"zeta": [0, null, 0]}', "zeta"), ('{"zeta": "0.01"}', "zeta"),
-                                       ('{"dq": [[0, 0.01, 0], [0, 0, 0]]}', "dq"), ('{"r_b": [1, 1]}', "r_b")])
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ('{"zeta": [0, null, 0]}', "zeta"),
+        ('{"zeta": "0.01"}', "zeta"),
+        ('{"dq": [[0, 0.01, 0], [0, 0, 0]]}', "dq"),
+        ('{"r_b": [1, 1]}', "r_b"),
+    ],
+)
 def test_geometry_json_holds_one_manipulator_of_numbers(tmp_path, text, key):
     path = tmp_path / "g.json"
     path.write_text(text)

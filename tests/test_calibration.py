@@ -89,9 +89,15 @@ def _base_shift(frames, direction):
         v[f"base_{c}"] = x
     # The base frame turns by `turn` about its own z: d(psi, theta, phi) of Rb Rz(turn) at turn = 0.
     eps = 1e-7
-    rot = np.asarray(rpsjax.frames.matrix_pose(jnp.asarray(rb @ np.array([[np.cos(eps * turn), -np.sin(eps * turn), 0],
-                                                                            [np.sin(eps * turn), np.cos(eps * turn), 0], [0, 0, 1]])),
-                                               jnp.zeros(3)))[3:]
+    rot = np.asarray(
+        rpsjax.frames.matrix_pose(
+            jnp.asarray(
+                rb
+                @ np.array([[np.cos(eps * turn), -np.sin(eps * turn), 0], [np.sin(eps * turn), np.cos(eps * turn), 0], [0, 0, 1]])
+            ),
+            jnp.zeros(3),
+        )
+    )[3:]
     for c, x in zip(("psi", "theta", "phi"), (rot - np.asarray(frames.base)[3:]) / eps):
         v[f"base_{c}"] = x
     return np.array([v[n] for n in rpsjax.PARAMETER_NAMES + FRAME_NAMES])
@@ -229,14 +235,16 @@ def test_robust_loss_flags_an_outlier(setup):
 
 # ---------------------------------------------------------------------------- the command (same worker: compiled shapes shared)
 
+
 def _calibration_files(tmp_path):
     rng = np.random.default_rng(5)
     true, frames = testing.random_errors(rng), testing.random_frames(rng)
     q = testing.reachable_q(rng, true, N)  # the shape the other tests compiled
     readings, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
     m = tmp_path / "m.csv"
-    m.write_text("q1,q2,q3,x,y,z,psi,theta,phi\n" + "".join(",".join(repr(float(v)) for v in (*a, *b)) + "\n"
-                                                           for a, b in zip(q, readings)))
+    m.write_text(
+        "q1,q2,q3,x,y,z,psi,theta,phi\n" + "".join(",".join(repr(float(v)) for v in (*a, *b)) + "\n" for a, b in zip(q, readings))
+    )
     planned = tmp_path / "q.csv"
     planned.write_text("q1,q2,q3\n" + "".join(",".join(repr(float(v)) for v in a) + "\n" for a in q))
     return m, planned, q
@@ -300,6 +308,7 @@ def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
 
 # ---------------------------------------------------------------------------- a machine hidden from the code
 
+
 @pytest.fixture(scope="module")
 def hidden():
     """A true manipulator simulated in NumPy/scipy (errors ~1 mm, 1 deg; instrument at random),
@@ -329,8 +338,10 @@ def test_default_calibration_of_a_hidden_machine_can_be_trusted(hidden):
     outside = [n for n, d, b in zip(res.names, change, res.box) if d > b]
     assert all(n in text for n in outside), (outside, text)
     # commanded through the calibrated model, the true machine lands no worse than through the nominal one
-    err = {name: hm.commanded_error(np.asarray(rpsjax.ids(grid, g).q), grid, m).max(0)
-           for name, g in (("calibrated", res.geometry), ("nominal", NOMINAL))}
+    err = {
+        name: hm.commanded_error(np.asarray(rpsjax.ids(grid, g).q), grid, m).max(0)
+        for name, g in (("calibrated", res.geometry), ("nominal", NOMINAL))
+    }
     assert np.all(err["calibrated"] <= err["nominal"]), err
 
 

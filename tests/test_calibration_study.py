@@ -10,9 +10,9 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import kill_at_first_checkpoint
 
 import rpsjax
-from conftest import kill_at_first_checkpoint
 from rpsjax import calibration as cd
 from rpsjax import calibration as cs
 from rpsjax import testing
@@ -23,8 +23,16 @@ N = 16  # measured and validation configurations: one compiled shape for both
 Q = testing.random_q(np.random.default_rng(1), N)
 VALIDATION = testing.random_q(np.random.default_rng(2), N)
 # A tenth of the paper's box, a fixed instrument, low noise: the first-order regime.
-SPEC = {"zeta": {"bound": 4e-3}, "kappa": {"bound": 4e-3}, "gamma": {"bound": 4e-3}, "alpha": {"bound": 4e-3},
-        "beta": {"bound": 4e-3}, "r_p": {"bound": 1.3e-4}, "r_b": {"sigma": 7e-5}, "dq": {"bound": 1.3e-4}}
+SPEC = {
+    "zeta": {"bound": 4e-3},
+    "kappa": {"bound": 4e-3},
+    "gamma": {"bound": 4e-3},
+    "alpha": {"bound": 4e-3},
+    "beta": {"bound": 4e-3},
+    "r_p": {"bound": 1.3e-4},
+    "r_b": {"sigma": 7e-5},
+    "dq": {"bound": 1.3e-4},
+}
 FRAMES = Frames(np.array([1.2, -2.0, 0.4, 0.1, -0.2, 0.7]), np.array([0.05, 0.02, 0.1, 0.1, 0.0, -0.2]))
 NOISE = (2e-6, 1e-5)
 SAMPLES, CHUNK, SEED = 192, 64, 3
@@ -32,8 +40,9 @@ NOMINAL = rpsjax.Geometry.nominal()
 
 
 def _study(**kw):
-    args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False,
-                prior=None)
+    args = dict(
+        noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False, prior=None
+    )
     return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, **{**args, **kw})
 
 
@@ -94,6 +103,7 @@ def test_numbers_do_not_depend_on_the_chunk_size(study):
     assert other.used == study.used
     np.testing.assert_array_equal(other.count, study.count)
     np.testing.assert_array_equal(other.hist, study.hist)
+
     # A calibration's iterates depend at rounding level on the slot of the batch it runs in
     # (rpsjax.calibration.fit), and the weakest combinations are flat there: as in
     # test_batch_equals_each_calibration_alone, the numbers agree to 1e-3 of their spread.
@@ -116,10 +126,34 @@ def _cli_files(tmp_path):
 
 
 def _cmd(tmp_path, out, *extra):
-    return [sys.executable, "-m", "rpsjax.cli", "calibration-study", "--spec", str(tmp_path / "spec.json"),
-            "--q", str(tmp_path / "q.csv"), "--validation", str(tmp_path / "v.csv"), "--frames", str(tmp_path / "frames.json"),
-            "--noise", ",".join(map(str, NOISE)), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
-            "--out", str(out), "--no-progress", "--prior", "none", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "rpsjax.cli",
+        "calibration-study",
+        "--spec",
+        str(tmp_path / "spec.json"),
+        "--q",
+        str(tmp_path / "q.csv"),
+        "--validation",
+        str(tmp_path / "v.csv"),
+        "--frames",
+        str(tmp_path / "frames.json"),
+        "--noise",
+        ",".join(map(str, NOISE)),
+        "--samples",
+        str(SAMPLES),
+        "--seed",
+        str(SEED),
+        "--chunk",
+        str(CHUNK),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--prior",
+        "none",
+        *extra,
+    ]
 
 
 def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path):
@@ -192,8 +226,26 @@ def test_design_command_writes_reachable_configurations(tmp_path, capsys):
     from rpsjax.cli import main
 
     out, rep = tmp_path / "poses.csv", tmp_path / "design.json"
-    assert main(["design-calibration", "--n", "10", "--starts", "3", "--steps", "2", "--bounds", "q=1.8:2.1",
-                 "--output", str(out), "--report", str(rep)]) == 0
+    assert (
+        main(
+            [
+                "design-calibration",
+                "--n",
+                "10",
+                "--starts",
+                "3",
+                "--steps",
+                "2",
+                "--bounds",
+                "q=1.8:2.1",
+                "--output",
+                str(out),
+                "--report",
+                str(rep),
+            ]
+        )
+        == 0
+    )
     lines = out.read_text().splitlines()
     assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == 11
     q = np.array([[float(v) for v in line.split(",")[:3]] for line in lines[1:]])

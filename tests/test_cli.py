@@ -100,7 +100,6 @@ def test_geometry_json_round_trip(tmp_path):
     np.testing.assert_array_equal(np.asarray(p.beta), np.asarray(rpsjax.Geometry.nominal().beta))
 
 
-
 def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     inp = tmp_path / "q.csv"
     inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n")
@@ -108,7 +107,9 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     err = capsys.readouterr().err
     from rpsjax.lm import Status
 
-    status = [int(line.split(",")[OUTPUT_COLUMNS.index("status")]) for line in (tmp_path / "out.csv").read_text().splitlines()[1:]]
+    status = [
+        int(line.split(",")[OUTPUT_COLUMNS.index("status")]) for line in (tmp_path / "out.csv").read_text().splitlines()[1:]
+    ]
     assert status[0] == 0 and status[1] != 0
     assert f"1 of 2 problems did not converge: row(s) 2 ({Status(status[1]).name})" in err and "DEGENERATE" not in err
     # alpha taken for an error angle: two branches coincide; the message says which fields are absolute.
@@ -131,14 +132,30 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     assert "row(s) 1 have a leg length <= 0 (m)" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args", [
-    ["montecarlo", "--spec", "SPEC", "--grid", "1.8:1.9:2,-10:10:3,-10:10:3", "--samples", "4", "--out", "OUT"],
-    ["montecarlo", "--spec", "SPEC", "--task", "1.9,5,5", "--samples", "4", "--out", "OUT"],
-    ["calibration-study", "--spec", "SPEC", "--q", "Q", "--noise", "1e-5,1e-5", "--samples", "4", "--out", "OUT",
-     "--grid", "1.8:1.9:2,-10:10:3,-10:10:3"],
-    ["tolerance", "--spec", "SPEC", "--task", "1.9,5,5"],
-    ["design-calibration", "--n", "8", "--bounds", "z=1.8:1.9,psi=-10:10,theta=-10:10", "--output", "OUT"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["montecarlo", "--spec", "SPEC", "--grid", "1.8:1.9:2,-10:10:3,-10:10:3", "--samples", "4", "--out", "OUT"],
+        ["montecarlo", "--spec", "SPEC", "--task", "1.9,5,5", "--samples", "4", "--out", "OUT"],
+        [
+            "calibration-study",
+            "--spec",
+            "SPEC",
+            "--q",
+            "Q",
+            "--noise",
+            "1e-5,1e-5",
+            "--samples",
+            "4",
+            "--out",
+            "OUT",
+            "--grid",
+            "1.8:1.9:2,-10:10:3,-10:10:3",
+        ],
+        ["tolerance", "--spec", "SPEC", "--task", "1.9,5,5"],
+        ["design-calibration", "--n", "8", "--bounds", "z=1.8:1.9,psi=-10:10,theta=-10:10", "--output", "OUT"],
+    ],
+)
 def test_degree_sized_angles_without_degrees_are_refused_by_every_command(tmp_path, capsys, args):
     (tmp_path / "spec.json").write_text('{"zeta": {"bound": 1e-3}}')
     (tmp_path / "q.csv").write_text("q1,q2,q3\n1.9,1.9,1.9\n")
@@ -161,7 +178,11 @@ def test_extra_columns_are_carried_through_in_order(tmp_path):
 def _clean_env(**extra):
     import os
 
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE") and k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("JAX_COMPILATION_CACHE") and k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
+    }
     env.update(extra)
     return env
 
@@ -176,24 +197,36 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     src.write_text("q1,q2,q3\n1.9,2.0,2.1\n")
     run = lambda cache, *flags, **env: subprocess.run(  # noqa: E731
         [sys.executable, "-m", "rpsjax.cli", *flags, "fds", "--input", str(src), "--output", str(tmp_path / "o.csv")],
-        env=_clean_env(RPSJAX_CACHE_DIR=str(cache), **env), capture_output=True, text=True, check=True)
+        env=_clean_env(RPSJAX_CACHE_DIR=str(cache), **env),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     run(tmp_path / "on")
     assert len(list((tmp_path / "on").iterdir())) > 0
     run(tmp_path / "off", "--no-cache")
     run(tmp_path / "off_env", RPSJAX_NO_CACHE="1")
     assert not (tmp_path / "off").exists() and not (tmp_path / "off_env").exists()
-    out = subprocess.run([sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
-                         env=_clean_env(), capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
+        env=_clean_env(),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.strip() == "None"
 
 
-@pytest.mark.parametrize("args", [
-    ["montecarlo", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--samples", "8", "--out", "BLOCKED"],
-    ["study", "--quick", "--out", "BLOCKED"],
-    ["calibration-study", "--spec", "SPEC", "--q", "Q", "--noise", "1e-5,1e-5", "--samples", "4", "--out", "BLOCKED"],
-    ["calibrate", "--measurements", "M", "--output", "OK", "--report", "BLOCKED"],
-    ["fds", "--input", "Q", "--output", "BLOCKED/x.csv"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["montecarlo", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--samples", "8", "--out", "BLOCKED"],
+        ["study", "--quick", "--out", "BLOCKED"],
+        ["calibration-study", "--spec", "SPEC", "--q", "Q", "--noise", "1e-5,1e-5", "--samples", "4", "--out", "BLOCKED"],
+        ["calibrate", "--measurements", "M", "--output", "OK", "--report", "BLOCKED"],
+        ["fds", "--input", "Q", "--output", "BLOCKED/x.csv"],
+    ],
+)
 def test_outputs_are_checked_before_any_work(tmp_path, capsys, args):
     """An output that cannot be written (here under a file: refused to root as well) is a
     one-line error before anything is computed or written."""
@@ -224,22 +257,37 @@ def test_ctrl_c_in_a_long_run_says_how_to_resume(tmp_path, capsys, monkeypatch):
     assert len(err.splitlines()) == 1 and f"checkpointed in {out}/" in err and "--resume" in err
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["tolerance", "--spec", "SPEC", "--q", "0.3,0.3,0.3"], "--q 0.3,0.3,0.3: the legs cannot be assembled by this geometry (status STATIONARY)"),
-    (["tolerance", "--spec", "SPEC", "--q", "nan,1.9,1.9"], "(status NONFINITE)"),
-    (["tolerance", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--shrink", "0,-1"], "--shrink factors must be finite and > 0"),
-    (["tolerance", "--spec", "EMPTY", "--q", "1.9,1.9,1.9"], "the tolerance spec names no parameter"),
-    (["identifiability", "--q", "HEADER"], "header.csv: no data rows after the header"),
-    (["fds", "--input", "HEADER"], "header.csv: no data rows after the header"),
-    (["fds", "--input", "Q", "--geometry", "NEGATIVE"], "geometry 'r_b' is a radius and must be > 0 m"),
-    (["fds", "--input", "Q", "--geometry", "DEGREES"], "geometry 'alpha' has values beyond 2 pi rad"),
-    (["montecarlo", "--spec", "SPEC", "--q", "NAN", "--samples", "4", "--out", "OUT"], "nan.csv: row(s) 2 contain NaN or inf"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (
+            ["tolerance", "--spec", "SPEC", "--q", "0.3,0.3,0.3"],
+            "--q 0.3,0.3,0.3: the legs cannot be assembled by this geometry (status STATIONARY)",
+        ),
+        (["tolerance", "--spec", "SPEC", "--q", "nan,1.9,1.9"], "(status NONFINITE)"),
+        (["tolerance", "--spec", "SPEC", "--q", "1.9,1.9,1.9", "--shrink", "0,-1"], "--shrink factors must be finite and > 0"),
+        (["tolerance", "--spec", "EMPTY", "--q", "1.9,1.9,1.9"], "the tolerance spec names no parameter"),
+        (["identifiability", "--q", "HEADER"], "header.csv: no data rows after the header"),
+        (["fds", "--input", "HEADER"], "header.csv: no data rows after the header"),
+        (["fds", "--input", "Q", "--geometry", "NEGATIVE"], "geometry 'r_b' is a radius and must be > 0 m"),
+        (["fds", "--input", "Q", "--geometry", "DEGREES"], "geometry 'alpha' has values beyond 2 pi rad"),
+        (
+            ["montecarlo", "--spec", "SPEC", "--q", "NAN", "--samples", "4", "--out", "OUT"],
+            "nan.csv: row(s) 2 contain NaN or inf",
+        ),
+    ],
+)
 def test_bad_input_is_one_line_naming_it(tmp_path, capsys, args, needle):
-    files = {"SPEC": ("spec.json", '{"zeta": {"bound": 1e-3}}'), "EMPTY": ("empty.json", "{}"),
-             "HEADER": ("header.csv", "q1,q2,q3\n"), "Q": ("q.csv", "q1,q2,q3\n1.9,1.9,1.9\n"),
-             "NEGATIVE": ("neg.json", '{"r_b": -1}'), "DEGREES": ("deg.json", '{"alpha": [0, 120, 240]}'),
-             "NAN": ("nan.csv", "q1,q2,q3\n1.9,1.9,1.9\nnan,1.9,1.9\n"), "OUT": ("out", None)}
+    files = {
+        "SPEC": ("spec.json", '{"zeta": {"bound": 1e-3}}'),
+        "EMPTY": ("empty.json", "{}"),
+        "HEADER": ("header.csv", "q1,q2,q3\n"),
+        "Q": ("q.csv", "q1,q2,q3\n1.9,1.9,1.9\n"),
+        "NEGATIVE": ("neg.json", '{"r_b": -1}'),
+        "DEGREES": ("deg.json", '{"alpha": [0, 120, 240]}'),
+        "NAN": ("nan.csv", "q1,q2,q3\n1.9,1.9,1.9\nnan,1.9,1.9\n"),
+        "OUT": ("out", None),
+    }
     argv = []
     for a in args:
         if a in files:
@@ -265,4 +313,8 @@ def test_result_files_are_standard_json():
     from rpsjax.files import json_text
 
     text = json_text({"a": float("inf"), "b": [1.0, float("nan")], "c": {"d": -float("inf")}})
-    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard {c}")) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard {c}")) == {
+        "a": None,
+        "b": [1.0, None],
+        "c": {"d": None},
+    }

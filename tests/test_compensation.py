@@ -5,12 +5,12 @@ commanded, and central differences of the commands."""
 import dataclasses
 import warnings
 
+import hidden_machine as hm
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hidden_machine as hm
 import rpsjax
 from rpsjax import testing
 
@@ -84,8 +84,13 @@ def test_commands_differentiate_as_central_differences(machine):
     target = np.asarray(rpsjax.compensate(grid, g, fr).tool)[:, 2:5]  # reachable targets
     rng = np.random.default_rng(5)
     x0 = (jnp.asarray(target), jnp.asarray(fr.base), jnp.asarray(tool0), g.gamma, g.r_p)
-    dx = (rng.normal(size=target.shape) * 1e-2, rng.normal(size=6) * 1e-2, rng.normal(size=6) * 1e-2,
-          rng.normal(size=3) * 1e-3, rng.normal(size=3) * 1e-3)
+    dx = (
+        rng.normal(size=target.shape) * 1e-2,
+        rng.normal(size=6) * 1e-2,
+        rng.normal(size=6) * 1e-2,
+        rng.normal(size=3) * 1e-3,
+        rng.normal(size=3) * 1e-3,
+    )
     dx = tuple(jnp.asarray(d) for d in dx)
 
     def q(t, base, tool, gamma, r_p):
@@ -112,11 +117,14 @@ def test_a_target_without_a_solution_gets_its_status_and_bad_input_an_error(mach
     c = rpsjax.compensate(task, NOMINAL, fr, tool=np.zeros(6))
     status = np.asarray(c.status)
     assert status[5] == rpsjax.Status.NONFINITE and np.all(np.delete(status, 5) == 0)
-    np.testing.assert_allclose(np.delete(np.asarray(c.q), 5, 0), np.delete(np.asarray(rpsjax.ids(task, NOMINAL).q), 5, 0),
-                               rtol=0, atol=1e-12)
-    for args, needle in (((np.zeros((2, 2)), NOMINAL, fr), r"target must be a real array of shape \(\.\.\., 3\)"),
-                         ((task, NOMINAL, rpsjax.Frames(np.zeros(5), np.zeros(6))), r"frames.base must be .* \(\.\.\., 6\)"),
-                         ((task, NOMINAL, rpsjax.Frames(np.zeros((4, 6)), np.zeros(6))), "batch shapes do not broadcast")):
+    np.testing.assert_allclose(
+        np.delete(np.asarray(c.q), 5, 0), np.delete(np.asarray(rpsjax.ids(task, NOMINAL).q), 5, 0), rtol=0, atol=1e-12
+    )
+    for args, needle in (
+        ((np.zeros((2, 2)), NOMINAL, fr), r"target must be a real array of shape \(\.\.\., 3\)"),
+        ((task, NOMINAL, rpsjax.Frames(np.zeros(5), np.zeros(6))), r"frames.base must be .* \(\.\.\., 6\)"),
+        ((task, NOMINAL, rpsjax.Frames(np.zeros((4, 6)), np.zeros(6))), "batch shapes do not broadcast"),
+    ):
         with pytest.raises(ValueError, match=needle):
             rpsjax.compensate(*args)
 
@@ -137,7 +145,8 @@ def test_a_path_keeps_its_mode_and_names_the_rows_it_cannot_reach(machine):
     assert [i for i, _ in named] == [7] and "non-finite" in named[0][1]
     k = np.sort(np.asarray(c.cond)[ok])[len(grid) // 2]  # a threshold some rows exceed
     assert [i for i, _ in rpsjax.path_problems(c, near_singular=k)] == sorted(
-        [7] + [i for i in np.flatnonzero(ok) if c.cond[i] > k])
+        [7] + [i for i in np.flatnonzero(ok) if c.cond[i] > k]
+    )
 
 
 def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_path, capsys):
@@ -151,7 +160,9 @@ def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_
     ident.write_text(json.dumps({"geometry": g.to_dict(), "frames": fr.to_dict(), "calibration": {"status": 0}}))
     targets = tmp_path / "targets.csv"
     target = np.asarray(rpsjax.compensate(grid, g, fr).tool)[:, 2:5]
-    targets.write_text("id,z,psi,theta\n" + "".join(f"t{i}," + ",".join(repr(float(v)) for v in row) + "\n" for i, row in enumerate(target)))
+    targets.write_text(
+        "id,z,psi,theta\n" + "".join(f"t{i}," + ",".join(repr(float(v)) for v in row) + "\n" for i, row in enumerate(target))
+    )
     out = tmp_path / "commands.csv"
     assert main(["compensate", "--identified", str(ident), "--targets", str(targets), "--output", str(out)]) == 0
     lines = out.read_text().splitlines()
@@ -163,18 +174,36 @@ def test_the_command_reads_identified_json_and_writes_the_commands(machine, tmp_
     np.testing.assert_allclose(q, rpsjax.compensate(target, g, fr).q, rtol=0, atol=1e-12)
     # As a path, every condition number above the threshold: the rows are named on stderr.
     capsys.readouterr()
-    assert main(["compensate", "--identified", str(ident), "--targets", str(targets), "--path", "--near-singular", "1",
-                 "--output", str(out)]) == 0
+    assert (
+        main(
+            [
+                "compensate",
+                "--identified",
+                str(ident),
+                "--targets",
+                str(targets),
+                "--path",
+                "--near-singular",
+                "1",
+                "--output",
+                str(out),
+            ]
+        )
+        == 0
+    )
     named = [line for line in capsys.readouterr().err.splitlines() if "near a singularity" in line]
     assert named[0].startswith("rpsjax compensate: path row 1:") and len(named) == 10
-    np.testing.assert_allclose(np.array([[float(v) for v in r.split(",")[1:4]] for r in out.read_text().splitlines()[1:]]),
-                               q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        np.array([[float(v) for v in r.split(",")[1:4]] for r in out.read_text().splitlines()[1:]]), q, rtol=0, atol=1e-12
+    )
     bad = tmp_path / "bad.csv"
     bad.write_text("z,psi,theta\n1.9,0,0\n1.9,nan,0\n")
     tool = tmp_path / "tool.json"
     tool.write_text('{"tool": [0, 0, 0.1]}')
-    for argv, needle in ((["--targets", str(bad)], "bad.csv: row(s) 2 contain NaN or inf"),
-                         (["--targets", str(targets), "--tool", str(tool)], "'tool' must be 6 finite numbers")):
+    for argv, needle in (
+        (["--targets", str(bad)], "bad.csv: row(s) 2 contain NaN or inf"),
+        (["--targets", str(targets), "--tool", str(tool)], "'tool' must be 6 finite numbers"),
+    ):
         assert main(["compensate", "--identified", str(ident), *argv, "--output", str(tmp_path / "x.csv")]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and needle in err, err

@@ -8,7 +8,6 @@ from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, take
 import rpsjax
 from rpsjax.testing import assert_matches_differences, central_difference
 
-
 FIELDS_CHECKED = ("zeta", "gamma", "kappa", "beta", "r_p", "dq")
 
 
@@ -18,12 +17,12 @@ def test_fds_pose_gradient_matches_finite_differences(batch):
     i = 3
     g0, q0 = take(geom, i), sol.q[i]
     x0 = np.concatenate([np.asarray(getattr(g0, f)) for f in FIELDS_CHECKED])
-    f = lambda v: rpsjax.fds(q0, g0.replace(**{f: v[3 * k: 3 * k + 3] for k, f in enumerate(FIELDS_CHECKED)})).pose  # noqa: E731
+    f = lambda v: rpsjax.fds(q0, g0.replace(**{f: v[3 * k : 3 * k + 3] for k, f in enumerate(FIELDS_CHECKED)})).pose  # noqa: E731
     jac = np.asarray(jax.jacfwd(f)(jnp.asarray(x0)))
     for k, field in enumerate(FIELDS_CHECKED):
         h = 1e-7 if field in ("r_p", "dq") else 1e-6
-        fk = lambda v: f(np.concatenate([x0[:3 * k], v, x0[3 * k + 3:]]))  # noqa: E731
-        assert_matches_differences(jac[:, 3 * k: 3 * k + 3], central_difference(fk, x0[3 * k: 3 * k + 3], h))
+        fk = lambda v: f(np.concatenate([x0[: 3 * k], v, x0[3 * k + 3 :]]))  # noqa: E731
+        assert_matches_differences(jac[:, 3 * k : 3 * k + 3], central_difference(fk, x0[3 * k : 3 * k + 3], h))
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(x0))), jac, atol=1e-10, rtol=0)
 
 

@@ -26,8 +26,9 @@ def test_platform_rotation_is_ry_rx_rz():
 
 def test_leg_joints_match_the_papers_product_of_rotations():
     rng = np.random.default_rng(1)
-    g = rpsjax.Geometry.nominal(zeta=rng.normal(0, 0.05, 3), kappa=rng.normal(0, 0.05, 3),
-                                gamma=rng.normal(0, 0.05, 3), dq=rng.normal(0, 1e-3, 3))
+    g = rpsjax.Geometry.nominal(
+        zeta=rng.normal(0, 0.05, 3), kappa=rng.normal(0, 0.05, 3), gamma=rng.normal(0, 0.05, 3), dq=rng.normal(0, 1e-3, 3)
+    )
     q, lam = rng.uniform(1.8, 2.1, 3), rng.uniform(1.4, 1.8, 3)
     got = np.asarray(rpsjax.leg_joints(q, lam, g))
     for i in range(3):
@@ -86,11 +87,18 @@ def test_cos_sin_against_numpy_per_element():
     library functions beyond their range, and each element independent of its batch."""
     import jax
     import jax.numpy as jnp
+
     from rpsjax.fusion import POLY_LIMIT, cos_sin
 
     rng = np.random.default_rng(5)
-    near = np.concatenate([rng.uniform(-4, 4, 20000), rng.uniform(-POLY_LIMIT, POLY_LIMIT, 20000),
-                           np.arange(-40, 41) * np.pi / 4, [0.0, -0.0, 1e-300, 5e-324]])
+    near = np.concatenate(
+        [
+            rng.uniform(-4, 4, 20000),
+            rng.uniform(-POLY_LIMIT, POLY_LIMIT, 20000),
+            np.arange(-40, 41) * np.pi / 4,
+            [0.0, -0.0, 1e-300, 5e-324],
+        ]
+    )
     c, s = (np.asarray(v) for v in cos_sin(jnp.asarray(near)))
     for got, want in ((c, np.cos(near)), (s, np.sin(near))):
         assert np.all(np.abs(got - want) <= np.spacing(np.abs(want)))
@@ -116,6 +124,7 @@ def test_arctan2_against_numpy_per_element():
     derivative (x dy - y dx) / (x^2 + y^2) forward and reverse."""
     import jax
     import jax.numpy as jnp
+
     from rpsjax.fusion import arctan2
 
     rng = np.random.default_rng(6)

@@ -15,12 +15,17 @@ def test_cholesky_solve_matches_numpy_on_random_spd_systems():
     m = rng.normal(size=(b, n, n))
     a = m @ np.swapaxes(m, 1, 2) + 0.1 * np.eye(n)  # SPD, condition up to ~1e4
     rhs = rng.normal(size=(b, n))
-    x = lm.cholesky_solve([[jnp.asarray(a[:, i, j]) for j in range(n)] for i in range(n)],
-                          [jnp.asarray(rhs[:, i]) for i in range(n)])
-    np.testing.assert_allclose(np.stack([np.asarray(v) for v in x], -1), np.linalg.solve(a, rhs[..., None])[..., 0], rtol=1e-9, atol=1e-12)
+    x = lm.cholesky_solve(
+        [[jnp.asarray(a[:, i, j]) for j in range(n)] for i in range(n)], [jnp.asarray(rhs[:, i]) for i in range(n)]
+    )
+    np.testing.assert_allclose(
+        np.stack([np.asarray(v) for v in x], -1), np.linalg.solve(a, rhs[..., None])[..., 0], rtol=1e-9, atol=1e-12
+    )
     # Not positive definite: NaN (the LM rejects such a step), never a wrong finite answer.
-    bad = lm.cholesky_solve([[jnp.asarray([1.0]), jnp.asarray([2.0])], [jnp.asarray([2.0]), jnp.asarray([1.0])]],
-                            [jnp.asarray([1.0]), jnp.asarray([1.0])])
+    bad = lm.cholesky_solve(
+        [[jnp.asarray([1.0]), jnp.asarray([2.0])], [jnp.asarray([2.0]), jnp.asarray([1.0])]],
+        [jnp.asarray([1.0]), jnp.asarray([1.0])],
+    )
     assert np.all(np.isnan([float(v[0]) for v in bad]))
 
 
@@ -56,8 +61,7 @@ def test_inconsistent_linear_system_stops_stationary_at_the_least_squares_soluti
 
 
 def test_step_limit_and_a_nonfinite_start():
-    res = lm.least_squares(_rosenbrock, jnp.asarray([[-1.2, np.nan], [1.0, 0.0]]), jnp.zeros(2), -1, atol=1e-14,
-                           max_steps=3)
+    res = lm.least_squares(_rosenbrock, jnp.asarray([[-1.2, np.nan], [1.0, 0.0]]), jnp.zeros(2), -1, atol=1e-14, max_steps=3)
     assert [int(s) for s in res.status] == [Status.MAX_STEPS, Status.NONFINITE]
     assert int(res.steps[0]) == 3
 
@@ -95,8 +99,7 @@ CATALOGUE = {
     # the rounding of the damped solve along the null direction, eps cond(J^T J + mu I) ~ 4e-7
     # (mu = 1e-9 of the diagonal, lm.DAMPING_START).
     "rank_deficient": (_rank_deficient, [0.0, 0.0], [1.0, 1.0], Status.CONVERGED, 1e-6),
-    "inconsistent": (_inconsistent, [0.0, 0.0], list(np.linalg.lstsq(*_LINES, rcond=None)[0]), Status.STATIONARY,
-                     3e-8),
+    "inconsistent": (_inconsistent, [0.0, 0.0], list(np.linalg.lstsq(*_LINES, rcond=None)[0]), Status.STATIONARY, 3e-8),
     "nonfinite_start": (_rosenbrock, [np.nan, 0.0], None, Status.NONFINITE, None),
     "start_at_the_root": (_rosenbrock, [1.0, 1.0], [1.0, 1.0], Status.CONVERGED, 0.0),
 }
@@ -138,7 +141,8 @@ def test_every_problem_of_the_catalogue_is_solved_alike_by_every_transformation(
                 assert np.max(np.abs(fun(tuple(np.asarray(u)[:, :1]), 0.0))) <= 1e-14, (name, how)
             if reference is not None:
                 np.testing.assert_allclose(np.asarray(u)[:, 0], reference, rtol=0, atol=close, err_msg=f"{name}, {how}")
-                np.testing.assert_allclose(np.asarray(u)[:, 0], np.asarray(u0)[:, 0], rtol=0, atol=1e-14,
-                                           err_msg=f"{name}, {how}")
+                np.testing.assert_allclose(
+                    np.asarray(u)[:, 0], np.asarray(u0)[:, 0], rtol=0, atol=1e-14, err_msg=f"{name}, {how}"
+                )
         if int(steps0[0]) > 1:  # the straggler was finished in the compacted batch, and only there
             assert int(runs["compaction on"][3][1]) > 0 and int(runs["compaction off"][3][1]) == 0, name

@@ -8,15 +8,23 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import kill_at_first_checkpoint
 
 import rpsjax
-from conftest import kill_at_first_checkpoint
 from rpsjax import monte_carlo as mc
 from rpsjax import tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
-SPEC = {"zeta": {"bound": 4e-3}, "kappa": {"bound": 4e-3}, "gamma": {"sigma": 2e-3}, "alpha": {"bound": 4e-3},
-        "beta": {"bound": 4e-3}, "r_p": {"sigma": 1e-4}, "r_b": {"bound": 1.3e-4}, "dq": {"sigma": 1e-4}}
+SPEC = {
+    "zeta": {"bound": 4e-3},
+    "kappa": {"bound": 4e-3},
+    "gamma": {"sigma": 2e-3},
+    "alpha": {"bound": 4e-3},
+    "beta": {"bound": 4e-3},
+    "r_p": {"sigma": 1e-4},
+    "r_b": {"bound": 1.3e-4},
+    "dq": {"sigma": 1e-4},
+}
 Q = np.array([[1.956, 1.956, 1.956], [1.778, 2.159, 1.956]])
 CHUNK, SAMPLES, SEED = 128, 128 * 160, 11
 
@@ -25,8 +33,17 @@ CHUNK, SAMPLES, SEED = 128, 128 * 160, 11
 def run(tmp_path_factory):
     """One in-process run with the raw samples kept; the CLI runs below repeat it."""
     out = tmp_path_factory.mktemp("mc")
-    res = mc.montecarlo(tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED,
-                        chunk=CHUNK, out=str(out), keep_samples=True, progress=False)
+    res = mc.montecarlo(
+        tol.tolerance_spec(SPEC),
+        rpsjax.Geometry.nominal(),
+        q=Q,
+        samples=SAMPLES,
+        seed=SEED,
+        chunk=CHUNK,
+        out=str(out),
+        keep_samples=True,
+        progress=False,
+    )
     return res, out
 
 
@@ -82,8 +99,15 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
 def test_sampled_moments_match_the_linearised_prediction():
     # The mean error is second order in the tolerances (the z error of a symmetric pose is
     # quadratic), so "small" must be small against the sampling error: 1/200 of the spec above.
-    res = mc.montecarlo(tol.tolerance_spec(SPEC).scaled(0.005), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES,
-                        seed=SEED + 1, chunk=CHUNK, progress=False)  # same shapes: no new compile
+    res = mc.montecarlo(
+        tol.tolerance_spec(SPEC).scaled(0.005),
+        rpsjax.Geometry.nominal(),
+        q=Q,
+        samples=SAMPLES,
+        seed=SEED + 1,
+        chunk=CHUNK,
+        progress=False,
+    )  # same shapes: no new compile
     n = res.count[:, None, None]
     sd = np.sqrt(np.diagonal(res.linear_cov, axis1=-2, axis2=-1))
     # Sampling error of a mean and of a covariance entry (normal approximation), 5 sigma.
@@ -96,9 +120,26 @@ def _cli(inputs, out, *extra, env=None):
     # The subprocesses share a persistent compilation cache (the suite's, see conftest.py): the
     # resumed run reuses the killed run's compiled functions.
     env = {"JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR", str(inputs / "jax_cache")), **(env or {})}
-    cmd = [sys.executable, "-m", "rpsjax.cli", "montecarlo", "--spec", str(inputs / "spec.json"),
-           "--q", str(inputs / "q.csv"), "--samples", str(SAMPLES), "--seed", str(SEED), "--chunk", str(CHUNK),
-           "--out", str(out), "--no-progress", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "rpsjax.cli",
+        "montecarlo",
+        "--spec",
+        str(inputs / "spec.json"),
+        "--q",
+        str(inputs / "q.csv"),
+        "--samples",
+        str(SAMPLES),
+        "--seed",
+        str(SEED),
+        "--chunk",
+        str(CHUNK),
+        "--out",
+        str(out),
+        "--no-progress",
+        *extra,
+    ]
     return cmd, {**os.environ, **env}
 
 
@@ -177,8 +218,9 @@ def test_results_csv_names_units_and_converts_angles(run):
 def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
     res, _ = run
     cmd, env = _cli(inputs, tmp_path / "sharded", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
-    probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.device_count())"], env=env,
-                           capture_output=True, text=True)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import jax; print(jax.device_count())"], env=env, capture_output=True, text=True
+    )
     assert probe.stdout.strip() == "4"
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
@@ -272,14 +314,17 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
     # Independently: u from the sample's own words (in Python, as documented), then bound (2u - 1) or sigma ndtri(u).
     words = np.array(_words(np.asarray(jax.random.key_data(key)), 7, 22))
     u = (words.astype(float) + 0.5) * 2.0**-32
-    np.testing.assert_allclose(full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0)
+    np.testing.assert_allclose(
+        full[7], np.where(sigma > 0, sigma * np.asarray(ndtri(u)), bound * (2 * u - 1)), rtol=1e-15, atol=0
+    )
     assert np.all(full[:, 3] == 0) and np.all(np.abs(full[:, bound > 0]) < bound[bound > 0])
 
 
 def test_chunk_size_does_not_change_the_numbers(run):
     res, _ = run
-    other = mc.montecarlo(tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED,
-                          chunk=4 * CHUNK, progress=False)
+    other = mc.montecarlo(
+        tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED, chunk=4 * CHUNK, progress=False
+    )
     np.testing.assert_array_equal(other.count, res.count)
     np.testing.assert_array_equal(other.hist, res.hist)
     np.testing.assert_array_equal(other.max, res.max)

@@ -22,12 +22,16 @@ RUNS = textwrap.dedent("""
                                     commands="own", out=out, progress=False)
         return (st.fraction * 96).round().astype(int).tolist()
 """)
-SCRIPT = PROLOGUE + RUNS + textwrap.dedent("""
+SCRIPT = (
+    PROLOGUE
+    + RUNS
+    + textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     rpsjax.montecarlo(spec, rpsjax.Geometry.nominal(), q=np.array([[1.9, 1.9, 1.9], [1.8, 2.0, 1.95]]),
                       samples=2048, chunk=512, out=out, progress=False)
     print("REACHED", json.dumps(workspace_counts(out + "_workspace")))
 """)
+)
 
 
 def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_path):
@@ -48,5 +52,3 @@ def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_pat
         assert json.loads(out.split("REACHED ")[1].splitlines()[0]) == want
     assert os.path.exists(tmp_path / "p0_workspace" / "state.npz")
     assert not os.path.exists(tmp_path / "p1_workspace") or os.listdir(tmp_path / "p1_workspace") == []
-
-

@@ -7,7 +7,6 @@ import os
 import textwrap
 
 import numpy as np
-
 from multihost import PROLOGUE, one_process, two_processes
 
 STUDY = PROLOGUE + textwrap.dedent("""

@@ -120,8 +120,12 @@ def test_straggler_reports_stationary_point():
     assert int(sol.status) == rpsjax.Status.STATIONARY
     assert float(sol.residual) > 1e-6 and int(sol.iterations) < 100
     # scipy from the same start finds no zero either: the residual stays far above tolerance.
-    u0 = np.concatenate([np.asarray(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g)),
-                         np.asarray(kin.leg_variables(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g), g)[1])])
+    u0 = np.concatenate(
+        [
+            np.asarray(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g)),
+            np.asarray(kin.leg_variables(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g), g)[1]),
+        ]
+    )
     u = _scipy_solve("fds", np.asarray(STRAGGLER_Q), g, u0)
     res = np.asarray(rpsjax.loop_residual(u[:6], np.asarray(STRAGGLER_Q), u[6:], g))
     assert np.max(np.abs(res)) > 1e-6
@@ -133,8 +137,7 @@ def test_straggler_does_not_slow_the_batch(batch):
     n = 128
     q = np.concatenate([np.asarray(sol.q)] * 2)
     g = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x]), geom)
-    g = jax.tree_util.tree_map(lambda x, v: x.at[n - 1].set(jnp.asarray(v)), g,
-                               rpsjax.Geometry(**STRAGGLER_GEOMETRY))
+    g = jax.tree_util.tree_map(lambda x, v: x.at[n - 1].set(jnp.asarray(v)), g, rpsjax.Geometry(**STRAGGLER_GEOMETRY))
     q[n - 1] = STRAGGLER_Q
     mixed = rpsjax.fds(q, g)
     assert int(mixed.status[n - 1]) == rpsjax.Status.STATIONARY
@@ -142,7 +145,7 @@ def test_straggler_does_not_slow_the_batch(batch):
     clean = rpsjax.fds(np.asarray(sol.q), geom)
     np.testing.assert_allclose(mixed.pose[:64], clean.pose, atol=1e-14, rtol=0)
     np.testing.assert_array_equal(mixed.iterations[:64], clean.iterations)
-    np.testing.assert_array_equal(mixed.iterations[64:n - 1], clean.iterations[:63])
+    np.testing.assert_array_equal(mixed.iterations[64 : n - 1], clean.iterations[:63])
     assert int(mixed.iterations[n - 1]) > int(np.max(clean.iterations))  # it did iterate longer
     # The loop itself: with compaction the full-width loop stops once few problems run (the
     # straggler finishes in the small one); turned off, it runs as long as the straggler, and
@@ -201,14 +204,16 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
     whole = rpsjax.fds(q, nominal)
     assert compiled_solvers() == before
     for lo in (0, 256, 512):
-        part = rpsjax.fds(q[lo:lo + 256], nominal)
-        np.testing.assert_array_equal(np.asarray(whole.pose)[lo:lo + 256], np.asarray(part.pose))
-        np.testing.assert_array_equal(np.asarray(whole.iterations)[lo:lo + 256], np.asarray(part.iterations))
+        part = rpsjax.fds(q[lo : lo + 256], nominal)
+        np.testing.assert_array_equal(np.asarray(whole.pose)[lo : lo + 256], np.asarray(part.pose))
+        np.testing.assert_array_equal(np.asarray(whole.iterations)[lo : lo + 256], np.asarray(part.iterations))
     monkeypatch.setattr(solve, "BUCKET_MAX", 65536)
     for n in range(1, 300_000, 997):
         plan = solve.chunks(n)
         assert sum(m for _, m, _ in plan) == n and all(size == m for _, m, size in plan[:-1])
-        assert plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
+        assert (
+            plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
+        )
 
 
 def test_the_fds_jacobian_in_closed_form_is_the_forward_mode_one(batch, nominal):

@@ -46,8 +46,7 @@ def test_verdicts_follow_from_the_curves(quick):
     peaks = {n: float(np.max(m)) for n, m in c1.items() if n.endswith("_3")}
     top2 = sorted(peaks, key=peaks.get)[-2:]
     assert v["largest"] == ({n[:-2] for n in top2} == {"gamma", "zeta"})
-    assert v["significant"] == (min(peaks[f"{f}_3"] for f in ("kappa", "beta", "alpha"))
-                                > max(peaks["r_p_3"], peaks["r_b_3"]))
+    assert v["significant"] == (min(peaks[f"{f}_3"] for f in ("kappa", "beta", "alpha")) > max(peaks["r_p_3"], peaks["r_b_3"]))
     for key, (a, b) in (("gamma_zeta", ("gamma_3", "zeta_3")), ("kappa_beta", ("kappa_3", "beta_3"))):
         d = np.max(np.abs(c1[a] - c1[b])) / np.max(c1[a])
         assert v[key] == ("identical" if d < 1e-3 else "alike" if d < study.ALIKE else "not alike")

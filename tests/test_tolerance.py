@@ -12,8 +12,16 @@ from rpsjax import tolerance as tol
 from rpsjax.cli import main
 
 Q = jnp.array([1.778, 2.159, 1.956])  # the paper's Case 2 leg lengths
-SPEC = {"zeta": {"bound": 1e-3}, "kappa": {"bound": 1e-3}, "gamma": {"bound": 1e-3}, "alpha": {"bound": 1e-3},
-        "beta": {"bound": 1e-3}, "r_p": {"bound": 1e-4}, "r_b": {"bound": 1e-4}, "dq": {"bound": 5e-5}}
+SPEC = {
+    "zeta": {"bound": 1e-3},
+    "kappa": {"bound": 1e-3},
+    "gamma": {"bound": 1e-3},
+    "alpha": {"bound": 1e-3},
+    "beta": {"bound": 1e-3},
+    "r_p": {"bound": 1e-4},
+    "r_b": {"bound": 1e-4},
+    "dq": {"bound": 5e-5},
+}
 
 
 @pytest.fixture(scope="module")
@@ -77,10 +85,14 @@ def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2
 
     problem = S.problem(kind)
     rng = np.random.default_rng(3)
-    x = Q + rng.uniform(-0.05, 0.05, (5, 3)) if kind == "fds" else np.array([1.85, 0.05, -0.08]) + rng.uniform(-0.05, 0.05, (5, 3))
+    x = (
+        Q + rng.uniform(-0.05, 0.05, (5, 3))
+        if kind == "fds"
+        else np.array([1.85, 0.05, -0.08]) + rng.uniform(-0.05, 0.05, (5, 3))
+    )
     per_problem = testing.random_errors(rng, 5)
     eye = np.eye(24)
-    units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i: 3 * i + 3]) for i, f in enumerate(rpsjax.geometry.FIELDS)})
+    units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i : 3 * i + 3]) for i, f in enumerate(rpsjax.geometry.FIELDS)})
     for g in (case2, per_problem):
         sol = problem.solve(x, g)
         known, flat_g = S.prepare(problem.known, x, g, None)[:2]
@@ -181,12 +193,15 @@ def test_ranking_orders_by_contribution(case2):
     assert rows[0][0].split("_")[0] in ("gamma", "zeta")  # the paper's dominant errors
 
 
-@pytest.mark.parametrize("data, needle", [
-    ({"banana": {"bound": 1}}, "unknown tolerance parameter 'banana'"),
-    ({"zeta": {"bound": -1}}, "must be a finite number >= 0"),
-    ({"zeta": {"bound": 1, "sigma": 2}}, "must be"),
-    ({"zeta": 0.1}, "must be"),
-])
+@pytest.mark.parametrize(
+    "data, needle",
+    [
+        ({"banana": {"bound": 1}}, "unknown tolerance parameter 'banana'"),
+        ({"zeta": {"bound": -1}}, "must be a finite number >= 0"),
+        ({"zeta": {"bound": 1, "sigma": 2}}, "must be"),
+        ({"zeta": 0.1}, "must be"),
+    ],
+)
 def test_bad_tolerance_specs(data, needle):
     with pytest.raises(ValueError, match=None) as e:
         tol.tolerance_spec(data)
@@ -199,7 +214,12 @@ def test_tolerance_command(tmp_path, capsys):
     spec = tmp_path / "tol.json"
     spec.write_text(json.dumps({**SPEC, "r_b": {"sigma": 4e-5}}))  # a sigma: its box is +-3 sigma
     out = tmp_path / "report.json"
-    assert main(["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--output", str(out), "--starts", "4", "--steps", "10"]) == 0
+    assert (
+        main(
+            ["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--output", str(out), "--starts", "4", "--steps", "10"]
+        )
+        == 0
+    )
     rep = json.loads(out.read_text())
     assert len(rep["ranking"]) == 22 and rep["worst_case"]["nonlinear_m"] >= rep["worst_case"]["first_order_m"] * 0.9
     assert "3 sigma" in rep["box_rule"]
@@ -211,7 +231,9 @@ def test_tolerance_command(tmp_path, capsys):
     assert main(["tolerance", "--spec", str(tmp_path / "missing.json"), "--q", "1,2,3"]) == 2
     capsys.readouterr()
     assert main(["tolerance", "--spec", str(spec), "--q", "1.778,2.159,1.956", "--starts", "0"]) == 2
-    assert capsys.readouterr().err.strip() == "rpsjax tolerance: --starts must be at least 1 and --steps at least 0, got 0 and 100"
+    assert (
+        capsys.readouterr().err.strip() == "rpsjax tolerance: --starts must be at least 1 and --steps at least 0, got 0 and 100"
+    )
 
 
 def test_worst_case_refuses_what_it_cannot_search(case2):

@@ -48,10 +48,12 @@ def test_limits_read_and_write_json_and_reject_bad_values_naming_the_key(tmp_pat
     lim.to_json(path)
     back = rpsjax.Limits.from_json(path)
     assert back.to_dict() == lim.to_dict() and json.loads(path.read_text())["units"]["cone"] == "rad"
-    for data, needle in (({"q_min": 2.0, "q_max": 1.9}, "'q_min' must be below 'q_max'"),
-                         ({"cone": -0.1}, "'cone' must be finite and not negative"),
-                         ({"q_max": [1, 2]}, "'q_max' must be 3 numbers"),
-                         ({"stroke": 1}, "unknown limits key(s) ['stroke']")):
+    for data, needle in (
+        ({"q_min": 2.0, "q_max": 1.9}, "'q_min' must be below 'q_max'"),
+        ({"cone": -0.1}, "'cone' must be finite and not negative"),
+        ({"q_max": [1, 2]}, "'q_max' must be 3 numbers"),
+        ({"stroke": 1}, "unknown limits key(s) ['stroke']"),
+    ):
         with pytest.raises(ValueError, match=None) as e:
             rpsjax.Limits.from_dict(data)
         assert needle in str(e.value) and "\n" not in str(e.value)
@@ -71,8 +73,16 @@ def test_margins_at_the_level_platform_are_the_hand_computed_ones():
     b = np.stack([R_B * np.cos(ANGLES), R_B * np.sin(ANGLES), np.zeros(3)], -1)
     seg = [b[i] + t * (a[i] - b[i]) for i in range(3)]
     gaps = [np.min(np.linalg.norm(seg[i][::50, None] - seg[j][None, ::50], axis=-1)) for i, j in ((0, 1), (1, 2), (2, 0))]
-    expected = np.concatenate([np.full(3, length - 1.5), np.full(3, 2.2 - length), np.full(3, lam - 1.0),
-                               np.full(3, 2.5 - lam), np.full(3, 0.4 - lean), np.array(gaps) - 0.03])
+    expected = np.concatenate(
+        [
+            np.full(3, length - 1.5),
+            np.full(3, 2.2 - length),
+            np.full(3, lam - 1.0),
+            np.full(3, 2.5 - lam),
+            np.full(3, 0.4 - lean),
+            np.array(gaps) - 0.03,
+        ]
+    )
     np.testing.assert_allclose(np.asarray(c.margins), expected, rtol=0, atol=1e-5)  # the brute force's grid: 2.5e-3 / 50
     np.testing.assert_allclose(np.asarray(c.margins)[:15], expected[:15], rtol=0, atol=1e-12)
     assert c.names[int(c.binding)] == lim.names()[int(np.argmin(expected))]
@@ -84,8 +94,7 @@ def test_margins_at_the_level_platform_are_the_hand_computed_ones():
     a = np.array([x, y, z]) + np.stack([R_P * np.cos(ANGLES), R_P * np.sin(ANGLES), np.zeros(3)], -1) @ rot.T
     leg = a - b
     lean = np.arccos(leg @ rot[:, 2] / np.linalg.norm(leg, axis=-1))
-    np.testing.assert_allclose(np.asarray(rpsjax.check_limits(sol, NOMINAL, lim).margins)[12:15], 0.4 - lean,
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(rpsjax.check_limits(sol, NOMINAL, lim).margins)[12:15], 0.4 - lean, rtol=0, atol=1e-12)
 
 
 def test_the_reachable_set_is_the_one_the_ideal_ids_and_the_strokes_give():
@@ -97,7 +106,7 @@ def test_the_reachable_set_is_the_one_the_ideal_ids_and_the_strokes_give():
     clear = np.abs(margin) > 1e-9
     assert 0.2 < np.mean(margin > 0) < 0.8  # a set with both kinds of point
     np.testing.assert_array_equal(w.reachable[clear], (margin > 0)[clear])
-    cell = (0.2 * np.radians(10) ** 2)
+    cell = 0.2 * np.radians(10) ** 2
     assert w.volume == pytest.approx(cell * np.sum(margin > 0), rel=0, abs=1e-12)
 
 
@@ -143,8 +152,9 @@ def test_the_command_writes_the_workspace_files(tmp_path, capsys):
     limits = tmp_path / "limits.json"
     limits.write_text(json.dumps({"q_min": 1.65, "q_max": 2.15}))
     out = tmp_path / "ws"
-    assert main(["workspace", "--limits", str(limits), "--grid", "1.7:2.1:3,-30:30:7,-30:30:7", "--degrees",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["workspace", "--limits", str(limits), "--grid", "1.7:2.1:3,-30:30:7,-30:30:7", "--degrees", "--out", str(out)]) == 0
+    )
     summary = json.loads((out / "workspace.json").read_text())
     rows = (out / "workspace.csv").read_text().splitlines()
     assert rows[0].startswith("z_m,psi_rad,theta_rad,status,reachable,binding_limit") and len(rows) == 1 + 147
@@ -207,16 +217,50 @@ def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
     limits.write_text(json.dumps({"q_max": 2.0}))
     spec.write_text(json.dumps({"dq": {"bound": 0.01}}))
     out = tmp_path / "ws"
-    assert main(["workspace", "--limits", str(limits), "--grid", "1.92:1.955:7,-2:2:3,-2:2:3", "--degrees", "--spec", str(spec),
-                 "--samples", "64", "--commands", "own", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "workspace",
+                "--limits",
+                str(limits),
+                "--grid",
+                "1.92:1.955:7,-2:2:3,-2:2:3",
+                "--degrees",
+                "--spec",
+                str(spec),
+                "--samples",
+                "64",
+                "--commands",
+                "own",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = (out / "workspace.csv").read_text().splitlines()
     axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))
-    st = rpsjax.workspace_study(rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), NOMINAL, rpsjax.Limits(q_max=2.0), *axes,
-                                samples=64, commands="own")
+    st = rpsjax.workspace_study(
+        rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), NOMINAL, rpsjax.Limits(q_max=2.0), *axes, samples=64, commands="own"
+    )
     assert rows[0].endswith(",fraction_reached")
     np.testing.assert_allclose([float(r.split(",")[-1]) for r in rows[1:]], st.fraction, rtol=0, atol=0)
-    again = ["workspace", "--limits", str(limits), "--grid", "1.92:1.955:7,-2:2:3,-2:2:3", "--degrees", "--spec",
-             str(spec), "--samples", "64", "--commands", "own", "--out", str(out)]
+    again = [
+        "workspace",
+        "--limits",
+        str(limits),
+        "--grid",
+        "1.92:1.955:7,-2:2:3,-2:2:3",
+        "--degrees",
+        "--spec",
+        str(spec),
+        "--samples",
+        "64",
+        "--commands",
+        "own",
+        "--out",
+        str(out),
+    ]
     capsys.readouterr()
     assert main(again) == 2 and "--resume" in capsys.readouterr().err  # the folder holds the study's checkpoint
     assert main(again + ["--resume"]) == 0 and (out / "workspace.csv").read_text().splitlines() == rows
@@ -236,8 +280,20 @@ def test_the_commands_add_the_sampled_share_and_check_a_path(tmp_path, capsys):
 def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, monkeypatch):
     spec, lim = rpsjax.tolerance_spec({"dq": {"bound": 0.01}}), rpsjax.Limits(q_max=2.0)
     axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))
-    run = lambda **kw: rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=128, chunk=64, commands="own",  # noqa: E731
-                                              progress=False, **kw)
+
+    def run(**kw):
+        return rpsjax.workspace_study(
+            spec,
+            NOMINAL,
+            lim,
+            *axes,
+            samples=128,
+            chunk=64,
+            commands="own",
+            progress=False,
+            **kw,
+        )
+
     plain = run()
     # Interrupted (Ctrl-C) right after its first checkpoint, then resumed: the uninterrupted numbers.
     save = rpsjax.monte_carlo.ChunkedRun.save
@@ -262,5 +318,15 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
         run(out=str(tmp_path / "run"))
     np.testing.assert_array_equal(run(out=str(tmp_path / "run"), resume=True).fraction, plain.fraction)
     with pytest.raises(ValueError, match="different settings"):
-        rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=128, chunk=64, commands="nominal", progress=False,
-                               out=str(tmp_path / "run"), resume=True)
+        rpsjax.workspace_study(
+            spec,
+            NOMINAL,
+            lim,
+            *axes,
+            samples=128,
+            chunk=64,
+            commands="nominal",
+            progress=False,
+            out=str(tmp_path / "run"),
+            resume=True,
+        )

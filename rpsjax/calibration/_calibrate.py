@@ -16,10 +16,9 @@ from ..geometry import Geometry
 from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
 from ..tolerance import PAPER_SPEC
 from ._fit import FitData, FitState, fit_on
-from ._identifiability import Identifiability, RANK_RTOL, analyse, undetermined
+from ._identifiability import RANK_RTOL, Identifiability, analyse, undetermined
 from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
 from ._prior import box_of_prior, free_mask_of, held_by, precision_of, prior_spec, std_of_prior, with_prior_rows
-
 
 LOSSES = ("auto", "linear", "huber", "cauchy")
 
@@ -131,8 +130,12 @@ def reading_problems(q, measured, measurement) -> list:
         out = [(bad, "contain NaN or inf"), (far, f"have a position or leg beyond {PLAUSIBLE_POSITION:g} m")]
         angles = kind.angles(flat)
         if angles is not None:
-            out.append((~bad & (np.abs(angles) > PLAUSIBLE_ANGLE).any(-1),
-                        "have an angle beyond 2 pi rad (degrees? the angles are in rad)"))
+            out.append(
+                (
+                    ~bad & (np.abs(angles) > PLAUSIBLE_ANGLE).any(-1),
+                    "have an angle beyond 2 pi rad (degrees? the angles are in rad)",
+                )
+            )
     return out
 
 
@@ -206,22 +209,42 @@ def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, lengt
     counts = reachable.sum(-1) * m
     few = counts.min() + int((prior_w * free_mask > 0).sum()) < free_mask.sum()
     if few or counts.min() <= ident.rank:
-        what = (f"fewer than the {int(free_mask.sum())} free parameters" if few else
-                f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)")
-        raise ValueError(f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
-                         f"measurements) are {what}; measure more configurations")
+        what = (
+            f"fewer than the {int(free_mask.sum())} free parameters"
+            if few
+            else f"no more than the {ident.rank} parameters they determine (nothing left to check the fit)"
+        )
+        raise ValueError(
+            f"{int(counts.min())} measured values (from {int(reachable.sum(-1).min())} usable "
+            f"measurements) are {what}; measure more configurations"
+        )
     aug = np.concatenate([jw[:, free_mask], np.diag((prior_w * scale)[free_mask])], 0)
     sub = analyse(aug, [nm for nm, f in zip(names, free_mask) if f], scale[free_mask], length)
     if sub.rank < free_mask.sum():
         mixed = sorted({nm for d in sub.null_directions for nm, _ in d})
-        warnings.warn(f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
-                      "they are not moved along the undetermined direction(s)", stacklevel=3)
+        warnings.warn(
+            f"free parameter(s) {', '.join(mixed)} are not identifiable from these measurements; "
+            "they are not moved along the undetermined direction(s)",
+            stacklevel=3,
+        )
     return free_mask, ident
 
 
-def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
-              targets=None, free=None, sigma=None, prior=PAPER_SPEC, loss: str = "auto",
-              max_steps: int = 50, devices=None) -> Calibration:
+def calibrate(
+    q,
+    measured,
+    nominal: Geometry,
+    frames: Frames | None = None,
+    *,
+    measurement: str = "pose",
+    targets=None,
+    free=None,
+    sigma=None,
+    prior=PAPER_SPEC,
+    loss: str = "auto",
+    max_steps: int = 50,
+    devices=None,
+) -> Calibration:
     """Identify the geometry and measurement frames from readings at configurations ``q``.
 
     Args:
@@ -256,7 +279,7 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     q, measured = _validate(q, measured, measurement)
     batch, n = q.shape[:-2], q.shape[-2]
     qf = q.reshape((-1, n, 3))
-    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1:])
+    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1 :])
     c = qf.shape[0]
     _check_variation(qf)
     names = parameter_names(measurement, k)
@@ -271,11 +294,18 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
 
     def run(theta, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
         """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
-        d = FitData(qj, mj, nominal, jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
-                    jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw), scale_j,
-                    jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
-                    jnp.zeros((c, p, p)) if null is None else jnp.asarray(null), jnp.asarray(theta0_prior),
-                    jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))))
+        d = FitData(
+            qj,
+            mj,
+            nominal,
+            jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
+            jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw),
+            scale_j,
+            jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
+            jnp.zeros((c, p, p)) if null is None else jnp.asarray(null),
+            jnp.asarray(theta0_prior),
+            jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))),
+        )
         return jax.tree_util.tree_map(np.asarray, fit_on(devices or (), jnp.asarray(theta), d, steps, measurement, k))
 
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
@@ -314,9 +344,11 @@ def calibrate(q, measured, nominal: Geometry, frames: Frames | None = None, *, m
     theta, r = out.theta, out.r
     if loss == "auto" and robust.any():
         rows = [f"{row_list(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
-        warnings.warn(f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
-                      f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
-                      stacklevel=2)
+        warnings.warn(
+            f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
+            f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
+            stacklevel=2,
+        )
     sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
     for i, g in enumerate(measurement.groups(m)):
         sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
@@ -391,8 +423,10 @@ def _check_variation(q):
     """A ValueError when a calibration's configurations do not vary (the same legs in every row)."""
     for i in range(q.shape[0]):
         if np.ptp(q[i], 0).max() <= 1e-9 * (1.0 + np.abs(q[i]).max()):
-            raise ValueError(f"the {q.shape[1]} configurations{'' if q.shape[0] == 1 else f' of calibration {i}'} have "
-                             "the same leg lengths; measure different configurations")
+            raise ValueError(
+                f"the {q.shape[1]} configurations{'' if q.shape[0] == 1 else f' of calibration {i}'} have "
+                "the same leg lengths; measure different configurations"
+            )
 
 
 def _warn_undetermined(std, cov, box, names, with_prior):
@@ -408,10 +442,13 @@ def _warn_undetermined(std, cov, box, names, with_prior):
         which = sorted({nm for over, _ in found for nm in over}, key=names.index)
         combos = sum(len(cmb) for _, cmb in found)
         what = "the prior's box" if with_prior else "the paper's error box"
-        warnings.warn(f"the data do not determine {', '.join(which) or 'any single parameter'} "
-                      f"({combos} combination(s) in all) to within {what} (in {len(hit)} of {len(std)} calibration(s)): "
-                      "do not command the machine with them; plan configurations with `rpsjax design-calibration`, "
-                      "measure more, or give a prior", stacklevel=3)
+        warnings.warn(
+            f"the data do not determine {', '.join(which) or 'any single parameter'} "
+            f"({combos} combination(s) in all) to within {what} (in {len(hit)} of {len(std)} calibration(s)): "
+            "do not command the machine with them; plan configurations with `rpsjax design-calibration`, "
+            "measure more, or give a prior",
+            stacklevel=3,
+        )
 
 
 def _estimate_sigma(r, reachable, measurement, robust, fitted):

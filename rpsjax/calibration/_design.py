@@ -18,14 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from ._identifiability import identifiability
-from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
-
 
 from .. import measurements as meas
 from ..frames import Frames
 from ..geometry import Geometry
 from ..solve import fds, ids
+from ._identifiability import identifiability
+from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
 
 INDICES = ("noise_amplification", "product", "min_singular", "condition")
 #: Default leg strokes (m) of the paper's manipulator, where it has its working mode.
@@ -100,6 +99,7 @@ def _gradient(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, 
     def total(y):
         v, good = _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name)
         return jnp.sum(jnp.where(good, v, 0.0))
+
     return jax.grad(total)(y)
 
 
@@ -125,10 +125,21 @@ def _bounds(bounds):
     return b[:, 0], b[:, 1], by_task
 
 
-def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int = 30, *, bounds=None,
-                       index: str = "noise_amplification", starts: int = 8, steps: int = 150,
-                       learning_rate: float = 0.02, seed: int = 0, measurement: str = "pose", targets=None,
-                       free=None) -> Design:
+def design_calibration(
+    nominal: Geometry,
+    frames: Frames | None = None,
+    n: int = 30,
+    *,
+    bounds=None,
+    index: str = "noise_amplification",
+    starts: int = 8,
+    steps: int = 150,
+    learning_rate: float = 0.02,
+    seed: int = 0,
+    measurement: str = "pose",
+    targets=None,
+    free=None,
+) -> Design:
     """Choose ``n`` configurations inside ``bounds`` that maximise an observability index.
 
     Args:
@@ -160,8 +171,10 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     names = parameter_names(measurement, k)
     m = len(row_weights(measurement, None, 1.0, k))
     if n * m <= len(names):
-        raise ValueError(f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
-                         f"a calibration needs more (n >= {len(names) // m + 1})")
+        raise ValueError(
+            f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
+            f"a calibration needs more (n >= {len(names) // m + 1})"
+        )
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
     w = row_weights(measurement, None, length, k)
@@ -205,6 +218,15 @@ def design_calibration(nominal: Geometry, frames: Frames | None = None, n: int =
     q = to_q(x)
     start_q = np.stack([to_q(lo + (hi - lo) * s) for s in start_y])
     final = identifiability(q, nominal, frames, measurement=measurement, targets=targets, free=free_names)
-    return Design(q=q, start_q=start_q, task=x if by_task else None, index_name=index, index=float(index_value(best_v[b], index)),
-                  indices=final.indices, start_index=index_value(start_v, index), final_index=index_value(best_v, index),
-                  history=index_value(np.array(history), index), free=free_names)
+    return Design(
+        q=q,
+        start_q=start_q,
+        task=x if by_task else None,
+        index_name=index,
+        index=float(index_value(best_v[b], index)),
+        indices=final.indices,
+        start_index=index_value(start_v, index),
+        final_index=index_value(best_v, index),
+        history=index_value(np.array(history), index),
+        free=free_names,
+    )

@@ -16,7 +16,6 @@ from ..lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_
 from ..solve import Solution
 from ._model import readings, readings_jacobian
 
-
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
 
 
@@ -141,8 +140,11 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     col = jnp.sqrt(diag) * jnp.sqrt(2 * cost_t)[:, None]
     grad = jnp.einsum("cmp,cm->cp", jw_t, rr_t) + pj * pr_t
     cosine = jnp.max(jnp.abs(grad) / jnp.where(col > 0, col, jnp.inf), -1)
-    conv = ~first & ((accept & (tiny | tiny_gain)) | (accept & (rho > 0.25) & (cosine <= 1e-10))
-                     | (~accept & reach_ok & (tiny | (predicted <= 1e-16 * s.cost))))
+    conv = ~first & (
+        (accept & (tiny | tiny_gain))
+        | (accept & (rho > 0.25) & (cosine <= 1e-10))
+        | (~accept & reach_ok & (tiny | (predicted <= 1e-16 * s.cost)))
+    )
     mu, nu = damping_update(s.mu, s.nu, active & ~first, accept & ~first, rho)
     mu = jnp.where(first, initial_damping(jnp.max(diag, -1)), mu)
     steps = s.steps + active.astype(jnp.int32)
@@ -150,8 +152,17 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     later = jnp.where(~jnp.isfinite(cost), Status.NONFINITE, jnp.where(steps >= max_steps, Status.MAX_STEPS, RUNNING))
     status = jnp.where(active, jnp.where(conv, Status.CONVERGED, later), s.status).astype(jnp.int32)
     keep = lambda new, old: jnp.where(accept.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
-    return FitState(keep(trial, s.theta), keep(r_t, s.r), keep(jw_t, s.jw), jax.tree_util.tree_map(keep, sol_t, s.sol),
-                    cost, mu, nu, steps, status)
+    return FitState(
+        keep(trial, s.theta),
+        keep(r_t, s.r),
+        keep(jw_t, s.jw),
+        jax.tree_util.tree_map(keep, sol_t, s.sol),
+        cost,
+        mu,
+        nu,
+        steps,
+        status,
+    )
 
 
 def _fresh(theta, d: FitData) -> FitState:
@@ -161,9 +172,17 @@ def _fresh(theta, d: FitData) -> FitState:
     zf, zi = jnp.zeros((c, n), dtype), jnp.zeros((c, n), jnp.int32)
     sol = Solution(jnp.zeros((c, n, 6), dtype), d.q, jnp.zeros((c, n, 3), dtype), zi, zi.astype(bool), zf, zi, zf)
     r = jnp.zeros(d.sw.shape, dtype)
-    return FitState(theta, r, jnp.zeros((c, r[0].size, theta.shape[-1]), dtype), sol, jnp.full((c,), jnp.inf, dtype),
-                    jnp.ones((c,), dtype), jnp.full((c,), 2.0, dtype), jnp.full((c,), -1, jnp.int32),
-                    jnp.full((c,), RUNNING, jnp.int32))
+    return FitState(
+        theta,
+        r,
+        jnp.zeros((c, r[0].size, theta.shape[-1]), dtype),
+        sol,
+        jnp.full((c,), jnp.inf, dtype),
+        jnp.ones((c,), dtype),
+        jnp.full((c,), 2.0, dtype),
+        jnp.full((c,), -1, jnp.int32),
+        jnp.full((c,), RUNNING, jnp.int32),
+    )
 
 
 def _per_calibration(d: FitData):
@@ -226,8 +245,15 @@ def _sharded(devices: tuple, measurement, targets, lanes: int):
     shard, rep = PartitionSpec("calibrations"), PartitionSpec()
     d_spec = FitData(*([shard] * len(FitData._fields)))._replace(nominal=rep, scale=rep)
     body = functools.partial(_fit, measurement=measurement, targets=targets, lanes=lanes)
-    return jax.jit(jax.shard_map(lambda theta, d, steps: body(theta, d, steps), mesh=mesh,
-                                 in_specs=(shard, d_spec, rep), out_specs=shard, check_vma=False))
+    return jax.jit(
+        jax.shard_map(
+            lambda theta, d, steps: body(theta, d, steps),
+            mesh=mesh,
+            in_specs=(shard, d_spec, rep),
+            out_specs=shard,
+            check_vma=False,
+        )
+    )
 
 
 def fit_on(devices, theta, d: FitData, max_steps, measurement, targets, lanes: int = 64) -> FitState:

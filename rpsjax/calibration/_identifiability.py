@@ -15,7 +15,6 @@ from ..solve import fds
 from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_list, row_weights
 from ._prior import free_mask_of, held_by, prior_precision, with_prior_rows
 
-
 #: Singular values of the scaled identification Jacobian below this fraction of the largest
 #: count as zero (the structural null directions sit at 1e-13 and below, see the README).
 RANK_RTOL = 1e-8
@@ -92,7 +91,7 @@ def analyse(jac, names, scale, length, free=None) -> Identifiability:
     j = np.asarray(jac)[:, cols]
     _, s, vt = np.linalg.svd(j, full_matrices=True)
     s_full = np.zeros(len(cols))
-    s_full[:len(s)] = s
+    s_full[: len(s)] = s
     rank = int(np.sum(s_full > RANK_RTOL * s_full[0])) if s_full[0] > 0 else 0
     null = vt[rank:]
     sub_names = [names[c] for c in cols]
@@ -109,8 +108,18 @@ def analyse(jac, names, scale, length, free=None) -> Identifiability:
         big = np.max(np.abs(v))
         null_dirs.append([(sub_names[k], float(v[k])) for k in np.argsort(-np.abs(v)) if abs(v[k]) > 0.01 * big])
     s_sub = np.linalg.svd(j[:, sorted(order)], compute_uv=False) if rank else np.array([np.nan])
-    return Identifiability(sub_names if free is not None else names, s_full, rank, RANK_RTOL,
-                           np.asarray(scale)[cols], length, null, null_dirs, subset, observability_indices(s_sub))
+    return Identifiability(
+        sub_names if free is not None else names,
+        s_full,
+        rank,
+        RANK_RTOL,
+        np.asarray(scale)[cols],
+        length,
+        null,
+        null_dirs,
+        subset,
+        observability_indices(s_sub),
+    )
 
 
 def scaled_jacobian(q, geometry, frames, measurement, targets):
@@ -130,8 +139,9 @@ def scaled_jacobian(q, geometry, frames, measurement, targets):
     return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0])
 
 
-def identifiability(q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose",
-                    targets=None, free=None, prior=None) -> Identifiability:
+def identifiability(
+    q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose", targets=None, free=None, prior=None
+) -> Identifiability:
     """Identifiability of the calibration parameters from measurements at configurations ``q (N, 3)``.
 
     Args:
@@ -173,6 +183,10 @@ def undetermined(std, covariance, box, names) -> tuple:
         if lam <= 1.0:
             break
         order = [k for k in np.argsort(-np.abs(v)) if abs(v[k]) > 0.1 * np.max(np.abs(v))]
-        combos.append({"std_in_boxes": float(np.sqrt(lam)),
-                       "terms": [{"parameter": names[checked[k]], "coefficient": float(v[k])} for k in order[:6]]})
+        combos.append(
+            {
+                "std_in_boxes": float(np.sqrt(lam)),
+                "terms": [{"parameter": names[checked[k]], "coefficient": float(v[k])} for k in order[:6]],
+            }
+        )
     return over, combos

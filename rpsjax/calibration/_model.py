@@ -11,12 +11,10 @@ import numpy as np
 
 from .. import measurements as meas
 from ..frames import FRAME_NAMES, Frames
-from ..geometry import FIELDS, LENGTH_FIELDS, Geometry
+from ..geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
 from ..geometry import NAMES as ERROR_NAMES
-from ..geometry import parameters, with_parameters
 from ..solve import fds
 from ..tolerance import sensitivity
-
 
 #: The kinds of reading by name (:mod:`rpsjax.measurements`).
 MEASUREMENTS = tuple(meas.MEASUREMENTS)
@@ -56,8 +54,8 @@ def unpack(theta, nominal: Geometry, targets: int = 0):
     """``(geometry, frames, targets or None)`` from parameter vectors ``(..., P)``."""
     n = len(ERROR_NAMES)
     g = with_parameters(nominal, theta[..., :n])
-    fr = Frames(theta[..., n:n + 6], theta[..., n + 6:n + 12])
-    t = theta[..., n + 12:].reshape(theta.shape[:-1] + (targets, 3)) if targets else None
+    fr = Frames(theta[..., n : n + 6], theta[..., n + 6 : n + 12])
+    t = theta[..., n + 12 :].reshape(theta.shape[:-1] + (targets, 3)) if targets else None
     return g, fr, t
 
 

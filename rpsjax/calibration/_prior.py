@@ -54,7 +54,7 @@ def prior_spec(prior) -> ToleranceSpec | None:
 def per_parameter(values, names) -> np.ndarray:
     """``(P,)``: ``values (22,)`` on the error parameters, 0 on the frames and targets."""
     out = np.zeros(len(names))
-    out[:len(ERROR_NAMES)] = values
+    out[: len(ERROR_NAMES)] = values
     return out
 
 

@@ -42,19 +42,36 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
         "outlier_rows": (np.flatnonzero(pick(result.outliers)) + 1).tolist(),
         "outlier_ids": None if ids is None else [ids[i] for i in np.flatnonzero(pick(result.outliers))],
         "loss": "robust (Huber's, or as asked)" if bool(pick(result.robust)) else "linear",
-        "prior": ("a Gaussian around the nominal, std per parameter in prior_std (the spec's sigma, or bound / sqrt(3)): "
-                  "a maximum a posteriori fit; from_data is the share of the prior's variance the data removed"
-                  if with_prior else None),
+        "prior": (
+            "a Gaussian around the nominal, std per parameter in prior_std (the spec's sigma, or bound / sqrt(3)): "
+            "a maximum a posteriori fit; from_data is the share of the prior's variance the data removed"
+            if with_prior
+            else None
+        ),
         "rms_before": _rms_dict(pick(result.rms_before)),
         "rms_after": _rms_dict(pick(result.rms_after)),
-        "rms_after_other_rows": _rms_dict(rms_by_group(pick(result.residuals)[None], (pick(result.reachable) & ~pick(result.outliers))[None],
-                                               result.measurement)[0]),
-        "parameters": [{"name": n, "unit": u, "value": float(v), "start": float(s0), "change": float(v - s0),
-                        "std": float(sd) if f else None, "free": bool(f),
-                        "prior_std": float(ps) if ps > 0 else None, "box": float(bx) if bx > 0 else None,
-                        "from_data": share(sd, ps) if f else None}
-                       for n, u, v, s0, sd, f, ps, bx in zip(result.names, units, theta, start, std, result.free,
-                                                             result.prior_std, result.box)],
+        "rms_after_other_rows": _rms_dict(
+            rms_by_group(
+                pick(result.residuals)[None], (pick(result.reachable) & ~pick(result.outliers))[None], result.measurement
+            )[0]
+        ),
+        "parameters": [
+            {
+                "name": n,
+                "unit": u,
+                "value": float(v),
+                "start": float(s0),
+                "change": float(v - s0),
+                "std": float(sd) if f else None,
+                "free": bool(f),
+                "prior_std": float(ps) if ps > 0 else None,
+                "box": float(bx) if bx > 0 else None,
+                "from_data": share(sd, ps) if f else None,
+            }
+            for n, u, v, s0, sd, f, ps, bx in zip(
+                result.names, units, theta, start, std, result.free, result.prior_std, result.box
+            )
+        ],
         "undetermined_parameters": over,
         "undetermined_combinations": combos,
         "identifiability": identifiability_report(result.identifiability),
@@ -74,49 +91,94 @@ def report_markdown(rep: dict) -> str:
     """``report.md`` from :func:`report`'s dictionary."""
     ident = rep["identifiability"]
     lines = ["# rpsjax calibration report", ""]
-    lines += [f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
-              f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used; "
-              f"{rep['loss']} loss" + (f"; {len(rep['outlier_rows'])} outlier(s), data rows from 1: " + ", ".join(
-                  f"{r}" + (f" ({i})" if rep["outlier_ids"] else "") for r, i in zip(rep["outlier_rows"], rep["outlier_ids"] or rep["outlier_rows"]))
-                  if rep["outlier_rows"] else "") + ".", ""]
+    lines += [
+        f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
+        f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used; "
+        f"{rep['loss']} loss"
+        + (
+            f"; {len(rep['outlier_rows'])} outlier(s), data rows from 1: "
+            + ", ".join(
+                f"{r}" + (f" ({i})" if rep["outlier_ids"] else "")
+                for r, i in zip(rep["outlier_rows"], rep["outlier_ids"] or rep["outlier_rows"])
+            )
+            if rep["outlier_rows"]
+            else ""
+        )
+        + ".",
+        "",
+    ]
     lines += [f"Prior: {rep['prior']}." if rep["prior"] else "No prior: a plain least-squares fit.", ""]
     if rep["undetermined_parameters"] or rep["undetermined_combinations"]:
-        lines += ["## Warning: what these measurements do not determine", "",
-                  "Standard deviation above the tolerance box "
-                  + ("of the prior" if rep["prior"] else "(the paper's error box)") + ": "
-                  + (", ".join(rep["undetermined_parameters"]) or "no single parameter") + ". Combinations:", ""]
+        lines += [
+            "## Warning: what these measurements do not determine",
+            "",
+            "Standard deviation above the tolerance box "
+            + ("of the prior" if rep["prior"] else "(the paper's error box)")
+            + ": "
+            + (", ".join(rep["undetermined_parameters"]) or "no single parameter")
+            + ". Combinations:",
+            "",
+        ]
         for cmb in rep["undetermined_combinations"]:
-            lines.append(f"- std {cmb['std_in_boxes']:.3g} boxes: "
-                         + " ".join(f"{t['coefficient']:+.2f} {t['parameter']}" for t in cmb["terms"]))
-        lines += ["", "Do not rely on these values (commanding the machine with them may make it worse): plan "
-                  "configurations with `rpsjax design-calibration`, measure more, or give a prior (`--prior`).", ""]
-    lines += ["| RMS residual component | before | after |", "|---|---|---|",
-              f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |"]
+            lines.append(
+                f"- std {cmb['std_in_boxes']:.3g} boxes: "
+                + " ".join(f"{t['coefficient']:+.2f} {t['parameter']}" for t in cmb["terms"])
+            )
+        lines += [
+            "",
+            "Do not rely on these values (commanding the machine with them may make it worse): plan "
+            "configurations with `rpsjax design-calibration`, measure more, or give a prior (`--prior`).",
+            "",
+        ]
+    lines += [
+        "| RMS residual component | before | after |",
+        "|---|---|---|",
+        f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |",
+    ]
     if rep["rms_before"]["angle_rad"] is not None:
         lines.append(f"| angle (mrad) | {rep['rms_before']['angle_rad'] * 1e3:.4g} | {rep['rms_after']['angle_rad'] * 1e3:.4g} |")
     other = rep["rms_after_other_rows"]
     if rep["outlier_rows"] and other["position_m"] is not None:
-        lines += ["", f"Without the outlier rows, after: position {other['position_m'] * 1e3:.4g} mm"
-                  + (f", angle {other['angle_rad'] * 1e3:.4g} mrad" if other["angle_rad"] is not None else "") + "."]
-    lines += ["", "## Parameters", "",
-              "Values in mm and mrad (absolute values for r_b, r_p, alpha, beta; errors for zeta, kappa, gamma, dq); "
-              "held parameters kept their starting values. From data: the share of the prior's variance the "
-              "measurements removed (0 %: the value is the prior's).", "",
-              "| parameter | value | start | change | std | prior std | from data | |", "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Without the outlier rows, after: position {other['position_m'] * 1e3:.4g} mm"
+            + (f", angle {other['angle_rad'] * 1e3:.4g} mrad" if other["angle_rad"] is not None else "")
+            + ".",
+        ]
+    lines += [
+        "",
+        "## Parameters",
+        "",
+        "Values in mm and mrad (absolute values for r_b, r_p, alpha, beta; errors for zeta, kappa, gamma, dq); "
+        "held parameters kept their starting values. From data: the share of the prior's variance the "
+        "measurements removed (0 %: the value is the prior's).",
+        "",
+        "| parameter | value | start | change | std | prior std | from data | |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for p in rep["parameters"]:
         f = 1e3
         num = lambda x, fmt=".4g": "" if x is None else format(x * f, fmt)  # noqa: E731
         share = "" if p["from_data"] is None else f"{100 * p['from_data']:.0f} %"
-        lines.append(f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {num(p['std'])} | "
-                     f"{num(p['prior_std'])} | {share} | {'identified' if p['free'] else 'held'} |")
-    lines += ["", "## Identifiability at the measured configurations (the data alone)", "",
-              f"Rank {ident['rank']} of {len(ident['parameters'])} (singular values above "
-              f"{ident['rank_threshold_relative']:g} of the largest; {ident['column_scaling']}, "
-              f"{ident['length_scale_m_per_rad']:g} m/rad). Observability: "
-              + ", ".join(f"{k} {v:.4g}" for k, v in ident["indices"].items()) + ".", ""]
+        lines.append(
+            f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {num(p['std'])} | "
+            f"{num(p['prior_std'])} | {share} | {'identified' if p['free'] else 'held'} |"
+        )
+    lines += [
+        "",
+        "## Identifiability at the measured configurations (the data alone)",
+        "",
+        f"Rank {ident['rank']} of {len(ident['parameters'])} (singular values above "
+        f"{ident['rank_threshold_relative']:g} of the largest; {ident['column_scaling']}, "
+        f"{ident['length_scale_m_per_rad']:g} m/rad). Observability: "
+        + ", ".join(f"{k} {v:.4g}" for k, v in ident["indices"].items())
+        + ".",
+        "",
+    ]
     if ident["not_identifiable_combinations"]:
         lines += ["Combinations the measurements do not determine (scaled units, largest first):", ""]
         for d in ident["not_identifiable_combinations"]:
-            lines.append("- " + " ".join(f"{c['coefficient']:+.3f} {c['parameter']}" for c in d[:8])
-                         + (" ..." if len(d) > 8 else ""))
+            lines.append(
+                "- " + " ".join(f"{c['coefficient']:+.3f} {c['parameter']}" for c in d[:8]) + (" ..." if len(d) > 8 else "")
+            )
     return "\n".join(lines) + "\n"

@@ -26,22 +26,21 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ._calibrate import calibrate
-from ._identifiability import RANK_RTOL, identifiability
-from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
-from ._prior import prior_precision, prior_spec
-
 
 from .. import kinematics as kin
 from .. import measurements as meas
 from .. import monte_carlo as mc
 from .. import tolerance as tol
+from ..compensation import compensate
 from ..files import json_text, write_text
 from ..frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from ..geometry import NAMES, Geometry, add_errors, parameters
 from ..lm import Status
-from ..compensation import compensate
 from ..solve import fds, ids
+from ._calibrate import calibrate
+from ._identifiability import RANK_RTOL, identifiability
+from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
+from ._prior import prior_precision, prior_spec
 
 #: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
 #: {W}, then the joint centres A_i in {W} (m).
@@ -125,38 +124,63 @@ class CalibrationStudy(NamedTuple):
 
     def _compensated_json(self, v: int) -> dict:
         q = lambda a: dict(zip(COMPENSATED_QUANTITIES, a.tolist()))  # noqa: E731
-        return {"mean": dict(zip(COMPENSATED, self.compensated_mean[v].tolist())), "rms": q(self.compensated_rms[v]),
-                "linear_rms": q(self.compensated_linear_rms[v]), "max": q(self.compensated_max[v]),
-                "percentiles": {f"{p:g}": q(self.compensated_percentiles[k, v]) for k, p in enumerate(mc.PERCENTILES)}}
+        return {
+            "mean": dict(zip(COMPENSATED, self.compensated_mean[v].tolist())),
+            "rms": q(self.compensated_rms[v]),
+            "linear_rms": q(self.compensated_linear_rms[v]),
+            "max": q(self.compensated_max[v]),
+            "percentiles": {f"{p:g}": q(self.compensated_percentiles[k, v]) for k, p in enumerate(mc.PERCENTILES)},
+        }
 
     def to_json(self) -> dict:
         """JSON-ready summary (floats round-trip exactly)."""
         rows = []
         for v in range(len(self.validation)):
-            rows.append({
-                "q": self.validation[v].tolist(),
-                **({"task": self.validation_task[v].tolist()} if self.validation_task is not None else {}),
-                "samples_used": int(self.count[v]),
-                **mc.place_json(self, v, COMPONENTS, QUANTITIES),  # linear_std: the reading's 6 only
-                "after_compensation": self._compensated_json(v),
-            })
-        par = {n: {"mean": float(self.parameter_mean[k]), "std": float(np.sqrt(self.parameter_cov[k, k])),
-                   "linear_std": float(np.sqrt(self.parameter_linear_cov[k, k])), "identified": bool(self.free[k]),
-                   "max_abs": float(self.parameter_max[k]),
-                   "percentiles_abs": {f"{p:g}": float(self.parameter_percentiles[j, k]) for j, p in enumerate(mc.PERCENTILES)}}
-               for k, n in enumerate(self.parameter_names)}
-        return {"samples": self.samples, "seed": self.seed, "used": self.used,
-                "calibration_status": {Status(s).name: int(self.status[s]) for s in range(mc.N_STATUS)},
-                **self.settings,
-                "units": {"q": "m", "task": "z in m, psi, theta in rad",
-                          "errors": "x, y, z, A_i, position, joints in m; rx, ry, rz (rotation vector in {W}) in rad",
-                          "parameters": "m for lengths, rad for angles", "rms": "position m, angle rad",
-                          "after_compensation": "z in m; nx, ny, nz of the tool axis (unit vector, ~rad); axis: its angle in rad"},
-                "measured_q": self.q.tolist(), "components": list(COMPONENTS), "quantities": list(QUANTITIES),
-                "residual_rms": {"mean": dict(zip(RMS, self.rms_mean.tolist())), "max": dict(zip(RMS, self.rms_max.tolist())),
-                                 "percentiles": {f"{p:g}": dict(zip(RMS, self.rms_percentiles[k].tolist()))
-                                                 for k, p in enumerate(mc.PERCENTILES)}},
-                "parameters": par, "validation": rows}
+            rows.append(
+                {
+                    "q": self.validation[v].tolist(),
+                    **({"task": self.validation_task[v].tolist()} if self.validation_task is not None else {}),
+                    "samples_used": int(self.count[v]),
+                    **mc.place_json(self, v, COMPONENTS, QUANTITIES),  # linear_std: the reading's 6 only
+                    "after_compensation": self._compensated_json(v),
+                }
+            )
+        par = {
+            n: {
+                "mean": float(self.parameter_mean[k]),
+                "std": float(np.sqrt(self.parameter_cov[k, k])),
+                "linear_std": float(np.sqrt(self.parameter_linear_cov[k, k])),
+                "identified": bool(self.free[k]),
+                "max_abs": float(self.parameter_max[k]),
+                "percentiles_abs": {f"{p:g}": float(self.parameter_percentiles[j, k]) for j, p in enumerate(mc.PERCENTILES)},
+            }
+            for k, n in enumerate(self.parameter_names)
+        }
+        return {
+            "samples": self.samples,
+            "seed": self.seed,
+            "used": self.used,
+            "calibration_status": {Status(s).name: int(self.status[s]) for s in range(mc.N_STATUS)},
+            **self.settings,
+            "units": {
+                "q": "m",
+                "task": "z in m, psi, theta in rad",
+                "errors": "x, y, z, A_i, position, joints in m; rx, ry, rz (rotation vector in {W}) in rad",
+                "parameters": "m for lengths, rad for angles",
+                "rms": "position m, angle rad",
+                "after_compensation": "z in m; nx, ny, nz of the tool axis (unit vector, ~rad); axis: its angle in rad",
+            },
+            "measured_q": self.q.tolist(),
+            "components": list(COMPONENTS),
+            "quantities": list(QUANTITIES),
+            "residual_rms": {
+                "mean": dict(zip(RMS, self.rms_mean.tolist())),
+                "max": dict(zip(RMS, self.rms_max.tolist())),
+                "percentiles": {f"{p:g}": dict(zip(RMS, self.rms_percentiles[k].tolist())) for k, p in enumerate(mc.PERCENTILES)},
+            },
+            "parameters": par,
+            "validation": rows,
+        }
 
 
 def results_csv(result: CalibrationStudy) -> str:
@@ -167,15 +191,22 @@ def results_csv(result: CalibrationStudy) -> str:
     if result.validation_task is not None:
         cols.update({h: result.validation_task[:, i] for i, h in enumerate(("z_m", "psi_rad", "theta_rad"))})
     cols["samples_used"] = result.count
-    for label, a, names in (("mean", result.mean, COMPONENTS), ("std", result.std, COMPONENTS),
-                            ("linear_std", result.linear_std, COMPONENTS[:6])):
+    for label, a, names in (
+        ("mean", result.mean, COMPONENTS),
+        ("std", result.std, COMPONENTS),
+        ("linear_std", result.linear_std, COMPONENTS[:6]),
+    ):
         cols.update({f"{label}_{n}_{unit(n)}": a[:, i] for i, n in enumerate(names)})
     for k, p in enumerate(mc.PERCENTILES):
         cols.update({f"p{p:g}_{n}_{unit(n)}": result.percentiles[k, :, i] for i, n in enumerate(QUANTITIES)})
     cols.update({f"max_{n}_{unit(n)}": result.max[:, i] for i, n in enumerate(QUANTITIES)})
     cunit = lambda n: "m" if n == "z" else "rad"  # noqa: E731
-    for label, a in (("rms", result.compensated_rms), ("linear_rms", result.compensated_linear_rms),
-                     ("p95", result.compensated_percentiles[list(mc.PERCENTILES).index(95)]), ("max", result.compensated_max)):
+    for label, a in (
+        ("rms", result.compensated_rms),
+        ("linear_rms", result.compensated_linear_rms),
+        ("p95", result.compensated_percentiles[list(mc.PERCENTILES).index(95)]),
+        ("max", result.compensated_max),
+    ):
         cols.update({f"compensated_{label}_{n}_{cunit(n)}": a[:, i] for i, n in enumerate(COMPENSATED_QUANTITIES)})
     lines = [",".join(cols)]
     for r in range(len(result.validation)):
@@ -301,7 +332,7 @@ def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k,
     rank = np.sum(sv > RANK_RTOL * sv[:, :1], -1)
     out = np.array(theta_true)
     for i in range(n):
-        null = vt[i, rank[i]:].T  # (P, P - rank) in scaled units
+        null = vt[i, rank[i] :].T  # (P, P - rank) in scaled units
         d = (theta_true[i] - theta0[i]) / scale
         c = np.linalg.lstsq(null[held], -d[held], rcond=None)[0]
         out[i] = theta_true[i] + (null @ c) * scale
@@ -318,7 +349,7 @@ def _empty(v, p):
 
 
 def _fold(totals, prefix, part):
-    sub = {k[len(prefix):]: a for k, a in totals.items() if k.startswith(prefix)}
+    sub = {k[len(prefix) :]: a for k, a in totals.items() if k.startswith(prefix)}
     mc.combine(sub, {k: np.asarray(a[0]) for k, a in part.items()})
     totals.update({prefix + k: a for k, a in sub.items()})
 
@@ -339,7 +370,7 @@ def _checked_arguments(spec, nominal, q, noise, samples, measurement, targets):
     if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
         raise ValueError(f"q must be finite with shape (N, 3), got {q.shape}")
     noise = np.broadcast_to(np.asarray(noise, np.float64), (2,)).copy()
-    needed = noise[:kind.sigma_count]
+    needed = noise[: kind.sigma_count]
     if not np.all(np.isfinite(noise)) or np.any(needed <= 0):
         raise ValueError(f"noise must be positive standard deviations (position m, angle rad), got {noise.tolist()}")
     return q, noise, kind.checked_targets(targets)
@@ -359,27 +390,46 @@ def _validation_set(validation, nominal):
 
 def _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings) -> CalibrationStudy:
     """The statistics of a finished run's running totals."""
-    t = {pre: {k[len(pre):]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_", "c_")}
+    t = {pre: {k[len(pre) :]: a for k, a in totals.items() if k.startswith(pre)} for pre in ("v_", "p_", "r_", "c_")}
     mean, cov = mc.covariance(t["v_"])
     p_mean, p_cov = mc.covariance(t["p_"])
     r_mean, _ = mc.covariance(t["r_"])
     n_lin = max(int(totals["lin_n"]), 1)
     c_mean, c_cov = mc.covariance(t["c_"])
-    c_sq = c_mean ** 2 + np.diagonal(c_cov, axis1=-2, axis2=-1)  # mean squares of dz, dnx, dny, dnz
+    c_sq = c_mean**2 + np.diagonal(c_cov, axis1=-2, axis2=-1)  # mean squares of dz, dnx, dny, dnz
     c_rms = np.sqrt(np.stack([c_sq[:, 0], c_sq[:, 1:].sum(-1)], -1))
     return CalibrationStudy(
-        samples=int(samples), seed=int(seed), q=q, validation=validation, validation_task=task,
-        parameter_names=names, free=free_mask, used=int(t["p_"]["count"][0]), status=t["p_"]["status"][0],
-        count=t["v_"]["count"], mean=mean, cov=cov, linear_cov=totals["lin_v"] / n_lin, max=t["v_"]["max"],
-        percentiles=mc.percentiles(t["v_"]["hist"], t["v_"]["count"], t["v_"]["max"]), hist=t["v_"]["hist"],
-        parameter_mean=p_mean[0], parameter_cov=p_cov[0], parameter_linear_cov=totals["lin_p"] / n_lin,
+        samples=int(samples),
+        seed=int(seed),
+        q=q,
+        validation=validation,
+        validation_task=task,
+        parameter_names=names,
+        free=free_mask,
+        used=int(t["p_"]["count"][0]),
+        status=t["p_"]["status"][0],
+        count=t["v_"]["count"],
+        mean=mean,
+        cov=cov,
+        linear_cov=totals["lin_v"] / n_lin,
+        max=t["v_"]["max"],
+        percentiles=mc.percentiles(t["v_"]["hist"], t["v_"]["count"], t["v_"]["max"]),
+        hist=t["v_"]["hist"],
+        parameter_mean=p_mean[0],
+        parameter_cov=p_cov[0],
+        parameter_linear_cov=totals["lin_p"] / n_lin,
         parameter_max=t["p_"]["max"][0],
         parameter_percentiles=mc.percentiles(t["p_"]["hist"], t["p_"]["count"], t["p_"]["max"])[:, 0],
-        rms_mean=r_mean[0], rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
-        rms_max=t["r_"]["max"][0], compensated_mean=c_mean, compensated_rms=c_rms,
+        rms_mean=r_mean[0],
+        rms_percentiles=mc.percentiles(t["r_"]["hist"], t["r_"]["count"], t["r_"]["max"])[:, 0],
+        rms_max=t["r_"]["max"][0],
+        compensated_mean=c_mean,
+        compensated_rms=c_rms,
         compensated_percentiles=mc.percentiles(t["c_"]["hist"], t["c_"]["count"], t["c_"]["max"]),
-        compensated_max=t["c_"]["max"], compensated_linear_rms=np.sqrt(totals["lin_c"] / n_lin),
-        settings=settings)
+        compensated_max=t["c_"]["max"],
+        compensated_linear_rms=np.sqrt(totals["lin_c"] / n_lin),
+        settings=settings,
+    )
 
 
 class _Fitted(NamedTuple):
@@ -412,12 +462,29 @@ def _share(devices, chunk: int):
     return slice(mine[0] * per, (mine[-1] + 1) * per), tuple(devices[i] for i in mine)
 
 
-def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, samples: int,
-                      measurement: str = "pose", seed: int = 0, validation=None, frames: Frames | None = None,
-                      targets=None, free=None, chunk: int | None = None, out: str | None = None,
-                      resume: bool = False, overwrite: bool = False, progress: bool | None = None,
-                      checkpoint_every: float = 2.0, max_steps: int = 50, prior=tol.PAPER_SPEC,
-                      devices=None) -> CalibrationStudy:
+def calibration_study(
+    spec: tol.ToleranceSpec,
+    nominal: Geometry,
+    q,
+    *,
+    noise,
+    samples: int,
+    measurement: str = "pose",
+    seed: int = 0,
+    validation=None,
+    frames: Frames | None = None,
+    targets=None,
+    free=None,
+    chunk: int | None = None,
+    out: str | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    checkpoint_every: float = 2.0,
+    max_steps: int = 50,
+    prior=tol.PAPER_SPEC,
+    devices=None,
+) -> CalibrationStudy:
     """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
 
     Args:
@@ -465,14 +532,36 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
     free_names = ident.identifiable if free is None else tuple(free)
     free_mask = np.array([n in free_names for n in names])
     v, p = len(validation), len(names)
-    config = {"q": q.tolist(), "validation": validation.tolist(), "noise": noise.tolist(), "measurement": measurement,
-              "samples": int(samples), "seed": int(seed), "chunk": chunk, "bound": spec.bound.tolist(),
-              "sigma": spec.sigma.tolist(), "nominal": nominal.to_dict(), "free": list(free_names),
-              "frames": None if frames is None else frames.to_dict(), "max_steps": int(max_steps),
-              "prior": None if prior is None else prior.to_dict(),
-              "targets": None if targets is None else targets.tolist(), "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE]}
-    state = mc.ChunkedRun(out, config, _empty(v, p), samples=samples, chunk=chunk, resume=resume, overwrite=overwrite,
-                          progress=progress, checkpoint_every=checkpoint_every, label="rpsjax calibration-study")
+    config = {
+        "q": q.tolist(),
+        "validation": validation.tolist(),
+        "noise": noise.tolist(),
+        "measurement": measurement,
+        "samples": int(samples),
+        "seed": int(seed),
+        "chunk": chunk,
+        "bound": spec.bound.tolist(),
+        "sigma": spec.sigma.tolist(),
+        "nominal": nominal.to_dict(),
+        "free": list(free_names),
+        "frames": None if frames is None else frames.to_dict(),
+        "max_steps": int(max_steps),
+        "prior": None if prior is None else prior.to_dict(),
+        "targets": None if targets is None else targets.tolist(),
+        "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE],
+    }
+    state = mc.ChunkedRun(
+        out,
+        config,
+        _empty(v, p),
+        samples=samples,
+        chunk=chunk,
+        resume=resume,
+        overwrite=overwrite,
+        progress=progress,
+        checkpoint_every=checkpoint_every,
+        label="rpsjax calibration-study",
+    )
     key = jax.random.PRNGKey(seed)
     bound, sigma = jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
     qb = jnp.broadcast_to(jnp.asarray(q), (chunk,) + q.shape)
@@ -488,17 +577,32 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         true_g = add_errors(nominal, delta)
         true_theta = np.asarray(pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
         nominal_theta = true_theta.copy()  # the nominal geometry, measured by the sample's instrument
-        nominal_theta[:, :len(NAMES)] = np.asarray(parameters(nominal))
-        readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement))
+        nominal_theta[:, : len(NAMES)] = np.asarray(parameters(nominal))
+        readings, _, reach = (
+            np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement)
+        )
         if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
-            model, _, _ = _simulate(jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement)
+            model, _, _ = _simulate(
+                jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement
+            )
             readings = np.where(reach[..., None], readings, np.asarray(model))
         readings = readings.reshape(readings.shape[:2] + kind.reading_shape(k))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = calibrate(np.asarray(qb)[rows], readings[rows], nominal, frames, measurement=measurement,
-                            targets=targets, free=free_names, sigma=noise[:kind.sigma_count], prior=prior,
-                            loss="linear", max_steps=max_steps, devices=local)
+            res = calibrate(
+                np.asarray(qb)[rows],
+                readings[rows],
+                nominal,
+                frames,
+                measurement=measurement,
+                targets=targets,
+                free=free_names,
+                sigma=noise[: kind.sigma_count],
+                prior=prior,
+                loss="linear",
+                max_steps=max_steps,
+                devices=local,
+            )
         res = _Fitted(*(np.asarray(a) for a in gather((res.parameters, res.status, res.rms_after, res.covariance))))
         status = res.status
         used = valid & (status == Status.CONVERGED) & reach.all(-1)
@@ -507,14 +611,35 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         _fold(state.totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
         ec, mags, ok_c = _compensated_errors(res.parameters, true_theta, reading, nominal)
         _fold(state.totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        reference = _equivalent_truth(true_theta, nominal_theta, qb, readings, nominal, measurement, k, ~free_mask,
-                                      prior_precision(prior, names) * free_mask)
+        reference = _equivalent_truth(
+            true_theta,
+            nominal_theta,
+            qb,
+            readings,
+            nominal,
+            measurement,
+            k,
+            ~free_mask,
+            prior_precision(prior, names) * free_mask,
+        )
         dp = jnp.asarray(res.parameters - reference)[:, None, :]
-        _fold(state.totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None],
-                                           jnp.asarray(valid)))
+        _fold(
+            state.totals,
+            "p_",
+            _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None], jnp.asarray(valid)),
+        )
         rms = np.nan_to_num(res.rms_after)[:, None, :]
-        _fold(state.totals, "r_", _moments(jnp.asarray(rms), jnp.asarray(rms), jnp.asarray(used)[:, None],
-                                           jnp.zeros((chunk, 1), jnp.int32), jnp.asarray(valid)))
+        _fold(
+            state.totals,
+            "r_",
+            _moments(
+                jnp.asarray(rms),
+                jnp.asarray(rms),
+                jnp.asarray(used)[:, None],
+                jnp.zeros((chunk, 1), jnp.int32),
+                jnp.asarray(valid),
+            ),
+        )
         cov = res.covariance[used]
         jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
         reading_cov = (jv @ cv[:, None]) @ np.swapaxes(jv, -1, -2)  # per sample: the reading's first-order covariance
@@ -524,9 +649,17 @@ def calibration_study(spec: tol.ToleranceSpec, nominal: Geometry, q, *, noise, s
         state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
 
     totals = state.run(lambda i: i, collect)
-    settings = {"spec": spec.to_dict(), "nominal": nominal.to_dict(), "noise": noise.tolist(),
-                "measurement": measurement, "frames": "random per sample" if frames is None else frames.to_dict(),
-                "free": list(free_names), "chunk": chunk, "max_steps": int(max_steps), "rpsjax_version": mc.version()}
+    settings = {
+        "spec": spec.to_dict(),
+        "nominal": nominal.to_dict(),
+        "noise": noise.tolist(),
+        "measurement": measurement,
+        "frames": "random per sample" if frames is None else frames.to_dict(),
+        "free": list(free_names),
+        "chunk": chunk,
+        "max_steps": int(max_steps),
+        "rpsjax_version": mc.version(),
+    }
     result = _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings)
     if out and state.writer:
         write_text(os.path.join(out, mc.RESULTS_FILE), json_text(result.to_json(), indent=1))
