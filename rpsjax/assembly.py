@@ -26,6 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import vec
@@ -75,7 +76,7 @@ class Assemblies(NamedTuple):
     pose: jax.Array
     lam: jax.Array
     valid: jax.Array
-    count: jax.Array
+    count: jax.Array  # type: ignore[assignment]  # (a field named as tuple.count)
     residual: jax.Array
     cond: jax.Array
     iterations: jax.Array
@@ -447,7 +448,7 @@ def _all_flat(q, geometry, max_steps):
     )
 
 
-def fds_all(q, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assemblies:
+def fds_all(q: ArrayLike, geometry: Geometry, *, max_steps: int = _POLISH_STEPS) -> Assemblies:
     """Every real solution of the forward displacement problem (all assembly modes).
 
     Args:

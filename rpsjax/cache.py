@@ -28,7 +28,7 @@ def enable_compilation_cache(path: str | None = None, min_compile_seconds: float
     the first solve. A cache folder already configured for JAX (``JAX_COMPILATION_CACHE_DIR``)
     is kept. Returns the folder in use, or None when it cannot be created (then nothing changes).
     """
-    current = jax.config.jax_compilation_cache_dir
+    current = getattr(jax.config, "jax_compilation_cache_dir")  # (a flag the type stubs do not name)
     if current and path is None:
         return current
     path = path or default_cache_dir()

@@ -81,8 +81,8 @@ def read_columns(path, columns, extra: bool = False):
         values.append(out)
     if not values:
         raise InputError(f"{name}: no data rows after the header")
-    values = np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
-    return (values, [header[j] for j in others], kept) if extra else values
+    array = np.asarray(values, dtype=np.float64).reshape(-1, len(columns))
+    return (array, [header[j] for j in others], kept) if extra else array
 
 
 def _carried_names(extra_names, taken):
@@ -833,7 +833,7 @@ def _cmd_check_path(args) -> int:
     _finite_rows(args.path, x)
     x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.path)
     c = check_path(geometry, limits, x, threshold=args.threshold)
-    reasons = {}
+    reasons: dict = {}
     for k, why in c.problems:
         reasons.setdefault(k, []).append(why)
     header = ["status", "inside", "binding_limit", "binding_margin", "inverse_cond_ids", "inverse_cond_direct", "problem"]
@@ -891,7 +891,7 @@ def _cmd_tolerance(args) -> int:
     if kind == "ids":
         x[1:] = tilt_radians(x[1:], args.degrees, "--task")
     _check_assembles(kind, x, geometry)
-    factors = _factors(args.shrink) if args.shrink else None
+    factors = _factors(args.shrink) if args.shrink else []
     rep = tolerance.report(kind, x, geometry, spec, starts=args.starts, steps=args.steps)
     if args.shrink:
         from . import plots

@@ -23,12 +23,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import solve as S
 from . import vec
 from .frames import Frames
 from .fusion import cos_sin, stored
+from .geometry import Geometry
 from .lm import MESSAGES, Status
 
 _PHI_PASSES = 3  # fixed-point passes on the ideal model's parasitic phi in the start
@@ -80,7 +82,8 @@ class _Compensation(S.Problem):
     regular_known = (2.0, 0.0, 0.0)  # the target's part: the level platform
     pose_unknowns = None
 
-    def solve(self, x, geometry, *, frames: Frames, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS):
+    # (Its known variables include the frames, which the other problems do not have.)
+    def solve(self, x, geometry, *, frames: Frames, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS):  # type: ignore[override]
         """:func:`compensate`."""
         return compensate(x, geometry, frames, tool=tool, start=start, max_steps=max_steps)
 
@@ -304,7 +307,15 @@ def _flat_arguments(target, geometry, frames: Frames, tool, start):
     return flat_x, pair, flat_g, start, batch, dtype
 
 
-def compensate(target, geometry, frames: Frames, *, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS) -> Compensation:
+def compensate(
+    target: ArrayLike,
+    geometry: Geometry,
+    frames: Frames,
+    *,
+    tool: ArrayLike | None = None,
+    start: ArrayLike | None = None,
+    max_steps: int = S.DEFAULT_MAX_STEPS,
+) -> Compensation:
     """The leg commands that put the tool frame {T} at ``target`` in the instrument's frame {W}.
 
     Args:
@@ -346,7 +357,13 @@ def _path_batch(target, frames, geometry, start, max_steps):
 
 
 def compensate_path(
-    targets, geometry, frames: Frames, *, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS
+    targets: ArrayLike,
+    geometry: Geometry,
+    frames: Frames,
+    *,
+    tool: ArrayLike | None = None,
+    start: ArrayLike | None = None,
+    max_steps: int = S.DEFAULT_MAX_STEPS,
 ) -> Compensation:
     """:func:`compensate` along a path: ``targets (N, 3)`` in order, each started from the previous
     converged solution (the first from ``start (3,)`` or the ideal model), so that the commands
@@ -366,9 +383,9 @@ def compensate_path(
     flat_x, flat_g, _, _, dtype = S.prepare("targets", targets, geometry, None)
     size = S.bucket_size(n)  # padded with the last target: one program per bucket
     flat_x = np.concatenate([flat_x, np.broadcast_to(flat_x[-1:], (size - n, 3))]) if n else flat_x
-    frames = np.concatenate([np.asarray(frames.base, dtype), np.asarray(tool, dtype)])
-    out = _path_batch(flat_x, frames, flat_g, jnp.asarray(start, dtype), max_steps)
-    return Compensation(*(np.asarray(a)[:n] for a in out))
+    packed = np.concatenate([np.asarray(frames.base, dtype), np.asarray(tool, dtype)])
+    out = _path_batch(flat_x, packed, flat_g, jnp.asarray(start, dtype), max_steps)
+    return Compensation._make(np.asarray(a)[:n] for a in out)
 
 
 def path_problems(c: Compensation, near_singular: float = NEAR_SINGULAR) -> list:

@@ -17,6 +17,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .files import json_text, write_text
 from .geometry import read_json_object
@@ -155,12 +156,12 @@ class Frames:
         return jnp.broadcast_shapes(jnp.shape(self.base)[:-1], jnp.shape(self.platform)[:-1])
 
 
-def measure(pose, frames: Frames):
+def measure(pose: ArrayLike, frames: Frames) -> jax.Array:
     """The pose of {P} in {W} the instrument reports, ``T(base) T(pose) T(platform)``: ``(..., 6)``."""
     return compose(compose(frames.base, pose), frames.platform)
 
 
-def measure_points(pose, frames: Frames, targets):
+def measure_points(pose: ArrayLike, frames: Frames, targets: ArrayLike) -> jax.Array:
     """Positions in {W} of targets ``(K, 3)`` fixed in {O'}: ``(..., K, 3)``, ``T(base) (p + T t_k)``."""
     rb, tb = pose_matrix(frames.base)
     r, p = pose_matrix(pose)

@@ -10,6 +10,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .files import json_text, write_text
 
@@ -232,13 +233,13 @@ NAMES = tuple(f"{f}_{b + 1}" for f, b in PARAMETERS)
 PARAMETER_ENTRIES = np.array([FIELDS.index(f) * 3 + b for f, b in PARAMETERS])
 
 
-def parameters(geometry: Geometry):
+def parameters(geometry: Geometry) -> jax.Array:
     """The 22 error parameters of a geometry, ``(..., 22)`` (absolute values: ``r_b``, not ``d r_b``)."""
     flat = jnp.concatenate(jnp.broadcast_arrays(*(jnp.asarray(getattr(geometry, f)) for f in FIELDS)), -1)
     return flat[..., PARAMETER_ENTRIES]
 
 
-def with_parameters(geometry: Geometry, p) -> Geometry:
+def with_parameters(geometry: Geometry, p: ArrayLike) -> Geometry:
     """``geometry`` with its 22 error parameters replaced by ``p`` ``(..., 22)``."""
     p = jnp.asarray(p)
     shape = jnp.broadcast_shapes(p.shape[:-1], geometry.batch_shape)

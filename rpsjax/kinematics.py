@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from .fusion import arctan2, cos_sin
 from .geometry import FIELDS, Geometry
@@ -97,14 +98,8 @@ def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     """One branch's factors from its eight parameters (arrays of any common shape)."""
     (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
     frame = _frame(cb, sb, *cos_sin(zeta), *cos_sin(kappa))
-    br = Branch(
-        (r_b * cb, r_b * sb),
-        (cb, sb),
-        frame,
-        *cos_sin(gamma),
-        (r_p * ca, r_p * sa),
-        dq,
-    )
+    cg, sg = cos_sin(gamma)
+    br = Branch((r_b * cb, r_b * sb), (cb, sb), frame, cg, sg, (r_p * ca, r_p * sa), dq)
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
 
 
@@ -208,7 +203,7 @@ def _stack_matrix(m, like):
     )
 
 
-def platform_rotation(psi, theta, phi):
+def platform_rotation(psi: ArrayLike, theta: ArrayLike, phi: ArrayLike) -> jax.Array:
     """``T = Ry(theta) Rx(psi) Rz(phi)`` (paper eq. 1), ``(...,) -> (..., 3, 3)``."""
     psi, theta, phi = jnp.broadcast_arrays(psi, theta, phi)
     return _stack_matrix(rotation_entries(psi, theta, phi), psi)
@@ -237,7 +232,7 @@ def split(x, n):
     return [x[..., k] for k in range(n)]
 
 
-def leg_joints(q, lam, geometry: Geometry):
+def leg_joints(q: ArrayLike, lam: ArrayLike, geometry: Geometry) -> jax.Array:
     """Spherical joint centres from the leg side (paper §2.3.1), ``(..., 3, 3)``.
 
     ``A_i = b_i + Rz(beta_i) Rx(pi/2 + zeta_i) Ry(kappa_i) Rz(lam_i) Ry(pi/2 + gamma_i) (0, 0, q_i + dq_i)``.
@@ -246,7 +241,7 @@ def leg_joints(q, lam, geometry: Geometry):
     return _stack_points([leg_point(br, q[i], lam[i]) for i, br in enumerate(branches(geometry))])
 
 
-def spherical_joints(pose, geometry: Geometry):
+def spherical_joints(pose: ArrayLike, geometry: Geometry) -> jax.Array:
     """Spherical joint centres from the platform side, ``A_i = p + T a'_i``, ``(..., 3, 3)``.
 
     Args:
@@ -257,7 +252,7 @@ def spherical_joints(pose, geometry: Geometry):
     return _stack_points([platform_point(br, pose[:3], t) for br in branches(geometry)])
 
 
-def loop_residual(pose, q, lam, geometry: Geometry):
+def loop_residual(pose: ArrayLike, q: ArrayLike, lam: ArrayLike, geometry: Geometry) -> jax.Array:
     """The 9 loop-closure equations, leg side minus platform side, ``(..., 9)`` in metres."""
     eqs = loop_equations(split(pose, 6), split(q, 3), split(lam, 3), branches(geometry))
     return jnp.stack(jnp.broadcast_arrays(*eqs), -1)
@@ -335,6 +330,6 @@ def safe_norm(v, axis=-1):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def joint_displacement(joints, joints_ref):
+def joint_displacement(joints: ArrayLike, joints_ref: ArrayLike) -> jax.Array:
     """The paper's metric: sum over branches of ``|A_i - A_i_ref|``, ``(..., 3, 3) -> (...)`` metres."""
-    return jnp.sum(safe_norm(joints - joints_ref), axis=-1)
+    return jnp.sum(safe_norm(jnp.asarray(joints) - jnp.asarray(joints_ref)), axis=-1)

@@ -139,7 +139,7 @@ def segment_distance(p0, p1, q0, q1):
     return vec.norm(vec.sub(vec.add(r, vec.scale(s, d1)), vec.scale(t, d2)))
 
 
-def check_limits(solution, geometry: Geometry, limits: Limits) -> LimitCheck:
+def check_limits(solution: Any, geometry: Geometry, limits: Limits) -> LimitCheck:
     """The margin of each solution of ``ids``, ``fds`` or ``compensate`` to each of ``limits``.
 
     ``solution`` has ``pose (..., 6)``, ``q (..., 3)``, ``lam (..., 3)`` and ``status``;

@@ -10,6 +10,8 @@ modules take either by its name (``"pose"``, ``"points"``, :func:`kind`).
 
 from __future__ import annotations
 
+import abc
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -119,11 +121,79 @@ def project_rotation(m):
     return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
 
 
-class Measurement:
+class Measurement(abc.ABC):
     """A kind of reading (see the module). Instances are stateless and hashable: a compiled
     program takes one as a static argument."""
 
     name: str
+    #: The shape of a batch of readings, as the error messages name it.
+    want: str
+    #: How many standard deviations ``sigma`` holds.
+    sigma_count: int
+
+    @abc.abstractmethod
+    def parameter_names(self, targets: int) -> tuple:
+        """The parameters this kind adds after the 22 errors and the 12 frame parameters."""
+
+    @abc.abstractmethod
+    def checked_targets(self, targets):
+        """The targets as this kind takes them (None where it takes none); a ValueError if not."""
+
+    @abc.abstractmethod
+    def shape_ok(self, measured_shape, q_shape) -> bool:
+        """Whether readings of ``measured_shape`` go with legs of ``q_shape (..., N, 3)``."""
+
+    @abc.abstractmethod
+    def reading_shape(self, targets: int) -> tuple:
+        """The shape of one reading."""
+
+    @abc.abstractmethod
+    def positions(self, flat):
+        """The position columns of flat readings ``(..., m)``."""
+
+    @abc.abstractmethod
+    def angles(self, flat):
+        """The angle columns of flat readings ``(..., m)`` (None: there are none)."""
+
+    @abc.abstractmethod
+    def csv_columns(self, header) -> tuple:
+        """The measurement CSV's reading columns (after q1, q2, q3)."""
+
+    @abc.abstractmethod
+    def from_columns(self, data, degrees: bool):
+        """Readings from the CSV's reading columns (angles in degrees with ``degrees``)."""
+
+    @abc.abstractmethod
+    def model(self, pose, frames: Frames, targets=None):
+        """What the instrument reads at platform poses ``(..., 6)`` through ``frames``."""
+
+    @abc.abstractmethod
+    def noisy(self, clean, z, noise):
+        """Readings with instrument noise (``z`` standard normals of the readings' shape)."""
+
+    @abc.abstractmethod
+    def residual(self, frames: Frames, targets, measured):
+        """``(fn, jac, args)``: the residual ``fn(pose, *args)``, its Jacobians and their other arguments."""
+
+    @abc.abstractmethod
+    def jacobian_columns(self, jgeom, j_base, j_other):
+        """The Jacobian's column blocks in the parameters' order."""
+
+    @abc.abstractmethod
+    def row_weights(self, sigma, length: float, targets: int) -> np.ndarray:
+        """1 / standard deviation of each component of one reading."""
+
+    @abc.abstractmethod
+    def groups(self, m: int) -> list:
+        """The components of a flat reading of ``m`` values that share one standard deviation."""
+
+    @abc.abstractmethod
+    def rms(self, r) -> tuple:
+        """The RMS of each group of components of residuals ``(n, m)``."""
+
+    @abc.abstractmethod
+    def estimate_frames(self, model_pose, measured, targets=None) -> Frames:
+        """The instrument's frames in closed form from the nominal model's poses and the readings."""
 
     def __hash__(self):
         return hash(self.name)

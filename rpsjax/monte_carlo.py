@@ -27,6 +27,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -36,6 +37,7 @@ from jax.experimental import multihost_utils
 from jax.extend.random import threefry_2x32
 from jax.scipy.special import ndtri
 from jax.sharding import Mesh, PartitionSpec
+from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import solve as S
@@ -360,7 +362,7 @@ class MonteCarloResult(NamedTuple):
     seed: int
     reference_pose: np.ndarray  # (C, 6) nominal solution
     reference_status: np.ndarray  # (C,)
-    count: np.ndarray  # (C,) converged samples
+    count: np.ndarray  # type: ignore[assignment]  # (C,) converged samples
     status: np.ndarray
     mean: np.ndarray
     cov: np.ndarray
@@ -420,7 +422,7 @@ class MonteCarloResult(NamedTuple):
         }
 
 
-def workspace_grid(z, psi, theta) -> np.ndarray:
+def workspace_grid(z: ArrayLike, psi: ArrayLike, theta: ArrayLike) -> np.ndarray:
     """Tasks on the grid of axis values ``z``, ``psi``, ``theta`` (1-D, m and rad):
     ``(nz * npsi * ntheta, 3)``, z slowest, theta fastest."""
     axes = [np.atleast_1d(np.asarray(a, np.float64)) for a in (z, psi, theta)]
@@ -574,7 +576,7 @@ class ChunkedRun:
         self.totals, self.done = totals, 0
         if self.state_path and os.path.exists(self.state_path) and not resume and self.writer:
             _remove_run(out)  # overwrite (check_folder refused the rest)
-        if out:
+        if out and self.state_path:
             os.makedirs(out, exist_ok=True)
             if os.path.exists(self.state_path):
                 with np.load(self.state_path) as st:
@@ -678,9 +680,9 @@ def montecarlo(
     spec: tol.ToleranceSpec,
     geometry: Geometry,
     *,
-    q=None,
-    task=None,
-    kind=None,
+    q: ArrayLike | None = None,
+    task: ArrayLike | None = None,
+    kind: str | None = None,
     samples: int,
     seed: int = 0,
     chunk: int | None = None,
@@ -690,7 +692,7 @@ def montecarlo(
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
     max_steps: int = S.DEFAULT_MAX_STEPS,
-    devices=None,
+    devices: Sequence[jax.Device] | None = None,
     scale: float = 1.0,
     overwrite: bool = False,
 ) -> MonteCarloResult:

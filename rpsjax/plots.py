@@ -85,7 +85,7 @@ def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
     # writing the study's figures.
     fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), sharex="col")
     fig.subplots_adjust(left=0.065, right=0.99, bottom=0.07, top=0.9, wspace=0.17, hspace=0.06)
-    cols = {}
+    cols: dict = {}
     for sw, v in items:
         col = 1 if sw.is_length else 0
         x = v["values"] * 1e3 if sw.is_length else np.degrees(v["values"])
@@ -545,7 +545,8 @@ def workspace_slices(w, path, heights: int = 4, study=None) -> None:
     picks = np.unique(np.linspace(0, nz - 1, min(heights, nz)).round().astype(int))
     names = w.limits.names
     fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.2), squeeze=False, constrained_layout=True)
-    colours = [c for i, c in enumerate(plt.get_cmap("tab20").colors) if i not in (14, 15)]  # no greys
+    tab20 = matplotlib.colormaps["tab20"].colors  # type: ignore[attr-defined]  # (a ListedColormap)
+    colours = [c for i, c in enumerate(tab20) if i not in (14, 15)]  # no greys
     cmap = matplotlib.colors.ListedColormap((colours * 2)[: max(len(names), 1)])
     extent = np.degrees([w.axes[2][0], w.axes[2][-1], w.axes[1][0], w.axes[1][-1]])
     shape = (nz, npsi, nth)

@@ -13,11 +13,13 @@ import bisect
 import functools
 import math
 import warnings
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import vec
@@ -100,7 +102,7 @@ class Problem:
     name: str  #: "ids" or "fds"
     known: str  #: the argument's name in messages
     regular_known: tuple  #: a known value the nominal manipulator reaches (for sanitising)
-    pose_unknowns: tuple  #: per pose entry, its index in ``u`` (None: a known variable)
+    pose_unknowns: tuple | None  #: per pose entry, its index in ``u`` (None: a known variable); None: u is not the pose
 
     def __repr__(self):
         return self.name.upper()
@@ -376,7 +378,7 @@ def problem(kind) -> Problem:
 # ---------------------------------------------------------------------------- start points
 
 
-def fds_start_pose(q, geometry: Geometry):
+def fds_start_pose(q: ArrayLike, geometry: Geometry) -> jax.Array:
     """Working-mode start pose for the FDS from leg lengths alone, ``(..., 3) -> (..., 6)``.
 
     As the paper does, first estimate ``(z, psi, theta)``: each ideal leg's joint sits at
@@ -461,7 +463,7 @@ def cond1(a):
 class System(NamedTuple):
     """The reduced system of a flat batch, as :func:`rpsjax.lm.least_squares` takes it."""
 
-    fun: object  # (v, args) -> 3 residuals (B,)
+    fun: Callable  # (v, args) -> 3 residuals (B,)
     v0: jax.Array  # (3, B) start
     args: tuple
     axes: tuple
@@ -686,12 +688,12 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entri
 class _Linearisation(NamedTuple):
     """What every direction of :func:`linearised` shares (see :func:`_linearisation`)."""
 
-    dbrs: object  # the Branch tangents, as ``branch_tangents`` made them
+    dbrs: Any  # the Branch tangents, as ``branch_tangents`` made them
     e: Elimination
     ok: jax.Array  # (B,) converged and the 3x3 matrix invertible
-    solve3: object  # b (3 arrays) -> the 3x3 inverse times b
-    store: object  # fusion.stored for this batch
-    explicit: object  # (i, dk, db) -> branch i's explicit parts (leg side, loop equation)
+    solve3: Callable  # b (3 arrays) -> the 3x3 inverse times b
+    store: Callable  # fusion.stored for this batch
+    explicit: Callable  # (i, dk, db) -> branch i's explicit parts (leg side, loop equation)
 
     def masked(self, xs):
         """Tangents ``xs`` (arrays), zero where not :attr:`ok`."""
@@ -729,7 +731,8 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
             tl.append((q[i] + br.dq) * br.cos_gamma)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (m, n, g, r, r_rate, tl))
 
-    e = Elimination(*store(stage2, brs, t, t_rate, cl, sl, q), angles)
+    m, n, g, r, r_rate, tl = store(stage2, brs, t, t_rate, cl, sl, q)
+    e = Elimination(m, n, g, r, r_rate, tl, angles)
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
         _, det = vec.inverse3(a)
@@ -1082,7 +1085,14 @@ def _solve_public(problem: Problem, x, geometry, start, max_steps, exact_size=Fa
     )
 
 
-def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False) -> Solution:
+def ids(
+    task: ArrayLike,
+    geometry: Geometry,
+    *,
+    start: Solution | ArrayLike | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    exact_size: bool = False,
+) -> Solution:
     """Extended inverse displacement solution: the full pose and joints from ``(z, psi, theta)``.
 
     Args:
@@ -1100,7 +1110,14 @@ def ids(task, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_ST
     return _solve_public(IDS, task, geometry, start, max_steps, exact_size)
 
 
-def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS, exact_size: bool = False) -> Solution:
+def fds(
+    q: ArrayLike,
+    geometry: Geometry,
+    *,
+    start: Solution | ArrayLike | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    exact_size: bool = False,
+) -> Solution:
     """Extended forward displacement solution: the pose and revolute angles from leg lengths.
 
     Args:
@@ -1117,7 +1134,7 @@ def fds(q, geometry: Geometry, *, start=None, max_steps: int = DEFAULT_MAX_STEPS
     return _solve_public(FDS, q, geometry, start, max_steps, exact_size)
 
 
-def ids_ideal(task, geometry: Geometry) -> Solution:
+def ids_ideal(task: ArrayLike, geometry: Geometry) -> Solution:
     """Closed-form ideal IDS: pose, ``q`` and ``lam`` from ``(z, psi, theta)``.
 
     Exact for the ideal leg model (``zeta = kappa = gamma = 0``), any branch angles ``alpha``,

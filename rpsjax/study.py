@@ -29,7 +29,7 @@ CASE2_NOT_SWEPT = ("alpha", "beta", "r_p", "r_b")
 ALIKE = 0.05
 #: Sampling box of the Fig. 3 tests (the paper does not state its own).
 BOX = {"z": (1.6, 2.1), "psi_deg": (-15.0, 15.0), "theta_deg": (-15.0, 15.0)}
-PAPER_FIG3 = {
+PAPER_FIG3: dict[str, dict[str, float | None]] = {
     "a": {"mean": 2.21e-9, "min": 1.65e-10, "max": 1.32e-8, "range": 1.31e-8},
     "b": {"mean": 6.06e-9, "min": None, "max": None, "range": 1.22e-7},
 }
@@ -220,7 +220,7 @@ def conclusions(curves: dict) -> dict:
     """
     c1 = {sw: v for sw, v in curves.items() if sw.case == 1}
     peak = {sw.name: float(np.max(v["metric"])) for sw, v in c1.items() if sw.branch == 2}
-    ranked = sorted(peak, key=peak.get, reverse=True)
+    ranked = sorted(peak, key=lambda name: peak[name], reverse=True)
 
     def curve(field, branch=2):
         return next(v["metric"] for sw, v in c1.items() if (sw.branch, sw.field) == (branch, field))

@@ -31,7 +31,7 @@ def compiled_solvers() -> int:
     compiles nothing new: the count before and after)."""
     from . import solve
 
-    return solve.solve_batch._cache_size()
+    return solve.solve_batch._cache_size()  # type: ignore[attr-defined]  # (jax.jit's count of its programs)
 
 
 def random_errors(rng, n: int | None = None, scale: float = 1.0, nominal: Geometry | None = None) -> Geometry:
@@ -74,7 +74,16 @@ def random_frames(rng, n: int | None = None) -> Frames:
     return Frames(jnp.asarray(base), jnp.asarray(platform))
 
 
-def simulate(q, geometry: Geometry, frames: Frames, *, measurement: str = "pose", targets=None, noise=(0.0, 0.0), rng=None):
+def simulate(
+    q,
+    geometry: Geometry,
+    frames: Frames,
+    *,
+    measurement: str | meas.Measurement = "pose",
+    targets=None,
+    noise=(0.0, 0.0),
+    rng=None,
+):
     """What an instrument reports at configurations ``q (..., N, 3)``, with Gaussian noise.
 
     ``noise``: ``(position m, angle rad)`` standard deviations for poses; its first entry for

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import solve as S
@@ -44,7 +45,9 @@ class Sensitivity(NamedTuple):
     solution: Solution  # the solve at the nominal parameters
 
 
-def sensitivity(kind: str, x, geometry: Geometry, *, joints: bool = True, solution: Solution | None = None) -> Sensitivity:
+def sensitivity(
+    kind: str, x: ArrayLike, geometry: Geometry, *, joints: bool = True, solution: Solution | None = None
+) -> Sensitivity:
     """Jacobian of the pose and of the spherical joint centres with respect to every error parameter.
 
     Args:
@@ -208,7 +211,7 @@ def first_order_covariance(jac, spec: ToleranceSpec):
     return (jac * xp.asarray(spec.std, jac.dtype) ** 2) @ xp.swapaxes(jac, -1, -2)
 
 
-def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
+def linear_covariance(sens: Sensitivity, spec: ToleranceSpec) -> tuple[jax.Array, jax.Array | None]:
     """First-order covariance of the pose ``(..., 6, 6)`` and of the joints ``(..., 9, 9)``
     (None when ``sens`` was computed with ``joints=False``)."""
     if sens.joints is None:
@@ -217,7 +220,7 @@ def linear_covariance(sens: Sensitivity, spec: ToleranceSpec):
     return first_order_covariance(sens.pose, spec), first_order_covariance(jj, spec)
 
 
-def ranking(sens: Sensitivity, spec: ToleranceSpec):
+def ranking(sens: Sensitivity, spec: ToleranceSpec) -> list[tuple[str, float, float]]:
     """Each parameter's first-order contribution to the joint metric at its tolerance box.
 
     ``sum_i |dA_i/dp_k| * box_k`` (m), one configuration (``sens`` unbatched). Returns
@@ -325,7 +328,7 @@ FIRST_ORDER_STARTS, FIRST_ORDER_ITERATIONS = 256, 50
 
 
 def worst_case(
-    kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100, seed: int = 0
+    kind: str, x: ArrayLike, geometry: Geometry, spec: ToleranceSpec, *, starts: int = 16, steps: int = 100, seed: int = 0
 ) -> WorstCase:
     """Worst joint displacement within the tolerance box at one configuration ``x`` ``(3,)``.
 

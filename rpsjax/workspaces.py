@@ -17,18 +17,21 @@ point (6-neighbours on the grid) are the region a machine can be moved through f
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.typing import ArrayLike
 
 from . import monte_carlo as mc
 from . import solve as S
 from .geometry import FIELDS, Geometry, add_errors
 from .limits import LimitCheck, Limits, check_limits, limit_margins
 from .lm import Status
+from .tolerance import ToleranceSpec
 
 #: The inverse condition number below which a point counts as near a singularity.
 NEAR_SINGULAR = 1e-3
@@ -125,12 +128,12 @@ def _cell(axes) -> float:
 def workspace(
     geometry: Geometry,
     limits: Limits,
-    z,
-    psi,
-    theta,
+    z: ArrayLike,
+    psi: ArrayLike,
+    theta: ArrayLike,
     *,
     threshold: float = NEAR_SINGULAR,
-    home=None,
+    home: ArrayLike | None = None,
     max_steps: int = S.DEFAULT_MAX_STEPS,
 ) -> Workspace:
     """The workspace of one manipulator on the grid of axis values ``z, psi, theta`` (1-D, m, rad).
@@ -150,8 +153,8 @@ def workspace(
     inverse, direct = _singularity_measures(sol, tasks, geometry)
     free = reachable & (inverse > threshold) & (direct > threshold)
     shape = tuple(len(a) for a in axes)
-    home = (axes[0][len(axes[0]) // 2], 0.0, 0.0) if home is None else home
-    start = tuple(int(np.argmin(np.abs(a - h))) for a, h in zip(axes, home))
+    at = (axes[0][len(axes[0]) // 2], 0.0, 0.0) if home is None else tuple(np.asarray(home, float))
+    start = tuple(int(np.argmin(np.abs(a - h))) for a, h in zip(axes, at))
     connected = connected_to(free.reshape(shape), start).ravel()
     cell = _cell(axes)
     return Workspace(
@@ -308,12 +311,12 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
 
 
 def workspace_study(
-    spec,
+    spec: ToleranceSpec,
     geometry: Geometry,
     limits: Limits,
-    z,
-    psi,
-    theta,
+    z: ArrayLike,
+    psi: ArrayLike,
+    theta: ArrayLike,
     *,
     samples: int,
     seed: int = 0,
@@ -327,7 +330,7 @@ def workspace_study(
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
     max_steps: int = S.DEFAULT_MAX_STEPS,
-    devices=None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
     of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
@@ -420,7 +423,7 @@ class PathCheck(NamedTuple):
 
 
 def check_path(
-    geometry: Geometry, limits: Limits, path, *, threshold: float = NEAR_SINGULAR, max_steps: int = S.DEFAULT_MAX_STEPS
+    geometry: Geometry, limits: Limits, path: ArrayLike, *, threshold: float = NEAR_SINGULAR, max_steps: int = S.DEFAULT_MAX_STEPS
 ) -> PathCheck:
     """Along a sampled task path ``(N, 3)`` (z, psi, theta; m, rad) of one manipulator: the samples
     that leave the workspace (the IDS fails or a margin is not positive: the binding limit named),

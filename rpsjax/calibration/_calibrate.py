@@ -4,17 +4,19 @@ the (reweighted) fits and the posterior covariance."""
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .. import measurements as meas
 from ..frames import Frames
 from ..geometry import Geometry
 from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
-from ..tolerance import PAPER_SPEC
+from ..tolerance import PAPER_SPEC, ToleranceSpec
 from ._fit import FitData, FitState, fit_on
 from ._identifiability import RANK_RTOL, Identifiability, analyse, undetermined
 from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
@@ -38,7 +40,9 @@ _HUBER_C, _CAUCHY_C = 1.345, 2.385
 _SIGMA_FLOOR = 1e-12
 
 
-def estimate_frames(model_pose, measured, *, measurement: str = "pose", targets=None) -> Frames:
+def estimate_frames(
+    model_pose: ArrayLike, measured: ArrayLike, *, measurement: str | meas.Measurement = "pose", targets: ArrayLike | None = None
+) -> Frames:
     """Closed-form measurement frames from model poses ``(N, 6)`` and one calibration's readings.
 
     Pose readings (``M_n = B T_n P``, the AX = YB problem): the relative motions
@@ -231,19 +235,19 @@ def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, lengt
 
 
 def calibrate(
-    q,
-    measured,
+    q: ArrayLike,
+    measured: ArrayLike,
     nominal: Geometry,
     frames: Frames | None = None,
     *,
-    measurement: str = "pose",
-    targets=None,
-    free=None,
-    sigma=None,
-    prior=PAPER_SPEC,
+    measurement: str | meas.Measurement = "pose",
+    targets: ArrayLike | None = None,
+    free: Sequence[str] | None = None,
+    sigma: ArrayLike | None = None,
+    prior: ToleranceSpec | dict | None = PAPER_SPEC,
     loss: str = "auto",
     max_steps: int = 50,
-    devices=None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> Calibration:
     """Identify the geometry and measurement frames from readings at configurations ``q``.
 
@@ -271,23 +275,23 @@ def calibrate(
         it runs in at rounding level (XLA's vectorised arithmetic), so a split changes the
         result within its convergence tolerance, not beyond.
     """
-    measurement = meas.kind(measurement)
+    kind = meas.kind(measurement)
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    targets = measurement.checked_targets(targets)
+    targets = kind.checked_targets(targets)
     k = 0 if targets is None else len(targets)
-    q, measured = _validate(q, measured, measurement)
+    q, measured = _validate(q, measured, kind)
     batch, n = q.shape[:-2], q.shape[-2]
     qf = q.reshape((-1, n, 3))
     mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1 :])
     c = qf.shape[0]
     _check_variation(qf)
-    names = parameter_names(measurement, k)
+    names = parameter_names(kind, k)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
     prior = prior_spec(prior)
     prior_std, box = std_of_prior(prior, names), box_of_prior(prior, names)
-    w = row_weights(measurement, sigma, length, k)
+    w = row_weights(kind, sigma, length, k)
     m, p = len(w), len(names)
     qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
     prior_w_all = precision_of(prior_std)
@@ -306,7 +310,7 @@ def calibrate(
             jnp.asarray(theta0_prior),
             jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))),
         )
-        return jax.tree_util.tree_map(np.asarray, fit_on(devices or (), jnp.asarray(theta), d, steps, measurement, k))
+        return jax.tree_util.tree_map(np.asarray, fit_on(devices or (), jnp.asarray(theta), d, steps, kind, k))
 
     # Start: nominal geometry, frames given or estimated from the nominal model's poses.
     given = Frames.identity() if frames is None else frames
@@ -314,7 +318,7 @@ def calibrate(
     if frames is None:
         sol0 = run(theta0, 0).sol
         pose0, ok0 = sol0.pose, sol0.converged
-        est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=measurement, targets=targets) for i in range(c)]
+        est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=kind, targets=targets) for i in range(c)]
         theta0 = _start(nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
     start = run(theta0, 0)
     r0, reachable = start.r, start.sol.converged
@@ -333,12 +337,12 @@ def calibrate(
     if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
         out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
         fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
-        wc = 1.0 / _estimate_sigma(out.r, reachable, measurement, loss != "linear", fitted)
-        iterations = out.steps
+        wc = 1.0 / _estimate_sigma(out.r, reachable, kind, loss != "linear", fitted)
+        iterations = np.asarray(out.steps)
     else:
         iterations = np.zeros(c, np.int32)
     fitter = lambda theta, sw: run(theta, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
-    rescale = None if sigma is not None else lambda r: 1.0 / _estimate_sigma(r, reachable, measurement, True, fitted)  # noqa: E731
+    rescale = None if sigma is not None else lambda r: 1.0 / _estimate_sigma(r, reachable, kind, True, fitted)  # noqa: E731
     out, robust, its, wc = _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale)
     iterations = iterations + its
     theta, r = out.theta, out.r
@@ -350,7 +354,7 @@ def calibrate(
             stacklevel=2,
         )
     sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
-    for i, g in enumerate(measurement.groups(m)):
+    for i, g in enumerate(kind.groups(m)):
         sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
     cov = _posterior_covariance(out.jw, free_mask, prior_rows, scale)
     outliers = np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)])
@@ -373,8 +377,8 @@ def calibrate(
         free=free_mask,
         sigma=shape(sigma_used, (2,)),
         robust=shape(robust | (loss in ROBUST_LOSSES), ()),
-        rms_before=shape(rms_by_group(r0, reachable, measurement), (2,)),
-        rms_after=shape(rms_by_group(r, reachable, measurement), (2,)),
+        rms_before=shape(rms_by_group(r0, reachable, kind), (2,)),
+        rms_after=shape(rms_by_group(r, reachable, kind), (2,)),
         residuals=shape(r, (n, m)),
         residuals_before=shape(r0, (n, m)),
         outliers=shape(outliers, (n,)),
@@ -382,7 +386,7 @@ def calibrate(
         status=shape(out.status, ()),
         iterations=shape(iterations, ()),
         identifiability=ident,
-        measurement=measurement.name,
+        measurement=kind.name,
     )
 
 

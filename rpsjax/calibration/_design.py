@@ -12,12 +12,14 @@ at once (one batch), by projected Adam (optax) in coordinates scaled to the boun
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.typing import ArrayLike
 
 from .. import measurements as meas
 from ..frames import Frames
@@ -47,7 +49,7 @@ class Design(NamedTuple):
     start_q: np.ndarray
     task: np.ndarray | None
     index_name: str
-    index: float
+    index: float  # type: ignore[assignment]  # (a field named as tuple.index)
     indices: dict
     start_index: np.ndarray
     final_index: np.ndarray
@@ -130,15 +132,15 @@ def design_calibration(
     frames: Frames | None = None,
     n: int = 30,
     *,
-    bounds=None,
+    bounds: dict[str, tuple[float, float]] | None = None,
     index: str = "noise_amplification",
     starts: int = 8,
     steps: int = 150,
     learning_rate: float = 0.02,
     seed: int = 0,
-    measurement: str = "pose",
-    targets=None,
-    free=None,
+    measurement: str | meas.Measurement = "pose",
+    targets: ArrayLike | None = None,
+    free: Sequence[str] | None = None,
 ) -> Design:
     """Choose ``n`` configurations inside ``bounds`` that maximise an observability index.
 
@@ -161,15 +163,15 @@ def design_calibration(
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     if not isinstance(starts, (int, np.integer)) or starts < 1 or steps < 0:
         raise ValueError("starts must be >= 1 and steps >= 0")
-    measurement = meas.kind(measurement)
+    kind = meas.kind(measurement)
     lo, hi, by_task = _bounds(bounds)
     frames = Frames.identity() if frames is None else frames
-    targets = measurement.checked_targets(targets)
+    targets = kind.checked_targets(targets)
     k = 0 if targets is None else len(targets)
     rng = np.random.default_rng(seed)
     y = rng.uniform(size=(starts, n, 3))
-    names = parameter_names(measurement, k)
-    m = len(row_weights(measurement, None, 1.0, k))
+    names = parameter_names(kind, k)
+    m = len(row_weights(kind, None, 1.0, k))
     if n * m <= len(names):
         raise ValueError(
             f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
@@ -177,14 +179,14 @@ def design_calibration(
         )
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
-    w = row_weights(measurement, None, length, k)
+    w = row_weights(kind, None, length, k)
     theta = np.broadcast_to(np.asarray(pack(nominal, frames, targets)), (starts, len(names)))
     args = (jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(theta), nominal, jnp.asarray(w), jnp.asarray(scale))
-    static = dict(by_task=by_task, measurement=measurement, k=k, name=index)
+    static = dict(by_task=by_task, measurement=kind, k=k, name=index)
     # Starts with unreachable configurations are drawn again (a few tries).
     tg = None if targets is None else jnp.asarray(targets)
     first_q = np.asarray(ids(lo + (hi - lo) * y[0], nominal).q) if by_task else lo + (hi - lo) * y[0]
-    ident = identifiability(first_q, nominal, frames, measurement=measurement, targets=targets)
+    ident = identifiability(first_q, nominal, frames, measurement=kind, targets=targets)
     free_names = tuple(ident.identifiable if free is None else free)
     free_cols = jnp.asarray(np.flatnonzero([nm in free_names for nm in names]))
     value = lambda y: _objective(jnp.asarray(y), *args, free_cols, tg, **static)  # noqa: E731
@@ -217,7 +219,7 @@ def design_calibration(
     to_q = lambda x: np.asarray(ids(x, nominal).q) if by_task else x  # noqa: E731
     q = to_q(x)
     start_q = np.stack([to_q(lo + (hi - lo) * s) for s in start_y])
-    final = identifiability(q, nominal, frames, measurement=measurement, targets=targets, free=free_names)
+    final = identifiability(q, nominal, frames, measurement=kind, targets=targets, free=free_names)
     return Design(
         q=q,
         start_q=start_q,

@@ -187,7 +187,7 @@ def _fresh(theta, d: FitData) -> FitState:
 
 def _per_calibration(d: FitData):
     """``d`` with its shared leaves (the nominal geometry, the column scaling) replaced by None."""
-    return d._replace(nominal=None, scale=None)
+    return d._replace(nominal=None, scale=None)  # type: ignore[arg-type]  # (a tree of vmap axes)
 
 
 def _refill(lanes: FitState, ids, queue, theta0, d: FitData, out: FitState):
@@ -243,7 +243,7 @@ def _sharded(devices: tuple, measurement, targets, lanes: int):
     """:func:`fit` split over a 1-D mesh of ``devices``: each device runs the loop on its share."""
     mesh = Mesh(np.array(devices), ("calibrations",))
     shard, rep = PartitionSpec("calibrations"), PartitionSpec()
-    d_spec = FitData(*([shard] * len(FitData._fields)))._replace(nominal=rep, scale=rep)
+    d_spec = FitData._make([shard] * len(FitData._fields))._replace(nominal=rep, scale=rep)  # type: ignore[arg-type]  # (of specs)
     body = functools.partial(_fit, measurement=measurement, targets=targets, lanes=lanes)
     return jax.jit(
         jax.shard_map(

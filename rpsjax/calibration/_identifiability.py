@@ -3,15 +3,18 @@ from the SVD and pivoted QR of the scaled identification Jacobian."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .. import measurements as meas
 from ..frames import Frames
 from ..geometry import Geometry
 from ..solve import fds
+from ..tolerance import ToleranceSpec
 from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_list, row_weights
 from ._prior import free_mask_of, held_by, prior_precision, with_prior_rows
 
@@ -109,7 +112,7 @@ def analyse(jac, names, scale, length, free=None) -> Identifiability:
         null_dirs.append([(sub_names[k], float(v[k])) for k in np.argsort(-np.abs(v)) if abs(v[k]) > 0.01 * big])
     s_sub = np.linalg.svd(j[:, sorted(order)], compute_uv=False) if rank else np.array([np.nan])
     return Identifiability(
-        sub_names if free is not None else names,
+        tuple(sub_names) if free is not None else names,
         s_full,
         rank,
         RANK_RTOL,
@@ -140,7 +143,14 @@ def scaled_jacobian(q, geometry, frames, measurement, targets):
 
 
 def identifiability(
-    q, geometry: Geometry, frames: Frames | None = None, *, measurement: str = "pose", targets=None, free=None, prior=None
+    q: ArrayLike,
+    geometry: Geometry,
+    frames: Frames | None = None,
+    *,
+    measurement: str | meas.Measurement = "pose",
+    targets: ArrayLike | None = None,
+    free: Sequence[str] | None = None,
+    prior: ToleranceSpec | dict | None = None,
 ) -> Identifiability:
     """Identifiability of the calibration parameters from measurements at configurations ``q (N, 3)``.
 

@@ -20,7 +20,7 @@ from ..tolerance import sensitivity
 MEASUREMENTS = tuple(meas.MEASUREMENTS)
 
 
-def parameter_names(measurement: str = "pose", targets: int = 0) -> tuple:
+def parameter_names(measurement: str | meas.Measurement = "pose", targets: int = 0) -> tuple:
     """The calibration parameters' names: 22 errors, 12 frame parameters, then ``3 targets`` coordinates."""
     return tuple(ERROR_NAMES) + FRAME_NAMES + meas.kind(measurement).parameter_names(targets)
 

@@ -21,11 +21,13 @@ from __future__ import annotations
 import functools
 import os
 import warnings
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .. import kinematics as kin
 from .. import measurements as meas
@@ -37,6 +39,7 @@ from ..frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from ..geometry import NAMES, Geometry, add_errors, parameters
 from ..lm import Status
 from ..solve import fds, ids
+from ..tolerance import ToleranceSpec
 from ._calibrate import calibrate
 from ._identifiability import RANK_RTOL, identifiability
 from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
@@ -88,7 +91,7 @@ class CalibrationStudy(NamedTuple):
     free: np.ndarray
     used: int
     status: np.ndarray
-    count: np.ndarray
+    count: np.ndarray  # type: ignore[assignment]  # (a field named as tuple.count)
     mean: np.ndarray
     cov: np.ndarray
     linear_cov: np.ndarray
@@ -443,7 +446,7 @@ class _Fitted(NamedTuple):
 
 def _first_devices() -> list:
     """The first device of every process, in process order."""
-    first = {}
+    first: dict = {}
     for d in jax.devices():
         first.setdefault(d.process_index, d)
     return [first[p] for p in sorted(first)]
@@ -465,16 +468,16 @@ def _share(devices, chunk: int):
 def calibration_study(
     spec: tol.ToleranceSpec,
     nominal: Geometry,
-    q,
+    q: ArrayLike,
     *,
-    noise,
+    noise: ArrayLike,
     samples: int,
-    measurement: str = "pose",
+    measurement: str | meas.Measurement = "pose",
     seed: int = 0,
-    validation=None,
+    validation: ArrayLike | None = None,
     frames: Frames | None = None,
-    targets=None,
-    free=None,
+    targets: ArrayLike | None = None,
+    free: Sequence[str] | None = None,
     chunk: int | None = None,
     out: str | None = None,
     resume: bool = False,
@@ -482,8 +485,8 @@ def calibration_study(
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
     max_steps: int = 50,
-    prior=tol.PAPER_SPEC,
-    devices=None,
+    prior: ToleranceSpec | dict | None = tol.PAPER_SPEC,
+    devices: Sequence[jax.Device] | None = None,
 ) -> CalibrationStudy:
     """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
 
