@@ -156,6 +156,7 @@ def _cmd(tmp_path, out, *extra):
     ]
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path):
     """Killed part way in a process with four (forced CPU) devices, resumed in a process with
     one: every float of results.json equals the uninterrupted in-process run's."""

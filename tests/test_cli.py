@@ -187,6 +187,7 @@ def _clean_env(**extra):
     return env
 
 
+@pytest.mark.slow
 def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     """The command stores compiled programs in RPSJAX_CACHE_DIR; --no-cache and RPSJAX_NO_CACHE
     do not; importing rpsjax sets no cache folder."""

@@ -147,6 +147,7 @@ def _configurations(path):
     return json.loads((path / mc.RESULTS_FILE).read_text())["configurations"]
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_path):
     res, _ = run
     out = tmp_path / "killed"
@@ -215,6 +216,7 @@ def test_results_csv_names_units_and_converts_angles(run):
     assert [r["q1_m"] for r in tagged] == [r["q1_m"] for r in rad]
 
 
+@pytest.mark.slow
 def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
     res, _ = run
     cmd, env = _cli(inputs, tmp_path / "sharded", env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})

@@ -6,6 +6,7 @@ import json
 import os
 import textwrap
 
+import pytest
 from multihost import PROLOGUE, one_process, two_processes
 
 # The runs, as a process executes them and as this test does in-process (one device): the
@@ -34,6 +35,7 @@ SCRIPT = (
 )
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_numbers_of_one_and_only_process_0_writes(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)

@@ -7,6 +7,7 @@ import os
 import textwrap
 
 import numpy as np
+import pytest
 from multihost import PROLOGUE, one_process, two_processes
 
 STUDY = PROLOGUE + textwrap.dedent("""
@@ -29,6 +30,7 @@ STUDY = PROLOGUE + textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_study_on_two_processes_gives_the_numbers_of_one_with_two_devices(tmp_path):
     script = tmp_path / "study.py"
     script.write_text(STUDY)
@@ -77,6 +79,7 @@ CALIBRATIONS = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_calibrations_split_over_four_devices_reach_the_one_device_fits(tmp_path):
     # 7 calibrations on 4 forced CPU devices (padded to 8, two per device) against one device.
     script = tmp_path / "calibrations.py"
