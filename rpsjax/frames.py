@@ -145,6 +145,7 @@ class Frames:
         return read_json_object(path, parse, "a JSON object with keys 'base' and 'platform'")
 
     def to_dict(self) -> dict:
+        """``{"base": [6 numbers], "platform": [6 numbers]}`` (nested lists for a batch)."""
         return {"base": np.asarray(self.base).tolist(), "platform": np.asarray(self.platform).tolist()}
 
     def to_json(self, path) -> None:
@@ -153,6 +154,7 @@ class Frames:
 
     @property
     def batch_shape(self) -> tuple:
+        """The batch shape of the frames (``()`` for one pair)."""
         return jnp.broadcast_shapes(jnp.shape(self.base)[:-1], jnp.shape(self.platform)[:-1])
 
 

@@ -64,14 +64,17 @@ class Limits:
 
     @classmethod
     def from_json(cls, path) -> Limits:
+        """Limits from a JSON object of the limit names (SI units); a one-line ValueError naming the file otherwise."""
         return read_json_object(
             path, cls.from_dict, "a JSON object of limits (q_min, q_max, lam_min, lam_max, cone, leg_diameter)"
         )
 
     def to_dict(self) -> dict:
+        """The limits given, as lists (per leg) and numbers."""
         return {k: np.asarray(getattr(self, k)).tolist() for k in PER_LEG + SHARED if getattr(self, k) is not None}
 
     def to_json(self, path) -> None:
+        """Write :meth:`to_dict` and the units to ``path``."""
         write_text(path, json_text({**self.to_dict(), "units": {k: UNITS[k] for k in self.to_dict()}}, indent=2))
 
     def values(self) -> tuple:

@@ -376,14 +376,17 @@ class MonteCarloResult(NamedTuple):
 
     @property
     def convergence_rate(self) -> np.ndarray:
+        """``(C,)`` the share of the samples whose solve converged, per configuration."""
         return self.count / self.samples
 
     @property
     def std(self) -> np.ndarray:
+        """``(C, 15)`` the sampled standard deviations (the roots of ``cov``'s diagonal; m, rad)."""
         return standard_deviations(self.cov)
 
     @property
     def linear_std(self) -> np.ndarray:
+        """``(C, 15)`` the first-order standard deviations (the roots of ``linear_cov``'s diagonal)."""
         return standard_deviations(self.linear_cov)
 
     def to_json(self) -> dict:

@@ -518,7 +518,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     u, resid, cond, *a = stored(like, finish, res.u, dense_jacobian(res.jac))
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
-    # not, the result is not a solution yet: MAX_STEPS (the README's status table says so).
+    # not, the result is not a solution yet: MAX_STEPS (the status codes page of the docs says so).
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * sy.atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
     degenerate = jnp.broadcast_to(_degenerate(brs, dtype), resid.shape)

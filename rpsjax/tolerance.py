@@ -152,6 +152,7 @@ class ToleranceSpec(NamedTuple):
         return np.where(self.bound > 0, self.bound, 3.0 * self.sigma)
 
     def scaled(self, factor: float) -> ToleranceSpec:
+        """Every bound and sigma times ``factor``."""
         return ToleranceSpec(self.bound * factor, self.sigma * factor)
 
     def to_dict(self) -> dict:
@@ -195,7 +196,7 @@ PAPER_SPEC = ToleranceSpec(
 )
 
 
-def load_tolerance_spec(path) -> ToleranceSpec:
+def load_tolerance_spec(path: str) -> ToleranceSpec:
     """Read a tolerance spec (see :func:`tolerance_spec`) from a JSON file."""
     return read_json_object(path, tolerance_spec, "a JSON object of tolerances")
 

@@ -64,6 +64,7 @@ class Workspace(NamedTuple):
 
     @property
     def shape(self) -> tuple:
+        """The grid's shape ``(len(z), len(psi), len(theta))``."""
         return tuple(len(a) for a in self.axes)
 
 

@@ -19,7 +19,7 @@ from ._model import evaluate, length_scale, pack, parameter_names, parameter_sca
 from ._prior import free_mask_of, held_by, prior_precision, with_prior_rows
 
 #: Singular values of the scaled identification Jacobian below this fraction of the largest
-#: count as zero (the structural null directions sit at 1e-13 and below, see the README).
+#: count as zero (the structural null directions sit at 1e-13 and below, see the identifiability page of the docs).
 RANK_RTOL = 1e-8
 
 

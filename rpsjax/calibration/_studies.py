@@ -115,14 +115,17 @@ class CalibrationStudy(NamedTuple):
 
     @property
     def std(self) -> np.ndarray:
+        """``(V, 15)`` the sampled standard deviations of the validation errors (the roots of ``cov``'s diagonal)."""
         return mc.standard_deviations(self.cov)
 
     @property
     def linear_std(self) -> np.ndarray:
+        """The first-order standard deviations beside :attr:`std` (the roots of ``linear_cov``'s diagonal)."""
         return mc.standard_deviations(self.linear_cov)
 
     @property
-    def kind(self) -> str:  # for the figures shared with Monte Carlo results
+    def kind(self) -> str:
+        """``"calibrated"``: what the figures shared with Monte Carlo results label the errors."""
         return "calibrated"
 
     def _compensated_json(self, v: int) -> dict:
