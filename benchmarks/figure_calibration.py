@@ -1,4 +1,4 @@
-"""The README's calibration figure: how well a calibrated model predicts the real manipulator.
+"""The docs' calibration figure: how well a calibrated model predicts the real manipulator.
 
 A simulated manipulator with the paper's Case 2 errors, measured by a laser tracker (20 um per
 coordinate, 0.1 mrad orientation) at 40 random leg-length sets, is calibrated from the nominal

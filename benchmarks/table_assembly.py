@@ -1,4 +1,4 @@
-"""Print the README's assembly-modes table from benchmarks/results/assembly_cpu.json."""
+"""Print the docs' assembly-modes table from benchmarks/results/assembly_cpu.json."""
 
 import json
 import os

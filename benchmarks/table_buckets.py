@@ -1,4 +1,4 @@
-"""Print the README's batch-size table from benchmarks/results/buckets_cpu.json."""
+"""Print the docs' batch-size table from benchmarks/results/buckets_cpu.json."""
 
 import json
 import os

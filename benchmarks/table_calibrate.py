@@ -1,4 +1,4 @@
-"""Print the README's calibration table from benchmarks/results/calibrate_cpu.json."""
+"""Print the docs' calibration table from benchmarks/results/calibrate_cpu.json."""
 
 import json
 import os

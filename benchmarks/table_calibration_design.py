@@ -1,4 +1,4 @@
-"""README table of benchmarks/results/calibration_design.json (designed vs random configurations)."""
+"""Docs table of benchmarks/results/calibration_design.json (designed vs random configurations)."""
 
 import json
 import os

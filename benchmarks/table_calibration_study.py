@@ -1,4 +1,4 @@
-"""README table of benchmarks/results/calibration_study_cpu.json (a study's rate against plain calibrate)."""
+"""Docs table of benchmarks/results/calibration_study_cpu.json (a study's rate against plain calibrate)."""
 
 import json
 import os

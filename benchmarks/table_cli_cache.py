@@ -1,4 +1,4 @@
-"""Print the README's start-up table from benchmarks/results/cli_cache_cpu.json."""
+"""Print the docs' start-up table from benchmarks/results/cli_cache_cpu.json."""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""Print the README's compensation tables from benchmarks/results/compensate_cpu.json,
+"""Print the docs' compensation tables from benchmarks/results/compensate_cpu.json,
 single_call_cpu.json and compensation_figure.json."""
 
 import json

@@ -1,4 +1,4 @@
-"""README table of benchmarks/results/montecarlo_cpu.json (Monte Carlo against the plain batched FDS)."""
+"""Docs table of benchmarks/results/montecarlo_cpu.json (Monte Carlo against the plain batched FDS)."""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""README table of benchmarks/results/sensitivity_cpu.json (implicit derivatives against finite differences)."""
+"""Docs table of benchmarks/results/sensitivity_cpu.json (implicit derivatives against finite differences)."""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""README table of benchmarks/results/solve_cpu.json (rpsjax against its best-configured peers)."""
+"""Docs table of benchmarks/results/solve_cpu.json (rpsjax against its best-configured peers)."""
 
 import json
 import os

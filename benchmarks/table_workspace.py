@@ -1,4 +1,4 @@
-"""Print the README's workspace table from benchmarks/results/workspace_cpu.json and workspace_study_cpu.json."""
+"""Print the docs' workspace table from benchmarks/results/workspace_cpu.json and workspace_study_cpu.json."""
 
 import json
 import os

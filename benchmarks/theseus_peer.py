@@ -4,7 +4,7 @@ by ``th.LevenbergMarquardt`` over the whole batch (float64, CPU).
 
 The geometry's constant factors (base and platform points, each revolute frame and prismatic
 axis) are computed once per batch, outside the cost, as a user tuning Theseus would. Install
-(not in the test extra; see the README):
+(not in the test extra; see docs/benchmarks.md):
 
     pip install -e '.[bench]' && pip install --no-build-isolation --no-deps theseus-ai==0.2.3
 """

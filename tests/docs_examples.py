@@ -1,0 +1,167 @@
+"""The examples of the README and of docs/: every ```python and ```console block of a page runs,
+in the order of the page, in one fresh folder and (Python) one namespace.
+
+- A Python block with ``>>>`` prompts is run example by example, as doctest does, and each
+  example's output is compared with the one shown; a block without prompts just has to run.
+- A ```console block holds ``$ command`` lines (a trailing backslash continues one), each
+  followed by the output it shows; the command runs in bash and its output (stdout and stderr,
+  as a terminal shows them) is compared with that; it must exit with status 0.
+- Outputs are compared line by line: the text exactly (runs of spaces as one), the numbers to
+  the precision they are printed with (half a unit in the last digit shown), and never tighter
+  than 1e-12 relative (a 17-digit number is float64's rounding, not a promise); a line ``...``
+  stands for any number of lines.
+- ```bash blocks (installation, synopses) are shown, not run, and so is a block right after an
+  ``<!-- not run: why -->`` comment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import doctest
+import glob
+import io
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FENCE = re.compile(r"^```(?P<lang>\w+)[^\n]*\n(?P<body>.*?)^```[ \t]*$", re.M | re.S)
+NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+NOT_RUN = "<!-- not run"
+
+
+@dataclass
+class Block:
+    lang: str
+    body: str
+    line: int  # of the opening fence, from 1
+
+
+def blocks(text: str) -> list[Block]:
+    """The runnable blocks of a page, in order."""
+    out = []
+    for m in FENCE.finditer(text):
+        before = text[: m.start()].rstrip().rsplit("\n", 1)[-1]
+        if m["lang"] in ("python", "console") and not before.startswith(NOT_RUN):
+            out.append(Block(m["lang"], m["body"], text.count("\n", 0, m.start()) + 1))
+    return out
+
+
+def _numbers_match(want: str, got: str) -> bool:
+    w, g = float(want), float(got)
+    if math.isnan(w) or math.isnan(g):
+        return math.isnan(w) and math.isnan(g)
+    mantissa, _, exponent = want.lower().lstrip("+-").partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    unit = 10.0 ** (int(exponent or 0) - decimals)
+    return abs(w - g) <= 0.5 * unit + 1e-12 * abs(w)
+
+
+def line_matches(want: str, got: str) -> bool:
+    """One line: the text between numbers equal (spaces collapsed), the numbers as above."""
+    w_text, g_text = NUMBER.split(" ".join(want.split())), NUMBER.split(" ".join(got.split()))
+    w_nums, g_nums = NUMBER.findall(" ".join(want.split())), NUMBER.findall(" ".join(got.split()))
+    return w_text == g_text and len(w_nums) == len(g_nums) and all(_numbers_match(a, b) for a, b in zip(w_nums, g_nums))
+
+
+def output_matches(want: str, got: str) -> bool:
+    """Whole outputs, line by line; a ``...`` line in ``want`` stands for any number of lines."""
+    w = [line for line in want.rstrip().split("\n") if line.strip() or want.strip()] if want.strip() else []
+    g = got.rstrip().split("\n") if got.strip() else []
+
+    def match(i: int, j: int) -> bool:
+        if i == len(w):
+            return j == len(g)
+        if w[i].strip() == "...":
+            return any(match(i + 1, k) for k in range(j, len(g) + 1))
+        return j < len(g) and line_matches(w[i], g[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+def run_python(block: Block, namespace: dict, where: str) -> None:
+    """Run a Python block; with prompts, check each example's output."""
+    if ">>>" not in block.body:
+        exec(compile(block.body, f"{where}:{block.line}", "exec"), namespace)
+        return
+    for example in doctest.DocTestParser().get_examples(block.body):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            exec(compile(example.source, f"{where}:{block.line + 1 + example.lineno}", "single"), namespace)
+        if not output_matches(example.want, out.getvalue()):
+            raise AssertionError(
+                f"{where}:{block.line + 1 + example.lineno}: {example.source.strip()!r}\n"
+                f"shown:\n{example.want}\nprinted:\n{out.getvalue()}"
+            )
+
+
+def commands(body: str) -> list[tuple[str, str]]:
+    """``[(command, output shown)]`` of a console block."""
+    out: list[tuple[str, str]] = []
+    lines = body.split("\n")
+    i = 0
+    while i < len(lines):
+        if not lines[i].startswith("$ "):
+            i += 1
+            continue
+        cmd = lines[i][2:]
+        while cmd.endswith("\\") and i + 1 < len(lines):
+            i += 1
+            cmd = cmd + "\n" + lines[i]  # (bash reads the backslash-newline as one line)
+        i += 1
+        shown = []
+        while i < len(lines) and not lines[i].startswith("$ "):
+            shown.append(lines[i])
+            i += 1
+        out.append((cmd, "\n".join(shown)))
+    return out
+
+
+def run_console(block: Block, where: str) -> None:
+    """Run each command of a console block and compare its output."""
+    env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""), "COLUMNS": "100"}
+    for cmd, shown in commands(block.body):
+        done = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, timeout=600)
+        got = done.stdout + done.stderr
+        if done.returncode != 0:
+            raise AssertionError(f"{where}:{block.line}: $ {cmd}\nexit status {done.returncode}:\n{got}")
+        if not output_matches(shown, got):
+            raise AssertionError(f"{where}:{block.line}: $ {cmd}\nshown:\n{shown}\nprinted:\n{got}")
+
+
+def pages() -> list[str]:
+    """The pages with runnable examples, relative to the repository (docs/figures is the figures
+    folder, not a page of the manual)."""
+    found = ["README.md"] + sorted(
+        os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "docs", "**", "*.md"), recursive=True)
+    )
+    return [
+        p
+        for p in found
+        if not p.startswith(os.path.join("docs", "figures")) and blocks(open(os.path.join(ROOT, p), encoding="utf-8").read())
+    ]
+
+
+def run_page(page: str, folder) -> int:
+    """Run every example of ``page`` (relative to the repository) in ``folder``, which gets a copy
+    of figures/ (the pages read the committed inputs); returns how many blocks ran."""
+    shutil.copytree(os.path.join(ROOT, "figures"), os.path.join(folder, "figures"))
+    path = os.path.join(ROOT, page)
+    text = open(path, encoding="utf-8").read()
+    namespace: dict = {"__name__": "__main__"}
+    here = os.getcwd()
+    os.chdir(folder)
+    try:
+        found = blocks(text)
+        for block in found:
+            if block.lang == "python":
+                run_python(block, namespace, page)
+            else:
+                run_console(block, page)
+    finally:
+        os.chdir(here)
+    return len(found)

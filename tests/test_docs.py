@@ -1,0 +1,47 @@
+"""The documentation: the examples of the README, the getting-started page and the concepts run
+and print what they show (tests/docs_examples.py says how they are compared; the how-to guides'
+are in test_docs_howto.py, a file per worker), the site builds with warnings as errors (the API
+reference covering the public API, every public object documented and annotated), and the code
+passes ruff and mypy."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+from docs_examples import ROOT, line_matches, output_matches, pages, run_page
+
+
+def test_outputs_are_compared_to_their_printed_precision():
+    assert line_matches("cond 3.52, 14 modes", "cond 3.5249, 14 modes")
+    assert not line_matches("cond 3.52, 14 modes", "cond 3.526, 14 modes")
+    assert not line_matches("14 modes", "15 modes")
+    assert not line_matches("x 1.0 m", "x 1.0 mm")
+    assert line_matches("0.12345678901234567", "0.12345678901234512")  # float64's rounding
+    assert output_matches("a\n...\nd 1.5", "a\nb\nc\nd 1.46")
+    assert not output_matches("a\nd", "a\nb\nd")
+
+
+@pytest.mark.parametrize("page", [p for p in pages() if not p.startswith(os.path.join("docs", "howto"))])
+def test_every_example_runs_and_prints_what_it_shows(page, tmp_path):
+    run_page(page, tmp_path)
+
+
+def _tool(*args):
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}  # (mkdocs-material's notice about its successor)
+    done = subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+
+
+def test_the_site_builds_with_warnings_as_errors(tmp_path):
+    _tool("mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site"))
+    assert (tmp_path / "site" / "getting-started.html").exists()
+
+
+def test_ruff_finds_nothing_and_the_code_is_formatted():
+    _tool("ruff", "check", "rpsjax", "tests", "benchmarks", "docs")
+    _tool("ruff", "format", "--check", "rpsjax", "tests", "benchmarks", "docs")
+
+
+def test_mypy_finds_nothing():
+    _tool("mypy")
