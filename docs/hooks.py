@@ -53,3 +53,8 @@ def on_page_markdown(markdown, page, config, files):
             for what in _unannotated(name, obj):
                 log.warning(f"rpsjax.{what} has no type annotation")
     return markdown
+
+
+def on_page_content(html, page, config, files):
+    """The docstrings' Sphinx roles (``:func:`ids```) read as plain code in the rendered reference."""
+    return re.sub(r":(?:func|class|attr|data|meth|mod|exc|obj):(?=<code>)", "", html)
