@@ -12,6 +12,9 @@ in the order of the page, in one fresh folder and (Python) one namespace.
   stands for any number of lines.
 - ```bash blocks (installation, synopses) are shown, not run, and so is a block right after an
   ``<!-- not run: why -->`` comment.
+
+Each page runs in a fresh Python process (:func:`run_page_in_process`), as a user's script
+would: the programs it compiles and the memory they hold go with it.
 """
 
 from __future__ import annotations
@@ -165,3 +168,16 @@ def run_page(page: str, folder) -> int:
     finally:
         os.chdir(here)
     return len(found)
+
+
+def run_page_in_process(page: str, folder) -> None:
+    """:func:`run_page` in a fresh Python process; an AssertionError with its message if it fails."""
+    done = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), page, str(folder)], capture_output=True, text=True, timeout=900
+    )
+    if done.returncode != 0:
+        raise AssertionError(f"{page}:\n{done.stderr[-6000:]}")
+
+
+if __name__ == "__main__":
+    run_page(sys.argv[1], sys.argv[2])

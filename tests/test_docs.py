@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from docs_examples import ROOT, line_matches, output_matches, pages, run_page
+from docs_examples import ROOT, line_matches, output_matches, pages, run_page_in_process
 
 
 def test_outputs_are_compared_to_their_printed_precision():
@@ -24,7 +24,7 @@ def test_outputs_are_compared_to_their_printed_precision():
 
 @pytest.mark.parametrize("page", [p for p in pages() if not p.startswith(os.path.join("docs", "howto"))])
 def test_every_example_runs_and_prints_what_it_shows(page, tmp_path):
-    run_page(page, tmp_path)
+    run_page_in_process(page, tmp_path)
 
 
 def _tool(*args):

@@ -4,9 +4,9 @@ worker, and these are the long ones)."""
 import os
 
 import pytest
-from docs_examples import pages, run_page
+from docs_examples import pages, run_page_in_process
 
 
 @pytest.mark.parametrize("page", [p for p in pages() if p.startswith(os.path.join("docs", "howto"))])
 def test_every_example_runs_and_prints_what_it_shows(page, tmp_path):
-    run_page(page, tmp_path)
+    run_page_in_process(page, tmp_path)
