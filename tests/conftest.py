@@ -1,5 +1,7 @@
 """Shared fixtures. float64 everywhere; batch sizes are fixed so compiled solves are reused."""
 
+import ctypes
+import gc
 import json
 import os
 
@@ -25,6 +27,21 @@ import pytest  # noqa: E402
 
 import rpsjax  # noqa: E402
 from rpsjax.testing import random_errors, random_tasks  # noqa: E402,F401  (the tests' sampling box)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_programs_after_each_file():
+    """After each test file, drop JAX's compiled programs and give the freed memory back to the
+    system: a worker runs many files, each compiling its own programs, and kept they grew two
+    workers past this machine's memory. A later file loads what it needs from the persistent
+    compilation cache."""
+    yield
+    jax.clear_caches()
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)  # glibc keeps freed memory unless asked
+    except (OSError, AttributeError):
+        pass
 
 
 def take(geometry, i):
