@@ -66,14 +66,15 @@ def _numbers_match(want: str, got: str) -> bool:
 
 def line_matches(want: str, got: str) -> bool:
     """One line: the text between numbers equal (spaces collapsed), the numbers as above."""
-    w_text, g_text = NUMBER.split(" ".join(want.split())), NUMBER.split(" ".join(got.split()))
-    w_nums, g_nums = NUMBER.findall(" ".join(want.split())), NUMBER.findall(" ".join(got.split()))
+    want, got = " ".join(want.split()), " ".join(got.split())
+    w_text, g_text = NUMBER.split(want), NUMBER.split(got)
+    w_nums, g_nums = NUMBER.findall(want), NUMBER.findall(got)
     return w_text == g_text and len(w_nums) == len(g_nums) and all(_numbers_match(a, b) for a, b in zip(w_nums, g_nums))
 
 
 def output_matches(want: str, got: str) -> bool:
     """Whole outputs, line by line; a ``...`` line in ``want`` stands for any number of lines."""
-    w = [line for line in want.rstrip().split("\n") if line.strip() or want.strip()] if want.strip() else []
+    w = want.rstrip().split("\n") if want.strip() else []
     g = got.rstrip().split("\n") if got.strip() else []
 
     def match(i: int, j: int) -> bool:
