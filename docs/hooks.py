@@ -1,8 +1,10 @@
-"""mkdocs hooks: the API reference must cover the public API, and every public object must be
-documented. Both are warnings, which ``mkdocs build --strict`` turns into a failed build."""
+"""mkdocs hooks: the home page is the README; the API reference must cover the public API, and
+every public object must be documented. The checks are warnings, which ``mkdocs build
+--strict`` turns into a failed build."""
 
 import inspect
 import logging
+import os
 import re
 
 log = logging.getLogger("mkdocs.plugins.rpsjax")
@@ -33,7 +35,16 @@ def _unannotated(name, obj):
     return [f"{name}({p})" for p in missing]
 
 
+def _landing(config):
+    """The README, its links made relative to docs/."""
+    with open(os.path.join(os.path.dirname(config["docs_dir"]), "README.md"), encoding="utf-8") as f:
+        text = f.read()
+    return text.replace("](docs/", "](").replace("](CHANGELOG.md)", "](changelog.md)")
+
+
 def on_page_markdown(markdown, page, config, files):
+    if page.file.src_uri == "index.md":
+        return _landing(config)
     if page.file.src_uri != "reference.md":
         return markdown
     import rpsjax
