@@ -954,6 +954,17 @@ def chunks(n: int, largest: int | None = None) -> list:
     return out
 
 
+def two_sizes(n: int, small: int, large: int) -> list:
+    """``(start, problems, compiled size)`` of each chunk of a batch of ``n`` (as :func:`chunks`)
+    for a program compiled in two sizes only: ``small`` for a batch that fits in it, else chunks
+    of ``large``, the last padded up to ``small`` or ``large``. For programs that are slow to
+    compile and whose callers pass many batch shapes (the calibration Jacobians)."""
+    if n <= small:
+        return [(0, n, small)]
+    out = [(lo, min(large, n - lo)) for lo in range(0, n, large)]
+    return [(lo, m, small if m <= small else large) for lo, m in out]
+
+
 def _aligned_empty(shape, dtype) -> np.ndarray:
     """``np.empty`` on a 64-byte boundary: ``jax.device_put`` of such an array on the CPU uses its
     memory instead of copying it (about 80 ms for 160 MB here)."""
@@ -988,19 +999,19 @@ def _rows(arrays, n, shapes):
     return tuple(a[:n].reshape(shape) for a, shape in zip(arrays, shapes))
 
 
-def run_batched(fn, n: int, args: tuple, shapes, largest: int | None = None) -> tuple:
+def run_batched(fn, n: int, args: tuple, shapes, largest: int | None = None, plan: list | None = None) -> tuple:
     """:func:`bucketed` then :func:`as_batch`: ``fn(*args)`` on a flat batch of ``n`` problems, its
     results as JAX arrays of ``shapes``. A batch that is one padded chunk (every batch up to
     BUCKET_MAX) has its results cut and shaped on the device by :func:`_rows`, a small program
     compiled once per batch shape: putting the host's views of them back on the device costs
     more (``benchmarks/ab.py`` measures the public call). (One problem alone: see
-    :func:`one_problem`.)"""
+    :func:`one_problem`.) ``plan``: the chunks, if not :func:`chunks`'s."""
     shapes = tuple(tuple(s) for s in shapes)
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
-    plan = chunks(n, largest)
+    plan = chunks(n, largest) if plan is None else plan
     if not traced and len(plan) == 1 and plan[0][2] != n:
         return _rows(tuple(fn(*_cut(args, 0, n, plan[0][2]))), n, shapes)
-    return as_batch(bucketed(fn, n, *args, largest=largest), shapes)
+    return as_batch(bucketed(fn, n, *args, largest=largest, plan=plan), shapes)
 
 
 def one_problem(args, batch_shape):
@@ -1031,7 +1042,7 @@ def reshaped(arrays, batch_shape):
     return tuple(a.reshape(batch_shape + a.shape) for a in arrays)
 
 
-def bucketed(fn, n: int, *args, largest: int | None = None):
+def bucketed(fn, n: int, *args, largest: int | None = None, plan: list | None = None):
     """``fn(*args)`` on a flat batch of ``n`` problems, run in compiled sizes of :func:`bucket_size`
     up to ``largest`` (default BUCKET_MAX).
 
@@ -1042,10 +1053,11 @@ def bucketed(fn, n: int, *args, largest: int | None = None):
     returns ``fn``'s results as they are; otherwise the results are NumPy arrays (reshaping
     them then compiles nothing), each chunk's copied in as the next one runs, so that its
     buffers are freed and reused (:func:`as_batch` takes either). Traced inputs are not cut.
+    ``plan``: the chunks, if not :func:`chunks`'s (e.g. :func:`two_sizes`).
     """
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
         return fn(*args)  # inside a trace the caller's program is compiled for its shape anyway
-    plan = chunks(n, largest)
+    plan = chunks(n, largest) if plan is None else plan
 
     def launch(lo, m, size):
         return fn(*_cut(args, lo, m, size))

@@ -306,6 +306,30 @@ def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
             np.testing.assert_allclose(c[i], f, rtol=0, atol=1e-14)
 
 
+def test_the_model_is_evaluated_configuration_by_configuration():
+    """rpsjax.calibration.evaluate runs the C x N configurations as rows in programs of two sizes
+    (64 rows, or chunks of 4,160, the last padded): 2 calibrations of 2,100 configurations (two
+    chunks) give, row for row, what each calibration's windows of 30 give alone, including the
+    rows on either side of the chunks' seam (row 4,160 is configuration 2,060 of the second)."""
+    rng = np.random.default_rng(8)
+    true, frames = testing.random_errors(rng, 2), testing.random_frames(rng, 2)
+    q = testing.reachable_q(rng, true, 2100)
+    measured, ok = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
+    theta = np.asarray(cal.pack(NOMINAL, frames))
+    r, jac, reach = (np.asarray(a) for a in cal.evaluate(theta, q, measured, NOMINAL, "pose", 0))
+    assert r.shape == (2, 2100, 6) and jac.shape == (2, 2100, 6, 34) and reach.all() and ok.all()
+    for c, lo in ((0, 0), (0, 2070), (1, 0), (1, 2045), (1, 2070)):
+        w = slice(lo, lo + 30)
+        r1, j1, ok1 = (
+            np.asarray(a)[0] for a in cal.evaluate(theta[c : c + 1], q[c : c + 1, w], measured[c : c + 1, w], NOMINAL, "pose", 0)
+        )
+        assert ok1.all()
+        # The same solves in other batch positions agree to rounding: the FDS stops within 16 ulp
+        # of 1 m (about 4e-15 m), the Jacobian's entries are O(1).
+        np.testing.assert_allclose(r[c, w], r1, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(jac[c, w], j1, rtol=0, atol=1e-11 * np.max(np.abs(j1)))
+
+
 # ---------------------------------------------------------------------------- a machine hidden from the code
 
 

@@ -13,7 +13,7 @@ from .. import measurements as meas
 from ..frames import FRAME_NAMES, Frames
 from ..geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
 from ..geometry import NAMES as ERROR_NAMES
-from ..solve import fds
+from ..solve import fds, run_batched, two_sizes
 from ..tolerance import sensitivity
 
 #: The kinds of reading by name (:mod:`rpsjax.measurements`).
@@ -97,12 +97,41 @@ def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
     return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
 
 
+#: Configurations per compiled program of the models evaluated configuration by configuration
+#: (:func:`evaluate`, the studies' simulation): a call with at most ROWS_SMALL configurations in
+#: all runs the program of that size, a larger one chunks of ROWS_LARGE, so that two programs
+#: (each many seconds to compile) serve every number of calibrations and configurations.
+ROWS_SMALL, ROWS_LARGE = 64, 4160
+
+
+def by_rows(fn, theta, per_row, tails):
+    """``fn(theta_rows (B, P), *rows)`` over the ``B = C N`` configurations of ``C`` calibrations
+    at parameters ``theta (C, P)``: each array of ``per_row`` ``(C, N, ...)`` is split into rows
+    ``(B, 1, ...)``, each calibration's parameters repeated for its rows. ``fn``'s results (each
+    ``(B, 1, ...)``) come back as ``(C, N) + tail``, one of ``tails`` each."""
+    c, n = per_row[0].shape[:2]
+    shapes = [(c, n) + tuple(t) for t in tails]
+    if any(isinstance(x, jax.core.Tracer) for x in (theta, *per_row)):
+        out = fn(jnp.repeat(theta, n, 0), *(jnp.reshape(x, (c * n, 1) + x.shape[2:]) for x in per_row))
+        return tuple(o.reshape(s) for o, s in zip(out, shapes))
+    rows = [np.asarray(x).reshape((c * n, 1) + np.shape(x)[2:]) for x in per_row]
+    plan = two_sizes(c * n, ROWS_SMALL, ROWS_LARGE)
+    return run_batched(fn, c * n, (np.repeat(np.asarray(theta), n, 0), *rows), shapes, plan=plan)
+
+
 @functools.partial(jax.jit, static_argnames=("measurement", "targets"))
-def evaluate(theta, q, measured, nominal, measurement, targets):
-    """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
-    (:func:`readings_jacobian`) and reachability ``(C, N)``."""
+def _evaluate(theta, q, measured, nominal, measurement, targets):
     r, sol = readings(theta, q, measured, nominal, measurement, targets)
     return r, readings_jacobian(theta, q, measured, nominal, measurement, targets, sol), sol.converged
+
+
+def evaluate(theta, q, measured, nominal, measurement, targets):
+    """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
+    (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``theta (C, P)``,
+    configuration by configuration (:func:`by_rows`)."""
+    m = meas.kind(measurement).row_weights(None, 1.0, targets).shape[0]
+    fn = lambda th, qq, mm: _evaluate(th, qq, mm, nominal, measurement, targets)  # noqa: E731
+    return by_rows(fn, theta, (q, measured), ((m,), (m, theta.shape[-1]), ()))
 
 
 def row_weights(measurement, sigma, length, targets):
