@@ -28,20 +28,55 @@ import pytest  # noqa: E402
 import rpsjax  # noqa: E402
 from rpsjax.testing import random_errors, random_tasks  # noqa: E402,F401  (the tests' sampling box)
 
+#: A test worker that holds more memory than this after a file drops its compiled programs.
+RELEASE_AT_BYTES = 3 << 30
+
+
+def _resident_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return RELEASE_AT_BYTES  # unknown: release
+
 
 @pytest.fixture(scope="module", autouse=True)
 def _release_programs_after_each_file():
-    """After each test file, drop JAX's compiled programs and give the freed memory back to the
-    system: a worker runs many files, each compiling its own programs, and kept they grew two
-    workers past this machine's memory. A later file loads what it needs from the persistent
-    compilation cache."""
+    """After a test file, if the worker holds more than RELEASE_AT_BYTES, drop JAX's compiled
+    programs and give the freed memory back to the system: a worker runs many files, each
+    compiling its own programs, and kept they grew two workers past this machine's memory. Below
+    that the next file reuses the programs (and traces) it shares with the last; after a release
+    it loads them from the persistent compilation cache."""
     yield
-    jax.clear_caches()
+    _return_freed_memory()
+    if _resident_bytes() >= RELEASE_AT_BYTES:
+        jax.clear_caches()
+        _return_freed_memory()
+
+
+def _return_freed_memory():
     gc.collect()
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)  # glibc keeps freed memory unless asked
     except (OSError, AttributeError):
         pass
+
+
+#: The test files that take longest, started first (pyproject.toml's addopts keep xdist from
+#: reordering the files by their number of tests) so that the two workers end together; the
+#: others follow in name order.
+LONGEST_FIRST = (
+    "test_multihost_calibration.py",
+    "test_calibration_study.py",
+    "test_docs_howto_calibration.py",
+    "test_docs_howto.py",
+    "test_multihost.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(os.path.basename(str(item.path)), len(rank)))  # (stable: each file's order kept)
 
 
 def take(geometry, i):

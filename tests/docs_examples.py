@@ -150,6 +150,17 @@ def pages() -> list[str]:
     ]
 
 
+#: The how-to guides about calibration (the longest: tests/test_docs_howto_calibration.py runs
+#: them, tests/test_docs_howto.py the others, so that each file can go to a test worker of its own).
+CALIBRATION_GUIDES = ("calibrate.md", "plan-calibration.md", "compensate.md")
+
+
+def guides(calibration: bool) -> list[str]:
+    """The how-to pages with runnable examples: those of CALIBRATION_GUIDES, or the others."""
+    howto = [p for p in pages() if p.startswith(os.path.join("docs", "howto"))]
+    return [p for p in howto if (os.path.basename(p) in CALIBRATION_GUIDES) == calibration]
+
+
 def run_page(page: str, folder) -> int:
     """Run every example of ``page`` (relative to the repository) in ``folder``, which gets a copy
     of figures/ (the pages read the committed inputs); returns how many blocks ran."""
