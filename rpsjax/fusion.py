@@ -57,17 +57,25 @@ _PLAIN = [False]
 
 @contextlib.contextmanager
 def plain_cos_sin():
-    """Within this context, functions traced use ``jnp.cos`` and ``jnp.sin``.
+    """Within this context, functions use ``jnp.cos``, ``jnp.sin`` and ``jnp.arctan2``.
 
     For reference solvers that should run the loop equations as written without rpsjax (the
     benchmarks' peers): the polynomial helps a batched loop, but under ``vmap`` its conditional
-    becomes a select of both branches, and alone it adds a conditional to every call.
+    becomes a select of both branches, and alone it adds a conditional to every call. The
+    choice is made when a function is traced, which JAX's caches of traced and compiled
+    functions do not see: entering and leaving the context clears them (``jax.clear_caches``),
+    so that no function traced outside runs inside, or the other way round.
     """
-    old, _PLAIN[0] = _PLAIN[0], True
+    old = _PLAIN[0]
+    if not old:
+        jax.clear_caches()
+    _PLAIN[0] = True
     try:
         yield
     finally:
         _PLAIN[0] = old
+        if not old:
+            jax.clear_caches()
 
 
 @jax.custom_jvp

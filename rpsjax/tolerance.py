@@ -375,6 +375,7 @@ def _search(problem, x, geometry, spec, starts, steps, seed, programs) -> WorstC
 
 
 _PROGRAMS: dict = {}
+_PROGRAMS_KEPT = 8  # shapes whose search programs are kept
 _COMPILER = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpsjax-compile")
 
 
@@ -382,12 +383,13 @@ def _search_programs(problem, x, geometry: Geometry, starts: int):
     """A future of the search's compiled first-order search and ascent step for these shapes.
 
     They are compiled in a background thread, while the caller solves the nominal configuration
-    and its sensitivities: one XLA compile does not fill a CPU's cores (on 2 cores the two run
-    1.4 s faster side by side than one after the other), and JAX's persistent cache, when on,
-    serves the thread too. Kept for later searches of the same shapes.
+    and its sensitivities: one XLA compile does not fill a CPU's cores, two side by side fill
+    more of them, and JAX's persistent cache, when on, serves the thread too. Kept for later searches of the same shapes (the last _PROGRAMS_KEPT shapes).
     """
     key = (problem, starts, x.dtype, tuple(getattr(geometry, f).shape for f in FIELDS))
     if key not in _PROGRAMS:
+        if len(_PROGRAMS) >= _PROGRAMS_KEPT:
+            del _PROGRAMS[next(iter(_PROGRAMS))]  # the oldest
         _PROGRAMS[key] = _COMPILER.submit(_compile_search, problem, x, geometry, starts, S.bucket_size(starts))
     return _PROGRAMS[key]
 
