@@ -42,7 +42,7 @@ def cos_sin(x):
     """``(cos x, sin x)``, stored; the derivative reuses them instead of recomputing.
 
     On the CPU in float64 both come from one vectorised polynomial evaluation (within 1 ulp,
-    about 6x faster than XLA's separate cosine and sine) for ``|x| < POLY_LIMIT``, from
+    several times faster than XLA's separate cosine and sine) for ``|x| < POLY_LIMIT``, from
     ``jnp.cos`` and ``jnp.sin`` beyond: the rule is per element, so a problem's result does not
     depend on the batch it is solved in. Elsewhere, ``jnp.cos`` and ``jnp.sin``.
     """

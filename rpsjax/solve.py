@@ -967,7 +967,7 @@ def two_sizes(n: int, small: int, large: int) -> list:
 
 def _aligned_empty(shape, dtype) -> np.ndarray:
     """``np.empty`` on a 64-byte boundary: ``jax.device_put`` of such an array on the CPU uses its
-    memory instead of copying it (about 80 ms for 160 MB here)."""
+    memory instead of copying it."""
     dtype = np.dtype(dtype)
     size = math.prod(shape) * dtype.itemsize
     raw = np.empty(size + 64, np.uint8)

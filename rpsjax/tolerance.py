@@ -54,7 +54,7 @@ def sensitivity(
       kind: ``"fds"`` (``x`` is ``q``) or ``"ids"`` (``x`` is ``(z, psi, theta)``).
       x: ``(..., 3)`` configurations, one geometry for all (or broadcasting against them).
       geometry: the manipulator, with its current error set.
-      joints: also the joints' Jacobian (``False``: the pose's only, about 1.8x faster).
+      joints: also the joints' Jacobian (``False``: the pose's only, faster).
       solution: the solve's result at ``x`` and ``geometry``, when the caller has it (then no solve).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
@@ -91,8 +91,8 @@ def sensitivity(
 
 
 #: Problems per sensitivity program on the CPU: its buffers then stay small enough (about 12 MB
-#: at 4,096) to be reused from call to call instead of mapped afresh, and in cache; 100,000
-#: problems with the joints took 270 ms in one program, 130-140 ms in blocks of 4,096 here.
+#: at 4,096) to be reused from call to call instead of mapped afresh, and in cache, which makes
+#: a large batch faster in such blocks than in one program.
 SENSITIVITY_BLOCK = 4096
 
 
