@@ -37,33 +37,50 @@ def test_fig3_accuracy_is_float64_exact(quick):
     assert np.mean(acc["b"]) < 1e-13 and np.max(acc["b"]) < 1e-12
 
 
-def test_verdicts_follow_from_the_curves(quick):
-    """Each verdict recomputed here from the curves, and the paper's claims reproduced."""
+def test_the_paper_s_conclusions_are_reproduced(quick):
+    """The paper's claims (its Sec. 3) hold on the study's curves, and the summary says so."""
     out, res = quick
-    concl, curves = res["conclusions"], res["curves"]
+    concl = res["conclusions"]
     v = concl["verdicts"]
-    c1 = {sw.name: vals["metric"] for sw, vals in curves.items() if sw.case == 1}
-    peaks = {n: float(np.max(m)) for n, m in c1.items() if n.endswith("_3")}
-    top2 = sorted(peaks, key=peaks.get)[-2:]
-    assert v["largest"] == ({n[:-2] for n in top2} == {"gamma", "zeta"})
-    assert v["significant"] == (min(peaks[f"{f}_3"] for f in ("kappa", "beta", "alpha")) > max(peaks["r_p_3"], peaks["r_b_3"]))
-    for key, (a, b) in (("gamma_zeta", ("gamma_3", "zeta_3")), ("kappa_beta", ("kappa_3", "beta_3"))):
-        d = np.max(np.abs(c1[a] - c1[b])) / np.max(c1[a])
-        assert v[key] == ("identical" if d < 1e-3 else "alike" if d < study.ALIKE else "not alike")
-    spread = max(np.max(np.abs(c1[f"{f}_{b}"] - c1[f"{f}_3"])) for f in study.SWEPT for b in (1, 2))
-    assert v["symmetric"] == (spread <= 1e-12)
-    raised = []
-    for sw, vals in curves.items():
-        if sw.case == 2:
-            at_zero = vals["metric"][np.argmin(np.abs(vals["values"]))]
-            if at_zero > np.interp(vals["current"], vals["values"], vals["metric"]):
-                raised.append(sw.name)
-    assert concl["increases_when_zeroed"] == raised and v["not_monotone"] == bool(raised)
-    # The paper's conclusions (its Sec. 3), as rpsjax must reproduce them.
     assert v["largest"] and v["significant"] and v["symmetric"] and v["not_monotone"]
     assert v["gamma_zeta"] != "not alike" and v["kappa_beta"] != "not alike"
+    assert concl["ranked"][0].rsplit("_", 1)[0] in ("gamma", "zeta") and concl["increases_when_zeroed"]
     text = (out / "summary.md").read_text()
     assert text.count("**confirmed**") == 3 and "**Confirmed**" in text and "not confirmed" not in text
+
+
+def test_each_verdict_turns_when_its_curves_break_the_claim(quick):
+    """study.conclusions on copies of the curves edited to break one claim at a time: that
+    verdict turns and the others stay."""
+    _, res = quick
+    curves = res["curves"]
+    base = study.conclusions(curves)["verdicts"]
+
+    def verdicts(field, fn, branches=(0, 1, 2)):  # the Case 1 curves of ``field`` edited by ``fn``
+        edited = {
+            sw: ({**v, "metric": fn(v["metric"])} if sw.case == 1 and sw.field == field and sw.branch in branches else v)
+            for sw, v in curves.items()
+        }
+        got = study.conclusions(edited)["verdicts"]
+        return {k for k in got if got[k] != base[k]}, got
+
+    def case1(field):
+        return next(v["metric"] for sw, v in curves.items() if (sw.case, sw.field, sw.branch) == (1, field, 2))
+
+    kappa, angles_low = case1("kappa"), min(np.max(case1(f)) for f in ("kappa", "beta", "alpha"))
+    assert verdicts("zeta", lambda m: 0.5 * angles_low * m / np.max(m)) == (
+        {"largest", "gamma_zeta"},
+        {**base, "largest": False, "gamma_zeta": "not alike"},
+    )
+    assert verdicts("r_b", lambda m: 1.01 * angles_low * m / np.max(m))[0] == {"significant"}  # above the lowest angle only
+    assert verdicts("beta", lambda m: m + 1e-9, branches=(0,))[0] == {"symmetric"}
+    peak = np.max(np.abs(kappa))
+    for off, word in ((0.5e-3, "identical"), (0.5 * (1e-3 + study.ALIKE), "alike"), (2 * study.ALIKE, "not alike")):
+        assert verdicts("beta", lambda m: kappa + off * peak)[1]["kappa_beta"] == word
+    # Case 2: every curve lowest at zero error (zeroing an error never raises the metric).
+    flat = {sw: ({**v, "metric": np.abs(v["values"])} if sw.case == 2 else v) for sw, v in curves.items()}
+    got = study.conclusions(flat)
+    assert got["increases_when_zeroed"] == [] and not got["verdicts"]["not_monotone"]
 
 
 def test_rerun_rewrites_identical_bytes(quick, tmp_path):

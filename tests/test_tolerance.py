@@ -186,10 +186,19 @@ def test_pose_only_sensitivity_gives_the_pose_covariance_and_refuses_a_ranking(c
 
 
 def test_ranking_orders_by_contribution(case2):
+    """Each parameter's contribution is the joint metric's change when that parameter alone moves
+    by its box (first order): against the metric itself at a hundred-thousandth of each box, whose
+    second-order part is that fraction of the first-order one."""
     spec = tol.tolerance_spec(SPEC)
     rows = tol.ranking(tol.sensitivity("fds", Q, case2), spec)
-    contrib = [c for _, c, _ in rows]
-    assert contrib == sorted(contrib, reverse=True) and len(rows) == 22
+    h = 1e-5
+    moved, ok = tol.displacement_metric("fds", Q, case2)(jnp.asarray(np.diag(h * spec.box)))
+    assert np.all(np.asarray(ok))
+    by_name = dict(zip(tol.NAMES, np.asarray(moved) / h))
+    assert len(rows) == 22 and all(a[1] >= b[1] for a, b in zip(rows, rows[1:]))
+    for name, contribution, per_unit in rows:
+        assert contribution == pytest.approx(by_name[name], rel=1e-3)
+        assert contribution == pytest.approx(per_unit * spec.box[tol.NAMES.index(name)], rel=1e-15)
     assert rows[0][0].split("_")[0] in ("gamma", "zeta")  # the paper's dominant errors
 
 
