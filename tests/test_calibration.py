@@ -262,9 +262,20 @@ def test_calibrate_writes_a_usable_model_and_a_report(tmp_path, capsys):
     header = (rep / "residuals.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["row", "reachable", "outlier", "before_x_m"] and "after_rot_z_rad" in header
     assert "Rank 30 of 34" in (rep / "report.md").read_text()
+    assert all((rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for name in ("residuals.png", "singular_values.png"))
     # the identified file is a geometry and a frames file for the other commands
     g = rpsjax.Geometry.from_json(out)
     fr = rpsjax.Frames.from_json(out)
+    # The report's residuals are the identified model's: its FDS at the encoder readings, seen
+    # through its frames, minus what was measured (positions), and their RMS is the output's.
+    table = np.loadtxt(rep / "residuals.csv", delimiter=",", skiprows=1)
+    measured = np.loadtxt(m, delimiter=",", skiprows=1)[:, 3:6]
+    predicted = np.asarray(measure(rpsjax.fds(q, g).pose, fr))[:, :3]
+    after = table[:, [header.index(f"after_{c}_m") for c in "xyz"]]
+    np.testing.assert_allclose(after, predicted - measured, rtol=0, atol=1e-12)
+    report = json.loads((rep / "report.json").read_text())
+    assert report["rms_after"] == data["calibration"]["rms_after"]
+    assert report["rms_after"]["position_m"] == pytest.approx(np.sqrt(np.mean(after**2)), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g.r_b), data["geometry"]["r_b"])
     np.testing.assert_allclose(np.asarray(fr.base), data["frames"]["base"])
     assert main(["fds", "--input", str(planned), "--geometry", str(out), "--output", str(tmp_path / "fds.csv")]) == 0
