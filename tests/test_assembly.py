@@ -139,12 +139,26 @@ def test_unreachable_legs_give_no_solution(problems):
 
 
 def test_counts_are_even_or_flagged(problems):
-    """Real roots of a real system come in pairs only with multiplicity: an odd count is a pair
-    merging, which must be flagged, never a solution silently lost."""
-    _, _, a = problems
-    count, near = np.asarray(a.count), np.asarray(a.near_double)
-    odd = count % 2 == 1
-    assert np.all(near[odd].any(-1))
+    """Real roots of a real system come in pairs only with multiplicity: where the number of
+    solutions drops along a segment of leg lengths (the nominal manipulator, problems 0 and 1,
+    16 and 12 solutions), bracketed by bisection to a few ulp, it drops by a pair, and the two
+    modes about to merge are flagged near_double on the side where they still exist; an odd
+    count (a pair merged into one) is flagged too, never a solution silently lost."""
+    q, g, a = problems
+    nominal = rpsjax.Geometry.nominal()
+    along = lambda t: rpsjax.fds_all(q[0] + t * (q[1] - q[0]), nominal)  # noqa: E731
+    lo, hi, first = 0.0, 1.0, int(along(0.0).count)
+    assert first != int(along(1.0).count)
+    while hi - lo > 1e-13:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if int(along(mid).count) == first else (lo, mid)
+    before, after = along(lo), along(hi)
+    assert int(before.count) - int(after.count) == 2
+    assert np.asarray(before.near_double).sum() >= 2
+    for s in (a, before, after):
+        count, near = np.asarray(s.count), np.asarray(s.near_double)
+        odd = count % 2 == 1
+        assert np.all(near[odd].any(-1))
 
 
 def test_batch_equals_one_by_one(problems):
