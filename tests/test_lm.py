@@ -39,9 +39,19 @@ def test_rosenbrock_from_the_textbook_start_and_a_batch_of_others():
     res = lm.least_squares(_rosenbrock, jnp.asarray(starts), jnp.zeros(4), -1, atol=1e-14, max_steps=200)
     assert np.all(np.asarray(res.status) == Status.CONVERGED)
     np.testing.assert_allclose(np.asarray(res.u), np.ones((2, 4)), atol=1e-12)
-    # scipy's MINPACK LM from the textbook start, for the step count's order of magnitude.
-    ref = scipy_least_squares(lambda v: [10 * (v[1] - v[0] ** 2), 1 - v[0]], [-1.2, 1.0], method="lm", xtol=1e-15)
-    assert int(res.steps[0]) <= 3 * ref.nfev
+    # MINPACK's LM with the same analytic Jacobian from each start (its nfev: one evaluation per
+    # trial step, and the start's): the same method with Moré's trust region instead of Nielsen's
+    # damping takes a like number of trial steps; rpsjax at most twice as many.
+    for k, start in enumerate(starts.T):
+        ref = scipy_least_squares(
+            lambda v: [10 * (v[1] - v[0] ** 2), 1 - v[0]],
+            start,
+            jac=lambda v: [[-20 * v[0], 10.0], [-1.0, 0.0]],
+            method="lm",
+            xtol=1e-15,
+        )
+        assert ref.status > 0 and np.allclose(ref.x, 1.0, atol=1e-12)
+        assert int(res.steps[k]) <= 2 * ref.nfev, (k, int(res.steps[k]), ref.nfev)
 
 
 def test_inconsistent_linear_system_stops_stationary_at_the_least_squares_solution():
