@@ -23,6 +23,10 @@ LENGTH_FIELDS = ("r_b", "r_p", "dq")
 #: every length within +-1.3 mm (m).
 ERROR_ANGLE = math.radians(2.5)
 ERROR_LENGTH = 1.3e-3
+#: The paper's workspace box (its accuracy tests): z (m) and the largest tilt |psi|, |theta| (deg).
+WORKSPACE_Z, WORKSPACE_TILT_DEG = (1.6, 2.1), 15.0
+#: Leg lengths (m) where the paper's manipulator has its working mode: its strokes by default.
+STROKE = (1.75, 2.15)
 
 #: Nominal branch angles of the paper's manipulator (rad).
 NOMINAL_ANGLES = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kinematics as kin
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, Geometry, paper_case2
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, paper_case2
 from .solve import fds, ids, ids_ideal
 
 #: The swept parameters in the paper's order. A sweep varies the *error* of the field (for the
@@ -28,7 +28,11 @@ CASE2_NOT_SWEPT = ("alpha", "beta", "r_p", "r_b")
 #: A pair of curves "looks alike" when they differ by less than this fraction of the peak.
 ALIKE = 0.05
 #: Sampling box of the Fig. 3 tests (the paper does not state its own).
-BOX = {"z": (1.6, 2.1), "psi_deg": (-15.0, 15.0), "theta_deg": (-15.0, 15.0)}
+BOX = {
+    "z": WORKSPACE_Z,
+    "psi_deg": (-WORKSPACE_TILT_DEG, WORKSPACE_TILT_DEG),
+    "theta_deg": (-WORKSPACE_TILT_DEG, WORKSPACE_TILT_DEG),
+}
 PAPER_FIG3: dict[str, dict[str, float | None]] = {
     "a": {"mean": 2.21e-9, "min": 1.65e-10, "max": 1.32e-8, "range": 1.31e-8},
     "b": {"mean": 6.06e-9, "min": None, "max": None, "range": 1.22e-7},

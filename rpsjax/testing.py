@@ -15,13 +15,14 @@ import numpy as np
 
 from . import measurements as meas
 from .frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, Geometry, with_errors
+from .geometry import ERROR_ANGLE, ERROR_LENGTH, STROKE, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, with_errors
 from .solve import fds
 
+_TILT = math.radians(WORKSPACE_TILT_DEG)
 #: The workspace box of the accuracy tests: z (m), psi and theta (rad).
-TASK_BOX = {"z": (1.6, 2.1), "psi": (-math.radians(15), math.radians(15)), "theta": (-math.radians(15), math.radians(15))}
+TASK_BOX = {"z": WORKSPACE_Z, "psi": (-_TILT, _TILT), "theta": (-_TILT, _TILT)}
 #: Leg lengths (m) where the paper's manipulator has its working mode.
-Q_BOX = (1.75, 2.15)
+Q_BOX = STROKE
 #: Four reflectors on the paper's platform (m, in {O'}): three near the joints, one raised.
 TARGETS = np.array([[0.4, 0.0, 0.05], [-0.2, 0.35, 0.05], [-0.2, -0.35, 0.05], [0.0, 0.0, 0.25]])
 

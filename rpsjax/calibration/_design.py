@@ -23,14 +23,14 @@ from jax.typing import ArrayLike
 
 from .. import measurements as meas
 from ..frames import Frames
-from ..geometry import Geometry
+from ..geometry import STROKE, Geometry
 from ..solve import fds, ids
 from ._identifiability import identifiability
 from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
 
 INDICES = ("noise_amplification", "product", "min_singular", "condition")
 #: Default leg strokes (m) of the paper's manipulator, where it has its working mode.
-DEFAULT_STROKE = (1.75, 2.15)
+DEFAULT_STROKE = STROKE
 TASK_KEYS = ("z", "psi", "theta")
 
 
