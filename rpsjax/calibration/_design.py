@@ -74,32 +74,56 @@ def index_value(log_index, name):
     return np.exp(-log_index) if name == "condition" else np.exp(log_index)
 
 
-@functools.partial(jax.jit, static_argnames=("by_task", "measurement", "k", "name"))
-def _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name):
+class _Held(NamedTuple):
+    """What a design's index depends on besides the configurations."""
+
+    lo: jax.Array  # (3,) lower bounds: leg strokes (m), or z (m), psi, theta (rad)
+    hi: jax.Array  # (3,) upper bounds
+    theta: jax.Array  # (S, P) each start's parameters (the nominal geometry, frames, targets)
+    nominal: Geometry
+    w: jax.Array  # (m,) the row weights of one reading
+    scale: jax.Array  # (P,) the column scaling
+    free_cols: jax.Array  # (F,) int, the columns of the parameters the index is about
+    targets: jax.Array | None  # (K, 3) a point instrument's targets in {O'} (m)
+
+
+class _Index(NamedTuple):
+    """Which index of which measurement, over which bounds (static: one program each)."""
+
+    by_task: bool  # bounds on (z, psi, theta) instead of the leg strokes
+    measurement: meas.Measurement
+    targets: int  # K
+    name: str  # one of INDICES
+
+
+@functools.partial(jax.jit, static_argnames=("index",))
+def _objective(y, held: _Held, index: _Index):
     """Log index per start ``(S,)`` of configurations ``lo + (hi - lo) y`` (``y (S, n, 3)`` in [0, 1]),
     and whether every configuration of the start is reachable."""
-    x = lo + (hi - lo) * y
-    if by_task:
-        inv = ids(x, nominal)
+    x = held.lo + (held.hi - held.lo) * y
+    if index.by_task:
+        inv = ids(x, held.nominal)
         q, ok_ids = inv.q, inv.converged
     else:
         q, ok_ids = x, jnp.ones(x.shape[:-1], bool)
-    sol = fds(q, nominal)
-    fr = Frames(theta[:, None, 22:28], theta[:, None, 28:34])
-    own = meas.kind(measurement).model(sol.pose, fr, targets)
+    sol = fds(q, held.nominal)
+    fr = Frames(held.theta[:, None, 22:28], held.theta[:, None, 28:34])
+    own = index.measurement.model(sol.pose, fr, held.targets)
     ok = sol.converged.reshape(sol.converged.shape + (1,) * (own.ndim - sol.converged.ndim))
     safe = jnp.where(ok, own, 0.0)
-    _, jac, ok = evaluate(theta, q, safe, nominal, measurement, k)
-    j = (jac * w[:, None] * scale).reshape(y.shape[0], -1, scale.shape[0])[..., free_cols]
+    _, jac, ok = evaluate(held.theta, q, safe, held.nominal, index.measurement, index.targets)
+    j = (jac * held.w[:, None] * held.scale).reshape(y.shape[0], -1, held.scale.shape[0])[..., held.free_cols]
     s = jnp.linalg.svd(j, compute_uv=False)
     good = jnp.all(ok & ok_ids, -1)
-    return jnp.where(good, _log_index(s, name), -jnp.inf), good
+    return jnp.where(good, _log_index(s, index.name), -jnp.inf), good
 
 
-@functools.partial(jax.jit, static_argnames=("by_task", "measurement", "k", "name"))
-def _gradient(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name):
+@functools.partial(jax.jit, static_argnames=("index",))
+def _gradient(y, held: _Held, index: _Index):
+    """The gradient ``(S, n, 3)`` of the reachable starts' summed log index by ``y``."""
+
     def total(y):
-        v, good = _objective(y, lo, hi, theta, nominal, w, scale, free_cols, targets, by_task, measurement, k, name)
+        v, good = _objective(y, held, index)
         return jnp.sum(jnp.where(good, v, 0.0))
 
     return jax.grad(total)(y)
@@ -181,15 +205,22 @@ def design_calibration(
     scale = parameter_scale(names, length)
     w = row_weights(kind, None, length, k)
     theta = np.broadcast_to(np.asarray(pack(nominal, frames, targets)), (starts, len(names)))
-    args = (jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(theta), nominal, jnp.asarray(w), jnp.asarray(scale))
-    static = dict(by_task=by_task, measurement=kind, k=k, name=index)
     # Starts with unreachable configurations are drawn again (a few tries).
-    tg = None if targets is None else jnp.asarray(targets)
     first_q = np.asarray(ids(lo + (hi - lo) * y[0], nominal).q) if by_task else lo + (hi - lo) * y[0]
     ident = identifiability(first_q, nominal, frames, measurement=kind, targets=targets)
     free_names = tuple(ident.identifiable if free is None else free)
-    free_cols = jnp.asarray(np.flatnonzero([nm in free_names for nm in names]))
-    value = lambda y: _objective(jnp.asarray(y), *args, free_cols, tg, **static)  # noqa: E731
+    held = _Held(
+        jnp.asarray(lo),
+        jnp.asarray(hi),
+        jnp.asarray(theta),
+        nominal,
+        jnp.asarray(w),
+        jnp.asarray(scale),
+        jnp.asarray(np.flatnonzero([nm in free_names for nm in names])),
+        None if targets is None else jnp.asarray(targets),
+    )
+    climb = _Index(by_task, kind, k, index)
+    value = lambda y: _objective(jnp.asarray(y), held, climb)  # noqa: E731
     for _ in range(20):
         v, good = (np.asarray(a) for a in value(y))
         if good.all():
@@ -203,7 +234,7 @@ def design_calibration(
     start_v, start_y = v.copy(), y.copy()
     history = [best_v.copy()]
     for _ in range(steps):
-        grad = -_gradient(jnp.asarray(y), *args, free_cols, tg, **static)
+        grad = -_gradient(jnp.asarray(y), held, climb)
         with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
             upd, state = opt.update(grad, state)
         trial = np.clip(np.asarray(optax.apply_updates(jnp.asarray(y), upd)), 0.0, 1.0)
