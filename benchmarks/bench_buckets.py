@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 import rpsjax
-from rpsjax import solve, testing
+from rpsjax import batching, solve, testing
 
 
 def median_time(fn, repeats):
@@ -55,19 +55,19 @@ def main() -> None:
     padding = []
     for n in (257, 1025, 4097, 16384, 16385, 20_000, 50_000, 100_000):
         x = q[:n]
-        flat_x, flat_g, _, _, _ = solve.prepare("q", x, g, None)
+        flat_x, flat_g, _, _, _ = batching.prepare("q", x, g, None)
         exact = median_time(lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats)
         bucket = median_time(lambda: rpsjax.fds(x, g).pose, args.repeats)
         padding.append(
             {
                 "n": n,
-                "solved_as": [size for _, _, size in solve.chunks(n)],
+                "solved_as": [size for _, _, size in batching.chunks(n)],
                 "exact_size_s": exact,
                 "bucketed_s": bucket,
                 "ratio": bucket / exact,
             }
         )
-    # Exact-size programs at a power of two and 64 either side of it (see solve.BUCKETS), with an
+    # Exact-size programs at a power of two and 64 either side of it (see batching.BUCKETS), with an
     # error set per problem (the solver's arrays are then all per problem).
     aliasing = []
     per_problem = jax.tree_util.tree_map(np.asarray, testing.random_errors(rng, (1 << 15) + 64))
@@ -75,7 +75,7 @@ def main() -> None:
         row = {}
         for n in (1 << k, (1 << k) - 64, (1 << k) + 64):
             gn = jax.tree_util.tree_map(lambda a: a[:n], per_problem)
-            flat_x, flat_g, _, _, _ = solve.prepare("q", q[:n], gn, None)
+            flat_x, flat_g, _, _, _ = batching.prepare("q", q[:n], gn, None)
             row[str(n)] = n / median_time(
                 lambda: solve.solve_batch(solve.FDS, flat_x, flat_g, None, solve.DEFAULT_MAX_STEPS), args.repeats
             )
@@ -84,8 +84,8 @@ def main() -> None:
         "aliasing_solves_per_s": aliasing,
         "command": f"python benchmarks/bench_buckets.py --sizes {args.sizes} --repeats {args.repeats}",
         "device": f"{jax.devices()[0].platform}, {os.cpu_count()} cores",
-        "bucket_min": solve.BUCKET_MIN,
-        "bucket_max": solve.BUCKET_MAX,
+        "bucket_min": batching.BUCKET_MIN,
+        "bucket_max": batching.BUCKET_MAX,
         "many_sizes": many,
         "padding": padding,
     }

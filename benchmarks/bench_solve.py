@@ -42,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import rpsjax
+from rpsjax import batching, testing
 from rpsjax import solve as S
-from rpsjax import testing
 from rpsjax.fusion import plain_cos_sin
 from rpsjax.geometry import FIELDS
 
@@ -493,7 +493,7 @@ def bench_sizes(sizes, repeats, seed=2):
                     "kind": kind,
                     "n": n,
                     "errors": "per problem" if per_problem else "shared",
-                    "chunks": [size for _, _, size in S.chunks(n)],
+                    "chunks": [size for _, _, size in batching.chunks(n)],
                 }
                 for inputs, convert in (("numpy", np.asarray), ("jnp", jnp.asarray)):
                     k, g = convert(known), jax.tree_util.tree_map(convert, geom)

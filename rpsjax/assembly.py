@@ -30,9 +30,10 @@ from jax.typing import ArrayLike
 
 from . import kinematics as kin
 from . import vec
+from .batching import as_batch, bucketed, prepare
 from .geometry import Geometry
 from .lm import Status
-from .solve import FDS, as_batch, bucketed, fds_start_angles, prepare, solve_batch
+from .solve import FDS, fds_start_angles, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
 _SAMPLES = MODES + 1

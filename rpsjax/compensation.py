@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from . import batching, vec
 from . import kinematics as kin
 from . import solve as S
-from . import vec
 from .frames import Frames
 from .fusion import cos_sin, stored
 from .geometry import Geometry
@@ -291,17 +291,17 @@ def _flat_arguments(target, geometry, frames: Frames, tool, start):
             f"batch shapes do not broadcast: target {target.shape}, frames.base {base.shape}, tool {tool.shape}"
         ) from None
     xp = jnp if isinstance(target, jax.core.Tracer) else np
-    flat_x, flat_g, _, batch, dtype = S.prepare("target", xp.broadcast_to(target, shape + (3,)), geometry, None)
+    flat_x, flat_g, _, batch, dtype = batching.prepare("target", xp.broadcast_to(target, shape + (3,)), geometry, None)
     size = flat_x.shape[0]
     traced = any(isinstance(a, jax.core.Tracer) for a in (flat_x, base, tool))
     if base.ndim == 1 and tool.ndim == 1 and not traced:  # one instrument and tool: shared by the batch
         pair = np.concatenate([base, tool]).astype(dtype)
     else:
-        pair = (jnp if traced else np).concatenate([S.flatten(a.astype(dtype), batch, size) for a in (base, tool)], -1)
+        pair = (jnp if traced else np).concatenate([batching.flatten(a.astype(dtype), batch, size) for a in (base, tool)], -1)
     if start is not None:
         start = _poses("start", start, 3)
         try:
-            start = S.flatten(start.astype(dtype), batch, size)
+            start = batching.flatten(start.astype(dtype), batch, size)
         except ValueError:
             raise ValueError(f"start shape {start.shape} does not broadcast to the batch shape {batch}") from None
     return flat_x, pair, flat_g, start, batch, dtype
@@ -335,11 +335,11 @@ def compensate(
     shapes = [batch + ((w,) if w else ()) for w in (3, 6, 6, 3, 0, 0, 0, 0)]
     if args[0].shape[0] == 0:
         return Compensation(*(jnp.zeros(s, jnp.int32 if i in (4, 6) else dtype) for i, s in enumerate(shapes)))
-    one = S.one_problem(args[:4], batch)
+    one = batching.one_problem(args[:4], batch)
     if one is not None:
-        return Compensation(*S.reshaped(_compensate_one(*one, max_steps), batch))
+        return Compensation(*batching.reshaped(_compensate_one(*one, max_steps), batch))
     return Compensation(
-        *S.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), args[0].shape[0], args[:4], shapes)
+        *batching.run_batched(lambda x, f, g, s: _compensate_batch(x, f, g, s, max_steps), args[0].shape[0], args[:4], shapes)
     )
 
 
@@ -380,8 +380,8 @@ def compensate_path(
         return compensate(targets, geometry, frames, tool=tool, max_steps=max_steps)
     if start is None:  # the first target on its own
         start = compensate(targets[:1], geometry, frames, tool=tool, max_steps=max_steps).tool[0, jnp.array([0, 1, 5])]
-    flat_x, flat_g, _, _, dtype = S.prepare("targets", targets, geometry, None)
-    size = S.bucket_size(n)  # padded with the last target: one program per bucket
+    flat_x, flat_g, _, _, dtype = batching.prepare("targets", targets, geometry, None)
+    size = batching.bucket_size(n)  # padded with the last target: one program per bucket
     flat_x = np.concatenate([flat_x, np.broadcast_to(flat_x[-1:], (size - n, 3))]) if n else flat_x
     packed = np.concatenate([np.asarray(frames.base, dtype), np.asarray(tool, dtype)])
     out = _path_batch(flat_x, packed, flat_g, jnp.asarray(start, dtype), max_steps)

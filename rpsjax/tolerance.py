@@ -18,6 +18,7 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
+from . import batching
 from . import kinematics as kin
 from . import solve as S
 from .geometry import (
@@ -62,7 +63,7 @@ def sensitivity(
     """
     problem = S.problem(kind)
     sol = problem.solve(x, geometry) if solution is None else solution
-    flat_x, flat_g, _, batch_shape, _ = S.prepare(problem.known, x, geometry, None)
+    flat_x, flat_g, _, batch_shape, _ = batching.prepare(problem.known, x, geometry, None)
     flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape) :]) for a in (sol.pose, sol.q, sol.lam)]
     converged = _reshaped(sol.converged, (-1, 1))  # 2-D: bucketed cuts the batch of leaves with two or more axes
 
@@ -73,7 +74,7 @@ def sensitivity(
         z = lambda *s: np.zeros((0,) + s, np.asarray(sol.pose).dtype)  # noqa: E731
         dpose, djoints = z(6, len(NAMES)), (z(9, len(NAMES)) if joints else None)
     else:
-        dpose, djoints = S.bucketed(
+        dpose, djoints = batching.bucketed(
             blocks,
             flat_x.shape[0],
             *flat,
@@ -98,7 +99,7 @@ SENSITIVITY_BLOCK = 4096
 
 def _reshaped(a, shape):
     """``a.reshape(shape)``, in NumPy for a concrete array (an eager reshape of each new shape compiles)."""
-    return a.reshape(shape) if isinstance(a, jax.core.Tracer) else S.device_array(np.asarray(a).reshape(shape))
+    return a.reshape(shape) if isinstance(a, jax.core.Tracer) else batching.device_array(np.asarray(a).reshape(shape))
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "joints"))
@@ -308,7 +309,7 @@ def displacement_gradient(kind: str, x, geometry: Geometry):
     a0 = _reference(problem, x, geometry)
 
     def fn(delta):
-        delta = S.device_array(np.asarray(delta, x.dtype))
+        delta = batching.device_array(np.asarray(delta, x.dtype))
         sol = problem.solve(x, add_errors(geometry, delta))
         vals, grad = _metric_and_gradient_jit(problem, x, geometry, a0, delta, sol.pose, sol.q, sol.lam, sol.converged)
         return vals, grad, sol.converged
@@ -362,11 +363,11 @@ def _one_configuration(kind, x, geometry, starts, steps):
 def _search(problem, x, geometry, spec, starts, steps, seed, programs) -> WorstCase:
     """:func:`worst_case` with its two compiled programs (a future of them, :func:`_search_programs`)."""
     sens = _own_sensitivity(problem, x, geometry)
-    lanes = S.bucket_size(starts)
-    box = S.device_array(np.asarray(spec.box, x.dtype))
+    lanes = batching.bucket_size(starts)
+    box = batching.device_array(np.asarray(spec.box, x.dtype))
     search_start, ascent_step = programs.result()
     first, first_delta, carry, g = search_start(x, geometry, sens.solution.pose, box, sens.joints, np.uint32(seed))
-    known = S.device_array(np.broadcast_to(x, (lanes, 3)))
+    known = batching.device_array(np.broadcast_to(x, (lanes, 3)))
     for _ in range(steps + 1):
         pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
         carry, g = ascent_step(x, geometry, carry, pose, q, lam, status)
@@ -390,7 +391,7 @@ def _search_programs(problem, x, geometry: Geometry, starts: int):
     if key not in _PROGRAMS:
         if len(_PROGRAMS) >= _PROGRAMS_KEPT:
             del _PROGRAMS[next(iter(_PROGRAMS))]  # the oldest
-        _PROGRAMS[key] = _COMPILER.submit(_compile_search, problem, x, geometry, starts, S.bucket_size(starts))
+        _PROGRAMS[key] = _COMPILER.submit(_compile_search, problem, x, geometry, starts, batching.bucket_size(starts))
     return _PROGRAMS[key]
 
 
@@ -411,7 +412,7 @@ def _own_sensitivity(problem, x, geometry: Geometry) -> Sensitivity:
     solve is then the compiled program of the worst-case search's solves."""
     one = Geometry(**{f: np.broadcast_to(np.asarray(getattr(geometry, f), x.dtype), (1, 3)) for f in FIELDS})
     sens = sensitivity(problem, x[None], one)
-    first = lambda a: S.device_array(np.asarray(a)[0])  # noqa: E731
+    first = lambda a: batching.device_array(np.asarray(a)[0])  # noqa: E731
     return Sensitivity(sens.names, first(sens.pose), first(sens.joints), Solution(*map(first, sens.solution)))
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jax.typing import ArrayLike
 
+from . import batching
 from . import monte_carlo as mc
 from . import solve as S
 from .geometry import FIELDS, Geometry, add_errors
@@ -81,9 +82,9 @@ def _direct_measure(u, converged, task, geometry):
 def _singularity_measures(sol, tasks, geometry):
     """The inverse and direct measures ``(N,)`` at the IDS solutions ``sol`` of ``tasks (N, 3)``."""
     converged = np.asarray(sol.converged)
-    flat_g = S.prepare("task", tasks, geometry, None)[1]
+    flat_g = batching.prepare("task", tasks, geometry, None)[1]
     direct = np.asarray(
-        S.bucketed(
+        batching.bucketed(
             lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g),
             len(tasks),
             S.IDS.pack(sol.pose, sol.q, sol.lam),

@@ -10,6 +10,7 @@ from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, random_errors, random_task
 from scipy.optimize import least_squares
 
 import rpsjax
+from rpsjax import batching
 from rpsjax import kinematics as kin
 
 
@@ -199,20 +200,21 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
     for field in ("pose", "lam", "status", "iterations", "residual", "cond"):
         np.testing.assert_array_equal(np.asarray(getattr(exact, field)), np.asarray(getattr(ref, field))[:230])
     before = compiled_solvers()
-    monkeypatch.setattr(solve, "BUCKET_MAX", 256)
-    assert solve.chunks(732) == [(0, 256, 256), (256, 256, 256), (512, 220, 256)]
+    monkeypatch.setattr(batching, "BUCKET_MAX", 256)
+    assert batching.chunks(732) == [(0, 256, 256), (256, 256, 256), (512, 220, 256)]
     whole = rpsjax.fds(q, nominal)
     assert compiled_solvers() == before
     for lo in (0, 256, 512):
         part = rpsjax.fds(q[lo : lo + 256], nominal)
         np.testing.assert_array_equal(np.asarray(whole.pose)[lo : lo + 256], np.asarray(part.pose))
         np.testing.assert_array_equal(np.asarray(whole.iterations)[lo : lo + 256], np.asarray(part.iterations))
-    monkeypatch.setattr(solve, "BUCKET_MAX", 65536)
+    monkeypatch.setattr(batching, "BUCKET_MAX", 65536)
     for n in range(1, 300_000, 997):
-        plan = solve.chunks(n)
+        plan = batching.chunks(n)
         assert sum(m for _, m, _ in plan) == n and all(size == m for _, m, size in plan[:-1])
         assert (
-            plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + solve.BUCKET_MIN, 1.25 * plan[-1][1]) and len(plan) <= n // 65536 + 12
+            plan[-1][1] <= plan[-1][2] <= max(plan[-1][1] + batching.BUCKET_MIN, 1.25 * plan[-1][1])
+            and len(plan) <= n // 65536 + 12
         )
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import rpsjax
+from rpsjax import batching, testing
 from rpsjax import solve as S
-from rpsjax import testing
 from rpsjax import tolerance as tol
 from rpsjax.cli import main
 
@@ -81,7 +81,6 @@ def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2
     """The sensitivities' sparse path (each direction moves one branch; the response to the 9
     explicit components combined) against linearised with the 24 unit directions as given,
     for a geometry per problem and a shared one."""
-    from rpsjax import solve as S
 
     problem = S.problem(kind)
     rng = np.random.default_rng(3)
@@ -95,7 +94,7 @@ def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2
     units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i : 3 * i + 3]) for i, f in enumerate(rpsjax.geometry.FIELDS)})
     for g in (case2, per_problem):
         sol = problem.solve(x, g)
-        known, flat_g = S.prepare(problem.known, x, g, None)[:2]
+        known, flat_g = batching.prepare(problem.known, x, g, None)[:2]
         u = problem.pack(sol.pose, sol.q, sol.lam)
         du, da = S.parameter_tangents(problem, u, sol.converged, known, flat_g)
         ref_du, ref_da = S.linearised(problem, u, sol.converged, known, flat_g, jnp.zeros((24, 3)), units)
@@ -263,7 +262,7 @@ def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2, monkeypatch):
     rng = np.random.default_rng(5)
     qs = jnp.asarray(Q + rng.uniform(-0.02, 0.02, (n, 3)))
     g = jax.tree_util.tree_map(lambda a: jnp.asarray(a * (1 + 1e-3 * rng.uniform(-1, 1, (n, 3)))), case2)
-    assert S.chunks(n, tol.SENSITIVITY_BLOCK) == [(0, 32, 32), (32, 8, 32)]
+    assert batching.chunks(n, tol.SENSITIVITY_BLOCK) == [(0, 32, 32), (32, 8, 32)]
     batched = tol.sensitivity("fds", qs, g)
     empty = tol.sensitivity("fds", qs[:0], case2)
     assert empty.pose.shape == (0, 6, 22) and empty.joints.shape == (0, 3, 3, 22)

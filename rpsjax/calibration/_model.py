@@ -10,10 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import measurements as meas
+from ..batching import run_batched, two_sizes
 from ..frames import FRAME_NAMES, Frames
 from ..geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
 from ..geometry import NAMES as ERROR_NAMES
-from ..solve import fds, run_batched, two_sizes
+from ..solve import fds
 from ..tolerance import sensitivity
 
 #: The kinds of reading by name (:mod:`rpsjax.measurements`).
