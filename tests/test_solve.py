@@ -184,7 +184,6 @@ def test_new_batch_sizes_reuse_compiled_buckets_and_padding_changes_nothing(nomi
     problem's result or iterations, nor does a solver compiled for the exact size (``exact_size``,
     one program more); a batch over BUCKET_MAX is solved in chunks with the same answers; chunks
     pad by at most a quarter or BUCKET_MIN problems."""
-    from rpsjax import solve
     from rpsjax.testing import compiled_solvers
 
     q = np.random.default_rng(3).uniform(1.75, 2.15, (732, 3))
