@@ -88,10 +88,10 @@ class Assemblies(NamedTuple):
 # ---------------------------------------------------------------------------- the polynomial
 
 
-def _circles(brs, q):
+def _circles(branch_factors, q):
     """Per leg ``(c, U, V)``: its joint's circle ``c + U cos lam + V sin lam`` (3-tuples)."""
     out = []
-    for i, br in enumerate(brs):
+    for i, br in enumerate(branch_factors):
         length = q[i] + br.dq
         col = [tuple(br.frame[r][j] for r in range(3)) for j in range(3)]
         radius = length * br.cos_gamma
@@ -104,9 +104,9 @@ def _circles(brs, q):
     return out
 
 
-def _side2(brs, i, j):
+def _side2(branch_factors, i, j):
     """``|a'_i - a'_j|^2``: the squared side of the platform triangle."""
-    return (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
+    return (branch_factors[i].a[0] - branch_factors[j].a[0]) ** 2 + (branch_factors[i].a[1] - branch_factors[j].a[1]) ** 2
 
 
 # z (1, cos, sin) in powers (1, z, z^2) of z = exp(i lam).
@@ -284,7 +284,7 @@ def _point(circle, cs):
     return tuple(c[r] + u[r] * cl + v[r] * sl for r in range(3))
 
 
-def _candidates(re, im, circles, brs):
+def _candidates(re, im, circles, branch_factors):
     """Start angles from the roots ``re + i im (B, n)`` in ``z_1 = exp(i lam_1)``.
 
     ``lam_1`` is the root's argument; leg 2's joint meets the sphere of radius ``|a'_1 - a'_2|``
@@ -299,7 +299,7 @@ def _candidates(re, im, circles, brs):
     expand = lambda circle: tuple(tuple(x[..., None] for x in part) for part in circle)  # noqa: E731
     c1, c2, c3 = (expand(c) for c in circles)
     a1 = _point(c1, cs1)
-    s12, s23, s31 = (_side2(brs, i, j)[..., None] for i, j in ((0, 1), (1, 2), (2, 0)))
+    s12, s23, s31 = (_side2(branch_factors, i, j)[..., None] for i, j in ((0, 1), (1, 2), (2, 0)))
     cs2, miss2 = _on_circle(c2, a1, s12)
     cs3, miss3 = _on_circle(c3, a1, s31)
     pairs = [(x2, x3) for x2 in cs2 for x3 in cs3]
@@ -398,13 +398,13 @@ def _copies(lam, ok):
 def _all_flat(q, geometry, max_steps):
     """:func:`fds_all` on a flat batch: ``q (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``."""
     batch, dtype = q.shape[0], q.dtype
-    brs = kin.branches(geometry)
-    circles = _circles(brs, kin.split(q, 3))
-    c12, c23, c31 = (_biquadratic(circles[i], circles[j], _side2(brs, i, j)) for i, j in ((0, 1), (1, 2), (2, 0)))
+    branch_factors = kin.branches(geometry)
+    circles = _circles(branch_factors, kin.split(q, 3))
+    c12, c23, c31 = (_biquadratic(circles[i], circles[j], _side2(branch_factors, i, j)) for i, j in ((0, 1), (1, 2), (2, 0)))
     c12, c23, c31 = (jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,)), c) for c in (c12, c23, c31))
     coefs = _polynomial(c12, c23, c31, dtype).T
     re, im = (x.T for x in _aberth(jnp.real(coefs), jnp.imag(coefs)))
-    ranked, real = _candidates(re, im, circles, brs)
+    ranked, real = _candidates(re, im, circles, branch_factors)
     # Slot 0: the working mode from fds's default start; slots 1..16: the roots.
     starts = jnp.concatenate(
         [fds_start_angles(q, geometry)[:, None, :], jnp.where(real[..., None], ranked[..., 0, :], jnp.nan)], 1

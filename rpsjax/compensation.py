@@ -25,9 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import batching, vec
+from . import batching, solve, vec
 from . import kinematics as kin
-from . import solve as S
 from .frames import Frames
 from .fusion import cos_sin, stored
 from .geometry import Geometry
@@ -72,7 +71,7 @@ def _frames(f):
     )
 
 
-class _Compensation(S.Problem):
+class _Compensation(solve.Problem):
     """Compensation: unknowns ``u`` the platform pose in {O}, ``q``, ``lam`` (12); known the
     target ``(z, psi, theta)`` of {T} in {W} ``(B, 3)`` and the frames ``(B, 12)`` or ``(12,)``
     (the base frame's pose in {W}, then the tool's in {O'}), as a pair; reduced unknowns
@@ -83,7 +82,7 @@ class _Compensation(S.Problem):
     pose_unknowns = None
 
     # (Its known variables include the frames, which the other problems do not have.)
-    def solve(self, x, geometry, *, frames: Frames, tool=None, start=None, max_steps: int = S.DEFAULT_MAX_STEPS):  # type: ignore[override]
+    def solve(self, x, geometry, *, frames: Frames, tool=None, start=None, max_steps: int = solve.DEFAULT_MAX_STEPS):  # type: ignore[override]
         """:func:`compensate`."""
         return compensate(x, geometry, frames, tool=tool, start=start, max_steps=max_steps)
 
@@ -101,15 +100,15 @@ class _Compensation(S.Problem):
         (t, f) = known
         return functools.reduce(jnp.maximum, [jnp.abs(x) for x in (t[0], f[0], f[1], f[2])])
 
-    def residual_args(self, k, brs):
+    def residual_args(self, k, branch_factors):
         # In the frame A^T {W}, A = Ry(theta) Rx(psi) of the target, P_i - B_i is
         # x e_x + y e_y + c_i + Rz(phi) w_i: per problem the rows e_x, e_y of A, and per branch
         # c_i = A^T ((0, 0, z) - B_i), the revolute axis A^T R_base axis_i, w_i and sin gamma_i.
-        def args(t, f, brs):  # stored: every consumer would recompute them
+        def args(t, f, branch_factors):  # stored: every consumer would recompute them
             rb, tb, rt, tt = _frames(f)
             a = kin.rotation_from(*cos_sin(t[1]), *cos_sin(t[2]), 1.0, 0.0)
             legs = []
-            for br in brs:
+            for br in branch_factors:
                 b = vec.add(vec.mv(rb, (br.b[0], br.b[1], 0.0)), tb)
                 c = vec.mtv(a, vec.sub((0.0, 0.0, t[0]), b))
                 axis = vec.mtv(a, vec.mv(rb, tuple(row[2] for row in br.frame)))
@@ -117,7 +116,7 @@ class _Compensation(S.Problem):
                 legs.append((c, axis, w, br.sin_gamma))
             return (a[0], a[1]), tuple(legs)
 
-        return stored(k[0][0], args, *k, brs)
+        return stored(k[0][0], args, *k, branch_factors)
 
     def reduced_residual(self, v, args):
         (ex, ey), legs = args
@@ -137,18 +136,18 @@ class _Compensation(S.Problem):
         p = vec.sub(vec.mtv(rb, vec.sub((v[0], v[1], t[0]), tb)), vec.mv(r, tt))
         return jnp.broadcast_arrays(*p, *kin.euler_angles(r))
 
-    def recover(self, v, k, brs):
+    def recover(self, v, k, branch_factors):
         p = stored(v[0], self.platform, v, k)  # read by every leg
-        return S.IDS.recover((p[0], p[1], p[5]), (p[2], p[3], p[4]), brs)
+        return solve.IDS.recover((p[0], p[1], p[5]), (p[2], p[3], p[4]), branch_factors)
 
-    def joint_centres(self, v, k, brs):
+    def joint_centres(self, v, k, branch_factors):
         p = stored(v[0], self.platform, v, k)
-        return S.IDS.joint_centres((p[0], p[1], p[5]), (p[2], p[3], p[4]), brs)
+        return solve.IDS.joint_centres((p[0], p[1], p[5]), (p[2], p[3], p[4]), branch_factors)
 
-    def default_start(self, k, gl, brs):
-        return jnp.stack(jnp.broadcast_arrays(*_ideal_start(*k, brs)))
+    def default_start(self, k, geometry_last, branch_factors):
+        return jnp.stack(jnp.broadcast_arrays(*_ideal_start(*k, branch_factors)))
 
-    def start_from(self, s, brs):  # (x, y, phi) of {T} in {W}
+    def start_from(self, s, branch_factors):  # (x, y, phi) of {T} in {W}
         return s
 
 
@@ -156,7 +155,7 @@ class _Compensation(S.Problem):
 COMPENSATION = _Compensation()
 
 
-def _ideal_start(t, f, brs):
+def _ideal_start(t, f, branch_factors):
     """``(x, y, phi)`` of {T} in {W} for the ideal model, in closed form but for a few passes on
     the platform's parasitic ``phi'``. The tool's axis ``n = R_T e_z`` is fixed by the target;
     the platform's ``(psi', theta')`` turn ``c = Rz(phi') R_tool e_z`` onto ``m = R_base^T n``:
@@ -178,7 +177,7 @@ def _ideal_start(t, f, brs):
         wz = sps_p * c[1] + cps_p * c[2]
         h = jnp.hypot(wz * m[2] + c[0] * m[0], wz * m[0] - c[0] * m[2])
         cth_p, sth_p = (wz * m[2] + c[0] * m[0]) / h, (wz * m[0] - c[0] * m[2]) / h
-        return (cps_p, sps_p, cth_p, sth_p, *kin.ideal_platform(cps_p, sps_p, cth_p, sth_p, brs))
+        return (cps_p, sps_p, cth_p, sth_p, *kin.ideal_platform(cps_p, sps_p, cth_p, sth_p, branch_factors))
 
     for _ in range(_PHI_PASSES):
         cps_p, sps_p, cth_p, sth_p, x, y, cph, sph = stored(t[0], orientation, cph, sph)
@@ -189,16 +188,16 @@ def _ideal_start(t, f, brs):
     return offset[0] + rb[0][2] * z, offset[1] + rb[1][2] * z, jnp.arctan2(rot[1][0], rot[1][1])
 
 
-def _reduced(v, k, gl):
+def _reduced(v, k, geometry_last):
     """The three reduced equations (m) at ``v`` (3 arrays), known ``k`` batch-last, geometry batch-last."""
-    return COMPENSATION.reduced_residual(v, COMPENSATION.residual_args(k, kin.branches(gl, axis=0)))
+    return COMPENSATION.reduced_residual(v, COMPENSATION.residual_args(k, kin.branches(geometry_last, axis=0)))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _solution(known, geometry, start, max_steps):
     """``u (B, 12)``, ``v (3, B)``, status, steps, residual, cond of a flat batch; ``known`` the
     pair (target, frames)."""
-    u, status, steps, resid, cond, _, v = S.solve_core(COMPENSATION, known, geometry, start, max_steps, False)
+    u, status, steps, resid, cond, _, v = solve.solve_core(COMPENSATION, known, geometry, start, max_steps, False)
     return u, v, status, steps, resid, cond
 
 
@@ -207,9 +206,9 @@ def _regular(converged, geometry, v, known):
     (see :func:`rpsjax.solve.sanitized`): the target's part by the level platform, the frames by
     the identity."""
     target, frames = known
-    gl, vs, ts = S.sanitized(COMPENSATION, converged, S.batch_last(geometry, columns=True), v.T, target)
+    geometry_last, vs, ts = solve.sanitized(COMPENSATION, converged, solve.batch_last(geometry, columns=True), v.T, target)
     keep = (converged[:, None] if frames.ndim == 2 else jnp.all(jnp.isfinite(frames))) & jnp.isfinite(frames)
-    return gl, tuple(vs.T), COMPENSATION.known_last((ts, jnp.where(keep, frames, 0.0)))
+    return geometry_last, tuple(vs.T), COMPENSATION.known_last((ts, jnp.where(keep, frames, 0.0)))
 
 
 @_solution.defjvp
@@ -222,20 +221,23 @@ def _solution_jvp(max_steps, primals, tangents):
     dknown, dgeometry, _ = tangents
     out = _solution(known, geometry, start, max_steps)
     u, v, status = out[:3]
-    gl, v3, k = _regular(status == Status.CONVERGED, geometry, v, known)
-    dk, dgl = COMPENSATION.known_last(dknown), S.batch_last(dgeometry, columns=True)
+    geometry_last, v3, k = _regular(status == Status.CONVERGED, geometry, v, known)
+    dk, dgl = COMPENSATION.known_last(dknown), solve.batch_last(dgeometry, columns=True)
     one, zero = jnp.ones_like(v3[0]), jnp.zeros_like(v3[0])
-    cols = [jax.jvp(lambda *w: _reduced(w, k, gl), v3, tuple(one if j == i else zero for j in range(3)))[1] for i in range(3)]
+    cols = [
+        jax.jvp(lambda *w: _reduced(w, k, geometry_last), v3, tuple(one if j == i else zero for j in range(3)))[1]
+        for i in range(3)
+    ]
     jv = [[cols[c][r] for c in range(3)] for r in range(3)]
     _, det = vec.inverse3(jv)
     ok = (status == Status.CONVERGED) & (det != 0) & jnp.isfinite(det)
     inv = vec.inverse3([[jnp.where(ok, jv[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0]
-    rhs = jax.jvp(lambda k, g: _reduced(v3, k, g), (k, gl), (dk, dgl))[1]
+    rhs = jax.jvp(lambda k, g: _reduced(v3, k, g), (k, geometry_last), (dk, dgl))[1]
     dv = tuple(jnp.where(ok, -x, 0.0) for x in vec.mv(inv, rhs))
     recover = lambda w, k, g: COMPENSATION.pack(  # noqa: E731
         *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, k, kin.branches(g, axis=0)))
     )
-    du = jax.jvp(recover, (v3, k, gl), (dv, dk, dgl))[1]
+    du = jax.jvp(recover, (v3, k, geometry_last), (dv, dk, dgl))[1]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
     tangent_out = (
         jnp.where(ok[:, None], du, 0.0),
@@ -314,7 +316,7 @@ def compensate(
     *,
     tool: ArrayLike | None = None,
     start: ArrayLike | None = None,
-    max_steps: int = S.DEFAULT_MAX_STEPS,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
 ) -> Compensation:
     """The leg commands that put the tool frame {T} at ``target`` in the instrument's frame {W}.
 
@@ -331,7 +333,7 @@ def compensate(
     args = _flat_arguments(target, geometry, frames, tool, start)
     batch, dtype = args[4:]
     if dtype != jnp.float64:
-        S.warn_low_precision(str(dtype))
+        solve.warn_low_precision(str(dtype))
     shapes = [batch + ((w,) if w else ()) for w in (3, 6, 6, 3, 0, 0, 0, 0)]
     if args[0].shape[0] == 0:
         return Compensation(*(jnp.zeros(s, jnp.int32 if i in (4, 6) else dtype) for i, s in enumerate(shapes)))
@@ -363,7 +365,7 @@ def compensate_path(
     *,
     tool: ArrayLike | None = None,
     start: ArrayLike | None = None,
-    max_steps: int = S.DEFAULT_MAX_STEPS,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
 ) -> Compensation:
     """:func:`compensate` along a path: ``targets (N, 3)`` in order, each started from the previous
     converged solution (the first from ``start (3,)`` or the ideal model), so that the commands

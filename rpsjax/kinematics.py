@@ -145,15 +145,15 @@ def _triangle_frame(p0, p1, p2):
     return (e1, cross(e3, e1), e3)  # rows
 
 
-def pose_from_points(points, brs):
+def pose_from_points(points, branch_factors):
     """The pose carrying the platform points ``a'_i`` onto ``points`` (three 3-tuples).
 
     Exact when the triangles are congruent: ``T = F_O^T F_O'`` from the two triangle frames,
     ``p`` from the centroids, then the angles of ``T = Ry(theta) Rx(psi) Rz(phi)``:
     ``T_23 = -sin psi``, ``T_13 / T_33 = tan theta``, ``T_21 / T_22 = tan phi``. Returns 6 arrays.
     """
-    zero = jnp.zeros_like(brs[0].a[0])
-    plat = [(br.a[0], br.a[1], zero) for br in brs]
+    zero = jnp.zeros_like(branch_factors[0].a[0])
+    plat = [(br.a[0], br.a[1], zero) for br in branch_factors]
     fb, fp = _triangle_frame(*points), _triangle_frame(*plat)
     t = tuple(tuple(sum(fb[k][r] * fp[k][c] for k in range(3)) for c in range(3)) for r in range(3))
     cb = tuple(sum(pt[r] for pt in points) / 3.0 for r in range(3))
@@ -162,11 +162,11 @@ def pose_from_points(points, brs):
     return (*p, *euler_angles(t))
 
 
-def loop_equations(pose, q, lam, brs):
+def loop_equations(pose, q, lam, branch_factors):
     """The 9 loop equations (leg side minus platform side) as a list of 9 arrays, metres."""
     t = rotation_entries(pose[3], pose[4], pose[5])
     out = []
-    for i, br in enumerate(brs):
+    for i, br in enumerate(branch_factors):
         out += list(sub(leg_point(br, q[i], lam[i]), platform_point(br, pose[:3], t)))
     return out
 
@@ -287,19 +287,19 @@ def ideal_pose(task, geometry: Geometry):
     return jnp.stack([x, y, z, psi, theta, jnp.broadcast_to(jnp.arctan2(sph, cph), x.shape)], -1)
 
 
-def ideal_platform(cps, sps, cth, sth, brs):
+def ideal_platform(cps, sps, cth, sth, branch_factors):
     """``(x, y, cos phi, sin phi)`` of the ideal IDS from the cosines and sines of psi and theta.
 
     Each ideal leg moves in the vertical plane through O and B_i, so ``n_i . A_i = 0`` with
     ``n_i = (-sin beta_i, cos beta_i, 0)``. The three equations are linear in ``(x, y)`` and in
     ``(cos phi, sin phi)`` (and free of ``z``): eliminating ``(x, y)`` leaves ``c P + s Q = 0``,
     whose root with ``cos phi > 0`` is the working mode; then ``(x, y)`` by back-substitution.
-    Component form: ``brs`` are the three Branch factors, every entry an array over the batch.
+    Component form: ``branch_factors`` are the three Branch factors, every entry an array over the batch.
     """
     # T a'_i = m Rz(phi) a'_i = c u_i + s v_i, m = Ry(theta) Rx(psi) (its row 1 is (0, cps, -sps)).
     m00, m01 = cth, sth * sps
     p, qq, n0, n1 = [], [], [], []
-    for br in brs:
+    for br in branch_factors:
         (ax, ay), (cb, sb) = br.a, br.radial
         ux, vx = m00 * ax + m01 * ay, m01 * ax - m00 * ay
         uy, vy = cps * ay, cps * ax

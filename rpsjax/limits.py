@@ -172,13 +172,13 @@ def limit_margins(pose, q, lam, status, geometry, values, joints=None):
         if high is not None:
             columns += [hi - v for v, hi in zip(value, _legs(high))]
     if cone is not None or diameter is not None:
-        brs = kin.branches(geometry)
+        branch_factors = kin.branches(geometry)
         if joints is None:
             p = kin.split(pose, 6)
             t = kin.rotation_entries(p[3], p[4], p[5])
-            joints = [kin.platform_point(br, p[:3], t) for br in brs]
+            joints = [kin.platform_point(br, p[:3], t) for br in branch_factors]
         a = joints
-        b = [(br.b[0], br.b[1], jnp.zeros_like(br.b[0])) for br in brs]
+        b = [(br.b[0], br.b[1], jnp.zeros_like(br.b[0])) for br in branch_factors]
     if cone is not None:
         # The platform normal T e_z, as the normal of the joints' plane (each a'_i has z' = 0, and
         # the joints go counterclockwise about it).

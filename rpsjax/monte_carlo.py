@@ -40,7 +40,7 @@ from jax.sharding import Mesh, PartitionSpec
 from jax.typing import ArrayLike
 
 from . import kinematics as kin
-from . import solve as S
+from . import solve
 from . import tolerance as tol
 from .files import json_text, save_npz, write_text
 from .geometry import Geometry, add_errors
@@ -123,7 +123,7 @@ def _errors(kind, index, key, bound, sigma, x, geometry, reference, max_steps, n
     delta = sample_errors(key, index, bound, sigma, normal)
     g = add_errors(geometry, delta)  # leaves (n, 3)
     g = jax.tree_util.tree_map(lambda a: jnp.tile(a, (c, 1)), g)  # place-major (c * n, 3)
-    pj, status = S.solve_batch_joints(S.problem(kind), jnp.repeat(x, n, axis=0), g, max_steps)
+    pj, status = solve.solve_batch_joints(solve.problem(kind), jnp.repeat(x, n, axis=0), g, max_steps)
     # A barrier keeps XLA from fusing what follows into the solver's loop (several times slower).
     pj, status = jax.lax.optimization_barrier((pj, status))
     e = jnp.swapaxes(pj.reshape(15, c, n), 0, 1) - reference[:, :, None]
@@ -653,7 +653,7 @@ def _configurations(kind, q, task, geometry):
     if q is not None:
         return _as_configurations("q", q), task_arr
     if kind == "fds":  # commanded through the legs of the nominal IDS
-        return np.asarray(S.ids(task_arr, geometry).q), task_arr
+        return np.asarray(solve.ids(task_arr, geometry).q), task_arr
     return task_arr, task_arr
 
 
@@ -673,7 +673,7 @@ def _nominal(kind, x, geometry, spec, max_steps):
     """The nominal solution (with the samples' step limit), its pose and joints ``(C, 15)`` and
     the first-order covariance of the errors ``(C, 15, 15)``."""
     sens = tol.sensitivity(kind, x, geometry)  # solves with the default step limit
-    ref = sens.solution if max_steps == S.DEFAULT_MAX_STEPS else S.problem(kind).solve(x, geometry, max_steps=max_steps)
+    ref = sens.solution if max_steps == solve.DEFAULT_MAX_STEPS else solve.problem(kind).solve(x, geometry, max_steps=max_steps)
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
     jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(len(x), 9, -1)], -2)  # (C, 15, 22)
     return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
@@ -694,7 +694,7 @@ def montecarlo(
     keep_samples: bool = False,
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
-    max_steps: int = S.DEFAULT_MAX_STEPS,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
     devices: Sequence[jax.Device] | None = None,
     scale: float = 1.0,
     overwrite: bool = False,

@@ -136,7 +136,7 @@ class Problem:
         """The known variables' part of the size that sets the tolerance (m), ``(B,)``."""
         raise NotImplementedError
 
-    def residual_args(self, k, brs):
+    def residual_args(self, k, branch_factors):
         """What the reduced residual reads: only what it needs, so that each LM step reads little."""
         raise NotImplementedError
 
@@ -150,26 +150,26 @@ class Problem:
         by default in forward mode."""
         return forward_jacobian(self.reduced_residual, v, args)
 
-    def recover(self, v, k, brs):
+    def recover(self, v, k, branch_factors):
         """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
         raise NotImplementedError
 
-    def joint_centres(self, v, k, brs):
+    def joint_centres(self, v, k, branch_factors):
         """The spherical joint centres ``A_i`` (three 3-tuples, m) at the reduced unknowns ``v``,
         from the side of the loop that needs no other unknown (equal to the other at a solution)."""
         raise NotImplementedError
 
-    def start(self, k, gl, brs, start):
+    def start(self, k, geometry_last, branch_factors, start):
         """The LM's reduced unknowns at the start, ``(3, B)``: the default estimate or ``start``
-        (None, a pose (B, 6) or, for the FDS, the revolute angles themselves (B, 3)); ``gl`` the
+        (None, a pose (B, 6) or, for the FDS, the revolute angles themselves (B, 3)); ``geometry_last`` the
         geometry batch-last."""
-        return self.default_start(k, gl, brs) if start is None else self.start_from(start.T, brs)
+        return self.default_start(k, geometry_last, branch_factors) if start is None else self.start_from(start.T, branch_factors)
 
-    def default_start(self, k, gl, brs):
+    def default_start(self, k, geometry_last, branch_factors):
         """The reduced unknowns ``(3, B)`` the solve starts from when no start is given."""
         raise NotImplementedError
 
-    def start_from(self, s, brs):
+    def start_from(self, s, branch_factors):
         """The reduced unknowns ``(3, B)`` from a given start ``s`` (a pose ``(6, B)``, or for the
         FDS the angles ``(3, B)``)."""
         raise NotImplementedError
@@ -208,10 +208,10 @@ class _IDS(Problem):
     def atol_scale(self, known):
         return jnp.abs(known[0])
 
-    def residual_args(self, k, brs):
+    def residual_args(self, k, branch_factors):
         # z, the cosines and sines of psi, theta, and per branch (b, a, axis, sin gamma)
         task = (k[0], *cos_sin(k[1]), *cos_sin(k[2]))
-        return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in brs)
+        return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in branch_factors)
 
     def reduced_residual(self, v, args):
         (z, cps, sps, cth, sth), legs = args
@@ -222,23 +222,23 @@ class _IDS(Problem):
             out.append(vec.dot(axis, w) + vec.norm(w) * sin_gamma)
         return tuple(jnp.broadcast_arrays(*out))
 
-    def recover(self, v, k, brs):
+    def recover(self, v, k, branch_factors):
         pose = (v[0], v[1], k[0], k[1], k[2], v[2])
         t = kin.rotation_entries(pose[3], pose[4], pose[5])
-        legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in brs]
+        legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in branch_factors]
         lam = [arctan2(w[1], w[0]) for w in legs]
-        q = [vec.norm(w) - br.dq for w, br in zip(legs, brs)]
+        q = [vec.norm(w) - br.dq for w, br in zip(legs, branch_factors)]
         return list(pose), q, lam
 
-    def joint_centres(self, v, k, brs):  # the platform side
+    def joint_centres(self, v, k, branch_factors):  # the platform side
         t = kin.rotation_entries(k[1], k[2], v[2])
-        return [kin.platform_point(br, (v[0], v[1], k[0]), t) for br in brs]
+        return [kin.platform_point(br, (v[0], v[1], k[0]), t) for br in branch_factors]
 
-    def default_start(self, k, gl, brs):  # the ideal closed form
-        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), brs)
+    def default_start(self, k, geometry_last, branch_factors):  # the ideal closed form
+        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), branch_factors)
         return jnp.stack(jnp.broadcast_arrays(x, y, arctan2(sph, cph)))
 
-    def start_from(self, s, brs):  # only (x, y, phi): the task gives z, psi, theta
+    def start_from(self, s, branch_factors):  # only (x, y, phi): the task gives z, psi, theta
         return jnp.stack(jnp.broadcast_arrays(s[0], s[1], s[5]))
 
     def eliminated_matrix(self, e):  # the dot with g_i removes dq_i and dlam_i
@@ -272,63 +272,63 @@ class _FDS(Problem):
     def atol_scale(self, known):
         return functools.reduce(jnp.maximum, [jnp.abs(known[i]) for i in range(3)])
 
-    def residual_args(self, k, brs):  # the known leg variables and the Branch factors
-        return k, brs
+    def residual_args(self, k, branch_factors):  # the known leg variables and the Branch factors
+        return k, branch_factors
 
     def reduced_residual(self, v, args):
-        k, brs = args
-        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
-        return tuple(jnp.broadcast_arrays(*(self._closure(pts, brs, i, j)[0] for i, j in _PAIRS)))
+        k, branch_factors = args
+        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
+        return tuple(jnp.broadcast_arrays(*(self._closure(pts, branch_factors, i, j)[0] for i, j in _PAIRS)))
 
     def residual_and_jacobian(self, v, args):
         # In closed form: the pair (i, j)'s equation reads lam_i and lam_j only. With a geometry
         # per problem the joints and their rates are stored once (each of the nine entries would
         # otherwise recompute them from the Branch factors, 14 arrays a leg); with one shared
         # by the batch, recomputing them from q and lam costs less than storing them.
-        k, brs = args
+        k, branch_factors = args
 
         def joints(v):
-            out = [kin.leg_point_and_rate(br, k[i], v[i]) for i, br in enumerate(brs)]
+            out = [kin.leg_point_and_rate(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
             return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, v[0].shape), out)
 
-        shared = not any(jnp.ndim(x) for x in jax.tree_util.tree_leaves(brs))
+        shared = not any(jnp.ndim(x) for x in jax.tree_util.tree_leaves(branch_factors))
         legs = joints(v) if shared else stored(v[0], joints, v)
         pts = [p for p, _ in legs]
         r, jac = [], [[None] * 3 for _ in range(3)]
         for row, (i, j) in enumerate(_PAIRS):
-            res, d, scale = self._closure(pts, brs, i, j)
+            res, d, scale = self._closure(pts, branch_factors, i, j)
             r.append(res)
             jac[row][i], jac[row][j] = vec.dot(d, legs[i][1]) / scale, -vec.dot(d, legs[j][1]) / scale
         return tuple(r), tuple(tuple(row) for row in jac)
 
     @staticmethod
-    def _closure(pts, brs, i, j):
+    def _closure(pts, branch_factors, i, j):
         """The pair's equation ``(|A_i - A_j|^2 - |a'_i - a'_j|^2) / (2 |a'_i - a'_j|)`` (m, about
         ``|A_i - A_j| - |a'_i - a'_j|``), ``A_i - A_j`` and ``|a'_i - a'_j|``."""
         d = vec.sub(pts[i], pts[j])
-        s2 = (brs[i].a[0] - brs[j].a[0]) ** 2 + (brs[i].a[1] - brs[j].a[1]) ** 2
+        s2 = (branch_factors[i].a[0] - branch_factors[j].a[0]) ** 2 + (branch_factors[i].a[1] - branch_factors[j].a[1]) ** 2
         side = jnp.sqrt(s2)
         return (vec.dot(d, d) - s2) / (2.0 * side), d, side
 
-    def recover(self, v, k, brs):
-        return list(kin.pose_from_points(self.joint_centres(v, k, brs), brs)), list(k), list(v)
+    def recover(self, v, k, branch_factors):
+        return list(kin.pose_from_points(self.joint_centres(v, k, branch_factors), branch_factors)), list(k), list(v)
 
-    def joint_centres(self, v, k, brs):  # the leg side
-        return [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(brs)]
+    def joint_centres(self, v, k, branch_factors):  # the leg side
+        return [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
 
-    def default_start(self, k, gl, brs):
-        return self._closing_angles(*_fds_start(k, gl.r_b, gl.r_p, brs), brs)
+    def default_start(self, k, geometry_last, branch_factors):
+        return self._closing_angles(*_fds_start(k, geometry_last.r_b, geometry_last.r_p, branch_factors), branch_factors)
 
-    def start_from(self, s, brs):
+    def start_from(self, s, branch_factors):
         if s.shape[0] == 3:  # the revolute angles themselves
             return s
-        return self._closing_angles((s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)], brs)
+        return self._closing_angles((s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)], branch_factors)
 
     @staticmethod
-    def _closing_angles(p, cs, brs):
+    def _closing_angles(p, cs, branch_factors):
         """``lam`` closing each leg at the pose ``p, cs`` (the angle of ``v_i``, see kinematics.leg_local)."""
         t = kin.rotation_from(*cs)
-        legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in brs]
+        legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in branch_factors]
         return jnp.stack(jnp.broadcast_arrays(*(arctan2(w[1], w[0]) for w in legs)))
 
     def eliminated_matrix(self, e):  # dots of branch differences with r_i - r_j remove dp and omega
@@ -392,10 +392,10 @@ def fds_start_pose(q: ArrayLike, geometry: Geometry) -> jax.Array:
     return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
 
-def _fds_start(q, r_b, r_p, brs):
+def _fds_start(q, r_b, r_p, branch_factors):
     """:func:`fds_start_pose` per component: ``(x, y, z)`` and ``(cos, sin)`` of psi, theta, phi."""
     pts = []
-    for i, br in enumerate(brs):
+    for i, br in enumerate(branch_factors):
         length = q[i] + br.dq
         h = jnp.sqrt(jnp.maximum(length * length - (r_b[i] - r_p[i]) ** 2, 0.0))
         pts.append((br.a[0], br.a[1], h))
@@ -409,8 +409,8 @@ def _fds_start(q, r_b, r_p, brs):
     rho = jnp.where(pos, rho, 1.0)
     cth, sth = jnp.where(pos, nz_sign * nz / rho, 1.0), jnp.where(pos, nz_sign * nx / rho, 0.0)
     # Platform centre height: mean of the joint heights less their offsets (T a'_i)_z at phi = 0.
-    z = sum(pt[2] - (-sth * br.a[0] + sps * cth * br.a[1]) for pt, br in zip(pts, brs)) / 3.0
-    x, y, cph, sph = kin.ideal_platform(cps, sps, cth, sth, brs)
+    z = sum(pt[2] - (-sth * br.a[0] + sps * cth * br.a[1]) for pt, br in zip(pts, branch_factors)) / 3.0
+    x, y, cph, sph = kin.ideal_platform(cps, sps, cth, sth, branch_factors)
     return (x, y, z), (cps, sps, cth, sth, cph, sph)
 
 
@@ -419,9 +419,9 @@ def fds_start_angles(q, geometry: Geometry):
 
     Geometry leaves ``(B, 3)`` or ``(3,)``. The same start as :func:`fds` without ``start``.
     """
-    gl, k = batch_last(geometry), q.T
-    brs = kin.branches(gl, axis=0)
-    return FDS.default_start(k, gl, brs).T
+    geometry_last, k = batch_last(geometry), q.T
+    branch_factors = kin.branches(geometry_last, axis=0)
+    return FDS.default_start(k, geometry_last, branch_factors).T
 
 
 # ---------------------------------------------------------------------------- the solve
@@ -439,14 +439,14 @@ def default_atol(known, geometry, problem: Problem, dtype):
     return 16 * eps * jnp.maximum(scale, 1.0)
 
 
-def _degenerate(brs, dtype):
+def _degenerate(branch_factors, dtype):
     """(B,) True where two platform joints or two base joints (nearly) coincide."""
-    scale = jnp.maximum(functools.reduce(jnp.maximum, [jnp.abs(br.b[0]) + jnp.abs(br.b[1]) for br in brs]), 1.0)
+    scale = jnp.maximum(functools.reduce(jnp.maximum, [jnp.abs(br.b[0]) + jnp.abs(br.b[1]) for br in branch_factors]), 1.0)
     tiny = (1e3 * jnp.finfo(dtype).eps * scale) ** 2
     bad = False
     for i, j in _PAIRS:
         for side in ("a", "b"):
-            p, q = getattr(brs[i], side), getattr(brs[j], side)
+            p, q = getattr(branch_factors[i], side), getattr(branch_factors[j], side)
             bad = bad | ((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 <= tiny)
     return bad
 
@@ -476,12 +476,14 @@ def reduced_system(problem: Problem, known, geometry, start=None) -> System:
     ``(B, 3)`` or ``(3,)``, start as for :func:`solve_batch`."""
     # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
     like = jax.tree_util.tree_leaves(known)[0]
-    gl, k = stored(like, lambda g, x: (batch_last(g), problem.known_last(x)), geometry, known)
-    brs = kin.branches(gl, axis=0)
-    args = problem.residual_args(k, brs)
+    geometry_last, k = stored(like, lambda g, x: (batch_last(g), problem.known_last(x)), geometry, known)
+    branch_factors = kin.branches(geometry_last, axis=0)
+    args = problem.residual_args(k, branch_factors)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
-    atol = default_atol(k, gl, problem, like.dtype)
-    return System(problem.reduced_residual, problem.start(k, gl, brs, start), args, axes, atol, k, brs)
+    atol = default_atol(k, geometry_last, problem, like.dtype)
+    return System(
+        problem.reduced_residual, problem.start(k, geometry_last, branch_factors, start), args, axes, atol, k, branch_factors
+    )
 
 
 def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool):
@@ -497,19 +499,19 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     like = jax.tree_util.tree_leaves(known)[0]
     dtype = like.dtype
     sy = reduced_system(problem, known, geometry, start)
-    k, brs = sy.known, sy.branches
+    k, branch_factors = sy.known, sy.branches
     res = least_squares(
         sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps, jacobian=problem.residual_and_jacobian
     )
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
-        pose, q, lam = problem.recover(v, k, brs)
-        eqs = kin.loop_equations(pose, q, lam, brs)
+        pose, q, lam = problem.recover(v, k, branch_factors)
+        eqs = kin.loop_equations(pose, q, lam, branch_factors)
         resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
         u = problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
         out = (u, resid, jnp.broadcast_to(cond1([list(row) for row in jac]), resid.shape))
         if joints:  # batch-last pose and joints, the same expressions as inside the recovery
-            a = [c for p in problem.joint_centres(v, k, brs) for c in p]
+            a = [c for p in problem.joint_centres(v, k, branch_factors) for c in p]
             out = out + (jnp.stack([jnp.broadcast_to(c, resid.shape) for c in pose + a]),)
         return out
 
@@ -520,7 +522,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     # not, the result is not a solution yet: MAX_STEPS (the status codes page of the docs says so).
     status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * sy.atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
-    degenerate = jnp.broadcast_to(_degenerate(brs, dtype), resid.shape)
+    degenerate = jnp.broadcast_to(_degenerate(branch_factors, dtype), resid.shape)
     status = jnp.where(degenerate, Status.DEGENERATE, status)
     u = jnp.where(degenerate[:, None], jnp.nan, u)
     resid = jnp.where(degenerate, jnp.nan, resid)
@@ -554,19 +556,19 @@ def batch_last(geometry, columns=False):
     return Geometry(**{f: col(getattr(geometry, f)) for f in FIELDS})
 
 
-def sanitized(problem: Problem, converged, gl, u, known):
-    """``(gl, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate):
-    ``gl`` batch-last with ``(3, 1)`` shared leaves, ``u (B, n)``, ``known (B, k)``; an unconverged
+def sanitized(problem: Problem, converged, geometry_last, u, known):
+    """``(geometry_last, u, known)`` with unconverged problems replaced by a regular one (finite, non-degenerate):
+    ``geometry_last`` batch-last with ``(3, 1)`` shared leaves, ``u (B, n)``, ``known (B, k)``; an unconverged
     problem gets the nominal manipulator, ``problem.regular_known`` and ``u = 0``."""
     keep = converged & jnp.all(jnp.isfinite(u), -1) & jnp.all(jnp.isfinite(known), -1)
     for f in FIELDS:
-        a = getattr(gl, f)
+        a = getattr(geometry_last, f)
         if a.shape[-1] != 1:  # per problem
             keep = keep & jnp.all(jnp.isfinite(a), 0)
     nominal = Geometry.nominal()
     fields = {}
     for f in FIELDS:
-        a, n = getattr(gl, f), jnp.asarray(getattr(nominal, f), u.dtype)[:, None]
+        a, n = getattr(geometry_last, f), jnp.asarray(getattr(nominal, f), u.dtype)[:, None]
         # A leaf shared by the batch is replaced only when no problem can use it.
         use = (jnp.all(jnp.isfinite(a)) & jnp.any(keep)) if a.shape[-1] == 1 else keep
         fields[f] = jnp.where(use, a, n)
@@ -598,10 +600,14 @@ def linearised(problem: Problem, u, converged, known, geometry, dknown, dgeometr
     """
     dks, dgs = _direction_last(dknown), jax.tree_util.tree_map(_direction_last, dgeometry)
 
-    def branch_tangents(gl):  # the Branch tangents of every direction (leaves (D, B or 1))
+    def branch_tangents(geometry_last):  # the Branch tangents of every direction (leaves (D, B or 1))
         # A direction shared by the batch against a per-problem leaf is broadcast to the leaf.
-        like = lambda d: jax.tree_util.tree_map(lambda t, g: jnp.broadcast_to(t, jnp.broadcast_shapes(t.shape, g.shape)), d, gl)  # noqa: E731
-        return jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (gl,), (like(d),))[1])(dgs)
+        def like(d):
+            return jax.tree_util.tree_map(
+                lambda t, g: jnp.broadcast_to(t, jnp.broadcast_shapes(t.shape, g.shape)), d, geometry_last
+            )
+
+        return jax.vmap(lambda d: jax.jvp(lambda x: kin.branches(x, axis=0), (geometry_last,), (like(d),))[1])(dgs)
 
     lin = _linearisation(problem, u, converged, known, geometry, branch_tangents)
 
@@ -631,11 +637,11 @@ def parameter_tangents(problem: Problem, u, converged, known, geometry, *, entri
     entries = tuple(range(3 * len(FIELDS))) if entries is None else tuple(entries)
     unknowns = tuple(range(9)) if unknowns is None else tuple(unknowns)
 
-    def branch_tangents(gl):  # per branch, its factors' tangents by each of its 8 fields (leaves (8, B or 1))
+    def branch_tangents(geometry_last):  # per branch, its factors' tangents by each of its 8 fields (leaves (8, B or 1))
         eye = jnp.eye(len(FIELDS), dtype=dtype)
         out = []
         for b in range(3):
-            prim = tuple(getattr(gl, f)[b] for f in FIELDS)
+            prim = tuple(getattr(geometry_last, f)[b] for f in FIELDS)
             out.append(
                 jax.vmap(
                     lambda row, prim=prim: jax.jvp(
@@ -701,26 +707,32 @@ class _Linearisation(NamedTuple):
 
 def _linearisation(problem: Problem, u, converged, known, geometry, branch_tangents) -> _Linearisation:
     """The factors of the linearised loop equations at the solutions (see :func:`linearised`);
-    ``branch_tangents(gl)`` gives the Branch tangents of the directions from the geometry
+    ``branch_tangents(geometry_last)`` gives the Branch tangents of the directions from the geometry
     batch-last (computed and stored with the Branch factors)."""
-    gl, u, known = sanitized(problem, converged, batch_last(geometry, columns=True), u, known)
+    geometry_last, u, known = sanitized(problem, converged, batch_last(geometry, columns=True), u, known)
     pose, q, lam = (tuple(x.T) for x in problem.unpack(u, known))
     store = functools.partial(stored, u)  # (u is not batched over the directions)
 
-    def stage1(gl, pose, lam):  # the Branch factors and their tangents
-        brs = kin.branches(gl, axis=0)
+    def stage1(geometry_last, pose, lam):  # the Branch factors and their tangents
+        branch_factors = kin.branches(geometry_last, axis=0)
         rot = lambda a: kin.rotation_entries(*a)  # noqa: E731
         units = [tuple(jnp.ones_like(x) if j == i else jnp.zeros_like(x) for j, x in enumerate(pose[3:])) for i in range(3)]
         t_rate = [jax.jvp(rot, (pose[3:],), (e,))[1] for e in units]  # d T / d psi, d theta, d phi
-        return brs, branch_tangents(gl), rot(pose[3:]), t_rate, [cos_sin(x) for x in (*lam, pose[3], pose[4])]
+        return (
+            branch_factors,
+            branch_tangents(geometry_last),
+            rot(pose[3:]),
+            t_rate,
+            [cos_sin(x) for x in (*lam, pose[3], pose[4])],
+        )
 
-    brs, dbrs, t, t_rate, trig = store(stage1, gl, pose, lam)
+    branch_factors, dbrs, t, t_rate, trig = store(stage1, geometry_last, pose, lam)
     cl, sl = zip(*trig[:3])
     angles = (*trig[3], *trig[4])  # cos, sin psi; cos, sin theta
 
-    def stage2(brs, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
+    def stage2(branch_factors, t, t_rate, cl, sl, q):  # per branch: m, n, g, r, d r / d (psi, theta, phi), |t|
         m, n, g, r, r_rate, tl = [], [], [], [], [], []
-        for i, br in enumerate(brs):
+        for i, br in enumerate(branch_factors):
             m.append(vec.mv(br.frame, (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)))
             n.append(vec.mv(br.frame, (-sl[i], cl[i], 0.0)))
             g.append(vec.mv(br.frame, (-cl[i] * br.sin_gamma, -sl[i] * br.sin_gamma, -br.cos_gamma)))
@@ -730,7 +742,7 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
             tl.append((q[i] + br.dq) * br.cos_gamma)
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, q[0].shape), (m, n, g, r, r_rate, tl))
 
-    m, n, g, r, r_rate, tl = store(stage2, brs, t, t_rate, cl, sl, q)
+    m, n, g, r, r_rate, tl = store(stage2, branch_factors, t, t_rate, cl, sl, q)
     e = Elimination(m, n, g, r, r_rate, tl, angles)
 
     def inverse(a, converged):  # its inverse (identity where singular) and the mask
@@ -742,7 +754,7 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
     solve3 = lambda b: tuple(inv[i][0] * b[0] + inv[i][1] * b[1] + inv[i][2] * b[2] for i in range(3))  # noqa: E731
 
     def explicit(i, dk, db):  # branch i's explicit parts: of the leg side, of the loop equation
-        br = brs[i]
+        br = branch_factors[i]
         dlength_known, dplat_known = problem.known_tangent(i, dk, e)
         length, dlength = q[i] + br.dq, db.dq + dlength_known
         c = (cl[i] * br.cos_gamma, sl[i] * br.cos_gamma, -br.sin_gamma)

@@ -18,9 +18,8 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from . import batching
+from . import batching, solve
 from . import kinematics as kin
-from . import solve as S
 from .geometry import (
     ERROR_ANGLE,
     ERROR_LENGTH,
@@ -61,7 +60,7 @@ def sensitivity(
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
     configuration (:func:`rpsjax.solve.parameter_tangents`).
     """
-    problem = S.problem(kind)
+    problem = solve.problem(kind)
     sol = problem.solve(x, geometry) if solution is None else solution
     flat_x, flat_g, _, batch_shape, _ = batching.prepare(problem.known, x, geometry, None)
     flat = [_reshaped(a, (-1,) + a.shape[len(batch_shape) :]) for a in (sol.pose, sol.q, sol.lam)]
@@ -107,7 +106,7 @@ def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.solve.parameter_tangents`)."""
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
     kept = tuple(k for k in slots if k is not None)
-    du, da = S.parameter_tangents(
+    du, da = solve.parameter_tangents(
         problem,
         problem.pack(pose, q, lam),
         converged,
@@ -218,8 +217,8 @@ def linear_covariance(sens: Sensitivity, spec: ToleranceSpec) -> tuple[jax.Array
     (None when ``sens`` was computed with ``joints=False``)."""
     if sens.joints is None:
         return first_order_covariance(sens.pose, spec), None
-    jj = _reshaped(sens.joints, sens.joints.shape[:-3] + (9, len(NAMES)))
-    return first_order_covariance(sens.pose, spec), first_order_covariance(jj, spec)
+    joints_flat = _reshaped(sens.joints, sens.joints.shape[:-3] + (9, len(NAMES)))
+    return first_order_covariance(sens.pose, spec), first_order_covariance(joints_flat, spec)
 
 
 def ranking(sens: Sensitivity, spec: ToleranceSpec) -> list[tuple[str, float, float]]:
@@ -267,11 +266,11 @@ def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converge
     k = tuple(x[i] for i in range(3))
 
     def parts(w):  # one problem, w = (v, delta) (25,) -> (metric, the 3 reduced residuals)
-        brs = kin.branches(add_errors(geometry, w[3:]))
+        branch_factors = kin.branches(add_errors(geometry, w[3:]))
         v = tuple(w[i] for i in range(3))
-        joints = jnp.stack([jnp.stack(jnp.broadcast_arrays(*a)) for a in problem.joint_centres(v, k, brs)])
+        joints = jnp.stack([jnp.stack(jnp.broadcast_arrays(*a)) for a in problem.joint_centres(v, k, branch_factors)])
         m = kin.joint_displacement(joints, a0)
-        return jnp.stack([m, *problem.reduced_residual(v, problem.residual_args(k, brs))])
+        return jnp.stack([m, *problem.reduced_residual(v, problem.residual_args(k, branch_factors))])
 
     v = problem.reduced_unknowns(problem.pack(pose, q, lam))
     jac = jax.vmap(jax.jacfwd(parts))(jnp.concatenate([v, delta], -1))  # (K, 4, 25)
@@ -292,7 +291,7 @@ def displacement_metric(kind: str, x, geometry: Geometry):
     """The worst-case search's metric at one configuration ``x (3,)``, as a jitted function:
     parameter deltas ``(K, 22)`` -> (the summed joint displacement ``sum_i |A_i - A_i0|`` (m)
     from the geometry's own solution ``(K,)``, FDS/IDS convergence ``(K,)``)."""
-    problem = S.problem(kind)
+    problem = solve.problem(kind)
     x = jnp.asarray(x)
     return functools.partial(_metric_jit, problem, x, geometry, _reference(problem, x, geometry))
 
@@ -304,7 +303,7 @@ def displacement_gradient(kind: str, x, geometry: Geometry):
     """The worst-case search's metric with the gradient it ascends, as a function: parameter
     deltas ``(K, 22)`` -> (the metric of :func:`displacement_metric` ``(K,)``, its gradient by the
     deltas ``(K, 22)`` (m per m or rad), convergence ``(K,)``)."""
-    problem = S.problem(kind)
+    problem = solve.problem(kind)
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
     a0 = _reference(problem, x, geometry)
 
@@ -350,7 +349,7 @@ def _one_configuration(kind, x, geometry, starts, steps):
     after a one-line ValueError for what it cannot search."""
     if not (isinstance(starts, (int, np.integer)) and starts >= 1 and isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"starts must be an integer >= 1 and steps one >= 0, got starts={starts!r}, steps={steps!r}")
-    problem = S.problem(kind)
+    problem = solve.problem(kind)
     x = np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64))
     if x.shape != (3,) or not isinstance(geometry, Geometry) or geometry.batch_shape != ():
         raise ValueError(
@@ -369,7 +368,7 @@ def _search(problem, x, geometry, spec, starts, steps, seed, programs) -> WorstC
     first, first_delta, carry, g = search_start(x, geometry, sens.solution.pose, box, sens.joints, np.uint32(seed))
     known = batching.device_array(np.broadcast_to(x, (lanes, 3)))
     for _ in range(steps + 1):
-        pose, q, lam, status = S.solve_batch(problem, known, g, None, S.DEFAULT_MAX_STEPS)[:4]
+        pose, q, lam, status = solve.solve_batch(problem, known, g, None, solve.DEFAULT_MAX_STEPS)[:4]
         carry, g = ascent_step(x, geometry, carry, pose, q, lam, status)
     best_val, best_delta, ok = jax.device_get((carry.best_value, carry.best_delta, carry.all_converged))
     return WorstCase(float(first), np.asarray(first_delta), float(best_val), np.asarray(best_delta), bool(ok))
@@ -508,7 +507,7 @@ def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int
     programs = _search_programs(problem, x, geometry, starts)  # compiled while the sensitivities are
     sens = _own_sensitivity(problem, x, geometry)
     cov_pose, cov_joints = linear_covariance(sens, spec)
-    wc = _search(problem, x, geometry, spec, starts, steps, 0, programs)
+    worst = _search(problem, x, geometry, spec, starts, steps, 0, programs)
     return {
         "kind": kind,
         "input": np.asarray(x).tolist(),
@@ -521,10 +520,10 @@ def report(kind: str, x, geometry: Geometry, spec: ToleranceSpec, *, starts: int
         "box_half_width": {n: float(b) for n, b in zip(NAMES, spec.box) if b > 0},
         "ranking": [{"parameter": n, "contribution_m": c, "per_unit": u} for n, c, u in ranking(sens, spec)],
         "worst_case": {
-            "first_order_m": wc.first_order,
-            "first_order_errors": dict(zip(NAMES, wc.first_order_delta.tolist())),
-            "nonlinear_m": wc.nonlinear,
-            "nonlinear_errors": dict(zip(NAMES, wc.nonlinear_delta.tolist())),
-            "all_solves_converged": wc.converged,
+            "first_order_m": worst.first_order,
+            "first_order_errors": dict(zip(NAMES, worst.first_order_delta.tolist())),
+            "nonlinear_m": worst.nonlinear,
+            "nonlinear_errors": dict(zip(NAMES, worst.nonlinear_delta.tolist())),
+            "all_solves_converged": worst.converged,
         },
     }

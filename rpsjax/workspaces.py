@@ -26,9 +26,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jax.typing import ArrayLike
 
-from . import batching
+from . import batching, solve
 from . import monte_carlo as mc
-from . import solve as S
 from .geometry import FIELDS, Geometry, add_errors
 from .limits import LimitCheck, Limits, check_limits, limit_margins
 from .lm import Status
@@ -52,7 +51,7 @@ class Workspace(NamedTuple):
 
     axes: tuple
     tasks: np.ndarray
-    solution: S.Solution
+    solution: solve.Solution
     limits: LimitCheck
     reachable: np.ndarray
     inverse: np.ndarray
@@ -74,9 +73,9 @@ def _direct_measure(u, converged, task, geometry):
     """``1 / cond_1`` of ``dq / d(z, psi, theta)`` ``(B,)`` at IDS solutions ``u (B, 9)`` (implicit
     derivatives; 0 where singular, not finite or not converged)."""
     zero = Geometry(**{f: jnp.zeros((3, 3), u.dtype) for f in FIELDS})
-    du = S.tangent_solve(S.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
+    du = solve.tangent_solve(solve.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
     j = [[du[c, :, 3 + r] for c in range(3)] for r in range(3)]  # rows: legs, columns: task components
-    return jnp.where(converged, 1.0 / S.cond1(j), 0.0)
+    return jnp.where(converged, 1.0 / solve.cond1(j), 0.0)
 
 
 def _singularity_measures(sol, tasks, geometry):
@@ -87,7 +86,7 @@ def _singularity_measures(sol, tasks, geometry):
         batching.bucketed(
             lambda u, c, t, g: _direct_measure(u, c[:, 0], t, g),
             len(tasks),
-            S.IDS.pack(sol.pose, sol.q, sol.lam),
+            solve.IDS.pack(sol.pose, sol.q, sol.lam),
             converged[:, None],
             tasks,
             flat_g,
@@ -136,7 +135,7 @@ def workspace(
     *,
     threshold: float = NEAR_SINGULAR,
     home: ArrayLike | None = None,
-    max_steps: int = S.DEFAULT_MAX_STEPS,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
 ) -> Workspace:
     """The workspace of one manipulator on the grid of axis values ``z, psi, theta`` (1-D, m, rad).
 
@@ -149,7 +148,7 @@ def workspace(
     if any(a.ndim != 1 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0) for a in axes):
         raise ValueError("the grid's z, psi, theta must be finite and increasing 1-D values")
     tasks = mc.workspace_grid(*axes)
-    sol = S.ids(tasks, geometry, max_steps=max_steps)
+    sol = solve.ids(tasks, geometry, max_steps=max_steps)
     check = check_limits(sol, geometry, limits)
     reachable = np.asarray(check.inside)
     inverse, direct = _singularity_measures(sol, tasks, geometry)
@@ -270,7 +269,7 @@ def _inside(problem, known, geometry, values, threshold, max_steps):
     """Solved within the limits ``values`` and with an inverse condition number above
     ``threshold``, ``(B,)``: a flat batch's solve and margins in one program, with the joint
     centres of the solver's recovery."""
-    u, status, _, _, cond, a, _ = S.solve_core(problem, known, geometry, None, max_steps, True)
+    u, status, _, _, cond, a, _ = solve.solve_core(problem, known, geometry, None, max_steps, True)
     pose, q, lam = problem.unpack(u, known)
     joints = [tuple(a[6 + 3 * i + c] for c in range(3)) for i in range(3)]
     return limit_margins(pose, q, lam, status, geometry, values, joints)[2] & (1.0 / cond > threshold)
@@ -331,7 +330,7 @@ def workspace_study(
     overwrite: bool = False,
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
-    max_steps: int = S.DEFAULT_MAX_STEPS,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
     devices: Sequence[jax.Device] | None = None,
 ) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
@@ -382,7 +381,7 @@ def workspace_study(
         checkpoint_every=checkpoint_every,
         label="rpsjax workspace-study",
     )
-    problem, known = (S.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (S.IDS, nominal.tasks)
+    problem, known = (solve.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (solve.IDS, nominal.tasks)
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])
     run = _chunk_fn(problem, chunk, max_steps, devices, normal)
     args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma))
@@ -418,14 +417,19 @@ class PathCheck(NamedTuple):
     first: int
     reason: str
     problems: list
-    solution: S.Solution
+    solution: solve.Solution
     limits: LimitCheck
     inverse: np.ndarray
     direct: np.ndarray
 
 
 def check_path(
-    geometry: Geometry, limits: Limits, path: ArrayLike, *, threshold: float = NEAR_SINGULAR, max_steps: int = S.DEFAULT_MAX_STEPS
+    geometry: Geometry,
+    limits: Limits,
+    path: ArrayLike,
+    *,
+    threshold: float = NEAR_SINGULAR,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
 ) -> PathCheck:
     """Along a sampled task path ``(N, 3)`` (z, psi, theta; m, rad) of one manipulator: the samples
     that leave the workspace (the IDS fails or a margin is not positive: the binding limit named),
@@ -437,14 +441,14 @@ def check_path(
     path = np.asarray(path, np.float64)
     if path.ndim != 2 or path.shape[1] != 3 or len(path) < 1:
         raise ValueError(f"path must have shape (N, 3) with N >= 1, got {path.shape}")
-    sol = S.ids(path, geometry, max_steps=max_steps)
+    sol = solve.ids(path, geometry, max_steps=max_steps)
     check = check_limits(sol, geometry, limits)
     converged = np.asarray(sol.converged)
     inverse, direct = _singularity_measures(sol, path, geometry)
     pose = np.asarray(sol.pose)
     switched = np.zeros(len(path), bool)
     if len(path) > 1:
-        moved = S.fds(np.asarray(sol.q)[1:], geometry, start=pose[:-1], max_steps=max_steps)
+        moved = solve.fds(np.asarray(sol.q)[1:], geometry, start=pose[:-1], max_steps=max_steps)
         size = max(float(np.max(np.abs(np.asarray(geometry.r_b)))), 1.0)
         off = np.max(np.abs(np.asarray(moved.pose) - pose[1:]), -1)
         switched[1:] = converged[1:] & converged[:-1] & ~(off <= 1e-6 * size)
