@@ -221,15 +221,25 @@ def test_robust_loss_flags_an_outlier(setup):
     plain = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
     robust = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="huber")
     assert robust.outliers[7] and robust.outliers.sum() <= 2
-    truth = _predicted(q_check, true, frames, "pose")
-    err = lambda r: np.abs(_predicted(q_check, r.geometry, r.frames, "pose") - truth)[:, :3].max()  # noqa: E731
-    assert err(robust) < 0.5 * err(plain)
+    # Against the fit without the blundered row: both rest on the same 29 good rows (Huber's loss
+    # weights some of them a little less), each unbiased with about the covariance reported, so
+    # their predicted positions at other configurations differ by a few standard deviations of
+    # that prediction at most (4 sd over 20 x 3 values); the plain fit is dragged far beyond.
+    dropped = cal.calibrate(np.delete(q, 7, 0), np.delete(measured, 7, 0), NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
+    position = lambda r: _predicted(q_check, r.geometry, r.frames, "pose")[:, :3]  # noqa: E731
+    jac = np.asarray(cal.evaluate(dropped.parameters[None], q_check[None], np.zeros((1, 20, 6)), NOMINAL, "pose", 0)[1])[0, :, :3]
+    sd = np.sqrt(np.einsum("vip,pq,viq->vi", jac, dropped.covariance, jac))
+
+    def in_sd(r):
+        return float(np.max(np.abs(position(r) - position(dropped)) / sd))
+
+    assert in_sd(robust) <= 4.0 and in_sd(plain) > 20.0
     # The default loss fits linearly, finds the blunder and refits with Huber's, saying so;
     # without sigma it flags with the robust estimate of the noise.
     for given in ((2e-5, 1e-4), None):
         with pytest.warns(UserWarning, match=r"beyond 4 sigma \(0-based rows: 7\): refitted with the Huber loss"):
             auto = cal.calibrate(q, measured, NOMINAL, frames, sigma=given)
-        assert bool(auto.robust) and auto.outliers[7] and err(auto) < 0.5 * err(plain)
+        assert bool(auto.robust) and auto.outliers[7] and in_sd(auto) <= 4.0
     np.testing.assert_allclose(auto.sigma, (2e-5, 1e-4), rtol=0.3)  # MAD of 180 components: ~7 % sd
 
 
