@@ -26,7 +26,7 @@ from ..frames import Frames
 from ..geometry import STROKE, Geometry
 from ..solve import fds, ids
 from ._identifiability import identifiability
-from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
+from ._model import components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
 
 INDICES = ("noise_amplification", "product", "min_singular", "condition")
 #: Default leg strokes (m) of the paper's manipulator, where it has its working mode.
@@ -195,7 +195,7 @@ def design_calibration(
     rng = np.random.default_rng(seed)
     y = rng.uniform(size=(starts, n, 3))
     names = parameter_names(kind, k)
-    m = len(row_weights(kind, None, 1.0, k))
+    m = components(kind, k)
     if n * m <= len(names):
         raise ValueError(
             f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "

@@ -112,12 +112,16 @@ def by_rows(fn, theta, per_row, tails):
     ``(B, 1, ...)``) come back as ``(C, N) + tail``, one of ``tails`` each."""
     c, n = per_row[0].shape[:2]
     shapes = [(c, n) + tuple(t) for t in tails]
-    if any(isinstance(x, jax.core.Tracer) for x in (theta, *per_row)):
-        out = fn(jnp.repeat(theta, n, 0), *(jnp.reshape(x, (c * n, 1) + x.shape[2:]) for x in per_row))
-        return tuple(o.reshape(s) for o, s in zip(out, shapes))
-    rows = [np.asarray(x).reshape((c * n, 1) + np.shape(x)[2:]) for x in per_row]
+    # (concrete rows in NumPy: a jnp reshape of each new shape compiles; traced ones pass through run_batched)
+    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in (theta, *per_row)) else np
+    rows = [xp.reshape(xp.asarray(x), (c * n, 1) + x.shape[2:]) for x in per_row]
     plan = two_sizes(c * n, ROWS_SMALL, ROWS_LARGE)
-    return run_batched(fn, c * n, (np.repeat(np.asarray(theta), n, 0), *rows), shapes, plan=plan)
+    return run_batched(fn, c * n, (xp.repeat(xp.asarray(theta), n, 0), *rows), shapes, plan=plan)
+
+
+def components(measurement, targets: int) -> int:
+    """``m``, the components of one reading (6 for a pose, 3 per target)."""
+    return meas.kind(measurement).row_weights(None, 1.0, targets).shape[0]
 
 
 @functools.partial(jax.jit, static_argnames=("measurement", "targets"))
@@ -130,7 +134,7 @@ def evaluate(theta, q, measured, nominal, measurement, targets):
     """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
     (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``theta (C, P)``,
     configuration by configuration (:func:`by_rows`)."""
-    m = meas.kind(measurement).row_weights(None, 1.0, targets).shape[0]
+    m = components(measurement, targets)
     fn = lambda th, qq, mm: _evaluate(th, qq, mm, nominal, measurement, targets)  # noqa: E731
     return by_rows(fn, theta, (q, measured), ((m,), (m, theta.shape[-1]), ()))
 

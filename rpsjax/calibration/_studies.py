@@ -42,7 +42,7 @@ from ..solve import fds, ids
 from ..tolerance import ToleranceSpec
 from ._calibrate import calibrate
 from ._identifiability import RANK_RTOL, identifiability
-from ._model import by_rows, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
+from ._model import by_rows, components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
 from ._prior import prior_precision, prior_spec
 
 #: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
@@ -244,7 +244,7 @@ def _simulate(theta, nominal, qb, z, noise, targets, measurement):
     """What an instrument reads for models ``theta (n, P)`` at ``qb (n, N, 3)``, with noise
     ``noise * z`` (``z (n, N, 6)`` standard normal): readings ``(n, N, m)``, the joint centres
     in {W} ``(n, N, 9)`` and reachability ``(n, N)``, configuration by configuration (:func:`by_rows`)."""
-    m = 6 if targets is None else 3 * len(targets)
+    m = components(measurement, 0 if targets is None else len(targets))
     fn = lambda th, qq, zz: _simulate_rows(th, nominal, qq, zz, noise, targets, measurement)  # noqa: E731
     return by_rows(fn, theta, (qb, z), ((m,), (9,), ()))
 
