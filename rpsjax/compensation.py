@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import batching, solve, vec
+from . import batching, solve, tangents, vec
 from . import kinematics as kin
 from .frames import Frames
 from .fusion import cos_sin, stored
@@ -203,26 +203,26 @@ def _solution(known, geometry, start, max_steps):
 
 def _regular(converged, geometry, v, known):
     """Batch-last geometry, ``v`` and known with unconverged problems replaced by a regular one
-    (see :func:`rpsjax.solve.sanitized`): the target's part by the level platform, the frames by
+    (see :func:`rpsjax.tangents.sanitized`): the target's part by the level platform, the frames by
     the identity."""
     target, frames = known
-    geometry_last, vs, ts = solve.sanitized(COMPENSATION, converged, solve.batch_last(geometry, columns=True), v.T, target)
+    geometry_last, vs, ts = tangents.sanitized(COMPENSATION, converged, tangents.batch_last(geometry, columns=True), v.T, target)
     keep = (converged[:, None] if frames.ndim == 2 else jnp.all(jnp.isfinite(frames))) & jnp.isfinite(frames)
     return geometry_last, tuple(vs.T), COMPENSATION.known_last((ts, jnp.where(keep, frames, 0.0)))
 
 
 @_solution.defjvp
-def _solution_jvp(max_steps, primals, tangents):
+def _solution_jvp(max_steps, primals, directions):
     """The implicit function theorem on the reduced equations, ``J_v dv = -J_k dk - J_g dg``, then
     ``du`` by differentiating the closed-form recovery. Unconverged problems (and a singular
     ``J_v``) get zero tangents, their values first replaced by a regular problem so that no NaN
     enters the transposed map."""
     known, geometry, start = primals
-    dknown, dgeometry, _ = tangents
+    dknown, dgeometry, _ = directions
     out = _solution(known, geometry, start, max_steps)
     u, v, status = out[:3]
     geometry_last, v3, k = _regular(status == Status.CONVERGED, geometry, v, known)
-    dk, dgl = COMPENSATION.known_last(dknown), solve.batch_last(dgeometry, columns=True)
+    dk, dgl = COMPENSATION.known_last(dknown), tangents.batch_last(dgeometry, columns=True)
     one, zero = jnp.ones_like(v3[0]), jnp.zeros_like(v3[0])
     cols = [
         jax.jvp(lambda *w: _reduced(w, k, geometry_last), v3, tuple(one if j == i else zero for j in range(3)))[1]

@@ -20,20 +20,15 @@ from __future__ import annotations
 
 import csv
 import functools
-import hashlib
 import io
-import json
 import math
 import os
-import sys
-import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 from jax.extend.random import threefry_2x32
 from jax.scipy.special import ndtri
 from jax.sharding import Mesh, PartitionSpec
@@ -45,6 +40,7 @@ from . import tolerance as tol
 from .files import json_text, save_npz, write_text
 from .geometry import Geometry, add_errors
 from .lm import Status
+from .runs import RESULTS_FILE, ChunkedRun, chunk_size, gather_function, version
 
 #: The 15 signed error components whose mean and covariance are accumulated.
 COMPONENTS = ("x", "y", "z", "psi", "theta", "phi") + tuple(f"A{i}{c}" for i in (1, 2, 3) for c in "xyz")
@@ -58,8 +54,6 @@ BINS_PER_DECADE = 100
 LOG_LO, LOG_HI = -16, 1
 NBINS = (LOG_HI - LOG_LO) * BINS_PER_DECADE
 N_STATUS = len(Status)
-STATE_FILE = "state.npz"
-RESULTS_FILE = "results.json"
 
 
 def bin_edges() -> np.ndarray:
@@ -478,39 +472,6 @@ def results_csv(result: MonteCarloResult, degrees: bool = False, ids=None) -> st
     return buf.getvalue()
 
 
-# ---------------------------------------------------------------------------- progress
-
-
-class Progress:
-    """A one-line progress bar on stderr: samples done, rate, time left."""
-
-    def __init__(self, total, done=0, enabled=True, label="rpsjax montecarlo"):
-        self.total, self.start_done, self.enabled, self.label = total, done, enabled, label
-        self.t0 = self.last = None
-
-    def update(self, done, force=False):
-        now = time.perf_counter()
-        if self.t0 is None:  # the rate counts from the first chunk done (after compilation)
-            self.t0, self.last, self.start_done = now, now, done
-        if not self.enabled or (now - self.last < 0.25 and not force):
-            return
-        self.last = now
-        rate = (done - self.start_done) / (now - self.t0) if now > self.t0 else 0.0
-        left = (self.total - done) / rate if rate > 0 else (0.0 if done >= self.total else float("inf"))
-        eta = time.strftime("%H:%M:%S", time.gmtime(left)) if math.isfinite(left) else "--:--:--"
-        width = 30
-        fill = int(width * done / self.total)
-        sys.stderr.write(
-            f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {done:,}/{self.total:,} samples {rate:,.0f}/s, {eta} left "
-        )
-        sys.stderr.flush()
-
-    def close(self, done):
-        if self.enabled:
-            self.update(done, force=True)
-            sys.stderr.write("\n")
-
-
 # ---------------------------------------------------------------------------- the run
 
 
@@ -524,109 +485,6 @@ def _as_configurations(name, x):
     if len(bad):
         raise ValueError(f"{name} must be finite: NaN or inf at index {', '.join(str(i) for i in bad[:5])}")
     return x
-
-
-def version() -> str:
-    """The rpsjax version, recorded in result files."""
-    from . import __version__
-
-    return __version__
-
-
-def _remove_run(out) -> None:
-    """Delete a run's checkpoint, results and samples from ``out`` (before ``overwrite``)."""
-    for name in (STATE_FILE, RESULTS_FILE):
-        if os.path.exists(os.path.join(out, name)):
-            os.unlink(os.path.join(out, name))
-    samples = os.path.join(out, "samples")
-    if os.path.isdir(samples):
-        for name in os.listdir(samples):
-            if name.startswith("chunk_") and name.endswith(".npz"):
-                os.unlink(os.path.join(samples, name))
-
-
-class ChunkedRun:
-    """A sampled study run chunk by chunk with running totals: the folder rules (``resume``,
-    ``overwrite``), the checkpoint of the totals every ``checkpoint_every`` seconds (atomic, by
-    process 0), and the progress bar. Shared by :func:`montecarlo` and
-    :func:`rpsjax.calibration_study`.
-
-    ``config``: the settings that must match on resume (JSON-able, hashed); ``totals``: the
-    empty running totals (a dict of NumPy arrays), replaced by the checkpoint's on resume.
-    """
-
-    def __init__(
-        self,
-        out,
-        config: dict,
-        totals: dict,
-        *,
-        samples: int,
-        chunk: int,
-        resume: bool,
-        overwrite: bool,
-        progress,
-        checkpoint_every: float,
-        label: str,
-    ):
-        self.check_folder(out, resume, overwrite)
-        self.out, self.samples, self.chunk = out, samples, chunk
-        self.n_chunks = -(-samples // chunk)
-        self.state_path = os.path.join(out, STATE_FILE) if out else None
-        self.writer = jax.process_index() == 0
-        self.checkpoint_every = checkpoint_every
-        self.digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-        self.totals, self.done = totals, 0
-        if self.state_path and os.path.exists(self.state_path) and not resume and self.writer:
-            _remove_run(out)  # overwrite (check_folder refused the rest)
-        if out and self.state_path:
-            os.makedirs(out, exist_ok=True)
-            if os.path.exists(self.state_path):
-                with np.load(self.state_path) as st:
-                    if str(st["digest"]) != self.digest:
-                        raise ValueError(
-                            f"{self.state_path}: the checkpointed run has different settings; resume "
-                            "with the same spec, geometry, configurations, samples, seed and chunk"
-                        )
-                    self.done = int(st["done"])
-                    self.totals = {k: st[k] for k in totals}
-        enabled = sys.stderr.isatty() if progress is None else progress
-        self.bar = Progress(samples, min(self.done * chunk, samples), enabled, label)
-
-    @staticmethod
-    def check_folder(out, resume: bool, overwrite: bool) -> None:
-        """The folder rules, checked before any work: a folder holding a run needs ``resume``
-        or ``overwrite``; ``resume`` needs a folder."""
-        if resume and out is None:
-            raise ValueError("resume needs out, the folder of the run to continue")
-        if resume and overwrite:
-            raise ValueError("give resume or overwrite, not both")
-        if out and os.path.exists(os.path.join(out, STATE_FILE)) and not (resume or overwrite):
-            raise ValueError(
-                f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
-                "start it again with overwrite=True (--overwrite), or choose another folder"
-            )
-
-    def save(self, done_chunks) -> None:
-        if self.state_path and self.writer:
-            save_npz(self.state_path, digest=np.array(self.digest), done=np.array(done_chunks), **self.totals)
-
-    def run(self, dispatch, collect) -> dict:
-        """``dispatch(i)`` starts chunk ``i`` (JAX dispatches asynchronously: the next chunk runs
-        while the host folds this one); ``collect(i, started)`` folds it into :attr:`totals`."""
-        last_save = time.perf_counter()
-        pending = dispatch(self.done) if self.done < self.n_chunks else None
-        for i in range(self.done, self.n_chunks):
-            started = pending
-            pending = dispatch(i + 1) if i + 1 < self.n_chunks else None
-            collect(i, started)
-            now = time.perf_counter()
-            if i + 1 == self.n_chunks or now - last_save >= self.checkpoint_every:
-                self.save(i + 1)
-                last_save = now
-            self.bar.update(min((i + 1) * self.chunk, self.samples))
-        self.bar.close(self.samples)
-        return self.totals
 
 
 def _checked_kind(spec, geometry, q, task, kind, samples, scale) -> str:
@@ -657,14 +515,6 @@ def _configurations(kind, q, task, geometry):
     return task_arr, task_arr
 
 
-def gather_function():
-    """How a chunk's sharded outputs reach the host: on several processes every process gets the
-    whole global arrays (per-device results stacked along the devices, in the order of one host)."""
-    if jax.process_count() > 1:
-        return functools.partial(multihost_utils.process_allgather, tiled=True)
-    return jax.device_get
-
-
 #: The spherical joints as one program (called eagerly, each of their operations would dispatch alone).
 _joints = jax.jit(kin.spherical_joints)
 
@@ -677,6 +527,49 @@ def _nominal(kind, x, geometry, spec, max_steps):
     reference = np.concatenate([np.asarray(ref.pose), np.asarray(_joints(ref.pose, geometry)).reshape(len(x), 9)], -1)
     jac = np.concatenate([np.asarray(sens.pose), np.asarray(sens.joints).reshape(len(x), 9, -1)], -2)  # (C, 15, 22)
     return ref, reference, np.asarray(tol.first_order_covariance(jac, spec))
+
+
+def _collector(state: ChunkedRun, ndev: int, samples_out: str | None):
+    """``collect(i, pending)`` for :meth:`ChunkedRun.run`: gather chunk ``i``'s statistics to the
+    host and fold each device's into ``state.totals``; with ``samples_out``, process 0 also
+    writes the chunk's raw samples there (``samples/chunk_NNNNNN.npz``)."""
+    gather = gather_function()
+
+    def collect(i, pending):
+        stats, raw = gather(pending)
+        for d in range(ndev):
+            combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
+        if samples_out and state.writer:
+            n_here = min(state.chunk, state.samples - i * state.chunk)
+            delta, e, status = (np.asarray(a) for a in raw)  # e, status place-major
+            delta, e, status = delta[:n_here], e.transpose(2, 0, 1)[:n_here], status.T[:n_here]
+            path = os.path.join(samples_out, "samples", f"chunk_{i:06d}.npz")
+            save_npz(path, errors=delta, pose_joint_errors=e, status=status)
+
+    return collect
+
+
+def _result(kind, x, task, samples, seed, ref, totals, linear_cov, settings) -> MonteCarloResult:
+    """The :class:`MonteCarloResult` of a run's ``totals``."""
+    mean, cov = covariance(totals)
+    return MonteCarloResult(
+        kind=kind,
+        x=x,
+        task=task,
+        samples=samples,
+        seed=seed,
+        reference_pose=np.asarray(ref.pose),
+        reference_status=np.asarray(ref.status),
+        count=totals["count"],
+        status=totals["status"],
+        mean=mean,
+        cov=cov,
+        linear_cov=linear_cov,
+        max=totals["max"],
+        percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
+        hist=totals["hist"],
+        settings={**settings, "rpsjax_version": version()},
+    )
 
 
 def montecarlo(
@@ -727,87 +620,22 @@ def montecarlo(
     x, task_arr = _configurations(kind, q, task, geometry)
     c = len(x)
     devices = tuple(jax.devices() if devices is None else devices)
-    ndev = len(devices)
-    if chunk is None:
-        chunk = max(1, 65536 // c)
-    chunk = min(int(chunk), samples)
-    chunk = -(-chunk // ndev) * ndev
-
+    chunk = chunk_size(chunk, max(1, 65536 // c), samples, len(devices))
     ref, reference, linear_cov = _nominal(kind, x, geometry, spec, max_steps)
-    usable = np.asarray(ref.converged)
-
-    config = {
-        "kind": kind,
-        "x": x.tolist(),
-        "samples": int(samples),
-        "seed": int(seed),
-        "chunk": chunk,
-        "bound": spec.bound.tolist(),
-        "sigma": spec.sigma.tolist(),
-        "max_steps": max_steps,
-        "geometry": geometry.to_dict(),
-        "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE],
-        "keep_samples": bool(keep_samples),
-    }
-    state = ChunkedRun(
-        out,
-        config,
-        empty_totals(c),
-        samples=samples,
-        chunk=chunk,
-        resume=resume,
-        overwrite=overwrite,
-        progress=progress,
-        checkpoint_every=checkpoint_every,
-        label="rpsjax montecarlo",
-    )
+    config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
+              "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
+              "geometry": geometry.to_dict(), "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}  # fmt: skip
+    state = ChunkedRun(out, config, empty_totals(c), samples=samples, chunk=chunk, resume=resume, overwrite=overwrite,
+                       progress=progress, checkpoint_every=checkpoint_every, label="rpsjax montecarlo")  # fmt: skip
     if out and keep_samples:
         os.makedirs(os.path.join(out, "samples"), exist_ok=True)
-
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])  # the normally distributed parameters
     run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
-    key = jax.random.PRNGKey(seed)
-    args = (
-        key,
-        jnp.asarray(spec.bound),
-        jnp.asarray(spec.sigma),
-        jnp.asarray(x),
-        geometry,
-        jnp.asarray(reference),
-        jnp.asarray(usable),
-    )
-    gather = gather_function()
-
-    def collect(i, pending):
-        stats, raw = gather(pending)
-        for d in range(ndev):
-            combine(state.totals, {k: np.asarray(v[d]) for k, v in stats.items()})
-        if keep_samples and out and state.writer:
-            n_here = min(chunk, samples - i * chunk)
-            delta, e, status = (np.asarray(a) for a in raw)  # e, status place-major
-            delta, e, status = delta[:n_here], e.transpose(2, 0, 1)[:n_here], status.T[:n_here]
-            save_npz(os.path.join(out, "samples", f"chunk_{i:06d}.npz"), errors=delta, pose_joint_errors=e, status=status)
-
+    args = (jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
+            jnp.asarray(reference), jnp.asarray(np.asarray(ref.converged)))  # fmt: skip
+    collect = _collector(state, len(devices), out if keep_samples else None)
     totals = state.run(lambda i: run(i * chunk, samples, *args), collect)
-    mean, cov = covariance(totals)
-    result = MonteCarloResult(
-        kind=kind,
-        x=x,
-        task=task_arr,
-        samples=int(samples),
-        seed=int(seed),
-        reference_pose=np.asarray(ref.pose),
-        reference_status=np.asarray(ref.status),
-        count=totals["count"],
-        status=totals["status"],
-        mean=mean,
-        cov=cov,
-        linear_cov=linear_cov,
-        max=totals["max"],
-        percentiles=percentiles(totals["hist"], totals["count"], totals["max"]),
-        hist=totals["hist"],
-        settings={**settings, "chunk": chunk, "rpsjax_version": version()},
-    )
+    result = _result(kind, x, task_arr, int(samples), int(seed), ref, totals, linear_cov, {**settings, "chunk": chunk})
     if out and state.writer:
         write_text(os.path.join(out, RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result

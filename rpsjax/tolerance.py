@@ -18,7 +18,7 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from . import batching, solve
+from . import batching, solve, tangents
 from . import kinematics as kin
 from .geometry import (
     ERROR_ANGLE,
@@ -58,7 +58,7 @@ def sensitivity(
       solution: the solve's result at ``x`` and ``geometry``, when the caller has it (then no solve).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
-    configuration (:func:`rpsjax.solve.parameter_tangents`).
+    configuration (:func:`rpsjax.tangents.parameter_tangents`).
     """
     problem = solve.problem(kind)
     sol = problem.solve(x, geometry) if solution is None else solution
@@ -103,10 +103,10 @@ def _reshaped(a, shape):
 
 @functools.partial(jax.jit, static_argnames=("problem", "joints"))
 def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
-    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.solve.parameter_tangents`)."""
+    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.tangents.parameter_tangents`)."""
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
     kept = tuple(k for k in slots if k is not None)
-    du, da = solve.parameter_tangents(
+    du, da = tangents.parameter_tangents(
         problem,
         problem.pack(pose, q, lam),
         converged,

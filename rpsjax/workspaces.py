@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jax.typing import ArrayLike
 
-from . import batching, solve
+from . import batching, runs, solve, tangents
 from . import monte_carlo as mc
 from .geometry import FIELDS, Geometry, add_errors
 from .limits import LimitCheck, Limits, check_limits, limit_margins
@@ -73,7 +73,7 @@ def _direct_measure(u, converged, task, geometry):
     """``1 / cond_1`` of ``dq / d(z, psi, theta)`` ``(B,)`` at IDS solutions ``u (B, 9)`` (implicit
     derivatives; 0 where singular, not finite or not converged)."""
     zero = Geometry(**{f: jnp.zeros((3, 3), u.dtype) for f in FIELDS})
-    du = solve.tangent_solve(solve.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
+    du = tangents.tangent_solve(solve.IDS, u, converged, task, geometry, jnp.eye(3, dtype=u.dtype), zero)  # (3 directions, B, 9)
     j = [[du[c, :, 3 + r] for c in range(3)] for r in range(3)]  # rows: legs, columns: task components
     return jnp.where(converged, 1.0 / solve.cond1(j), 0.0)
 
@@ -311,6 +311,18 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
     return lambda start, *args: counted(indices(start), *args)
 
 
+def _check_study(commands, samples, p, chunk) -> None:
+    """A ValueError for a :func:`workspace_study` argument out of its range."""
+    if commands not in COMMANDS:
+        raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
+    if not isinstance(samples, (int, np.integer)) or not 1 <= samples < 2**31:
+        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
+    if not 0 < p <= 1:
+        raise ValueError(f"p must be in (0, 1], got {p!r}")
+    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+
+
 def workspace_study(
     spec: ToleranceSpec,
     geometry: Geometry,
@@ -343,33 +355,16 @@ def workspace_study(
     ``resume``, ``overwrite``, ``progress``, ``checkpoint_every`` as for :func:`rpsjax.montecarlo`
     (the counts are checkpointed in ``out/state.npz`` by process 0; a resumed run gives the
     uninterrupted numbers, and so does any chunk size or device count)."""
-    if commands not in COMMANDS:
-        raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
-    if not isinstance(samples, (int, np.integer)) or not 1 <= samples < 2**31:
-        raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
-    if not 0 < p <= 1:
-        raise ValueError(f"p must be in (0, 1], got {p!r}")
-    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    mc.ChunkedRun.check_folder(out, resume, overwrite)
+    _check_study(commands, samples, p, chunk)
+    runs.ChunkedRun.check_folder(out, resume, overwrite)
     nominal = workspace(geometry, limits, z, psi, theta, threshold=threshold, max_steps=max_steps)
     devices = tuple(jax.devices() if devices is None else devices)
     n_points = len(nominal.tasks)
-    chunk = min(max(1, 65536 // n_points) if chunk is None else int(chunk), samples)
-    chunk = -(-chunk // len(devices)) * len(devices)
-    config = {
-        "spec": spec.to_dict(),
-        "geometry": geometry.to_dict(),
-        "limits": limits.to_dict(),
-        "samples": int(samples),
-        "seed": int(seed),
-        "commands": commands,
-        "threshold": float(threshold),
-        "chunk": int(chunk),
-        "grid": [a.tolist() for a in nominal.axes],
-        "max_steps": int(max_steps),
-    }
-    state = mc.ChunkedRun(
+    chunk = runs.chunk_size(chunk, max(1, 65536 // n_points), samples, len(devices))
+    config = {"spec": spec.to_dict(), "geometry": geometry.to_dict(), "limits": limits.to_dict(), "samples": int(samples),
+              "seed": int(seed), "commands": commands, "threshold": float(threshold), "chunk": int(chunk),
+              "grid": [a.tolist() for a in nominal.axes], "max_steps": int(max_steps)}  # fmt: skip
+    state = runs.ChunkedRun(
         out,
         config,
         {"count": np.zeros(n_points, np.int64)},
@@ -387,7 +382,7 @@ def workspace_study(
     args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma))
     rest = (geometry, limits.values(), float(threshold))
     blocks = [jnp.asarray(b) for b in _point_blocks(known, POINTS_PER_PROGRAM)]
-    gather = mc.gather_function()
+    gather = runs.gather_function()
 
     def dispatch(i):  # every block of grid points for chunk i's machines
         return [run(i * chunk, *args, b, *rest) for b in blocks]

@@ -12,6 +12,7 @@ from conftest import kill_at_first_checkpoint
 
 import rpsjax
 from rpsjax import monte_carlo as mc
+from rpsjax import runs
 from rpsjax import tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
@@ -144,7 +145,7 @@ def _cli(inputs, out, *extra, env=None):
 
 
 def _configurations(path):
-    return json.loads((path / mc.RESULTS_FILE).read_text())["configurations"]
+    return json.loads((path / runs.RESULTS_FILE).read_text())["configurations"]
 
 
 @pytest.mark.slow
@@ -152,9 +153,9 @@ def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_pa
     res, _ = run
     out = tmp_path / "killed"
     cmd, env = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
-    done = kill_at_first_checkpoint(cmd, env, out / mc.STATE_FILE, timeout=240)
+    done = kill_at_first_checkpoint(cmd, env, out / runs.STATE_FILE, timeout=240)
     assert 1 <= done < SAMPLES // CHUNK  # killed part way
-    assert not (out / mc.RESULTS_FILE).exists()
+    assert not (out / runs.RESULTS_FILE).exists()
     # Without --resume the folder is refused; with it the run completes.
     cmd_resume, _ = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
     again = subprocess.run(cmd_resume, env=env, capture_output=True, text=True)
@@ -178,7 +179,7 @@ def test_a_used_folder_needs_resume_or_overwrite_and_the_settings_are_recorded(r
     res2 = mc.montecarlo(spec, g, out=str(again), overwrite=True, scale=2.0, **kw)
     assert not list((again / "samples").glob("chunk_*.npz"))  # the old run's samples are gone
     np.testing.assert_allclose(res2.linear_cov, 4 * res.linear_cov, rtol=1e-12, atol=0)
-    saved = json.loads((again / mc.RESULTS_FILE).read_text())
+    saved = json.loads((again / runs.RESULTS_FILE).read_text())
     assert saved["scale"] == 2.0 and saved["spec"] == {n: e for n, e in _per_parameter(SPEC).items()}
     assert saved["geometry"] == json.loads(json.dumps(g.to_dict()))
     assert saved["rpsjax_version"] == rpsjax.__version__ and saved["chunk"] == CHUNK

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rpsjax
-from rpsjax import batching, testing
+from rpsjax import batching, tangents, testing
 from rpsjax import solve as S
 from rpsjax import tolerance as tol
 from rpsjax.cli import main
@@ -96,8 +96,8 @@ def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2
         sol = problem.solve(x, g)
         known, flat_g = batching.prepare(problem.known, x, g, None)[:2]
         u = problem.pack(sol.pose, sol.q, sol.lam)
-        du, da = S.parameter_tangents(problem, u, sol.converged, known, flat_g)
-        ref_du, ref_da = S.linearised(problem, u, sol.converged, known, flat_g, jnp.zeros((24, 3)), units)
+        du, da = tangents.parameter_tangents(problem, u, sol.converged, known, flat_g)
+        ref_du, ref_da = tangents.linearised(problem, u, sol.converged, known, flat_g, jnp.zeros((24, 3)), units)
         for got, ref in ((du, ref_du), (da, ref_da)):
             ref = np.stack(ref, 1)  # (24, 9, B)
             np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))

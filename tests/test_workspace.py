@@ -296,14 +296,14 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
 
     plain = run()
     # Interrupted (Ctrl-C) right after its first checkpoint, then resumed: the uninterrupted numbers.
-    save = rpsjax.monte_carlo.ChunkedRun.save
+    save = rpsjax.runs.ChunkedRun.save
 
     def save_then_stop(self, done_chunks):
         save(self, done_chunks)
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(rpsjax.monte_carlo.ChunkedRun, "save", save_then_stop)
+        m.setattr(rpsjax.runs.ChunkedRun, "save", save_then_stop)
         with pytest.raises(KeyboardInterrupt):
             run(out=str(tmp_path / "part"), checkpoint_every=0.0)
     with np.load(tmp_path / "part" / "state.npz") as st:
