@@ -198,11 +198,12 @@ def _posterior_covariance(jw, free_mask, prior_rows, scale):
     return _spectral(jw, free_mask, prior_rows, inv2) * np.outer(scale, scale)
 
 
-def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, length):
+def _free_parameters(b: _Batch, free, prior, prior_w, start: FitState):
     """The free mask ``(P,)`` (given, or the identifiable subset of the data and the prior: a
     prior's parameters always are) and the data's own Identifiability, after checking that the
     measured values can determine them; a warning names free parameters that stay undetermined.
-    ``jw (M, P)``: one calibration's weighted, scaled Jacobian; ``prior_w (P,)``."""
+    Judged on the first calibration's weighted, scaled Jacobian at the start; ``prior_w (P,)``."""
+    jw, reachable, m, names, scale, length = start.jw[0], start.sol.converged, b.shape[2], b.names, b.scale, b.length
     ident = analyse(jw, names, scale, length)
     if free is not None:
         free_mask = free_mask_of(free, names)
@@ -232,6 +233,147 @@ def _free_parameters(free, prior, prior_w, jw, reachable, m, names, scale, lengt
             stacklevel=3,
         )
     return free_mask, ident
+
+
+class _Batch(NamedTuple):
+    """What every fit of one :func:`calibrate` call shares: ``C`` calibrations of ``N``
+    configurations, ``m`` components a reading, ``P`` parameters."""
+
+    q: jax.Array  # (C, N, 3)
+    measured: jax.Array  # (C, N, 6) or (C, N, K, 3)
+    nominal: Geometry
+    kind: meas.Measurement
+    targets: int  # K
+    names: tuple
+    length: float  # L (m per rad)
+    scale: np.ndarray  # (P,)
+    w: np.ndarray  # (m,) 1 / sigma of each component (or 1 where sigma is estimated)
+    prior_mean: np.ndarray  # (C, P)
+    devices: tuple
+
+    @property
+    def shape(self):
+        """``(C, N, m, P)``."""
+        return self.q.shape[:2] + (len(self.w), len(self.names))
+
+    def run(self, params, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
+        """The jitted fit from ``params (C, P)`` (``steps = 0``: the model at ``params``, every row
+        used, no weights but ``w``), as NumPy arrays."""
+        c, n, m, p = self.shape
+        d = FitData(
+            self.q,
+            self.measured,
+            self.nominal,
+            jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
+            jnp.asarray(np.broadcast_to(self.w, (c, n, m)) if sw is None else sw),
+            jnp.asarray(self.scale),
+            jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
+            jnp.zeros((c, p, p)) if null is None else jnp.asarray(null),
+            jnp.asarray(self.prior_mean),
+            jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))),
+        )
+        out = fit_on(self.devices, jnp.asarray(params), d, steps, self.kind, self.targets)
+        return jax.tree_util.tree_map(np.asarray, out)
+
+
+def _batch(q, measured, nominal, frames, kind, targets, sigma, devices) -> tuple:
+    """The checked readings as a :class:`_Batch` and the batch shape ``...`` of ``q``."""
+    k = 0 if targets is None else len(targets)
+    q, measured = _validate(q, measured, kind)
+    batch, n = q.shape[:-2], q.shape[-2]
+    qf = q.reshape((-1, n, 3))
+    _check_variation(qf)
+    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1 :])
+    names = parameter_names(kind, k)
+    length = length_scale(nominal)
+    mean = _start(nominal, frames or Frames.identity(), targets, qf.shape[0])  # the prior's: the nominal geometry
+    w = row_weights(kind, sigma, length, k)
+    scale = parameter_scale(names, length)
+    return _Batch(jnp.asarray(qf), jnp.asarray(mf), nominal, kind, k, names, length, scale, w, mean, tuple(devices or ())), batch
+
+
+def _starting_parameters(b: _Batch, frames: Frames | None, targets) -> np.ndarray:
+    """``(C, P)``: the nominal geometry with ``frames``, or frames estimated from the nominal
+    model's poses (:func:`estimate_frames`)."""
+    c = b.shape[0]
+    if frames is not None:
+        return _start(b.nominal, frames, targets, c)
+    sol0 = b.run(b.prior_mean, 0).sol
+    pose0, ok0, mf = sol0.pose, sol0.converged, np.asarray(b.measured)
+    est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=b.kind, targets=targets) for i in range(c)]
+    return _start(b.nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
+
+
+def _identified(b: _Batch, params0, start: FitState, free_mask, prior_w, sigma, loss, max_steps):
+    """The (reweighted) fits from ``params0``: with ``sigma`` None, first a fit to the data alone
+    that estimates it. Returns the last FitState, which calibrations used a robust loss, the
+    iterations ``(C,)`` and the rows' weights ``(C, 1, m)``."""
+    c, n, m, p = b.shape
+    reachable, jw0 = start.sol.converged, start.jw  # (rows of unreachable configurations are zero)
+    prior_rows = np.broadcast_to(prior_w * b.scale, (c, p))
+    free_f = np.broadcast_to(free_mask.astype(float), (c, p))
+    wc = np.broadcast_to(b.w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
+    iterations, rescale = np.zeros(c, np.int32), None
+    if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
+        out = b.run(params0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
+        fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
+        wc = 1.0 / _estimate_sigma(out.r, reachable, b.kind, loss != "linear", fitted)
+        iterations = np.asarray(out.steps)
+        rescale = lambda r: 1.0 / _estimate_sigma(r, reachable, b.kind, True, fitted)  # noqa: E731
+    null_map = _null_projector(jw0, free_mask, prior_rows)
+    fitter = lambda params, sw: b.run(params, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
+    out, robust, its, wc = _reweighted_fits(fitter, params0, wc, reachable, loss, rescale)
+    if loss == "auto" and robust.any():
+        rows = [f"{row_list(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
+        warnings.warn(
+            f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
+            f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
+            stacklevel=3,
+        )
+    return out, robust | (loss in ROBUST_LOSSES), iterations + its, wc
+
+
+def _result(b: _Batch, batch, params0, start: FitState, out: FitState, fit_info, free_mask, prior, ident) -> Calibration:
+    """The :class:`Calibration` of the final fits ``out`` (``fit_info``: :func:`_identified`'s
+    robust flags, iterations and weights), reshaped to the batch shape ``batch``."""
+    c, n, m, p = b.shape
+    robust, iterations, wc = fit_info
+    prior_std, box = std_of_prior(prior, b.names), box_of_prior(prior, b.names)
+    reachable, r0, params, r = start.sol.converged, start.r, out.params, out.r
+    sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
+    for i, g in enumerate(b.kind.groups(m)):
+        sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
+    prior_rows = np.broadcast_to(precision_of(prior_std) * free_mask * b.scale, (c, p))
+    cov = _posterior_covariance(out.jw, free_mask, prior_rows, b.scale)
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
+    _warn_undetermined(std, cov, box, b.names, prior is not None)
+    g, fr, tg = unpack(jnp.asarray(params), b.nominal, b.targets)
+    shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
+    return Calibration(
+        names=b.names,
+        geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
+        frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
+        targets=None if tg is None else jnp.reshape(tg, batch + (b.targets, 3)),
+        parameters=shape(params, (p,)),
+        start=shape(params0, (p,)),
+        covariance=shape(cov, (p, p)),
+        std=shape(std, (p,)),
+        prior_std=np.where(free_mask, prior_std, 0.0),
+        box=box,
+        free=free_mask,
+        sigma=shape(sigma_used, (2,)),
+        robust=shape(robust, ()),
+        rms_before=shape(rms_by_group(r0, reachable, b.kind), (2,)),
+        rms_after=shape(rms_by_group(r, reachable, b.kind), (2,)),
+        residuals=shape(r, (n, m)),
+        residuals_before=shape(r0, (n, m)),
+        outliers=shape(np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)]), (n,)),
+        reachable=shape(reachable, (n,)),
+        status=shape(out.status, ()),
+        iterations=shape(iterations, ()),
+        identifiability=ident,
+        measurement=b.kind.name,
+    )
 
 
 def calibrate(
@@ -279,115 +421,17 @@ def calibrate(
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
     targets = kind.checked_targets(targets)
-    k = 0 if targets is None else len(targets)
-    q, measured = _validate(q, measured, kind)
-    batch, n = q.shape[:-2], q.shape[-2]
-    qf = q.reshape((-1, n, 3))
-    mf = measured.reshape((qf.shape[0], n) + measured.shape[q.ndim - 1 :])
-    c = qf.shape[0]
-    _check_variation(qf)
-    names = parameter_names(kind, k)
-    length = length_scale(nominal)
-    scale = parameter_scale(names, length)
+    b, batch = _batch(q, measured, nominal, frames, kind, targets, sigma, devices)
     prior = prior_spec(prior)
-    prior_std, box = std_of_prior(prior, names), box_of_prior(prior, names)
-    w = row_weights(kind, sigma, length, k)
-    m, p = len(w), len(names)
-    qj, mj, scale_j = jnp.asarray(qf), jnp.asarray(mf), jnp.asarray(scale)
-    prior_w_all = precision_of(prior_std)
-
-    def run(theta, steps, reachable=None, sw=None, free_f=None, null=None, prior_w=None) -> FitState:
-        """The jitted fit (no step: the model at ``theta``, every row used, no weights but ``w``)."""
-        d = FitData(
-            qj,
-            mj,
-            nominal,
-            jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
-            jnp.asarray(np.broadcast_to(w, (c, n, m)) if sw is None else sw),
-            scale_j,
-            jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
-            jnp.zeros((c, p, p)) if null is None else jnp.asarray(null),
-            jnp.asarray(theta0_prior),
-            jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))),
-        )
-        return jax.tree_util.tree_map(np.asarray, fit_on(devices or (), jnp.asarray(theta), d, steps, kind, k))
-
-    # Start: nominal geometry, frames given or estimated from the nominal model's poses.
-    given = Frames.identity() if frames is None else frames
-    theta0 = theta0_prior = _start(nominal, given, targets, c)  # the prior's mean: the nominal geometry
-    if frames is None:
-        sol0 = run(theta0, 0).sol
-        pose0, ok0 = sol0.pose, sol0.converged
-        est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=kind, targets=targets) for i in range(c)]
-        theta0 = _start(nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
-    start = run(theta0, 0)
-    r0, reachable = start.r, start.sol.converged
-    if reachable.sum(-1).min() * m < 1:
+    params0 = _starting_parameters(b, frames, targets)
+    start = b.run(params0, 0)
+    if start.sol.converged.sum(-1).min() < 1:
         raise ValueError("no configuration can be assembled by the starting model")
-
     # Free parameters and the directions neither the data nor the prior determine.
-    jw0 = start.jw  # (rows of unreachable configurations are zero)
-    free_mask, ident = _free_parameters(free, prior, prior_w_all, jw0[0], reachable, m, names, scale, length)
-    prior_w = prior_w_all * free_mask
-    prior_rows = np.broadcast_to(prior_w * scale, (c, p))
-    free_f = np.broadcast_to(free_mask.astype(float), (c, p))
-    null_map = _null_projector(jw0, free_mask, prior_rows)
-
-    wc = np.broadcast_to(w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
-    if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
-        out = run(theta0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
-        fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
-        wc = 1.0 / _estimate_sigma(out.r, reachable, kind, loss != "linear", fitted)
-        iterations = np.asarray(out.steps)
-    else:
-        iterations = np.zeros(c, np.int32)
-    fitter = lambda theta, sw: run(theta, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
-    rescale = None if sigma is not None else lambda r: 1.0 / _estimate_sigma(r, reachable, kind, True, fitted)  # noqa: E731
-    out, robust, its, wc = _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale)
-    iterations = iterations + its
-    theta, r = out.theta, out.r
-    if loss == "auto" and robust.any():
-        rows = [f"{row_list(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
-        warnings.warn(
-            f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
-            f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
-            stacklevel=2,
-        )
-    sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
-    for i, g in enumerate(kind.groups(m)):
-        sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
-    cov = _posterior_covariance(out.jw, free_mask, prior_rows, scale)
-    outliers = np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)])
-    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
-    _warn_undetermined(std, cov, box, names, prior is not None)
-
-    g, fr, tg = unpack(jnp.asarray(theta), nominal, k)
-    shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
-    return Calibration(
-        names=names,
-        geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
-        frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
-        targets=None if tg is None else jnp.reshape(tg, batch + (k, 3)),
-        parameters=shape(theta, (p,)),
-        start=shape(theta0, (p,)),
-        covariance=shape(cov, (p, p)),
-        std=shape(std, (p,)),
-        prior_std=np.where(free_mask, prior_std, 0.0),
-        box=box,
-        free=free_mask,
-        sigma=shape(sigma_used, (2,)),
-        robust=shape(robust | (loss in ROBUST_LOSSES), ()),
-        rms_before=shape(rms_by_group(r0, reachable, kind), (2,)),
-        rms_after=shape(rms_by_group(r, reachable, kind), (2,)),
-        residuals=shape(r, (n, m)),
-        residuals_before=shape(r0, (n, m)),
-        outliers=shape(outliers, (n,)),
-        reachable=shape(reachable, (n,)),
-        status=shape(out.status, ()),
-        iterations=shape(iterations, ()),
-        identifiability=ident,
-        measurement=kind.name,
-    )
+    prior_w = precision_of(std_of_prior(prior, b.names))
+    free_mask, ident = _free_parameters(b, free, prior, prior_w, start)
+    out, *fit_info = _identified(b, params0, start, free_mask, prior_w * free_mask, sigma, loss, max_steps)
+    return _result(b, batch, params0, start, out, fit_info, free_mask, prior, ident)
 
 
 def _outliers(r, wc, reachable):
@@ -395,10 +439,10 @@ def _outliers(r, wc, reachable):
     return np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
 
 
-def _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale=None, rounds: int = 8):
+def _reweighted_fits(fitter, params0, wc, reachable, loss, rescale=None, rounds: int = 8):
     """Fit, then for a robust loss reweight and refit until the weights settle (at most
     ``rounds`` fits). With ``"auto"``, the calibrations whose linear fit flags outliers start
-    again from ``theta0`` with the Huber loss. ``rescale(r) -> (C, 1, m)``, where sigma is
+    again from ``params0`` with the Huber loss. ``rescale(r) -> (C, 1, m)``, where sigma is
     estimated, gives the robust calibrations' weights afresh from each fit's residuals.
     Returns the last FitState, which calibrations used a robust loss ``(C,)``, the iterations
     taken ``(C,)`` and the final ``wc``."""
@@ -406,13 +450,13 @@ def _reweighted_fits(fitter, theta0, wc, reachable, loss, rescale=None, rounds: 
     robust = np.full(c, loss in ROBUST_LOSSES)
     kind = "huber" if loss == "auto" else loss
     rw = np.ones((c, n, wc.shape[-1]))
-    theta, its = theta0, np.zeros(c, np.int32)
+    params, its = params0, np.zeros(c, np.int32)
     for rnd in range(rounds):
-        out = fitter(theta, wc * np.sqrt(rw))
-        theta, its = out.theta, its + out.steps
+        out = fitter(params, wc * np.sqrt(rw))
+        params, its = out.params, its + out.steps
         if loss == "auto" and rnd == 0:
             robust = np.array([_outliers(out.r[i], wc[i], reachable[i]).any() for i in range(c)])
-            theta = np.where(robust[:, None], theta0, theta)
+            params = np.where(robust[:, None], params0, params)
         if not robust.any():
             break
         new_wc = wc if rescale is None else np.where(robust[:, None, None], rescale(out.r), wc)

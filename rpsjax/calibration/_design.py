@@ -79,7 +79,7 @@ class _Held(NamedTuple):
 
     lo: jax.Array  # (3,) lower bounds: leg strokes (m), or z (m), psi, theta (rad)
     hi: jax.Array  # (3,) upper bounds
-    theta: jax.Array  # (S, P) each start's parameters (the nominal geometry, frames, targets)
+    params: jax.Array  # (S, P) each start's parameters (the nominal geometry, frames, targets)
     nominal: Geometry
     w: jax.Array  # (m,) the row weights of one reading
     scale: jax.Array  # (P,) the column scaling
@@ -107,11 +107,11 @@ def _objective(y, held: _Held, index: _Index):
     else:
         q, ok_ids = x, jnp.ones(x.shape[:-1], bool)
     sol = fds(q, held.nominal)
-    fr = Frames(held.theta[:, None, 22:28], held.theta[:, None, 28:34])
+    fr = Frames(held.params[:, None, 22:28], held.params[:, None, 28:34])
     own = index.measurement.model(sol.pose, fr, held.targets)
     ok = sol.converged.reshape(sol.converged.shape + (1,) * (own.ndim - sol.converged.ndim))
     safe = jnp.where(ok, own, 0.0)
-    _, jac, ok = evaluate(held.theta, q, safe, held.nominal, index.measurement, index.targets)
+    _, jac, ok = evaluate(held.params, q, safe, held.nominal, index.measurement, index.targets)
     j = (jac * held.w[:, None] * held.scale).reshape(y.shape[0], -1, held.scale.shape[0])[..., held.free_cols]
     s = jnp.linalg.svd(j, compute_uv=False)
     good = jnp.all(ok & ok_ids, -1)
@@ -149,6 +149,56 @@ def _bounds(bounds):
     if not np.all(np.isfinite(b)) or np.any(b[:, 1] <= b[:, 0]):
         raise ValueError(f"bounds must be finite with lo < hi, got {b.tolist()}")
     return b[:, 0], b[:, 1], by_task
+
+
+def _held(lo, hi, nominal, frames, kind, targets, names, free_names, starts) -> _Held:
+    """What the index holds fixed for ``starts`` sets (no noise: unit position and angle weights)."""
+    k = 0 if targets is None else len(targets)
+    length = length_scale(nominal)
+    params = np.broadcast_to(np.asarray(pack(nominal, frames, targets)), (starts, len(names)))
+    return _Held(
+        jnp.asarray(lo),
+        jnp.asarray(hi),
+        jnp.asarray(params),
+        nominal,
+        jnp.asarray(row_weights(kind, None, length, k)),
+        jnp.asarray(parameter_scale(names, length)),
+        jnp.asarray(np.flatnonzero([nm in free_names for nm in names])),
+        None if targets is None else jnp.asarray(targets),
+    )
+
+
+def _reachable_starts(value, y, rng, tries: int = 20):
+    """``(y, v)``: the starts ``y (S, n, 3)`` with those the manipulator cannot reach drawn
+    again (a few tries), and their index values ``(S,)``."""
+    for _ in range(tries):
+        v, good = (np.asarray(a) for a in value(y))
+        if good.all():
+            return y, v
+        y[~good] = rng.uniform(size=(int((~good).sum()), y.shape[1], 3))
+    raise ValueError("could not draw starting sets inside the bounds that the manipulator can reach")
+
+
+def _ascent(value, gradient, y, v, steps: int, learning_rate: float):
+    """Adam on the index from every start, the steps clipped to the bounds' box (an unreachable
+    step is not taken). Returns the best sets ``(S, n, 3)``, their values ``(S,)`` and the best
+    value after each step ``(steps + 1, S)``."""
+    opt = optax.adam(learning_rate)
+    state = opt.init(jnp.asarray(y))
+    best_y, best_v = y.copy(), v.copy()
+    history = [best_v.copy()]
+    for _ in range(steps):
+        with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
+            upd, state = opt.update(-gradient(y), state)
+        trial = np.clip(np.asarray(optax.apply_updates(jnp.asarray(y), upd)), 0.0, 1.0)
+        tv, tgood = (np.asarray(a) for a in value(trial))
+        keep = tgood & np.isfinite(tv)
+        y = np.where(keep[:, None, None], trial, y)
+        v = np.where(keep, tv, v)
+        better = v > best_v
+        best_y[better], best_v[better] = y[better], v[better]
+        history.append(best_v.copy())
+    return best_y, best_v, history
 
 
 def design_calibration(
@@ -201,50 +251,15 @@ def design_calibration(
             f"n = {n} configurations give {n * m} measured values, no more than the {len(names)} parameters: "
             f"a calibration needs more (n >= {len(names) // m + 1})"
         )
-    length = length_scale(nominal)
-    scale = parameter_scale(names, length)
-    w = row_weights(kind, None, length, k)
-    theta = np.broadcast_to(np.asarray(pack(nominal, frames, targets)), (starts, len(names)))
-    # Starts with unreachable configurations are drawn again (a few tries).
     first_q = np.asarray(ids(lo + (hi - lo) * y[0], nominal).q) if by_task else lo + (hi - lo) * y[0]
     ident = identifiability(first_q, nominal, frames, measurement=kind, targets=targets)
     free_names = tuple(ident.identifiable if free is None else free)
-    held = _Held(
-        jnp.asarray(lo),
-        jnp.asarray(hi),
-        jnp.asarray(theta),
-        nominal,
-        jnp.asarray(w),
-        jnp.asarray(scale),
-        jnp.asarray(np.flatnonzero([nm in free_names for nm in names])),
-        None if targets is None else jnp.asarray(targets),
-    )
+    held = _held(lo, hi, nominal, frames, kind, targets, names, free_names, starts)
     climb = _Index(by_task, kind, k, index)
     value = lambda y: _objective(jnp.asarray(y), held, climb)  # noqa: E731
-    for _ in range(20):
-        v, good = (np.asarray(a) for a in value(y))
-        if good.all():
-            break
-        y[~good] = rng.uniform(size=(int((~good).sum()), n, 3))
-    else:
-        raise ValueError("could not draw starting sets inside the bounds that the manipulator can reach")
-    opt = optax.adam(learning_rate)
-    state = opt.init(jnp.asarray(y))
-    best_y, best_v = y.copy(), v.copy()
+    y, v = _reachable_starts(value, y, rng)
     start_v, start_y = v.copy(), y.copy()
-    history = [best_v.copy()]
-    for _ in range(steps):
-        grad = -_gradient(jnp.asarray(y), held, climb)
-        with jax.numpy_dtype_promotion("standard"):  # optax raises a float to its int32 step count
-            upd, state = opt.update(grad, state)
-        trial = np.clip(np.asarray(optax.apply_updates(jnp.asarray(y), upd)), 0.0, 1.0)
-        tv, tgood = (np.asarray(a) for a in value(trial))
-        keep = tgood & np.isfinite(tv)
-        y = np.where(keep[:, None, None], trial, y)  # an unreachable step is not taken
-        v = np.where(keep, tv, v)
-        better = v > best_v
-        best_y[better], best_v[better] = y[better], v[better]
-        history.append(best_v.copy())
+    best_y, best_v, history = _ascent(value, lambda y: _gradient(jnp.asarray(y), held, climb), y, v, steps, learning_rate)
     b = int(np.argmax(best_v))
     x = lo + (hi - lo) * best_y[b]
     to_q = lambda x: np.asarray(ids(x, nominal).q) if by_task else x  # noqa: E731

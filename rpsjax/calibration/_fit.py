@@ -37,14 +37,14 @@ class FitData(NamedTuple):
 class FitState(NamedTuple):
     """The Levenberg loop's state over ``C`` calibrations."""
 
-    theta: jax.Array  # (C, P) parameters
-    r: jax.Array  # (C, N, m) residuals at theta (natural units)
+    params: jax.Array  # (C, P) parameters
+    r: jax.Array  # (C, N, m) residuals at params (natural units)
     jw: jax.Array  # (C, N m, P) their Jacobian weighted by rows, scaled by columns, free columns only
-    sol: Solution  # (C, N) the FDS at theta
+    sol: Solution  # (C, N) the FDS at params
     cost: jax.Array  # (C,) half the weighted sum of squares (inf before the first evaluation)
     mu: jax.Array  # (C,) damping
     nu: jax.Array  # (C,) damping growth after a rejected step
-    steps: jax.Array  # (C,) int32, trial steps taken (-1 before the first trip, which evaluates theta)
+    steps: jax.Array  # (C,) int32, trial steps taken (-1 before the first trip, which evaluates params)
     status: jax.Array  # (C,) int32, RUNNING or a Status
 
 
@@ -59,10 +59,10 @@ def _weighted(r, jac, d: FitData):
     return rr, jw * d.free[:, None, :]
 
 
-def _prior(theta, d: FitData):
-    """The prior's residuals ``(theta - mean) / std (C, P)`` and their Jacobian's diagonal in
+def _prior(params, d: FitData):
+    """The prior's residuals ``(params - mean) / std (C, P)`` and their Jacobian's diagonal in
     scaled units, free columns only ``(C, P)``: the rows a maximum a posteriori fit adds."""
-    return (theta - d.prior_mean) * d.prior_w, d.prior_w * d.scale * d.free
+    return (params - d.prior_mean) * d.prior_w, d.prior_w * d.scale * d.free
 
 
 def _reaches(ok, d: FitData):
@@ -90,26 +90,26 @@ def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
     """The Levenberg step with geodesic acceleration (Transtrum & Sethna 2012), evaluated.
 
     The second directional derivative along the velocity ``v``, by a finite difference of the
-    residual at ``theta + _PROBE v``, bends the step along the curved valleys that weakly
+    residual at ``params + _PROBE v``, bends the step along the curved valleys that weakly
     identified combinations make; it is kept where it is small against ``v``. The probe and the
     trial are the two trips of one loop, so that the program holds one FDS. Returns the step
     ``(C, P)`` (scaled units), the residuals and the FDS at the trial, and the decrease the
     linear model predicts for the velocity ``(C,)``.
     """
-    pr, pj = _prior(s.theta, d)
+    pr, pj = _prior(s.params, d)
     solve = _damped_solver(s.mu, d, jw, pj)
-    v = solve(rr, jnp.where((s.steps < 0)[:, None], 0.0, pj * pr))  # the first trip evaluates theta as it is
+    v = solve(rr, jnp.where((s.steps < 0)[:, None], 0.0, pj * pr))  # the first trip evaluates params as it is
     jv, pv = jnp.einsum("cmp,cp->cm", jw, v), pj * v
     norm = lambda x: jnp.sqrt(jnp.sum(x * x, -1))  # noqa: E731
 
-    def evaluation(i, carry):  # i = 0: the probe theta + _PROBE v; 1: the trial, bent by the probe
+    def evaluation(i, carry):  # i = 0: the probe params + _PROBE v; 1: the trial, bent by the probe
         r_h, sol_h, _ = carry
         acc = solve((2 / _PROBE) * ((_weighted(r_h, None, d)[0] - rr) / _PROBE - jv))
         bend = (i == 1) & _reaches(sol_h.converged, d) & (2 * norm(acc) <= 0.75 * norm(v))
         dz = jnp.where(i == 0, _PROBE * v, jnp.where(bend[:, None], v + 0.5 * acc, v))
-        return evaluate_at(s.theta + dz * d.scale) + (dz,)
+        return evaluate_at(s.params + dz * d.scale) + (dz,)
 
-    r_t, sol_t, dz = jax.lax.fori_loop(0, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.theta)))
+    r_t, sol_t, dz = jax.lax.fori_loop(0, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.params)))
     predicted = -(jnp.sum(jv * rr, -1) + jnp.sum(pv * pr, -1) + 0.5 * (jnp.sum(jv * jv, -1) + jnp.sum(pv * pv, -1)))
     return dz, r_t, sol_t, predicted
 
@@ -121,20 +121,20 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     rr, jw = _weighted(s.r, None, d)[0], s.jw
     # Each evaluation from the FDS's own start, not the last solution: a long step would carry
     # a warm start into another assembly mode.
-    model = lambda theta: readings(theta, d.q, d.measured, d.nominal, measurement, targets)  # noqa: E731
+    model = lambda params: readings(params, d.q, d.measured, d.nominal, measurement, targets)  # noqa: E731
     dz, r_t, sol_t, predicted = _trial(s, d, rr, jw, model)
-    trial = s.theta + dz * d.scale
+    trial = s.params + dz * d.scale
     j_t = readings_jacobian(trial, d.q, d.measured, d.nominal, measurement, targets, sol_t)
     rr_t, jw_t = _weighted(r_t, j_t, d)
     pr_t, pj = _prior(trial, d)
     cost_t = 0.5 * (jnp.sum(rr_t * rr_t, -1) + jnp.sum(pr_t * pr_t, -1))
     reach_ok = _reaches(sol_t.converged, d) & jnp.isfinite(cost_t)
     rho = gain_ratio(s.cost, cost_t, predicted)
-    # The first trip takes theta as it is (its unassembled rows are zero, as evaluate gives them).
+    # The first trip takes params as it is (its unassembled rows are zero, as evaluate gives them).
     accept = (first & active & jnp.isfinite(cost_t)) | (~first & accepted(active, reach_ok, s.cost, cost_t))
     # Converged: the residual is orthogonal to the Jacobian's columns (MINPACK's gtol, for a
     # well-modelled step), or a step changed the parameters or the cost only at rounding level.
-    tiny = jnp.max(jnp.abs(dz), -1) <= 1e-12 * (1.0 + jnp.max(jnp.abs(s.theta / d.scale), -1))
+    tiny = jnp.max(jnp.abs(dz), -1) <= 1e-12 * (1.0 + jnp.max(jnp.abs(s.params / d.scale), -1))
     tiny_gain = (s.cost - cost_t) <= 1e-15 * s.cost
     diag = jnp.sum(jw_t * jw_t, 1) + pj * pj  # (C, P) the diagonal of J^T J with the prior's rows
     col = jnp.sqrt(diag) * jnp.sqrt(2 * cost_t)[:, None]
@@ -153,7 +153,7 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     status = jnp.where(active, jnp.where(conv, Status.CONVERGED, later), s.status).astype(jnp.int32)
     keep = lambda new, old: jnp.where(accept.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
     return FitState(
-        keep(trial, s.theta),
+        keep(trial, s.params),
         keep(r_t, s.r),
         keep(jw_t, s.jw),
         jax.tree_util.tree_map(keep, sol_t, s.sol),
@@ -165,17 +165,17 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     )
 
 
-def _fresh(theta, d: FitData) -> FitState:
-    """The state of calibrations about to start: their first trip evaluates ``theta (S, P)``."""
+def _fresh(params, d: FitData) -> FitState:
+    """The state of calibrations about to start: their first trip evaluates ``params (S, P)``."""
     c, n = d.q.shape[:2]
-    dtype = theta.dtype
+    dtype = params.dtype
     zf, zi = jnp.zeros((c, n), dtype), jnp.zeros((c, n), jnp.int32)
     sol = Solution(jnp.zeros((c, n, 6), dtype), d.q, jnp.zeros((c, n, 3), dtype), zi, zi.astype(bool), zf, zi, zf)
     r = jnp.zeros(d.sw.shape, dtype)
     return FitState(
-        theta,
+        params,
         r,
-        jnp.zeros((c, r[0].size, theta.shape[-1]), dtype),
+        jnp.zeros((c, r[0].size, params.shape[-1]), dtype),
         sol,
         jnp.full((c,), jnp.inf, dtype),
         jnp.ones((c,), dtype),
@@ -190,10 +190,10 @@ def _per_calibration(d: FitData):
     return d._replace(nominal=None, scale=None)  # type: ignore[arg-type]  # (a tree of vmap axes)
 
 
-def _refill(lanes: FitState, ids, queue, theta0, d: FitData, out: FitState):
+def _refill(lanes: FitState, ids, queue, params0, d: FitData, out: FitState):
     """Hand each lane whose calibration has finished to the next one waiting; write the finished
     ones into ``out``. ``ids (S,)`` are the lanes' calibrations (``C``: none), ``queue`` the next."""
-    c = theta0.shape[0]
+    c = params0.shape[0]
     done = lanes.status != RUNNING
     out = jax.tree_util.tree_map(lambda o, x: o.at[jnp.where(done, ids, c)].set(x, mode="drop"), out, lanes)
     new = queue + jnp.cumsum(done, dtype=jnp.int32) - 1  # the finished lanes take the next calibrations in order
@@ -201,30 +201,30 @@ def _refill(lanes: FitState, ids, queue, theta0, d: FitData, out: FitState):
     take = jnp.minimum(ids, c - 1)
     sub = _per_calibration(d)
     d_lanes = jax.tree_util.tree_map(lambda x: x[take], sub)._replace(nominal=d.nominal, scale=d.scale)
-    fresh = _fresh(theta0[take], d_lanes)
+    fresh = _fresh(params0[take], d_lanes)
     fresh = fresh._replace(status=jnp.where(ids < c, fresh.status, Status.MAX_STEPS).astype(jnp.int32))
     lanes = jax.tree_util.tree_map(lambda f, x: jnp.where(done.reshape((-1,) + (1,) * (x.ndim - 1)), f, x), fresh, lanes)
     return lanes, ids, queue + jnp.sum(done, dtype=jnp.int32), d_lanes, out
 
 
-def _fit(theta, d: FitData, max_steps, measurement, targets, lanes: int = 64):
-    """Levenberg's method for every calibration of a batch, from parameters ``theta (C, P)``.
+def _fit(params, d: FitData, max_steps, measurement, targets, lanes: int = 64):
+    """Levenberg's method for every calibration of a batch, from parameters ``params (C, P)``.
 
     The calibrations run in ``lanes`` slots (at most ``C``): a slot whose calibration has
     finished takes the next one waiting, so that slow calibrations do not hold the others'
     slots and the program holds one copy of the loop. The first trip of a calibration evaluates
-    its start, so that ``max_steps = 0`` returns the model at ``theta`` (one compiled program for
+    its start, so that ``max_steps = 0`` returns the model at ``params`` (one compiled program for
     both). Returns the final :class:`FitState` of every calibration.
     """
-    c = theta.shape[0]
+    c = params.shape[0]
     s = min(lanes, c)
-    out = _fresh(theta, d)
+    out = _fresh(params, d)
     ids = jnp.full((s,), c, jnp.int32)
     start = jax.tree_util.tree_map(lambda x: x[:s], out)._replace(status=jnp.full((s,), Status.MAX_STEPS, jnp.int32))
 
     def body(carry):
         lanes_, ids, queue, out = carry
-        lanes_, ids, queue, d_lanes, out = _refill(lanes_, ids, queue, theta, d, out)
+        lanes_, ids, queue, d_lanes, out = _refill(lanes_, ids, queue, params, d, out)
         return _trip(lanes_, d_lanes, measurement, targets, max_steps), ids, queue, out
 
     def more(carry):
@@ -247,7 +247,7 @@ def _sharded(devices: tuple, measurement, targets, lanes: int):
     body = functools.partial(_fit, measurement=measurement, targets=targets, lanes=lanes)
     return jax.jit(
         jax.shard_map(
-            lambda theta, d, steps: body(theta, d, steps),
+            lambda params, d, steps: body(params, d, steps),
             mesh=mesh,
             in_specs=(shard, d_spec, rep),
             out_specs=shard,
@@ -256,17 +256,17 @@ def _sharded(devices: tuple, measurement, targets, lanes: int):
     )
 
 
-def fit_on(devices, theta, d: FitData, max_steps, measurement, targets, lanes: int = 64) -> FitState:
+def fit_on(devices, params, d: FitData, max_steps, measurement, targets, lanes: int = 64) -> FitState:
     """:func:`fit` with the calibrations split over ``devices`` (a sequence of this process's
     devices; one device: :func:`fit` itself). ``C`` is padded to a multiple of their number with
     copies of the first calibration, which are dropped from the result."""
     devices = tuple(devices)
     if len(devices) <= 1:
-        return fit(theta, d, max_steps, measurement, targets, lanes)
-    c, k = theta.shape[0], len(devices)
+        return fit(params, d, max_steps, measurement, targets, lanes)
+    c, k = params.shape[0], len(devices)
     pad = -c % k
     grow = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x  # noqa: E731
     d = jax.tree_util.tree_map(grow, _per_calibration(d))._replace(nominal=d.nominal, scale=d.scale)
     run = _sharded(devices, measurement, targets, min(lanes, (c + pad) // k))
-    out = run(grow(theta), d, jnp.asarray(max_steps, jnp.int32))
+    out = run(grow(params), d, jnp.asarray(max_steps, jnp.int32))
     return jax.tree_util.tree_map(lambda x: x[:c], out)

@@ -131,12 +131,12 @@ def scaled_jacobian(q, geometry, frames, measurement, targets):
     names = parameter_names(measurement, k)
     length = length_scale(geometry)
     scale = parameter_scale(names, length)
-    theta = pack(geometry, frames, targets)[None]
+    params = pack(geometry, frames, targets)[None]
     q = jnp.asarray(q, float)[None]
     # At the model's own readings (zero residual), where the orientation rows are the angular velocity.
     pose = fds(q, geometry).pose
     own = meas.kind(measurement).model(pose, frames, targets)
-    _, jac, ok = evaluate(theta, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
+    _, jac, ok = evaluate(params, q, jnp.where(jnp.isfinite(own), own, 0.0), geometry, measurement, k)
     w = row_weights(measurement, None, length, k)
     jac = np.asarray(jac[0]) * w[:, None] * scale
     return jac.reshape(-1, len(names)), names, scale, length, np.asarray(ok[0])

@@ -1,5 +1,5 @@
 """The calibration parameter vector (errors, frames, targets) and the readings' model: residuals
-and their Jacobian at parameters ``theta (C, P)``."""
+and their Jacobian at parameters ``params (C, P)``."""
 
 from __future__ import annotations
 
@@ -51,46 +51,46 @@ def pack(geometry: Geometry, frames: Frames, targets=None):
     return jnp.concatenate([jnp.broadcast_to(p, shape + p.shape[-1:]) for p in parts], -1)
 
 
-def unpack(theta, nominal: Geometry, targets: int = 0):
+def unpack(params, nominal: Geometry, targets: int = 0):
     """``(geometry, frames, targets or None)`` from parameter vectors ``(..., P)``."""
     n = len(ERROR_NAMES)
-    g = with_parameters(nominal, theta[..., :n])
-    fr = Frames(theta[..., n : n + 6], theta[..., n + 6 : n + 12])
-    t = theta[..., n + 12 :].reshape(theta.shape[:-1] + (targets, 3)) if targets else None
+    g = with_parameters(nominal, params[..., :n])
+    fr = Frames(params[..., n : n + 6], params[..., n + 6 : n + 12])
+    t = params[..., n + 12 :].reshape(params.shape[:-1] + (targets, 3)) if targets else None
     return g, fr, t
 
 
-def residual_of_pose(theta, measured, nominal, measurement, targets):
+def residual_of_pose(params, measured, nominal, measurement, targets):
     """The readings' residual ``fn(pose, *args)``, its Jacobians ``jac(pose, *args)`` and ``args``
     (the frames or targets of each calibration, and the readings)."""
-    _, fr, tg = unpack(theta, nominal, targets)
+    _, fr, tg = unpack(params, nominal, targets)
     frames = Frames(fr.base[:, None, :], fr.platform[:, None, :])  # one per calibration, over N
     return meas.kind(measurement).residual(frames, None if tg is None else tg[:, None], measured)
 
 
-def row_geometry(theta, nominal):
+def row_geometry(params, nominal):
     """The geometry of each calibration, leaves ``(C, 1, 3)`` (one per calibration, over N)."""
-    return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(theta, nominal)[0])
+    return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(params, nominal)[0])
 
 
-def readings(theta, q, measured, nominal, measurement, targets):
-    """The model's residuals at parameters ``theta (C, P)`` (:func:`pack`) and encoder readings
+def readings(params, q, measured, nominal, measurement, targets):
+    """The model's residuals at parameters ``params (C, P)`` (:func:`pack`) and encoder readings
     ``q (C, N, 3)``: prediction minus ``measured``, ``(C, N, m)``, zero where the FDS did not
     converge, and the FDS :class:`rpsjax.Solution` ``(C, N)``. ``targets``: the number of targets
     (0 for poses).
     """
-    sol = fds(q, row_geometry(theta, nominal))
-    fn, _, args = residual_of_pose(theta, measured, nominal, measurement, targets)
+    sol = fds(q, row_geometry(params, nominal))
+    fn, _, args = residual_of_pose(params, measured, nominal, measurement, targets)
     ok = sol.converged[..., None]
     return jnp.where(ok, fn(jnp.where(ok, sol.pose, 0.0), *args), 0.0), sol
 
 
-def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
+def readings_jacobian(params, q, measured, nominal, measurement, targets, sol):
     """The Jacobian ``(C, N, m, P)`` (natural units) of :func:`readings` at its solution ``sol``;
     zero where the FDS did not converge. The pose's by the implicit derivative of the FDS."""
     ok = sol.converged
-    sens = sensitivity("fds", q, row_geometry(theta, nominal), joints=False, solution=sol)
-    _, jac, args = residual_of_pose(theta, measured, nominal, measurement, targets)
+    sens = sensitivity("fds", q, row_geometry(params, nominal), joints=False, solution=sol)
+    _, jac, args = residual_of_pose(params, measured, nominal, measurement, targets)
     jp, j1, j2 = jac(jnp.where(ok[..., None], sol.pose, 0.0), *args)
     dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
     jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
@@ -105,18 +105,18 @@ def readings_jacobian(theta, q, measured, nominal, measurement, targets, sol):
 ROWS_SMALL, ROWS_LARGE = 64, 4160
 
 
-def by_rows(fn, theta, per_row, tails):
-    """``fn(theta_rows (B, P), *rows)`` over the ``B = C N`` configurations of ``C`` calibrations
-    at parameters ``theta (C, P)``: each array of ``per_row`` ``(C, N, ...)`` is split into rows
+def by_rows(fn, params, per_row, tails):
+    """``fn(params_rows (B, P), *rows)`` over the ``B = C N`` configurations of ``C`` calibrations
+    at parameters ``params (C, P)``: each array of ``per_row`` ``(C, N, ...)`` is split into rows
     ``(B, 1, ...)``, each calibration's parameters repeated for its rows. ``fn``'s results (each
     ``(B, 1, ...)``) come back as ``(C, N) + tail``, one of ``tails`` each."""
     c, n = per_row[0].shape[:2]
     shapes = [(c, n) + tuple(t) for t in tails]
     # (concrete rows in NumPy: a jnp reshape of each new shape compiles; traced ones pass through run_batched)
-    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in (theta, *per_row)) else np
+    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in (params, *per_row)) else np
     rows = [xp.reshape(xp.asarray(x), (c * n, 1) + x.shape[2:]) for x in per_row]
     plan = two_sizes(c * n, ROWS_SMALL, ROWS_LARGE)
-    return run_batched(fn, c * n, (xp.repeat(xp.asarray(theta), n, 0), *rows), shapes, plan=plan)
+    return run_batched(fn, c * n, (xp.repeat(xp.asarray(params), n, 0), *rows), shapes, plan=plan)
 
 
 def components(measurement, targets: int) -> int:
@@ -125,18 +125,18 @@ def components(measurement, targets: int) -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("measurement", "targets"))
-def _evaluate(theta, q, measured, nominal, measurement, targets):
-    r, sol = readings(theta, q, measured, nominal, measurement, targets)
-    return r, readings_jacobian(theta, q, measured, nominal, measurement, targets, sol), sol.converged
+def _evaluate(params, q, measured, nominal, measurement, targets):
+    r, sol = readings(params, q, measured, nominal, measurement, targets)
+    return r, readings_jacobian(params, q, measured, nominal, measurement, targets, sol), sol.converged
 
 
-def evaluate(theta, q, measured, nominal, measurement, targets):
+def evaluate(params, q, measured, nominal, measurement, targets):
     """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
-    (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``theta (C, P)``,
+    (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``params (C, P)``,
     configuration by configuration (:func:`by_rows`)."""
     m = components(measurement, targets)
     fn = lambda th, qq, mm: _evaluate(th, qq, mm, nominal, measurement, targets)  # noqa: E731
-    return by_rows(fn, theta, (q, measured), ((m,), (m, theta.shape[-1]), ()))
+    return by_rows(fn, params, (q, measured), ((m,), (m, params.shape[-1]), ()))
 
 
 def row_weights(measurement, sigma, length, targets):

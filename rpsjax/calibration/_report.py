@@ -29,7 +29,7 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
     Rows (``outlier_rows``) are data rows counted from 1; ``ids`` (one per measurement, e.g. the
     input's id column) are listed beside them as ``outlier_ids``."""
     pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])  # noqa: E731
-    theta, std, start, cov = pick(result.parameters), pick(result.std), pick(result.start), pick(result.covariance)
+    params, std, start, cov = pick(result.parameters), pick(result.std), pick(result.start), pick(result.covariance)
     units = ["rad" if is_angle(n) else "m" for n in result.names]
     over, combos = undetermined(std, cov, result.box, result.names)
     with_prior = bool(np.any(result.prior_std > 0))
@@ -69,7 +69,7 @@ def report(result: Calibration, index: int | None = None, ids=None) -> dict:
                 "from_data": share(sd, ps) if f else None,
             }
             for n, u, v, s0, sd, f, ps, bx in zip(
-                result.names, units, theta, start, std, result.free, result.prior_std, result.box
+                result.names, units, params, start, std, result.free, result.prior_std, result.box
             )
         ],
         "undetermined_parameters": over,
@@ -87,11 +87,9 @@ def _nan_none(x):
     return None if not np.isfinite(x) else float(x)
 
 
-def report_markdown(rep: dict) -> str:
-    """``report.md`` from :func:`report`'s dictionary."""
-    ident = rep["identifiability"]
-    lines = ["# rpsjax calibration report", ""]
-    lines += [
+def _summary(rep: dict) -> list:
+    """The status line and the prior."""
+    lines = [
         f"Status {rep['status']} ({'converged' if rep['status'] == 0 else 'not converged'}) after "
         f"{rep['iterations']} iterations; {rep['usable_measurements']} of {rep['measurements']} measurements used; "
         f"{rep['loss']} loss"
@@ -108,29 +106,41 @@ def report_markdown(rep: dict) -> str:
         "",
     ]
     lines += [f"Prior: {rep['prior']}." if rep["prior"] else "No prior: a plain least-squares fit.", ""]
-    if rep["undetermined_parameters"] or rep["undetermined_combinations"]:
-        lines += [
-            "## Warning: what these measurements do not determine",
-            "",
-            "Standard deviation above the tolerance box "
-            + ("of the prior" if rep["prior"] else "(the paper's error box)")
-            + ": "
-            + (", ".join(rep["undetermined_parameters"]) or "no single parameter")
-            + ". Combinations:",
-            "",
-        ]
-        for cmb in rep["undetermined_combinations"]:
-            lines.append(
-                f"- std {cmb['std_in_boxes']:.3g} boxes: "
-                + " ".join(f"{t['coefficient']:+.2f} {t['parameter']}" for t in cmb["terms"])
-            )
-        lines += [
-            "",
-            "Do not rely on these values (commanding the machine with them may make it worse): plan "
-            "configurations with `rpsjax design-calibration`, measure more, or give a prior (`--prior`).",
-            "",
-        ]
+    return lines
+
+
+def _warning(rep: dict) -> list:
+    """What the measurements do not determine, when something is not."""
+    lines: list[str] = []
+    if not (rep["undetermined_parameters"] or rep["undetermined_combinations"]):
+        return lines
     lines += [
+        "## Warning: what these measurements do not determine",
+        "",
+        "Standard deviation above the tolerance box "
+        + ("of the prior" if rep["prior"] else "(the paper's error box)")
+        + ": "
+        + (", ".join(rep["undetermined_parameters"]) or "no single parameter")
+        + ". Combinations:",
+        "",
+    ]
+    for cmb in rep["undetermined_combinations"]:
+        lines.append(
+            f"- std {cmb['std_in_boxes']:.3g} boxes: "
+            + " ".join(f"{t['coefficient']:+.2f} {t['parameter']}" for t in cmb["terms"])
+        )
+    lines += [
+        "",
+        "Do not rely on these values (commanding the machine with them may make it worse): plan "
+        "configurations with `rpsjax design-calibration`, measure more, or give a prior (`--prior`).",
+        "",
+    ]
+    return lines
+
+
+def _residuals(rep: dict) -> list:
+    """The RMS residuals before and after."""
+    lines = [
         "| RMS residual component | before | after |",
         "|---|---|---|",
         f"| position (mm) | {rep['rms_before']['position_m'] * 1e3:.4g} | {rep['rms_after']['position_m'] * 1e3:.4g} |",
@@ -145,7 +155,12 @@ def report_markdown(rep: dict) -> str:
             + (f", angle {other['angle_rad'] * 1e3:.4g} mrad" if other["angle_rad"] is not None else "")
             + ".",
         ]
-    lines += [
+    return lines
+
+
+def _parameters(rep: dict) -> list:
+    """The parameter table."""
+    lines = [
         "",
         "## Parameters",
         "",
@@ -164,7 +179,13 @@ def report_markdown(rep: dict) -> str:
             f"| {p['name']} | {p['value'] * f:.6g} | {p['start'] * f:.6g} | {p['change'] * f:.4g} | {num(p['std'])} | "
             f"{num(p['prior_std'])} | {share} | {'identified' if p['free'] else 'held'} |"
         )
-    lines += [
+    return lines
+
+
+def _identifiability(rep: dict) -> list:
+    """The rank and the undetermined combinations of the data alone."""
+    ident = rep["identifiability"]
+    lines = [
         "",
         "## Identifiability at the measured configurations (the data alone)",
         "",
@@ -181,4 +202,12 @@ def report_markdown(rep: dict) -> str:
             lines.append(
                 "- " + " ".join(f"{c['coefficient']:+.3f} {c['parameter']}" for c in d[:8]) + (" ..." if len(d) > 8 else "")
             )
+    return lines
+
+
+def report_markdown(rep: dict) -> str:
+    """``report.md`` from :func:`report`'s dictionary."""
+    lines = ["# rpsjax calibration report", ""]
+    for section in (_summary, _warning, _residuals, _parameters, _identifiability):
+        lines += section(rep)
     return "\n".join(lines) + "\n"

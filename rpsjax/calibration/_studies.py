@@ -11,7 +11,7 @@ identified model is compared with the true one at validation configurations ``(V
 the instrument would read there (position, m, and orientation error as a rotation vector, rad,
 both in {W}) and the spherical joint centres in {W} (m).
 
-It runs on the Monte Carlo machinery (:class:`rpsjax.monte_carlo.ChunkedRun`): running totals
+It runs on the chunked-run machinery (:class:`rpsjax.runs.ChunkedRun`): running totals
 only (memory flat in the sample count), checkpointed, resumable with identical numbers, with a
 progress bar.
 """
@@ -32,6 +32,7 @@ from jax.typing import ArrayLike
 from .. import kinematics as kin
 from .. import measurements as meas
 from .. import monte_carlo as mc
+from .. import runs
 from .. import tolerance as tol
 from ..compensation import compensate
 from ..files import json_text, write_text
@@ -240,18 +241,18 @@ def _draws(key, index, bound, sigma, n_meas):
     return delta, base, plat, z
 
 
-def _simulate(theta, nominal, qb, z, noise, targets, measurement):
-    """What an instrument reads for models ``theta (n, P)`` at ``qb (n, N, 3)``, with noise
+def _simulate(params, nominal, qb, z, noise, targets, measurement):
+    """What an instrument reads for models ``params (n, P)`` at ``qb (n, N, 3)``, with noise
     ``noise * z`` (``z (n, N, 6)`` standard normal): readings ``(n, N, m)``, the joint centres
     in {W} ``(n, N, 9)`` and reachability ``(n, N)``, configuration by configuration (:func:`by_rows`)."""
     m = components(measurement, 0 if targets is None else len(targets))
     fn = lambda th, qq, zz: _simulate_rows(th, nominal, qq, zz, noise, targets, measurement)  # noqa: E731
-    return by_rows(fn, theta, (qb, z), ((m,), (9,), ()))
+    return by_rows(fn, params, (qb, z), ((m,), (9,), ()))
 
 
 @functools.partial(jax.jit, static_argnames=("measurement",))
-def _simulate_rows(theta, nominal, qb, z, noise, targets, measurement):
-    g, fr, _ = unpack(theta[:, :34], nominal, 0)
+def _simulate_rows(params, nominal, qb, z, noise, targets, measurement):
+    g, fr, _ = unpack(params[:, :34], nominal, 0)
     sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
     kind = meas.kind(measurement)
     out = kind.noisy(kind.model(sol.pose, Frames(fr.base[:, None, :], fr.platform[:, None, :]), targets), z, noise)
@@ -262,17 +263,17 @@ def _simulate_rows(theta, nominal, qb, z, noise, targets, measurement):
     return jnp.where(sol.converged[..., None], out, 0.0), joints, sol.converged
 
 
-def _validation_errors(theta, theta_true, qv, nominal, measurement):
+def _validation_errors(params, params_true, qv, nominal, measurement):
     """Identified minus true at ``qv (V, 3)``: ``(n, V, 15)``, both models reachable ``(n, V)``,
     and the reading's Jacobian ``(n, V, 6, P)`` for the first-order prediction. A point
     instrument's calibration is validated on {O'} (its platform frame is {O'})."""
-    n = theta.shape[0]
+    n = params.shape[0]
     qb = jnp.broadcast_to(jnp.asarray(qv), (n,) + qv.shape)
-    theta, theta_true = (jnp.asarray(a)[:, :34] for a in (theta, theta_true))
-    zero = jnp.zeros(qb.shape[:2] + (6,), theta.dtype)
-    reading, joints_t, ok_t = _simulate(theta_true, nominal, qb, zero, jnp.zeros(2), None, "pose")
-    _, joints_i, _ = _simulate(theta, nominal, qb, zero, jnp.zeros(2), None, "pose")
-    r, jac, ok = evaluate(theta, qb, reading, nominal, "pose", 0)
+    params, params_true = (jnp.asarray(a)[:, :34] for a in (params, params_true))
+    zero = jnp.zeros(qb.shape[:2] + (6,), params.dtype)
+    reading, joints_t, ok_t = _simulate(params_true, nominal, qb, zero, jnp.zeros(2), None, "pose")
+    _, joints_i, _ = _simulate(params, nominal, qb, zero, jnp.zeros(2), None, "pose")
+    r, jac, ok = evaluate(params, qb, reading, nominal, "pose", 0)
     both = ok & ok_t
     e = jnp.concatenate([r, joints_i - joints_t], -1)
     return jnp.where(both[..., None], e, 0.0), both, jac, reading
@@ -283,15 +284,15 @@ def _tool_axis(psi, theta):
     return jnp.sin(theta) * jnp.cos(psi), -jnp.sin(psi), jnp.cos(theta) * jnp.cos(psi)
 
 
-def _compensated_errors(theta, theta_true, reading, nominal):
+def _compensated_errors(params, params_true, reading, nominal):
     """The true machine's tool error after compensation: the targets are its own noise-free
     readings ``reading (n, V, 6)`` at the validation configurations, commanded through the
-    identified model ``theta (n, P)``; the true machine's FDS at the commands, read by its
+    identified model ``params (n, P)``; the true machine's FDS at the commands, read by its
     instrument. Signed ``(dz, dn) (n, V, 4)``, magnitudes ``(|dz|, axis angle) (n, V, 2)``, and
     where both solves succeeded ``(n, V)``."""
     per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
-    g, fr, _ = unpack(jnp.asarray(theta)[:, :34], nominal, 0)
-    g_t, fr_t, _ = unpack(jnp.asarray(theta_true)[:, :34], nominal, 0)
+    g, fr, _ = unpack(jnp.asarray(params)[:, :34], nominal, 0)
+    g_t, fr_t, _ = unpack(jnp.asarray(params_true)[:, :34], nominal, 0)
     target = jnp.asarray(reading)[..., 2:5]
     c = compensate(target, per(g), per(fr))
     sol = fds(c.q, per(g_t))
@@ -319,22 +320,22 @@ _moments = jax.jit(mc.moment_stats)
 _magnitudes = jax.jit(mc.magnitudes)
 
 
-def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k, held, prior_w):
+def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, k, held, prior_w):
     """The true parameters ``(n, P)`` moved along the directions the measurements (and the
     prior's rows, ``prior_w (P,)`` 1 / std) cannot see until the ``held`` ones (not identified)
     are at their nominal values: what a perfect calibration of the free parameters returns, and
     what their errors are measured against.
 
-    The null directions come from each sample's identification Jacobian at ``theta0``, the
+    The null directions come from each sample's identification Jacobian at ``params0``, the
     nominal geometry with its true frames (first order: exact up to products of errors).
     """
     if not held.any():
-        return theta_true
-    n = theta_true.shape[0]
+        return params_true
+    n = params_true.shape[0]
     names = parameter_names(measurement, k)
     # The Jacobian at the samples' own readings (residuals of the order of the errors: the
     # null directions to first order, which is all this needs).
-    _, jac, _ = evaluate(jnp.asarray(theta0), qb, jnp.asarray(readings), nominal, measurement, k)
+    _, jac, _ = evaluate(jnp.asarray(params0), qb, jnp.asarray(readings), nominal, measurement, k)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
     j = (np.asarray(jac) * row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
@@ -342,12 +343,12 @@ def _equivalent_truth(theta_true, theta0, qb, readings, nominal, measurement, k,
     j = np.concatenate([j, np.broadcast_to(rows, (n,) + rows.shape)], 1)
     _, sv, vt = np.linalg.svd(j, full_matrices=False)
     rank = np.sum(sv > RANK_RTOL * sv[:, :1], -1)
-    out = np.array(theta_true)
+    out = np.array(params_true)
     for i in range(n):
         null = vt[i, rank[i] :].T  # (P, P - rank) in scaled units
-        d = (theta_true[i] - theta0[i]) / scale
+        d = (params_true[i] - params0[i]) / scale
         c = np.linalg.lstsq(null[held], -d[held], rcond=None)[0]
-        out[i] = theta_true[i] + (null @ c) * scale
+        out[i] = params_true[i] + (null @ c) * scale
     return out
 
 
@@ -474,6 +475,168 @@ def _share(devices, chunk: int):
     return slice(mine[0] * per, (mine[-1] + 1) * per), tuple(devices[i] for i in mine)
 
 
+class _Plan(NamedTuple):
+    """What every chunk of a calibration study shares (``P`` parameters, ``N`` configurations)."""
+
+    spec: ToleranceSpec
+    nominal: Geometry
+    q: np.ndarray  # (N, 3) m
+    noise: np.ndarray  # (position m, angle rad)
+    kind: meas.Measurement
+    targets: np.ndarray | None  # (K, 3) m
+    frames: Frames | None
+    free_names: tuple
+    free_mask: np.ndarray  # (P,) bool
+    prior: ToleranceSpec | None
+    names: tuple
+    validation: np.ndarray  # (V, 3)
+    samples: int
+    chunk: int
+    rows: slice  # this process's rows of a chunk
+    local: tuple  # its devices
+    max_steps: int
+    gather: object  # (arrays) -> the arrays of every process, concatenated
+
+    @property
+    def k(self) -> int:
+        return 0 if self.targets is None else len(self.targets)
+
+
+_LABEL = "rpsjax calibration-study"
+
+
+def _plan(spec, nominal, q, noise, measurement, targets, frames, free, prior, validation, samples, chunk, devices, max_steps):
+    """The :class:`_Plan` of a study's checked arguments (``free`` None: the identifiable subset
+    at the nominal; ``chunk`` None: 256; both rounded up to the device count)."""
+    devices = tuple(_first_devices() if devices is None else devices)
+    chunk = runs.chunk_size(chunk or None, 256, samples, len(devices))
+    names = parameter_names(measurement, 0 if targets is None else len(targets))
+    ident = identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
+    free_names = ident.identifiable if free is None else tuple(free)
+    rows, local = _share(devices, chunk)
+    free_mask = np.array([n in free_names for n in names])
+    kind = meas.kind(measurement)
+    return _Plan(spec, nominal, q, noise, kind, targets, frames, free_names, free_mask, prior, names, validation, samples, chunk,
+                 rows, local, max_steps, runs.gather_function())  # fmt: skip
+
+
+def _settings(plan: _Plan) -> dict:
+    """The settings a study's results record."""
+    return {
+        "spec": plan.spec.to_dict(),
+        "nominal": plan.nominal.to_dict(),
+        "noise": plan.noise.tolist(),
+        "measurement": plan.kind.name,
+        "frames": "random per sample" if plan.frames is None else plan.frames.to_dict(),
+        "free": list(plan.free_names),
+        "chunk": plan.chunk,
+        "max_steps": int(plan.max_steps),
+        "rpsjax_version": runs.version(),
+    }
+
+
+def _config(plan: _Plan, seed: int) -> dict:
+    """What a checkpoint must match to be resumed."""
+    return {
+        "q": plan.q.tolist(),
+        "validation": plan.validation.tolist(),
+        "noise": plan.noise.tolist(),
+        "measurement": plan.kind.name,
+        "samples": int(plan.samples),
+        "seed": int(seed),
+        "chunk": plan.chunk,
+        "bound": plan.spec.bound.tolist(),
+        "sigma": plan.spec.sigma.tolist(),
+        "nominal": plan.nominal.to_dict(),
+        "free": list(plan.free_names),
+        "frames": None if plan.frames is None else plan.frames.to_dict(),
+        "max_steps": int(plan.max_steps),
+        "prior": None if plan.prior is None else plan.prior.to_dict(),
+        "targets": None if plan.targets is None else plan.targets.tolist(),
+        "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE],
+    }
+
+
+def _chunk_readings(plan: _Plan, key, i):
+    """Chunk ``i``'s samples: which are real ``(chunk,)``, the true and the nominal parameters
+    ``(chunk, P)`` (the nominal geometry, measured by the sample's instrument), the readings
+    ``(chunk, N, ...)`` and where the true model assembles ``(chunk, N)``."""
+    chunk, k, tg = plan.chunk, plan.k, None if plan.targets is None else jnp.asarray(plan.targets)
+    index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
+    delta, base, plat, z = _draws(key, index, jnp.asarray(plan.spec.bound), jnp.asarray(plan.spec.sigma), len(plan.q))
+    if plan.frames is not None:
+        base = jnp.broadcast_to(jnp.asarray(plan.frames.base, base.dtype), base.shape)
+        plat = jnp.broadcast_to(jnp.asarray(plan.frames.platform, plat.dtype), plat.shape)
+    all_tg = None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))
+    true_params = np.asarray(pack(add_errors(plan.nominal, delta), Frames(base, plat), all_tg))
+    nominal_params = true_params.copy()
+    nominal_params[:, : len(NAMES)] = np.asarray(parameters(plan.nominal))
+    qb, noise = _configurations(plan), jnp.asarray(plan.noise)
+    readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_params), plan.nominal, qb, z, noise, tg, plan.kind))
+    if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
+        model, _, _ = _simulate(jnp.asarray(nominal_params), plan.nominal, qb, jnp.zeros_like(z), noise, tg, plan.kind)
+        readings = np.where(reach[..., None], readings, np.asarray(model))
+    readings = readings.reshape(readings.shape[:2] + plan.kind.reading_shape(k))
+    return np.asarray(index < plan.samples), true_params, nominal_params, readings, reach
+
+
+def _configurations(plan: _Plan) -> jax.Array:
+    """``(chunk, N, 3)``: every sample measured at the same configurations."""
+    return jnp.broadcast_to(jnp.asarray(plan.q), (plan.chunk,) + plan.q.shape)
+
+
+def _calibrated(plan: _Plan, readings) -> _Fitted:
+    """This process's share of a chunk calibrated, the results of every process gathered."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(
+            np.asarray(_configurations(plan))[plan.rows],
+            readings[plan.rows],
+            plan.nominal,
+            plan.frames,
+            measurement=plan.kind,
+            targets=plan.targets,
+            free=plan.free_names,
+            sigma=plan.noise[: plan.kind.sigma_count],
+            prior=plan.prior,
+            loss="linear",
+            max_steps=plan.max_steps,
+            devices=plan.local,
+        )
+    return _Fitted(*(np.asarray(a) for a in plan.gather((res.parameters, res.status, res.rms_after, res.covariance))))  # type: ignore[operator]
+
+
+def _collect(plan: _Plan, key, totals: dict, i) -> None:
+    """Simulate (from the study's random ``key``), calibrate and validate chunk ``i``, folding its
+    moments into ``totals``."""
+    valid, true_params, nominal_params, readings, reach = _chunk_readings(plan, key, i)
+    res = _calibrated(plan, readings)
+    status, chunk, ok = res.status, plan.chunk, jnp.asarray(valid)
+    used = valid & (status == Status.CONVERGED) & reach.all(-1)
+    no_codes = jnp.zeros((chunk, 1), jnp.int32)
+    e, both, jac, reading = _validation_errors(res.parameters, true_params, plan.validation, plan.nominal, plan.kind)
+    w = jnp.asarray(used)[:, None] & both
+    _fold(totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), ok))
+    ec, mags, ok_c = _compensated_errors(res.parameters, true_params, reading, plan.nominal)
+    _fold(totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), ok))
+    precision = prior_precision(plan.prior, plan.names) * plan.free_mask
+    qb, k = _configurations(plan), plan.k
+    reference = _equivalent_truth(
+        true_params, nominal_params, qb, readings, plan.nominal, plan.kind, k, ~plan.free_mask, precision
+    )
+    dp = jnp.asarray(res.parameters - reference)[:, None, :]
+    _fold(totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None], ok))
+    rms = jnp.asarray(np.nan_to_num(res.rms_after)[:, None, :])
+    _fold(totals, "r_", _moments(rms, rms, jnp.asarray(used)[:, None], no_codes, ok))
+    cov = res.covariance[used]
+    jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
+    reading_cov = (jv @ cv[:, None]) @ np.swapaxes(jv, -1, -2)  # per sample: the reading's first-order covariance
+    totals["lin_v"] = totals["lin_v"] + reading_cov.sum(0)
+    totals["lin_p"] = totals["lin_p"] + cov.sum(0)
+    totals["lin_c"] = totals["lin_c"] + _compensated_linear(reading_cov, np.asarray(reading)[used]).sum(0)
+    totals["lin_n"] = totals["lin_n"] + int(used.sum())
+
+
 def calibration_study(
     spec: tol.ToleranceSpec,
     nominal: Geometry,
@@ -531,148 +694,17 @@ def calibration_study(
     """
     prior = prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
-    kind = meas.kind(measurement)
-    mc.ChunkedRun.check_folder(out, resume, overwrite)
+    runs.ChunkedRun.check_folder(out, resume, overwrite)
     validation, task = _validation_set(validation, nominal)
-    devices = tuple(_first_devices() if devices is None else devices)
-    chunk = -(-min(int(chunk or 256), samples) // len(devices)) * len(devices)
-    rows, local = _share(devices, chunk)
-    gather = mc.gather_function()
-    k = 0 if targets is None else len(targets)
-    names = parameter_names(measurement, k)
-    ident = identifiability(q, nominal, frames, measurement=measurement, targets=targets, prior=prior)
-    free_names = ident.identifiable if free is None else tuple(free)
-    free_mask = np.array([n in free_names for n in names])
-    v, p = len(validation), len(names)
-    config = {
-        "q": q.tolist(),
-        "validation": validation.tolist(),
-        "noise": noise.tolist(),
-        "measurement": measurement,
-        "samples": int(samples),
-        "seed": int(seed),
-        "chunk": chunk,
-        "bound": spec.bound.tolist(),
-        "sigma": spec.sigma.tolist(),
-        "nominal": nominal.to_dict(),
-        "free": list(free_names),
-        "frames": None if frames is None else frames.to_dict(),
-        "max_steps": int(max_steps),
-        "prior": None if prior is None else prior.to_dict(),
-        "targets": None if targets is None else targets.tolist(),
-        "bins": [mc.LOG_LO, mc.LOG_HI, mc.BINS_PER_DECADE],
-    }
-    state = mc.ChunkedRun(
-        out,
-        config,
-        _empty(v, p),
-        samples=samples,
-        chunk=chunk,
-        resume=resume,
-        overwrite=overwrite,
-        progress=progress,
-        checkpoint_every=checkpoint_every,
-        label="rpsjax calibration-study",
+    plan = _plan(
+        spec, nominal, q, noise, measurement, targets, frames, free, prior, validation, samples, chunk, devices, max_steps
     )
+    blank, config = _empty(len(validation), len(plan.names)), _config(plan, seed)
+    state = runs.ChunkedRun(out, config, blank, samples=samples, chunk=plan.chunk, resume=resume, overwrite=overwrite,
+                          progress=progress, checkpoint_every=checkpoint_every, label=_LABEL)  # fmt: skip
     key = jax.random.PRNGKey(seed)
-    bound, sigma = jnp.asarray(spec.bound), jnp.asarray(spec.sigma)
-    qb = jnp.broadcast_to(jnp.asarray(q), (chunk,) + q.shape)
-    tg = None if targets is None else jnp.asarray(targets)
-
-    def collect(i, _):
-        index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        valid = np.asarray(index < samples)
-        delta, base, plat, z = _draws(key, index, bound, sigma, len(q))
-        if frames is not None:
-            base = jnp.broadcast_to(jnp.asarray(frames.base, base.dtype), base.shape)
-            plat = jnp.broadcast_to(jnp.asarray(frames.platform, plat.dtype), plat.shape)
-        true_g = add_errors(nominal, delta)
-        true_theta = np.asarray(pack(true_g, Frames(base, plat), None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))))
-        nominal_theta = true_theta.copy()  # the nominal geometry, measured by the sample's instrument
-        nominal_theta[:, : len(NAMES)] = np.asarray(parameters(nominal))
-        readings, _, reach = (
-            np.asarray(a) for a in _simulate(jnp.asarray(true_theta), nominal, qb, z, jnp.asarray(noise), tg, measurement)
-        )
-        if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
-            model, _, _ = _simulate(
-                jnp.asarray(nominal_theta), nominal, qb, jnp.zeros_like(z), jnp.asarray(noise), tg, measurement
-            )
-            readings = np.where(reach[..., None], readings, np.asarray(model))
-        readings = readings.reshape(readings.shape[:2] + kind.reading_shape(k))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = calibrate(
-                np.asarray(qb)[rows],
-                readings[rows],
-                nominal,
-                frames,
-                measurement=measurement,
-                targets=targets,
-                free=free_names,
-                sigma=noise[: kind.sigma_count],
-                prior=prior,
-                loss="linear",
-                max_steps=max_steps,
-                devices=local,
-            )
-        res = _Fitted(*(np.asarray(a) for a in gather((res.parameters, res.status, res.rms_after, res.covariance))))
-        status = res.status
-        used = valid & (status == Status.CONVERGED) & reach.all(-1)
-        e, both, jac, reading = _validation_errors(res.parameters, true_theta, validation, nominal, measurement)
-        w = jnp.asarray(used)[:, None] & both
-        _fold(state.totals, "v_", _moments(e, _magnitudes(e), w, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        ec, mags, ok_c = _compensated_errors(res.parameters, true_theta, reading, nominal)
-        _fold(state.totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), jnp.asarray(valid)))
-        reference = _equivalent_truth(
-            true_theta,
-            nominal_theta,
-            qb,
-            readings,
-            nominal,
-            measurement,
-            k,
-            ~free_mask,
-            prior_precision(prior, names) * free_mask,
-        )
-        dp = jnp.asarray(res.parameters - reference)[:, None, :]
-        _fold(
-            state.totals,
-            "p_",
-            _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None], jnp.asarray(valid)),
-        )
-        rms = np.nan_to_num(res.rms_after)[:, None, :]
-        _fold(
-            state.totals,
-            "r_",
-            _moments(
-                jnp.asarray(rms),
-                jnp.asarray(rms),
-                jnp.asarray(used)[:, None],
-                jnp.zeros((chunk, 1), jnp.int32),
-                jnp.asarray(valid),
-            ),
-        )
-        cov = res.covariance[used]
-        jv, cv = np.asarray(jac)[used][..., :34], cov[:, :34, :34]  # the geometry and frames (not targets)
-        reading_cov = (jv @ cv[:, None]) @ np.swapaxes(jv, -1, -2)  # per sample: the reading's first-order covariance
-        state.totals["lin_v"] = state.totals["lin_v"] + reading_cov.sum(0)
-        state.totals["lin_p"] = state.totals["lin_p"] + cov.sum(0)
-        state.totals["lin_c"] = state.totals["lin_c"] + _compensated_linear(reading_cov, np.asarray(reading)[used]).sum(0)
-        state.totals["lin_n"] = state.totals["lin_n"] + int(used.sum())
-
-    totals = state.run(lambda i: i, collect)
-    settings = {
-        "spec": spec.to_dict(),
-        "nominal": nominal.to_dict(),
-        "noise": noise.tolist(),
-        "measurement": measurement,
-        "frames": "random per sample" if frames is None else frames.to_dict(),
-        "free": list(free_names),
-        "chunk": chunk,
-        "max_steps": int(max_steps),
-        "rpsjax_version": mc.version(),
-    }
-    result = _study_result(totals, samples, seed, q, validation, task, names, free_mask, settings)
+    totals = state.run(lambda i: i, lambda i, _: _collect(plan, key, state.totals, i))
+    result = _study_result(totals, samples, seed, q, validation, task, plan.names, plan.free_mask, _settings(plan))
     if out and state.writer:
-        write_text(os.path.join(out, mc.RESULTS_FILE), json_text(result.to_json(), indent=1))
+        write_text(os.path.join(out, runs.RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result
