@@ -157,20 +157,24 @@ def tilt_radians(values, degrees: bool, where: str, limit=(math.pi / 2, "pi/2"))
     return values
 
 
+def _known_in_radians(problem, x, degrees: bool, where: str) -> None:
+    """The angle columns of known variables ``x (..., 3)`` in rad, in place (checked by :func:`tilt_radians`)."""
+    cols = list(problem.known_angles)
+    if cols:
+        x[..., cols] = tilt_radians(x[..., cols], degrees, where)
+
+
 def _cmd_solve(args) -> int:
     from . import solve
 
     geometry = load_geometry(args.geometry)
+    problem = solve.problem(args.command)
     x, extra_names, extra_rows = read_columns(args.input, INPUT_COLUMNS[args.command], extra=True)
-    if args.command == "ids":
-        x[:, 1:] = tilt_radians(x[:, 1:], args.degrees, args.input)
-        _warn_rows(args.command, x[:, 0] <= 0, "have z <= 0 (m)")
-    else:
-        _warn_rows(args.command, np.any(x <= 0, -1), "have a leg length <= 0 (m): no physical leg")
+    _known_in_radians(problem, x, args.degrees, args.input)
+    _warn_rows(args.command, *problem.implausible(x))
     if getattr(args, "all", False):
         return _write_assemblies(args, x, geometry, extra_names, extra_rows)
-    fn = solve.ids if args.command == "ids" else solve.fds
-    sol = fn(x, geometry, max_steps=args.max_steps)
+    sol = problem.solve(x, geometry, max_steps=args.max_steps)
     write_text(args.output, solution_csv(sol, args.degrees, extra_names, extra_rows))
     status = np.asarray(sol.status)
     failed = _report_unsolved(args.command, status, "problems did not converge", "data rows, 1-based; see the status column")
@@ -359,37 +363,10 @@ def _prior(text):
     return None if text == "none" else load_spec(text)
 
 
-def _cmd_calibrate(args) -> int:
-    import warnings
-
+def _write_calibration(args, res, rep, ids) -> None:
+    """The identified model (``--output``) and, with ``--report``, the report's files."""
     from . import calibration, plots
 
-    nominal = load_geometry(args.geometry)
-    frames = _load_frames(args.frames)
-    q, measured, ids = _measurements(args.measurements, args.measurement, args.degrees)
-    targets = _targets(args.targets)
-    if targets is not None and measured.ndim == 3 and len(targets) != measured.shape[1]:
-        raise InputError(f"--targets has {len(targets)} targets but {args.measurements} has {measured.shape[1]}")
-    free = None if args.free is None else [f.strip() for f in args.free.split(",")]
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            res = calibration.calibrate(
-                q,
-                measured,
-                nominal,
-                frames,
-                measurement=args.measurement,
-                targets=targets,
-                free=free,
-                sigma=_sigma(args.sigma, args.measurement),
-                prior=_prior(args.prior),
-                loss=args.loss,
-                max_steps=args.max_steps,
-            )
-        except ValueError as e:
-            raise InputError(str(e)) from None
-    rep = calibration.report(res, ids=ids)
     identified = {
         "geometry": res.geometry.to_dict(),
         "frames": {"base": np.asarray(res.frames.base).tolist(), "platform": np.asarray(res.frames.platform).tolist()},
@@ -406,6 +383,12 @@ def _cmd_calibrate(args) -> int:
         write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res, ids))
         plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
         plots.singular_values(res.identifiability, os.path.join(args.report, "singular_values.png"))
+
+
+def _tell_calibration(args, res, rep, ids, caught) -> None:
+    """The summary line, the warnings ``caught``, the outliers and the unusable rows, on stderr."""
+    from . import calibration
+
     before, after = rep["rms_before"], rep["rms_after"]
     angle = (
         f", angle {before['angle_rad'] * 1e3:.4g} -> {after['angle_rad'] * 1e3:.4g} mrad"
@@ -445,6 +428,41 @@ def _cmd_calibrate(args) -> int:
             "by the model and were not used",
             file=sys.stderr,
         )
+
+
+def _cmd_calibrate(args) -> int:
+    import warnings
+
+    from . import calibration
+
+    nominal = load_geometry(args.geometry)
+    frames = _load_frames(args.frames)
+    q, measured, ids = _measurements(args.measurements, args.measurement, args.degrees)
+    targets = _targets(args.targets)
+    if targets is not None and measured.ndim == 3 and len(targets) != measured.shape[1]:
+        raise InputError(f"--targets has {len(targets)} targets but {args.measurements} has {measured.shape[1]}")
+    free = None if args.free is None else [f.strip() for f in args.free.split(",")]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            res = calibration.calibrate(
+                q,
+                measured,
+                nominal,
+                frames,
+                measurement=args.measurement,
+                targets=targets,
+                free=free,
+                sigma=_sigma(args.sigma, args.measurement),
+                prior=_prior(args.prior),
+                loss=args.loss,
+                max_steps=args.max_steps,
+            )
+        except ValueError as e:
+            raise InputError(str(e)) from None
+    rep = calibration.report(res, ids=ids)
+    _write_calibration(args, res, rep, ids)
+    _tell_calibration(args, res, rep, ids, caught)
     return 0 if rep["status"] == 0 else 1
 
 
@@ -878,8 +896,7 @@ def _triple(text, name):
 
 
 def _cmd_tolerance(args) -> int:
-
-    from . import tolerance
+    from . import solve, tolerance
 
     geometry = load_geometry(args.geometry)
     spec = load_spec(args.spec)
@@ -887,10 +904,10 @@ def _cmd_tolerance(args) -> int:
         raise InputError("give exactly one of --q (forward) or --task (inverse)")
     if args.starts < 1 or args.steps < 0:
         raise InputError(f"--starts must be at least 1 and --steps at least 0, got {args.starts} and {args.steps}")
-    kind, x = ("fds", _triple(args.q, "q")) if args.q is not None else ("ids", _triple(args.task, "task"))
-    if kind == "ids":
-        x[1:] = tilt_radians(x[1:], args.degrees, "--task")
-    _check_assembles(kind, x, geometry)
+    problem = solve.FDS if args.q is not None else solve.IDS
+    kind, x = problem.name, _triple(args.q if args.q is not None else args.task, problem.known)
+    _known_in_radians(problem, x, args.degrees, "--task")
+    _check_assembles(problem, x, geometry)
     factors = _factors(args.shrink) if args.shrink else []
     rep = tolerance.report(kind, x, geometry, spec, starts=args.starts, steps=args.steps)
     if args.shrink:
@@ -919,16 +936,14 @@ def _cmd_tolerance(args) -> int:
     return 0 if rep["converged"] else 1
 
 
-def _check_assembles(kind, x, geometry) -> None:
+def _check_assembles(problem, x, geometry) -> None:
     """An InputError naming the status when the nominal problem at ``x (3,)`` has no solution."""
-    from . import solve
     from .lm import Status
 
-    status = int(np.asarray((solve.fds if kind == "fds" else solve.ids)(x[None], geometry).status)[0])
+    status = int(np.asarray(problem.solve(x[None], geometry).status)[0])
     if status != Status.CONVERGED:
-        what = "the legs cannot be assembled" if kind == "fds" else "the task has no inverse solution"
         raise InputError(
-            f"--{'q' if kind == 'fds' else 'task'} {','.join(f'{v:g}' for v in x)}: {what} "
+            f"--{problem.known} {','.join(f'{v:g}' for v in x)}: {problem.no_solution} "
             f"by this geometry (status {Status(status).name}); nothing to tolerance"
         )
 
