@@ -181,11 +181,25 @@ def accepted(active, finite, cost, cost_trial):
     return active & finite & (cost_trial < cost)
 
 
+#: After a taken step whose decrease the linear model predicted this well (``rho`` above it),
+#: and which followed a taken step, the damping falls by :data:`FAST_DECREASE`: a
+#: calibration's damping, raised by the rejected steps of its first iterations, then reaches
+#: the Gauss-Newton regime in a few steps instead of a third per step, while in a curved
+#: valley, where steps alternate between rejected and taken, it falls by a third only and
+#: stays near the damping that the valley needs (benchmarks/bench_calibrate.py). The square
+#: systems take the same steps either way.
+GOOD_MODEL = 0.9
+FAST_DECREASE = 1.0 / 33.0
+
+
 def damping_update(mu, nu, active, accept, rho):
-    """After a taken step, ``mu`` shrinks by 3 when the linear model predicted the decrease well
-    (``rho > 0.25``), else by Nielsen's ``max(1/3, 1 - (2 rho - 1)^3)``, and ``nu = 2``; after a
-    rejected step ``mu *= nu`` and ``nu *= 2``. Returns ``(mu, nu)``."""
-    factor = jnp.where(rho > 0.25, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3))
+    """After a taken step, ``mu`` shrinks by 33 when the linear model predicted the decrease very
+    well (``rho > 0.9``) and the step before was taken too (``nu == 2``), by 3 when it predicted
+    it well (``rho > 0.25``), else by Nielsen's ``max(1/3, 1 - (2 rho - 1)^3)``, and ``nu = 2``;
+    after a rejected step ``mu *= nu`` and ``nu *= 2``. Returns ``(mu, nu)``."""
+    nielsen = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
+    fast = (rho > GOOD_MODEL) & (nu <= 2.0)
+    factor = jnp.where(fast, FAST_DECREASE, jnp.where(rho > 0.25, 1.0 / 3.0, nielsen))
     return (
         jnp.where(accept, mu * factor, jnp.where(active, mu * nu, mu)),
         jnp.where(accept, 2.0, jnp.where(active, 2.0 * nu, nu)),
