@@ -115,10 +115,17 @@ def log_rotation(r):
 
 
 def project_rotation(m):
-    """The rotation nearest to ``m`` (3, 3); ``project_rotation(y.T @ x)`` minimises
+    """The rotations nearest to ``m (..., 3, 3)``; ``project_rotation(y.T @ x)`` minimises
     ``sum |y_i - R x_i|^2`` for centred point sets (Kabsch)."""
     u, _, vt = np.linalg.svd(m)
-    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    flip = np.ones(m.shape[:-1])
+    flip[..., 2] = np.sign(np.linalg.det(u @ vt))
+    return (u * flip[..., None, :]) @ vt
+
+
+def _masked_rows(rows, shape):
+    """``rows`` as a float mask ``(..., N)`` for readings of batch shape ``shape (..., N)`` (None: every row)."""
+    return np.ones(shape) if rows is None else np.asarray(rows, float)
 
 
 class Measurement(abc.ABC):
@@ -192,8 +199,9 @@ class Measurement(abc.ABC):
         """The RMS of each group of components of residuals ``(n, m)``."""
 
     @abc.abstractmethod
-    def estimate_frames(self, model_pose, measured, targets=None) -> Frames:
-        """The instrument's frames in closed form from the nominal model's poses and the readings."""
+    def estimate_frames(self, model_pose, measured, targets=None, rows=None) -> Frames:
+        """The instrument's frames in closed form from the nominal model's poses ``(..., N, 6)``
+        and the readings, using the rows ``rows (..., N)`` (bool; None: all); leaves ``(..., 6)``."""
 
     def __hash__(self):
         return hash(self.name)
@@ -281,22 +289,30 @@ class PoseReadings(Measurement):
         """The RMS of the position and of the angle components of residuals ``(n, 6)``."""
         return float(np.sqrt(np.mean(r[:, :3] ** 2))), float(np.sqrt(np.mean(r[:, 3:] ** 2)))
 
-    def estimate_frames(self, model_pose, measured, targets=None) -> Frames:
+    def estimate_frames(self, model_pose, measured, targets=None, rows=None) -> Frames:
         """Closed-form frames (``M_n = B T_n P``, the AX = YB problem): the relative motions
-        ``M_n M_0^-1 = B (T_n T_0^-1) B^-1`` give ``R_B`` by a rotation fit of their rotation
-        vectors; ``R_P`` is the rotation mean of ``R_Tn^T R_B^T R_Mn``; both translations follow
-        by linear least squares."""
+        ``M_n M_0^-1 = B (T_n T_0^-1) B^-1`` (``0``: the first row used) give ``R_B`` by a
+        rotation fit of their rotation vectors; ``R_P`` is the rotation mean of
+        ``R_Tn^T R_B^T R_Mn``; both translations follow by linear least squares. Every
+        calibration of the batch at once."""
         rt, tt = pose_matrix(np.asarray(model_pose, float))
         rm, tm = pose_matrix(np.asarray(measured, float))
-        alpha = log_rotation(rm[1:] @ rm[0].T)
-        beta = log_rotation(rt[1:] @ rt[0].T)
-        rb = project_rotation(alpha.T @ beta) if len(alpha) else np.eye(3)
-        rp = project_rotation(np.sum(np.swapaxes(rt, 1, 2) @ rb.T @ rm, 0))
-        # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B]
-        a = np.concatenate([np.einsum("ij,njk->nik", rb, rt), np.broadcast_to(np.eye(3), rt.shape)], -1).reshape(-1, 6)
-        b = (tm - tt @ rb.T).reshape(-1)
-        sol = np.linalg.lstsq(a, b, rcond=None)[0]
-        return Frames(matrix_pose(rb, sol[3:]), matrix_pose(rp, sol[:3]))
+        w = _masked_rows(rows, rt.shape[:-2])[..., None]  # (..., N, 1)
+        first = lambda x: np.take_along_axis(x, np.argmax(w[..., 0] > 0, -1)[..., None, None, None], -3)  # noqa: E731
+        alpha = log_rotation(rm @ np.swapaxes(first(rm), -1, -2)) * w  # (the first row's are zero)
+        beta = log_rotation(rt @ np.swapaxes(first(rt), -1, -2))
+        moved = np.sum(w[..., 0], -1) > 1
+        rb = np.where(moved[..., None, None], project_rotation(np.swapaxes(alpha, -1, -2) @ beta), np.eye(3))
+        rp = project_rotation(
+            np.sum((np.swapaxes(rt, -1, -2) @ np.swapaxes(rb, -1, -2)[..., None, :, :] @ rm) * w[..., None], -3)
+        )
+        # t_Mn - R_B t_Tn = [R_B R_Tn, I] [t_P; t_B], over the rows used
+        rbt = rb[..., None, :, :] @ rt
+        a = np.concatenate([rbt, np.broadcast_to(np.eye(3), rt.shape)], -1) * w[..., None]
+        b = (tm - np.einsum("...ij,...nj->...ni", rb, tt)) * w
+        lead = a.shape[:-3]
+        sol = (np.linalg.pinv(a.reshape(lead + (-1, 6))) @ b.reshape(lead + (-1, 1)))[..., 0]
+        return Frames(matrix_pose(rb, sol[..., 3:]), matrix_pose(rp, sol[..., :3]))
 
 
 class PointReadings(Measurement):
@@ -379,13 +395,19 @@ class PointReadings(Measurement):
     def rms(self, r) -> tuple:
         return float(np.sqrt(np.mean(r**2))), float("nan")
 
-    def estimate_frames(self, model_pose, measured, targets=None) -> Frames:
-        """One rigid fit of every target reading (Kabsch); ``platform`` the identity."""
+    def estimate_frames(self, model_pose, measured, targets=None, rows=None) -> Frames:
+        """One rigid fit of every target reading of the rows used (Kabsch), every calibration of
+        the batch at once; ``platform`` the identity."""
         rt, tt = pose_matrix(np.asarray(model_pose, float))
-        x = (tt[:, None, :] + np.einsum("nij,kj->nki", rt, np.asarray(targets))).reshape(-1, 3)
-        y = np.asarray(measured).reshape(-1, 3)
-        rb = project_rotation((y - y.mean(0)).T @ (x - x.mean(0)))
-        return Frames(matrix_pose(rb, y.mean(0) - rb @ x.mean(0)), np.zeros(6))
+        x = tt[..., None, :] + np.einsum("...nij,kj->...nki", rt, np.asarray(targets))  # (..., N, K, 3)
+        y = np.asarray(measured, float)
+        w = np.broadcast_to(_masked_rows(rows, rt.shape[:-2])[..., None, None], x.shape[:-1] + (1,))
+        flat = lambda v: v.reshape(v.shape[:-3] + (-1, v.shape[-1]))  # noqa: E731  (..., N K, .)
+        x, y, w = flat(x), flat(y), flat(w)
+        mean = lambda v: np.sum(v * w, -2) / np.maximum(np.sum(w, -2), 1.0)  # noqa: E731  (no rows: 0)
+        xm, ym = mean(x), mean(y)
+        rb = project_rotation(np.swapaxes((y - ym[..., None, :]) * w, -1, -2) @ (x - xm[..., None, :]))
+        return Frames(matrix_pose(rb, ym - np.einsum("...ij,...j->...i", rb, xm)), np.zeros(rb.shape[:-2] + (6,)))
 
 
 POSE, POINTS = PoseReadings(), PointReadings()

@@ -309,6 +309,27 @@ def test_calibrate_errors_are_one_line_with_exit_2(tmp_path, capsys):
     assert "--sigma must be position_m,angle_rad" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("kind", [meas.POSE, meas.POINTS])
+def test_frames_in_closed_form_from_exact_readings_ignore_the_rows_left_out(kind):
+    """Model poses read exactly through known frames: the closed-form estimate of every
+    calibration of a batch returns those frames, whatever the rows it is told to leave out read."""
+    rng = np.random.default_rng(11)
+    c, n = 3, 12
+    pose = np.asarray(rpsjax.ids(testing.random_tasks(rng, c * n), NOMINAL).pose).reshape(c, n, 6)
+    true = testing.random_frames(rng, c)
+    targets = testing.TARGETS if kind is meas.POINTS else None
+    if targets is not None:  # (points: the platform frame is the identity, targets in {O'})
+        true = Frames(true.base, np.zeros((c, 6)))
+    each = Frames(np.asarray(true.base)[:, None], np.asarray(true.platform)[:, None])
+    readings = np.array(kind.model(pose, each, targets))
+    rows = rng.random((c, n)) > 0.3
+    rows[:, 0] = False  # (the reference row of the relative motions is one of the rows used)
+    readings[~rows] += 0.05  # what a blundered reading or an unassembled row would leave there
+    est = kind.estimate_frames(pose, readings, targets, rows)
+    np.testing.assert_allclose(np.asarray(est.base), np.asarray(true.base), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(est.platform), np.asarray(true.platform), atol=1e-10)
+
+
 @pytest.mark.parametrize("measurement", ["pose", "points"])
 def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
     import jax

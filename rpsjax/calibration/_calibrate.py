@@ -18,7 +18,7 @@ from ..geometry import Geometry
 from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
 from ..tolerance import PAPER_SPEC, ToleranceSpec
 from ._fit import FitData, FitState, fit_on
-from ._identifiability import RANK_RTOL, Identifiability, analyse, undetermined
+from ._identifiability import RANK_RTOL, Identifiability, analyse
 from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
 from ._prior import box_of_prior, free_mask_of, held_by, precision_of, prior_spec, std_of_prior, with_prior_rows
 
@@ -43,7 +43,8 @@ _SIGMA_FLOOR = 1e-12
 def estimate_frames(
     model_pose: ArrayLike, measured: ArrayLike, *, measurement: str | meas.Measurement = "pose", targets: ArrayLike | None = None
 ) -> Frames:
-    """Closed-form measurement frames from model poses ``(N, 6)`` and one calibration's readings.
+    """Closed-form measurement frames from model poses ``(..., N, 6)`` and the readings (leading
+    axes: independent calibrations; the Frames' leaves ``(..., 6)``).
 
     Pose readings (``M_n = B T_n P``, the AX = YB problem): the relative motions
     ``M_n M_0^-1 = B (T_n T_0^-1) B^-1`` give ``R_B`` by a rotation fit of their rotation
@@ -178,7 +179,8 @@ def _spectral(jw, free_mask, extra, f):
         rows = np.zeros((c, k, k))
         rows[:, np.arange(k), np.arange(k)] = extra[:, free_mask]
         j = np.concatenate([j, rows], 1)
-    _, sv, vt = np.linalg.svd(j, full_matrices=False)
+    # (the SVD of the triangular factor: the same singular values and right vectors, a k x k problem)
+    _, sv, vt = np.linalg.svd(np.linalg.qr(j, mode="r"), full_matrices=False)
     out = np.zeros((c, p, p))
     weighted = vt * f(sv, RANK_RTOL * sv[:, :1])[:, :, None]
     out[np.ix_(np.arange(c), free_mask, free_mask)] = np.swapaxes(vt, 1, 2) @ weighted
@@ -299,9 +301,7 @@ def _starting_parameters(b: _Batch, frames: Frames | None, targets) -> np.ndarra
     if frames is not None:
         return _start(b.nominal, frames, targets, c)
     sol0 = b.run(b.prior_mean, 0).sol
-    pose0, ok0, mf = sol0.pose, sol0.converged, np.asarray(b.measured)
-    est = [estimate_frames(pose0[i][ok0[i]], mf[i][ok0[i]], measurement=b.kind, targets=targets) for i in range(c)]
-    return _start(b.nominal, Frames(np.stack([e.base for e in est]), np.stack([e.platform for e in est])), targets, c)
+    return _start(b.nominal, b.kind.estimate_frames(sol0.pose, np.asarray(b.measured), targets, sol0.converged), targets, c)
 
 
 def _identified(b: _Batch, params0, start: FitState, free_mask, prior_w, sigma, loss, max_steps):
@@ -388,7 +388,7 @@ def calibrate(
     sigma: ArrayLike | None = None,
     prior: ToleranceSpec | dict | None = PAPER_SPEC,
     loss: str = "auto",
-    max_steps: int = 50,
+    max_steps: int = 100,
     devices: Sequence[jax.Device] | None = None,
 ) -> Calibration:
     """Identify the geometry and measurement frames from readings at configurations ``q``.
@@ -483,16 +483,15 @@ def _warn_undetermined(std, cov, box, names, with_prior):
     if not len(checked):
         return
     scaled = cov[:, checked[:, None], checked] / np.outer(box[checked], box[checked])
-    suspects = np.any(std[:, checked] > box[checked], -1) | (np.linalg.eigvalsh(scaled)[:, -1] > 1.0)
-    found = [undetermined(std[i], cov[i], box, names) if suspects[i] else ([], []) for i in range(len(std))]
-    hit = [i for i, (over, combos) in enumerate(found) if over or combos]
-    if hit:
-        which = sorted({nm for over, _ in found for nm in over}, key=names.index)
-        combos = sum(len(cmb) for _, cmb in found)
+    over = std[:, checked] > box[checked]  # (C, K) as undetermined() judges them, all calibrations at once
+    combos = np.sum(np.linalg.eigvalsh(scaled) > 1.0, -1)  # (C,)
+    hit = over.any(-1) | (combos > 0)
+    if hit.any():
+        which = [names[i] for i in checked[over.any(0)]]
         what = "the prior's box" if with_prior else "the paper's error box"
         warnings.warn(
             f"the data do not determine {', '.join(which) or 'any single parameter'} "
-            f"({combos} combination(s) in all) to within {what} (in {len(hit)} of {len(std)} calibration(s)): "
+            f"({int(combos.sum())} combination(s) in all) to within {what} (in {int(hit.sum())} of {len(std)} calibration(s)): "
             "do not command the machine with them; plan configurations with `rpsjax design-calibration`, "
             "measure more, or give a prior",
             stacklevel=3,
