@@ -93,7 +93,9 @@ def readings_jacobian(params, q, measured, nominal, measurement, targets, sol):
     _, jac, args = residual_of_pose(params, measured, nominal, measurement, targets)
     jp, j1, j2 = jac(jnp.where(ok[..., None], sol.pose, 0.0), *args)
     dpose = jnp.where(ok[..., None, None], sens.pose, 0.0)  # (C, N, 6, 22)
-    jgeom = sum(jp[..., k, None] * dpose[..., None, k, :] for k in range(6))  # elementwise: no tiny batched dots
+    # (one contraction: written as a sum of six products, XLA on the CPU runs a program that also
+    # holds the FDS, as evaluate's does, several times slower)
+    jgeom = jnp.einsum("...ik,...kj->...ij", jp, dpose)
     cols = meas.kind(measurement).jacobian_columns(jgeom, j1, j2)
     return jnp.where(ok[..., None, None], jnp.concatenate(cols, -1), 0.0)
 
