@@ -1099,23 +1099,23 @@ def build_parser() -> argparse.ArgumentParser:
         "~/.cache/rpsjax/xla; RPSJAX_NO_CACHE=1 also turns it off)",
     )
     sub = p.add_subparsers(dest="command", required=True)
+    solves = {}
     for name, what in (
         ("ids", "inverse displacement: z,psi,theta -> pose and joints"),
         ("fds", "forward displacement: q1,q2,q3 -> pose and joints"),
     ):
-        s = sub.add_parser(name, help=what, description=what)
+        s = solves[name] = sub.add_parser(name, help=what, description=what)
         s.add_argument("--geometry", help="geometry JSON (SI units); default: the paper's nominal manipulator " + NOMINAL_NUMBERS)
         s.add_argument("--input", default="-", help=f"CSV with columns {','.join(INPUT_COLUMNS[name])} (default: stdin)")
         s.add_argument("--output", default="-", help="output CSV (default: stdout)")
         s.add_argument("--degrees", action="store_true", help="angle columns in degrees (input and output)")
         s.add_argument("--max-steps", type=int, default=100, help="LM steps allowed per problem")
-        if name == "fds":
-            s.add_argument(
-                "--all",
-                action="store_true",
-                help="every assembly mode: one output row per real solution, with mode, working and near_double columns",
-            )
         s.set_defaults(func=_cmd_solve)
+    solves["fds"].add_argument(
+        "--all",
+        action="store_true",
+        help="every assembly mode: one output row per real solution, with mode, working and near_double columns",
+    )
     what = "sensitivities, linearised covariance and worst case at one configuration"
     s = sub.add_parser("tolerance", help=what, description=what[0].upper() + what[1:] + ".")
     s.add_argument(
@@ -1190,7 +1190,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="auto (default): linear, refitted with the Huber loss when outliers are found; or a fixed loss",
     )
     s.add_argument("--degrees", action="store_true", help="psi, theta, phi columns in degrees")
-    s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed")
+    s.add_argument("--max-steps", type=int, default=100, help="Levenberg iterations allowed")
     s.add_argument(
         "--output",
         required=True,
@@ -1237,7 +1237,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar (default: on a terminal)"
     )
-    s.add_argument("--max-steps", type=int, default=50, help="Levenberg iterations allowed per calibration")
+    s.add_argument("--max-steps", type=int, default=100, help="Levenberg iterations allowed per calibration")
     s.set_defaults(func=_cmd_calibration_study)
     what = "choose the configurations to measure: maximise an observability index by gradient ascent"
     s = sub.add_parser("design-calibration", help=what, description=what[0].upper() + what[1:] + ".")

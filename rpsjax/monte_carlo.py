@@ -403,7 +403,7 @@ class MonteCarloResult(NamedTuple):
                 }
             )
         units = {
-            "input": "q1, q2, q3 in m" if self.kind == "fds" else "z in m, psi, theta in rad",
+            "input": solve.problem(self.kind).known_units,
             "task": "z in m, psi, theta in rad",
             "errors": "x, y, z, A_i and position, joints in m; psi, theta, phi in rad",
         }
@@ -444,13 +444,11 @@ def results_csv(result: MonteCarloResult, degrees: bool = False, ids=None) -> st
         u, f = unit(name)
         cols[f"{prefix}{name}_{u}"] = values * f
 
-    if result.kind == "fds":
-        for i, n in enumerate(("q1", "q2", "q3")):
-            add("", n, result.x[:, i])
-    task = result.task if result.task is not None else (result.x if result.kind == "ids" else None)
-    if task is not None:
-        for i, n in enumerate(("z", "psi", "theta")):
-            add("", n, task[:, i])
+    for i, n in enumerate(solve.problem(result.kind).known_names):
+        add("", n, result.x[:, i])
+    if result.task is not None:  # (for the IDS, the same columns again)
+        for i, n in enumerate(solve.IDS.known_names):
+            add("", n, result.task[:, i])
     cols["reference_status"] = result.reference_status
     cols["convergence_rate"] = result.convergence_rate
     for label, a in (("mean", result.mean), ("std", result.std), ("linear_std", result.linear_std)):
@@ -498,7 +496,7 @@ def _checked_kind(spec, geometry, q, task, kind, samples, scale) -> str:
     if not isinstance(samples, (int, np.integer)) or samples < 1 or samples >= 2**31:
         raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
     kind = kind or ("fds" if q is not None else "ids")
-    if kind not in ("fds", "ids") or (kind == "ids" and q is not None):
+    if kind not in solve.PROBLEMS or (q is not None and solve.problem(kind).known != "q"):
         raise ValueError(f"kind must be 'fds' or 'ids' ('ids' needs task), got {kind!r}")
     if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale >= 0):
         raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
@@ -510,9 +508,7 @@ def _configurations(kind, q, task, geometry):
     task_arr = _as_configurations("task", task) if task is not None else None
     if q is not None:
         return _as_configurations("q", q), task_arr
-    if kind == "fds":  # commanded through the legs of the nominal IDS
-        return np.asarray(solve.ids(task_arr, geometry).q), task_arr
-    return task_arr, task_arr
+    return solve.problem(kind).commanding(task_arr, geometry), task_arr  # (the FDS: through the nominal IDS's legs)
 
 
 #: The spherical joints as one program (called eagerly, each of their operations would dispatch alone).

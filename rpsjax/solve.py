@@ -88,9 +88,21 @@ class Problem:
     pose_unknowns: tuple | None  #: per pose entry, its index in ``u`` (None: a known variable); None: u is not the pose
     known_angles: tuple = ()  #: the known variables that are angles (rad), by index
     no_solution: str = ""  #: what a failed solve means, in words
+    known_names: tuple = ()  #: the known variables' names (CSV columns)
+
+    @property
+    def known_units(self) -> str:
+        """The known variables with their units, in words ("z in m, psi, theta in rad")."""
+        lengths = [n for i, n in enumerate(self.known_names) if i not in self.known_angles]
+        angles = [self.known_names[i] for i in self.known_angles]
+        return ", ".join(f"{', '.join(group)} in {unit}" for group, unit in ((lengths, "m"), (angles, "rad")) if group)
 
     def implausible(self, known) -> tuple:
         """``(rows (B,) bool, what)``: the known variables ``(B, 3)`` no physical manipulator has."""
+        raise NotImplementedError
+
+    def commanding(self, task, geometry):
+        """The known variables ``(B, 3)`` that command tasks ``(B, 3)`` (z m, psi, theta rad) on ``geometry``."""
         raise NotImplementedError
 
     def __repr__(self):
@@ -185,9 +197,14 @@ class _IDS(Problem):
     name, known, regular_known = "ids", "task", (2.0, 0.0, 0.0)
     pose_unknowns = (0, 1, None, None, None, 2)
     known_angles, no_solution = (1, 2), "the task has no inverse solution"
+    known_names = ("z", "psi", "theta")
 
     def implausible(self, known):
         return np.asarray(known)[:, 0] <= 0, "have z <= 0 (m)"
+
+    def commanding(self, task, geometry):
+        """The tasks themselves."""
+        return np.asarray(task)
 
     def unpack(self, u, k):
         pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
@@ -254,6 +271,11 @@ class _FDS(Problem):
     name, known, regular_known = "fds", "q", (2.0, 2.0, 2.0)
     pose_unknowns = (0, 1, 2, 3, 4, 5)
     no_solution = "the legs cannot be assembled"
+    known_names = ("q1", "q2", "q3")
+
+    def commanding(self, task, geometry):
+        """The legs of ``geometry``'s IDS of the tasks."""
+        return np.asarray(ids(task, geometry).q)
 
     def implausible(self, known):
         return np.any(np.asarray(known) <= 0, -1), "have a leg length <= 0 (m): no physical leg"

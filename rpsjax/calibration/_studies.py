@@ -21,7 +21,7 @@ from __future__ import annotations
 import functools
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
@@ -495,7 +495,8 @@ class _Plan(NamedTuple):
     rows: slice  # this process's rows of a chunk
     local: tuple  # its devices
     max_steps: int
-    gather: object  # (arrays) -> the arrays of every process, concatenated
+    gather: Callable  # (arrays) -> the arrays of every process, concatenated
+    configurations: np.ndarray  # (chunk, N, 3) m: every sample measured at the same configurations
 
     @property
     def k(self) -> int:
@@ -507,7 +508,7 @@ _LABEL = "rpsjax calibration-study"
 
 def _plan(spec, nominal, q, noise, measurement, targets, frames, free, prior, validation, samples, chunk, devices, max_steps):
     """The :class:`_Plan` of a study's checked arguments (``free`` None: the identifiable subset
-    at the nominal; ``chunk`` None: 256; both rounded up to the device count)."""
+    at the nominal; ``chunk`` None: 256, rounded up to the device count)."""
     devices = tuple(_first_devices() if devices is None else devices)
     chunk = runs.chunk_size(chunk or None, 256, samples, len(devices))
     names = parameter_names(measurement, 0 if targets is None else len(targets))
@@ -517,7 +518,7 @@ def _plan(spec, nominal, q, noise, measurement, targets, frames, free, prior, va
     free_mask = np.array([n in free_names for n in names])
     kind = meas.kind(measurement)
     return _Plan(spec, nominal, q, noise, kind, targets, frames, free_names, free_mask, prior, names, validation, samples, chunk,
-                 rows, local, max_steps, runs.gather_function())  # fmt: skip
+                 rows, local, max_steps, runs.gather_function(), np.broadcast_to(q, (chunk,) + q.shape))  # fmt: skip
 
 
 def _settings(plan: _Plan) -> dict:
@@ -571,7 +572,7 @@ def _chunk_readings(plan: _Plan, key, i):
     true_params = np.asarray(pack(add_errors(plan.nominal, delta), Frames(base, plat), all_tg))
     nominal_params = true_params.copy()
     nominal_params[:, : len(NAMES)] = np.asarray(parameters(plan.nominal))
-    qb, noise = _configurations(plan), jnp.asarray(plan.noise)
+    qb, noise = jnp.asarray(plan.configurations), jnp.asarray(plan.noise)
     readings, _, reach = (np.asarray(a) for a in _simulate(jnp.asarray(true_params), plan.nominal, qb, z, noise, tg, plan.kind))
     if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
         model, _, _ = _simulate(jnp.asarray(nominal_params), plan.nominal, qb, jnp.zeros_like(z), noise, tg, plan.kind)
@@ -580,17 +581,12 @@ def _chunk_readings(plan: _Plan, key, i):
     return np.asarray(index < plan.samples), true_params, nominal_params, readings, reach
 
 
-def _configurations(plan: _Plan) -> jax.Array:
-    """``(chunk, N, 3)``: every sample measured at the same configurations."""
-    return jnp.broadcast_to(jnp.asarray(plan.q), (plan.chunk,) + plan.q.shape)
-
-
 def _calibrated(plan: _Plan, readings) -> _Fitted:
     """This process's share of a chunk calibrated, the results of every process gathered."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = calibrate(
-            np.asarray(_configurations(plan))[plan.rows],
+            plan.configurations[plan.rows],
             readings[plan.rows],
             plan.nominal,
             plan.frames,
@@ -603,7 +599,7 @@ def _calibrated(plan: _Plan, readings) -> _Fitted:
             max_steps=plan.max_steps,
             devices=plan.local,
         )
-    return _Fitted(*(np.asarray(a) for a in plan.gather((res.parameters, res.status, res.rms_after, res.covariance))))  # type: ignore[operator]
+    return _Fitted(*(np.asarray(a) for a in plan.gather((res.parameters, res.status, res.rms_after, res.covariance))))
 
 
 def _collect(plan: _Plan, key, totals: dict, i) -> None:
@@ -620,7 +616,7 @@ def _collect(plan: _Plan, key, totals: dict, i) -> None:
     ec, mags, ok_c = _compensated_errors(res.parameters, true_params, reading, plan.nominal)
     _fold(totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), ok))
     precision = prior_precision(plan.prior, plan.names) * plan.free_mask
-    qb, k = _configurations(plan), plan.k
+    qb, k = jnp.asarray(plan.configurations), plan.k
     reference = _equivalent_truth(
         true_params, nominal_params, qb, readings, plan.nominal, plan.kind, k, ~plan.free_mask, precision
     )
@@ -656,7 +652,7 @@ def calibration_study(
     overwrite: bool = False,
     progress: bool | None = None,
     checkpoint_every: float = 2.0,
-    max_steps: int = 50,
+    max_steps: int = 100,
     prior: ToleranceSpec | dict | None = tol.PAPER_SPEC,
     devices: Sequence[jax.Device] | None = None,
 ) -> CalibrationStudy:
