@@ -109,7 +109,10 @@ def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
         dz = jnp.where(i == 0, _PROBE * v, jnp.where(bend[:, None], v + 0.5 * acc, v))
         return evaluate_at(s.params + dz * d.scale) + (dz,)
 
-    r_t, sol_t, dz = jax.lax.fori_loop(0, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.params)))
+    # A calibration's first trip has v = 0: when no lane has taken a step yet (the model
+    # evaluated at given parameters, max_steps = 0), the probe is left out.
+    probe = jnp.where(jnp.any((s.steps >= 0) & (s.status == RUNNING)), 0, 1)
+    r_t, sol_t, dz = jax.lax.fori_loop(probe, 2, evaluation, (s.r, s.sol, jnp.zeros_like(s.params)))
     predicted = -(jnp.sum(jv * rr, -1) + jnp.sum(pv * pr, -1) + 0.5 * (jnp.sum(jv * jv, -1) + jnp.sum(pv * pv, -1)))
     return dz, r_t, sol_t, predicted
 
