@@ -161,7 +161,7 @@ def main():
         )
     t_scipy = float(np.median([r["seconds"] for r in scipy_rows])) if scipy_rows else float("nan")
     ratio = t_scipy * rate
-    print(f"rpsjax / scipy: x{ratio:.0f} (target 1000x); batch of {args.calibrations} in {t_rpsjax:.2f} s (target < 10 s)")
+    print(f"rpsjax / scipy: x{ratio:.0f} (target 1000x); batch of {args.calibrations} in {t_rpsjax:.2f} s (target < 5 s)")
     result = {
         "benchmark": "calibrate",
         "device": jax.devices()[0].device_kind,

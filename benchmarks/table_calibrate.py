@@ -23,6 +23,7 @@ for i, c in enumerate(s["calibrations"]):
 verdict = lambda ok: "met" if ok else "**missed**"  # noqa: E731
 print(
     f"\nrpsjax / scipy: **x{d['ratio']:.0f}** (scipy's median time per calibration times rpsjax's rate; target 1000x: "
-    f"{verdict(d['ratio'] >= 1000)}). A batch of {d['calibrations']} in {r['seconds_median']:.1f} s (target 10 s: "
-    f"{verdict(r['seconds_median'] < 10)})."
+    f"{verdict(d['ratio'] >= 1000)}). A batch of {d['calibrations']} in {r['seconds_median']:.1f} s (target 5 s: "
+    f"{verdict(r['seconds_median'] < 5)}), its first call in {r['first_call_seconds']:.0f} s (target 20 s: "
+    f"{verdict(r['first_call_seconds'] < 20)})."
 )
