@@ -365,7 +365,7 @@ def _prior(text):
 
 def _write_calibration(args, res, rep, ids) -> None:
     """The identified model (``--output``) and, with ``--report``, the report's files."""
-    from . import calibration, plots
+    from . import calibration
 
     identified = {
         "geometry": res.geometry.to_dict(),
@@ -381,6 +381,8 @@ def _write_calibration(args, res, rep, ids) -> None:
         write_text(os.path.join(args.report, "report.json"), json_text(rep, indent=1))
         write_text(os.path.join(args.report, "report.md"), calibration.report_markdown(rep))
         write_text(os.path.join(args.report, "residuals.csv"), calibration_residuals_csv(res, ids))
+        from . import plots  # (matplotlib: imported only for a report)
+
         plots.calibration_residuals(res, os.path.join(args.report, "residuals.png"))
         plots.singular_values(res.identifiability, os.path.join(args.report, "singular_values.png"))
 
@@ -495,8 +497,7 @@ def calibration_residuals_csv(res, ids=None) -> str:
 
 
 def _cmd_identifiability(args) -> int:
-
-    from . import calibration, plots
+    from . import calibration
 
     geometry = load_geometry(args.geometry)
     frames = _load_frames(args.frames)
@@ -509,6 +510,8 @@ def _cmd_identifiability(args) -> int:
     if args.output:
         write_text(args.output, json_text(rep, indent=1))
     if args.plot:
+        from . import plots
+
         plots.singular_values(ident, args.plot)
     idx = ", ".join(f"{k} {v:.4g}" for k, v in ident.indices.items())
     print(
