@@ -18,7 +18,7 @@ from ..geometry import Geometry
 from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
 from ..tolerance import PAPER_SPEC, ToleranceSpec
 from ._fit import FitData, FitState, fit_on
-from ._identifiability import RANK_RTOL, Identifiability, analyse
+from ._identifiability import RANK_RTOL, Identifiability, analyse, beyond_box
 from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
 from ._prior import box_of_prior, free_mask_of, held_by, precision_of, prior_spec, std_of_prior, with_prior_rows
 
@@ -479,12 +479,10 @@ def _check_variation(q):
 
 def _warn_undetermined(std, cov, box, names, with_prior):
     """Warn about the parameters and combinations whose standard deviation exceeds their tolerance box."""
-    checked = np.flatnonzero(box > 0)
-    if not len(checked):
+    if not np.any(box > 0):
         return
-    scaled = cov[:, checked[:, None], checked] / np.outer(box[checked], box[checked])
-    over = std[:, checked] > box[checked]  # (C, K) as undetermined() judges them, all calibrations at once
-    combos = np.sum(np.linalg.eigvalsh(scaled) > 1.0, -1)  # (C,)
+    checked, over, val, _ = beyond_box(std, cov, box)  # (as undetermined() judges them, all calibrations at once)
+    combos = np.sum(val > 1.0, -1)  # (C,)
     hit = over.any(-1) | (combos > 0)
     if hit.any():
         which = [names[i] for i in checked[over.any(0)]]

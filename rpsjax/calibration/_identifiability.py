@@ -178,16 +178,25 @@ def identifiability(
     return analyse(with_prior_rows(jac, prior_w, scale), names, scale, length, mask)
 
 
+def beyond_box(std, covariance, box) -> tuple:
+    """The parameters checked (``box > 0``) ``(K,)``, which of them have a std beyond their box
+    ``(..., K)`` bool, and the eigenvalues and vectors of the covariance in box units ``(..., K)``,
+    ``(..., K, K)`` (a combination is undetermined where its eigenvalue exceeds 1).
+    ``std (..., P)``, ``covariance (..., P, P)``, ``box (P,)``; leading axes: calibrations."""
+    checked = np.flatnonzero(box > 0)
+    scaled = covariance[..., checked[:, None], checked] / np.outer(box[checked], box[checked])
+    val, vec_ = np.linalg.eigh(scaled)
+    return checked, std[..., checked] > box[checked], val, vec_
+
+
 def undetermined(std, covariance, box, names) -> tuple:
     """What the data do not determine to within the tolerance box: the parameters whose std
     exceeds their box, and the combinations (unit vectors in box units, largest first, with
     their std in boxes) whose std exceeds one box. One calibration: ``std (P,)``,
     ``covariance (P, P)``, ``box (P,)`` (0: not checked)."""
     names = tuple(names)
-    checked = np.flatnonzero(box > 0)
-    over = [names[i] for i in checked if std[i] > box[i]]
-    scaled = covariance[np.ix_(checked, checked)] / np.outer(box[checked], box[checked])
-    val, vec_ = np.linalg.eigh(scaled)
+    checked, beyond, val, vec_ = beyond_box(std, covariance, box)
+    over = [names[i] for i in checked[beyond]]
     combos = []
     for lam, v in sorted(zip(val, vec_.T), key=lambda t: -t[0]):
         if lam <= 1.0:
