@@ -496,7 +496,11 @@ class _Plan(NamedTuple):
     local: tuple  # its devices
     max_steps: int
     gather: Callable  # (arrays) -> the arrays of every process, concatenated
-    configurations: np.ndarray  # (chunk, N, 3) m: every sample measured at the same configurations
+
+    @property
+    def configurations(self) -> np.ndarray:
+        """``(chunk, N, 3)`` m: every sample measured at the same configurations (a view of ``q``)."""
+        return np.broadcast_to(self.q, (self.chunk,) + self.q.shape)
 
     @property
     def k(self) -> int:
@@ -518,7 +522,7 @@ def _plan(spec, nominal, q, noise, measurement, targets, frames, free, prior, va
     free_mask = np.array([n in free_names for n in names])
     kind = meas.kind(measurement)
     return _Plan(spec, nominal, q, noise, kind, targets, frames, free_names, free_mask, prior, names, validation, samples, chunk,
-                 rows, local, max_steps, runs.gather_function(), np.broadcast_to(q, (chunk,) + q.shape))  # fmt: skip
+                 rows, local, max_steps, runs.gather_function())  # fmt: skip
 
 
 def _settings(plan: _Plan) -> dict:
