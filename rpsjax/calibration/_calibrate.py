@@ -168,36 +168,62 @@ def _start(nominal, frames: Frames, targets, c):
     return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
 
 
-def _spectral(jw, free_mask, extra, f):
-    """``(C, P, P)``: ``V f(s) V^T`` of the free columns of ``jw (C, M, P)`` with the diagonal
-    rows ``extra (C, P)`` (or None) appended, ``f`` of the singular values ``(C, K)`` and the
-    rank threshold ``(C, 1)``; zero rows and columns for held parameters."""
-    c, _, p = jw.shape
-    j = jw[:, :, free_mask]
+def _triangular(jw, free_mask, extra):
+    """The triangular factor ``R (C, K, K)`` of the free columns of ``jw (C, M, P)`` with the
+    diagonal rows ``extra (C, P)`` (or None) appended, its singular values ``(C, K)`` (those of
+    the columns: R keeps them, as a K x K problem) and the rank threshold ``(C, 1)``."""
+    c, m, _ = jw.shape
+    cols = np.flatnonzero(free_mask)
+    k = len(cols)
+    j = np.zeros((c, m + (0 if extra is None else k), k))  # (one copy of the free columns, the rows below)
+    np.take(jw, cols, axis=2, out=j[:, :m], mode="clip")
     if extra is not None:
-        k = j.shape[-1]
-        rows = np.zeros((c, k, k))
-        rows[:, np.arange(k), np.arange(k)] = extra[:, free_mask]
-        j = np.concatenate([j, rows], 1)
-    # (the SVD of the triangular factor: the same singular values and right vectors, a k x k problem)
-    _, sv, vt = np.linalg.svd(np.linalg.qr(j, mode="r"), full_matrices=False)
-    out = np.zeros((c, p, p))
-    weighted = vt * f(sv, RANK_RTOL * sv[:, :1])[:, :, None]
-    out[np.ix_(np.arange(c), free_mask, free_mask)] = np.swapaxes(vt, 1, 2) @ weighted
+        j[:, m + np.arange(k), np.arange(k)] = extra[:, cols]
+    r = np.linalg.qr(j, mode="r")
+    sv = np.linalg.svd(r, compute_uv=False)
+    return r, sv, RANK_RTOL * sv[:, :1]
+
+
+def _placed(blocks, free_mask, p):
+    """``(C, P, P)``: ``blocks (C, K, K)`` in the free rows and columns, zero elsewhere."""
+    out = np.zeros((blocks.shape[0], p, p))
+    out[np.ix_(np.arange(blocks.shape[0]), free_mask, free_mask)] = blocks
     return out
+
+
+def _spectral(r, f):
+    """``V f(s, tol) V^T (C, K, K)`` from the SVD of the triangular factors ``r (C, K, K)``."""
+    _, sv, vt = np.linalg.svd(r, full_matrices=False)
+    return np.swapaxes(vt, 1, 2) @ (vt * f(sv, RANK_RTOL * sv[:, :1])[:, :, None])
 
 
 def _null_projector(jw, free_mask, extra=None):
     """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
-    the diagonal rows ``extra (C, P)``) do not determine."""
-    return _spectral(jw, free_mask, extra, lambda sv, tol: (sv <= tol).astype(float))
+    the diagonal rows ``extra (C, P)``) do not determine: zero where they determine them all, the
+    usual case, which needs the singular values only."""
+    r, sv, tol = _triangular(jw, free_mask, extra)
+    blocks = np.zeros(r.shape)
+    short = sv[:, -1] <= tol[:, 0]
+    if short.any():
+        blocks[short] = _spectral(r[short], lambda s, t: (s <= t).astype(float))
+    return _placed(blocks, free_mask, jw.shape[-1])
 
 
 def _posterior_covariance(jw, free_mask, prior_rows, scale):
     """``(C, P, P)`` covariance of the free parameters from the weighted, scaled Jacobian and the
-    prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters)."""
-    inv2 = lambda sv, tol: np.where(sv > tol, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)  # noqa: E731
-    return _spectral(jw, free_mask, prior_rows, inv2) * np.outer(scale, scale)
+    prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters): ``R^-1
+    R^-T`` where the columns are determined, the pseudo-inverse over the determined directions
+    where they are not."""
+    r, sv, tol = _triangular(jw, free_mask, prior_rows)
+    short = sv[:, -1] <= tol[:, 0]
+    blocks = np.empty(r.shape)
+    if (~short).any():
+        inv = np.linalg.inv(r[~short])  # (triangular: no pivoting, back substitution)
+        blocks[~short] = inv @ np.swapaxes(inv, 1, 2)
+    if short.any():
+        inv2 = lambda s, t: np.where(s > t, 1.0 / np.where(s > 0, s, 1.0) ** 2, 0.0)  # noqa: E731
+        blocks[short] = _spectral(r[short], inv2)
+    return _placed(blocks, free_mask, jw.shape[-1]) * np.outer(scale, scale)
 
 
 def _free_parameters(b: _Batch, free, prior, prior_w, start: FitState):
