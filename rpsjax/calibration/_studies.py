@@ -341,7 +341,8 @@ def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, 
     j = (np.asarray(jac) * row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
     rows = np.diag(prior_w * scale)[prior_w > 0]
     j = np.concatenate([j, np.broadcast_to(rows, (n,) + rows.shape)], 1)
-    _, sv, vt = np.linalg.svd(j, full_matrices=False)
+    # (the SVD of the triangular factor: the same singular values and right vectors, a P x P problem)
+    sv, vt = np.linalg.svd(np.linalg.qr(j, mode="r"))[1:]
     rank = np.sum(sv > RANK_RTOL * sv[:, :1], -1)
     out = np.array(params_true)
     for i in range(n):
