@@ -125,7 +125,7 @@ def main():
         },
         "overhead": plain_rate / study_rate - 1.0,
         "peak_rss_mib": {str(k): v for k, v in mem.items()},
-        "command": "python benchmarks/bench_calibration_study.py " + " ".join(sys.argv[1:]),
+        "command": " ".join(["python", "benchmarks/bench_calibration_study.py", *sys.argv[1:]]),
     }
     os.makedirs(os.path.join(ROOT, "benchmarks", "results"), exist_ok=True)
     with open(os.path.join(ROOT, "benchmarks", "results", "calibration_study_cpu.json"), "w") as f:
