@@ -13,8 +13,8 @@ from jax.sharding import Mesh, PartitionSpec
 
 from ..geometry import Geometry
 from ..lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
-from ..solve import Solution
-from ._model import readings, readings_jacobian
+from ..solve import Solution, fds_start_pose
+from ._model import readings, readings_jacobian, row_geometry
 
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration
 
@@ -107,7 +107,12 @@ def _trial(s: FitState, d: FitData, rr, jw, evaluate_at):
         acc = solve((2 / _PROBE) * ((_weighted(r_h, None, d)[0] - rr) / _PROBE - jv))
         bend = (i == 1) & _reaches(sol_h.converged, d) & (2 * norm(acc) <= 0.75 * norm(v))
         dz = jnp.where(i == 0, _PROBE * v, jnp.where(bend[:, None], v + 0.5 * acc, v))
-        return evaluate_at(s.params + dz * d.scale) + (dz,)
+        at = s.params + dz * d.scale
+        # The probe, a tenth of the step away, starts from the solution at params (fewer FDS
+        # steps, the same assembly mode); the trial from the FDS's own start pose.
+        warm = (i == 0) & s.sol.converged
+        start = jnp.where(warm[..., None], s.sol.pose, fds_start_pose(d.q, row_geometry(at, d.nominal)))
+        return evaluate_at(at, start) + (dz,)
 
     # A calibration's first trip has v = 0: when no lane has taken a step yet (the model
     # evaluated at given parameters, max_steps = 0), the probe is left out.
@@ -122,9 +127,9 @@ def _trip(s: FitState, d: FitData, measurement, targets, max_steps):
     first = s.steps < 0
     active = s.status == RUNNING
     rr, jw = _weighted(s.r, None, d)[0], s.jw
-    # Each evaluation from the FDS's own start, not the last solution: a long step would carry
-    # a warm start into another assembly mode.
-    model = lambda params: readings(params, d.q, d.measured, d.nominal, measurement, targets)  # noqa: E731
+    # The trial from the FDS's own start, not the last solution: a long step would carry a warm
+    # start into another assembly mode (the probe, a tenth of the step, starts from it).
+    model = lambda params, start: readings(params, d.q, d.measured, d.nominal, measurement, targets, start)  # noqa: E731
     dz, r_t, sol_t, predicted = _trial(s, d, rr, jw, model)
     trial = s.params + dz * d.scale
     j_t = readings_jacobian(trial, d.q, d.measured, d.nominal, measurement, targets, sol_t)

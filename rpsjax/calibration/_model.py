@@ -73,13 +73,13 @@ def row_geometry(params, nominal):
     return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(params, nominal)[0])
 
 
-def readings(params, q, measured, nominal, measurement, targets):
+def readings(params, q, measured, nominal, measurement, targets, start=None):
     """The model's residuals at parameters ``params (C, P)`` (:func:`pack`) and encoder readings
     ``q (C, N, 3)``: prediction minus ``measured``, ``(C, N, m)``, zero where the FDS did not
     converge, and the FDS :class:`rpsjax.Solution` ``(C, N)``. ``targets``: the number of targets
-    (0 for poses).
+    (0 for poses); ``start``: the FDS's start poses ``(C, N, 6)`` (None: its own).
     """
-    sol = fds(q, row_geometry(params, nominal))
+    sol = fds(q, row_geometry(params, nominal), start=start)
     fn, _, args = residual_of_pose(params, measured, nominal, measurement, targets)
     ok = sol.converged[..., None]
     return jnp.where(ok, fn(jnp.where(ok, sol.pose, 0.0), *args), 0.0), sol
