@@ -170,8 +170,9 @@ def _start(nominal, frames: Frames, targets, c):
 
 def _triangular(jw, free_mask, extra):
     """The triangular factor ``R (C, K, K)`` of the free columns of ``jw (C, M, P)`` with the
-    diagonal rows ``extra (C, P)`` (or None) appended, its singular values ``(C, K)`` (those of
-    the columns: R keeps them, as a K x K problem) and the rank threshold ``(C, 1)``."""
+    diagonal rows ``extra (C, P)`` (or None) appended, and which calibrations leave a direction
+    of them undetermined ``(C,)`` (a singular value of R, those of the columns, at or below the
+    rank threshold)."""
     c, m, _ = jw.shape
     cols = np.flatnonzero(free_mask)
     k = len(cols)
@@ -181,7 +182,7 @@ def _triangular(jw, free_mask, extra):
         j[:, m + np.arange(k), np.arange(k)] = extra[:, cols]
     r = np.linalg.qr(j, mode="r")
     sv = np.linalg.svd(r, compute_uv=False)
-    return r, sv, RANK_RTOL * sv[:, :1]
+    return r, sv[:, -1] <= RANK_RTOL * sv[:, 0]
 
 
 def _placed(blocks, free_mask, p):
@@ -201,9 +202,8 @@ def _null_projector(jw, free_mask, extra=None):
     """``(C, P, P)`` projector on the directions of the free columns that ``jw (C, M, P)`` (and
     the diagonal rows ``extra (C, P)``) do not determine: zero where they determine them all, the
     usual case, which needs the singular values only."""
-    r, sv, tol = _triangular(jw, free_mask, extra)
+    r, short = _triangular(jw, free_mask, extra)
     blocks = np.zeros(r.shape)
-    short = sv[:, -1] <= tol[:, 0]
     if short.any():
         blocks[short] = _spectral(r[short], lambda s, t: (s <= t).astype(float))
     return _placed(blocks, free_mask, jw.shape[-1])
@@ -214,8 +214,7 @@ def _posterior_covariance(jw, free_mask, prior_rows, scale):
     prior's rows ``(C, P)`` (natural units; zero rows and columns for held parameters): ``R^-1
     R^-T`` where the columns are determined, the pseudo-inverse over the determined directions
     where they are not."""
-    r, sv, tol = _triangular(jw, free_mask, prior_rows)
-    short = sv[:, -1] <= tol[:, 0]
+    r, short = _triangular(jw, free_mask, prior_rows)
     blocks = np.empty(r.shape)
     if (~short).any():
         inv = np.linalg.inv(r[~short])  # (triangular: no pivoting, back substitution)
