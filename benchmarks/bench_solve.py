@@ -19,8 +19,8 @@ tried here, and the fastest that succeeds is reported (all are in the JSON):
   ``root(method="hybr")``; and, labelled apart, ``least_squares`` on a jitted JAX residual as
   a user of JAX would first write it.
 Times are medians over the repeats; the scipy loops' over as many passes over their sample.
-The JAX peers evaluate the loop equations with jnp.cos and jnp.sin, as a residual written
-without rpsjax would (rpsjax.fusion.plain_cos_sin).
+The JAX peers evaluate the loop equations of :func:`loop_equations`, written here with jnp.cos and
+jnp.sin as a user without rpsjax would.
 
 The size sweep times rpsjax alone at sizes that are and are not its compiled buckets, from
 NumPy and from jnp inputs (``--sizes-only`` runs just that, for a quick check of a change; the
@@ -44,7 +44,6 @@ import numpy as np
 import rpsjax
 from rpsjax import batching, testing
 from rpsjax import solve as S
-from rpsjax.fusion import plain_cos_sin
 from rpsjax.geometry import FIELDS
 
 TOL = 1e-12
@@ -80,6 +79,40 @@ def start_unknowns(kind, known, geom):
     return jnp.concatenate([rpsjax.fds_start_pose(known, geom), v.T], -1)
 
 
+def _rotate(angle, axis, v):
+    """The vector ``v`` (3 arrays) rotated by ``angle`` (rad) about a coordinate axis."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    x, y, z = v
+    if axis == "x":
+        return x, c * y - s * z, s * y + c * z
+    if axis == "y":
+        return c * x + s * z, y, c * z - s * x
+    return c * x - s * y, s * x + c * y, z
+
+
+def loop_equations(kind, u, known, g):
+    """The paper's 9 loop equations of one problem (m), leg side minus platform side, as the JAX
+    peers' residual: written with jnp from the paper, as a user without rpsjax would (rotations
+    applied to vectors, elementwise: XLA runs tiny batched matrix products slowly on the CPU).
+    ``u (9,)``: the pose and ``lam`` (FDS) or ``(x, y, phi)``, ``q`` and ``lam`` (IDS);
+    ``known (3,)``: ``q`` or ``(z, psi, theta)``; ``g`` a Geometry of one problem (fields ``(3,)``)."""
+    if kind == "fds":
+        (x, y, z, psi, theta, phi), q = u[:6], known
+    else:
+        (x, y, phi), (z, psi, theta), q = u[:3], known, u[3:6]
+    legs = []
+    for i in range(3):
+        a = (g.r_p[i] * jnp.cos(g.alpha[i]), g.r_p[i] * jnp.sin(g.alpha[i]), 0.0)
+        ta = _rotate(theta, "y", _rotate(psi, "x", _rotate(phi, "z", a)))  # Ry(theta) Rx(psi) Rz(phi) a'_i
+        d = _rotate(jnp.pi / 2 + g.gamma[i], "y", (0.0, 0.0, 1.0))
+        for angle, axis in ((u[6 + i], "z"), (g.kappa[i], "y"), (jnp.pi / 2 + g.zeta[i], "x"), (g.beta[i], "z")):
+            d = _rotate(angle, axis, d)  # Rz(beta) Rx(pi/2 + zeta) Ry(kappa) Rz(lam) Ry(pi/2 + gamma) e_z
+        b = (g.r_b[i] * jnp.cos(g.beta[i]), g.r_b[i] * jnp.sin(g.beta[i]))
+        length = q[i] + g.dq[i]
+        legs += [b[0] + d[0] * length - x - ta[0], b[1] + d[1] * length - y - ta[1], d[2] * length - z - ta[2]]
+    return jnp.stack(legs)
+
+
 OPTX_TOLERANCES = ((0.0, 1e-12), (1e-10, 1e-12), (1e-8, 1e-12), (1e-8, 1e-10), (1e-6, 1e-10))
 JAXOPT_CONFIGS = (("default (CG)", {}), ("cholesky, materialised Jacobian", {"solver": "cholesky", "materialize_jac": True}))
 
@@ -94,7 +127,7 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
 
     def optx_one(rtol, atol):
         def one(u, k, g):
-            fn = lambda v, args: S.problem(kind).residual(v, args[0], args[1])  # noqa: E731
+            fn = lambda v, args: loop_equations(kind, v, args[0], args[1])  # noqa: E731
             sol = optx.least_squares(
                 fn, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u, args=(k, g), max_steps=max_steps, throw=False
             )
@@ -105,7 +138,7 @@ def peer_solvers(kind, known, geom, u0, max_steps=100):
     def jaxopt_one(options):
         def one(u, k, g):
             lm = jaxopt.LevenbergMarquardt(
-                lambda v, k, g: S.problem(kind).residual(v, k, g), maxiter=max_steps, tol=1e-14, xtol=1e-15, gtol=1e-15, **options
+                lambda v, k, g: loop_equations(kind, v, k, g), maxiter=max_steps, tol=1e-14, xtol=1e-15, gtol=1e-15, **options
             )
             res = lm.run(u, k, g)
             return res.params, res.state.iter_num
@@ -216,8 +249,8 @@ def scipy_loop(kind, known, geom, u0, count, repeats):
     solutions and the median seconds per solve of the passes."""
     from scipy.optimize import least_squares
 
-    res_fn = jax.jit(lambda u, k, g: S.problem(kind).residual(u, k, g))
-    jac_fn = jax.jit(jax.jacfwd(lambda u, k, g: S.problem(kind).residual(u, k, g)))
+    res_fn = jax.jit(lambda u, k, g: loop_equations(kind, u, k, g))
+    jac_fn = jax.jit(jax.jacfwd(lambda u, k, g: loop_equations(kind, u, k, g)))
     shared = getattr(geom, "r_b").ndim == 1
     take = lambda i: geom if shared else jax.tree_util.tree_map(lambda x: x[i], geom)  # noqa: E731
     problems = [(np.asarray(u0[i]), known[i], take(i)) for i in range(count)]
@@ -307,8 +340,7 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), the
     for name, configs in peer_solvers(kind, known, geom, u0).items():
         tried = {}
         for label, fn in configs.items():
-            with plain_cos_sin():
-                (u, steps), tp, cp = timed(lambda: fn(u0, known, geom), repeats)
+            (u, steps), tp, cp = timed(lambda: fn(u0, known, geom), repeats)
             steps = np.asarray(steps)
             tried[label] = dict(
                 per_s=n / tp,
@@ -347,8 +379,7 @@ def bench(kind, per_problem, n, repeats, scipy_count, check_count, sizes=(), the
     good = {k: v for k, v in tried.items() if v["success"] >= 0.99} or tried
     best = max(good, key=lambda k: good[k]["per_s"])
     row["scipy"] = dict(tried[best], configuration=best + ", NumPy residual, analytic Jacobian", tried=tried)
-    with plain_cos_sin():
-        u, per = scipy_loop(kind, known, geom, u0, scipy_count, repeats)
+    u, per = scipy_loop(kind, known, geom, u0, scipy_count, repeats)
     row["scipy_as_written"] = dict(
         per_s=1.0 / per,
         compile_s=0.0,
@@ -409,26 +440,44 @@ def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
     return row, config
 
 
+def in_turn(calls: dict, rounds: int, block: int):
+    """``calls`` (name -> function, each waited for) timed in ``rounds`` rounds; in each round each
+    is called ``block + 1`` times in a row and the first of those calls is not counted (after
+    another solver, a call pays for the caches and code it finds cold; a solver called in a loop
+    does not). The machine's slow and fast phases fall on every solver alike. Returns the last
+    output and the median seconds of each."""
+    outs: dict = {}
+    times: dict = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, f in calls.items():
+            outs[name] = jax.block_until_ready(f())
+            for _ in range(block):
+                t0 = time.perf_counter()
+                outs[name] = jax.block_until_ready(f())
+                times[name].append(time.perf_counter() - t0)
+    return outs, {name: float(np.median(t)) for name, t in times.items()}
+
+
 def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
-    """Every solver in its chosen configuration on the first ``m`` problems: solves per second and success."""
+    """Every solver in its chosen configuration on the first ``m`` problems, timed in turn
+    (:func:`in_turn`): solves per second and success."""
     k, g, u_m = _first(m, known, geom, np.asarray(u0))
     chk = _checked(m, check, 1000, reference)
     fn = rpsjax.ids if kind == "ids" else rpsjax.fds
-    reps = max(repeats, 50 if m <= 32 else 5 if m <= 10_000 else 1)
-    sol, t, _ = timed(lambda: fn(k, g), reps)
-    u = S.problem(kind).pack(sol.pose, sol.q, sol.lam)
-    out = {"n": m, "rpsjax": dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))}
+    calls = {"rpsjax": lambda: fn(k, g)}
     for name in ("optimistix", "jaxopt"):
         if name in chosen:
-            with plain_cos_sin():
-                (u, _), t, _ = timed(lambda: chosen[name](jnp.asarray(u_m), jnp.asarray(k), g), reps)
-            out[name] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
+            calls[name] = lambda f=chosen[name]: f(jnp.asarray(u_m), jnp.asarray(k), g)
     if "theseus" in chosen:
         import theseus_peer as tp
 
         solve = tp.solver(kind, k, {f: np.asarray(getattr(g, f)) for f in FIELDS}, chosen["theseus"])
-        (u, _), t, _ = timed(lambda: solve(u_m), reps)
-        out["theseus"] = dict(per_s=m / t, success=judge(kind, u, k, g, reference, chk))
+        calls["theseus"] = lambda: solve(u_m)
+    outs, times = in_turn(calls, max(repeats, 5), 10 if m <= 32 else 4 if m <= 10_000 else 1)
+    out: dict = {"n": m}
+    for name, o in outs.items():
+        u = S.problem(kind).pack(o.pose, o.q, o.lam) if name == "rpsjax" else o[0]
+        out[name] = dict(per_s=m / times[name], success=judge(kind, u, k, g, reference, chk))
     print(
         f"  {kind} {m:>7}: " + ", ".join(f"{s} {v['per_s']:,.0f}/s ok {v['success']:.3f}" for s, v in out.items() if s != "n"),
         flush=True,

@@ -11,8 +11,6 @@ computation. XLA's CPU cosine and sine of float64 are not vectorised: :func:`cos
 
 from __future__ import annotations
 
-import contextlib
-
 import jax
 import jax.numpy as jnp
 
@@ -47,35 +45,9 @@ def cos_sin(x):
     depend on the batch it is solved in. Elsewhere, ``jnp.cos`` and ``jnp.sin``.
     """
     x = jnp.asarray(x)
-    if _PLAIN[0] or jax.default_backend() != "cpu" or x.dtype != jnp.float64:
+    if jax.default_backend() != "cpu" or x.dtype != jnp.float64:
         return jnp.cos(x), jnp.sin(x)
     return _cos_sin(x)
-
-
-_PLAIN = [False]
-
-
-@contextlib.contextmanager
-def plain_cos_sin():
-    """Within this context, functions use ``jnp.cos``, ``jnp.sin`` and ``jnp.arctan2``.
-
-    For reference solvers that should run the loop equations as written without rpsjax (the
-    benchmarks' peers): the polynomial helps a batched loop, but under ``vmap`` its conditional
-    becomes a select of both branches, and alone it adds a conditional to every call. The
-    choice is made when a function is traced, which JAX's caches of traced and compiled
-    functions do not see: entering and leaving the context clears them (``jax.clear_caches``),
-    so that no function traced outside runs inside, or the other way round.
-    """
-    old = _PLAIN[0]
-    if not old:
-        jax.clear_caches()
-    _PLAIN[0] = True
-    try:
-        yield
-    finally:
-        _PLAIN[0] = old
-        if not old:
-            jax.clear_caches()
 
 
 @jax.custom_jvp
@@ -151,7 +123,7 @@ def arctan2(y, x):
     call per element) for finite input, from ``jnp.arctan2`` where an input is infinite or NaN;
     elsewhere ``jnp.arctan2``. The derivative is the exact ``(x dy - y dx) / (x^2 + y^2)``."""
     y, x = jnp.broadcast_arrays(jnp.asarray(y), jnp.asarray(x))
-    if _PLAIN[0] or jax.default_backend() != "cpu" or x.dtype != jnp.float64:
+    if jax.default_backend() != "cpu" or x.dtype != jnp.float64:
         return jnp.arctan2(y, x)
     return _arctan2(y, x)
 

@@ -117,26 +117,6 @@ def test_cos_sin_against_numpy_per_element():
     np.testing.assert_allclose(ds, np.cos(near[:300]), rtol=0, atol=2e-16)
 
 
-def test_plain_functions_reach_what_was_traced_before():
-    """rpsjax.fusion.plain_cos_sin (the benchmarks' peers run the loop equations with jnp's
-    functions) also holds for a jitted function traced before it, and the polynomials return
-    after it: the choice is made at trace time, so the context clears JAX's caches."""
-    import jax
-    import jax.numpy as jnp
-
-    from rpsjax.fusion import arctan2, cos_sin, plain_cos_sin
-
-    f = jax.jit(lambda a: cos_sin(a)[0] + arctan2(a, 1.0 + a))
-    x = jnp.linspace(-1.0, 1.0, 8)
-    plain = jax.jit(lambda a: jnp.cos(a) + jnp.arctan2(a, 1.0 + a))
-    program = lambda fn: fn.lower(x).as_text().replace("jit__lambda", "jit_fn")  # noqa: E731  (the same name)
-    library = program(f)
-    assert library != program(plain)
-    with plain_cos_sin():
-        assert program(f) == program(plain)
-    assert program(f) == library
-
-
 def test_arctan2_against_numpy_per_element():
     """The polynomial arctan2 of the FDS's start and recovery: within 2 ulp of numpy's at every
     scale and on the circle, numpy's own values at signed zeros, infinities and NaN (where the
