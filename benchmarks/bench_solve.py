@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -596,6 +597,7 @@ def main():
     )
     p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
     args = p.parse_args()
+    ran_on = commit()  # before any results file is opened (opening one for writing changes the work tree)
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
     if args.sizes_only:
         if args.json:
@@ -605,8 +607,8 @@ def main():
                     dict(
                         sizes=sizes,
                         device=jax.devices()[0].platform,
-                        commit=commit(),
-                        command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:]),
+                        commit=ran_on,
+                        command="python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:]),
                     ),
                     f,
                     indent=1,
@@ -648,8 +650,8 @@ def main():
                     stragglers=s,
                     sizes=sizes,
                     device=jax.devices()[0].platform,
-                    commit=commit(),
-                    command="python benchmarks/bench_solve.py " + " ".join(sys.argv[1:]),
+                    commit=ran_on,
+                    command="python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:]),
                 ),
                 f,
                 indent=1,

@@ -37,8 +37,9 @@ print(
     f"against scipy with NumPy and an analytic Jacobian: x{fast_scipy:,.0f} at the thinnest."
 )
 print(
-    "\nEvery solver in its chosen configuration at each batch size (solves per second, median; `xN`: rpsjax's speed "
-    "over the peer's; scipy solves one problem at a time, so its rate above holds at every size):\n"
+    "\nEvery solver in its chosen configuration at each batch size, timed in turn (rounds in which each solver is "
+    "called a few times in a row, the first call after another solver not counted; solves per second, median; `xN`: "
+    "rpsjax's speed over the peer's; scipy solves one problem at a time, so its rate above holds at every size):\n"
 )
 print("| problem | errors | problems per call | rpsjax | optimistix | jaxopt | Theseus |")
 print("|---|---|---|---|---|---|---|")
