@@ -28,6 +28,8 @@ def flatten(v, batch_shape, size):
         return jnp.broadcast_to(v, batch_shape + v.shape[-1:]).reshape(size, v.shape[-1])
     if isinstance(v, jax.Array) and v.shape == (size, v.shape[-1]) and batch_shape == (size,):
         return v  # already flat on the device: no copy
+    if isinstance(v, np.ndarray) and v.shape[:-1] == batch_shape:
+        return np.ascontiguousarray(v).reshape(size, v.shape[-1])  # (a view when it is contiguous)
     return np.ascontiguousarray(np.broadcast_to(np.asarray(v), batch_shape + v.shape[-1:]).reshape(size, v.shape[-1]))
 
 
