@@ -26,18 +26,32 @@ def _free_port():
 
 
 def _start_two(script, env, out):
+    """Start processes 0 and 1 of ``script``; returns them and their outputs once both ended. Each
+    writes to a file, not a pipe: read one pipe after the other, a process whose pipe filled
+    would block while the other waited for it at jax.distributed's shutdown barrier."""
     port = str(_free_port())
+    logs = [open(out / f"p{pid}.log", "w+") for pid in (0, 1)]
     procs = [
         subprocess.Popen(
             [sys.executable, str(script), "2", str(pid), port, str(out / f"p{pid}")],
             env=env,
-            stdout=subprocess.PIPE,
+            stdout=log,
             stderr=subprocess.STDOUT,
-            text=True,
         )
-        for pid in (0, 1)
+        for pid, log in zip((0, 1), logs)
     ]
-    return procs, [p.communicate(timeout=400)[0] for p in procs]
+    try:
+        for p in procs:
+            p.wait(timeout=400)
+    finally:
+        for p in procs:
+            p.kill()  # (no effect on one that ended)
+    outs = []
+    for log in logs:
+        log.seek(0)
+        outs.append(log.read())
+        log.close()
+    return procs, outs
 
 
 def two_processes(script, tmp_path):
