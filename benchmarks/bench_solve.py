@@ -489,7 +489,7 @@ def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
 def bench_stragglers(n, repeats, seed=1, injected=5):
     """Random leg lengths in [1.75, 2.15] m with per-problem errors (about 1 in 30,000 folds
     away), plus ``injected`` copies of a known straggler, against the same batch with every
-    straggler replaced by a reachable problem."""
+    straggler replaced by a reachable problem, the two timed in turn (:func:`in_turn`)."""
     rng = np.random.default_rng(seed)
     q = rng.uniform(1.75, 2.15, (n, 3))
     _, geom = random_problems(rng, n, True)
@@ -498,7 +498,7 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
     at = rng.choice(n, injected, replace=False)
     q[at] = known["q"]
     geom = rpsjax.Geometry(**{k: getattr(geom, k).at[at].set(jnp.asarray(known["geometry"][k])) for k in FIELDS})
-    sol, t_rand, _ = timed(lambda: rpsjax.fds(q, geom), repeats)
+    sol = rpsjax.fds(q, geom)
     bad = ~np.asarray(sol.converged)
     q_clean = np.where(bad[:, None], 1.95, q)  # replace the stragglers by a reachable problem
     g_clean = rpsjax.Geometry(
@@ -511,7 +511,8 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
             for k in FIELDS
         }
     )
-    clean, t_clean, _ = timed(lambda: rpsjax.fds(q_clean, g_clean), repeats)
+    outs, t = in_turn({"stragglers": lambda: rpsjax.fds(q, geom), "clean": lambda: rpsjax.fds(q_clean, g_clean)}, repeats, 2)
+    clean, t_rand, t_clean = outs["clean"], t["stragglers"], t["clean"]
     statuses = {rpsjax.Status(s).name: int(c) for s, c in zip(*np.unique(np.asarray(sol.status), return_counts=True))}
     return dict(
         n=n,
