@@ -41,6 +41,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import in_turn  # (benchmarks/, the folder of the script)
 
 import rpsjax
 from rpsjax import batching, testing
@@ -441,27 +442,9 @@ def theseus_rows(kind, known, geom, u0, reference, check, repeats, search):
     return row, config
 
 
-def in_turn(calls: dict, rounds: int, block: int):
-    """``calls`` (name -> function, each waited for) timed in ``rounds`` rounds; in each round each
-    is called ``block + 1`` times in a row and the first of those calls is not counted (after
-    another solver, a call pays for the caches and code it finds cold; a solver called in a loop
-    does not). The machine's slow and fast phases fall on every solver alike. Returns the last
-    output and the median seconds of each."""
-    outs: dict = {}
-    times: dict = {name: [] for name in calls}
-    for _ in range(rounds):
-        for name, f in calls.items():
-            outs[name] = jax.block_until_ready(f())
-            for _ in range(block):
-                t0 = time.perf_counter()
-                outs[name] = jax.block_until_ready(f())
-                times[name].append(time.perf_counter() - t0)
-    return outs, {name: float(np.median(t)) for name, t in times.items()}
-
-
 def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
     """Every solver in its chosen configuration on the first ``m`` problems, timed in turn
-    (:func:`in_turn`): solves per second and success."""
+    (``timing.in_turn``): solves per second and success."""
     k, g, u_m = _first(m, known, geom, np.asarray(u0))
     chk = _checked(m, check, 1000, reference)
     fn = rpsjax.ids if kind == "ids" else rpsjax.fds
@@ -489,7 +472,7 @@ def batch_size_row(kind, m, known, geom, u0, reference, check, repeats, chosen):
 def bench_stragglers(n, repeats, seed=1, injected=5):
     """Random leg lengths in [1.75, 2.15] m with per-problem errors (about 1 in 30,000 folds
     away), plus ``injected`` copies of a known straggler, against the same batch with every
-    straggler replaced by a reachable problem, the two timed in turn (:func:`in_turn`)."""
+    straggler replaced by a reachable problem, the two timed in turn (``timing.in_turn``)."""
     rng = np.random.default_rng(seed)
     q = rng.uniform(1.75, 2.15, (n, 3))
     _, geom = random_problems(rng, n, True)
