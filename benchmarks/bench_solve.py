@@ -506,6 +506,28 @@ def bench_stragglers(n, repeats, seed=1, injected=5):
     )
 
 
+def bench_warm_up(gaps=(0.0, 0.01, 0.1), rounds=15, calls=60, n=1000, seed=3):
+    """Why ``timing.in_turn`` warms up: ``rpsjax.ids`` on ``n`` problems with per-problem errors,
+    called ``calls`` times in a row after a pause of each of ``gaps`` (s), ``rounds`` times:
+    the median ms of the k-th call after the pause, for each k."""
+    rng = np.random.default_rng(seed)
+    task, geom = random_problems(rng, n, True)
+    task, geom = np.asarray(task), jax.tree_util.tree_map(np.asarray, geom)
+    jax.block_until_ready(rpsjax.ids(task, geom))
+    out = {}
+    for gap in gaps:
+        ts = np.zeros((rounds, calls))
+        for r in range(rounds):
+            time.sleep(gap)
+            for k in range(calls):
+                t0 = time.perf_counter()
+                jax.block_until_ready(rpsjax.ids(task, geom))
+                ts[r, k] = time.perf_counter() - t0
+        out[f"{gap:g}"] = (np.median(ts, 0) * 1e3).tolist()
+        print(f"warm-up after {gap:g} s: " + " ".join(f"{v:.2f}" for v in out[f"{gap:g}"][:10]) + " ms ...", flush=True)
+    return dict(n=n, errors="per problem", rounds=rounds, ms_by_call=out)
+
+
 #: Batch sizes of the size sweep: exact buckets (16,448, 32,832), powers of two (16,384, 65,536)
 #: and sizes users pick (1,000, 20,000, 50,000, 100,000).
 SIZES = (1000, 16384, 16448, 20000, 32832, 50000, 65536, 100000)
@@ -626,12 +648,14 @@ def main():
             )
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
+    warm = bench_warm_up()
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
                 dict(
                     rows=rows,
                     stragglers=s,
+                    warm_up=warm,
                     sizes=sizes,
                     device=jax.devices()[0].platform,
                     commit=ran_on,

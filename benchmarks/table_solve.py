@@ -3,6 +3,8 @@
 import json
 import os
 
+import numpy as np
+
 path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "solve_cpu.json")
 r = json.load(open(path))
 peers = ("optimistix", "jaxopt", "theseus", "scipy", "scipy_as_written")
@@ -38,7 +40,7 @@ print(
 )
 print(
     "\nEvery solver in its chosen configuration at each batch size, timed in turn (rounds in which each solver is "
-    "called a few times in a row, the first call after another solver not counted; solves per second, median; `xN`: "
+    "first called for 0.1 s without being counted, then a few times in a row, counted; solves per second, median; `xN`: "
     "rpsjax's speed over the peer's; scipy solves one problem at a time, so its rate above holds at every size):\n"
 )
 print("| problem | errors | problems per call | rpsjax | optimistix | jaxopt | Theseus |")
@@ -67,6 +69,17 @@ print(
     f"{s['stragglers']} end {', '.join(k for k in s['statuses'] if k != 'CONVERGED')}, the rest converge; the batch costs "
     f"{s['cost_ratio']:.2f}x the same batch with the stragglers replaced by reachable problems."
 )
+w = r.get("warm_up")
+if w:
+    loop = np.median(w["ms_by_call"]["0"])
+    after = ", ".join(
+        f"after {g} s: {ms[0]:.2f} ms, the 10th call {ms[9]:.2f} ms" for g, ms in w["ms_by_call"].items() if g != "0"
+    )
+    print(
+        f"\nWhy each solver is warmed up before it is timed: `rpsjax.ids` on {w['n']:,} problems with per-problem errors "
+        f"takes {loop:.2f} ms a call in a loop, and after a pause ({after}; median of {w['rounds']} rounds). "
+        "A program that calls a solver now and then sees the slower times."
+    )
 # The size sweep: from its own quicker run (bench_solve.py --sizes-only) where there is one.
 sweep = os.path.join(os.path.dirname(path), "solve_sizes_cpu.json")
 if os.path.exists(sweep):

@@ -18,17 +18,22 @@ def timed(fn, repeats):
     return out, float(np.median(ts))
 
 
-def in_turn(calls: dict, rounds: int, block: int):
+def in_turn(calls: dict, rounds: int, block: int, warm_s: float = 0.1):
     """``calls`` (name -> function, each waited for) timed in ``rounds`` rounds; in each round each
-    is called ``block + 1`` times in a row and the first of those calls is not counted (after
-    another function, a call pays for the caches and code it finds cold; a solver called in a loop
-    does not). The machine's slow and fast phases fall on every function alike. Returns the last
-    output and the median seconds of each."""
+    is called for at least ``warm_s`` seconds (at least once) without being counted, then
+    ``block`` times in a row, counted. After another function, or any pause, a call finds
+    caches, code and worker threads cold, and so do the calls after it for tens of milliseconds
+    (the ``warm_up`` results of ``benchmarks/bench_solve.py`` measure it): a solver called in a loop runs at the
+    rate after that. The machine's slow and fast phases fall on every function alike. Returns the
+    last output and the median seconds of each."""
     outs: dict = {}
     times: dict = {name: [] for name in calls}
     for _ in range(rounds):
         for name, f in calls.items():
+            t_end = time.perf_counter() + warm_s
             outs[name] = jax.block_until_ready(f())
+            while time.perf_counter() < t_end:
+                outs[name] = jax.block_until_ready(f())
             for _ in range(block):
                 t0 = time.perf_counter()
                 outs[name] = jax.block_until_ready(f())
