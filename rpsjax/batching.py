@@ -233,10 +233,18 @@ def one_problem(args, batch_shape):
 
 
 def reshaped(arrays, batch_shape):
-    """One problem's results (no batch axis) with the batch shape of the call (``()`` as they are)."""
+    """One problem's results (no batch axis) with the batch shape of the call (``()`` as they
+    are), reshaped in one small program (an eager reshape of each would be a dispatch each)."""
     if batch_shape == ():
         return tuple(arrays)
-    return tuple(a.reshape(batch_shape + a.shape) for a in arrays)
+    if any(isinstance(a, jax.core.Tracer) for a in arrays):
+        return tuple(a.reshape(batch_shape + a.shape) for a in arrays)
+    return _reshape_all(tuple(arrays), tuple(tuple(batch_shape) + a.shape for a in arrays))
+
+
+@functools.partial(jax.jit, static_argnames=("shapes",))
+def _reshape_all(arrays, shapes):
+    return tuple(a.reshape(shape) for a, shape in zip(arrays, shapes))
 
 
 def bucketed(fn, n: int, *args, largest: int | None = None, plan: list | None = None):
