@@ -252,8 +252,8 @@ def _aberth(cr, ci):
     x, y, done, last, it = state
     (idx,) = jnp.nonzero(~jnp.all(done, 0), size=small, fill_value=batch)
     take = lambda a: a[:, jnp.minimum(idx, batch - 1)]  # noqa: E731
-    sx, sy = run((take(cr), take(ci)), _Roots(take(x), take(y), take(done) | (idx >= batch)[None], take(last), it), 0)[:2]
-    return x.at[:, idx].set(sx, mode="drop"), y.at[:, idx].set(sy, mode="drop")
+    x_part, y_part = run((take(cr), take(ci)), _Roots(take(x), take(y), take(done) | (idx >= batch)[None], take(last), it), 0)[:2]
+    return x.at[:, idx].set(x_part, mode="drop"), y.at[:, idx].set(y_part, mode="drop")
 
 
 # ---------------------------------------------------------------------------- the candidates

@@ -928,13 +928,13 @@ def _cmd_tolerance(args) -> int:
         sys.stdout.write(text)
     else:
         write_text(args.output, text)
-        wc = rep["worst_case"]
+        worst = rep["worst_case"]
         print(f"{'parameter':>10}  {'contribution (mm)':>18}  {'per unit (m/m or m/rad)':>24}   (box: bound, or 3 sigma)")
         for row in rep["ranking"]:
             print(f"{row['parameter']:>10}  {row['contribution_m'] * 1e3:18.4f}  {row['per_unit']:24.4f}")
         print(
-            f"worst case joint displacement: first order {wc['first_order_m'] * 1e3:.4f} mm, "
-            f"nonlinear {wc['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}"
+            f"worst case joint displacement: first order {worst['first_order_m'] * 1e3:.4f} mm, "
+            f"nonlinear {worst['nonlinear_m'] * 1e3:.4f} mm; report written to {args.output}"
         )
     return 0 if rep["converged"] else 1
 

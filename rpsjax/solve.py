@@ -518,10 +518,16 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     """
     like = jax.tree_util.tree_leaves(known)[0]
     dtype = like.dtype
-    sy = reduced_system(problem, known, geometry, start)
-    k, branch_factors = sy.known, sy.branches
+    system = reduced_system(problem, known, geometry, start)
+    k, branch_factors = system.known, system.branches
     res = least_squares(
-        sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=max_steps, jacobian=problem.residual_and_jacobian
+        system.fun,
+        system.v0,
+        system.args,
+        system.axes,
+        atol=system.atol,
+        max_steps=max_steps,
+        jacobian=problem.residual_and_jacobian,
     )
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
@@ -540,7 +546,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     # Converged means the reduced equations within atol (16 ulp of the size) and the 9 loop
     # equations within 4 atol (they follow from the reduced ones up to rounding); where they do
     # not, the result is not a solution yet: MAX_STEPS (the status codes page of the docs says so).
-    status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * sy.atol), Status.MAX_STEPS, res.status)
+    status = jnp.where((res.status == Status.CONVERGED) & ~(resid <= 4 * system.atol), Status.MAX_STEPS, res.status)
     status = jnp.where((status == Status.CONVERGED) & ~(cond <= 1e-3 / jnp.finfo(dtype).eps), Status.SINGULAR, status)
     degenerate = jnp.broadcast_to(_degenerate(branch_factors, dtype), resid.shape)
     status = jnp.where(degenerate, Status.DEGENERATE, status)

@@ -155,8 +155,10 @@ def test_straggler_does_not_slow_the_batch(batch):
 
     @functools.partial(jax.jit, static_argnums=0)
     def run(ratio, q, g):
-        sy = solve.reduced_system(solve.FDS, q, g)
-        return lm.least_squares(sy.fun, sy.v0, sy.args, sy.axes, atol=sy.atol, max_steps=100, compact_ratio=ratio)
+        system = solve.reduced_system(solve.FDS, q, g)
+        return lm.least_squares(
+            system.fun, system.v0, system.args, system.axes, atol=system.atol, max_steps=100, compact_ratio=ratio
+        )
 
     on, off = run(32, jnp.asarray(q), g), run(10**6, jnp.asarray(q), g)
     np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(off.steps))
@@ -226,10 +228,10 @@ def test_the_fds_jacobian_in_closed_form_is_the_forward_mode_one(batch, nominal)
     task, geom, sol = batch
     tile = lambda x: jnp.concatenate([x] * 5)  # noqa: E731  (320 problems: above fusion.MIN_SIZE, so stored)
     for g in (jax.tree_util.tree_map(tile, geom), nominal):
-        sy = solve.reduced_system(solve.FDS, tile(sol.q), g)
-        v = tuple(sy.v0 + 0.01 * jnp.sin(jnp.arange(3.0))[:, None])  # off the solution
-        r, jac = jax.jit(solve.FDS.residual_and_jacobian)(v, sy.args)
-        r_ref, jac_ref = jax.jit(lambda v, a: lm.forward_jacobian(solve.FDS.reduced_residual, v, a))(v, sy.args)
+        system = solve.reduced_system(solve.FDS, tile(sol.q), g)
+        v = tuple(system.v0 + 0.01 * jnp.sin(jnp.arange(3.0))[:, None])  # off the solution
+        r, jac = jax.jit(solve.FDS.residual_and_jacobian)(v, system.args)
+        r_ref, jac_ref = jax.jit(lambda v, a: lm.forward_jacobian(solve.FDS.reduced_residual, v, a))(v, system.args)
         np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=0, atol=1e-15)
         for row, row_ref in zip(jac, jac_ref):
             for x, x_ref in zip(row, row_ref):

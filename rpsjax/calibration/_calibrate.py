@@ -337,37 +337,37 @@ def _identified(b: _Batch, params0, start: FitState, free_mask, prior_w, sigma, 
     reachable, jw0 = start.sol.converged, start.jw  # (rows of unreachable configurations are zero)
     prior_rows = np.broadcast_to(prior_w * b.scale, (c, p))
     free_f = np.broadcast_to(free_mask.astype(float), (c, p))
-    wc = np.broadcast_to(b.w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
+    inv_sigma = np.broadcast_to(b.w, (c, 1, m)).copy()  # per calibration: 1 / sigma of each component
     iterations, rescale = np.zeros(c, np.int32), None
     if sigma is None:  # estimate sigma per kind of component from a fit to the data alone
-        out = b.run(params0, max_steps, reachable, np.broadcast_to(wc, (c, n, m)), free_f, _null_projector(jw0, free_mask))
+        out = b.run(params0, max_steps, reachable, np.broadcast_to(inv_sigma, (c, n, m)), free_f, _null_projector(jw0, free_mask))
         fitted = np.linalg.matrix_rank(jw0[0][:, free_mask], RANK_RTOL * np.linalg.norm(jw0[0][:, free_mask], 2))
-        wc = 1.0 / _estimate_sigma(out.r, reachable, b.kind, loss != "linear", fitted)
+        inv_sigma = 1.0 / _estimate_sigma(out.r, reachable, b.kind, loss != "linear", fitted)
         iterations = np.asarray(out.steps)
         rescale = lambda r: 1.0 / _estimate_sigma(r, reachable, b.kind, True, fitted)  # noqa: E731
     null_map = _null_projector(jw0, free_mask, prior_rows)
     fitter = lambda params, sw: b.run(params, max_steps, reachable, sw, free_f, null_map, prior_w)  # noqa: E731
-    out, robust, its, wc = _reweighted_fits(fitter, params0, wc, reachable, loss, rescale)
+    out, robust, its, inv_sigma = _reweighted_fits(fitter, params0, inv_sigma, reachable, loss, rescale)
     if loss == "auto" and robust.any():
-        rows = [f"{row_list(_outliers(out.r[i], wc[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
+        rows = [f"{row_list(_outliers(out.r[i], inv_sigma[i], reachable[i]), limit=None)}" for i in np.flatnonzero(robust)]
         warnings.warn(
             f"{int(robust.sum())} calibration(s) had measurements beyond {OUTLIER_SIGMAS:g} sigma "
             f"(0-based rows: {'; '.join(rows)}): refitted with the Huber loss (loss='linear' keeps them)",
             stacklevel=3,
         )
-    return out, robust | (loss in ROBUST_LOSSES), iterations + its, wc
+    return out, robust | (loss in ROBUST_LOSSES), iterations + its, inv_sigma
 
 
 def _result(b: _Batch, batch, params0, start: FitState, out: FitState, fit_info, free_mask, prior, ident) -> Calibration:
     """The :class:`Calibration` of the final fits ``out`` (``fit_info``: :func:`_identified`'s
     robust flags, iterations and weights), reshaped to the batch shape ``batch``."""
     c, n, m, p = b.shape
-    robust, iterations, wc = fit_info
+    robust, iterations, inv_sigma = fit_info
     prior_std, box = std_of_prior(prior, b.names), box_of_prior(prior, b.names)
     reachable, r0, params, r = start.sol.converged, start.r, out.params, out.r
     sigma_used = np.full((c, 2), np.nan)  # (position, angle); points have no angles
     for i, g in enumerate(b.kind.groups(m)):
-        sigma_used[:, i] = 1.0 / wc[:, 0, g.start]
+        sigma_used[:, i] = 1.0 / inv_sigma[:, 0, g.start]
     prior_rows = np.broadcast_to(precision_of(prior_std) * free_mask * b.scale, (c, p))
     cov = _posterior_covariance(out.jw, free_mask, prior_rows, b.scale)
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
@@ -392,7 +392,7 @@ def _result(b: _Batch, batch, params0, start: FitState, out: FitState, fit_info,
         rms_after=shape(rms_by_group(r, reachable, b.kind), (2,)),
         residuals=shape(r, (n, m)),
         residuals_before=shape(r0, (n, m)),
-        outliers=shape(np.stack([_outliers(r[i], wc[i], reachable[i]) for i in range(c)]), (n,)),
+        outliers=shape(np.stack([_outliers(r[i], inv_sigma[i], reachable[i]) for i in range(c)]), (n,)),
         reachable=shape(reachable, (n,)),
         status=shape(out.status, ()),
         iterations=shape(iterations, ()),
@@ -459,37 +459,37 @@ def calibrate(
     return _result(b, batch, params0, start, out, fit_info, free_mask, prior, ident)
 
 
-def _outliers(r, wc, reachable):
+def _outliers(r, inv_sigma, reachable):
     """``(N,)`` the usable measurements with a component beyond :data:`OUTLIER_SIGMAS` sigma."""
-    return np.any(np.abs(r * wc) > OUTLIER_SIGMAS, -1) & reachable
+    return np.any(np.abs(r * inv_sigma) > OUTLIER_SIGMAS, -1) & reachable
 
 
-def _reweighted_fits(fitter, params0, wc, reachable, loss, rescale=None, rounds: int = 8):
+def _reweighted_fits(fitter, params0, inv_sigma, reachable, loss, rescale=None, rounds: int = 8):
     """Fit, then for a robust loss reweight and refit until the weights settle (at most
     ``rounds`` fits). With ``"auto"``, the calibrations whose linear fit flags outliers start
     again from ``params0`` with the Huber loss. ``rescale(r) -> (C, 1, m)``, where sigma is
     estimated, gives the robust calibrations' weights afresh from each fit's residuals.
     Returns the last FitState, which calibrations used a robust loss ``(C,)``, the iterations
-    taken ``(C,)`` and the final ``wc``."""
+    taken ``(C,)`` and the final ``inv_sigma``."""
     c, n = reachable.shape
     robust = np.full(c, loss in ROBUST_LOSSES)
     kind = "huber" if loss == "auto" else loss
-    rw = np.ones((c, n, wc.shape[-1]))
+    robust_w = np.ones((c, n, inv_sigma.shape[-1]))
     params, its = params0, np.zeros(c, np.int32)
     for rnd in range(rounds):
-        out = fitter(params, wc * np.sqrt(rw))
+        out = fitter(params, inv_sigma * np.sqrt(robust_w))
         params, its = out.params, its + out.steps
         if loss == "auto" and rnd == 0:
-            robust = np.array([_outliers(out.r[i], wc[i], reachable[i]).any() for i in range(c)])
+            robust = np.array([_outliers(out.r[i], inv_sigma[i], reachable[i]).any() for i in range(c)])
             params = np.where(robust[:, None], params0, params)
         if not robust.any():
             break
-        new_wc = wc if rescale is None else np.where(robust[:, None, None], rescale(out.r), wc)
-        new = np.where(robust[:, None, None], _robust_weights(kind, out.r * new_wc), 1.0)
-        if rnd and np.max(np.abs(new - rw)) < 1e-6 and np.max(np.abs(new_wc / wc - 1)) < 1e-6:
+        new_inv_sigma = inv_sigma if rescale is None else np.where(robust[:, None, None], rescale(out.r), inv_sigma)
+        new = np.where(robust[:, None, None], _robust_weights(kind, out.r * new_inv_sigma), 1.0)
+        if rnd and np.max(np.abs(new - robust_w)) < 1e-6 and np.max(np.abs(new_inv_sigma / inv_sigma - 1)) < 1e-6:
             break
-        rw, wc = new, new_wc
-    return out, robust, its, wc
+        robust_w, inv_sigma = new, new_inv_sigma
+    return out, robust, its, inv_sigma
 
 
 def _check_variation(q):
