@@ -602,8 +602,16 @@ def main():
         "--theseus", type=int, default=1000, help="problems on which Theseus's configurations are tried (0: no Theseus)"
     )
     p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
+    p.add_argument("--warm-up-only", action="store_true", help="only the cost of a pause (bench_warm_up), in a fresh process")
     args = p.parse_args()
     ran_on = commit()  # before any results file is opened (opening one for writing changes the work tree)
+    warm = bench_warm_up()  # first, in a process that has run nothing else
+    if args.warm_up_only:
+        if args.json:
+            with open(os.path.join(os.path.dirname(args.json), "solve_warm_up_cpu.json"), "w") as f:
+                command = "python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:])
+                json.dump(dict(warm_up=warm, device=jax.devices()[0].platform, commit=ran_on, command=command), f, indent=1)
+        return
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
     if args.sizes_only:
         if args.json:
@@ -648,7 +656,6 @@ def main():
             )
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
-    warm = bench_warm_up()
     if args.json:
         with open(args.json, "w") as f:
             json.dump(

@@ -69,7 +69,9 @@ print(
     f"{s['stragglers']} end {', '.join(k for k in s['statuses'] if k != 'CONVERGED')}, the rest converge; the batch costs "
     f"{s['cost_ratio']:.2f}x the same batch with the stragglers replaced by reachable problems."
 )
-w = r.get("warm_up")
+# The cost of a pause: from its own run in a fresh process (bench_solve.py --warm-up-only) where there is one.
+warm_path = os.path.join(os.path.dirname(path), "solve_warm_up_cpu.json")
+w = json.load(open(warm_path))["warm_up"] if os.path.exists(warm_path) else r.get("warm_up")
 if w:
     loop = np.median(w["ms_by_call"]["0"])
     after = ", ".join(
