@@ -45,12 +45,9 @@ def _study(samples, chunk, out=None):
         q,
         noise=NOISE,
         samples=samples,
-        chunk=chunk,
         seed=2,
-        out=out,
-        overwrite=out is not None,
-        progress=False,
         prior=None,
+        run=rpsjax.RunSettings(out=out, overwrite=out is not None, chunk=chunk, progress=False),
     )
 
 

@@ -57,7 +57,7 @@ def throughput(configs, chunks, repeats):
     geoms = jax.tree_util.tree_map(lambda a: jax.numpy.repeat(a, configs, 0), geoms)
     qq = jax.numpy.asarray(np.tile(q, (chunk, 1)))
     jax.block_until_ready(rpsjax.fds(qq, geoms).pose)
-    mc.montecarlo(spec, g, q=q, samples=chunk, chunk=chunk, progress=False)  # compile
+    mc.montecarlo(spec, g, q=q, samples=chunk, run=rpsjax.RunSettings(chunk=chunk, progress=False))  # compile
 
     def plain_run():  # as many solves as one Monte Carlo run
         for _ in range(chunks):
@@ -71,7 +71,12 @@ def throughput(configs, chunks, repeats):
             t_mc.append(
                 median_time(
                     lambda: mc.montecarlo(
-                        spec, g, q=q, samples=samples, chunk=chunk, seed=r, out=os.path.join(d, str(r)), progress=False
+                        spec,
+                        g,
+                        q=q,
+                        samples=samples,
+                        seed=r,
+                        run=rpsjax.RunSettings(out=os.path.join(d, str(r)), chunk=chunk, progress=False),
                     ),
                     1,
                 )
@@ -95,7 +100,13 @@ def rss_child(samples):
     """Run one study in this process and print its peak RSS (MiB)."""
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        mc.montecarlo(tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q[:1], samples=samples, out=d, progress=False)
+        mc.montecarlo(
+            tol.tolerance_spec(SPEC),
+            rpsjax.Geometry.nominal(),
+            q=Q[:1],
+            samples=samples,
+            run=rpsjax.RunSettings(out=d, progress=False),
+        )
         wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({"samples": samples, "peak_rss_mib": peak, "wall_s": wall}))

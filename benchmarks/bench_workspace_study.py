@@ -29,7 +29,9 @@ OUT = os.path.join(HERE, "results", "workspace_study_cpu.json")
 def _rates(commands, g, lim, axes, samples, mc_samples):
     """Solves per second of the study and of ``montecarlo`` on few and on all configurations."""
     t0 = time.perf_counter()
-    st = rpsjax.workspace_study(tol.PAPER_SPEC, g, lim, *axes, samples=samples, commands=commands, progress=False)
+    st = rpsjax.workspace_study(
+        tol.PAPER_SPEC, g, lim, *axes, samples=samples, commands=commands, run=rpsjax.RunSettings(progress=False)
+    )
     rates = {"study": samples * st.fraction.size / (time.perf_counter() - t0)}
     where = np.asarray(st.nominal.solution.q) if commands == "nominal" else st.nominal.tasks
     kw = "q" if commands == "nominal" else "task"

@@ -54,7 +54,9 @@ def rows_for(n, samples, starts, steps):
     rows = []
     for label, q, index in (("designed", d.q, d.index), ("random", rand, r_index)):
         for noise in NOISES:
-            res = cs.calibration_study(spec, nominal, q, noise=noise, samples=samples, seed=1, chunk=samples, progress=False)
+            res = cs.calibration_study(
+                spec, nominal, q, noise=noise, samples=samples, seed=1, run=rpsjax.RunSettings(chunk=samples, progress=False)
+            )
             p95 = res.percentiles[2, :, qi]
             rows.append(
                 {
@@ -87,8 +89,7 @@ def workspace_map(q, n, samples):
         samples=samples,
         seed=1,
         validation=np.asarray(rpsjax.ids(task, nominal).q),
-        chunk=samples,
-        progress=False,
+        run=rpsjax.RunSettings(chunk=samples, progress=False),
     )
     plots.percentile_map(
         res._replace(validation_task=task),

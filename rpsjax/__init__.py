@@ -37,6 +37,7 @@ from .kinematics import (  # noqa: E402
 from .limits import LimitCheck, Limits, check_limits  # noqa: E402
 from .lm import MESSAGES, Status  # noqa: E402
 from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
+from .runs import RunSettings  # noqa: E402
 from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
 from .workspaces import PathCheck, Workspace, WorkspaceStudy, check_path, workspace, workspace_study  # noqa: E402
 from .tolerance import (  # noqa: E402
@@ -114,6 +115,7 @@ __all__ = [
     "linear_covariance",
     "load_tolerance_spec",
     "montecarlo",
+    "RunSettings",
     "parameters",
     "workspace_grid",
 ]

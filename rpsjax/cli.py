@@ -526,6 +526,21 @@ def _cmd_identifiability(args) -> int:
     return 0
 
 
+def _run_settings(args, out: str | None = None):
+    """The :class:`rpsjax.RunSettings` of a study command's ``--out`` (or ``out``), ``--resume``,
+    ``--overwrite``, ``--progress``, ``--checkpoint-every`` and ``--chunk``."""
+    from .runs import RunSettings
+
+    return RunSettings(
+        out=args.out if out is None else out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=getattr(args, "progress", None),
+        checkpoint_every=getattr(args, "checkpoint_every", 2.0),
+        chunk=args.chunk,
+    )
+
+
 def _cmd_calibration_study(args) -> int:
     from . import calibration as cs
     from . import monte_carlo as mc
@@ -563,14 +578,9 @@ def _cmd_calibration_study(args) -> int:
             frames=frames,
             targets=_targets(args.targets),
             free=free,
-            chunk=args.chunk,
-            out=args.out,
-            resume=args.resume,
-            overwrite=args.overwrite,
-            progress=args.progress,
-            checkpoint_every=args.checkpoint_every,
             max_steps=args.max_steps,
             prior=_prior(args.prior),
+            run=_run_settings(args),
         )
     except ValueError as e:
         raise InputError(str(e)) from None
@@ -813,10 +823,7 @@ def _cmd_workspace(args) -> int:
                 commands=args.commands,
                 p=args.p,
                 threshold=args.threshold,
-                chunk=args.chunk,
-                out=args.out,
-                resume=args.resume,
-                overwrite=args.overwrite,
+                run=_run_settings(args),
             )
         except ValueError as e:
             raise InputError(str(e)) from None
@@ -1029,14 +1036,9 @@ def _cmd_montecarlo(args) -> int:
                 samples=args.samples,
                 seed=args.seed,
                 scale=factor,
-                chunk=args.chunk,
-                out=out,
-                resume=args.resume,
-                overwrite=args.overwrite,
                 keep_samples=args.keep_samples,
-                progress=args.progress,
-                checkpoint_every=args.checkpoint_every,
                 max_steps=args.max_steps,
+                run=_run_settings(args, out),
                 **where,
             )
         except ValueError as e:

@@ -23,7 +23,6 @@ import functools
 import io
 import math
 import os
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -40,7 +39,7 @@ from . import tolerance as tol
 from .files import json_text, save_npz, write_text
 from .geometry import Geometry, add_errors
 from .lm import Status
-from .runs import RESULTS_FILE, ChunkedRun, chunk_size, gather_function, version
+from .runs import RESULTS_FILE, ChunkedRun, RunSettings, chunk_size, gather_function, run_settings, version
 
 #: The 15 signed error components whose mean and covariance are accumulated.
 COMPONENTS = ("x", "y", "z", "psi", "theta", "phi") + tuple(f"A{i}{c}" for i in (1, 2, 3) for c in "xyz")
@@ -577,16 +576,10 @@ def montecarlo(
     kind: str | None = None,
     samples: int,
     seed: int = 0,
-    chunk: int | None = None,
-    out: str | None = None,
-    resume: bool = False,
-    keep_samples: bool = False,
-    progress: bool | None = None,
-    checkpoint_every: float = 2.0,
-    max_steps: int = solve.DEFAULT_MAX_STEPS,
-    devices: Sequence[jax.Device] | None = None,
     scale: float = 1.0,
-    overwrite: bool = False,
+    max_steps: int = solve.DEFAULT_MAX_STEPS,
+    keep_samples: bool = False,
+    run: RunSettings | None = None,
 ) -> MonteCarloResult:
     """Distribution of the pose and joint errors over sampled error sets, per configuration.
 
@@ -598,39 +591,38 @@ def montecarlo(
         ``kind="fds"``, commanded through the legs ``q`` of the nominal IDS (the platform error
         of a manipulator driven by its nominal model, as for :func:`workspace_grid`).
       samples: error sets to draw; seed: the random seed.
-      chunk: samples per chunk (default: about 65,536 solves), rounded up to the device count.
-      out: folder for the checkpoint (``state.npz``), ``results.json`` and, with
-        ``keep_samples``, the raw samples (``samples/chunk_NNNNNN.npz``: errors ``(n, 22)``,
-        pose and joint errors ``(n, C, 15)``, status ``(n, C)``).
-      resume: continue the run checkpointed in ``out`` (same settings required).
-      overwrite: start afresh in an ``out`` that holds a run (its checkpoint and samples go).
-      progress: progress bar on stderr (default: when stderr is a terminal).
-      checkpoint_every: seconds between checkpoints (and at the end).
-      devices: the devices to shard over (default: ``jax.devices()``).
       scale: multiplies every tolerance of ``spec`` (recorded in ``results.json``).
+      max_steps: LM trial steps allowed per solve.
+      keep_samples: also write the raw samples to ``run.out`` (``samples/chunk_NNNNNN.npz``:
+        errors ``(n, 22)``, pose and joint errors ``(n, C, 15)``, status ``(n, C)``).
+      run: where the run goes and how it runs (:class:`rpsjax.RunSettings`: the folder for
+        ``state.npz`` and ``results.json``, resume, overwrite, progress, checkpoints; chunk
+        default about 65,536 solves; devices default ``jax.devices()``, sharded over a 1-D mesh).
     """
     kind = _checked_kind(spec, geometry, q, task, kind, samples, scale)
-    ChunkedRun.check_folder(out, resume, overwrite)
+    run = run_settings(run)
+    if keep_samples and not run.out:
+        raise ValueError("keep_samples needs run.out, the folder to write the samples to")
     settings = {"spec": spec.to_dict(), "scale": float(scale), "geometry": geometry.to_dict(), "max_steps": int(max_steps)}
     spec = spec.scaled(scale)
     x, task_arr = _configurations(kind, q, task, geometry)
     c = len(x)
-    devices = tuple(jax.devices() if devices is None else devices)
-    chunk = chunk_size(chunk, max(1, 65536 // c), samples, len(devices))
+    devices = run.device_list()
+    chunk = chunk_size(run.chunk, max(1, 65536 // c), samples, len(devices))
     ref, reference, linear_cov = _nominal(kind, x, geometry, spec, max_steps)
     config = {"kind": kind, "x": x.tolist(), "samples": int(samples), "seed": int(seed), "chunk": chunk,
               "bound": spec.bound.tolist(), "sigma": spec.sigma.tolist(), "max_steps": max_steps,
               "geometry": geometry.to_dict(), "bins": [LOG_LO, LOG_HI, BINS_PER_DECADE], "keep_samples": bool(keep_samples)}  # fmt: skip
-    state = ChunkedRun(out, config, empty_totals(c), samples=samples, chunk=chunk, resume=resume, overwrite=overwrite,
-                       progress=progress, checkpoint_every=checkpoint_every, label="rpsjax montecarlo")  # fmt: skip
+    state = ChunkedRun(run, config, empty_totals(c), samples=samples, chunk=chunk, label="rpsjax montecarlo")
+    out = run.out
     if out and keep_samples:
         os.makedirs(os.path.join(out, "samples"), exist_ok=True)
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])  # the normally distributed parameters
-    run = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
+    chunk_fn = _chunk_fn(kind, chunk, max_steps, bool(keep_samples), devices, normal)
     args = (jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma), jnp.asarray(x), geometry,
             jnp.asarray(reference), jnp.asarray(np.asarray(ref.converged)))  # fmt: skip
     collect = _collector(state, len(devices), out if keep_samples else None)
-    totals = state.run(lambda i: run(i * chunk, samples, *args), collect)
+    totals = state.run(lambda i: chunk_fn(i * chunk, samples, *args), collect)
     result = _result(kind, x, task_arr, int(samples), int(seed), ref, totals, linear_cov, {**settings, "chunk": chunk})
     if out and state.writer:
         write_text(os.path.join(out, RESULTS_FILE), json_text(result.to_json(), indent=1))

@@ -4,6 +4,7 @@ Carlo, calibration and workspace studies run on it."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -72,36 +73,84 @@ def _remove_run(out) -> None:
                 os.unlink(os.path.join(samples, name))
 
 
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """Where a sampled study goes and how it runs, the same for :func:`rpsjax.montecarlo`,
+    :func:`rpsjax.calibration_study` and :func:`rpsjax.workspace_study` (and the command's
+    ``--out``, ``--resume``, ``--overwrite``, ``--no-progress``, ``--checkpoint-every``, ``--chunk``).
+
+    Attributes:
+      out: folder for the checkpoint (``state.npz``, written by process 0) and ``results.json``;
+        None: nothing is written.
+      resume: continue the run checkpointed in ``out`` (its settings must match).
+      overwrite: start afresh in an ``out`` that holds a run (its checkpoint and samples go).
+      progress: a progress bar on stderr (None: when stderr is a terminal).
+      checkpoint_every: seconds between checkpoints (and one at the end).
+      chunk: samples per chunk (None: the study's default), rounded up to the device count.
+      devices: the devices to split each chunk over (None: the study's default).
+    """
+
+    out: str | None = None
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool | None = None
+    checkpoint_every: float = 2.0
+    chunk: int | None = None
+    devices: tuple | None = None
+
+    def __post_init__(self):
+        if self.resume and self.out is None:
+            raise ValueError("resume needs out, the folder of the run to continue")
+        if self.resume and self.overwrite:
+            raise ValueError("give resume or overwrite, not both")
+        if self.chunk is not None and (not isinstance(self.chunk, (int, np.integer)) or self.chunk < 1):
+            raise ValueError(f"chunk must be a positive integer, got {self.chunk!r}")
+        if not self.checkpoint_every >= 0:
+            raise ValueError(f"checkpoint_every must be at least 0 s, got {self.checkpoint_every}")
+        if self.devices is not None:
+            object.__setattr__(self, "devices", tuple(self.devices))
+
+    def check_folder(self) -> None:
+        """The folder rule, checked before any work: a folder holding a run needs ``resume`` or
+        ``overwrite``."""
+        if self.out and os.path.exists(os.path.join(self.out, STATE_FILE)) and not (self.resume or self.overwrite):
+            raise ValueError(
+                f"{self.out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
+                "start it again with overwrite=True (--overwrite), or choose another folder"
+            )
+
+    def device_list(self) -> tuple:
+        """The devices (default: ``jax.devices()``, every process's)."""
+        return tuple(jax.devices()) if self.devices is None else self.devices
+
+
+def run_settings(run: RunSettings | None) -> RunSettings:
+    """``run``, or the default settings for None; its folder checked (:meth:`RunSettings.check_folder`)."""
+    run = RunSettings() if run is None else run
+    if not isinstance(run, RunSettings):
+        raise ValueError(f"run must be an rpsjax.RunSettings, got {type(run).__name__}")
+    run.check_folder()
+    return run
+
+
 class ChunkedRun:
-    """A sampled study run chunk by chunk with running totals: the folder rules (``resume``,
-    ``overwrite``), the checkpoint of the totals every ``checkpoint_every`` seconds (atomic, by
-    process 0), and the progress bar. Shared by :func:`montecarlo` and
-    :func:`rpsjax.calibration_study`.
+    """A sampled study run chunk by chunk with running totals: the folder rules of its
+    :class:`RunSettings`, the checkpoint of the totals every ``checkpoint_every`` seconds (atomic,
+    by process 0), and the progress bar. Shared by the Monte Carlo, calibration and workspace
+    studies.
 
     ``config``: the settings that must match on resume (JSON-able, hashed); ``totals``: the
     empty running totals (a dict of NumPy arrays), replaced by the checkpoint's on resume.
     """
 
-    def __init__(
-        self,
-        out,
-        config: dict,
-        totals: dict,
-        *,
-        samples: int,
-        chunk: int,
-        resume: bool,
-        overwrite: bool,
-        progress,
-        checkpoint_every: float,
-        label: str,
-    ):
-        self.check_folder(out, resume, overwrite)
+    def __init__(self, run: RunSettings, config: dict, totals: dict, *, samples: int, chunk: int, label: str):
+        run.check_folder()
+        out, resume = run.out, run.resume
         self.out, self.samples, self.chunk = out, samples, chunk
         self.n_chunks = -(-samples // chunk)
         self.state_path = os.path.join(out, STATE_FILE) if out else None
         self.writer = jax.process_index() == 0
-        self.checkpoint_every = checkpoint_every
+        self.checkpoint_every = run.checkpoint_every
         self.digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
         self.totals, self.done = totals, 0
         if self.state_path and os.path.exists(self.state_path) and not resume and self.writer:
@@ -117,22 +166,8 @@ class ChunkedRun:
                         )
                     self.done = int(st["done"])
                     self.totals = {k: st[k] for k in totals}
-        enabled = sys.stderr.isatty() if progress is None else progress
+        enabled = sys.stderr.isatty() if run.progress is None else run.progress
         self.bar = Progress(samples, min(self.done * chunk, samples), enabled, label)
-
-    @staticmethod
-    def check_folder(out, resume: bool, overwrite: bool) -> None:
-        """The folder rules, checked before any work: a folder holding a run needs ``resume``
-        or ``overwrite``; ``resume`` needs a folder."""
-        if resume and out is None:
-            raise ValueError("resume needs out, the folder of the run to continue")
-        if resume and overwrite:
-            raise ValueError("give resume or overwrite, not both")
-        if out and os.path.exists(os.path.join(out, STATE_FILE)) and not (resume or overwrite):
-            raise ValueError(
-                f"{out} already holds a run ({STATE_FILE}): continue it with resume=True (--resume), "
-                "start it again with overwrite=True (--overwrite), or choose another folder"
-            )
 
     def save(self, done_chunks) -> None:
         if self.state_path and self.writer:

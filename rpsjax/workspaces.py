@@ -17,7 +17,6 @@ point (6-neighbours on the grid) are the region a machine can be moved through f
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -311,7 +310,7 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
     return lambda start, *args: counted(indices(start), *args)
 
 
-def _check_study(commands, samples, p, chunk) -> None:
+def _check_study(commands, samples, p) -> None:
     """A ValueError for a :func:`workspace_study` argument out of its range."""
     if commands not in COMMANDS:
         raise ValueError(f"commands must be one of {COMMANDS}, got {commands!r}")
@@ -319,8 +318,6 @@ def _check_study(commands, samples, p, chunk) -> None:
         raise ValueError(f"samples must be an integer in [1, 2**31), got {samples!r}")
     if not 0 < p <= 1:
         raise ValueError(f"p must be in (0, 1], got {p!r}")
-    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
 
 
 def workspace_study(
@@ -336,56 +333,40 @@ def workspace_study(
     commands: str = "nominal",
     p: float = 0.99,
     threshold: float = NEAR_SINGULAR,
-    chunk: int | None = None,
-    out: str | None = None,
-    resume: bool = False,
-    overwrite: bool = False,
-    progress: bool | None = None,
-    checkpoint_every: float = 2.0,
     max_steps: int = solve.DEFAULT_MAX_STEPS,
-    devices: Sequence[jax.Device] | None = None,
+    run: runs.RunSettings | None = None,
 ) -> WorkspaceStudy:
     """Which grid points ``p`` of the manufactured manipulators reach: sample ``i`` has the errors
     of sample ``i`` of :func:`rpsjax.montecarlo` with the same seed (``spec`` a
     :class:`rpsjax.ToleranceSpec`), commanded as ``commands`` says (:data:`COMMANDS`); a point
     counts for a sample when its solve converged, every margin to the limits is positive and the
     solve's inverse condition number (the FDS's for ``"nominal"``, the IDS's for ``"own"``) is above
-    ``threshold``. ``chunk`` samples are solved at once (default: about 65,536 solves), split over
-    ``devices`` (default ``jax.devices()``; on several processes, every process's); ``out``,
-    ``resume``, ``overwrite``, ``progress``, ``checkpoint_every`` as for :func:`rpsjax.montecarlo`
-    (the counts are checkpointed in ``out/state.npz`` by process 0; a resumed run gives the
-    uninterrupted numbers, and so does any chunk size or device count)."""
-    _check_study(commands, samples, p, chunk)
-    runs.ChunkedRun.check_folder(out, resume, overwrite)
+    ``threshold``. ``run`` (:class:`rpsjax.RunSettings`) says where the study goes and how it
+    runs: ``chunk`` samples are solved at once (default: about 65,536 solves), split over
+    ``devices`` (default ``jax.devices()``; on several processes, every process's); the counts
+    are checkpointed in ``out/state.npz`` by process 0, and a resumed run gives the uninterrupted
+    numbers, as does any chunk size or device count."""
+    _check_study(commands, samples, p)
+    run = runs.run_settings(run)
     nominal = workspace(geometry, limits, z, psi, theta, threshold=threshold, max_steps=max_steps)
-    devices = tuple(jax.devices() if devices is None else devices)
+    devices = run.device_list()
     n_points = len(nominal.tasks)
-    chunk = runs.chunk_size(chunk, max(1, 65536 // n_points), samples, len(devices))
+    chunk = runs.chunk_size(run.chunk, max(1, 65536 // n_points), samples, len(devices))
     config = {"spec": spec.to_dict(), "geometry": geometry.to_dict(), "limits": limits.to_dict(), "samples": int(samples),
               "seed": int(seed), "commands": commands, "threshold": float(threshold), "chunk": int(chunk),
               "grid": [a.tolist() for a in nominal.axes], "max_steps": int(max_steps)}  # fmt: skip
-    state = runs.ChunkedRun(
-        out,
-        config,
-        {"count": np.zeros(n_points, np.int64)},
-        samples=samples,
-        chunk=chunk,
-        resume=resume,
-        overwrite=overwrite,
-        progress=progress,
-        checkpoint_every=checkpoint_every,
-        label="rpsjax workspace-study",
-    )
+    state = runs.ChunkedRun(run, config, {"count": np.zeros(n_points, np.int64)}, samples=samples, chunk=chunk,
+                            label="rpsjax workspace-study")  # fmt: skip
     problem, known = (solve.FDS, np.asarray(nominal.solution.q)) if commands == "nominal" else (solve.IDS, nominal.tasks)
     normal = tuple(int(i) for i in np.nonzero(spec.sigma > 0)[0])
-    run = _chunk_fn(problem, chunk, max_steps, devices, normal)
+    chunk_fn = _chunk_fn(problem, chunk, max_steps, devices, normal)
     args = (samples, jax.random.PRNGKey(seed), jnp.asarray(spec.bound), jnp.asarray(spec.sigma))
     rest = (geometry, limits.values(), float(threshold))
     blocks = [jnp.asarray(b) for b in _point_blocks(known, POINTS_PER_PROGRAM)]
     gather = runs.gather_function()
 
     def dispatch(i):  # every block of grid points for chunk i's machines
-        return [run(i * chunk, *args, b, *rest) for b in blocks]
+        return [chunk_fn(i * chunk, *args, b, *rest) for b in blocks]
 
     def collect(i, counts):
         got = np.concatenate([np.asarray(gather(c)).sum(0) for c in counts])[:n_points]

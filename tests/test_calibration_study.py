@@ -39,11 +39,10 @@ SAMPLES, CHUNK, SEED = 192, 64, 3
 NOMINAL = rpsjax.Geometry.nominal()
 
 
-def _study(**kw):
-    args = dict(
-        noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, chunk=CHUNK, progress=False, prior=None
-    )
-    return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, **{**args, **kw})
+def _study(chunk=CHUNK, **kw):
+    args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, prior=None)
+    run = rpsjax.RunSettings(chunk=chunk, progress=False)
+    return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, run=run, **{**args, **kw})
 
 
 @pytest.fixture(scope="module")

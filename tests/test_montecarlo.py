@@ -11,8 +11,8 @@ import pytest
 from conftest import kill_at_first_checkpoint
 
 import rpsjax
+from rpsjax import RunSettings, runs
 from rpsjax import monte_carlo as mc
-from rpsjax import runs
 from rpsjax import tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
@@ -40,10 +40,8 @@ def run(tmp_path_factory):
         q=Q,
         samples=SAMPLES,
         seed=SEED,
-        chunk=CHUNK,
-        out=str(out),
         keep_samples=True,
-        progress=False,
+        run=RunSettings(out=str(out), chunk=CHUNK, progress=False),
     )
     return res, out
 
@@ -106,8 +104,7 @@ def test_sampled_moments_match_the_linearised_prediction():
         q=Q,
         samples=SAMPLES,
         seed=SEED + 1,
-        chunk=CHUNK,
-        progress=False,
+        run=RunSettings(chunk=CHUNK, progress=False),
     )  # same shapes: no new compile
     n = res.count[:, None, None]
     sd = np.sqrt(np.diagonal(res.linear_cov, axis1=-2, axis2=-1))
@@ -172,11 +169,11 @@ def test_a_used_folder_needs_resume_or_overwrite_and_the_settings_are_recorded(r
     spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
     again = tmp_path / "again"
     shutil.copytree(out, again)
-    kw = dict(q=Q, samples=SAMPLES, seed=SEED, chunk=CHUNK, progress=False)
+    kw = dict(q=Q, samples=SAMPLES, seed=SEED)
     with pytest.raises(ValueError, match=r"resume=True \(--resume\).*overwrite=True \(--overwrite\)"):
-        mc.montecarlo(spec, g, out=str(again), **kw)
+        mc.montecarlo(spec, g, run=RunSettings(out=str(again), chunk=CHUNK, progress=False), **kw)
     # Overwrite at twice the tolerances (same shapes: no new compile).
-    res2 = mc.montecarlo(spec, g, out=str(again), overwrite=True, scale=2.0, **kw)
+    res2 = mc.montecarlo(spec, g, scale=2.0, run=RunSettings(out=str(again), overwrite=True, chunk=CHUNK, progress=False), **kw)
     assert not list((again / "samples").glob("chunk_*.npz"))  # the old run's samples are gone
     np.testing.assert_allclose(res2.linear_cov, 4 * res.linear_cov, rtol=1e-12, atol=0)
     saved = json.loads((again / runs.RESULTS_FILE).read_text())
@@ -248,7 +245,7 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="batch shape"):
         mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
     with pytest.raises(ValueError, match="resume needs out"):
-        mc.montecarlo(spec, g, q=Q, samples=10, resume=True)
+        mc.montecarlo(spec, g, q=Q, samples=10, run=RunSettings(resume=True))
     with pytest.raises(ValueError, match="scale"):
         mc.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
 
@@ -326,7 +323,12 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
 def test_chunk_size_does_not_change_the_numbers(run):
     res, _ = run
     other = mc.montecarlo(
-        tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal(), q=Q, samples=SAMPLES, seed=SEED, chunk=4 * CHUNK, progress=False
+        tol.tolerance_spec(SPEC),
+        rpsjax.Geometry.nominal(),
+        q=Q,
+        samples=SAMPLES,
+        seed=SEED,
+        run=RunSettings(chunk=4 * CHUNK, progress=False),
     )
     np.testing.assert_array_equal(other.count, res.count)
     np.testing.assert_array_equal(other.hist, res.hist)
@@ -339,7 +341,7 @@ def test_tasks_commanded_through_the_legs_and_solved_by_ids():
     spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
     task = mc.workspace_grid([1.85], [0.0, 0.1], [0.05])
     assert task.shape == (2, 3) and np.allclose(task, [[1.85, 0.0, 0.05], [1.85, 0.1, 0.05]])
-    kw = dict(samples=CHUNK * 2, seed=SEED, chunk=CHUNK, progress=False)
+    kw = dict(samples=CHUNK * 2, seed=SEED, run=RunSettings(chunk=CHUNK, progress=False))
     commanded = mc.montecarlo(spec, g, task=task, kind="fds", **kw)
     direct = mc.montecarlo(spec, g, q=np.asarray(rpsjax.ids(task, g).q), **kw)
     np.testing.assert_array_equal(commanded.mean, direct.mean)

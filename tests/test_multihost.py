@@ -19,8 +19,8 @@ RUNS = textwrap.dedent("""
                                   "dq": {"bound": 2e-3}})
     def workspace_counts(out=None):
         st = rpsjax.workspace_study(spec, rpsjax.Geometry.nominal(), rpsjax.Limits(q_max=1.95), [1.85, 1.9],
-                                    np.linspace(-0.1, 0.1, 5), [-0.05, 0.0, 0.05], samples=96, chunk=32,
-                                    commands="own", out=out, progress=False)
+                                    np.linspace(-0.1, 0.1, 5), [-0.05, 0.0, 0.05], samples=96, commands="own",
+                                    run=rpsjax.RunSettings(out=out, chunk=32, progress=False))
         return (st.fraction * 96).round().astype(int).tolist()
 """)
 SCRIPT = (
@@ -29,7 +29,7 @@ SCRIPT = (
     + textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     rpsjax.montecarlo(spec, rpsjax.Geometry.nominal(), q=np.array([[1.9, 1.9, 1.9], [1.8, 2.0, 1.95]]),
-                      samples=2048, chunk=512, out=out, progress=False)
+                      samples=2048, run=rpsjax.RunSettings(out=out, chunk=512, progress=False))
     print("REACHED", json.dumps(workspace_counts(out + "_workspace")))
 """)
 )

@@ -22,8 +22,8 @@ STUDY = PROLOGUE + textwrap.dedent("""
     def study(devices, folder):
         st = rpsjax.calibration_study(rpsjax.tolerance_spec({"r_b": {"bound": 1e-3}, "dq": {"bound": 1e-3}}),
                                       rpsjax.Geometry.nominal(), np.random.default_rng(0).uniform(1.8, 2.1, (12, 3)),
-                                      noise=(2e-5, 1e-4), samples=4, chunk=4, validation=np.full((2, 3), 1.9),
-                                      out=folder, progress=False, devices=devices)
+                                      noise=(2e-5, 1e-4), samples=4, validation=np.full((2, 3), 1.9),
+                                      run=rpsjax.RunSettings(out=folder, chunk=4, progress=False, devices=devices))
         return {"count": st.count.tolist(), "mean": st.mean.tolist(), "cov": st.cov.tolist(),
                 "used": int(st.used), "status": st.status.tolist(), "parameter_mean": st.parameter_mean.tolist()}
     print("STUDY", json.dumps(study(jax.devices(), out + "_study")))

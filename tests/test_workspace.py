@@ -177,14 +177,16 @@ def test_the_share_of_manufactured_machines_that_reach_a_point_is_the_closed_for
     spec = rpsjax.tolerance_spec({"dq": {"bound": b}})
     lim = rpsjax.Limits(q_max=q_max)
     axes = (np.linspace(1.92, 1.955, 7), np.radians([-2.0, 0.0, 2.0]), np.radians([-2.0, 0.0, 2.0]))  # 63 points
-    own = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="own", chunk=64)
+    own = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="own", run=rpsjax.RunSettings(chunk=64))
     q = np.asarray(own.nominal.solution.q)
     expected = np.prod(np.clip((b - q + q_max) / (2 * b), 0.0, 1.0), -1)
     assert 0.1 < np.mean((expected > 0.05) & (expected < 0.95))  # points inside the transition
     band = 4.5 * np.sqrt(expected * (1 - expected) / samples) + 1.0 / samples
     assert np.all(np.abs(own.fraction - expected) <= band), np.round(own.fraction - expected, 3)
     assert own.volume == pytest.approx(np.sum(own.fraction >= 0.99) * 0.035 / 6 * np.radians(2.0) ** 2, rel=1e-12)
-    uncalibrated = rpsjax.workspace_study(spec, NOMINAL, lim, *axes, samples=samples, commands="nominal", chunk=64)
+    uncalibrated = rpsjax.workspace_study(
+        spec, NOMINAL, lim, *axes, samples=samples, commands="nominal", run=rpsjax.RunSettings(chunk=64)
+    )
     np.testing.assert_array_equal(uncalibrated.fraction, own.nominal.reachable.astype(float))
 
 
@@ -288,10 +290,8 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
             lim,
             *axes,
             samples=128,
-            chunk=64,
             commands="own",
-            progress=False,
-            **kw,
+            run=rpsjax.RunSettings(chunk=64, progress=False, **kw),
         )
 
     plain = run()
@@ -324,9 +324,6 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
             lim,
             *axes,
             samples=128,
-            chunk=64,
             commands="nominal",
-            progress=False,
-            out=str(tmp_path / "run"),
-            resume=True,
+            run=rpsjax.RunSettings(chunk=64, progress=False, out=str(tmp_path / "run"), resume=True),
         )

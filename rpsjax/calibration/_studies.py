@@ -651,15 +651,9 @@ def calibration_study(
     frames: Frames | None = None,
     targets: ArrayLike | None = None,
     free: Sequence[str] | None = None,
-    chunk: int | None = None,
-    out: str | None = None,
-    resume: bool = False,
-    overwrite: bool = False,
-    progress: bool | None = None,
-    checkpoint_every: float = 2.0,
     max_steps: int = 100,
     prior: ToleranceSpec | dict | None = tol.PAPER_SPEC,
-    devices: Sequence[jax.Device] | None = None,
+    run: runs.RunSettings | None = None,
 ) -> CalibrationStudy:
     """Calibrate ``samples`` simulated manipulators and measure how good the identified models are.
 
@@ -676,15 +670,16 @@ def calibration_study(
         :data:`rpsjax.frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
       free: parameters to identify (default: the identifiable subset at the nominal, of the
         measurements and the prior).
-      chunk: calibrations per batch (default 256, rounded up to the device count); out, resume,
-        overwrite, progress, checkpoint_every: as for :func:`rpsjax.montecarlo` (``out`` gets
-        ``state.npz`` and ``results.json``).
-      devices: the devices to split each chunk's calibrations over, each process's together in
-        process order (default: the first device of every process): each process calibrates
-        its devices' share, the results are gathered to every process, and process 0 writes. A
-        calibration's iterates depend on its batch at rounding level, so another split changes
-        the numbers within the fits' convergence (``jax.devices()`` uses every device).
       max_steps: Levenberg iterations per calibration.
+      run: where the study goes and how it runs (:class:`rpsjax.RunSettings`: the folder for
+        ``state.npz`` and ``results.json``, resume, overwrite, progress, checkpoints). Its
+        ``chunk``: calibrations per batch (default 256, rounded up to the device count). Its
+        ``devices``: the devices to split each chunk's calibrations over, each process's
+        together in process order (default: the first device of every process): each process
+        calibrates its devices' share, the results are gathered to every process, and process
+        0 writes. A calibration's iterates depend on its batch at rounding level, so another
+        split changes the numbers within the fits' convergence (``jax.devices()`` uses every
+        device).
 
       prior: the calibrations' prior, as for :func:`rpsjax.calibrate` (default, as there, the
         paper's error box; None: plain least squares). The first-order covariance the study
@@ -695,17 +690,16 @@ def calibration_study(
     """
     prior = prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
-    runs.ChunkedRun.check_folder(out, resume, overwrite)
+    run = runs.run_settings(run)
     validation, task = _validation_set(validation, nominal)
     plan = _plan(
-        spec, nominal, q, noise, measurement, targets, frames, free, prior, validation, samples, chunk, devices, max_steps
+        spec, nominal, q, noise, measurement, targets, frames, free, prior, validation, samples, run.chunk, run.devices, max_steps
     )
     blank, config = _empty(len(validation), len(plan.names)), _config(plan, seed)
-    state = runs.ChunkedRun(out, config, blank, samples=samples, chunk=plan.chunk, resume=resume, overwrite=overwrite,
-                          progress=progress, checkpoint_every=checkpoint_every, label=_LABEL)  # fmt: skip
+    state = runs.ChunkedRun(run, config, blank, samples=samples, chunk=plan.chunk, label=_LABEL)
     key = jax.random.PRNGKey(seed)
     totals = state.run(lambda i: i, lambda i, _: _collect(plan, key, state.totals, i))
     result = _study_result(totals, samples, seed, q, validation, task, plan.names, plan.free_mask, _settings(plan))
-    if out and state.writer:
-        write_text(os.path.join(out, runs.RESULTS_FILE), json_text(result.to_json(), indent=1))
+    if run.out and state.writer:
+        write_text(os.path.join(run.out, runs.RESULTS_FILE), json_text(result.to_json(), indent=1))
     return result
