@@ -246,6 +246,14 @@ def test_bad_arguments_are_refused():
         mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
     with pytest.raises(ValueError, match="resume needs out"):
         mc.montecarlo(spec, g, q=Q, samples=10, run=RunSettings(resume=True))
+    with pytest.raises(ValueError, match="resume or overwrite, not both"):
+        RunSettings(out="x", resume=True, overwrite=True)
+    with pytest.raises(ValueError, match="chunk must be a positive integer"):
+        RunSettings(chunk=0)
+    with pytest.raises(ValueError, match="keep_samples needs run.out"):
+        mc.montecarlo(spec, g, q=Q, samples=10, keep_samples=True)
+    with pytest.raises(ValueError, match="run must be an rpsjax.RunSettings"):
+        mc.montecarlo(spec, g, q=Q, samples=10, run={"out": "x"})
     with pytest.raises(ValueError, match="scale"):
         mc.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
 
