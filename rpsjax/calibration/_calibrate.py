@@ -168,19 +168,23 @@ def _start(nominal, frames: Frames, targets, c):
     return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
 
 
-def _triangular(jw, free_mask, extra):
+def _triangular(jw, free_mask, extra, block: int = 128):
     """The triangular factor ``R (C, K, K)`` of the free columns of ``jw (C, M, P)`` with the
     diagonal rows ``extra (C, P)`` (or None) appended, and which calibrations leave a direction
     of them undetermined ``(C,)`` (a singular value of R, those of the columns, at or below the
-    rank threshold)."""
+    rank threshold). Factored ``block`` calibrations at a time in one reused buffer (a buffer
+    for all of them is tens of megabytes of fresh pages, each written once)."""
     c, m, _ = jw.shape
     cols = np.flatnonzero(free_mask)
     k = len(cols)
-    j = np.zeros((c, m + (0 if extra is None else k), k))  # (one copy of the free columns, the rows below)
-    np.take(jw, cols, axis=2, out=j[:, :m], mode="clip")
-    if extra is not None:
-        j[:, m + np.arange(k), np.arange(k)] = extra[:, cols]
-    r = np.linalg.qr(j, mode="r")
+    j = np.zeros((min(block, c), m + (0 if extra is None else k), k))  # the free columns, the rows below
+    r = np.empty((c, k, k))
+    for lo in range(0, c, block):
+        n = min(block, c - lo)
+        np.take(jw[lo : lo + n], cols, axis=2, out=j[:n, :m], mode="clip")
+        if extra is not None:
+            j[:n, m + np.arange(k), np.arange(k)] = extra[lo : lo + n, cols]
+        r[lo : lo + n] = np.linalg.qr(j[:n], mode="r")
     sv = np.linalg.svd(r, compute_uv=False)
     return r, sv[:, -1] <= RANK_RTOL * sv[:, 0]
 
