@@ -233,12 +233,11 @@ def one_problem(args, batch_shape):
 
 
 def reshaped(arrays, batch_shape):
-    """One problem's results (no batch axis) with the batch shape of the call (``()`` as they
-    are), reshaped in one small program (an eager reshape of each would be a dispatch each)."""
+    """One problem's results (no batch axis, concrete: :func:`one_problem` takes no traced input)
+    with the batch shape of the call (``()`` as they are), reshaped in one small program (an
+    eager reshape of each would be a dispatch each)."""
     if batch_shape == ():
         return tuple(arrays)
-    if any(isinstance(a, jax.core.Tracer) for a in arrays):
-        return tuple(a.reshape(batch_shape + a.shape) for a in arrays)
     return _reshape_all(tuple(arrays), tuple(tuple(batch_shape) + a.shape for a in arrays))
 
 
