@@ -604,30 +604,21 @@ def main():
     p.add_argument("--sizes-only", action="store_true", help="only the size sweep (no peers): a quick check of a change")
     p.add_argument("--warm-up-only", action="store_true", help="only the cost of a pause (bench_warm_up), in a fresh process")
     args = p.parse_args()
-    ran_on = commit()  # before any results file is opened (opening one for writing changes the work tree)
-    warm = bench_warm_up()  # first, in a process that has run nothing else
-    if args.warm_up_only:
+    meta = dict(  # the commit before any results file is opened (opening one for writing changes the work tree)
+        device=jax.devices()[0].platform, commit=commit(), command="python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:])
+    )
+
+    def save(name, **results):  # beside --json, or as it (nothing without it)
         if args.json:
-            with open(os.path.join(os.path.dirname(args.json), "solve_warm_up_cpu.json"), "w") as f:
-                command = "python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:])
-                json.dump(dict(warm_up=warm, device=jax.devices()[0].platform, commit=ran_on, command=command), f, indent=1)
-        return
+            with open(os.path.join(os.path.dirname(args.json), name or os.path.basename(args.json)), "w") as f:
+                json.dump({**results, **meta}, f, indent=1)
+
+    warm = None if args.sizes_only else bench_warm_up()  # first, in a process that has run nothing else
+    if args.warm_up_only:
+        return save("solve_warm_up_cpu.json", warm_up=warm)
     sizes = bench_sizes([int(n) for n in args.sizes.split(",") if n], max(args.repeats, 5)) if args.sizes else []
     if args.sizes_only:
-        if args.json:
-            out = os.path.join(os.path.dirname(args.json), "solve_sizes_cpu.json")  # beside the full run's file
-            with open(out, "w") as f:
-                json.dump(
-                    dict(
-                        sizes=sizes,
-                        device=jax.devices()[0].platform,
-                        commit=ran_on,
-                        command="python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:]),
-                    ),
-                    f,
-                    indent=1,
-                )
-        return
+        return save("solve_sizes_cpu.json", sizes=sizes)
     rows = []
     for kind in ("fds", "ids"):
         for per_problem in (False, True):
@@ -656,21 +647,7 @@ def main():
             )
     s = bench_stragglers(args.n, args.repeats)
     print(f"stragglers: {s}", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(
-                dict(
-                    rows=rows,
-                    stragglers=s,
-                    warm_up=warm,
-                    sizes=sizes,
-                    device=jax.devices()[0].platform,
-                    commit=ran_on,
-                    command="python benchmarks/bench_solve.py " + shlex.join(sys.argv[1:]),
-                ),
-                f,
-                indent=1,
-            )
+    save(None, rows=rows, stragglers=s, warm_up=warm, sizes=sizes)
 
 
 if __name__ == "__main__":
