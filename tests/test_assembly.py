@@ -142,23 +142,32 @@ def test_counts_are_even_or_flagged(problems):
     """Real roots of a real system come in pairs only with multiplicity: where the number of
     solutions drops along a segment of leg lengths (the nominal manipulator, problems 0 and 1,
     16 and 12 solutions), bracketed by bisection to a few ulp, it drops by a pair, and the two
-    modes about to merge are flagged near_double on the side where they still exist; an odd
-    count (a pair merged into one) is flagged too, never a solution silently lost."""
+    modes about to merge are flagged near_double on the side where they still exist. Bisected
+    on to adjacent floats, the pair meets closer than the 1e-7 rad that makes two solutions one:
+    that odd count (a pair merged into one) is flagged too, never a solution silently lost."""
     q, g, a = problems
     nominal = rpsjax.Geometry.nominal()
     along = lambda t: rpsjax.fds_all(q[0] + t * (q[1] - q[0]), nominal)  # noqa: E731
-    lo, hi, first = 0.0, 1.0, int(along(0.0).count)
+    first = int(along(0.0).count)
     assert first != int(along(1.0).count)
-    while hi - lo > 1e-13:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if int(along(mid).count) == first else (lo, mid)
+
+    def bisect(lo, hi, width):  # -> the bracket and what was met in it
+        seen = []
+        while hi - lo > width and (mid := 0.5 * (lo + hi)) not in (lo, hi):
+            seen.append(along(mid))
+            lo, hi = (mid, hi) if int(seen[-1].count) == first else (lo, mid)
+        return lo, hi, seen
+
+    lo, hi, _ = bisect(0.0, 1.0, 1e-13)
     before, after = along(lo), along(hi)
     assert int(before.count) - int(after.count) == 2
     assert np.asarray(before.near_double).sum() >= 2
-    for s in (a, before, after):
+    seen = [a, before, after] + bisect(lo, hi, 0.0)[2]
+    odd = [int(s.count) % 2 == 1 for s in seen[1:]]
+    assert any(odd), "no merged pair met at adjacent floats: the check below would be vacuous"
+    for s in seen:
         count, near = np.asarray(s.count), np.asarray(s.near_double)
-        odd = count % 2 == 1
-        assert np.all(near[odd].any(-1))
+        assert np.all(near[count % 2 == 1].any(-1))
 
 
 def test_batch_equals_one_by_one(problems):
