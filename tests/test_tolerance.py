@@ -146,9 +146,8 @@ def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
 
 def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case2):
     """First order: the exact maximum of the linearised metric over all 2^22 vertices of the box
-    (a convex function of delta peaks at a vertex). Nonlinear: a local maximiser in the box, so
-    the true metric's gradient points out of the box where a parameter sits at its bound and
-    vanishes where it does not."""
+    (a convex function of delta peaks at a vertex). Nonlinear: a strict local maximiser in the
+    box, certified at first order by the true metric's gradient."""
     spec = tol.tolerance_spec(SPEC)
     wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
     jac = np.asarray(tol.sensitivity("fds", Q, case2).joints).reshape(3, 3, 22).transpose(2, 0, 1).reshape(22, 9)
@@ -164,13 +163,13 @@ def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case
     # The nonlinear worst case: KKT conditions of the box.
     metric = tol.displacement_metric("fds", Q, case2)
     g = np.asarray(jax.grad(lambda d: jnp.sum(metric(d[None])[0]))(jnp.asarray(wc.nonlinear_delta)))
-    at_upper = wc.nonlinear_delta >= spec.box * (1 - 1e-9)
-    at_lower = wc.nonlinear_delta <= -spec.box * (1 - 1e-9)
-    inside = ~(at_upper | at_lower)
-    scale = np.max(np.abs(g) * spec.box)  # gradient times the box: metres per box width
-    assert np.all(g[at_upper] * spec.box[at_upper] >= -1e-6 * scale)
-    assert np.all(g[at_lower] * spec.box[at_lower] <= 1e-6 * scale)
-    assert np.all(np.abs(g[inside] * spec.box[inside]) <= 1e-3 * scale), (g * spec.box)[inside] / scale
+    # A vertex of the box where the gradient points strictly out of the box in every coordinate
+    # is a strict local maximum (every feasible direction lowers the metric to first order): the
+    # ascent ends at one (an ascent stopped inside the box, or at a vertex a feasible step would
+    # improve, fails).
+    assert np.all(np.abs(wc.nonlinear_delta) >= spec.box * (1 - 1e-9))
+    outward = g * spec.box * np.sign(wc.nonlinear_delta)  # metres per box width
+    assert np.all(outward > 0), outward / np.max(np.abs(outward))
     assert wc.nonlinear >= wc.first_order * 0.99
 
 
