@@ -17,7 +17,9 @@ import jax
 import numpy as np
 
 import rpsjax
-from rpsjax import batching, solve, testing
+from rpsjax import _batching as batching
+from rpsjax import _solve as solve
+from rpsjax import testing
 
 
 def median_time(fn, repeats):

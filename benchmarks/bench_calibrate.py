@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares, root
 
 import rpsjax
-from rpsjax import calibration as cal
+from rpsjax import _calibration as cal
 from rpsjax import testing
 
 NOISE = (2e-5, 1e-4)

@@ -4,7 +4,7 @@
 Both sides calibrate batches of the same size (``--chunk``) of 30-configuration pose
 calibrations of the same kind of problem: true manipulators drawn from the same spec
 (figures/montecarlo/spec.json, by ``monte_carlo.sample_errors``), instruments anywhere in
-``rpsjax.frames.INSTRUMENT_BOX``, the same noise. The plain side gets its measurements
+``rpsjax._frames.INSTRUMENT_BOX``, the same noise. The plain side gets its measurements
 ready-made (``rpsjax.testing.simulate``) and is timed on ``calibrate`` alone; the study does everything (draws, simulation, calibration, validation at
 75 configurations, statistics, checkpoints). Medians of ``--repeats``; the first call of each is
 reported apart (compilation). Memory: the peak resident size of a fresh process running a study
@@ -34,8 +34,9 @@ N = 30
 
 def _study(samples, chunk, out=None):
     import rpsjax
-    from rpsjax import calibration as cs
-    from rpsjax import testing, tolerance
+    from rpsjax import _calibration as cs
+    from rpsjax import _tolerance as tolerance
+    from rpsjax import testing
 
     spec = tolerance.load_tolerance_spec(os.path.join(ROOT, "figures", "montecarlo", "spec.json"))
     q = testing.random_q(np.random.default_rng(0), N)
@@ -69,9 +70,10 @@ def main():
     if args.memory_child:
         memory(*args.memory_child)
         return
-    from rpsjax import calibration as cal
-    from rpsjax import monte_carlo as mc
-    from rpsjax import testing, tolerance
+    from rpsjax import _calibration as cal
+    from rpsjax import _monte_carlo as mc
+    from rpsjax import _tolerance as tolerance
+    from rpsjax import testing
 
     c = args.chunk
     rng = np.random.default_rng(1)
@@ -79,7 +81,7 @@ def main():
     delta = mc.sample_errors(
         jax.random.PRNGKey(5), jax.numpy.arange(c), jax.numpy.asarray(spec.bound), jax.numpy.asarray(spec.sigma)
     )
-    true = rpsjax.geometry.add_errors(rpsjax.Geometry.nominal(), delta)
+    true = rpsjax._geometry.add_errors(rpsjax.Geometry.nominal(), delta)
     frames = testing.random_frames(rng, c)
     q = np.broadcast_to(testing.random_q(np.random.default_rng(0), N), (c, N, 3)).copy()
     measured, _ = testing.simulate(q, true, frames, noise=NOISE, rng=rng)

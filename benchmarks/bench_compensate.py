@@ -24,7 +24,7 @@ from timing import timed, write_result  # (benchmarks/, the folder of the script
 
 import rpsjax
 from rpsjax import testing
-from rpsjax.frames import compose, pose_matrix
+from rpsjax._frames import compose, pose_matrix
 from rpsjax.testing import numpy_geometry, numpy_rotation
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "compensate_cpu.json")

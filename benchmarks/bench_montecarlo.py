@@ -23,12 +23,12 @@ import jax
 import numpy as np
 
 import rpsjax
-from rpsjax import monte_carlo as mc
-from rpsjax import tolerance as tol
+from rpsjax import _monte_carlo as mc
+from rpsjax import _tolerance as tol
 
 # The paper's box scaled to a realistic shop tolerance: +-0.25 deg, +-0.13 mm.
 SPEC = {
-    f: {"bound": 0.1 * (rpsjax.geometry.ERROR_LENGTH if f in rpsjax.geometry.LENGTH_FIELDS else rpsjax.geometry.ERROR_ANGLE)}
+    f: {"bound": 0.1 * (rpsjax._geometry.ERROR_LENGTH if f in rpsjax._geometry.LENGTH_FIELDS else rpsjax._geometry.ERROR_ANGLE)}
     for f in ("zeta", "kappa", "gamma", "alpha", "beta", "r_p", "r_b", "dq")
 }
 Q = np.array([[1.956, 1.956, 1.956], [1.778, 2.159, 1.956], [1.85, 2.05, 1.9], [2.05, 1.8, 2.0]])

@@ -22,8 +22,8 @@ import numpy as np
 from timing import timed  # (benchmarks/, the folder of the script)
 
 import rpsjax
-from rpsjax import tolerance as tol
-from rpsjax.solve import FDS
+from rpsjax import _tolerance as tol
+from rpsjax._solve import FDS
 
 H = 1e-6
 

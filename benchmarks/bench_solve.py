@@ -44,9 +44,10 @@ import numpy as np
 from timing import in_turn  # (benchmarks/, the folder of the script)
 
 import rpsjax
-from rpsjax import batching, testing
-from rpsjax import solve as S
-from rpsjax.geometry import FIELDS
+from rpsjax import _batching as batching
+from rpsjax import _solve as S
+from rpsjax import testing
+from rpsjax._geometry import FIELDS
 
 TOL = 1e-12
 

@@ -20,7 +20,7 @@ import numpy as np
 from timing import write_result  # (benchmarks/, the folder of the script)
 
 import rpsjax
-from rpsjax import tolerance as tol
+from rpsjax import _tolerance as tol
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results", "workspace_study_cpu.json")

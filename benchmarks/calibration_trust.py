@@ -25,8 +25,8 @@ import warnings
 import numpy as np
 
 import rpsjax
-from rpsjax import calibration as cal
-from rpsjax.geometry import parameters
+from rpsjax import _calibration as cal
+from rpsjax._geometry import parameters
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 import hidden_machine as hm  # noqa: E402

@@ -36,8 +36,8 @@ def reading_errors(q, model, model_frames, truth, true_frames):
     unidentifiable relocations, see Identifiability.)"""
     a = rpsjax.measure(rpsjax.fds(q, model).pose, model_frames)
     b = rpsjax.measure(rpsjax.fds(q, truth).pose, true_frames)
-    ra, _ = rpsjax.frames.pose_matrix(a)
-    rb, _ = rpsjax.frames.pose_matrix(b)
+    ra, _ = rpsjax._frames.pose_matrix(a)
+    rb, _ = rpsjax._frames.pose_matrix(b)
     cos = (jnp.trace(jnp.einsum("...ji,...jk->...ik", ra, rb), axis1=-2, axis2=-1) - 1) / 2
     return (np.asarray(jnp.linalg.norm(a[..., :3] - b[..., :3], axis=-1)), np.asarray(jnp.arccos(jnp.clip(cos, -1, 1))))
 

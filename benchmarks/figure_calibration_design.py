@@ -31,11 +31,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rpsjax  # noqa: E402
-from rpsjax import calibration as cd  # noqa: E402
-from rpsjax import calibration as cs  # noqa: E402
-from rpsjax import monte_carlo as mc  # noqa: E402
-from rpsjax import plots, tolerance  # noqa: E402
-from rpsjax.files import save_figure  # noqa: E402
+from rpsjax import _calibration as cd  # noqa: E402
+from rpsjax import _calibration as cs  # noqa: E402
+from rpsjax import _monte_carlo as mc  # noqa: E402
+from rpsjax import _tolerance as tolerance  # noqa: E402
+from rpsjax import plots  # noqa: E402
+from rpsjax._files import save_figure  # noqa: E402
 
 NOISES = ((2e-5, 1e-4), (1e-4, 5e-4))
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -3,53 +3,110 @@
 Importing rpsjax turns on JAX's float64 mode (``jax_enable_x64``), since the solver's
 tolerances are meant for float64. To work in float32 anyway, turn it off again after the
 import; rpsjax then warns once and scales its tolerances to float32.
+
+The public API is what this module exports (``__all__``), with :mod:`rpsjax.testing`, the
+paper's study (:mod:`rpsjax.study`, :mod:`rpsjax.plots`) and the command (:mod:`rpsjax.cli`);
+the modules whose names start with ``_`` are private and may change between versions.
 """
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from .assembly import MODES, Assemblies, fds_all  # noqa: E402
-from .cache import default_cache_dir, enable_compilation_cache  # noqa: E402
-from .calibration import (  # noqa: E402
-    Calibration,
-    CalibrationStudy,
-    Design,
-    Identifiability,
-    calibrate,
-    calibration_study,
-    design_calibration,
-    estimate_frames,
-    identifiability,
-    parameter_names,
+from ._assembly import (  # noqa: E402
+    MODES as MODES,
+    Assemblies as Assemblies,
+    fds_all as fds_all,
 )
-from .compensation import Compensation, compensate, compensate_path, path_problems  # noqa: E402
-from .frames import FRAME_NAMES, Frames, measure, measure_points  # noqa: E402
-from .geometry import FIELDS, Geometry, case2_errors, paper_case2, parameters, with_errors, with_parameters  # noqa: E402
-from .geometry import NAMES as PARAMETER_NAMES  # noqa: E402
-from .kinematics import (  # noqa: E402
-    joint_displacement,
-    leg_joints,
-    loop_residual,
-    platform_rotation,
-    spherical_joints,
+from ._cache import (  # noqa: E402
+    default_cache_dir as default_cache_dir,
+    enable_compilation_cache as enable_compilation_cache,
 )
-from .limits import LimitCheck, Limits, check_limits  # noqa: E402
-from .lm import MESSAGES, Status  # noqa: E402
-from .monte_carlo import MonteCarloResult, montecarlo, workspace_grid  # noqa: E402
-from .runs import RunSettings  # noqa: E402
-from .solve import Solution, fds, fds_start_pose, ids, ids_ideal  # noqa: E402
-from .workspaces import PathCheck, Workspace, WorkspaceStudy, check_path, workspace, workspace_study  # noqa: E402
-from .tolerance import (  # noqa: E402
-    PAPER_SPEC,
-    Sensitivity,
-    ToleranceSpec,
-    linear_covariance,
-    load_tolerance_spec,
-    ranking,
-    sensitivity,
-    tolerance_spec,
-    worst_case,
+from ._calibration import (  # noqa: E402
+    Calibration as Calibration,
+    CalibrationStudy as CalibrationStudy,
+    Design as Design,
+    Identifiability as Identifiability,
+    calibrate as calibrate,
+    calibration_study as calibration_study,
+    design_calibration as design_calibration,
+    estimate_frames as estimate_frames,
+    identifiability as identifiability,
+    parameter_names as parameter_names,
+)
+from ._compensation import (  # noqa: E402
+    Compensation as Compensation,
+    compensate as compensate,
+    compensate_path as compensate_path,
+    path_problems as path_problems,
+)
+from ._frames import (  # noqa: E402
+    FRAME_NAMES as FRAME_NAMES,
+    Frames as Frames,
+    measure as measure,
+    measure_points as measure_points,
+)
+from ._geometry import (  # noqa: E402
+    FIELDS as FIELDS,
+    Geometry as Geometry,
+    case2_errors as case2_errors,
+    paper_case2 as paper_case2,
+    parameters as parameters,
+    with_errors as with_errors,
+    with_parameters as with_parameters,
+)
+from ._geometry import (  # noqa: E402
+    NAMES as PARAMETER_NAMES,
+)
+from ._kinematics import (  # noqa: E402
+    joint_displacement as joint_displacement,
+    leg_joints as leg_joints,
+    loop_residual as loop_residual,
+    platform_rotation as platform_rotation,
+    spherical_joints as spherical_joints,
+)
+from ._limits import (  # noqa: E402
+    LimitCheck as LimitCheck,
+    Limits as Limits,
+    check_limits as check_limits,
+)
+from ._lm import (  # noqa: E402
+    MESSAGES as MESSAGES,
+    Status as Status,
+)
+from ._monte_carlo import (  # noqa: E402
+    MonteCarloResult as MonteCarloResult,
+    montecarlo as montecarlo,
+    workspace_grid as workspace_grid,
+)
+from ._runs import (  # noqa: E402
+    RunSettings as RunSettings,
+)
+from ._solve import (  # noqa: E402
+    Solution as Solution,
+    fds as fds,
+    fds_start_pose as fds_start_pose,
+    ids as ids,
+    ids_ideal as ids_ideal,
+)
+from ._workspaces import (  # noqa: E402
+    PathCheck as PathCheck,
+    Workspace as Workspace,
+    WorkspaceStudy as WorkspaceStudy,
+    check_path as check_path,
+    workspace as workspace,
+    workspace_study as workspace_study,
+)
+from ._tolerance import (  # noqa: E402
+    PAPER_SPEC as PAPER_SPEC,
+    Sensitivity as Sensitivity,
+    ToleranceSpec as ToleranceSpec,
+    linear_covariance as linear_covariance,
+    load_tolerance_spec as load_tolerance_spec,
+    ranking as ranking,
+    sensitivity as sensitivity,
+    tolerance_spec as tolerance_spec,
+    worst_case as worst_case,
 )
 
 __all__ = [

@@ -11,8 +11,8 @@ import sys
 
 import numpy as np
 
-from .cache import cache_disabled_by_environment, enable_compilation_cache
-from .files import OutputError, check_writable, json_text, write_text
+from ._cache import cache_disabled_by_environment, enable_compilation_cache
+from ._files import OutputError, check_writable, json_text, write_text
 
 OUTPUT_COLUMNS = (
     "x",
@@ -129,14 +129,14 @@ def _read_json(path, reader):
 
 def load_geometry(path):
     """The geometry JSON at ``path``, or the nominal manipulator for None."""
-    from .geometry import Geometry
+    from ._geometry import Geometry
 
     return Geometry.nominal() if path is None else _read_json(path, Geometry.from_json)
 
 
 def load_spec(path):
     """The tolerance spec JSON at ``path``; a missing or malformed file is an InputError."""
-    from .tolerance import load_tolerance_spec
+    from ._tolerance import load_tolerance_spec
 
     return _read_json(path, load_tolerance_spec)
 
@@ -165,7 +165,7 @@ def _known_in_radians(problem, x, degrees: bool, where: str) -> None:
 
 
 def _cmd_solve(args) -> int:
-    from . import solve
+    from . import _solve as solve
 
     geometry = load_geometry(args.geometry)
     problem = solve.problem(args.command)
@@ -179,10 +179,10 @@ def _cmd_solve(args) -> int:
     status = np.asarray(sol.status)
     failed = _report_unsolved(args.command, status, "problems did not converge", "data rows, 1-based; see the status column")
     if len(failed):
-        from .lm import Status
+        from ._lm import Status
 
         if np.any(status[failed] == Status.DEGENERATE):
-            from .geometry import FIELD_KINDS
+            from ._geometry import FIELD_KINDS
 
             print(
                 f"rpsjax {args.command}: DEGENERATE: two platform or base joints coincide in the geometry; {FIELD_KINDS}",
@@ -195,7 +195,7 @@ def assemblies_csv(asm, q, degrees: bool, extra_names=(), extra_rows=()) -> str:
     """Format flat Assemblies as CSV: one row per solution, ``mode`` (its slot, 0-based; -1 for
     an input row with no assembly, written with NaN and status STATIONARY), ``working`` (1 for
     the solution :func:`rpsjax.fds` returns), ``near_double`` (0/1), then :data:`OUTPUT_COLUMNS`."""
-    from .lm import Status
+    from ._lm import Status
 
     pose, lam = np.asarray(asm.pose), np.asarray(asm.lam)
     if degrees:
@@ -232,7 +232,7 @@ def assemblies_csv(asm, q, degrees: bool, extra_names=(), extra_rows=()) -> str:
 
 
 def _write_assemblies(args, q, geometry, extra_names, extra_rows) -> int:
-    from .assembly import fds_all
+    from ._assembly import fds_all
 
     asm = fds_all(q, geometry)
     write_text(args.output, assemblies_csv(asm, q, args.degrees, extra_names, extra_rows))
@@ -262,7 +262,7 @@ def _warn_rows(command, mask, what) -> None:
 def _report_unsolved(command, status, what, note) -> np.ndarray:
     """Name on stderr the first rows whose ``status (N,)`` is not CONVERGED, with their status
     names; returns their indices."""
-    from .lm import Status
+    from ._lm import Status
 
     failed = np.flatnonzero(status != 0)
     if len(failed):
@@ -316,7 +316,7 @@ def _sigma(text, measurement, option="--sigma"):
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise InputError(f"{option} must be numbers, got {text!r}") from None
-    from .measurements import kind as measurement_kind
+    from ._measurements import kind as measurement_kind
 
     want = measurement_kind(measurement).sigma_count
     if len(vals) != want or not all(v > 0 and math.isfinite(v) for v in vals):
@@ -329,8 +329,8 @@ def _sigma(text, measurement, option="--sigma"):
 def _measurements(path, measurement, degrees):
     """``q (N, 3)``, readings ``(N, 6)`` or ``(N, K, 3)`` and the ``id`` column (or None) of a
     measurement CSV; unusable rows are an InputError naming them."""
-    from .calibration import reading_problems
-    from .measurements import kind as measurement_kind
+    from ._calibration import reading_problems
+    from ._measurements import kind as measurement_kind
 
     kind = measurement_kind(measurement)
     try:
@@ -349,14 +349,14 @@ def _measurements(path, measurement, degrees):
 
 def _load_frames(path):
     """The frames JSON at ``path``, or None (estimate them, or the identity)."""
-    from .frames import Frames
+    from ._frames import Frames
 
     return None if path is None else _read_json(path, Frames.from_json)
 
 
 def _prior(text):
     """``--prior``: "paper" (the paper's error box), "none", or a tolerance spec JSON file."""
-    from .tolerance import PAPER_SPEC
+    from ._tolerance import PAPER_SPEC
 
     if text == "paper":
         return PAPER_SPEC
@@ -365,7 +365,7 @@ def _prior(text):
 
 def _write_calibration(args, res, rep, ids) -> None:
     """The identified model (``--output``) and, with ``--report``, the report's files."""
-    from . import calibration
+    from . import _calibration as calibration
 
     identified = {
         "geometry": res.geometry.to_dict(),
@@ -389,7 +389,7 @@ def _write_calibration(args, res, rep, ids) -> None:
 
 def _tell_calibration(args, res, rep, ids, caught) -> None:
     """The summary line, the warnings ``caught``, the outliers and the unusable rows, on stderr."""
-    from . import calibration
+    from . import _calibration as calibration
 
     before, after = rep["rms_before"], rep["rms_after"]
     angle = (
@@ -435,7 +435,7 @@ def _tell_calibration(args, res, rep, ids, caught) -> None:
 def _cmd_calibrate(args) -> int:
     import warnings
 
-    from . import calibration
+    from . import _calibration as calibration
 
     nominal = load_geometry(args.geometry)
     frames = _load_frames(args.frames)
@@ -497,7 +497,7 @@ def calibration_residuals_csv(res, ids=None) -> str:
 
 
 def _cmd_identifiability(args) -> int:
-    from . import calibration
+    from . import _calibration as calibration
 
     geometry = load_geometry(args.geometry)
     frames = _load_frames(args.frames)
@@ -529,7 +529,7 @@ def _cmd_identifiability(args) -> int:
 def _run_settings(args, out: str | None = None):
     """The :class:`rpsjax.RunSettings` of a study command's ``--out`` (or ``out``), ``--resume``,
     ``--overwrite``, ``--progress``, ``--checkpoint-every`` and ``--chunk``."""
-    from .runs import RunSettings
+    from ._runs import RunSettings
 
     return RunSettings(
         out=args.out if out is None else out,
@@ -542,8 +542,8 @@ def _run_settings(args, out: str | None = None):
 
 
 def _cmd_calibration_study(args) -> int:
-    from . import calibration as cs
-    from . import monte_carlo as mc
+    from . import _calibration as cs
+    from . import _monte_carlo as mc
     from . import plots
 
     nominal = load_geometry(args.geometry)
@@ -556,7 +556,7 @@ def _cmd_calibration_study(args) -> int:
     if args.validation is not None:
         validation = read_columns(args.validation, ("q1", "q2", "q3"))
     elif args.grid is not None:
-        from . import solve
+        from . import _solve as solve
 
         axes = _grid(args.grid, args.degrees)
         task = mc.workspace_grid(*axes)
@@ -625,7 +625,7 @@ def _bounds(text, degrees):
 
 def _cmd_design_calibration(args) -> int:
 
-    from . import calibration as cd
+    from . import _calibration as cd
 
     nominal = load_geometry(args.geometry)
     frames = _load_frames(args.frames)
@@ -645,7 +645,7 @@ def _cmd_design_calibration(args) -> int:
         )
     except ValueError as e:
         raise InputError(str(e)) from None
-    from . import solve
+    from . import _solve as solve
 
     task = d.task if d.task is not None else np.asarray(solve.fds(d.q, nominal).pose)[:, 2:5]
     angle = 180.0 / math.pi if args.degrees else 1.0
@@ -716,7 +716,7 @@ def _tool(path):
 
 
 def _cmd_compensate(args) -> int:
-    from .compensation import compensate, compensate_path, path_problems
+    from ._compensation import compensate, compensate_path, path_problems
 
     geometry = load_geometry(args.identified)
     frames = _load_frames(args.identified)
@@ -800,8 +800,8 @@ def _grid_axes(text, degrees):
 
 def _cmd_workspace(args) -> int:
     from . import plots
-    from .limits import Limits
-    from .workspaces import points_csv, summary, workspace, workspace_study
+    from ._limits import Limits
+    from ._workspaces import points_csv, summary, workspace, workspace_study
 
     geometry = load_geometry(args.geometry)
     limits = _read_json(args.limits, Limits.from_json)
@@ -852,8 +852,8 @@ def _cmd_workspace(args) -> int:
 
 
 def _cmd_check_path(args) -> int:
-    from .limits import Limits
-    from .workspaces import check_path
+    from ._limits import Limits
+    from ._workspaces import check_path
 
     geometry = load_geometry(args.geometry)
     limits = _read_json(args.limits, Limits.from_json)
@@ -906,7 +906,8 @@ def _triple(text, name):
 
 
 def _cmd_tolerance(args) -> int:
-    from . import solve, tolerance
+    from . import _solve as solve
+    from . import _tolerance as tolerance
 
     geometry = load_geometry(args.geometry)
     spec = load_spec(args.spec)
@@ -948,7 +949,7 @@ def _cmd_tolerance(args) -> int:
 
 def _check_assembles(problem, x, geometry) -> None:
     """An InputError naming the status when the nominal problem at ``x (3,)`` has no solution."""
-    from .lm import Status
+    from ._lm import Status
 
     status = int(np.asarray(problem.solve(x[None], geometry).status)[0])
     if status != Status.CONVERGED:
@@ -1003,7 +1004,7 @@ def _grid(text, degrees):
 
 def _cmd_montecarlo(args) -> int:
 
-    from . import monte_carlo as mc
+    from . import _monte_carlo as mc
     from . import plots
 
     geometry = load_geometry(args.geometry)

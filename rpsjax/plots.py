@@ -17,10 +17,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker as mticker  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import kinematics as kin  # noqa: E402
+from . import _kinematics as kin  # noqa: E402
 from . import study  # noqa: E402
-from .files import save_figure, write_text  # noqa: E402
-from .report import study_summary  # noqa: E402
+from ._files import save_figure, write_text  # noqa: E402
+from ._report import study_summary  # noqa: E402
 
 
 def _write_csv(path, columns: dict, digits: int = 12) -> None:
@@ -122,7 +122,7 @@ def _sweep_figure(path_png, path_csv, title, items, missing="") -> None:
 def fig5a(out, case2) -> str:
     """3D drawing of the manipulator in the Case 2 configuration (``case2``: the study's
     solution there, ``pose`` and ``joints``); returns the path written."""
-    from .geometry import paper_case2
+    from ._geometry import paper_case2
 
     g = paper_case2()
     a = np.asarray(case2["joints"])
@@ -232,7 +232,7 @@ def _config_label(result, c):
 
 def montecarlo_histograms(result, path) -> None:
     """Distributions of the platform-centre and joint errors (log bins), p95 marked."""
-    from .monte_carlo import BINS_PER_DECADE, QUANTITIES, bin_edges
+    from ._monte_carlo import BINS_PER_DECADE, QUANTITIES, bin_edges
 
     merge = BINS_PER_DECADE // 10  # plot 10 bins per decade
     edges = bin_edges()[::merge] * 1e3
@@ -269,7 +269,7 @@ def montecarlo_histograms(result, path) -> None:
 
 def percentile_map(result, axes, path, title=None) -> None:
     """95th percentile of the joint metric over a workspace grid: one (theta, psi) panel per z."""
-    from .monte_carlo import QUANTITIES
+    from ._monte_carlo import QUANTITIES
 
     z, psi, theta = axes
     p95 = result.percentiles[2, :, QUANTITIES.index("joints")].reshape(len(z), len(psi), len(theta)) * 1e3
@@ -299,7 +299,7 @@ def percentile_map(result, axes, path, title=None) -> None:
 
 def linear_gap(scales, results, path) -> None:
     """Sampled std over the first-order std, and |mean| over the first-order std, vs tolerance scale."""
-    from .monte_carlo import COMPONENTS
+    from ._monte_carlo import COMPONENTS
 
     scales = np.asarray(scales, float)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
@@ -506,7 +506,7 @@ def calibration_study_errors(result, path) -> None:
     """After calibration, per validation configuration: the median, 95th percentile and maximum
     of the position error and of the joint metric, with the first-order 95th percentile of the
     position error beside them."""
-    from .calibration import QUANTITIES
+    from ._calibration import QUANTITIES
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
     v = np.arange(len(result.validation))

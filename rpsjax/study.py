@@ -13,9 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kinematics as kin
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, paper_case2
-from .solve import fds, ids, ids_ideal
+from . import _kinematics as kin
+from ._geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, paper_case2
+from ._solve import fds, ids, ids_ideal
 
 #: The swept parameters in the paper's order. A sweep varies the *error* of the field (for the
 #: absolute fields ``alpha, beta, r_p, r_b``: the offset from the nominal value), named as the

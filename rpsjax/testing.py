@@ -13,10 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import measurements as meas
-from .frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
-from .geometry import ERROR_ANGLE, ERROR_LENGTH, STROKE, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, with_errors
-from .solve import fds
+from . import _measurements as meas
+from ._frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
+from ._geometry import ERROR_ANGLE, ERROR_LENGTH, STROKE, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, with_errors
+from ._solve import fds
 
 _TILT = math.radians(WORKSPACE_TILT_DEG)
 #: The workspace box of the accuracy tests: z (m), psi and theta (rad).
@@ -30,7 +30,7 @@ TARGETS = np.array([[0.4, 0.0, 0.05], [-0.2, 0.35, 0.05], [-0.2, -0.35, 0.05], [
 def compiled_solvers() -> int:
     """How many batched FDS/IDS programs this process holds compiled (for tests that a call
     compiles nothing new: the count before and after)."""
-    from . import solve
+    from . import _solve as solve
 
     return solve.solve_batch._cache_size()  # type: ignore[attr-defined]  # (jax.jit's count of its programs)
 
@@ -67,7 +67,7 @@ def random_q(rng, n: int) -> np.ndarray:
 
 
 def random_frames(rng, n: int | None = None) -> Frames:
-    """Measurement frames of an instrument anywhere, uniform in :data:`rpsjax.frames.INSTRUMENT_BOX`
+    """Measurement frames of an instrument anywhere, uniform in :data:`rpsjax._frames.INSTRUMENT_BOX`
     (base origin within 5 m, any heading, tilts within +-60 deg; the measured frame within 0.2 m
     of {O'}, angles within +-30 deg)."""
     shape = () if n is None else (n,)
@@ -146,8 +146,8 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
     calibration parameters ``(6N, 34)``: positions in m, the orientation change as a rotation
     vector in rad; columns per m or per rad. Independent of rpsjax's implicit derivatives (only
     its FDS is used), as a reference for the identification Jacobian."""
-    from .calibration import pack
-    from .geometry import with_parameters
+    from ._calibration import pack
+    from ._geometry import with_parameters
 
     theta0 = np.asarray(pack(geometry, frames))
 
@@ -191,7 +191,7 @@ def _numpy_rotation_derivative(a: float, axis: str) -> np.ndarray:
 
 def numpy_geometry(geometry: Geometry, k: int | None = None) -> dict:
     """A Geometry's fields as NumPy ``(3,)`` arrays (problem ``k`` of a batched one)."""
-    from .geometry import FIELDS
+    from ._geometry import FIELDS
 
     return {
         f: np.asarray(getattr(geometry, f), float) if k is None else np.asarray(getattr(geometry, f), float)[k] for f in FIELDS

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import rpsjax
 from rpsjax import Status
-from rpsjax.solve import warn_low_precision
+from rpsjax._solve import warn_low_precision
 from rpsjax.testing import ERROR_ANGLE as ANGLE
 from rpsjax.testing import ERROR_LENGTH as LENGTH
 

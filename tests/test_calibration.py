@@ -10,11 +10,11 @@ import pytest
 from scipy import stats
 
 import rpsjax
-from rpsjax import calibration as cal
-from rpsjax import measurements as meas
+from rpsjax import _calibration as cal
+from rpsjax import _measurements as meas
 from rpsjax import testing
+from rpsjax._frames import FRAME_NAMES, Frames, measure, measure_points
 from rpsjax.cli import main
-from rpsjax.frames import FRAME_NAMES, Frames, measure, measure_points
 
 N = 30  # configurations per calibration: one compiled shape for most tests
 NOMINAL = rpsjax.Geometry.nominal()
@@ -83,14 +83,14 @@ def _base_shift(frames, direction):
         if i:
             v[f"beta_{i + 1}"] = dbeta
         v[f"kappa_{i + 1}"] = -turn - dbeta  # the revolute axes keep their direction in space
-    rb, _ = (np.asarray(a) for a in rpsjax.frames.pose_matrix(frames.base))
+    rb, _ = (np.asarray(a) for a in rpsjax._frames.pose_matrix(frames.base))
     shift = rb @ np.array([d[0], d[1], 0.0])
     for c, x in zip("xyz", shift):
         v[f"base_{c}"] = x
     # The base frame turns by `turn` about its own z: d(psi, theta, phi) of Rb Rz(turn) at turn = 0.
     eps = 1e-7
     rot = np.asarray(
-        rpsjax.frames.matrix_pose(
+        rpsjax._frames.matrix_pose(
             jnp.asarray(
                 rb
                 @ np.array([[np.cos(eps * turn), -np.sin(eps * turn), 0], [np.sin(eps * turn), np.cos(eps * turn), 0], [0, 0, 1]])
@@ -349,7 +349,7 @@ def test_closed_form_residual_jacobians_equal_forward_mode(measurement):
 
 
 def test_the_model_is_evaluated_configuration_by_configuration():
-    """rpsjax.calibration.evaluate runs the C x N configurations as rows in programs of two sizes
+    """rpsjax._calibration.evaluate runs the C x N configurations as rows in programs of two sizes
     (64 rows, or chunks of 4,160, the last padded): 2 calibrations of 2,100 configurations (two
     chunks) give, row for row, what each calibration's windows of 30 give alone, including the
     rows on either side of the chunks' seam (row 4,160 is configuration 2,060 of the second)."""

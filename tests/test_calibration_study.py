@@ -13,11 +13,11 @@ import pytest
 from conftest import kill_at_first_checkpoint
 
 import rpsjax
-from rpsjax import calibration as cd
-from rpsjax import calibration as cs
+from rpsjax import _calibration as cd
+from rpsjax import _calibration as cs
+from rpsjax import _tolerance as tol
 from rpsjax import testing
-from rpsjax import tolerance as tol
-from rpsjax.frames import Frames
+from rpsjax._frames import Frames
 
 N = 16  # measured and validation configurations: one compiled shape for both
 Q = testing.random_q(np.random.default_rng(1), N)
@@ -104,7 +104,7 @@ def test_numbers_do_not_depend_on_the_chunk_size(study):
     np.testing.assert_array_equal(other.hist, study.hist)
 
     # A calibration's iterates depend at rounding level on the slot of the batch it runs in
-    # (rpsjax.calibration.fit), and the weakest combinations are flat there: as in
+    # (rpsjax._calibration.fit), and the weakest combinations are flat there: as in
     # test_batch_equals_each_calibration_alone, the numbers agree to 1e-3 of their spread.
     def close(a, b, spread):
         assert np.all(np.abs(a - b) <= 1e-3 * spread)
@@ -192,7 +192,7 @@ def test_bad_study_arguments():
 
 def _fd_index(q, free):
     """Noise amplification s_min^2 / s_max of the finite-difference identification Jacobian."""
-    names = rpsjax.calibration.parameter_names()
+    names = rpsjax._calibration.parameter_names()
     j = testing.fd_identification_jacobian(q, NOMINAL, Frames.identity())[:, [n in free for n in names]]
     s = np.linalg.svd(j, compute_uv=False)
     return s[-1] ** 2 / s[0]

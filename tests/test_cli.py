@@ -105,7 +105,7 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n")
     assert main(["fds", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
     err = capsys.readouterr().err
-    from rpsjax.lm import Status
+    from rpsjax._lm import Status
 
     status = [
         int(line.split(",")[OUTPUT_COLUMNS.index("status")]) for line in (tmp_path / "out.csv").read_text().splitlines()[1:]
@@ -244,7 +244,7 @@ def test_outputs_are_checked_before_any_work(tmp_path, capsys, args):
 
 
 def test_ctrl_c_in_a_long_run_says_how_to_resume(tmp_path, capsys, monkeypatch):
-    from rpsjax import monte_carlo
+    from rpsjax import _monte_carlo as monte_carlo
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -311,7 +311,7 @@ def test_fds_all_names_non_finite_rows_apart_from_unassemblable_ones(tmp_path, c
 
 
 def test_result_files_are_standard_json():
-    from rpsjax.files import json_text
+    from rpsjax._files import json_text
 
     text = json_text({"a": float("inf"), "b": [1.0, float("nan")], "c": {"d": -float("inf")}})
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard {c}")) == {

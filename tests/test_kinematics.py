@@ -88,7 +88,7 @@ def test_cos_sin_against_numpy_per_element():
     import jax
     import jax.numpy as jnp
 
-    from rpsjax.fusion import POLY_LIMIT, cos_sin
+    from rpsjax._fusion import POLY_LIMIT, cos_sin
 
     rng = np.random.default_rng(5)
     near = np.concatenate(
@@ -125,7 +125,7 @@ def test_arctan2_against_numpy_per_element():
     import jax
     import jax.numpy as jnp
 
-    from rpsjax.fusion import arctan2
+    from rpsjax._fusion import arctan2
 
     rng = np.random.default_rng(6)
     scale = 10.0 ** rng.uniform(-300, 300, 20000)

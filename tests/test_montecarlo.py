@@ -11,9 +11,10 @@ import pytest
 from conftest import kill_at_first_checkpoint
 
 import rpsjax
-from rpsjax import RunSettings, runs
-from rpsjax import monte_carlo as mc
-from rpsjax import tolerance as tol
+from rpsjax import RunSettings
+from rpsjax import _monte_carlo as mc
+from rpsjax import _runs as runs
+from rpsjax import _tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
 SPEC = {

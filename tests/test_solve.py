@@ -10,8 +10,8 @@ from conftest import STRAGGLER_GEOMETRY, STRAGGLER_Q, random_errors, random_task
 from scipy.optimize import least_squares
 
 import rpsjax
-from rpsjax import batching
-from rpsjax import kinematics as kin
+from rpsjax import _batching as batching
+from rpsjax import _kinematics as kin
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,8 @@ def test_straggler_does_not_slow_the_batch(batch):
     # The loop itself: with compaction the full-width loop stops once few problems run (the
     # straggler finishes in the small one); turned off, it runs as long as the straggler, and
     # no problem's unknowns or steps differ between the two.
-    from rpsjax import lm, solve
+    from rpsjax import _lm as lm
+    from rpsjax import _solve as solve
 
     @functools.partial(jax.jit, static_argnums=0)
     def run(ratio, q, g):
@@ -223,7 +224,8 @@ def test_the_fds_jacobian_in_closed_form_is_the_forward_mode_one(batch, nominal)
     """The FDS's reduced Jacobian as its LM takes it (stored joints with an error set per
     problem, recomputed with a shared geometry) equals forward-mode autodiff of its reduced
     equations, and the entries it leaves out are exactly zero there."""
-    from rpsjax import lm, solve
+    from rpsjax import _lm as lm
+    from rpsjax import _solve as solve
 
     task, geom, sol = batch
     tile = lambda x: jnp.concatenate([x] * 5)  # noqa: E731  (320 problems: above fusion.MIN_SIZE, so stored)

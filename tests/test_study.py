@@ -107,7 +107,7 @@ def test_slopes_match_finite_differences_of_the_curves(quick):
         if ref is None:
             # The reference joints: the metric at the swept value equals sum |A - A_ref|.
             import rpsjax
-            from rpsjax import kinematics as kin
+            from rpsjax import _kinematics as kin
 
             qc = study.CASE1_Q if sw.case == 1 else study.CASE2_Q
             g = rpsjax.Geometry.nominal()

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 import rpsjax
-from rpsjax import batching, tangents, testing
-from rpsjax import solve as S
-from rpsjax import tolerance as tol
+from rpsjax import _batching as batching
+from rpsjax import _solve as S
+from rpsjax import _tangents as tangents
+from rpsjax import _tolerance as tol
+from rpsjax import testing
 from rpsjax.cli import main
 
 Q = jnp.array([1.778, 2.159, 1.956])  # the paper's Case 2 leg lengths
@@ -91,7 +93,7 @@ def test_parameter_tangents_equal_the_linearisation_in_the_unit_directions(case2
     )
     per_problem = testing.random_errors(rng, 5)
     eye = np.eye(24)
-    units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i : 3 * i + 3]) for i, f in enumerate(rpsjax.geometry.FIELDS)})
+    units = rpsjax.Geometry(**{f: jnp.asarray(eye[:, 3 * i : 3 * i + 3]) for i, f in enumerate(rpsjax._geometry.FIELDS)})
     for g in (case2, per_problem):
         sol = problem.solve(x, g)
         known, flat_g = batching.prepare(problem.known, x, g, None)[:2]

@@ -296,14 +296,14 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
 
     plain = run()
     # Interrupted (Ctrl-C) right after its first checkpoint, then resumed: the uninterrupted numbers.
-    save = rpsjax.runs.ChunkedRun.save
+    save = rpsjax._runs.ChunkedRun.save
 
     def save_then_stop(self, done_chunks):
         save(self, done_chunks)
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(rpsjax.runs.ChunkedRun, "save", save_then_stop)
+        m.setattr(rpsjax._runs.ChunkedRun, "save", save_then_stop)
         with pytest.raises(KeyboardInterrupt):
             run(out=str(tmp_path / "part"), checkpoint_every=0.0)
     with np.load(tmp_path / "part" / "state.npz") as st:
@@ -312,7 +312,7 @@ def test_a_study_is_checkpointed_and_resumes_with_the_same_numbers(tmp_path, mon
     saved = run(out=str(tmp_path / "run"))
     np.testing.assert_array_equal(saved.fraction, plain.fraction)
     with monkeypatch.context() as m:  # the grid's 63 points in blocks of 20 (the last padded): the same counts
-        m.setattr(rpsjax.workspaces, "POINTS_PER_PROGRAM", 20)
+        m.setattr(rpsjax._workspaces, "POINTS_PER_PROGRAM", 20)
         np.testing.assert_array_equal(run().fraction, plain.fraction)
     with pytest.raises(ValueError, match="already holds a run"):
         run(out=str(tmp_path / "run"))

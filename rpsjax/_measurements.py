@@ -15,9 +15,9 @@ import abc
 import jax.numpy as jnp
 import numpy as np
 
-from . import kinematics as kin
-from . import vec
-from .frames import Frames, matrix_pose, measure, measure_points, perturb, pose_matrix
+from . import _kinematics as kin
+from . import _vec as vec
+from ._frames import Frames, matrix_pose, measure, measure_points, perturb, pose_matrix
 
 #: Readings beyond these are no instrument's: positions and legs (m), angles (rad; beyond 2 pi
 #: they are most likely degrees).
@@ -64,7 +64,7 @@ def pose_residual_jacobians(pose, base, platform, measured):
 
     A rotation ``w`` (rad, in {W}) of the predicted orientation moves the residual's rotation
     vector by ``G w``, ``G = (tr(E) I - E) / 2`` with ``E = R_pred R_meas^T``; an angle of a
-    frame turns everything after it by its rate (:func:`rpsjax.kinematics.rotation_rates`).
+    frame turns everything after it by its rate (:func:`rpsjax._kinematics.rotation_rates`).
     """
     (rb, _), (rt, tt), (rp, tp), (rm, _) = (_rot(x) for x in (base, pose, platform, measured))
     rbt = vec.mm(rb, rt)
@@ -210,7 +210,7 @@ class Measurement(abc.ABC):
         return isinstance(other, Measurement) and other.name == self.name
 
     def __repr__(self):
-        return f"rpsjax.measurements.{self.name.upper()}"
+        return f"rpsjax._measurements.{self.name.upper()}"
 
 
 class PoseReadings(Measurement):
@@ -264,7 +264,7 @@ class PoseReadings(Measurement):
     def noisy(self, clean, z, noise):
         """Readings with instrument noise: ``z (..., 6)`` standard normals, ``noise = (position m,
         angle rad)``: the position moves by ``noise[0] z[:3]``, the orientation by the rotation
-        ``noise[1] z[3:]`` in {W} (:func:`rpsjax.frames.perturb`)."""
+        ``noise[1] z[3:]`` in {W} (:func:`rpsjax._frames.perturb`)."""
         return perturb(clean, z, noise)
 
     def residual(self, frames: Frames, targets, measured):

@@ -28,12 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import kinematics as kin
-from . import vec
-from .batching import as_batch, bucketed, prepare
-from .geometry import Geometry
-from .lm import Status
-from .solve import FDS, fds_start_angles, solve_batch
+from . import _kinematics as kin
+from . import _vec as vec
+from ._batching import as_batch, bucketed, prepare
+from ._geometry import Geometry
+from ._lm import Status
+from ._solve import FDS, fds_start_angles, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
 _SAMPLES = MODES + 1

@@ -3,7 +3,7 @@ plan the configurations to measure, and study a calibration procedure by simulat
 
 The parameters are the paper's Table 1: the 22 per-branch error parameters
 (:data:`rpsjax.PARAMETER_NAMES`, absolute values), then the 12 frame parameters
-(:data:`rpsjax.frames.FRAME_NAMES`), then for point measurements the targets' coordinates in
+(:data:`rpsjax._frames.FRAME_NAMES`), then for point measurements the targets' coordinates in
 {O'} (``target1_x, ...``). Lengths in metres, angles in radians.
 
 Formulation: the FDS inside the residual. For encoder readings ``q_n`` the model predicts the
@@ -12,7 +12,7 @@ parameters is the implicit derivative of the FDS (:func:`rpsjax.sensitivity`, on
 per configuration), the frames' and targets' columns in closed form. Each calibration is then a
 dense least-squares problem in at most ``34 + 3K`` unknowns, solved by Levenberg's method
 (:func:`fit`: the whole loop over a batch of calibrations in one compiled program, with the
-damping and acceptance policy of :mod:`rpsjax.lm`).
+damping and acceptance policy of :mod:`rpsjax._lm`).
 
 Units for comparing parameters: an angle is scaled by a length ``L`` (the largest base radius,
 1 m for the paper's manipulator), so that 1 rad counts as ``L`` metres, in the columns of the

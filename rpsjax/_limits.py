@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kinematics as kin
-from . import vec
-from .files import json_text, write_text
-from .geometry import Geometry, read_json_object
+from . import _kinematics as kin
+from . import _vec as vec
+from ._files import json_text, write_text
+from ._geometry import Geometry, read_json_object
 
 #: The per-leg limits (three numbers each) and the one shared by the legs.
 PER_LEG = ("q_min", "q_max", "lam_min", "lam_max", "cone")
@@ -130,7 +130,7 @@ class LimitCheck(NamedTuple):
 
 def segment_distance(p0, p1, q0, q1):
     """The shortest distance between segments ``p0 p1`` and ``q0 q1`` (points as 3-tuples of
-    arrays over a batch, :mod:`rpsjax.vec`), m."""
+    arrays over a batch, :mod:`rpsjax._vec`), m."""
     d1, d2, r = vec.sub(p1, p0), vec.sub(q1, q0), vec.sub(p0, q0)
     a, e, f = vec.dot(d1, d1), vec.dot(d2, d2), vec.dot(d2, r)
     b, c = vec.dot(d1, d2), vec.dot(d1, r)

@@ -33,13 +33,13 @@ from jax.scipy.special import ndtri
 from jax.sharding import Mesh, PartitionSpec
 from jax.typing import ArrayLike
 
-from . import kinematics as kin
-from . import solve
-from . import tolerance as tol
-from .files import json_text, save_npz, write_text
-from .geometry import Geometry, add_errors
-from .lm import Status
-from .runs import RESULTS_FILE, ChunkedRun, RunSettings, chunk_size, gather_function, run_settings, version
+from . import _kinematics as kin
+from . import _solve as solve
+from . import _tolerance as tol
+from ._files import json_text, save_npz, write_text
+from ._geometry import Geometry, add_errors
+from ._lm import Status
+from ._runs import RESULTS_FILE, ChunkedRun, RunSettings, chunk_size, gather_function, run_settings, version
 
 #: The 15 signed error components whose mean and covariance are accumulated.
 COMPONENTS = ("x", "y", "z", "psi", "theta", "phi") + tuple(f"A{i}{c}" for i in (1, 2, 3) for c in "xyz")
@@ -584,7 +584,7 @@ def montecarlo(
     """Distribution of the pose and joint errors over sampled error sets, per configuration.
 
     Args:
-      spec: the tolerances (:func:`rpsjax.tolerance.tolerance_spec`).
+      spec: the tolerances (:func:`rpsjax._tolerance.tolerance_spec`).
       geometry: the nominal manipulator (one, batch shape ``()``); samples add errors to it.
       q: ``(C, 3)`` leg variables, solved by FDS; or
       task: ``(C, 3)`` as ``(z, psi, theta)``: solved by IDS (``kind="ids"``, default), or, with

@@ -1,7 +1,7 @@
 """The displacement problems: ideal IDS (closed form), extended IDS and FDS (batched LM).
 
 Both numerical solves return a :class:`Solution` and are differentiable by the implicit
-function theorem (:mod:`rpsjax.tangents`). The LM itself solves a reduced system of 3
+function theorem (:mod:`rpsjax._tangents`). The LM itself solves a reduced system of 3
 equations in 3 unknowns (see below), whose zeros are exactly those of the 9 loop equations.
 """
 
@@ -17,13 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import kinematics as kin
-from . import vec
-from .batching import as_batch, device_array, one_problem, prepare, reshaped, run_batched
-from .fusion import arctan2, cos_sin, stored
-from .geometry import Geometry
-from .lm import Status, dense_jacobian, forward_jacobian, least_squares
-from .tangents import Elimination, batch_last, tangent_solve
+from . import _kinematics as kin
+from . import _vec as vec
+from ._batching import as_batch, device_array, one_problem, prepare, reshaped, run_batched
+from ._fusion import arctan2, cos_sin, stored
+from ._geometry import Geometry
+from ._lm import Status, dense_jacobian, forward_jacobian, least_squares
+from ._tangents import Elimination, batch_last, tangent_solve
 
 DEFAULT_MAX_STEPS = 100
 
@@ -56,7 +56,7 @@ class Solution(NamedTuple):
 # ---------------------------------------------------------------------------- the two problems
 # Each problem is one object: its unknowns and their packing, the reduced system the LM solves,
 # the closed-form recovery of the rest, the start point and the problem-specific parts of the
-# linearisation (:func:`rpsjax.tangents.linearised`). The solver, the tangents and the tolerance code take it.
+# linearisation (:func:`rpsjax._tangents.linearised`). The solver, the tangents and the tolerance code take it.
 #
 # The LM runs on a reduced system of 3 equations in 3 unknowns; the rest follows in closed form.
 # IDS: given the pose, each leg's joint variables follow from v_i = M_i^T (A_i - b_i) (see
@@ -78,7 +78,7 @@ class Problem:
     """A displacement problem: 9 unknowns ``u``, 3 known variables ``k``, 3 reduced unknowns ``v``.
 
     Instances are immutable singletons (:data:`IDS`, :data:`FDS`, and
-    :data:`rpsjax.compensation.COMPENSATION`, whose known variables include the frames), usable as
+    :data:`rpsjax._compensation.COMPENSATION`, whose known variables include the frames), usable as
     static arguments of jitted functions; :func:`problem` looks up the first two by name.
     """
 
@@ -148,7 +148,7 @@ class Problem:
 
     def residual_and_jacobian(self, v, args):
         """The reduced equations and their Jacobian (3 rows of 3 arrays, None for an entry that
-        is zero by the problem's structure), as :func:`rpsjax.lm.least_squares` takes them:
+        is zero by the problem's structure), as :func:`rpsjax._lm.least_squares` takes them:
         by default in forward mode."""
         return forward_jacobian(self.reduced_residual, v, args)
 
@@ -480,7 +480,7 @@ def cond1(a):
 
 
 class System(NamedTuple):
-    """The reduced system of a flat batch, as :func:`rpsjax.lm.least_squares` takes it."""
+    """The reduced system of a flat batch, as :func:`rpsjax._lm.least_squares` takes it."""
 
     fun: Callable  # (v, args) -> 3 residuals (B,)
     v0: jax.Array  # (3, B) start

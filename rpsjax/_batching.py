@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import FIELDS, Geometry
+from ._geometry import FIELDS, Geometry
 
 
 def flatten(v, batch_shape, size):

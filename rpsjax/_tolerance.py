@@ -18,9 +18,11 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from . import batching, solve, tangents
-from . import kinematics as kin
-from .geometry import (
+from . import _batching as batching
+from . import _kinematics as kin
+from . import _solve as solve
+from . import _tangents as tangents
+from ._geometry import (
     ERROR_ANGLE,
     ERROR_LENGTH,
     FIELDS,
@@ -32,8 +34,8 @@ from .geometry import (
     add_errors,
     read_json_object,
 )
-from .lm import Status
-from .solve import Solution
+from ._lm import Status
+from ._solve import Solution
 
 
 class Sensitivity(NamedTuple):
@@ -58,7 +60,7 @@ def sensitivity(
       solution: the solve's result at ``x`` and ``geometry``, when the caller has it (then no solve).
 
     One solve, then the implicit derivative for all 22 parameters with one 3x3 inverse per
-    configuration (:func:`rpsjax.tangents.parameter_tangents`).
+    configuration (:func:`rpsjax._tangents.parameter_tangents`).
     """
     problem = solve.problem(kind)
     sol = problem.solve(x, geometry) if solution is None else solution
@@ -103,7 +105,7 @@ def _reshaped(a, shape):
 
 @functools.partial(jax.jit, static_argnames=("problem", "joints"))
 def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
-    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax.tangents.parameter_tangents`)."""
+    """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax._tangents.parameter_tangents`)."""
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
     kept = tuple(k for k in slots if k is not None)
     du, da = tangents.parameter_tangents(

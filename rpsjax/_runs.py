@@ -17,7 +17,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from .files import save_npz
+from ._files import save_npz
 
 #: The checkpoint and the results of a run in its folder.
 STATE_FILE = "state.npz"

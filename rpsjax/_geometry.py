@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from .files import json_text, write_text
+from ._files import json_text, write_text
 
 #: The eight per-branch fields, in the order the paper's Table 1 lists them.
 FIELDS = ("r_b", "r_p", "alpha", "beta", "zeta", "kappa", "gamma", "dq")

@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from .. import measurements as meas
-from ..frames import Frames
-from ..geometry import Geometry
-from ..measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
-from ..tolerance import PAPER_SPEC, ToleranceSpec
+from .. import _measurements as meas
+from .._frames import Frames
+from .._geometry import Geometry
+from .._measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
+from .._tolerance import PAPER_SPEC, ToleranceSpec
 from ._fit import FitData, FitState, fit_on
 from ._identifiability import RANK_RTOL, Identifiability, analyse, beyond_box
 from ._model import length_scale, pack, parameter_names, parameter_scale, row_list, row_weights, unpack
@@ -85,7 +85,7 @@ class Calibration(NamedTuple):
       status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
       identifiability: at the measured configurations and the starting model (of the first
         calibration of a batch).
-      measurement: the kind of reading, ``"pose"`` or ``"points"`` (:mod:`rpsjax.measurements`).
+      measurement: the kind of reading, ``"pose"`` or ``"points"`` (:mod:`rpsjax._measurements`).
     """
 
     names: tuple

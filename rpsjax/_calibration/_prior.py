@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import NAMES as ERROR_NAMES
-from ..tolerance import PAPER_SPEC, ToleranceSpec, tolerance_spec
+from .._geometry import NAMES as ERROR_NAMES
+from .._tolerance import PAPER_SPEC, ToleranceSpec, tolerance_spec
 
 
 def precision_of(std):

@@ -21,10 +21,10 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from .. import measurements as meas
-from ..frames import Frames
-from ..geometry import STROKE, Geometry
-from ..solve import fds, ids
+from .. import _measurements as meas
+from .._frames import Frames
+from .._geometry import STROKE, Geometry
+from .._solve import fds, ids
 from ._identifiability import identifiability
 from ._model import components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
 
@@ -39,7 +39,7 @@ class Design(NamedTuple):
 
     ``q (n, 3)`` the configurations (m); ``task (n, 3)`` their ``(z, psi, theta)`` (m, rad) with
     task bounds, else None; ``index``: the index reached (the best start); ``indices``: all four
-    indices of the design (:func:`rpsjax.calibration.observability_indices`); ``start_index`` and
+    indices of the design (:func:`rpsjax._calibration.observability_indices`); ``start_index`` and
     ``final_index`` ``(starts,)``: per start, and ``start_q (starts, n, 3)`` the starting sets;
     ``history (steps + 1, starts)``: the best index of each start so far; ``free``: the
     parameters the index is about.

@@ -1,5 +1,5 @@
 """Levenberg's method over a batch of calibrations in one compiled program (lanes refilled as
-calibrations finish), with the damping and acceptance policy of :mod:`rpsjax.lm`."""
+calibrations finish), with the damping and acceptance policy of :mod:`rpsjax._lm`."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from ..geometry import Geometry
-from ..lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
-from ..solve import Solution, fds_start_pose
+from .._geometry import Geometry
+from .._lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
+from .._solve import Solution, fds_start_pose
 from ._model import readings, readings_jacobian, row_geometry
 
 _PROBE = 0.1  # finite-difference step (fraction of the LM step) for the geodesic acceleration

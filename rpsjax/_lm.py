@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .fusion import stored
+from ._fusion import stored
 
 
 class Status(enum.IntEnum):
@@ -24,7 +24,7 @@ class Status(enum.IntEnum):
 
     CONVERGED = 0
     MAX_STEPS = 1  #: the step limit was reached before the residual tolerance (or the solver's
-    #: own equations met it while the caller's full check did not: see rpsjax.solve)
+    #: own equations met it while the caller's full check did not: see rpsjax._solve)
     STATIONARY = 2  #: a local minimum of the residual above tolerance: no solution in this mode
     NONFINITE = 3  #: the input, the start point or the residual there is NaN or inf
     DEGENERATE = 4  #: the geometry has coincident platform or base joints (e.g. ``r_p = 0``)
@@ -160,7 +160,7 @@ def dense_jacobian(jac):
 
 # ---------------------------------------------------------------------------- the policy
 # Damping, acceptance and damping update, shared by every fit of rpsjax (these square systems
-# and the calibrations' dense least squares, rpsjax.calibration).
+# and the calibrations' dense least squares, rpsjax._calibration).
 
 #: The damping starts at this fraction of the largest diagonal entry of ``J^T J``.
 DAMPING_START = 1e-9

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from .fusion import arctan2, cos_sin
-from .geometry import FIELDS, Geometry
-from .vec import cross, dot, mtv, mv, sub, unit
+from ._fusion import arctan2, cos_sin
+from ._geometry import FIELDS, Geometry
+from ._vec import cross, dot, mtv, mv, sub, unit
 
 # ---------------------------------------------------------------------------- component form
 

@@ -11,7 +11,7 @@ of the target's ``Ry(theta) Rx(psi)``, each is linear in ``x, y`` and turns ``w_
 ``phi``: a step reads little more than the IDS's.
 The legs then follow from the platform pose ``T(base)^-1 T_W T(tool)^-1`` in closed form. The
 start is the ideal model's solution (closed form up to a short fixed point on ``phi``); the
-solve is the displacement solver's (:func:`rpsjax.solve.solve_core`); derivatives are implicit
+solve is the displacement solver's (:func:`rpsjax._solve.solve_core`); derivatives are implicit
 (forward and reverse mode, with respect to the target, the geometry and both frames).
 """
 
@@ -25,12 +25,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import batching, solve, tangents, vec
-from . import kinematics as kin
-from .frames import Frames
-from .fusion import cos_sin, stored
-from .geometry import Geometry
-from .lm import MESSAGES, Status
+from . import _batching as batching
+from . import _kinematics as kin
+from . import _solve as solve
+from . import _tangents as tangents
+from . import _vec as vec
+from ._frames import Frames
+from ._fusion import cos_sin, stored
+from ._geometry import Geometry
+from ._lm import MESSAGES, Status
 
 _PHI_PASSES = 3  # fixed-point passes on the ideal model's parasitic phi in the start
 #: The condition number above which :func:`path_problems` names a path's row as near a singularity.
@@ -203,7 +206,7 @@ def _solution(known, geometry, start, max_steps):
 
 def _regular(converged, geometry, v, known):
     """Batch-last geometry, ``v`` and known with unconverged problems replaced by a regular one
-    (see :func:`rpsjax.tangents.sanitized`): the target's part by the level platform, the frames by
+    (see :func:`rpsjax._tangents.sanitized`): the target's part by the level platform, the frames by
     the identity."""
     target, frames = known
     geometry_last, vs, ts = tangents.sanitized(COMPENSATION, converged, tangents.batch_last(geometry, columns=True), v.T, target)

@@ -2,7 +2,7 @@
 
 Sample ``i`` is one manufactured manipulator measured by one instrument: its 22 errors are drawn
 from the tolerance spec exactly as sample ``i`` of :func:`rpsjax.montecarlo` with the same seed
-(:func:`rpsjax.monte_carlo.sample_errors`); the instrument's frames (unless given) and its noise
+(:func:`rpsjax._monte_carlo.sample_errors`); the instrument's frames (unless given) and its noise
 come from a second key per sample, ``fold_in(split(PRNGKey(seed))[1], i)``, so that the numbers
 do not depend on the chunk size. The readings at the configurations ``q (N, 3)`` are simulated
 (the true model's FDS, the instrument's frames, Gaussian noise), every sample of a chunk is
@@ -11,7 +11,7 @@ identified model is compared with the true one at validation configurations ``(V
 the instrument would read there (position, m, and orientation error as a rotation vector, rad,
 both in {W}) and the spherical joint centres in {W} (m).
 
-It runs on the chunked-run machinery (:class:`rpsjax.runs.ChunkedRun`): running totals
+It runs on the chunked-run machinery (:class:`rpsjax._runs.ChunkedRun`): running totals
 only (memory flat in the sample count), checkpointed, resumable with identical numbers, with a
 progress bar.
 """
@@ -29,18 +29,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from .. import kinematics as kin
-from .. import measurements as meas
-from .. import monte_carlo as mc
-from .. import runs
-from .. import tolerance as tol
-from ..compensation import compensate
-from ..files import json_text, write_text
-from ..frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
-from ..geometry import NAMES, Geometry, add_errors, parameters
-from ..lm import Status
-from ..solve import fds, ids
-from ..tolerance import ToleranceSpec
+from .. import _kinematics as kin
+from .. import _measurements as meas
+from .. import _monte_carlo as mc
+from .. import _runs as runs
+from .. import _tolerance as tol
+from .._compensation import compensate
+from .._files import json_text, write_text
+from .._frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
+from .._geometry import NAMES, Geometry, add_errors, parameters
+from .._lm import Status
+from .._solve import fds, ids
+from .._tolerance import ToleranceSpec
 from ._calibrate import calibrate
 from ._identifiability import RANK_RTOL, identifiability
 from ._model import by_rows, components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
@@ -667,7 +667,7 @@ def calibration_study(
       validation: ``(V, 3)`` leg variables to validate at (default: the nominal IDS of the task
         grid :data:`VALIDATION_GRID`, 75 configurations).
       frames: the instrument's frames, the same for every sample (default: random per sample in
-        :data:`rpsjax.frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
+        :data:`rpsjax._frames.INSTRUMENT_BOX`; the calibrations estimate them from the data).
       free: parameters to identify (default: the identifiable subset at the nominal, of the
         measurements and the prior).
       max_steps: Levenberg iterations per calibration.

@@ -1,4 +1,4 @@
-"""Implicit derivatives of the displacement problems (any :class:`rpsjax.solve.Problem`).
+"""Implicit derivatives of the displacement problems (any :class:`rpsjax._solve.Problem`).
 
 The derivative of the solution ``u`` of ``F(u, p) = 0`` is ``du = -(dF/du)^-1 dF/dp dp``, with
 ``F`` the 9 loop equations; it is solved by block elimination down to one 3x3 system per
@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import kinematics as kin
-from . import vec
-from .fusion import cos_sin, stored
-from .geometry import FIELDS, Geometry
+from . import _kinematics as kin
+from . import _vec as vec
+from ._fusion import cos_sin, stored
+from ._geometry import FIELDS, Geometry
 
 if TYPE_CHECKING:
-    from .solve import Problem
+    from ._solve import Problem
 
 
 class Elimination(NamedTuple):

@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from .. import measurements as meas
-from ..frames import Frames
-from ..geometry import Geometry
-from ..solve import fds
-from ..tolerance import ToleranceSpec
+from .. import _measurements as meas
+from .._frames import Frames
+from .._geometry import Geometry
+from .._solve import fds
+from .._tolerance import ToleranceSpec
 from ._model import evaluate, length_scale, pack, parameter_names, parameter_scale, row_list, row_weights
 from ._prior import free_mask_of, held_by, prior_precision, with_prior_rows
 

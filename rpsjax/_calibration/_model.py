@@ -9,15 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import measurements as meas
-from ..batching import run_batched, two_sizes
-from ..frames import FRAME_NAMES, Frames
-from ..geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
-from ..geometry import NAMES as ERROR_NAMES
-from ..solve import fds
-from ..tolerance import sensitivity
+from .. import _measurements as meas
+from .._batching import run_batched, two_sizes
+from .._frames import FRAME_NAMES, Frames
+from .._geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
+from .._geometry import NAMES as ERROR_NAMES
+from .._solve import fds
+from .._tolerance import sensitivity
 
-#: The kinds of reading by name (:mod:`rpsjax.measurements`).
+#: The kinds of reading by name (:mod:`rpsjax._measurements`).
 MEASUREMENTS = tuple(meas.MEASUREMENTS)
 
 
@@ -143,7 +143,7 @@ def evaluate(params, q, measured, nominal, measurement, targets):
 
 def row_weights(measurement, sigma, length, targets):
     """The rows' weights as :func:`calibrate` uses them: ``(m,)`` 1 / standard deviation of each
-    residual component of one configuration (:meth:`rpsjax.measurements.Measurement.row_weights`)."""
+    residual component of one configuration (:meth:`rpsjax._measurements.Measurement.row_weights`)."""
     return meas.kind(measurement).row_weights(sigma, length, targets)
 
 

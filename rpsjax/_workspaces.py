@@ -25,12 +25,15 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jax.typing import ArrayLike
 
-from . import batching, runs, solve, tangents
-from . import monte_carlo as mc
-from .geometry import FIELDS, Geometry, add_errors
-from .limits import LimitCheck, Limits, check_limits, limit_margins
-from .lm import Status
-from .tolerance import ToleranceSpec
+from . import _batching as batching
+from . import _monte_carlo as mc
+from . import _runs as runs
+from . import _solve as solve
+from . import _tangents as tangents
+from ._geometry import FIELDS, Geometry, add_errors
+from ._limits import LimitCheck, Limits, check_limits, limit_margins
+from ._lm import Status
+from ._tolerance import ToleranceSpec
 
 #: The inverse condition number below which a point counts as near a singularity.
 NEAR_SINGULAR = 1e-3
@@ -293,7 +296,7 @@ def _point_blocks(known, size: int) -> list:
 def _chunk_fn(problem, chunk, max_steps, devices, normal):
     """A chunk of the study: ``chunk`` sample indices from ``start`` split over a 1-D mesh of
     ``devices`` (as :func:`rpsjax.montecarlo` splits its chunks); each device draws its samples'
-    errors (:func:`rpsjax.monte_carlo.sample_errors`), solves them at every grid point and returns
+    errors (:func:`rpsjax._monte_carlo.sample_errors`), solves them at every grid point and returns
     how many of its valid samples (index below ``n_valid``) are inside at each point: ``(devices, N)``."""
     mesh = Mesh(np.array(devices), ("samples",))
     shard, rep = PartitionSpec("samples"), PartitionSpec()

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from .files import json_text, write_text
-from .geometry import read_json_object
+from ._files import json_text, write_text
+from ._geometry import read_json_object
 
 #: The six pose coordinates, in order.
 POSE_NAMES = ("x", "y", "z", "psi", "theta", "phi")
