@@ -93,7 +93,7 @@ class _Compensation(solve.Problem):
         target, frames = known
         return target.T, (frames.T if frames.ndim == 2 else frames)
 
-    def unpack(self, u, k):
+    def unpack(self, u, known):
         return u[..., 0:6], u[..., 6:9], u[..., 9:12]
 
     def pack(self, pose, q, lam):
@@ -103,7 +103,7 @@ class _Compensation(solve.Problem):
         (t, f) = known
         return functools.reduce(jnp.maximum, [jnp.abs(x) for x in (t[0], f[0], f[1], f[2])])
 
-    def residual_args(self, k, branch_factors):
+    def residual_args(self, known, branch_factors):
         # In the frame A^T {W}, A = Ry(theta) Rx(psi) of the target, P_i - B_i is
         # x e_x + y e_y + c_i + Rz(phi) w_i: per problem the rows e_x, e_y of A, and per branch
         # c_i = A^T ((0, 0, z) - B_i), the revolute axis A^T R_base axis_i, w_i and sin gamma_i.
@@ -119,7 +119,7 @@ class _Compensation(solve.Problem):
                 legs.append((c, axis, w, br.sin_gamma))
             return (a[0], a[1]), tuple(legs)
 
-        return stored(k[0][0], args, *k, branch_factors)
+        return stored(known[0][0], args, *known, branch_factors)
 
     def reduced_residual(self, v, args):
         (ex, ey), legs = args
@@ -131,24 +131,24 @@ class _Compensation(solve.Problem):
             out.append(vec.dot(axis, d) + vec.norm(d) * sin_gamma)
         return tuple(jnp.broadcast_arrays(*out))
 
-    def platform(self, v, k):
+    def platform(self, v, known):
         """The platform pose in {O} (6 arrays) where {T} is at ``(v0, v1, z, psi, theta, v2)`` in {W}."""
-        (t, f) = k
+        (t, f) = known
         rb, tb, rt, tt = _frames(f)
         r = vec.mm(vec.transpose(rb), vec.mm(kin.rotation_entries(t[1], t[2], v[2]), vec.transpose(rt)))
         p = vec.sub(vec.mtv(rb, vec.sub((v[0], v[1], t[0]), tb)), vec.mv(r, tt))
         return jnp.broadcast_arrays(*p, *kin.euler_angles(r))
 
-    def recover(self, v, k, branch_factors):
-        p = stored(v[0], self.platform, v, k)  # read by every leg
+    def recover(self, v, known, branch_factors):
+        p = stored(v[0], self.platform, v, known)  # read by every leg
         return solve.IDS.recover((p[0], p[1], p[5]), (p[2], p[3], p[4]), branch_factors)
 
-    def joint_centres(self, v, k, branch_factors):
-        p = stored(v[0], self.platform, v, k)
+    def joint_centres(self, v, known, branch_factors):
+        p = stored(v[0], self.platform, v, known)
         return solve.IDS.joint_centres((p[0], p[1], p[5]), (p[2], p[3], p[4]), branch_factors)
 
-    def default_start(self, k, geometry_last, branch_factors):
-        return jnp.stack(jnp.broadcast_arrays(*_ideal_start(*k, branch_factors)))
+    def default_start(self, known, geometry_last, branch_factors):
+        return jnp.stack(jnp.broadcast_arrays(*_ideal_start(*known, branch_factors)))
 
     def start_from(self, s, branch_factors):  # (x, y, phi) of {T} in {W}
         return s
@@ -191,9 +191,9 @@ def _ideal_start(t, f, branch_factors):
     return offset[0] + rb[0][2] * z, offset[1] + rb[1][2] * z, jnp.arctan2(rot[1][0], rot[1][1])
 
 
-def _reduced(v, k, geometry_last):
-    """The three reduced equations (m) at ``v`` (3 arrays), known ``k`` batch-last, geometry batch-last."""
-    return COMPENSATION.reduced_residual(v, COMPENSATION.residual_args(k, kin.branches(geometry_last, axis=0)))
+def _reduced(v, known_last, geometry_last):
+    """The three reduced equations (m) at ``v`` (3 arrays), the known variables and the geometry batch-last."""
+    return COMPENSATION.reduced_residual(v, COMPENSATION.residual_args(known_last, kin.branches(geometry_last, axis=0)))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -224,23 +224,23 @@ def _solution_jvp(max_steps, primals, directions):
     dknown, dgeometry, _ = directions
     out = _solution(known, geometry, start, max_steps)
     u, v, status = out[:3]
-    geometry_last, v3, k = _regular(status == Status.CONVERGED, geometry, v, known)
+    geometry_last, v3, known_last = _regular(status == Status.CONVERGED, geometry, v, known)
     dk, dgl = COMPENSATION.known_last(dknown), tangents.batch_last(dgeometry, columns=True)
     one, zero = jnp.ones_like(v3[0]), jnp.zeros_like(v3[0])
     cols = [
-        jax.jvp(lambda *w: _reduced(w, k, geometry_last), v3, tuple(one if j == i else zero for j in range(3)))[1]
+        jax.jvp(lambda *w: _reduced(w, known_last, geometry_last), v3, tuple(one if j == i else zero for j in range(3)))[1]
         for i in range(3)
     ]
     jv = [[cols[c][r] for c in range(3)] for r in range(3)]
     _, det = vec.inverse3(jv)
     ok = (status == Status.CONVERGED) & (det != 0) & jnp.isfinite(det)
     inv = vec.inverse3([[jnp.where(ok, jv[i][j], float(i == j)) for j in range(3)] for i in range(3)])[0]
-    rhs = jax.jvp(lambda k, g: _reduced(v3, k, g), (k, geometry_last), (dk, dgl))[1]
+    rhs = jax.jvp(lambda known_last, g: _reduced(v3, known_last, g), (known_last, geometry_last), (dk, dgl))[1]
     dv = tuple(jnp.where(ok, -x, 0.0) for x in vec.mv(inv, rhs))
-    recover = lambda w, k, g: COMPENSATION.pack(  # noqa: E731
-        *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, k, kin.branches(g, axis=0)))
+    recover = lambda w, known_last, g: COMPENSATION.pack(  # noqa: E731
+        *(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in COMPENSATION.recover(w, known_last, kin.branches(g, axis=0)))
     )
-    du = jax.jvp(recover, (v3, k, geometry_last), (dv, dk, dgl))[1]
+    du = jax.jvp(recover, (v3, known_last, geometry_last), (dv, dk, dgl))[1]
     zeros = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731
     tangent_out = (
         jnp.where(ok[:, None], du, 0.0),
@@ -399,9 +399,9 @@ def path_problems(c: Compensation, near_singular: float = NEAR_SINGULAR) -> list
     ``near_singular``)."""
     status, cond = np.asarray(c.status).ravel(), np.asarray(c.cond).ravel()
     out = []
-    for i, (s, k) in enumerate(zip(status, cond)):
+    for i, (s, c) in enumerate(zip(status, cond)):
         if s != Status.CONVERGED:
             out.append((i, MESSAGES[Status(int(s))]))
-        elif not k <= near_singular:
-            out.append((i, f"near a singularity: the reduced Jacobian's condition number is {k:.3g}"))
+        elif not c <= near_singular:
+            out.append((i, f"near a singularity: the reduced Jacobian's condition number is {c:.3g}"))
     return out

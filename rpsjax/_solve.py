@@ -69,13 +69,13 @@ class Solution(NamedTuple):
 #   when they form the platform's triangle, |A_i - A_j| = |a'_i - a'_j|: 3 equations in lam.
 #   The pose is then the rigid fit of the platform triangle (kinematics.pose_from_points).
 # The 9-equation loop residual is evaluated at the recovered (pose, q, lam) and reported.
-# The per-component methods work on batch-last arrays: v (3, B), k (3, B), branches from
+# The per-component methods work on batch-last arrays: v (3, B), known (3, B), branches from
 # kinematics.branches(geometry, axis=0).
 _PAIRS = ((0, 1), (1, 2), (2, 0))
 
 
 class Problem:
-    """A displacement problem: 9 unknowns ``u``, 3 known variables ``k``, 3 reduced unknowns ``v``.
+    """A displacement problem: 9 unknowns ``u``, 3 known variables ``known``, 3 reduced unknowns ``v``.
 
     Instances are immutable singletons (:data:`IDS`, :data:`FDS`, and
     :data:`rpsjax._compensation.COMPENSATION`, whose known variables include the frames), usable as
@@ -108,8 +108,8 @@ class Problem:
     def __repr__(self):
         return self.name.upper()
 
-    def unpack(self, u, k):
-        """``(pose, q, lam)`` from the unknowns ``u (..., 9)`` and known ``k (..., 3)``."""
+    def unpack(self, u, known):
+        """``(pose, q, lam)`` from the unknowns ``u (..., 9)`` and the known variables ``known (..., 3)``."""
         raise NotImplementedError
 
     def pack(self, pose, q, lam):
@@ -130,15 +130,15 @@ class Problem:
         """:func:`ids` or :func:`fds`: ``x (..., 3)`` the known variables."""
         return _solve_public(self, x, geometry, start, max_steps, exact_size)
 
-    def residual(self, u, k, geometry):
+    def residual(self, u, known, geometry):
         """The 9 loop equations (m) at the unknowns ``u (..., 9)``."""
-        return kin.loop_residual(*self.unpack(u, k), geometry)
+        return kin.loop_residual(*self.unpack(u, known), geometry)
 
     def atol_scale(self, known):
         """The known variables' part of the size that sets the tolerance (m), ``(B,)``."""
         raise NotImplementedError
 
-    def residual_args(self, k, branch_factors):
+    def residual_args(self, known, branch_factors):
         """What the reduced residual reads: only what it needs, so that each LM step reads little."""
         raise NotImplementedError
 
@@ -152,22 +152,26 @@ class Problem:
         by default in forward mode."""
         return forward_jacobian(self.reduced_residual, v, args)
 
-    def recover(self, v, k, branch_factors):
+    def recover(self, v, known, branch_factors):
         """(pose, q, lam) as lists of 6, 3, 3 arrays from the reduced unknowns, in closed form."""
         raise NotImplementedError
 
-    def joint_centres(self, v, k, branch_factors):
+    def joint_centres(self, v, known, branch_factors):
         """The spherical joint centres ``A_i`` (three 3-tuples, m) at the reduced unknowns ``v``,
         from the side of the loop that needs no other unknown (equal to the other at a solution)."""
         raise NotImplementedError
 
-    def start(self, k, geometry_last, branch_factors, start):
+    def start(self, known, geometry_last, branch_factors, start):
         """The LM's reduced unknowns at the start, ``(3, B)``: the default estimate or ``start``
         (None, a pose (B, 6) or, for the FDS, the revolute angles themselves (B, 3)); ``geometry_last`` the
         geometry batch-last."""
-        return self.default_start(k, geometry_last, branch_factors) if start is None else self.start_from(start.T, branch_factors)
+        return (
+            self.default_start(known, geometry_last, branch_factors)
+            if start is None
+            else self.start_from(start.T, branch_factors)
+        )
 
-    def default_start(self, k, geometry_last, branch_factors):
+    def default_start(self, known, geometry_last, branch_factors):
         """The reduced unknowns ``(3, B)`` the solve starts from when no start is given."""
         raise NotImplementedError
 
@@ -206,8 +210,8 @@ class _IDS(Problem):
         """The tasks themselves."""
         return np.asarray(task)
 
-    def unpack(self, u, k):
-        pose = jnp.stack([u[..., 0], u[..., 1], k[..., 0], k[..., 1], k[..., 2], u[..., 2]], -1)
+    def unpack(self, u, known):
+        pose = jnp.stack([u[..., 0], u[..., 1], known[..., 0], known[..., 1], known[..., 2], u[..., 2]], -1)
         return pose, u[..., 3:6], u[..., 6:9]
 
     def pack(self, pose, q, lam):
@@ -219,9 +223,9 @@ class _IDS(Problem):
     def atol_scale(self, known):
         return jnp.abs(known[0])
 
-    def residual_args(self, k, branch_factors):
+    def residual_args(self, known, branch_factors):
         # z, the cosines and sines of psi, theta, and per branch (b, a, axis, sin gamma)
-        task = (k[0], *cos_sin(k[1]), *cos_sin(k[2]))
+        task = (known[0], *cos_sin(known[1]), *cos_sin(known[2]))
         return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in branch_factors)
 
     def reduced_residual(self, v, args):
@@ -233,20 +237,20 @@ class _IDS(Problem):
             out.append(vec.dot(axis, w) + vec.norm(w) * sin_gamma)
         return tuple(jnp.broadcast_arrays(*out))
 
-    def recover(self, v, k, branch_factors):
-        pose = (v[0], v[1], k[0], k[1], k[2], v[2])
+    def recover(self, v, known, branch_factors):
+        pose = (v[0], v[1], known[0], known[1], known[2], v[2])
         t = kin.rotation_entries(pose[3], pose[4], pose[5])
         legs = [kin.leg_local(br, kin.platform_point(br, pose[:3], t)) for br in branch_factors]
         lam = [arctan2(w[1], w[0]) for w in legs]
         q = [vec.norm(w) - br.dq for w, br in zip(legs, branch_factors)]
         return list(pose), q, lam
 
-    def joint_centres(self, v, k, branch_factors):  # the platform side
-        t = kin.rotation_entries(k[1], k[2], v[2])
-        return [kin.platform_point(br, (v[0], v[1], k[0]), t) for br in branch_factors]
+    def joint_centres(self, v, known, branch_factors):  # the platform side
+        t = kin.rotation_entries(known[1], known[2], v[2])
+        return [kin.platform_point(br, (v[0], v[1], known[0]), t) for br in branch_factors]
 
-    def default_start(self, k, geometry_last, branch_factors):  # the ideal closed form
-        x, y, cph, sph = kin.ideal_platform(*cos_sin(k[1]), *cos_sin(k[2]), branch_factors)
+    def default_start(self, known, geometry_last, branch_factors):  # the ideal closed form
+        x, y, cph, sph = kin.ideal_platform(*cos_sin(known[1]), *cos_sin(known[2]), branch_factors)
         return jnp.stack(jnp.broadcast_arrays(x, y, arctan2(sph, cph)))
 
     def start_from(self, s, branch_factors):  # only (x, y, phi): the task gives z, psi, theta
@@ -280,8 +284,8 @@ class _FDS(Problem):
     def implausible(self, known):
         return np.any(np.asarray(known) <= 0, -1), "have a leg length <= 0 (m): no physical leg"
 
-    def unpack(self, u, k):
-        return u[..., 0:6], k, u[..., 6:9]
+    def unpack(self, u, known):
+        return u[..., 0:6], known, u[..., 6:9]
 
     def pack(self, pose, q, lam):
         return jnp.concatenate([pose, lam], -1)
@@ -292,12 +296,12 @@ class _FDS(Problem):
     def atol_scale(self, known):
         return functools.reduce(jnp.maximum, [jnp.abs(known[i]) for i in range(3)])
 
-    def residual_args(self, k, branch_factors):  # the known leg variables and the Branch factors
-        return k, branch_factors
+    def residual_args(self, known, branch_factors):  # the known leg variables and the Branch factors
+        return known, branch_factors
 
     def reduced_residual(self, v, args):
-        k, branch_factors = args
-        pts = [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
+        known, branch_factors = args
+        pts = [kin.leg_point(br, known[i], v[i]) for i, br in enumerate(branch_factors)]
         return tuple(jnp.broadcast_arrays(*(self._closure(pts, branch_factors, i, j)[0] for i, j in _PAIRS)))
 
     def residual_and_jacobian(self, v, args):
@@ -305,10 +309,10 @@ class _FDS(Problem):
         # per problem the joints and their rates are stored once (each of the nine entries would
         # otherwise recompute them from the Branch factors, 14 arrays a leg); with one shared
         # by the batch, recomputing them from q and lam costs less than storing them.
-        k, branch_factors = args
+        known, branch_factors = args
 
         def joints(v):
-            out = [kin.leg_point_and_rate(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
+            out = [kin.leg_point_and_rate(br, known[i], v[i]) for i, br in enumerate(branch_factors)]
             return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, v[0].shape), out)
 
         shared = not any(jnp.ndim(x) for x in jax.tree_util.tree_leaves(branch_factors))
@@ -330,14 +334,14 @@ class _FDS(Problem):
         side = jnp.sqrt(s2)
         return (vec.dot(d, d) - s2) / (2.0 * side), d, side
 
-    def recover(self, v, k, branch_factors):
-        return list(kin.pose_from_points(self.joint_centres(v, k, branch_factors), branch_factors)), list(k), list(v)
+    def recover(self, v, known, branch_factors):
+        return list(kin.pose_from_points(self.joint_centres(v, known, branch_factors), branch_factors)), list(known), list(v)
 
-    def joint_centres(self, v, k, branch_factors):  # the leg side
-        return [kin.leg_point(br, k[i], v[i]) for i, br in enumerate(branch_factors)]
+    def joint_centres(self, v, known, branch_factors):  # the leg side
+        return [kin.leg_point(br, known[i], v[i]) for i, br in enumerate(branch_factors)]
 
-    def default_start(self, k, geometry_last, branch_factors):
-        return self._closing_angles(*_fds_start(k, geometry_last.r_b, geometry_last.r_p, branch_factors), branch_factors)
+    def default_start(self, known, geometry_last, branch_factors):
+        return self._closing_angles(*_fds_start(known, geometry_last.r_b, geometry_last.r_p, branch_factors), branch_factors)
 
     def start_from(self, s, branch_factors):
         if s.shape[0] == 3:  # the revolute angles themselves
@@ -439,9 +443,9 @@ def fds_start_angles(q, geometry: Geometry):
 
     Geometry leaves ``(B, 3)`` or ``(3,)``. The same start as :func:`fds` without ``start``.
     """
-    geometry_last, k = batch_last(geometry), q.T
+    geometry_last, known_last = batch_last(geometry), q.T
     branch_factors = kin.branches(geometry_last, axis=0)
-    return FDS.default_start(k, geometry_last, branch_factors).T
+    return FDS.default_start(known_last, geometry_last, branch_factors).T
 
 
 # ---------------------------------------------------------------------------- the solve
@@ -496,18 +500,24 @@ def reduced_system(problem: Problem, known, geometry, start=None) -> System:
     ``(B, 3)`` or ``(3,)``, start as for :func:`solve_batch`."""
     # Stored contiguous: a strided read keeps each consumer's loop from vectorising.
     like = jax.tree_util.tree_leaves(known)[0]
-    geometry_last, k = stored(like, lambda g, x: (batch_last(g), problem.known_last(x)), geometry, known)
+    geometry_last, known_last = stored(like, lambda g, x: (batch_last(g), problem.known_last(x)), geometry, known)
     branch_factors = kin.branches(geometry_last, axis=0)
-    args = problem.residual_args(k, branch_factors)
+    args = problem.residual_args(known_last, branch_factors)
     axes = jax.tree_util.tree_map(lambda x: -1 if x.ndim else None, args)
-    atol = default_atol(k, geometry_last, problem, like.dtype)
+    atol = default_atol(known_last, geometry_last, problem, like.dtype)
     return System(
-        problem.reduced_residual, problem.start(k, geometry_last, branch_factors, start), args, axes, atol, k, branch_factors
+        problem.reduced_residual,
+        problem.start(known_last, geometry_last, branch_factors, start),
+        args,
+        axes,
+        atol,
+        known_last,
+        branch_factors,
     )
 
 
 def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool):
-    """Flat batch solve of any :class:`Problem`: known (B, k), geometry leaves (B, 3) or (3,),
+    """Flat batch solve of any :class:`Problem`: known (B, known_last), geometry leaves (B, 3) or (3,),
     start None or as the problem's :meth:`Problem.start_from` takes it (batch-first).
 
     Returns the full unknowns u (B, n), status, steps, the 9-equation residual (B,), the
@@ -519,7 +529,7 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     like = jax.tree_util.tree_leaves(known)[0]
     dtype = like.dtype
     system = reduced_system(problem, known, geometry, start)
-    k, branch_factors = system.known, system.branches
+    known_last, branch_factors = system.known, system.branches
     res = least_squares(
         system.fun,
         system.v0,
@@ -531,13 +541,13 @@ def solve_core(problem: Problem, known, geometry, start, max_steps, joints: bool
     )
 
     def finish(v, jac):  # the full unknowns, their loop residual, the condition number (, the joints)
-        pose, q, lam = problem.recover(v, k, branch_factors)
+        pose, q, lam = problem.recover(v, known_last, branch_factors)
         eqs = kin.loop_equations(pose, q, lam, branch_factors)
         resid = functools.reduce(jnp.maximum, [jnp.abs(e) for e in jnp.broadcast_arrays(*eqs)])
         u = problem.pack(*(jnp.stack(jnp.broadcast_arrays(*x), -1) for x in (pose, q, lam)))
         out = (u, resid, jnp.broadcast_to(cond1([list(row) for row in jac]), resid.shape))
         if joints:  # batch-last pose and joints, the same expressions as inside the recovery
-            a = [c for p in problem.joint_centres(v, k, branch_factors) for c in p]
+            a = [c for p in problem.joint_centres(v, known_last, branch_factors) for c in p]
             out = out + (jnp.stack([jnp.broadcast_to(c, resid.shape) for c in pose + a]),)
         return out
 

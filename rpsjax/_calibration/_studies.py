@@ -320,7 +320,7 @@ _moments = jax.jit(mc.moment_stats)
 _magnitudes = jax.jit(mc.magnitudes)
 
 
-def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, k, held, prior_w):
+def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, n_targets, held, prior_w):
     """The true parameters ``(n, P)`` moved along the directions the measurements (and the
     prior's rows, ``prior_w (P,)`` 1 / std) cannot see until the ``held`` ones (not identified)
     are at their nominal values: what a perfect calibration of the free parameters returns, and
@@ -332,13 +332,13 @@ def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, 
     if not held.any():
         return params_true
     n = params_true.shape[0]
-    names = parameter_names(measurement, k)
+    names = parameter_names(measurement, n_targets)
     # The Jacobian at the samples' own readings (residuals of the order of the errors: the
     # null directions to first order, which is all this needs).
-    _, jac, _ = evaluate(jnp.asarray(params0), qb, jnp.asarray(readings), nominal, measurement, k)
+    _, jac, _ = evaluate(jnp.asarray(params0), qb, jnp.asarray(readings), nominal, measurement, n_targets)
     length = length_scale(nominal)
     scale = parameter_scale(names, length)
-    j = (np.asarray(jac) * row_weights(measurement, None, length, k)[:, None] * scale).reshape(n, -1, len(names))
+    j = (np.asarray(jac) * row_weights(measurement, None, length, n_targets)[:, None] * scale).reshape(n, -1, len(names))
     rows = np.diag(prior_w * scale)[prior_w > 0]
     j = np.concatenate([j, np.broadcast_to(rows, (n,) + rows.shape)], 1)
     # (the SVD of the triangular factor: the same singular values and right vectors, a P x P problem)
@@ -504,7 +504,7 @@ class _Plan(NamedTuple):
         return np.broadcast_to(self.q, (self.chunk,) + self.q.shape)
 
     @property
-    def k(self) -> int:
+    def n_targets(self) -> int:
         return 0 if self.targets is None else len(self.targets)
 
 
@@ -567,13 +567,13 @@ def _chunk_readings(plan: _Plan, key, i):
     """Chunk ``i``'s samples: which are real ``(chunk,)``, the true and the nominal parameters
     ``(chunk, P)`` (the nominal geometry, measured by the sample's instrument), the readings
     ``(chunk, N, ...)`` and where the true model assembles ``(chunk, N)``."""
-    chunk, k, tg = plan.chunk, plan.k, None if plan.targets is None else jnp.asarray(plan.targets)
+    chunk, n_targets, tg = plan.chunk, plan.n_targets, None if plan.targets is None else jnp.asarray(plan.targets)
     index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
     delta, base, plat, z = _draws(key, index, jnp.asarray(plan.spec.bound), jnp.asarray(plan.spec.sigma), len(plan.q))
     if plan.frames is not None:
         base = jnp.broadcast_to(jnp.asarray(plan.frames.base, base.dtype), base.shape)
         plat = jnp.broadcast_to(jnp.asarray(plan.frames.platform, plat.dtype), plat.shape)
-    all_tg = None if tg is None else jnp.broadcast_to(tg, (chunk, k, 3))
+    all_tg = None if tg is None else jnp.broadcast_to(tg, (chunk, n_targets, 3))
     true_params = np.asarray(pack(add_errors(plan.nominal, delta), Frames(base, plat), all_tg))
     nominal_params = true_params.copy()
     nominal_params[:, : len(NAMES)] = np.asarray(parameters(plan.nominal))
@@ -582,7 +582,7 @@ def _chunk_readings(plan: _Plan, key, i):
     if not reach.all():  # the true model cannot assemble there: the nominal's readings, the sample is dropped
         model, _, _ = _simulate(jnp.asarray(nominal_params), plan.nominal, qb, jnp.zeros_like(z), noise, tg, plan.kind)
         readings = np.where(reach[..., None], readings, np.asarray(model))
-    readings = readings.reshape(readings.shape[:2] + plan.kind.reading_shape(k))
+    readings = readings.reshape(readings.shape[:2] + plan.kind.reading_shape(n_targets))
     return np.asarray(index < plan.samples), true_params, nominal_params, readings, reach
 
 
@@ -621,9 +621,9 @@ def _collect(plan: _Plan, key, totals: dict, i) -> None:
     ec, mags, ok_c = _compensated_errors(res.parameters, true_params, reading, plan.nominal)
     _fold(totals, "c_", _moments(ec, mags, w & ok_c, jnp.zeros(w.shape, jnp.int32), ok))
     precision = prior_precision(plan.prior, plan.names) * plan.free_mask
-    qb, k = jnp.asarray(plan.configurations), plan.k
+    qb, n_targets = jnp.asarray(plan.configurations), plan.n_targets
     reference = _equivalent_truth(
-        true_params, nominal_params, qb, readings, plan.nominal, plan.kind, k, ~plan.free_mask, precision
+        true_params, nominal_params, qb, readings, plan.nominal, plan.kind, n_targets, ~plan.free_mask, precision
     )
     dp = jnp.asarray(res.parameters - reference)[:, None, :]
     _fold(totals, "p_", _moments(dp, jnp.abs(dp), jnp.asarray(used)[:, None], jnp.asarray(status)[:, None], ok))
