@@ -67,9 +67,9 @@ def random_q(rng, n: int) -> np.ndarray:
 
 
 def random_frames(rng, n: int | None = None) -> Frames:
-    """Measurement frames of an instrument anywhere, uniform in :data:`rpsjax._frames.INSTRUMENT_BOX`
-    (base origin within 5 m, any heading, tilts within +-60 deg; the measured frame within 0.2 m
-    of {O'}, angles within +-30 deg)."""
+    """Measurement frames of an instrument anywhere, uniform in the box a calibration study draws
+    them from (base origin within 5 m, any heading, tilts within +-60 deg; the measured frame
+    within 0.2 m of {O'}, angles within +-30 deg)."""
     shape = () if n is None else (n,)
     base, platform = (rng.uniform(-1.0, 1.0, shape + (6,)) * np.asarray(INSTRUMENT_BOX[k]) for k in ("base", "platform"))
     return Frames(jnp.asarray(base), jnp.asarray(platform))

@@ -85,7 +85,7 @@ class Calibration(NamedTuple):
       status: ``(...)`` :class:`Status` code (0 converged); ``iterations``: ``(...)``.
       identifiability: at the measured configurations and the starting model (of the first
         calibration of a batch).
-      measurement: the kind of reading, ``"pose"`` or ``"points"`` (:mod:`rpsjax._measurements`).
+      measurement: the kind of reading, ``"pose"`` or ``"points"``.
     """
 
     names: tuple
