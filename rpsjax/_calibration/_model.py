@@ -136,6 +136,7 @@ def evaluate(params, q, measured, nominal, measurement, targets):
     """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
     (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``params (C, P)``,
     configuration by configuration (:func:`by_rows`)."""
+    measurement = meas.kind(measurement)  # (one static value per kind: "pose" and POSE would compile twice)
     m = components(measurement, targets)
     fn = lambda th, qq, mm: _evaluate(th, qq, mm, nominal, measurement, targets)  # noqa: E731
     return by_rows(fn, params, (q, measured), ((m,), (m, params.shape[-1]), ()))

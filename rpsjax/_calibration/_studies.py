@@ -245,6 +245,7 @@ def _simulate(params, nominal, qb, z, noise, targets, measurement):
     """What an instrument reads for models ``params (n, P)`` at ``qb (n, N, 3)``, with noise
     ``noise * z`` (``z (n, N, 6)`` standard normal): readings ``(n, N, m)``, the joint centres
     in {W} ``(n, N, 9)`` and reachability ``(n, N)``, configuration by configuration (:func:`by_rows`)."""
+    measurement = meas.kind(measurement)  # (one static value per kind: "pose" and POSE would compile twice)
     m = components(measurement, 0 if targets is None else len(targets))
     fn = lambda th, qq, zz: _simulate_rows(th, nominal, qq, zz, noise, targets, measurement)  # noqa: E731
     return by_rows(fn, params, (qb, z), ((m,), (9,), ()))
