@@ -17,10 +17,12 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 _cache = os.environ.get("RPSJAX_TEST_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "rpsjax", "test-xla-cache"))
 if _cache != "0":
     jax.config.update("jax_compilation_cache_dir", _cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    # Every program, also the small ones of eager operations: a fresh process (the docs pages,
+    # the commands, the multi-process runs) loads each in milliseconds instead of compiling it.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     # the tests' subprocesses (multi-device, kill-and-resume) inherit it
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
