@@ -13,8 +13,10 @@ in the order of the page, in one fresh folder and (Python) one namespace.
 - ```bash blocks (installation, synopses) are shown, not run, and so is a block right after an
   ``<!-- not run: why -->`` comment.
 
-Each page runs in a fresh Python process (:func:`run_page_in_process`), as a user's script
-would: the programs it compiles and the memory they hold go with it.
+The pages of a test file run one after another in one fresh Python process
+(:func:`run_pages_in_process`), each in its own folder and namespace, as a user's scripts
+would run: no test's settings (strict dtype promotion) reach them, and a page loads what an
+earlier page compiled instead of importing and loading everything again.
 """
 
 from __future__ import annotations
@@ -23,12 +25,14 @@ import contextlib
 import doctest
 import glob
 import io
+import json
 import math
 import os
 import re
 import shutil
 import subprocess
 import sys
+import traceback
 from dataclasses import dataclass
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -182,14 +186,32 @@ def run_page(page: str, folder) -> int:
     return len(found)
 
 
-def run_page_in_process(page: str, folder) -> None:
-    """:func:`run_page` in a fresh Python process; an AssertionError with its message if it fails."""
+def run_pages_in_process(pages: list[str], folder) -> dict[str, str | None]:
+    """:func:`run_page` of each of ``pages``, in order, in one fresh Python process, each in a
+    folder of its own under ``folder``: ``{page: None if every example passed, else the error}``."""
+    report = os.path.join(folder, "report.json")
     done = subprocess.run(
-        [sys.executable, os.path.abspath(__file__), page, str(folder)], capture_output=True, text=True, timeout=900
+        [sys.executable, os.path.abspath(__file__), report, str(folder), *pages], capture_output=True, text=True, timeout=1800
     )
-    if done.returncode != 0:
-        raise AssertionError(f"{page}:\n{done.stderr[-6000:]}")
+    got = json.load(open(report, encoding="utf-8")) if os.path.exists(report) else {}
+    ended = f"the process ended before this page (exit status {done.returncode}):\n{done.stderr[-6000:]}"
+    return {page: got[page] if page in got else ended for page in pages}
+
+
+def _run_pages(report: str, folder: str, pages: list[str]) -> None:
+    """The process of :func:`run_pages_in_process`: the report written after each page."""
+    outcomes: dict[str, str | None] = {}
+    for i, page in enumerate(pages):
+        here = os.path.join(folder, f"page{i}")
+        os.makedirs(here)
+        try:
+            run_page(page, here)
+            outcomes[page] = None
+        except Exception:  # noqa: BLE001  (the test of the page reports it)
+            outcomes[page] = traceback.format_exc()[-6000:]
+        with open(report, "w", encoding="utf-8") as f:
+            json.dump(outcomes, f)
 
 
 if __name__ == "__main__":
-    run_page(sys.argv[1], sys.argv[2])
+    _run_pages(sys.argv[1], sys.argv[2], sys.argv[3:])

@@ -2,9 +2,16 @@
 they are the longest pages, see docs_examples.CALIBRATION_GUIDES)."""
 
 import pytest
-from docs_examples import guides, run_page_in_process
+from docs_examples import guides, run_pages_in_process
+
+PAGES = guides(calibration=True)
 
 
-@pytest.mark.parametrize("page", guides(calibration=True))
-def test_every_example_runs_and_prints_what_it_shows(page, tmp_path):
-    run_page_in_process(page, tmp_path)
+@pytest.fixture(scope="module")
+def outcomes(tmp_path_factory):
+    return run_pages_in_process(PAGES, tmp_path_factory.mktemp("pages"))
+
+
+@pytest.mark.parametrize("page", PAGES)
+def test_every_example_runs_and_prints_what_it_shows(page, outcomes):
+    assert outcomes[page] is None, f"{page}:\n{outcomes[page]}"
