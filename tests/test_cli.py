@@ -196,17 +196,22 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
 
     src = tmp_path / "q.csv"
     src.write_text("q1,q2,q3\n1.9,2.0,2.1\n")
-    run = lambda cache, *flags, **env: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "rpsjax.cli", *flags, "fds", "--input", str(src), "--output", str(tmp_path / "o.csv")],
+    (tmp_path / "file").write_text("")
+    run = lambda cache, output, *flags, **env: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "rpsjax.cli", *flags, "fds", "--input", str(src), "--output", str(output)],
         env=_clean_env(RPSJAX_CACHE_DIR=str(cache), **env),
         capture_output=True,
         text=True,
-        check=True,
     )
-    run(tmp_path / "on")
+    assert run(tmp_path / "on", tmp_path / "o.csv").returncode == 0
     assert len(list((tmp_path / "on").iterdir())) > 0
-    run(tmp_path / "off", "--no-cache")
-    run(tmp_path / "off_env", RPSJAX_NO_CACHE="1")
+    # The cache folder is made when the cache is turned on, before the outputs are checked: a
+    # command stopped there by an output it cannot write (exit status 2, nothing compiled)
+    # shows whether it was.
+    blocked = tmp_path / "file" / "o.csv"
+    assert run(tmp_path / "on_blocked", blocked).returncode == 2 and (tmp_path / "on_blocked").exists()
+    assert run(tmp_path / "off", blocked, "--no-cache").returncode == 2
+    assert run(tmp_path / "off_env", blocked, RPSJAX_NO_CACHE="1").returncode == 2
     assert not (tmp_path / "off").exists() and not (tmp_path / "off_env").exists()
     out = subprocess.run(
         [sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
