@@ -199,13 +199,13 @@ def _fd_index(q, free):
 
 
 def test_designed_configurations_beat_their_starts_and_random_sets():
-    d = cd.design_calibration(NOMINAL, n=10, starts=3, steps=25, seed=4)
-    assert d.q.shape == (10, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
+    d = cd.design_calibration(NOMINAL, n=N, starts=3, steps=25, seed=4)  # (the plan-calibration guide's shape)
+    assert d.q.shape == (N, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
     designed = _fd_index(d.q, d.free)
     np.testing.assert_allclose(designed, d.index, rtol=1e-4)  # the implicit-derivative index, independently
     starts = [_fd_index(q, d.free) for q in d.start_q]
     rng = np.random.default_rng(9)
-    random_sets = [_fd_index(rng.uniform(*cd.DEFAULT_STROKE, (10, 3)), d.free) for _ in range(5)]
+    random_sets = [_fd_index(rng.uniform(*cd.DEFAULT_STROKE, (N, 3)), d.free) for _ in range(5)]
     assert designed >= max(starts) and designed >= max(random_sets)
     assert designed >= 2 * np.median(random_sets)  # and by a clear margin
     assert np.all(np.diff(d.history, axis=0) >= 0)
@@ -231,7 +231,7 @@ def test_design_command_writes_reachable_configurations(tmp_path, capsys):
             [
                 "design-calibration",
                 "--n",
-                "10",
+                str(N),
                 "--starts",
                 "3",
                 "--steps",
@@ -247,10 +247,10 @@ def test_design_command_writes_reachable_configurations(tmp_path, capsys):
         == 0
     )
     lines = out.read_text().splitlines()
-    assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == 11
+    assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == N + 1
     q = np.array([[float(v) for v in line.split(",")[:3]] for line in lines[1:]])
     assert np.all((q >= 1.8) & (q <= 2.1)) and bool(np.all(rpsjax.fds(q, NOMINAL).converged))
     report = json.loads(rep.read_text())
-    assert report["value"] >= max(report["start_values"]) and report["n"] == 10
+    assert report["value"] >= max(report["start_values"]) and report["n"] == N
     assert "noise_amplification" in capsys.readouterr().err
     assert main(["design-calibration", "--n", "10", "--bounds", "x=1:2", "--output", str(out)]) == 2
