@@ -64,6 +64,15 @@ def _return_freed_memory():
         pass
 
 
+@pytest.fixture(scope="module")
+def page_outcomes(request, tmp_path_factory):
+    """The documentation pages of the test file's ``PAGES`` run in one fresh process
+    (docs_examples.run_pages_in_process): ``{page: None if it ran as shown, else the error}``."""
+    from docs_examples import run_pages_in_process
+
+    return run_pages_in_process(request.module.PAGES, tmp_path_factory.mktemp("pages"))
+
+
 #: The test files that take longest, started first (pyproject.toml's addopts keep xdist from
 #: reordering the files by their number of tests) so that the two workers end together; the
 #: others follow in name order.

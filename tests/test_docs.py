@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from docs_examples import ROOT, line_matches, output_matches, pages, run_pages_in_process
+from docs_examples import ROOT, line_matches, output_matches, pages
 
 
 def test_outputs_are_compared_to_their_printed_precision():
@@ -25,14 +25,9 @@ def test_outputs_are_compared_to_their_printed_precision():
 PAGES = [p for p in pages() if not p.startswith(os.path.join("docs", "howto"))]
 
 
-@pytest.fixture(scope="module")
-def outcomes(tmp_path_factory):
-    return run_pages_in_process(PAGES, tmp_path_factory.mktemp("pages"))
-
-
 @pytest.mark.parametrize("page", PAGES)
-def test_every_example_runs_and_prints_what_it_shows(page, outcomes):
-    assert outcomes[page] is None, f"{page}:\n{outcomes[page]}"
+def test_every_example_runs_and_prints_what_it_shows(page, page_outcomes):
+    assert page_outcomes[page] is None, f"{page}:\n{page_outcomes[page]}"
 
 
 def _tool(*args):
