@@ -10,10 +10,9 @@ import pytest
 from scipy import stats
 
 import rpsjax
+from rpsjax import FRAME_NAMES, Frames, measure, measure_points, testing
 from rpsjax import _calibration as cal
 from rpsjax import _measurements as meas
-from rpsjax import testing
-from rpsjax._frames import FRAME_NAMES, Frames, measure, measure_points
 from rpsjax.cli import main
 
 N = 30  # configurations per calibration: one compiled shape for most tests
@@ -43,7 +42,7 @@ def test_noise_free_calibration_predicts_other_configurations(setup, measurement
     assert ok.all()
     # The instrument's frames are unknown (estimated from the data); targets known to 3 mm.
     guess = None if targets is None else targets + 3e-3
-    res = cal.calibrate(q, measured, NOMINAL, measurement=measurement, targets=guess)
+    res = rpsjax.calibrate(q, measured, NOMINAL, measurement=measurement, targets=guess)
     assert int(res.status) == 0
     truth = _predicted(q_check, true, frames, measurement, targets)
     model = _predicted(q_check, res.geometry, res.frames, measurement, res.targets)
@@ -59,7 +58,7 @@ def test_noise_free_calibration_predicts_other_configurations(setup, measurement
 
 def test_rank_and_null_space_agree_with_a_finite_difference_jacobian(setup):
     _, frames, q, _ = setup
-    ident = cal.identifiability(q, NOMINAL, frames)
+    ident = rpsjax.identifiability(q, NOMINAL, frames)
     assert ident.names == rpsjax.PARAMETER_NAMES + FRAME_NAMES and ident.length == 1.0
     s_fd = np.linalg.svd(testing.fd_identification_jacobian(q, NOMINAL, frames), compute_uv=False)
     rank_fd = int(np.sum(s_fd > 1e-6 * s_fd[0]))  # FD noise ~1e-9 relative; the smallest real one ~1e-4
@@ -106,7 +105,7 @@ def _base_shift(frames, direction):
 @pytest.mark.parametrize("direction", ["x", "y"])
 def test_relocating_the_base_frame_is_a_found_null_direction(setup, direction):
     _, frames, q, _ = setup
-    ident = cal.identifiability(q, NOMINAL, frames)
+    ident = rpsjax.identifiability(q, NOMINAL, frames)
     v = _base_shift(frames, direction) / ident.scale  # into scaled units
     basis = np.linalg.qr(ident.null_vectors.T)[0]
     resid = v - basis @ (basis.T @ v)
@@ -134,7 +133,7 @@ def noisy(setup):
     clean, _ = testing.simulate(q, true, frames)
     qs = np.broadcast_to(q, (C,) + q.shape)
     noisy, _ = testing.simulate(qs, true, frames, noise=sigma, rng=rng)
-    fit = lambda readings: cal.calibrate(q if readings.ndim == 2 else qs, readings, NOMINAL, frames, sigma=sigma, prior=None)  # noqa: E731
+    fit = lambda readings: rpsjax.calibrate(q if readings.ndim == 2 else qs, readings, NOMINAL, frames, sigma=sigma, prior=None)  # noqa: E731
     return fit(noisy), fit(clean), noisy
 
 
@@ -157,7 +156,7 @@ def test_batch_equals_each_calibration_alone(noisy, setup):
     res, _, readings = noisy
     _, frames, q, _ = setup
     for i in (0, C - 1):
-        one = cal.calibrate(q, readings[i], NOMINAL, frames, sigma=(1e-8, 5e-8), prior=None)
+        one = rpsjax.calibrate(q, readings[i], NOMINAL, frames, sigma=(1e-8, 5e-8), prior=None)
         # Alone and in the batch the LM takes different rounding paths; the FDS's own rounding
         # (residuals ~1e-15 m) leaves the weakest combinations flat to ~1e-9: compare against
         # the statistical uncertainty, and the readings the two models predict.
@@ -174,16 +173,16 @@ def test_bad_data(setup):
     bad = measured.copy()
     bad[3, 2] = np.nan
     with pytest.raises(ValueError, match=r"row\(s\) 3 .*NaN"):
-        cal.calibrate(q, bad, NOMINAL)
-    free = cal.identifiability(q, NOMINAL, frames).identifiable
+        rpsjax.calibrate(q, bad, NOMINAL)
+    free = rpsjax.identifiability(q, NOMINAL, frames).identifiable
     few = q.copy()
     few[4:] = [0.2, 0.2, 4.0]  # 4 usable configurations (the others cannot be assembled), one compiled shape
     with pytest.raises(ValueError, match=r"24 measured values \(from 4 usable measurements\) are fewer than the 30 free"):
-        cal.calibrate(few, measured, NOMINAL, frames, free=free, prior=None)
+        rpsjax.calibrate(few, measured, NOMINAL, frames, free=free, prior=None)
     with pytest.raises(ValueError, match="24 measured values .* no more than the 24 parameters they determine"):
-        cal.calibrate(few, measured, NOMINAL, frames)
+        rpsjax.calibrate(few, measured, NOMINAL, frames)
     with pytest.raises(ValueError, match="shape"):
-        cal.calibrate(q, measured[:, :5], NOMINAL)
+        rpsjax.calibrate(q, measured[:, :5], NOMINAL)
 
 
 def test_unidentifiable_free_parameters_warn_and_do_not_move(setup):
@@ -191,10 +190,10 @@ def test_unidentifiable_free_parameters_warn_and_do_not_move(setup):
     measured, _ = testing.simulate(q, true, frames)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = cal.calibrate(q, measured, NOMINAL, frames, free=cal.parameter_names(), prior=None)
+        res = rpsjax.calibrate(q, measured, NOMINAL, frames, free=rpsjax.parameter_names(), prior=None)
     text = " ".join(str(w.message) for w in caught)
     assert "alpha_2" in text and "beta_3" in text and "not identifiable" in text
-    ident = cal.identifiability(q, NOMINAL, frames)
+    ident = rpsjax.identifiability(q, NOMINAL, frames)
     basis = np.linalg.qr(ident.null_vectors.T)[0]
     moved = (res.parameters - res.start) / ident.scale
     assert np.linalg.norm(basis.T @ moved) <= 1e-9 * np.linalg.norm(moved)
@@ -207,7 +206,7 @@ def test_an_unreachable_configuration_is_flagged_and_the_rest_used(setup):
     measured, _ = testing.simulate(q, true, frames)
     q = q.copy()
     q[5] = [0.2, 0.2, 4.0]  # no assembly
-    res = cal.calibrate(q, measured, NOMINAL, frames)
+    res = rpsjax.calibrate(q, measured, NOMINAL, frames)
     assert not res.reachable[5] and res.reachable.sum() == N - 1 and int(res.status) == 0
     model = _predicted(q_check, res.geometry, res.frames, "pose")
     assert np.abs(model - _predicted(q_check, true, frames, "pose")).max() <= 1e-9
@@ -218,14 +217,14 @@ def test_robust_loss_flags_an_outlier(setup):
     rng = np.random.default_rng(3)
     measured, _ = testing.simulate(q, true, frames, noise=(2e-5, 1e-4), rng=rng)
     measured[7, :3] += 5e-3  # a 5 mm blunder
-    plain = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
-    robust = cal.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="huber")
+    plain = rpsjax.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
+    robust = rpsjax.calibrate(q, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="huber")
     assert robust.outliers[7] and robust.outliers.sum() <= 2
     # Against the fit without the blundered row: both rest on the same 29 good rows (Huber's loss
     # weights some of them a little less), each unbiased with about the covariance reported, so
     # their predicted positions at other configurations differ by a few standard deviations of
     # that prediction at most (4 sd over 20 x 3 values); the plain fit is dragged far beyond.
-    dropped = cal.calibrate(np.delete(q, 7, 0), np.delete(measured, 7, 0), NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
+    dropped = rpsjax.calibrate(np.delete(q, 7, 0), np.delete(measured, 7, 0), NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
     position = lambda r: _predicted(q_check, r.geometry, r.frames, "pose")[:, :3]  # noqa: E731
     jac = np.asarray(cal.evaluate(dropped.parameters[None], q_check[None], np.zeros((1, 20, 6)), NOMINAL, "pose", 0)[1])[0, :, :3]
     sd = np.sqrt(np.einsum("vip,pq,viq->vi", jac, dropped.covariance, jac))
@@ -238,7 +237,7 @@ def test_robust_loss_flags_an_outlier(setup):
     # without sigma it flags with the robust estimate of the noise.
     for given in ((2e-5, 1e-4), None):
         with pytest.warns(UserWarning, match=r"beyond 4 sigma \(0-based rows: 7\): refitted with the Huber loss"):
-            auto = cal.calibrate(q, measured, NOMINAL, frames, sigma=given)
+            auto = rpsjax.calibrate(q, measured, NOMINAL, frames, sigma=given)
         assert bool(auto.robust) and auto.outliers[7] and in_sd(auto) <= 4.0
     np.testing.assert_allclose(auto.sigma, (2e-5, 1e-4), rtol=0.3)  # MAD of 180 components: ~7 % sd
 
@@ -396,7 +395,7 @@ def test_default_calibration_of_a_hidden_machine_can_be_trusted(hidden):
     m, q, measured, grid = hidden
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = cal.calibrate(q, measured, NOMINAL)  # the defaults: the paper's box as prior, sigma estimated
+        res = rpsjax.calibrate(q, measured, NOMINAL)  # the defaults: the paper's box as prior, sigma estimated
     text = " ".join(str(w.message) for w in caught)
     assert int(res.status) == 0
     # every identified error inside its tolerance box, or named in a warning
@@ -415,7 +414,7 @@ def test_plain_least_squares_on_random_configurations_warns(hidden):
     """Without the prior the weak combinations are fitted to noise: the fit must say so."""
     m, q, measured, _ = hidden
     with pytest.warns(UserWarning, match=r"the data do not determine .*dq_.* do not command the machine with them"):
-        res = cal.calibrate(q, measured, NOMINAL, prior=None)
+        res = rpsjax.calibrate(q, measured, NOMINAL, prior=None)
     rep = cal.report(res)
     assert rep["undetermined_parameters"] and rep["undetermined_combinations"]
     assert "Warning: what these measurements do not determine" in cal.report_markdown(rep)
@@ -425,14 +424,14 @@ def test_prior_weights_the_parameters_the_data_leave_open(hidden):
     """The posterior std: at most the prior's; near it where the data say little, far below
     where they determine the parameter (the share of variance removed, in the report)."""
     _, q, measured, _ = hidden
-    res = cal.calibrate(q, measured, NOMINAL, sigma=hidden_noise())
+    res = rpsjax.calibrate(q, measured, NOMINAL, sigma=hidden_noise())
     sd, prior_sd = res.std[:22], res.prior_std[:22]
     assert np.all(sd <= prior_sd * (1 + 1e-9))
     rep = cal.report(res)
     share = np.array([p["from_data"] for p in rep["parameters"][:22]])
     assert share.max() > 0.99 and share.min() < 0.5
     with pytest.raises(ValueError, match="prior=None for the plain"):
-        cal.calibrate(q, measured, NOMINAL, prior={})
+        rpsjax.calibrate(q, measured, NOMINAL, prior={})
 
 
 def hidden_noise():
@@ -448,11 +447,11 @@ def test_readings_no_instrument_gives_are_refused(setup):
         bad = measured.copy()
         bad[row, col] = value
         with pytest.raises(ValueError, match=needle):
-            cal.calibrate(q, bad, NOMINAL)
+            rpsjax.calibrate(q, bad, NOMINAL)
     with pytest.raises(ValueError, match="real numbers"):
-        cal.calibrate(q + 0j, measured, NOMINAL)
+        rpsjax.calibrate(q + 0j, measured, NOMINAL)
     with pytest.raises(ValueError, match="same leg lengths"):
-        cal.calibrate(np.broadcast_to(q[0], q.shape), measured, NOMINAL)
+        rpsjax.calibrate(np.broadcast_to(q[0], q.shape), measured, NOMINAL)
 
 
 def test_calibrate_names_every_outlier_by_row_and_id(tmp_path, capsys):

@@ -13,11 +13,8 @@ import pytest
 from conftest import kill_at_first_checkpoint
 
 import rpsjax
+from rpsjax import Frames, testing
 from rpsjax import _calibration as cd
-from rpsjax import _calibration as cs
-from rpsjax import _tolerance as tol
-from rpsjax import testing
-from rpsjax._frames import Frames
 
 N = 16  # measured and validation configurations: one compiled shape for both
 Q = testing.random_q(np.random.default_rng(1), N)
@@ -42,7 +39,7 @@ NOMINAL = rpsjax.Geometry.nominal()
 def _study(chunk=CHUNK, **kw):
     args = dict(noise=NOISE, samples=SAMPLES, seed=SEED, validation=VALIDATION, frames=FRAMES, prior=None)
     run = rpsjax.RunSettings(chunk=chunk, progress=False)
-    return cs.calibration_study(tol.tolerance_spec(SPEC), NOMINAL, Q, run=run, **{**args, **kw})
+    return rpsjax.calibration_study(rpsjax.tolerance_spec(SPEC), NOMINAL, Q, run=run, **{**args, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +84,7 @@ def test_after_compensation_the_tool_errs_by_the_models_error_at_the_target(stud
 def test_with_the_spec_as_prior_the_posterior_covariance_is_the_spread(study):
     """A maximum a posteriori fit whose prior has the spec's std: in the first-order regime its
     error about the truth has the posterior covariance it reports (prior and noise both count)."""
-    r = _study(prior=tol.tolerance_spec(SPEC))
+    r = _study(prior=rpsjax.tolerance_spec(SPEC))
     assert r.used == SAMPLES
     free = r.free
     var, post = np.diag(r.parameter_cov)[free], np.diag(r.parameter_linear_cov)[free]
@@ -179,15 +176,15 @@ def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(stu
 
 
 def test_bad_study_arguments():
-    spec = tol.tolerance_spec(SPEC)
+    spec = rpsjax.tolerance_spec(SPEC)
     with pytest.raises(ValueError, match="noise"):
-        cs.calibration_study(spec, NOMINAL, Q, noise=(-1e-6, 1e-5), samples=4)
+        rpsjax.calibration_study(spec, NOMINAL, Q, noise=(-1e-6, 1e-5), samples=4)
     with pytest.raises(ValueError, match="q must be"):
-        cs.calibration_study(spec, NOMINAL, Q[:, :2], noise=NOISE, samples=4)
+        rpsjax.calibration_study(spec, NOMINAL, Q[:, :2], noise=NOISE, samples=4)
     with pytest.raises(ValueError, match="samples"):
-        cs.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=0)
+        rpsjax.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=0)
     with pytest.raises(ValueError, match="targets"):
-        cs.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=4, measurement="points")
+        rpsjax.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=4, measurement="points")
 
 
 def _fd_index(q, free):
@@ -199,7 +196,7 @@ def _fd_index(q, free):
 
 
 def test_designed_configurations_beat_their_starts_and_random_sets():
-    d = cd.design_calibration(NOMINAL, n=N, starts=3, steps=25, seed=4)  # (the plan-calibration guide's shape)
+    d = rpsjax.design_calibration(NOMINAL, n=N, starts=3, steps=25, seed=4)  # (the plan-calibration guide's shape)
     assert d.q.shape == (N, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
     designed = _fd_index(d.q, d.free)
     np.testing.assert_allclose(designed, d.index, rtol=1e-4)  # the implicit-derivative index, independently
@@ -213,13 +210,13 @@ def test_designed_configurations_beat_their_starts_and_random_sets():
 
 def test_bad_design_arguments():
     with pytest.raises(ValueError, match="index must be"):
-        cd.design_calibration(NOMINAL, n=10, index="banana")
+        rpsjax.design_calibration(NOMINAL, n=10, index="banana")
     with pytest.raises(ValueError, match=r"n = 2 configurations give 12 measured values, no more than the 34 parameters"):
-        cd.design_calibration(NOMINAL, n=2)
+        rpsjax.design_calibration(NOMINAL, n=2)
     with pytest.raises(ValueError, match="bounds keys"):
-        cd.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
+        rpsjax.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
     with pytest.raises(ValueError, match="lo < hi"):
-        cd.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
+        rpsjax.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
 
 
 def test_design_command_writes_reachable_configurations(tmp_path, capsys):

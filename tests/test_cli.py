@@ -105,7 +105,7 @@ def test_unconverged_rows_and_suspicious_inputs_are_named(tmp_path, capsys):
     inp.write_text("q1,q2,q3\n1.9,1.9,1.9\n0.1,0.1,5.0\n")
     assert main(["fds", "--input", str(inp), "--output", str(tmp_path / "out.csv")]) == 0
     err = capsys.readouterr().err
-    from rpsjax._lm import Status
+    from rpsjax import Status
 
     status = [
         int(line.split(",")[OUTPUT_COLUMNS.index("status")]) for line in (tmp_path / "out.csv").read_text().splitlines()[1:]

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares as scipy_least_squares
 
+from rpsjax import Status
 from rpsjax import _lm as lm
-from rpsjax._lm import Status
 
 
 def test_cholesky_solve_matches_numpy_on_random_spd_systems():

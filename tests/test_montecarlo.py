@@ -14,7 +14,6 @@ import rpsjax
 from rpsjax import RunSettings
 from rpsjax import _monte_carlo as mc
 from rpsjax import _runs as runs
-from rpsjax import _tolerance as tol
 
 # Small tolerances (about a tenth of the paper's box): the first-order prediction should hold.
 SPEC = {
@@ -35,8 +34,8 @@ CHUNK, SAMPLES, SEED = 128, 128 * 160, 11
 def run(tmp_path_factory):
     """One in-process run with the raw samples kept; the CLI runs below repeat it."""
     out = tmp_path_factory.mktemp("mc")
-    res = mc.montecarlo(
-        tol.tolerance_spec(SPEC),
+    res = rpsjax.montecarlo(
+        rpsjax.tolerance_spec(SPEC),
         rpsjax.Geometry.nominal(),
         q=Q,
         samples=SAMPLES,
@@ -66,7 +65,7 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
     raw = _raw(out)
     assert raw["errors"].shape == (SAMPLES, 22)
     # The samples follow the spec: uniform within the bound, normal with sigma.
-    spec = tol.tolerance_spec(SPEC)
+    spec = rpsjax.tolerance_spec(SPEC)
     assert np.all(np.abs(raw["errors"]) <= np.where(spec.bound > 0, spec.bound, np.inf))
     # Their shapes (Kolmogorov-Smirnov, each parameter; p >= 1e-4 for 22 tests) and independence
     # (correlations within 4.5 / sqrt(n)).
@@ -99,8 +98,8 @@ def test_streamed_statistics_equal_those_of_the_raw_samples(run):
 def test_sampled_moments_match_the_linearised_prediction():
     # The mean error is second order in the tolerances (the z error of a symmetric pose is
     # quadratic), so "small" must be small against the sampling error: 1/200 of the spec above.
-    res = mc.montecarlo(
-        tol.tolerance_spec(SPEC).scaled(0.005),
+    res = rpsjax.montecarlo(
+        rpsjax.tolerance_spec(SPEC).scaled(0.005),
         rpsjax.Geometry.nominal(),
         q=Q,
         samples=SAMPLES,
@@ -167,14 +166,16 @@ def test_a_used_folder_needs_resume_or_overwrite_and_the_settings_are_recorded(r
     import shutil
 
     res, out = run
-    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    spec, g = rpsjax.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
     again = tmp_path / "again"
     shutil.copytree(out, again)
     kw = dict(q=Q, samples=SAMPLES, seed=SEED)
     with pytest.raises(ValueError, match=r"resume=True \(--resume\).*overwrite=True \(--overwrite\)"):
-        mc.montecarlo(spec, g, run=RunSettings(out=str(again), chunk=CHUNK, progress=False), **kw)
+        rpsjax.montecarlo(spec, g, run=RunSettings(out=str(again), chunk=CHUNK, progress=False), **kw)
     # Overwrite at twice the tolerances (same shapes: no new compile).
-    res2 = mc.montecarlo(spec, g, scale=2.0, run=RunSettings(out=str(again), overwrite=True, chunk=CHUNK, progress=False), **kw)
+    res2 = rpsjax.montecarlo(
+        spec, g, scale=2.0, run=RunSettings(out=str(again), overwrite=True, chunk=CHUNK, progress=False), **kw
+    )
     assert not list((again / "samples").glob("chunk_*.npz"))  # the old run's samples are gone
     np.testing.assert_allclose(res2.linear_cov, 4 * res.linear_cov, rtol=1e-12, atol=0)
     saved = json.loads((again / runs.RESULTS_FILE).read_text())
@@ -236,27 +237,27 @@ def test_four_devices_give_the_single_device_numbers(run, inputs, tmp_path):
 
 
 def test_bad_arguments_are_refused():
-    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    spec, g = rpsjax.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
     with pytest.raises(ValueError, match="exactly one of q"):
-        mc.montecarlo(spec, g, samples=10)
+        rpsjax.montecarlo(spec, g, samples=10)
     with pytest.raises(ValueError, match="samples"):
-        mc.montecarlo(spec, g, q=Q, samples=0)
+        rpsjax.montecarlo(spec, g, q=Q, samples=0)
     with pytest.raises(ValueError, match="q must have shape"):
-        mc.montecarlo(spec, g, q=np.ones((2, 4)), samples=10)
+        rpsjax.montecarlo(spec, g, q=np.ones((2, 4)), samples=10)
     with pytest.raises(ValueError, match="batch shape"):
-        mc.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
+        rpsjax.montecarlo(spec, rpsjax.with_errors(g, zeta=np.zeros((5, 3))), q=Q, samples=10)
     with pytest.raises(ValueError, match="resume needs out"):
-        mc.montecarlo(spec, g, q=Q, samples=10, run=RunSettings(resume=True))
+        rpsjax.montecarlo(spec, g, q=Q, samples=10, run=RunSettings(resume=True))
     with pytest.raises(ValueError, match="resume or overwrite, not both"):
         RunSettings(out="x", resume=True, overwrite=True)
     with pytest.raises(ValueError, match="chunk must be a positive integer"):
         RunSettings(chunk=0)
     with pytest.raises(ValueError, match="keep_samples needs run.out"):
-        mc.montecarlo(spec, g, q=Q, samples=10, keep_samples=True)
+        rpsjax.montecarlo(spec, g, q=Q, samples=10, keep_samples=True)
     with pytest.raises(ValueError, match="run must be an rpsjax.RunSettings"):
-        mc.montecarlo(spec, g, q=Q, samples=10, run={"out": "x"})
+        rpsjax.montecarlo(spec, g, q=Q, samples=10, run={"out": "x"})
     with pytest.raises(ValueError, match="scale"):
-        mc.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
+        rpsjax.montecarlo(spec, g, q=Q, samples=10, scale=-1.0)
 
 
 def _threefry_2x32(key, counter):
@@ -331,8 +332,8 @@ def test_inverse_cdf_only_where_normal_gives_the_same_draws():
 
 def test_chunk_size_does_not_change_the_numbers(run):
     res, _ = run
-    other = mc.montecarlo(
-        tol.tolerance_spec(SPEC),
+    other = rpsjax.montecarlo(
+        rpsjax.tolerance_spec(SPEC),
         rpsjax.Geometry.nominal(),
         q=Q,
         samples=SAMPLES,
@@ -347,16 +348,16 @@ def test_chunk_size_does_not_change_the_numbers(run):
 
 
 def test_tasks_commanded_through_the_legs_and_solved_by_ids():
-    spec, g = tol.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
-    task = mc.workspace_grid([1.85], [0.0, 0.1], [0.05])
+    spec, g = rpsjax.tolerance_spec(SPEC), rpsjax.Geometry.nominal()
+    task = rpsjax.workspace_grid([1.85], [0.0, 0.1], [0.05])
     assert task.shape == (2, 3) and np.allclose(task, [[1.85, 0.0, 0.05], [1.85, 0.1, 0.05]])
     kw = dict(samples=CHUNK * 2, seed=SEED, run=RunSettings(chunk=CHUNK, progress=False))
-    commanded = mc.montecarlo(spec, g, task=task, kind="fds", **kw)
-    direct = mc.montecarlo(spec, g, q=np.asarray(rpsjax.ids(task, g).q), **kw)
+    commanded = rpsjax.montecarlo(spec, g, task=task, kind="fds", **kw)
+    direct = rpsjax.montecarlo(spec, g, q=np.asarray(rpsjax.ids(task, g).q), **kw)
     np.testing.assert_array_equal(commanded.mean, direct.mean)
     np.testing.assert_array_equal(commanded.x, direct.x)
     np.testing.assert_array_equal(commanded.task, task)
-    inverse = mc.montecarlo(spec, g, task=task, **kw)  # kind "ids": z, psi, theta are the input
+    inverse = rpsjax.montecarlo(spec, g, task=task, **kw)  # kind "ids": z, psi, theta are the input
     assert inverse.kind == "ids"
     np.testing.assert_allclose(inverse.reference_pose[:, 2:5], task, atol=1e-15)
     assert np.all(inverse.std[:, 2:5] == 0) and np.all(inverse.std[:, [0, 1, 5]] > 0)

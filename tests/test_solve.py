@@ -25,7 +25,7 @@ def test_extended_ids_matches_closed_form(tasks1000, nominal):
     sol = rpsjax.ids(tasks1000, nominal, start=crude)
     assert bool(jnp.all(sol.converged))
     assert int(jnp.min(sol.iterations)) >= 2  # the LM really had work to do
-    err = kin.joint_displacement(rpsjax.spherical_joints(sol.pose, nominal), rpsjax.spherical_joints(exact.pose, nominal))
+    err = rpsjax.joint_displacement(rpsjax.spherical_joints(sol.pose, nominal), rpsjax.spherical_joints(exact.pose, nominal))
     assert float(jnp.max(err)) <= 1e-12
     assert float(jnp.max(sol.residual)) <= 1e-12
 
@@ -34,7 +34,7 @@ def test_ids_fds_round_trip(tasks1000, nominal):
     sol = rpsjax.ids(tasks1000, nominal)
     back = rpsjax.fds(sol.q, nominal)
     assert bool(jnp.all(back.converged))
-    err = kin.joint_displacement(rpsjax.spherical_joints(back.pose, nominal), rpsjax.spherical_joints(sol.pose, nominal))
+    err = rpsjax.joint_displacement(rpsjax.spherical_joints(back.pose, nominal), rpsjax.spherical_joints(sol.pose, nominal))
     assert float(jnp.max(err)) <= 1e-11
     np.testing.assert_allclose(back.pose[:, 2:5], tasks1000, atol=1e-12)
 

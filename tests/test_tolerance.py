@@ -33,7 +33,7 @@ def case2():
 
 @pytest.mark.parametrize("kind, x", [("fds", Q), ("ids", jnp.array([1.85, 0.05, -0.08]))])
 def test_sensitivity_matches_finite_differences(case2, kind, x):
-    s = tol.sensitivity(kind, x, case2)
+    s = rpsjax.sensitivity(kind, x, case2)
     assert s.pose.shape == (6, 22) and s.joints.shape == (3, 3, 22) and len(s.names) == 22
     assert "alpha_1" not in s.names and "beta_1" not in s.names and "r_b_1" in s.names
     solve = rpsjax.fds if kind == "fds" else rpsjax.ids
@@ -47,19 +47,19 @@ def test_sensitivity_matches_finite_differences(case2, kind, x):
 
 def test_batched_sensitivity_equals_single(case2):
     qs = jnp.stack([Q, Q + 0.01, Q - 0.02])
-    batched = tol.sensitivity("fds", qs, case2)
-    one = tol.sensitivity("fds", qs[2], case2)
+    batched = rpsjax.sensitivity("fds", qs, case2)
+    one = rpsjax.sensitivity("fds", qs[2], case2)
     assert batched.pose.shape == (3, 6, 22)
     np.testing.assert_allclose(batched.pose[2], one.pose, atol=1e-12)
-    pose_only = tol.sensitivity("fds", qs, case2, joints=False)
+    pose_only = rpsjax.sensitivity("fds", qs, case2, joints=False)
     assert pose_only.joints is None
     np.testing.assert_array_equal(pose_only.pose, batched.pose)
 
 
 def test_linear_covariance_matches_sampling_for_small_tolerances(case2):
-    spec = tol.tolerance_spec({k: {"sigma": v["bound"] * 1e-2} for k, v in SPEC.items()})
-    s = tol.sensitivity("fds", Q, case2)
-    cov, _ = tol.linear_covariance(s, spec)
+    spec = rpsjax.tolerance_spec({k: {"sigma": v["bound"] * 1e-2} for k, v in SPEC.items()})
+    s = rpsjax.sensitivity("fds", Q, case2)
+    cov, _ = rpsjax.linear_covariance(s, spec)
     rng = np.random.default_rng(1)
     n = 4000
     delta = rng.normal(size=(n, 22)) * spec.std
@@ -110,7 +110,7 @@ def test_the_ascents_gradient_against_reverse_mode_and_finite_differences(case2,
     """The worst-case ascent's gradient (the adjoint of the reduced system, no derivative through
     the solver) against central differences of the metric and, for the FDS, against JAX's reverse
     mode through the solve's implicit derivative."""
-    spec = tol.tolerance_spec(SPEC)
+    spec = rpsjax.tolerance_spec(SPEC)
     deltas = spec.box * np.random.default_rng(5).uniform(-1, 1, (2, 22))
     metric = tol.displacement_metric(kind, x, case2)
     values, grad, ok = tol.displacement_gradient(kind, x, case2)(deltas)
@@ -126,8 +126,8 @@ def test_the_ascents_gradient_against_reverse_mode_and_finite_differences(case2,
 
 
 def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
-    spec = tol.tolerance_spec(SPEC)
-    wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
+    spec = rpsjax.tolerance_spec(SPEC)
+    wc = rpsjax.worst_case("fds", Q, case2, spec, starts=4, steps=60)
     assert wc.converged
     assert np.all(np.abs(wc.nonlinear_delta) <= spec.box * (1 + 1e-12))
     rng = np.random.default_rng(2)
@@ -141,7 +141,7 @@ def test_worst_case_beats_random_sampling_and_matches_first_order(case2):
     # As the box shrinks the first-order worst case becomes exact.
     gaps = []
     for factor in (1.0, 0.1, 0.01):
-        w = tol.worst_case("fds", Q, case2, spec.scaled(factor), starts=4, steps=40)
+        w = rpsjax.worst_case("fds", Q, case2, spec.scaled(factor), starts=4, steps=40)
         gaps.append(abs(w.nonlinear / w.first_order - 1))
     assert gaps[2] < 2e-3 and gaps[2] < gaps[0]
 
@@ -150,9 +150,9 @@ def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case
     """First order: the exact maximum of the linearised metric over all 2^22 vertices of the box
     (a convex function of delta peaks at a vertex). Nonlinear: a strict local maximiser in the
     box, certified at first order by the true metric's gradient."""
-    spec = tol.tolerance_spec(SPEC)
-    wc = tol.worst_case("fds", Q, case2, spec, starts=4, steps=60)
-    jac = np.asarray(tol.sensitivity("fds", Q, case2).joints).reshape(3, 3, 22).transpose(2, 0, 1).reshape(22, 9)
+    spec = rpsjax.tolerance_spec(SPEC)
+    wc = rpsjax.worst_case("fds", Q, case2, spec, starts=4, steps=60)
+    jac = np.asarray(rpsjax.sensitivity("fds", Q, case2).joints).reshape(3, 3, 22).transpose(2, 0, 1).reshape(22, 9)
     scaled = jac * spec.box[:, None]
     bits = np.arange(2**16, dtype=np.uint32)[:, None] >> np.arange(16, dtype=np.uint32) & 1
     low = (1.0 - 2.0 * bits) @ scaled[:16]  # (65536, 9): every sign pattern of the first 16 parameters
@@ -176,21 +176,21 @@ def test_worst_cases_against_every_vertex_and_the_box_optimality_conditions(case
 
 
 def test_pose_only_sensitivity_gives_the_pose_covariance_and_refuses_a_ranking(case2):
-    spec = tol.tolerance_spec(SPEC)
-    full, pose_only = tol.sensitivity("fds", Q, case2), tol.sensitivity("fds", Q, case2, joints=False)
-    cov_pose, cov_joints = tol.linear_covariance(pose_only, spec)
+    spec = rpsjax.tolerance_spec(SPEC)
+    full, pose_only = rpsjax.sensitivity("fds", Q, case2), rpsjax.sensitivity("fds", Q, case2, joints=False)
+    cov_pose, cov_joints = rpsjax.linear_covariance(pose_only, spec)
     assert cov_joints is None
-    np.testing.assert_allclose(cov_pose, tol.linear_covariance(full, spec)[0], rtol=1e-12, atol=1e-30)
+    np.testing.assert_allclose(cov_pose, rpsjax.linear_covariance(full, spec)[0], rtol=1e-12, atol=1e-30)
     with pytest.raises(ValueError, match="joints=True"):
-        tol.ranking(pose_only, spec)
+        rpsjax.ranking(pose_only, spec)
 
 
 def test_ranking_orders_by_contribution(case2):
     """Each parameter's contribution is the joint metric's change when that parameter alone moves
     by its box (first order): against the metric itself at a hundred-thousandth of each box, whose
     second-order part is that fraction of the first-order one."""
-    spec = tol.tolerance_spec(SPEC)
-    rows = tol.ranking(tol.sensitivity("fds", Q, case2), spec)
+    spec = rpsjax.tolerance_spec(SPEC)
+    rows = rpsjax.ranking(rpsjax.sensitivity("fds", Q, case2), spec)
     h = 1e-5
     moved, ok = tol.displacement_metric("fds", Q, case2)(jnp.asarray(np.diag(h * spec.box)))
     assert np.all(np.asarray(ok))
@@ -213,7 +213,7 @@ def test_ranking_orders_by_contribution(case2):
 )
 def test_bad_tolerance_specs(data, needle):
     with pytest.raises(ValueError, match=None) as e:
-        tol.tolerance_spec(data)
+        rpsjax.tolerance_spec(data)
     assert needle in str(e.value)
 
 
@@ -246,11 +246,11 @@ def test_tolerance_command(tmp_path, capsys):
 
 
 def test_worst_case_refuses_what_it_cannot_search(case2):
-    spec = tol.tolerance_spec(SPEC)
+    spec = rpsjax.tolerance_spec(SPEC)
     with pytest.raises(ValueError, match="starts must be an integer >= 1"):
-        tol.worst_case("fds", Q, case2, spec, starts=0)
+        rpsjax.worst_case("fds", Q, case2, spec, starts=0)
     with pytest.raises(ValueError, match=r"one configuration \(3,\) and one Geometry"):
-        tol.worst_case("fds", jnp.stack([Q, Q]), case2, spec)
+        rpsjax.worst_case("fds", jnp.stack([Q, Q]), case2, spec)
     with pytest.raises(ValueError, match=r"one configuration \(3,\) and one Geometry"):
         tol.report("fds", Q, jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), case2), spec)
 
@@ -264,12 +264,12 @@ def test_sensitivity_in_blocks_equals_one_problem_at_a_time(case2, monkeypatch):
     qs = jnp.asarray(Q + rng.uniform(-0.02, 0.02, (n, 3)))
     g = jax.tree_util.tree_map(lambda a: jnp.asarray(a * (1 + 1e-3 * rng.uniform(-1, 1, (n, 3)))), case2)
     assert batching.chunks(n, tol.SENSITIVITY_BLOCK) == [(0, 32, 32), (32, 8, 32)]
-    batched = tol.sensitivity("fds", qs, g)
-    empty = tol.sensitivity("fds", qs[:0], case2)
+    batched = rpsjax.sensitivity("fds", qs, g)
+    empty = rpsjax.sensitivity("fds", qs[:0], case2)
     assert empty.pose.shape == (0, 6, 22) and empty.joints.shape == (0, 3, 3, 22)
     for i in (0, 31, 32, 39):  # the problem twice, with its own error set: the same compiled size
         # (a single problem alone is solved by a program of its own, of size 1)
-        one = tol.sensitivity("fds", qs[jnp.array([i, i])], jax.tree_util.tree_map(lambda a: a[jnp.array([i, i])], g))
+        one = rpsjax.sensitivity("fds", qs[jnp.array([i, i])], jax.tree_util.tree_map(lambda a: a[jnp.array([i, i])], g))
         np.testing.assert_array_equal(batched.pose[i], one.pose[0])
         np.testing.assert_array_equal(batched.joints[i], one.joints[0])
 
@@ -278,7 +278,7 @@ def test_sensitivity_with_an_error_set_per_problem(case2):
     """A batched Geometry (one error set per configuration) used to fail in the tangents."""
     qs = jnp.stack([Q, Q + 0.01, Q - 0.02])
     g = jax.tree_util.tree_map(lambda a: jnp.stack([a, a * 1.001, a]), case2)
-    batched = tol.sensitivity("fds", qs, g, joints=False)
+    batched = rpsjax.sensitivity("fds", qs, g, joints=False)
     for i in (1, 2):
-        one = tol.sensitivity("fds", qs[i], jax.tree_util.tree_map(lambda a: a[i], g), joints=False)
+        one = rpsjax.sensitivity("fds", qs[i], jax.tree_util.tree_map(lambda a: a[i], g), joints=False)
         np.testing.assert_allclose(batched.pose[i], one.pose, atol=1e-12)
