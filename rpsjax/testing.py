@@ -198,6 +198,17 @@ def numpy_geometry(geometry: Geometry, k: int | None = None) -> dict:
     }
 
 
+def numpy_leg(g: dict, i: int) -> tuple:
+    """Leg ``i``'s fixed parts in NumPy, from the paper: the base joint ``b_i`` (m), the revolute
+    joint's frame ``Rz(beta) Rx(pi/2 + zeta) Ry(kappa)`` and the prismatic axis
+    ``Ry(pi/2 + gamma) (0, 0, 1)``; the spherical joint is ``b_i + frame Rz(lam) axis (q + dq)``.
+    ``g`` from :func:`numpy_geometry`; one problem."""
+    rot = numpy_rotation
+    b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
+    frame = rot(g["beta"][i], "z") @ rot(np.pi / 2 + g["zeta"][i], "x") @ rot(g["kappa"][i], "y")
+    return b, frame, rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0.0, 0.0, 1.0])
+
+
 def numpy_loop(pose, q, lam, g: dict) -> np.ndarray:
     """The 9 loop equations written out in NumPy from the paper (leg side minus platform side, m):
     ``b_i + Rz(beta) Rx(pi/2 + zeta) Ry(kappa) Rz(lam) Ry(pi/2 + gamma) (0, 0, q + dq) - (p + T a'_i)``,
@@ -220,10 +231,8 @@ def numpy_loop_jacobian(pose, q, lam, g: dict):
     res, d_pose, d_q, d_lam = np.zeros(9), np.zeros((9, 6)), np.zeros((9, 3)), np.zeros((9, 3))
     for i in range(3):
         rows = slice(3 * i, 3 * i + 3)
-        b = g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0])
+        b, frame, axis = numpy_leg(g, i)
         a = g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0])
-        frame = rot(g["beta"][i], "z") @ rot(np.pi / 2 + g["zeta"][i], "x") @ rot(g["kappa"][i], "y")
-        axis = rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0.0, 0.0, 1.0])
         length = q[i] + g["dq"][i]
         res[rows] = b + frame @ rot(lam[i], "z") @ axis * length - (np.array([x, y, z]) + t @ a)
         d_pose[rows, :3] = -np.eye(3)

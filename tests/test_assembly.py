@@ -19,15 +19,11 @@ N = 40
 def _multistart(g, q, starts, seed):
     """Every solution scipy's LM finds from ``starts`` random revolute angles (the 3 distance equations)."""
 
-    rot = testing.numpy_rotation
-    # Leg i's spherical joint: b_i + R_z(beta) R_x(pi/2 + zeta) R_y(kappa) R_z(lam) v_i, with
-    # v_i = R_y(pi/2 + gamma) (0, 0, q + dq); all but R_z(lam) fixed for the problem.
-    b = [g["r_b"][i] * np.array([np.cos(g["beta"][i]), np.sin(g["beta"][i]), 0.0]) for i in range(3)]
-    m = [rot(g["beta"][i], "z") @ rot(np.pi / 2 + g["zeta"][i], "x") @ rot(g["kappa"][i], "y") for i in range(3)]
-    v = [rot(np.pi / 2 + g["gamma"][i], "y") @ np.array([0, 0, q[i] + g["dq"][i]]) for i in range(3)]
+    legs = [testing.numpy_leg(g, i) for i in range(3)]  # (b_i, frame, axis): all but Rz(lam) fixed
 
     def point(i, lam):
-        return b[i] + m[i] @ (rot(lam, "z") @ v[i])
+        b, frame, axis = legs[i]
+        return b + frame @ (testing.numpy_rotation(lam, "z") @ axis) * (q[i] + g["dq"][i])
 
     a = [g["r_p"][i] * np.array([np.cos(g["alpha"][i]), np.sin(g["alpha"][i]), 0.0]) for i in range(3)]
     pairs = ((0, 1), (1, 2), (2, 0))
