@@ -24,16 +24,24 @@ def _skip(like):
 def stored(like, fn, *args):
     """``fn(*args)``, computed once and stored; ``like`` is any array of the batch.
 
-    Both branches of the conditional are ``fn``; the data-dependent predicate only hides the
-    choice from the compiler. The program holds ``fn`` twice, which costs a little compile time
-    (a branch of zeros behind a constant predicate holds it once, but the batched solve ran
-    slower with it). Under ``vmap`` with a batched predicate the conditional becomes a select
-    of two equal values: still correct, merely not stored.
+    ``fn`` is the branch a conditional always takes: its other branch gives zeros, and the
+    predicate, a constant True behind an optimization barrier, hides the choice from the
+    compiler, which therefore keeps the conditional (a constant predicate alone would be folded
+    away, and the values recomputed in each consumer). The program holds ``fn`` once.
     """
     if _skip(like):
         return fn(*args)
-    pred = jnp.isnan(jnp.ravel(like)[:1]).any()
-    return jax.lax.cond(pred, fn, fn, *args)
+    shapes = []
+
+    def compute(*a):
+        out = fn(*a)
+        shapes.append(jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), out))
+        return out
+
+    def zeros(*a):  # (the shapes of fn's trace: the branches are traced in order, fn's first)
+        return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes[0] if shapes else jax.eval_shape(fn, *a))
+
+    return jax.lax.cond(jax.lax.optimization_barrier(jnp.bool_(True)), compute, zeros, *args)
 
 
 def cos_sin(x):
