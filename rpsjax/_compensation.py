@@ -31,7 +31,7 @@ from . import _solve as solve
 from . import _tangents as tangents
 from . import _vec as vec
 from ._frames import Frames
-from ._fusion import cos_sin, stored
+from ._fusion import cos_sin, cos_sin_each, stored
 from ._geometry import Geometry
 from ._lm import MESSAGES, Status
 
@@ -109,7 +109,7 @@ class _Compensation(solve.Problem):
         # c_i = A^T ((0, 0, z) - B_i), the revolute axis A^T R_base axis_i, w_i and sin gamma_i.
         def args(t, f, branch_factors):  # stored: every consumer would recompute them
             rb, tb, rt, tt = _frames(f)
-            a = kin.rotation_from(*cos_sin(t[1]), *cos_sin(t[2]), 1.0, 0.0)
+            a = kin.rotation_from(*sum(cos_sin_each(t[1], t[2]), ()), 1.0, 0.0)
             legs = []
             for br in branch_factors:
                 b = vec.add(vec.mv(rb, (br.b[0], br.b[1], 0.0)), tb)
@@ -167,7 +167,7 @@ def _ideal_start(t, f, branch_factors):
     IDS gives ``x', y', phi'`` of them, and the target's height ``z'``. Cosines and sines
     throughout (stored: each is read many times)."""
     rb, tb, rt, tt = _frames(f)
-    (cps, sps), (cth, sth) = cos_sin(t[1]), cos_sin(t[2])
+    (cps, sps), (cth, sth) = cos_sin_each(t[1], t[2])
     m, u = stored(t[0], lambda rb, rt: (vec.mtv(rb, (cps * sth, -sps, cps * cth)), tuple(row[2] for row in rt)), rb, rt)
     cph, sph = jnp.ones_like(t[0]), jnp.zeros_like(t[0])
 

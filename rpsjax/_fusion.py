@@ -58,6 +58,25 @@ def cos_sin(x):
     return _cos_sin(x)
 
 
+def cos_sin_each(*xs):
+    """``[(cos x, sin x) for x in xs]``, from one :func:`cos_sin` of the arrays of one shape
+    stacked (the same values: the evaluation is per element), so that a program holds one
+    evaluation for them instead of one per angle."""
+    xs = [jnp.asarray(x) for x in xs]
+    groups: dict = {}
+    for i, x in enumerate(xs):
+        groups.setdefault((x.shape, x.dtype), []).append(i)
+    out: list = [None] * len(xs)
+    for idx in groups.values():
+        if len(idx) == 1:
+            out[idx[0]] = cos_sin(xs[idx[0]])
+            continue
+        c, s = cos_sin(jnp.stack([xs[i] for i in idx]))
+        for k, i in enumerate(idx):
+            out[i] = (c[k], s[k])
+    return out
+
+
 @jax.custom_jvp
 @jax.jit  # one dispatch when called eagerly
 def _cos_sin(x):

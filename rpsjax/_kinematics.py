@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from ._fusion import arctan2, cos_sin
-from ._geometry import FIELDS, Geometry
+from ._fusion import arctan2, cos_sin, cos_sin_each
+from ._geometry import Geometry
 from ._vec import cross, dot, mtv, mv, sub, unit
 
 # ---------------------------------------------------------------------------- component form
@@ -42,13 +42,13 @@ def _rz(a):
 
 def rotation_entries(psi, theta, phi):
     """The entries of ``T = Ry(theta) Rx(psi) Rz(phi)`` (rows of arrays)."""
-    return rotation_from(*cos_sin(psi), *cos_sin(theta), *cos_sin(phi))
+    return rotation_from(*sum(cos_sin_each(psi, theta, phi), ()))
 
 
 def rotation_rates(psi, theta):
     """The angular velocities of ``T = Ry(theta) Rx(psi) Rz(phi)`` per unit rate of ``psi, theta,
     phi`` (three 3-tuples), in the frame ``T`` maps into: ``dT / d angle = [w]x T``."""
-    (cps, sps), (cth, sth) = cos_sin(psi), cos_sin(theta)
+    (cps, sps), (cth, sth) = cos_sin_each(psi, theta)
     return (cth, 0.0, -sth), (0.0, 1.0, 0.0), (sth * cps, -sps, cth * cps)
 
 
@@ -94,19 +94,33 @@ def _frame(cb, sb, cz, sz, ck, sk):
     )
 
 
+_ANGLES = ("beta", "alpha", "zeta", "kappa", "gamma")  # the fields a Branch takes the cosine and sine of
+
+
 def branch(r_b, r_p, alpha, beta, zeta, kappa, gamma, dq) -> Branch:
     """One branch's factors from its eight parameters (arrays of any common shape)."""
-    (cb, sb), (ca, sa) = cos_sin(beta), cos_sin(alpha)
-    frame = _frame(cb, sb, *cos_sin(zeta), *cos_sin(kappa))
-    cg, sg = cos_sin(gamma)
-    br = Branch((r_b * cb, r_b * sb), (cb, sb), frame, cg, sg, (r_p * ca, r_p * sa), dq)
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(beta, float)), br)
+    return _branch(r_b, r_p, dq, cos_sin_each(beta, alpha, zeta, kappa, gamma), jnp.result_type(beta, float))
+
+
+def _branch(r_b, r_p, dq, trig, dtype) -> Branch:
+    """:func:`branch` from the cosines and sines of beta, alpha, zeta, kappa, gamma."""
+    (cb, sb), (ca, sa), (cz, sz), (ck, sk), (cg, sg) = trig
+    br = Branch((r_b * cb, r_b * sb), (cb, sb), _frame(cb, sb, cz, sz, ck, sk), cg, sg, (r_p * ca, r_p * sa), dq)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), br)
 
 
 def branches(geometry: Geometry, axis: int = -1) -> tuple:
     """The three Branch factors; ``axis`` is the geometry's branch axis (-1, or 0 for batch-last)."""
     take = (lambda x, i: x[..., i]) if axis == -1 else (lambda x, i: x[i])
-    return tuple(branch(*(take(jnp.asarray(getattr(geometry, f)), i) for f in FIELDS)) for i in range(3))
+    field = lambda f: jnp.asarray(getattr(geometry, f))  # noqa: E731
+    trig = cos_sin_each(*(field(f) for f in _ANGLES))  # (all three branches at once)
+    dtype = jnp.result_type(field("beta"), float)
+    return tuple(
+        _branch(
+            take(field("r_b"), i), take(field("r_p"), i), take(field("dq"), i), [(take(c, i), take(s, i)) for c, s in trig], dtype
+        )
+        for i in range(3)
+    )
 
 
 def leg_point(br: Branch, q, lam):
@@ -281,7 +295,7 @@ def ideal_pose(task, geometry: Geometry):
     """
     task = jnp.asarray(task)
     z, psi, theta = task[..., 0], task[..., 1], task[..., 2]
-    (cps, sps), (cth, sth) = cos_sin(psi), cos_sin(theta)
+    (cps, sps), (cth, sth) = cos_sin_each(psi, theta)
     x, y, cph, sph = ideal_platform(cps, sps, cth, sth, branches(geometry))
     x, y, z, psi, theta = jnp.broadcast_arrays(x, y, z, psi, theta)
     return jnp.stack([x, y, z, psi, theta, jnp.broadcast_to(jnp.arctan2(sph, cph), x.shape)], -1)

@@ -20,7 +20,7 @@ from jax.typing import ArrayLike
 from . import _kinematics as kin
 from . import _vec as vec
 from ._batching import as_batch, device_array, one_problem, prepare, reshaped, run_batched
-from ._fusion import arctan2, cos_sin, stored
+from ._fusion import arctan2, cos_sin, cos_sin_each, stored
 from ._geometry import Geometry
 from ._lm import Status, dense_jacobian, forward_jacobian, least_squares
 from ._tangents import Elimination, batch_last, tangent_solve
@@ -225,7 +225,7 @@ class _IDS(Problem):
 
     def residual_args(self, known, branch_factors):
         # z, the cosines and sines of psi, theta, and per branch (b, a, axis, sin gamma)
-        task = (known[0], *cos_sin(known[1]), *cos_sin(known[2]))
+        task = (known[0], *sum(cos_sin_each(known[1], known[2]), ()))
         return task, tuple((br.b, br.a, tuple(row[2] for row in br.frame), br.sin_gamma) for br in branch_factors)
 
     def reduced_residual(self, v, args):
@@ -250,7 +250,7 @@ class _IDS(Problem):
         return [kin.platform_point(br, (v[0], v[1], known[0]), t) for br in branch_factors]
 
     def default_start(self, known, geometry_last, branch_factors):  # the ideal closed form
-        x, y, cph, sph = kin.ideal_platform(*cos_sin(known[1]), *cos_sin(known[2]), branch_factors)
+        x, y, cph, sph = kin.ideal_platform(*sum(cos_sin_each(known[1], known[2]), ()), branch_factors)
         return jnp.stack(jnp.broadcast_arrays(x, y, arctan2(sph, cph)))
 
     def start_from(self, s, branch_factors):  # only (x, y, phi): the task gives z, psi, theta
@@ -346,14 +346,15 @@ class _FDS(Problem):
     def start_from(self, s, branch_factors):
         if s.shape[0] == 3:  # the revolute angles themselves
             return s
-        return self._closing_angles((s[0], s[1], s[2]), [x for a in s[3:] for x in cos_sin(a)], branch_factors)
+        return self._closing_angles((s[0], s[1], s[2]), sum(cos_sin_each(*s[3:]), ()), branch_factors)
 
     @staticmethod
     def _closing_angles(p, cs, branch_factors):
         """``lam`` closing each leg at the pose ``p, cs`` (the angle of ``v_i``, see kinematics.leg_local)."""
         t = kin.rotation_from(*cs)
         legs = [kin.leg_local(br, kin.platform_point(br, p, t)) for br in branch_factors]
-        return jnp.stack(jnp.broadcast_arrays(*(arctan2(w[1], w[0]) for w in legs)))
+        ys, xs = (jnp.stack(jnp.broadcast_arrays(*(w[k] for w in legs))) for k in (1, 0))
+        return arctan2(ys, xs)  # (one evaluation for the three legs)
 
     def eliminated_matrix(self, e):  # dots of branch differences with r_i - r_j remove dp and omega
         a = [[jnp.zeros_like(e.tl[0])] * 3 for _ in range(3)]
@@ -412,7 +413,7 @@ def fds_start_pose(q: ArrayLike, geometry: Geometry) -> jax.Array:
     """
     g = geometry
     p, cs = _fds_start(kin.split(q, 3), kin.split(g.r_b, 3), kin.split(g.r_p, 3), kin.branches(g))
-    angles = [arctan2(s, c) for c, s in zip(cs[0::2], cs[1::2])]
+    angles = arctan2(*(jnp.stack(jnp.broadcast_arrays(*cs[k::2])) for k in (1, 0)))  # psi, theta, phi
     return jnp.stack(jnp.broadcast_arrays(*p, *angles), -1)
 
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from . import _kinematics as kin
 from . import _vec as vec
-from ._fusion import cos_sin, stored
+from ._fusion import cos_sin_each, stored
 from ._geometry import FIELDS, Geometry
 
 if TYPE_CHECKING:
@@ -213,7 +213,7 @@ def _linearisation(problem: Problem, u, converged, known, geometry, branch_tange
             branch_tangents(geometry_last),
             rot(pose[3:]),
             t_rate,
-            [cos_sin(x) for x in (*lam, pose[3], pose[4])],
+            cos_sin_each(*lam, pose[3], pose[4]),
         )
 
     branch_factors, dbrs, t, t_rate, trig = store(stage1, geometry_last, pose, lam)

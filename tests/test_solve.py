@@ -150,7 +150,10 @@ def test_straggler_does_not_slow_the_batch(batch):
     assert int(mixed.iterations[n - 1]) > int(np.max(clean.iterations))  # it did iterate longer
     # The loop itself: with compaction the full-width loop stops once few problems run (the
     # straggler finishes in the small one); turned off, it runs as long as the straggler, and
-    # no problem's unknowns or steps differ between the two.
+    # no problem's steps, and no converged problem's unknowns, differ between the two. The
+    # straggler's search ends in a flat valley, where the two programs' rounding (XLA fuses
+    # each loop on its own and contracts multiply-adds into FMAs per fusion) moves its end
+    # point: its cost agrees to what the stall rule leaves open (4 steps of at most 1e-6).
     from rpsjax import _lm as lm
     from rpsjax import _solve as solve
 
@@ -163,7 +166,10 @@ def test_straggler_does_not_slow_the_batch(batch):
 
     on, off = run(32, jnp.asarray(q), g), run(10**6, jnp.asarray(q), g)
     np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(off.steps))
-    np.testing.assert_array_equal(np.asarray(on.u), np.asarray(off.u))
+    conv = np.asarray(mixed.converged)
+    np.testing.assert_array_equal(np.asarray(on.u)[:, conv], np.asarray(off.u)[:, conv])
+    cost_on, cost_off = (float(np.sum(np.asarray(r.r)[:, n - 1] ** 2)) for r in (on, off))
+    assert abs(cost_on - cost_off) <= 4e-6 * cost_off
     np.testing.assert_array_equal(np.asarray(on.steps), np.asarray(mixed.iterations))
     # (each trip decides on one step of every running problem)
     assert int(off.trips[0]) == int(np.max(off.steps)) and int(off.trips[1]) == 0
