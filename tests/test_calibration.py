@@ -224,7 +224,12 @@ def test_robust_loss_flags_an_outlier(setup):
     # weights some of them a little less), each unbiased with about the covariance reported, so
     # their predicted positions at other configurations differ by a few standard deviations of
     # that prediction at most (4 sd over 20 x 3 values); the plain fit is dragged far beyond.
-    dropped = rpsjax.calibrate(np.delete(q, 7, 0), np.delete(measured, 7, 0), NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
+    # (The blundered row is left out as calibrate leaves out a configuration that does not
+    # assemble: the same shape as the other fits, so the same compiled program.)
+    q_dropped = q.copy()
+    q_dropped[7] = [0.2, 0.2, 4.0]
+    dropped = rpsjax.calibrate(q_dropped, measured, NOMINAL, frames, sigma=(2e-5, 1e-4), loss="linear")
+    assert not dropped.reachable[7]  # (the premise: the row is out)
     position = lambda r: _predicted(q_check, r.geometry, r.frames, "pose")[:, :3]  # noqa: E731
     jac = np.asarray(cal.evaluate(dropped.parameters[None], q_check[None], np.zeros((1, 20, 6)), NOMINAL, "pose", 0)[1])[0, :, :3]
     sd = np.sqrt(np.einsum("vip,pq,viq->vi", jac, dropped.covariance, jac))
