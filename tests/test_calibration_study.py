@@ -42,6 +42,76 @@ def _study(chunk=CHUNK, **kw):
     return rpsjax.calibration_study(rpsjax.tolerance_spec(SPEC), NOMINAL, Q, run=run, **{**args, **kw})
 
 
+# The designs first: the calibration guides compile the same design programs, and a cold run
+# (an empty compile cache) then loads them instead of compiling them at the same time.
+
+
+def _fd_index(q, free):
+    """Noise amplification s_min^2 / s_max of the finite-difference identification Jacobian."""
+    names = rpsjax._calibration.parameter_names()
+    j = testing.fd_identification_jacobian(q, NOMINAL, Frames.identity())[:, [n in free for n in names]]
+    s = np.linalg.svd(j, compute_uv=False)
+    return s[-1] ** 2 / s[0]
+
+
+def test_designed_configurations_beat_their_starts_and_random_sets():
+    d = rpsjax.design_calibration(NOMINAL, n=N, starts=3, steps=25, seed=4)  # (the plan-calibration guide's shape)
+    assert d.q.shape == (N, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
+    designed = _fd_index(d.q, d.free)
+    np.testing.assert_allclose(designed, d.index, rtol=1e-4)  # the implicit-derivative index, independently
+    starts = [_fd_index(q, d.free) for q in d.start_q]
+    rng = np.random.default_rng(9)
+    random_sets = [_fd_index(rng.uniform(*cd.DEFAULT_STROKE, (N, 3)), d.free) for _ in range(5)]
+    assert designed >= max(starts) and designed >= max(random_sets)
+    assert designed >= 2 * np.median(random_sets)  # and by a clear margin
+    assert np.all(np.diff(d.history, axis=0) >= 0)
+
+
+def test_bad_design_arguments():
+    with pytest.raises(ValueError, match="index must be"):
+        rpsjax.design_calibration(NOMINAL, n=10, index="banana")
+    with pytest.raises(ValueError, match=r"n = 2 configurations give 12 measured values, no more than the 34 parameters"):
+        rpsjax.design_calibration(NOMINAL, n=2)
+    with pytest.raises(ValueError, match="bounds keys"):
+        rpsjax.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
+    with pytest.raises(ValueError, match="lo < hi"):
+        rpsjax.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
+
+
+def test_design_command_writes_reachable_configurations(tmp_path, capsys):
+    from rpsjax.cli import main
+
+    out, rep = tmp_path / "poses.csv", tmp_path / "design.json"
+    assert (
+        main(
+            [
+                "design-calibration",
+                "--n",
+                str(N),
+                "--starts",
+                "3",
+                "--steps",
+                "2",
+                "--bounds",
+                "q=1.8:2.1",
+                "--output",
+                str(out),
+                "--report",
+                str(rep),
+            ]
+        )
+        == 0
+    )
+    lines = out.read_text().splitlines()
+    assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == N + 1
+    q = np.array([[float(v) for v in line.split(",")[:3]] for line in lines[1:]])
+    assert np.all((q >= 1.8) & (q <= 2.1)) and bool(np.all(rpsjax.fds(q, NOMINAL).converged))
+    report = json.loads(rep.read_text())
+    assert report["value"] >= max(report["start_values"]) and report["n"] == N
+    assert "noise_amplification" in capsys.readouterr().err
+    assert main(["design-calibration", "--n", "10", "--bounds", "x=1:2", "--output", str(out)]) == 2
+
+
 @pytest.fixture(scope="module")
 def study():
     return _study()
@@ -185,69 +255,3 @@ def test_bad_study_arguments():
         rpsjax.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=0)
     with pytest.raises(ValueError, match="targets"):
         rpsjax.calibration_study(spec, NOMINAL, Q, noise=NOISE, samples=4, measurement="points")
-
-
-def _fd_index(q, free):
-    """Noise amplification s_min^2 / s_max of the finite-difference identification Jacobian."""
-    names = rpsjax._calibration.parameter_names()
-    j = testing.fd_identification_jacobian(q, NOMINAL, Frames.identity())[:, [n in free for n in names]]
-    s = np.linalg.svd(j, compute_uv=False)
-    return s[-1] ** 2 / s[0]
-
-
-def test_designed_configurations_beat_their_starts_and_random_sets():
-    d = rpsjax.design_calibration(NOMINAL, n=N, starts=3, steps=25, seed=4)  # (the plan-calibration guide's shape)
-    assert d.q.shape == (N, 3) and np.all((d.q >= cd.DEFAULT_STROKE[0]) & (d.q <= cd.DEFAULT_STROKE[1]))
-    designed = _fd_index(d.q, d.free)
-    np.testing.assert_allclose(designed, d.index, rtol=1e-4)  # the implicit-derivative index, independently
-    starts = [_fd_index(q, d.free) for q in d.start_q]
-    rng = np.random.default_rng(9)
-    random_sets = [_fd_index(rng.uniform(*cd.DEFAULT_STROKE, (N, 3)), d.free) for _ in range(5)]
-    assert designed >= max(starts) and designed >= max(random_sets)
-    assert designed >= 2 * np.median(random_sets)  # and by a clear margin
-    assert np.all(np.diff(d.history, axis=0) >= 0)
-
-
-def test_bad_design_arguments():
-    with pytest.raises(ValueError, match="index must be"):
-        rpsjax.design_calibration(NOMINAL, n=10, index="banana")
-    with pytest.raises(ValueError, match=r"n = 2 configurations give 12 measured values, no more than the 34 parameters"):
-        rpsjax.design_calibration(NOMINAL, n=2)
-    with pytest.raises(ValueError, match="bounds keys"):
-        rpsjax.design_calibration(NOMINAL, n=10, bounds={"x": (0, 1)})
-    with pytest.raises(ValueError, match="lo < hi"):
-        rpsjax.design_calibration(NOMINAL, n=10, bounds={"q": (2.0, 1.8)})
-
-
-def test_design_command_writes_reachable_configurations(tmp_path, capsys):
-    from rpsjax.cli import main
-
-    out, rep = tmp_path / "poses.csv", tmp_path / "design.json"
-    assert (
-        main(
-            [
-                "design-calibration",
-                "--n",
-                str(N),
-                "--starts",
-                "3",
-                "--steps",
-                "2",
-                "--bounds",
-                "q=1.8:2.1",
-                "--output",
-                str(out),
-                "--report",
-                str(rep),
-            ]
-        )
-        == 0
-    )
-    lines = out.read_text().splitlines()
-    assert lines[0] == "q1,q2,q3,z,psi_rad,theta_rad" and len(lines) == N + 1
-    q = np.array([[float(v) for v in line.split(",")[:3]] for line in lines[1:]])
-    assert np.all((q >= 1.8) & (q <= 2.1)) and bool(np.all(rpsjax.fds(q, NOMINAL).converged))
-    report = json.loads(rep.read_text())
-    assert report["value"] >= max(report["start_values"]) and report["n"] == N
-    assert "noise_amplification" in capsys.readouterr().err
-    assert main(["design-calibration", "--n", "10", "--bounds", "x=1:2", "--output", str(out)]) == 2
