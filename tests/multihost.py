@@ -16,6 +16,25 @@ PROLOGUE = textwrap.dedent("""
     if processes > 1:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=processes, process_id=pid)
+    if processes > 1 and pid > 0:
+        # JAX writes the persistent compilation cache from process 0 only, and on the CPU a
+        # program's cache key differs by process (the process's topology is hashed into it): process
+        # 1 would compile every program on every run while process 0 waits at the next gather. Here
+        # process 1 writes its own entries too (as process 0 would). Without the private hook (a
+        # later JAX) it compiles as before: slower, with the same numbers.
+        try:
+            from jax._src import compiler as _compiler, distributed as _distributed
+            _write = _compiler._cache_write
+            def _cache_write(*args, **kwargs):
+                _state = _distributed.global_state
+                _pid, _state.process_id = _state.process_id, 0
+                try:
+                    return _write(*args, **kwargs)
+                finally:
+                    _state.process_id = _pid
+            _compiler._cache_write = _cache_write
+        except (ImportError, AttributeError):
+            pass
 """)
 
 
