@@ -33,6 +33,7 @@ from . import _vec as vec
 from ._batching import as_batch, bucketed, prepare
 from ._geometry import Geometry
 from ._lm import Status
+from ._programs import kept
 from ._solve import FDS, fds_start_angles, solve_batch
 
 MODES = 16  #: the most real solutions there can be (the degree of the eliminated polynomial)
@@ -394,7 +395,7 @@ def _copies(lam, ok):
     return jnp.any(_same(lam, ok) & jnp.tril(jnp.ones((slots, slots), bool), -1)[None], -1)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
+@kept(static_argnames=("max_steps",))
 def _all_flat(q, geometry, max_steps):
     """:func:`fds_all` on a flat batch: ``q (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``."""
     batch, dtype = q.shape[0], q.dtype

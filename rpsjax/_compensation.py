@@ -34,6 +34,7 @@ from ._frames import Frames
 from ._fusion import cos_sin, cos_sin_each, stored
 from ._geometry import Geometry
 from ._lm import MESSAGES, Status
+from ._programs import kept
 
 _PHI_PASSES = 3  # fixed-point passes on the ideal model's parasitic phi in the start
 #: The condition number above which :func:`path_problems` names a path's row as near a singularity.
@@ -253,7 +254,7 @@ def _solution_jvp(max_steps, primals, directions):
     return out, tangent_out
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
+@kept(static_argnames=("max_steps",))
 def _compensate_batch(target, frames, geometry, start, max_steps):
     """The jitted flat batch: ``target (B, 3)``, ``frames (B, 12)`` or ``(12,)`` (base, then tool),
     geometry leaves ``(B, 3)`` or ``(3,)``, start None or ``(B, 3)``; returns q, tool, pose, lam,
@@ -264,7 +265,7 @@ def _compensate_batch(target, frames, geometry, start, max_steps):
     return q, tool, pose, lam, status, resid, steps, cond
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
+@kept(static_argnames=("max_steps",))
 def _compensate_one(target, frames, geometry, start, max_steps):
     """:func:`_compensate_batch` of one problem (``target (3,)``, ``frames (12,)``, start None or
     ``(3,)``): the fields of a :class:`Compensation` without a batch axis, in one program."""
@@ -348,7 +349,7 @@ def compensate(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
+@kept(static_argnames=("max_steps",))
 def _path_batch(target, frames, geometry, start, max_steps):
     """A path's targets ``(N, 3)`` in order on one manipulator (leaves ``(3,)``, frames ``(12,)``),
     each started from the previous converged solution, the first from ``start (3,)``: a scan."""

@@ -23,6 +23,7 @@ from ._batching import as_batch, device_array, one_problem, prepare, reshaped, r
 from ._fusion import arctan2, cos_sin, cos_sin_each, stored
 from ._geometry import Geometry
 from ._lm import Status, dense_jacobian, forward_jacobian, least_squares
+from ._programs import kept
 from ._tangents import Elimination, batch_last, tangent_solve
 
 DEFAULT_MAX_STEPS = 100
@@ -607,7 +608,7 @@ def warn_low_precision(dtype_name):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
+@kept(static_argnames=("problem", "max_steps"))
 def solve_batch(problem: Problem, known, geometry, start, max_steps):
     """The jitted flat batch solve: ``known (B, 3)``, geometry leaves ``(B, 3)`` or ``(3,)``, start
     None, a pose ``(B, 6)`` or (FDS only) start angles ``lam (B, 3)``. Returns the fields of a
@@ -617,7 +618,7 @@ def solve_batch(problem: Problem, known, geometry, start, max_steps):
     return pose, q, lam, status, status == Status.CONVERGED, resid, steps, cond
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "max_steps"))
+@kept(static_argnames=("problem", "max_steps"))
 def _solve_one(problem, known, geometry, start, max_steps):
     """:func:`solve_batch` of one problem, ``known (3,)``, start None or ``(6,)``: the fields of a
     :class:`Solution` without a batch axis, in one program."""

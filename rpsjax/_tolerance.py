@@ -35,6 +35,7 @@ from ._geometry import (
     read_json_object,
 )
 from ._lm import Status
+from ._programs import Kept, kept
 from ._solve import Solution
 
 
@@ -103,7 +104,7 @@ def _reshaped(a, shape):
     return a.reshape(shape) if isinstance(a, jax.core.Tracer) else batching.device_array(np.asarray(a).reshape(shape))
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "joints"))
+@kept(static_argnames=("problem", "joints"))
 def _sensitivity_flat(problem, pose, q, lam, converged, known, geometry, joints=True):
     """(B, 6, 22) and (B, 3, 3, 22) (or None) Jacobians (:func:`rpsjax._tangents.parameter_tangents`)."""
     slots = problem.pose_unknowns  # the pose's entries in u (None: a known variable, held)
@@ -250,7 +251,7 @@ def _metric(problem, x, geometry, a0, delta):
     return _displacement(sol.pose, geometry, a0, delta), sol.converged
 
 
-_metric_jit = jax.jit(_metric, static_argnames=("problem",))
+_metric_jit = Kept(_metric, static_argnames=("problem",))
 
 
 def _metric_and_gradient(problem, x, geometry, a0, delta, pose, q, lam, converged):
@@ -298,7 +299,7 @@ def displacement_metric(kind: str, x, geometry: Geometry):
     return functools.partial(_metric_jit, problem, x, geometry, _reference(problem, x, geometry))
 
 
-_metric_and_gradient_jit = jax.jit(_metric_and_gradient, static_argnames=("problem",))
+_metric_and_gradient_jit = Kept(_metric_and_gradient, static_argnames=("problem",))
 
 
 def displacement_gradient(kind: str, x, geometry: Geometry):
@@ -441,7 +442,7 @@ def _lanes(geometry: Geometry, delta, lanes: int) -> Geometry:
     return Geometry(**{f: jnp.broadcast_to(getattr(g, f), (lanes, 3)) for f in FIELDS})
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "starts", "lanes"))
+@kept(static_argnames=("problem", "starts", "lanes"))
 def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
     """The first-order search and the ascent's start: ``pose (6,)`` the geometry's own solution,
     ``jac (3, 3, 22)`` its joints' sensitivity. Returns the first-order maximum and its vertex,
@@ -476,7 +477,7 @@ def _search_start(problem, x, geometry, pose, box, jac, seed, starts, lanes):
     return jnp.max(values), first_delta, carry, _lanes(geometry, d, lanes)
 
 
-@functools.partial(jax.jit, static_argnames=("problem",))
+@kept(static_argnames=("problem",))
 def _ascent_step(problem, x, geometry, carry, pose, q, lam, status):
     """One step of the ascent: the metric and its gradient at ``z`` from the solves there
     (``(lanes,)`` problems), the best point so far (the start points, step 0, do not count), then

@@ -33,6 +33,7 @@ from . import _tangents as tangents
 from ._geometry import FIELDS, Geometry, add_errors
 from ._limits import LimitCheck, Limits, check_limits, limit_margins
 from ._lm import Status
+from ._programs import kept
 from ._tolerance import ToleranceSpec
 
 #: The inverse condition number below which a point counts as near a singularity.
@@ -70,7 +71,7 @@ class Workspace(NamedTuple):
         return tuple(len(a) for a in self.axes)
 
 
-@jax.jit
+@kept()
 def _direct_measure(u, converged, task, geometry):
     """``1 / cond_1`` of ``dq / d(z, psi, theta)`` ``(B,)`` at IDS solutions ``u (B, 9)`` (implicit
     derivatives; 0 where singular, not finite or not converged)."""

@@ -32,7 +32,7 @@ def compiled_solvers() -> int:
     compiles nothing new: the count before and after)."""
     from . import _solve as solve
 
-    return solve.solve_batch._cache_size()  # type: ignore[attr-defined]  # (jax.jit's count of its programs)
+    return solve.solve_batch.programs()
 
 
 def random_errors(rng, n: int | None = None, scale: float = 1.0, nominal: Geometry | None = None) -> Geometry:

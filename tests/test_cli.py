@@ -223,6 +223,48 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     assert out.stdout.strip() == "None"
 
 
+KEPT = """
+import json, sys
+import jax.monitoring
+import numpy as np
+traced = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, secs, fun_name=None, **kw: traced.append(fun_name) if event.endswith("jaxpr_trace_duration") else None)
+import rpsjax
+rpsjax.enable_compilation_cache(sys.argv[1])
+s = rpsjax.fds(1.9 + np.linspace(0.0, 0.2, 15).reshape(5, 3), rpsjax.Geometry.nominal())
+print(json.dumps({"pose": np.asarray(s.pose).tolist(), "traced": traced}))
+"""
+
+
+@pytest.mark.slow
+def test_a_later_process_loads_the_traced_solver_and_gets_the_same_numbers(tmp_path):
+    """With the compilation cache on, a process stores the solver it traced (rpsjax-programs/ in
+    the cache folder); the next process with the same shapes runs it without tracing the solver
+    and gets the same numbers, bit for bit."""
+    import json
+    import subprocess
+    import sys
+
+    script = tmp_path / "kept.py"
+    script.write_text(KEPT)
+    runs = [
+        json.loads(
+            subprocess.run(
+                [sys.executable, str(script), str(tmp_path / "cache")],
+                env=_clean_env(),
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        )
+        for _ in range(2)
+    ]
+    assert "solve_batch" in runs[0]["traced"] and "solve_batch" not in runs[1]["traced"]
+    assert len(list((tmp_path / "cache" / "rpsjax-programs").glob("solve_batch-*"))) == 1
+    assert runs[1]["pose"] == runs[0]["pose"]
+
+
 @pytest.mark.parametrize(
     "args",
     [

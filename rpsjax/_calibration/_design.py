@@ -11,7 +11,6 @@ at once (one batch), by projected Adam (optax) in coordinates scaled to the boun
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -24,6 +23,7 @@ from jax.typing import ArrayLike
 from .. import _measurements as meas
 from .._frames import Frames
 from .._geometry import STROKE, Geometry
+from .._programs import kept
 from .._solve import fds, ids
 from ._identifiability import identifiability
 from ._model import components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights
@@ -96,7 +96,7 @@ class _Index(NamedTuple):
     name: str  # one of INDICES
 
 
-@functools.partial(jax.jit, static_argnames=("index",))
+@kept(static_argnames=("index",))
 def _objective(y, held: _Held, index: _Index):
     """Log index per start ``(S,)`` of configurations ``lo + (hi - lo) y`` (``y (S, n, 3)`` in [0, 1]),
     and whether every configuration of the start is reachable."""
@@ -118,7 +118,7 @@ def _objective(y, held: _Held, index: _Index):
     return jnp.where(good, _log_index(s, index.name), -jnp.inf), good
 
 
-@functools.partial(jax.jit, static_argnames=("index",))
+@kept(static_argnames=("index",))
 def _gradient(y, held: _Held, index: _Index):
     """The gradient ``(S, n, 3)`` of the reachable starts' summed log index by ``y``."""
 

@@ -13,6 +13,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .._geometry import Geometry
 from .._lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
+from .._programs import Kept
 from .._solve import Solution, fds_start_pose
 from ._model import readings, readings_jacobian, row_geometry
 
@@ -243,7 +244,7 @@ def _fit(params, d: FitData, max_steps, measurement, targets, lanes: int = 64):
     return jax.tree_util.tree_map(lambda o, x: o.at[ids].set(x, mode="drop"), out, lanes_)
 
 
-fit = jax.jit(_fit, static_argnames=("measurement", "targets", "lanes"))
+fit = Kept(_fit, static_argnames=("measurement", "targets", "lanes"))
 
 
 @functools.lru_cache(maxsize=8)

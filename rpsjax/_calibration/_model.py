@@ -3,8 +3,6 @@ and their Jacobian at parameters ``params (C, P)``."""
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +12,7 @@ from .._batching import run_batched, two_sizes
 from .._frames import FRAME_NAMES, Frames
 from .._geometry import FIELDS, LENGTH_FIELDS, Geometry, parameters, with_parameters
 from .._geometry import NAMES as ERROR_NAMES
+from .._programs import kept
 from .._solve import fds
 from .._tolerance import sensitivity
 
@@ -126,7 +125,7 @@ def components(measurement, targets: int) -> int:
     return meas.kind(measurement).row_weights(None, 1.0, targets).shape[0]
 
 
-@functools.partial(jax.jit, static_argnames=("measurement", "targets"))
+@kept(static_argnames=("measurement", "targets"))
 def _evaluate(params, q, measured, nominal, measurement, targets):
     r, sol = readings(params, q, measured, nominal, measurement, targets)
     return r, readings_jacobian(params, q, measured, nominal, measurement, targets, sol), sol.converged

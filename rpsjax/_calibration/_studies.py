@@ -39,6 +39,7 @@ from .._files import json_text, write_text
 from .._frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from .._geometry import NAMES, Geometry, add_errors, parameters
 from .._lm import Status
+from .._programs import kept
 from .._solve import fds, ids
 from .._tolerance import ToleranceSpec
 from ._calibrate import calibrate
@@ -251,7 +252,7 @@ def _simulate(params, nominal, qb, z, noise, targets, measurement):
     return by_rows(fn, params, (qb, z), ((m,), (9,), ()))
 
 
-@functools.partial(jax.jit, static_argnames=("measurement",))
+@kept(static_argnames=("measurement",))
 def _simulate_rows(params, nominal, qb, z, noise, targets, measurement):
     g, fr, _ = unpack(params[:, :34], nominal, 0)
     sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
