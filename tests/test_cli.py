@@ -187,10 +187,27 @@ def _clean_env(**extra):
     return env
 
 
+#: A later process: an FDS of the row of test_cli_keeps_compiled_solvers_and_import_does_not with
+#: the compilation cache in argv[1]; prints the pose and the functions it traced.
+LATER = """
+import json, sys
+import jax.monitoring
+import numpy as np
+traced = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, secs, fun_name=None, **kw: traced.append(fun_name) if event.endswith("jaxpr_trace_duration") else None)
+import rpsjax
+rpsjax.enable_compilation_cache(sys.argv[1])
+s = rpsjax.fds(np.array([[1.9, 2.0, 2.1]]), rpsjax.Geometry.nominal())
+print(json.dumps({"pose": np.asarray(s.pose)[0].tolist(), "traced": traced}))
+"""
+
+
 @pytest.mark.slow
 def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
-    """The command stores compiled programs in RPSJAX_CACHE_DIR; --no-cache and RPSJAX_NO_CACHE
-    do not; importing rpsjax sets no cache folder."""
+    """The command stores compiled programs in RPSJAX_CACHE_DIR, and the traced solver; --no-cache
+    and RPSJAX_NO_CACHE do not; importing rpsjax sets no cache folder."""
+    import json
     import subprocess
     import sys
 
@@ -205,6 +222,16 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     )
     assert run(tmp_path / "on", tmp_path / "o.csv").returncode == 0
     assert len(list((tmp_path / "on").iterdir())) > 0
+    # The solver is kept traced too: a later process with the same shapes runs it without tracing
+    # it and gets the command's numbers bit for bit (the CSV holds every float's repr).
+    assert len(list((tmp_path / "on" / "rpsjax-programs").glob("_solve_one-*"))) == 1
+    later = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", LATER, str(tmp_path / "on")], env=_clean_env(), capture_output=True, text=True, check=True
+        ).stdout
+    )
+    assert "_solve_one" not in later["traced"] and "_solve_one_stored" in later["traced"]
+    assert later["pose"] == [float(v) for v in (tmp_path / "o.csv").read_text().splitlines()[1].split(",")[:6]]
     # The cache folder is made when the cache is turned on, before the outputs are checked: a
     # command stopped there by an output it cannot write (exit status 2, nothing compiled)
     # shows whether it was.
@@ -221,48 +248,6 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
         check=True,
     )
     assert out.stdout.strip() == "None"
-
-
-KEPT = """
-import json, sys
-import jax.monitoring
-import numpy as np
-traced = []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda event, secs, fun_name=None, **kw: traced.append(fun_name) if event.endswith("jaxpr_trace_duration") else None)
-import rpsjax
-rpsjax.enable_compilation_cache(sys.argv[1])
-s = rpsjax.fds(1.9 + np.linspace(0.0, 0.2, 15).reshape(5, 3), rpsjax.Geometry.nominal())
-print(json.dumps({"pose": np.asarray(s.pose).tolist(), "traced": traced}))
-"""
-
-
-@pytest.mark.slow
-def test_a_later_process_loads_the_traced_solver_and_gets_the_same_numbers(tmp_path):
-    """With the compilation cache on, a process stores the solver it traced (rpsjax-programs/ in
-    the cache folder); the next process with the same shapes runs it without tracing the solver
-    and gets the same numbers, bit for bit."""
-    import json
-    import subprocess
-    import sys
-
-    script = tmp_path / "kept.py"
-    script.write_text(KEPT)
-    runs = [
-        json.loads(
-            subprocess.run(
-                [sys.executable, str(script), str(tmp_path / "cache")],
-                env=_clean_env(),
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-        )
-        for _ in range(2)
-    ]
-    assert "solve_batch" in runs[0]["traced"] and "solve_batch" not in runs[1]["traced"]
-    assert len(list((tmp_path / "cache" / "rpsjax-programs").glob("solve_batch-*"))) == 1
-    assert runs[1]["pose"] == runs[0]["pose"]
 
 
 @pytest.mark.parametrize(
