@@ -22,8 +22,9 @@ for name, r in d["rows"].items():
     print(f"| `rpsjax {cmd}` ({what}) | {r['no_cache_s']:.1f} | {r['empty_cache_s']:.1f} | {r['warm_cache_s']:.1f} | {goal} |")
 first = d["first_call_no_cache_s"]
 print(
-    f"\nOf a warm run, {d['import_rpsjax_cli_s']:.1f} s is importing JAX and rpsjax; most of the rest is tracing "
-    "the solver in Python, which JAX does before it can look the program up in the cache. "
+    f"\nOf a warm run, {d['import_rpsjax_cli_s']:.1f} s is importing JAX and rpsjax; most of the rest is loading "
+    "the programs: the stored traced ones (`rpsjax-programs/` in the cache folder) lowered again, the compiled ones "
+    "read from the cache. "
     f"In Python, the first call on a new shape in a fresh process without the cache (the call alone): "
     f"`fds` {first['fds']:.1f} s, `ids` {first['ids']:.1f} s (target 3 s: "
     f"{'met' if max(first.values()) <= 3 else '**missed**'})."
