@@ -30,9 +30,10 @@ _SCALARS = (bool, int, float, complex)
 
 
 def _folder() -> str | None:
-    """The folder for kept programs: ``rpsjax-programs`` in JAX's compilation cache folder, if set."""
-    base = getattr(jax.config, "jax_compilation_cache_dir")  # (a flag the type stubs do not name)
-    return os.path.join(base, "rpsjax-programs") if base else None
+    """The folder for kept programs: ``rpsjax-programs`` in JAX's compilation cache folder, if set
+    (and jit is not disabled: then every call runs as the jitted function does, eagerly)."""
+    base = getattr(jax.config, "jax_compilation_cache_dir")  # (flags the type stubs do not name)
+    return os.path.join(base, "rpsjax-programs") if base and not getattr(jax.config, "jax_disable_jit") else None
 
 
 @functools.cache
