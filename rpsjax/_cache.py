@@ -26,8 +26,9 @@ def enable_compilation_cache(path: str | None = None, min_compile_seconds: float
 
     Programs that took at least ``min_compile_seconds`` to compile are stored, and rpsjax's larger
     programs are also kept traced (``rpsjax-programs/`` in the folder: a later process with the
-    same shapes skips tracing them). Call it before the first solve. A cache folder already configured for JAX (``JAX_COMPILATION_CACHE_DIR``)
-    is kept. Returns the folder in use, or None when it cannot be created (then nothing changes).
+    same shapes skips tracing them). Call it before the first solve. A cache folder already
+    configured for JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. Returns the folder in use, or None
+    when it cannot be created (then nothing changes).
     """
     current = getattr(jax.config, "jax_compilation_cache_dir")  # (a flag the type stubs do not name)
     if current and path is None:
