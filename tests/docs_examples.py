@@ -29,6 +29,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -129,14 +130,51 @@ def commands(body: str) -> list[tuple[str, str]]:
     return out
 
 
+#: Characters that make a command line more than one command with its arguments (bash runs it).
+SHELL = re.compile(r"[|&;<>()$`*?~]|^\w+=")
+
+
+def rpsjax_arguments(cmd: str) -> list[str] | None:
+    """The arguments of a plain ``rpsjax ...`` command line (no pipes, redirections, variables or
+    globs), else None."""
+    words = shlex.split(cmd.replace("\\\n", " "))
+    plain = words and words[0] == "rpsjax" and not any(SHELL.search(w) for w in words)
+    return words[1:] if plain else None
+
+
+def run_rpsjax(arguments: list[str]) -> tuple[int, str]:
+    """``rpsjax`` run in this process (its entry point: ``rpsjax.cli.main``), as a terminal of 100
+    columns would show it: ``(exit status, stdout then stderr)``. A page's commands thereby load
+    the programs its Python examples compiled, instead of a new process importing and loading them."""
+    from rpsjax.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    columns = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                status = main(arguments)
+            except SystemExit as e:  # (argparse's errors)
+                status = e.code if isinstance(e.code, int) else 1
+    finally:
+        os.environ.pop("COLUMNS") if columns is None else os.environ.update(COLUMNS=columns)
+    return status, out.getvalue() + err.getvalue()
+
+
 def run_console(block: Block, where: str) -> None:
-    """Run each command of a console block and compare its output."""
+    """Run each command of a console block and compare its output: a plain ``rpsjax`` command in
+    this process (:func:`run_rpsjax`), any other in bash."""
     env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""), "COLUMNS": "100"}
     for cmd, shown in commands(block.body):
-        done = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, timeout=600)
-        got = done.stdout + done.stderr
-        if done.returncode != 0:
-            raise AssertionError(f"{where}:{block.line}: $ {cmd}\nexit status {done.returncode}:\n{got}")
+        arguments = rpsjax_arguments(cmd)
+        if arguments is not None:
+            status, got = run_rpsjax(arguments)
+        else:
+            done = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, timeout=600)
+            status, got = done.returncode, done.stdout + done.stderr
+        if status != 0:
+            raise AssertionError(f"{where}:{block.line}: $ {cmd}\nexit status {status}:\n{got}")
         if not output_matches(shown, got):
             raise AssertionError(f"{where}:{block.line}: $ {cmd}\nshown:\n{shown}\nprinted:\n{got}")
 

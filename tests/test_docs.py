@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from docs_examples import ROOT, line_matches, output_matches, pages
+from docs_examples import ROOT, Block, line_matches, output_matches, pages, rpsjax_arguments, run_console
 
 
 def test_outputs_are_compared_to_their_printed_precision():
@@ -20,6 +20,22 @@ def test_outputs_are_compared_to_their_printed_precision():
     assert line_matches("0.12345678901234567", "0.12345678901234512")  # float64's rounding
     assert output_matches("a\n...\nd 1.5", "a\nb\nc\nd 1.46")
     assert not output_matches("a\nd", "a\nb\nd")
+
+
+def test_console_commands_are_checked_in_process_and_in_bash(tmp_path, monkeypatch):
+    """A plain ``rpsjax`` line runs in this process, any other in bash; in both a wrong output or
+    a failing command fails the page."""
+    assert rpsjax_arguments("rpsjax fds --input a.csv \\\n  --output b.csv") == ["fds", "--input", "a.csv", "--output", "b.csv"]
+    assert all(rpsjax_arguments(c) is None for c in ("rpsjax fds > x", "cut -f1 x | head", "X=1 rpsjax fds", "ls ~"))
+    monkeypatch.chdir(tmp_path)
+    shown = "$ rpsjax fds --input missing.csv\nrpsjax fds: missing.csv: cannot read: No such file or directory\n"
+    for text, failure in (
+        (shown, "exit status 2"),  # the message is the one shown, but the command failed
+        ("$ echo 1.3\n1.2\n", "shown:"),  # 1.3 is not 1.2 to the precision shown
+    ):
+        with pytest.raises(AssertionError, match=failure):
+            run_console(Block("console", text, 1), "page.md")
+    run_console(Block("console", "$ echo 1.21\n1.2\n", 1), "page.md")
 
 
 PAGES = [p for p in pages() if not p.startswith(os.path.join("docs", "howto"))]
