@@ -223,7 +223,7 @@ def _cmd(tmp_path, out, *extra):
 
 
 @pytest.mark.slow
-def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path):
+def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path, capsys):
     """Killed part way in a process with four (forced CPU) devices, resumed in a process with
     one: every float of results.json equals the uninterrupted in-process run's."""
     _cli_files(tmp_path)
@@ -232,8 +232,9 @@ def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(stu
     four = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     done = kill_at_first_checkpoint(_cmd(tmp_path, out, "--checkpoint-every", "0"), four, out / "state.npz")
     assert 1 <= done < SAMPLES // CHUNK
-    again = subprocess.run(_cmd(tmp_path, out), env=env, capture_output=True, text=True)
-    assert again.returncode == 2 and "--resume" in again.stderr
+    from rpsjax.cli import main
+
+    assert main(_cmd(tmp_path, out)[3:]) == 2 and "--resume" in capsys.readouterr().err  # (the command's checks, run here)
     done = subprocess.run(_cmd(tmp_path, out, "--resume"), env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     saved = json.loads((out / "results.json").read_text())

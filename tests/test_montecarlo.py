@@ -146,17 +146,19 @@ def _configurations(path):
 
 
 @pytest.mark.slow
-def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_path):
+def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_path, capsys):
+    from rpsjax.cli import main
+
     res, _ = run
     out = tmp_path / "killed"
     cmd, env = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
     done = kill_at_first_checkpoint(cmd, env, out / runs.STATE_FILE, timeout=240)
     assert 1 <= done < SAMPLES // CHUNK  # killed part way
     assert not (out / runs.RESULTS_FILE).exists()
-    # Without --resume the folder is refused; with it the run completes.
+    # Without --resume the folder is refused (the command's checks, run here); with it the run
+    # completes.
     cmd_resume, _ = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
-    again = subprocess.run(cmd_resume, env=env, capture_output=True, text=True)
-    assert again.returncode == 2 and "resume" in again.stderr
+    assert main(cmd_resume[3:]) == 2 and "resume" in capsys.readouterr().err
     done_run = subprocess.run(cmd_resume + ["--resume"], env=env, capture_output=True, text=True)
     assert done_run.returncode == 0, done_run.stderr
     assert _configurations(out) == res.to_json()["configurations"]  # exactly, every float
