@@ -158,7 +158,10 @@ def run_rpsjax(arguments: list[str]) -> tuple[int, str]:
             except SystemExit as e:  # (argparse's errors)
                 status = e.code if isinstance(e.code, int) else 1
     finally:
-        os.environ.pop("COLUMNS") if columns is None else os.environ.update(COLUMNS=columns)
+        if columns is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = columns
     return status, out.getvalue() + err.getvalue()
 
 
