@@ -157,9 +157,8 @@ def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_pa
     assert not (out / runs.RESULTS_FILE).exists()
     # Without --resume the folder is refused (the command's checks, run here); with it the run
     # completes.
-    cmd_resume, _ = _cli(inputs, out, "--keep-samples", "--checkpoint-every", "0")
-    assert main(cmd_resume[3:]) == 2 and "resume" in capsys.readouterr().err
-    done_run = subprocess.run(cmd_resume + ["--resume"], env=env, capture_output=True, text=True)
+    assert main(cmd[3:]) == 2 and "resume" in capsys.readouterr().err
+    done_run = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True)
     assert done_run.returncode == 0, done_run.stderr
     assert _configurations(out) == res.to_json()["configurations"]  # exactly, every float
 
