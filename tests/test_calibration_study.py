@@ -5,7 +5,6 @@ sets, with the index recomputed from a finite-difference Jacobian."""
 
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -224,19 +223,19 @@ def _cmd(tmp_path, out, *extra):
 
 @pytest.mark.slow
 def test_resume_after_a_kill_on_four_devices_gives_the_uninterrupted_numbers(study, tmp_path, capsys):
-    """Killed part way in a process with four (forced CPU) devices, resumed in a process with
-    one: every float of results.json equals the uninterrupted in-process run's."""
+    """Killed part way in a process with four (forced CPU) devices, resumed in this process (one
+    device): every float of results.json equals the uninterrupted in-process run's."""
     _cli_files(tmp_path)
     out = tmp_path / "run"
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))}
-    four = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))
+    four = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     done = kill_at_first_checkpoint(_cmd(tmp_path, out, "--checkpoint-every", "0"), four, out / "state.npz")
     assert 1 <= done < SAMPLES // CHUNK
     from rpsjax.cli import main
 
-    assert main(_cmd(tmp_path, out)[3:]) == 2 and "--resume" in capsys.readouterr().err  # (the command's checks, run here)
-    done = subprocess.run(_cmd(tmp_path, out, "--resume"), env=env, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    # The command's checks and the resumed run, here (the programs the study fixture loaded).
+    assert main(_cmd(tmp_path, out)[3:]) == 2 and "--resume" in capsys.readouterr().err
+    assert main(_cmd(tmp_path, out, "--resume")[3:]) == 0, capsys.readouterr().err
     saved = json.loads((out / "results.json").read_text())
     want = json.loads(json.dumps(study.to_json()))
     assert saved["validation"] == want["validation"] and saved["parameters"] == want["parameters"]

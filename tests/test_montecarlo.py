@@ -155,11 +155,10 @@ def test_resume_after_a_kill_gives_the_uninterrupted_numbers(run, inputs, tmp_pa
     done = kill_at_first_checkpoint(cmd, env, out / runs.STATE_FILE, timeout=240)
     assert 1 <= done < SAMPLES // CHUNK  # killed part way
     assert not (out / runs.RESULTS_FILE).exists()
-    # Without --resume the folder is refused (the command's checks, run here); with it the run
-    # completes.
+    # Without --resume the folder is refused; with it the run completes (the command run here,
+    # on the programs the run fixture loaded).
     assert main(cmd[3:]) == 2 and "resume" in capsys.readouterr().err
-    done_run = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True)
-    assert done_run.returncode == 0, done_run.stderr
+    assert main(cmd[3:] + ["--resume"]) == 0, capsys.readouterr().err
     assert _configurations(out) == res.to_json()["configurations"]  # exactly, every float
 
 
