@@ -77,11 +77,10 @@ def page_outcomes(request, tmp_path_factory):
 #: reordering the files by their number of tests) so that the two workers end together; the
 #: others follow in name order.
 LONGEST_FIRST = (
-    "test_multihost_calibration.py",
-    "test_calibration_study.py",
-    "test_docs_howto_calibration.py",
-    "test_docs_howto.py",
     "test_multihost.py",
+    "test_docs_howto_calibration.py",
+    "test_calibration_study.py",
+    "test_docs_howto.py",
 )
 
 
