@@ -197,9 +197,10 @@ traced = []
 jax.monitoring.register_event_duration_secs_listener(
     lambda event, secs, fun_name=None, **kw: traced.append(fun_name) if event.endswith("jaxpr_trace_duration") else None)
 import rpsjax
+on_import = jax.config.jax_compilation_cache_dir
 rpsjax.enable_compilation_cache(sys.argv[1])
 s = rpsjax.fds(np.array([[1.9, 2.0, 2.1]]), rpsjax.Geometry.nominal())
-print(json.dumps({"pose": np.asarray(s.pose)[0].tolist(), "traced": traced}))
+print(json.dumps({"pose": np.asarray(s.pose)[0].tolist(), "traced": traced, "on_import": on_import}))
 """
 
 
@@ -232,6 +233,7 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     )
     assert "_solve_one" not in later["traced"] and "_solve_one_stored" in later["traced"]
     assert later["pose"] == [float(v) for v in (tmp_path / "o.csv").read_text().splitlines()[1].split(",")[:6]]
+    assert later["on_import"] is None  # importing rpsjax turned no cache on
     # The cache folder is made when the cache is turned on, before the outputs are checked: a
     # command stopped there by an output it cannot write (exit status 2, nothing compiled)
     # shows whether it was.
@@ -240,14 +242,6 @@ def test_cli_keeps_compiled_solvers_and_import_does_not(tmp_path):
     assert run(tmp_path / "off", blocked, "--no-cache").returncode == 2
     assert run(tmp_path / "off_env", blocked, RPSJAX_NO_CACHE="1").returncode == 2
     assert not (tmp_path / "off").exists() and not (tmp_path / "off_env").exists()
-    out = subprocess.run(
-        [sys.executable, "-c", "import jax, rpsjax; print(jax.config.jax_compilation_cache_dir)"],
-        env=_clean_env(),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert out.stdout.strip() == "None"
 
 
 @pytest.mark.parametrize(
