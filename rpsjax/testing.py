@@ -150,21 +150,14 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
     from ._geometry import with_parameters
 
     theta0 = np.asarray(pack(geometry, frames))
-
-    def f(theta):
-        g = with_parameters(geometry, jnp.asarray(theta[:22]))
-        pose = measure(fds(jnp.asarray(q), g).pose, Frames(jnp.asarray(theta[22:28]), jnp.asarray(theta[28:34])))
-        return (np.asarray(a) for a in pose_matrix(np.asarray(pose)))
-
-    cols = []
-    for k in range(len(theta0)):
-        e = np.zeros_like(theta0)
-        e[k] = h
-        (r1, t1), (r0, t0) = f(theta0 + e), f(theta0 - e)
-        d = np.einsum("nij,nkj->nik", r1, r0)
-        w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
-        cols.append(np.concatenate([t1 - t0, w], -1).reshape(-1) / (2 * h))
-    return np.stack(cols, -1)
+    p = len(theta0)
+    thetas = np.concatenate([theta0 + h * np.eye(p), theta0 - h * np.eye(p)])  # (2P, P): +h, then -h
+    poses = np.stack([np.asarray(fds(jnp.asarray(q), with_parameters(geometry, jnp.asarray(th[:22]))).pose) for th in thetas])
+    # (the readings of every perturbation at once, in NumPy)
+    rot, t = pose_matrix(np.asarray(measure(poses, Frames(thetas[:, None, 22:28], thetas[:, None, 28:34]))))
+    d = np.einsum("cnij,cnkj->cnik", rot[:p], rot[p:])
+    w = 0.5 * np.stack([d[..., 2, 1] - d[..., 1, 2], d[..., 0, 2] - d[..., 2, 0], d[..., 1, 0] - d[..., 0, 1]], -1)
+    return (np.concatenate([t[:p] - t[p:], w], -1).reshape(p, -1) / (2 * h)).T
 
 
 # ---------------------------------------------------------------------------- NumPy reference model
