@@ -48,12 +48,14 @@ def _release_programs_after_each_file():
     programs and give the freed memory back to the system: a worker runs many files, each
     compiling its own programs, and kept they grew two workers past this machine's memory. Below
     that the next file reuses the programs (and traces) it shares with the last; after a release
-    it loads them from the persistent compilation cache."""
+    it loads them from the persistent compilation cache. Below it nothing is collected: a full
+    collection of a worker's heap after every file adds up over the suite."""
     yield
-    _return_freed_memory()
     if _resident_bytes() >= RELEASE_AT_BYTES:
-        jax.clear_caches()
-        _return_freed_memory()
+        _return_freed_memory()  # what the file freed, given back first: it may be enough
+        if _resident_bytes() >= RELEASE_AT_BYTES:
+            jax.clear_caches()
+            _return_freed_memory()
 
 
 def _return_freed_memory():
