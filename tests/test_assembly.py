@@ -17,7 +17,8 @@ N = 40
 
 
 def _multistart(g, q, starts, seed):
-    """Every solution scipy's LM finds from ``starts`` random revolute angles (the 3 distance equations)."""
+    """Every solution scipy's LM finds from ``starts`` random revolute angles (the 3 distance equations,
+    with their Jacobian written out)."""
 
     legs = [testing.numpy_leg(g, i) for i in range(3)]  # (b_i, frame, axis): all but Rz(lam) fixed
 
@@ -33,9 +34,22 @@ def _multistart(g, q, starts, seed):
         p = [point(i, lam[i]) for i in range(3)]
         return np.array([np.linalg.norm(p[i] - p[j]) - s for (i, j), s in zip(pairs, side)])
 
+    def turn(i, lam):  # d point(i, lam) / d lam: d Rz(lam) / d lam = Rz(lam + pi/2) without its z row
+        b, frame, axis = legs[i]
+        return frame @ (np.diag([1.0, 1.0, 0.0]) @ testing.numpy_rotation(lam + np.pi / 2, "z") @ axis) * (q[i] + g["dq"][i])
+
+    def jac(lam):
+        p = [point(i, lam[i]) for i in range(3)]
+        d = [turn(i, lam[i]) for i in range(3)]
+        out = np.zeros((3, 3))
+        for k, (i, j) in enumerate(pairs):
+            u = (p[i] - p[j]) / np.linalg.norm(p[i] - p[j])
+            out[k, i], out[k, j] = u @ d[i], -(u @ d[j])
+        return out
+
     found = []
     for x0 in np.random.default_rng(seed).uniform(-np.pi, np.pi, (starts, 3)):
-        r = least_squares(res, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        r = least_squares(res, x0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
         if np.max(np.abs(r.fun)) < 1e-11:
             lam = np.angle(np.exp(1j * r.x))
             if not any(_gap(lam, f) < 1e-6 for f in found):
