@@ -12,6 +12,7 @@ from scipy.optimize import least_squares
 import rpsjax
 from rpsjax import _batching as batching
 from rpsjax import _kinematics as kin
+from rpsjax import testing
 
 
 @pytest.fixture(scope="module")
@@ -49,13 +50,16 @@ def test_round_trip_with_random_errors(batch):
 
 
 def _scipy_solve(kind, known, g, u0):
+    """scipy's LM on the 9 loop equations as the NumPy reference model writes them; ``g`` a
+    :func:`rpsjax.testing.numpy_geometry`."""
+
     def fun(u):
         if kind == "ids":
             pose = np.array([u[0], u[1], *known, u[2]])
             q, lam = u[3:6], u[6:9]
         else:
             pose, q, lam = u[:6], known, u[6:9]
-        return np.asarray(rpsjax.loop_residual(pose, q, lam, g))
+        return testing.numpy_loop(pose, q, lam, g)
 
     return least_squares(fun, u0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000).x
 
@@ -68,11 +72,12 @@ def test_agrees_with_scipy_least_squares(batch, kind):
         g = take(geom, i)
         pose0 = np.asarray(rpsjax.ids_ideal(task[i], g).pose)  # scipy's own start: the ideal model
         q0, lam0 = (np.asarray(x) for x in kin.leg_variables(pose0, g))
+        gd = testing.numpy_geometry(g)
         if kind == "ids":
-            u = _scipy_solve("ids", task[i], g, np.concatenate([pose0[[0, 1, 5]], q0, lam0]))
+            u = _scipy_solve("ids", task[i], gd, np.concatenate([pose0[[0, 1, 5]], q0, lam0]))
             mine = np.concatenate([ref_sol.pose[i, [0, 1, 5]], ref_sol.q[i], ref_sol.lam[i]])
         else:
-            u = _scipy_solve("fds", np.asarray(sol.q[i]), g, np.concatenate([pose0, lam0]))
+            u = _scipy_solve("fds", np.asarray(sol.q[i]), gd, np.concatenate([pose0, lam0]))
             mine = np.concatenate([ref_sol.pose[i], ref_sol.lam[i]])
         np.testing.assert_allclose(mine, u, atol=1e-10, rtol=0)
 
@@ -127,7 +132,7 @@ def test_straggler_reports_stationary_point():
             np.asarray(kin.leg_variables(rpsjax.fds_start_pose(np.asarray(STRAGGLER_Q), g), g)[1]),
         ]
     )
-    u = _scipy_solve("fds", np.asarray(STRAGGLER_Q), g, u0)
+    u = _scipy_solve("fds", np.asarray(STRAGGLER_Q), testing.numpy_geometry(g), u0)
     res = np.asarray(rpsjax.loop_residual(u[:6], np.asarray(STRAGGLER_Q), u[6:], g))
     assert np.max(np.abs(res)) > 1e-6
 
