@@ -35,7 +35,7 @@ def _multistart(g, q, starts, seed):
         return np.array([np.linalg.norm(p[i] - p[j]) - s for (i, j), s in zip(pairs, side)])
 
     def turn(i, lam):  # d point(i, lam) / d lam: d Rz(lam) / d lam = Rz(lam + pi/2) without its z row
-        b, frame, axis = legs[i]
+        _, frame, axis = legs[i]
         return frame @ (np.diag([1.0, 1.0, 0.0]) @ testing.numpy_rotation(lam + np.pi / 2, "z") @ axis) * (q[i] + g["dq"][i])
 
     def jac(lam):
