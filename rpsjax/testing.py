@@ -153,7 +153,7 @@ def fd_identification_jacobian(q, geometry: Geometry, frames: Frames, h: float =
     p = len(theta0)
     thetas = np.concatenate([theta0 + h * np.eye(p), theta0 - h * np.eye(p)])  # (2P, P): +h, then -h
     poses = np.stack([np.asarray(fds(jnp.asarray(q), with_parameters(geometry, jnp.asarray(th[:22]))).pose) for th in thetas])
-    # (the readings of every perturbation at once, in NumPy)
+    # (the readings of every perturbation in one call, from NumPy arrays)
     rot, t = pose_matrix(np.asarray(measure(poses, Frames(thetas[:, None, 22:28], thetas[:, None, 28:34]))))
     d = np.einsum("cnij,cnkj->cnik", rot[:p], rot[p:])
     w = 0.5 * np.stack([d[..., 2, 1] - d[..., 1, 2], d[..., 0, 2] - d[..., 2, 0], d[..., 1, 0] - d[..., 0, 1]], -1)
