@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import FIELDS, Geometry
+from ._programs import jit
 
 
 def flatten(v, batch_shape, size):
@@ -190,7 +191,7 @@ def _cut(args, lo, m, size):
     return jax.tree_util.tree_map(piece, args, is_leaf=lambda x: x is None)
 
 
-@functools.partial(jax.jit, static_argnames=("n", "shapes"))
+@functools.partial(jit, static_argnames=("n", "shapes"))
 def _rows(arrays, n, shapes):
     """The first ``n`` rows of each array, reshaped to ``shapes``: a small program per batch shape."""
     return tuple(a[:n].reshape(shape) for a, shape in zip(arrays, shapes))
@@ -241,7 +242,7 @@ def reshaped(arrays, batch_shape):
     return _reshape_all(tuple(arrays), tuple(tuple(batch_shape) + a.shape for a in arrays))
 
 
-@functools.partial(jax.jit, static_argnames=("shapes",))
+@functools.partial(jit, static_argnames=("shapes",))
 def _reshape_all(arrays, shapes):
     return tuple(a.reshape(shape) for a, shape in zip(arrays, shapes))
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._programs import jit
+
 MIN_SIZE = 256  # elements of ``like`` below which nothing is stored
 
 
@@ -78,7 +80,7 @@ def cos_sin_each(*xs):
 
 
 @jax.custom_jvp
-@jax.jit  # one dispatch when called eagerly
+@jit  # one dispatch when called eagerly
 def _cos_sin(x):
     c, s = _poly_cos_sin(x)
     # A conditional's outputs are stored (see :func:`stored`), and the patch rarely runs.
@@ -156,7 +158,7 @@ def arctan2(y, x):
 
 
 @jax.custom_jvp
-@jax.jit
+@jit
 def _arctan2(y, x):
     a = _poly_arctan2(y, x)
     return jax.lax.cond(jnp.any(~(jnp.isfinite(x) & jnp.isfinite(y))), _patch_arctan2, lambda y, x, a: a, y, x, a)

@@ -15,7 +15,6 @@ import functools
 import math
 from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -23,6 +22,7 @@ from . import _kinematics as kin
 from . import _vec as vec
 from ._files import json_text, write_text
 from ._geometry import Geometry, read_json_object
+from ._programs import jit
 
 #: The per-leg limits (three numbers each) and the one shared by the legs.
 PER_LEG = ("q_min", "q_max", "lam_min", "lam_max", "cone")
@@ -155,7 +155,7 @@ def check_limits(solution: Any, geometry: Geometry, limits: Limits) -> LimitChec
     return LimitCheck(limits.names(), margins, binding, inside)
 
 
-@jax.jit
+@jit
 def limit_margins(pose, q, lam, status, geometry, values, joints=None):
     """:func:`check_limits` on arrays, for use inside a program: margins ``(..., K)``, the binding
     index and inside, for limits ``values`` (:meth:`Limits.values`; None: not given). ``joints``:

@@ -39,6 +39,7 @@ from . import _tolerance as tol
 from ._files import json_text, save_npz, write_text
 from ._geometry import Geometry, add_errors
 from ._lm import Status
+from ._programs import jit
 from ._runs import RESULTS_FILE, ChunkedRun, RunSettings, chunk_size, gather_function, run_settings, version
 
 #: The 15 signed error components whose mean and covariance are accumulated.
@@ -235,7 +236,7 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
         w = _counted(status, valid, usable)
         return place_stats(*centred(e, w), mags, w, status, valid, bins)
 
-    errors_sharded = jax.jit(
+    errors_sharded = jit(
         jax.shard_map(
             errors,
             mesh=mesh,
@@ -244,7 +245,7 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
             check_vma=False,
         )
     )
-    stats_sharded = jax.jit(
+    stats_sharded = jit(
         jax.shard_map(
             stats,
             mesh=mesh,
@@ -253,9 +254,7 @@ def _chunk_fn(kind, chunk, max_steps, keep, devices, normal):
             check_vma=False,
         )
     )
-    indices = jax.jit(
-        lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=jax.sharding.NamedSharding(mesh, shard)
-    )
+    indices = jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=jax.sharding.NamedSharding(mesh, shard))
 
     def run(start, n_valid, key, bound, sigma, x, geometry, reference, usable):
         index = indices(start)
@@ -511,7 +510,7 @@ def _configurations(kind, q, task, geometry):
 
 
 #: The spherical joints as one program (called eagerly, each of their operations would dispatch alone).
-_joints = jax.jit(kin.spherical_joints)
+_joints = jit(kin.spherical_joints)
 
 
 def _nominal(kind, x, geometry, spec, max_steps):

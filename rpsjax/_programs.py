@@ -1,5 +1,11 @@
-"""Programs kept across processes: a jitted function whose traced and lowered programs are
+"""How rpsjax compiles its programs: :func:`jit` (``jax.jit`` with rpsjax's compiler options),
+and programs kept across processes: a jitted function whose traced and lowered programs are
 stored (``jax.export``) beside JAX's persistent compilation cache.
+
+On the CPU, XLA compiles rpsjax's programs with its loop emitters rather than its MLIR fusion
+emitters (:data:`CPU_OPTIONS`): rpsjax's programs are hundreds of small fusions inside while
+loops, which the loop emitters compile in markedly less time, and they run as fast
+(``benchmarks/bench_compile.py`` measures both in one process).
 
 The compilation cache lets a later process skip compiling a program; it still traces the
 Python function and lowers it to find the cache entry, which for rpsjax's larger programs takes
@@ -20,13 +26,70 @@ import inspect
 import os
 import pickle
 import sys
+from collections.abc import Callable
 
 import jax
 import numpy as np
 
+#: XLA options of rpsjax's programs on the CPU (module docstring); none where its XLA lacks them.
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
 #: Lowered programs a process keeps in memory (each with its compiled program), per function.
 MAX_KEPT = 64
 _SCALARS = (bool, int, float, complex)
+
+
+_top_level: Callable[[], bool] | None  # whether a call is made at the top level, not in another's trace
+try:
+    from jax._src.core import trace_state_clean as _top_level
+except ImportError:  # (a JAX without it: XLA's own options everywhere)
+    _top_level = None
+
+
+@functools.cache
+def compiler_options() -> dict | None:
+    """The compiler options of rpsjax's programs on the default backend: :data:`CPU_OPTIONS` on a
+    CPU whose XLA accepts them (tried once on a one-element program), else None (XLA's own)."""
+    if _top_level is None or jax.default_backend() != "cpu":
+        return None
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(np.float32(0)).compile()
+    except Exception:  # (an XLA without the option: "No such compile option")
+        return None
+    return dict(CPU_OPTIONS)
+
+
+class jit:  # noqa: N801  (named as the function it stands for)
+    """``jax.jit(fn, **kwargs)``, compiled with :func:`compiler_options` when called at the top level
+    (JAX takes compiler options only there; inside another function's trace it is that
+    program's part). The options are settled at the first top-level call, once the backend is
+    known, not at import. Its attributes (``lower``, ``trace``) are the jitted function's."""
+
+    def __init__(self, fn, **kwargs):
+        self._fn, self._kwargs = fn, kwargs
+        self._plain, self._top = jax.jit(fn, **kwargs), None
+        functools.update_wrapper(self, fn)
+
+    def _jitted(self):
+        if _top_level is None or not _top_level():
+            return self._plain
+        if self._top is None:
+            options = compiler_options()
+            self._top = self._plain if options is None else jax.jit(self._fn, compiler_options=options, **self._kwargs)
+        return self._top
+
+    def __call__(self, *args, **kwargs):
+        return self._jitted()(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._jitted(), name)
+
+    def _cache_size(self) -> int:
+        """Programs compiled for the function in this process (``jax.jit``'s count of its own)."""
+        own = [self._plain] + ([self._top] if self._top not in (None, self._plain) else [])
+        return sum(j._cache_size() for j in own)
 
 
 def _folder() -> str | None:
@@ -87,15 +150,15 @@ def _runner(exported, name: str):
         return exported.call(*leaves)
 
     run.__name__ = run.__qualname__ = f"{name}_stored"
-    return jax.jit(run)
+    return jax.jit(run, compiler_options=compiler_options())
 
 
 class Kept:
-    """``jax.jit(fn, static_argnames=static_argnames)`` whose programs are kept across processes
+    """:func:`jit` of ``fn`` with ``static_argnames`` whose programs are kept across processes
     (module docstring). Its attributes (``trace``, ``lower``) are the jitted function's."""
 
     def __init__(self, fn, static_argnames: tuple[str, ...] = ()):
-        self._jitted = jax.jit(fn, static_argnames=static_argnames)
+        self._jitted = jit(fn, static_argnames=static_argnames)
         self._static = frozenset(static_argnames)
         self._signature = inspect.signature(fn)
         self._params = tuple(self._signature.parameters)
@@ -112,7 +175,7 @@ class Kept:
 
     def programs(self) -> int:
         """How many programs this process holds for the function (kept and jitted)."""
-        return sum(1 for v in self._memory.values() if v) + self._jitted._cache_size()  # type: ignore[attr-defined]  # (jax.jit's count of its programs)
+        return sum(1 for v in self._memory.values() if v) + self._jitted._cache_size()
 
     def _split(self, args, kwargs):
         """``(static arguments, the others)`` of a call, each a tuple in the function's order."""

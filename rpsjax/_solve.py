@@ -23,7 +23,7 @@ from ._batching import as_batch, device_array, one_problem, prepare, reshaped, r
 from ._fusion import arctan2, cos_sin, cos_sin_each, stored
 from ._geometry import Geometry
 from ._lm import Status, dense_jacobian, forward_jacobian, least_squares
-from ._programs import kept
+from ._programs import jit, kept
 from ._tangents import Elimination, batch_last, tangent_solve
 
 DEFAULT_MAX_STEPS = 100
@@ -733,7 +733,7 @@ def ids_ideal(task: ArrayLike, geometry: Geometry) -> Solution:
     )
 
 
-@jax.jit
+@jit
 def _ids_ideal_flat(task, geometry):
     """:func:`ids_ideal` on a flat batch: pose, q, lam, status, the extended loop residual, and
     the iterations (0) and condition numbers (NaN) of a closed form."""

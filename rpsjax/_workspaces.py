@@ -33,7 +33,7 @@ from . import _tangents as tangents
 from ._geometry import FIELDS, Geometry, add_errors
 from ._limits import LimitCheck, Limits, check_limits, limit_margins
 from ._lm import Status
-from ._programs import kept
+from ._programs import jit, kept
 from ._tolerance import ToleranceSpec
 
 #: The inverse condition number below which a point counts as near a singularity.
@@ -309,8 +309,8 @@ def _chunk_fn(problem, chunk, max_steps, devices, normal):
         inside = _inside(problem, jnp.tile(known, (n, 1)), g, values, threshold, max_steps).reshape(n, m)
         return (inside & (index < n_valid)[:, None]).sum(0, dtype=jnp.int32)[None]
 
-    counted = jax.jit(jax.shard_map(count, mesh=mesh, in_specs=(shard,) + (rep,) * 8, out_specs=shard, check_vma=False))
-    indices = jax.jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=NamedSharding(mesh, shard))
+    counted = jit(jax.shard_map(count, mesh=mesh, in_specs=(shard,) + (rep,) * 8, out_specs=shard, check_vma=False))
+    indices = jit(lambda start: start + jnp.arange(chunk, dtype=jnp.int32), out_shardings=NamedSharding(mesh, shard))
     return lambda start, *args: counted(indices(start), *args)
 
 

@@ -12,7 +12,6 @@ import time
 import matplotlib
 
 matplotlib.use("Agg")
-import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker as mticker  # noqa: E402
 import numpy as np  # noqa: E402
@@ -20,6 +19,7 @@ import numpy as np  # noqa: E402
 from . import _kinematics as kin  # noqa: E402
 from . import study  # noqa: E402
 from ._files import save_figure, write_text  # noqa: E402
+from ._programs import jit  # noqa: E402
 from ._report import study_summary  # noqa: E402
 
 
@@ -158,7 +158,7 @@ def fig5a(out, case2) -> str:
     return path
 
 
-@jax.jit
+@jit
 def _base_and_axes(geometry):
     """The base points ``B_i`` and the revolute axes ``(3, 3)`` of one geometry."""
     return kin.base_points(geometry), kin.revolute_frames(geometry)[:, :, 2]

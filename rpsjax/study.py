@@ -15,6 +15,7 @@ import numpy as np
 
 from . import _kinematics as kin
 from ._geometry import ERROR_ANGLE, ERROR_LENGTH, FIELDS, LENGTH_FIELDS, WORKSPACE_TILT_DEG, WORKSPACE_Z, Geometry, paper_case2
+from ._programs import jit
 from ._solve import fds, ids, ids_ideal
 
 #: The swept parameters in the paper's order. A sweep varies the *error* of the field (for the
@@ -107,7 +108,7 @@ def sweep_rows(all_sweeps, points):
     return (np.asarray(q), {f: np.asarray(v) for f, v in base.items()}, np.asarray(mask), np.asarray(s))
 
 
-@jax.jit
+@jit
 def solve_sweep_rows(q, base, mask, s):
     """Joints A (M, 3, 3), their derivative dA/ds (M, 3, 3), the solve status (M,) and the pose (M, 6)."""
     nominal = Geometry.nominal()
@@ -166,7 +167,7 @@ def _sweeps_and_case2(points):
     return out, dict(pose=pose[-1], joints=a[-1])
 
 
-@jax.jit
+@jit
 def _displacement(pose, pose_ref, geometry):
     """The joint metric between two poses ``(N, 6)`` of one geometry ``(N,)`` (m)."""
     return kin.joint_displacement(kin.spherical_joints(pose, geometry), kin.spherical_joints(pose_ref, geometry))

@@ -185,7 +185,10 @@ def test_batch_equals_one_by_one(problems):
         one = rpsjax.fds_all(q[k][None], rpsjax.Geometry(**testing.numpy_geometry(g, k)))
         n = int(a.count[k])
         assert int(one.count[0]) == n
-        np.testing.assert_allclose(np.asarray(one.pose[0, :n]), np.asarray(a.pose[k, :n]), atol=1e-12, rtol=0)
+        single, batched = np.asarray(one.pose[0, :n]), np.asarray(a.pose[k, :n])
+        np.testing.assert_allclose(single[:, :3], batched[:, :3], atol=1e-12, rtol=0)
+        # the angles as angles: a mode with phi at pi may come out as -pi when rounding differs
+        assert _gap(single[:, 3:], batched[:, 3:]) <= 1e-12
         assert int(one.working[0]) == int(a.working[k])
 
 

@@ -13,7 +13,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .._geometry import Geometry
 from .._lm import RUNNING, Status, accepted, damping_update, gain_ratio, initial_damping
-from .._programs import Kept
+from .._programs import Kept, jit
 from .._solve import Solution, fds_start_pose
 from ._model import readings, readings_jacobian, row_geometry
 
@@ -254,7 +254,7 @@ def _sharded(devices: tuple, measurement, targets, lanes: int):
     shard, rep = PartitionSpec("calibrations"), PartitionSpec()
     d_spec = FitData._make([shard] * len(FitData._fields))._replace(nominal=rep, scale=rep)  # type: ignore[arg-type]  # (of specs)
     body = functools.partial(_fit, measurement=measurement, targets=targets, lanes=lanes)
-    return jax.jit(
+    return jit(
         jax.shard_map(
             lambda params, d, steps: body(params, d, steps),
             mesh=mesh,

@@ -39,7 +39,7 @@ from .._files import json_text, write_text
 from .._frames import INSTRUMENT_BOX, Frames, measure, pose_matrix
 from .._geometry import NAMES, Geometry, add_errors, parameters
 from .._lm import Status
-from .._programs import kept
+from .._programs import jit, kept
 from .._solve import fds, ids
 from .._tolerance import ToleranceSpec
 from ._calibrate import calibrate
@@ -225,7 +225,7 @@ def results_csv(result: CalibrationStudy) -> str:
 # ---------------------------------------------------------------------------- one chunk
 
 
-@functools.partial(jax.jit, static_argnames=("n_meas",))
+@functools.partial(jit, static_argnames=("n_meas",))
 def _draws(key, index, bound, sigma, n_meas):
     """Per sample: errors ``(n, 22)``, frames ``(n, 6)`` twice (uniform in the instrument box)
     and standard normal noise draws ``(n, n_meas, 6)``."""
@@ -318,8 +318,8 @@ def _compensated_linear(s, reading):
     return np.stack([s[..., 2, 2], axis], -1)
 
 
-_moments = jax.jit(mc.moment_stats)
-_magnitudes = jax.jit(mc.magnitudes)
+_moments = jit(mc.moment_stats)
+_magnitudes = jit(mc.magnitudes)
 
 
 def _equivalent_truth(params_true, params0, qb, readings, nominal, measurement, n_targets, held, prior_w):
