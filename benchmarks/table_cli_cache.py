@@ -5,7 +5,12 @@ import os
 
 with open(os.path.join(os.path.dirname(__file__), "results", "cli_cache_cpu.json")) as f:
     d = json.load(f)
-TARGETS = {"fds, 5 rows": (None, 1.5), "tolerance, one configuration": (10, 3), "study, the paper's": (25, 10)}
+TARGETS = {
+    "fds, 5 rows": (None, 1.5),
+    "tolerance, one configuration": (10, 3),
+    "calibrate, 40 pose rows": (10, 3),
+    "study, the paper's": (25, 10),
+}
 print(f"`{d['command']}` ({d['cpu_cores']} cores; wall seconds of a fresh process, medians):\n")
 print("| command | `--no-cache` | empty cache (filled) | warm cache | target (no cache / warm) |")
 print("|---|---|---|---|---|")

@@ -4,8 +4,8 @@ stored (``jax.export``) beside JAX's persistent compilation cache.
 
 On the CPU, XLA compiles rpsjax's programs with its loop emitters rather than its MLIR fusion
 emitters (:data:`CPU_OPTIONS`): rpsjax's programs are hundreds of small fusions inside while
-loops, which the loop emitters compile in markedly less time, and they run as fast
-(``benchmarks/bench_compile.py`` measures both in one process).
+loops, which the loop emitters compile in less time; the calibration loop also runs faster,
+the solves somewhat slower (``benchmarks/bench_compile.py`` measures both in one process).
 
 The compilation cache lets a later process skip compiling a program; it still traces the
 Python function and lowers it to find the cache entry, which for rpsjax's larger programs takes
