@@ -150,7 +150,7 @@ def _runner(exported, name: str):
         return exported.call(*leaves)
 
     run.__name__ = run.__qualname__ = f"{name}_stored"
-    return jax.jit(run, compiler_options=compiler_options())
+    return jit(run)
 
 
 class Kept:

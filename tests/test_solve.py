@@ -91,6 +91,16 @@ def test_batch_equals_one_by_one(batch):
         assert int(one.iterations) == int(sol.iterations[i])
 
 
+def test_a_solve_of_constants_inside_a_callers_jit(batch):
+    """With the compilation cache on (as in the suite) a solve of concrete inputs runs rpsjax's
+    kept program; inside a caller's jit that program becomes part of the caller's, which takes
+    no compiler options of rpsjax's own."""
+    task, geom, sol = batch
+    one = take(geom, 0)
+    inside = jax.jit(lambda s: rpsjax.ids(task[0], one).pose * s)(1.0)
+    np.testing.assert_allclose(inside, sol.pose[0], atol=1e-14, rtol=0)
+
+
 def test_broadcasting_and_shapes(nominal):
     q = np.full((2, 5, 3), 1.9)
     g = random_errors(np.random.default_rng(3), 5)
