@@ -47,7 +47,7 @@ def _fit_program(q, measured, **options):
     calls = []
     kept = _fit.fit
 
-    def record(params, d, max_steps, measurement, targets, lanes=64):
+    def record(params, d, max_steps, measurement, targets, lanes):  # (as fit_on calls it)
         calls.append(((params, d, max_steps), {"measurement": measurement, "targets": targets, "lanes": lanes}))
         return kept(params, d, max_steps, measurement, targets, lanes)
 
