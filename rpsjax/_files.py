@@ -103,12 +103,13 @@ def write_text(path, text: str) -> None:
     write_bytes(path, text.encode())
 
 
-def save_npz(path, **arrays) -> None:
-    """``numpy.savez_compressed`` to ``path``, atomically."""
+def save_npz(path, arrays: dict, compressed: bool = True) -> None:
+    """``arrays`` (name: array) as ``.npz`` to ``path``, atomically; ``compressed`` False for a
+    file rewritten often (a run's checkpoint: compressing its histograms costs more than writing them)."""
     import numpy as np
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     write_bytes(path, buf.getvalue())
 
 

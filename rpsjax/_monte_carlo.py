@@ -538,7 +538,7 @@ def _collector(state: ChunkedRun, ndev: int, samples_out: str | None):
             delta, e, status = (np.asarray(a) for a in raw)  # e, status place-major
             delta, e, status = delta[:n_here], e.transpose(2, 0, 1)[:n_here], status.T[:n_here]
             path = os.path.join(samples_out, "samples", f"chunk_{i:06d}.npz")
-            save_npz(path, errors=delta, pose_joint_errors=e, status=status)
+            save_npz(path, {"errors": delta, "pose_joint_errors": e, "status": status})
 
     return collect
 

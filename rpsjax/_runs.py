@@ -171,7 +171,9 @@ class ChunkedRun:
 
     def save(self, done_chunks) -> None:
         if self.state_path and self.writer:
-            save_npz(self.state_path, digest=np.array(self.digest), done=np.array(done_chunks), **self.totals)
+            save_npz(
+                self.state_path, {"digest": np.array(self.digest), "done": np.array(done_chunks), **self.totals}, compressed=False
+            )
 
     def run(self, dispatch, collect) -> dict:
         """``dispatch(i)`` starts chunk ``i`` (JAX dispatches asynchronously: the next chunk runs

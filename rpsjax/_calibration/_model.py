@@ -128,17 +128,19 @@ def components(measurement, targets: int) -> int:
 @kept(static_argnames=("measurement", "targets"))
 def _evaluate(params, q, measured, nominal, measurement, targets):
     r, sol = readings(params, q, measured, nominal, measurement, targets)
-    return r, readings_jacobian(params, q, measured, nominal, measurement, targets, sol), sol.converged
+    jac = readings_jacobian(params, q, measured, nominal, measurement, targets, sol)
+    return r, jac, sol.converged, sol.pose
 
 
-def evaluate(params, q, measured, nominal, measurement, targets):
+def evaluate(params, q, measured, nominal, measurement, targets, poses: bool = False):
     """Residuals ``(C, N, m)`` (:func:`readings`), their Jacobian ``(C, N, m, P)``
     (:func:`readings_jacobian`) and reachability ``(C, N)`` at parameters ``params (C, P)``,
-    configuration by configuration (:func:`by_rows`)."""
+    configuration by configuration (:func:`by_rows`); with ``poses``, also the FDS poses ``(C, N, 6)``."""
     measurement = meas.kind(measurement)  # (one static value per kind: "pose" and POSE would compile twice)
     m = components(measurement, targets)
     fn = lambda th, qq, mm: _evaluate(th, qq, mm, nominal, measurement, targets)  # noqa: E731
-    return by_rows(fn, params, (q, measured), ((m,), (m, params.shape[-1]), ()))
+    out = by_rows(fn, params, (q, measured), ((m,), (m, params.shape[-1]), (), (6,)))
+    return out if poses else out[:3]
 
 
 def row_weights(measurement, sigma, length, targets):

@@ -259,10 +259,17 @@ def _simulate_rows(params, nominal, qb, z, noise, targets, measurement):
     kind = meas.kind(measurement)
     out = kind.noisy(kind.model(sol.pose, Frames(fr.base[:, None, :], fr.platform[:, None, :]), targets), z, noise)
     out = out.reshape(out.shape[:2] + (-1,))
-    a = kin.spherical_joints(sol.pose, jax.tree_util.tree_map(lambda x: x[:, None, :], g))  # (n, N, 3, 3)
+    return jnp.where(sol.converged[..., None], out, 0.0), _world_joints(params, nominal, sol.pose), sol.converged
+
+
+@jit
+def _world_joints(params, nominal, pose):
+    """The spherical joint centres in {W} ``(n, N, 9)`` (m) of the models ``params (n, P)`` at
+    their poses ``(n, N, 6)``."""
+    g, fr, _ = unpack(params[:, :34], nominal, 0)
+    a = kin.spherical_joints(pose, jax.tree_util.tree_map(lambda x: x[:, None, :], g))  # (n, N, 3, 3)
     rot, t = pose_matrix(fr.base)
-    joints = (jnp.einsum("nij,nvkj->nvki", rot, a) + t[:, None, None, :]).reshape(a.shape[:2] + (9,))
-    return jnp.where(sol.converged[..., None], out, 0.0), joints, sol.converged
+    return (jnp.einsum("nij,nvkj->nvki", rot, a) + t[:, None, None, :]).reshape(a.shape[:2] + (9,))
 
 
 def _validation_errors(params, params_true, qv, nominal, measurement):
@@ -274,10 +281,9 @@ def _validation_errors(params, params_true, qv, nominal, measurement):
     params, params_true = (jnp.asarray(a)[:, :34] for a in (params, params_true))
     zero = jnp.zeros(qb.shape[:2] + (6,), params.dtype)
     reading, joints_t, ok_t = _simulate(params_true, nominal, qb, zero, jnp.zeros(2), None, "pose")
-    _, joints_i, _ = _simulate(params, nominal, qb, zero, jnp.zeros(2), None, "pose")
-    r, jac, ok = evaluate(params, qb, reading, nominal, "pose", 0)
+    r, jac, ok, pose = evaluate(params, qb, reading, nominal, "pose", 0, poses=True)
     both = ok & ok_t
-    e = jnp.concatenate([r, joints_i - joints_t], -1)
+    e = jnp.concatenate([r, _world_joints(params, nominal, pose) - joints_t], -1)
     return jnp.where(both[..., None], e, 0.0), both, jac, reading
 
 
@@ -292,17 +298,32 @@ def _compensated_errors(params, params_true, reading, nominal):
     identified model ``params (n, P)``; the true machine's FDS at the commands, read by its
     instrument. Signed ``(dz, dn) (n, V, 4)``, magnitudes ``(|dz|, axis angle) (n, V, 2)``, and
     where both solves succeeded ``(n, V)``."""
-    per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
-    g, fr, _ = unpack(jnp.asarray(params)[:, :34], nominal, 0)
-    g_t, fr_t, _ = unpack(jnp.asarray(params_true)[:, :34], nominal, 0)
+    g, fr, g_t, fr_t = _per_sample_models(jnp.asarray(params), jnp.asarray(params_true), nominal)
     target = jnp.asarray(reading)[..., 2:5]
-    c = compensate(target, per(g), per(fr))
-    sol = fds(c.q, per(g_t))
-    landed = measure(sol.pose, per(fr_t))
+    c = compensate(target, g, fr)
+    sol = fds(c.q, g_t)
+    return _landing_errors(sol.pose, fr_t, target, (c.status == Status.CONVERGED) & sol.converged)
+
+
+@jit
+def _per_sample_models(params, params_true, nominal):
+    """The identified and the true geometry and frames of ``params``, ``params_true (n, P)``,
+    each leaf ``(n, 1, ...)`` (one per sample, over the validation configurations)."""
+    per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
+    g, fr, _ = unpack(params[:, :34], nominal, 0)
+    g_t, fr_t, _ = unpack(params_true[:, :34], nominal, 0)
+    return per(g), per(fr), per(g_t), per(fr_t)
+
+
+@jit
+def _landing_errors(pose, frames, target, ok):
+    """Where the true machine's tool landed (its FDS ``pose (n, V, 6)`` read by its instrument
+    ``frames``) against ``target (n, V, 3)``: signed ``(dz, dn)``, magnitudes ``(|dz|, axis
+    angle)``, both zero where not ``ok (n, V)``, and ``ok``."""
+    landed = measure(pose, frames)
     dn = [a - b for a, b in zip(_tool_axis(landed[..., 3], landed[..., 4]), _tool_axis(target[..., 1], target[..., 2]))]
     e = jnp.stack([landed[..., 2] - target[..., 0], *dn], -1)
     angle = 2.0 * jnp.arcsin(jnp.minimum(0.5 * jnp.sqrt(dn[0] ** 2 + dn[1] ** 2 + dn[2] ** 2), 1.0))
-    ok = (c.status == Status.CONVERGED) & sol.converged
     return jnp.where(ok[..., None], e, 0.0), jnp.where(ok[..., None], jnp.stack([jnp.abs(e[..., 0]), angle], -1), 0.0), ok
 
 
