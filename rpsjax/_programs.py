@@ -26,6 +26,7 @@ import inspect
 import os
 import pickle
 import sys
+import threading
 from collections.abc import Callable
 
 import jax
@@ -168,6 +169,7 @@ class Kept:
         self._dynamic_names = tuple(self._params[i] for i in self._dynamic_at)
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory: dict = {}
+        self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
 
     def __getattr__(self, name):
@@ -196,12 +198,13 @@ class Kept:
         if None in signature:
             return self._jitted(*args, **kwargs)
         key = (statics, tree, signature, _settings())
-        entry = self._memory.get(key)
-        if entry is None:
-            entry = self._load_or_export(folder, key, leaves)
-            if len(self._memory) >= MAX_KEPT:
-                self._memory.pop(next(iter(self._memory)))
-            self._memory[key] = entry
+        with self._lock:  # (a calibration study calls some functions from two threads)
+            entry = self._memory.get(key)
+            if entry is None:
+                entry = self._load_or_export(folder, key, leaves)
+                if len(self._memory) >= MAX_KEPT:
+                    self._memory.pop(next(iter(self._memory)))
+                self._memory[key] = entry
         if not entry:
             return self._jitted(*args, **kwargs)
         call, out_tree = entry

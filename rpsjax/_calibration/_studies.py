@@ -18,6 +18,7 @@ progress bar.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import os
 import warnings
@@ -630,11 +631,17 @@ def _calibrated(plan: _Plan, readings) -> _Fitted:
     return _Fitted(*(np.asarray(a) for a in plan.gather((res.parameters, res.status, res.rms_after, res.covariance))))
 
 
-def _collect(plan: _Plan, key, totals: dict, i) -> None:
-    """Simulate (from the study's random ``key``), calibrate and validate chunk ``i``, folding its
+def _simulated_and_calibrated(plan: _Plan, key, i) -> tuple:
+    """Chunk ``i``'s samples simulated from the study's random ``key`` (:func:`_chunk_readings`)
+    and calibrated (:func:`_calibrated`)."""
+    readings = _chunk_readings(plan, key, i)
+    return readings, _calibrated(plan, readings[3])
+
+
+def _collect(plan: _Plan, totals: dict, chunk_readings: tuple, res: _Fitted) -> None:
+    """Validate a chunk's calibrations ``res`` of its samples ``chunk_readings``, folding its
     moments into ``totals``."""
-    valid, true_params, nominal_params, readings, reach = _chunk_readings(plan, key, i)
-    res = _calibrated(plan, readings)
+    valid, true_params, nominal_params, readings, reach = chunk_readings
     status, chunk, ok = res.status, plan.chunk, jnp.asarray(valid)
     used = valid & (status == Status.CONVERGED) & reach.all(-1)
     no_codes = jnp.zeros((chunk, 1), jnp.int32)
@@ -721,7 +728,14 @@ def calibration_study(
     blank, config = _empty(len(validation), len(plan.names)), _config(plan, seed)
     state = runs.ChunkedRun(run, config, blank, samples=samples, chunk=plan.chunk, label=_LABEL)
     key = jax.random.PRNGKey(seed)
-    totals = state.run(lambda i: i, lambda i, _: _collect(plan, key, state.totals, i))
+    # The next chunk is simulated and calibrated in a second thread while this one is validated:
+    # the calibration loop leaves part of the CPU idle, and so does the host's share of the validation.
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rpsjax-study")
+    try:
+        start = lambda i: pool.submit(_simulated_and_calibrated, plan, key, i)  # noqa: E731
+        totals = state.run(start, lambda i, started: _collect(plan, state.totals, *started.result()))
+    finally:
+        pool.shutdown(cancel_futures=True)
     result = _study_result(totals, samples, seed, q, validation, task, plan.names, plan.free_mask, _settings(plan))
     if run.out and state.writer:
         write_text(os.path.join(run.out, runs.RESULTS_FILE), json_text(result.to_json(), indent=1))
