@@ -716,7 +716,10 @@ def calibration_study(
         reports beside the sampled spread is the mean of what the calibrations report (with a
         prior, the posterior): it matches the spread where the prior's std is the spec's.
 
-    Each sample is fitted with the linear loss (the simulated readings have no outliers).
+    Each sample is fitted with the linear loss (the simulated readings have no outliers). The
+    next chunk is simulated and calibrated in a second thread while a chunk is validated (JAX's
+    thread-local settings, such as a ``jax.default_device`` context, do not reach it: use
+    ``run.devices``).
     """
     prior = prior_spec(prior)
     q, noise, targets = _checked_arguments(spec, nominal, q, noise, samples, measurement, targets)
