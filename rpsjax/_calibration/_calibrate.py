@@ -3,6 +3,7 @@ the (reweighted) fits and the posterior covariance."""
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -16,6 +17,7 @@ from .. import _measurements as meas
 from .._frames import Frames
 from .._geometry import Geometry
 from .._measurements import PLAUSIBLE_ANGLE, PLAUSIBLE_POSITION
+from .._programs import jit
 from .._tolerance import PAPER_SPEC, ToleranceSpec
 from ._fit import FitData, FitState, fit_on
 from ._identifiability import RANK_RTOL, Identifiability, analyse, beyond_box
@@ -165,7 +167,21 @@ def _start(nominal, frames: Frames, targets, c):
     base = np.broadcast_to(np.asarray(frames.base, float), (c, 6))
     plat = np.broadcast_to(np.asarray(frames.platform, float), (c, 6))
     tg = None if targets is None else np.broadcast_to(targets, (c,) + np.shape(targets))
-    return np.asarray(pack(nominal, Frames(jnp.asarray(base), jnp.asarray(plat)), tg))
+    return np.asarray(_packed(nominal, Frames(base, plat), tg))
+
+
+#: :func:`pack` compiled: the start is one small program, not a dozen eager operations.
+_packed = jit(pack)
+
+
+@functools.partial(jit, static_argnames=("targets", "batch"))
+def _identified_models(params, nominal, targets: int, batch: tuple):
+    """The geometry, frames and targets (or None) of ``params (C, P)`` (:func:`unpack`), with the
+    batch shape ``batch``."""
+    g, fr, tg = unpack(params, nominal, targets)
+    shaped = lambda a, tail: jnp.reshape(a, batch + tail)  # noqa: E731
+    frames = Frames(shaped(fr.base, (6,)), shaped(fr.platform, (6,)))
+    return jax.tree_util.tree_map(lambda a: shaped(a, (3,)), g), frames, None if tg is None else shaped(tg, (targets, 3))
 
 
 def _triangular(jw, free_mask, extra, block: int = 128):
@@ -291,19 +307,20 @@ class _Batch(NamedTuple):
         """The jitted fit from ``params (C, P)`` (``steps = 0``: the model at ``params``, every row
         used, no weights but ``w``), as NumPy arrays."""
         c, n, m, p = self.shape
-        d = FitData(
-            self.q,
-            self.measured,
-            self.nominal,
-            jnp.ones((c, n), bool) if reachable is None else jnp.asarray(reachable),
-            jnp.asarray(np.broadcast_to(self.w, (c, n, m)) if sw is None else sw),
-            jnp.asarray(self.scale),
-            jnp.ones((c, p)) if free_f is None else jnp.asarray(free_f),
-            jnp.zeros((c, p, p)) if null is None else jnp.asarray(null),
-            jnp.asarray(self.prior_mean),
-            jnp.zeros((c, p)) if prior_w is None else jnp.asarray(np.broadcast_to(prior_w, (c, p))),
+        host = (
+            np.ones((c, n), bool) if reachable is None else np.asarray(reachable),
+            np.broadcast_to(self.w, (c, n, m)) if sw is None else np.asarray(sw),
+            self.scale,
+            np.ones((c, p)) if free_f is None else np.asarray(free_f),
+            np.zeros((c, p, p)) if null is None else np.asarray(null),
+            self.prior_mean,
+            np.zeros((c, p)) if prior_w is None else np.broadcast_to(prior_w, (c, p)),
+            np.asarray(params),
         )
-        out = fit_on(self.devices, jnp.asarray(params), d, steps, self.kind, self.targets)
+        # (the host's arrays in one transfer: a jnp.asarray or jnp.ones of each is a small program)
+        *rest, start = jax.device_put(host)
+        d = FitData(self.q, self.measured, self.nominal, *rest)
+        out = fit_on(self.devices, start, d, steps, self.kind, self.targets)
         return jax.tree_util.tree_map(np.asarray, out)
 
 
@@ -320,7 +337,8 @@ def _batch(q, measured, nominal, frames, kind, targets, sigma, devices) -> tuple
     mean = _start(nominal, frames or Frames.identity(), targets, qf.shape[0])  # the prior's: the nominal geometry
     w = row_weights(kind, sigma, length, k)
     scale = parameter_scale(names, length)
-    return _Batch(jnp.asarray(qf), jnp.asarray(mf), nominal, kind, k, names, length, scale, w, mean, tuple(devices or ())), batch
+    q_dev, m_dev = jax.device_put((np.asarray(qf), np.asarray(mf)))
+    return _Batch(q_dev, m_dev, nominal, kind, k, names, length, scale, w, mean, tuple(devices or ())), batch
 
 
 def _starting_parameters(b: _Batch, frames: Frames | None, targets) -> np.ndarray:
@@ -376,13 +394,13 @@ def _result(b: _Batch, batch, params0, start: FitState, out: FitState, fit_info,
     cov = _posterior_covariance(out.jw, free_mask, prior_rows, b.scale)
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
     _warn_undetermined(std, cov, box, b.names, prior is not None)
-    g, fr, tg = unpack(jnp.asarray(params), b.nominal, b.targets)
+    g, fr, tg = _identified_models(np.asarray(params), b.nominal, b.targets, tuple(batch))
     shape = lambda a, tail: np.asarray(a).reshape(batch + tail)  # noqa: E731
     return Calibration(
         names=b.names,
-        geometry=jax.tree_util.tree_map(lambda a: jnp.reshape(a, batch + (3,)), g),
-        frames=Frames(jnp.reshape(fr.base, batch + (6,)), jnp.reshape(fr.platform, batch + (6,))),
-        targets=None if tg is None else jnp.reshape(tg, batch + (b.targets, 3)),
+        geometry=g,
+        frames=fr,
+        targets=tg,
         parameters=shape(params, (p,)),
         start=shape(params0, (p,)),
         covariance=shape(cov, (p, p)),
