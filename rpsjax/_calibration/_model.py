@@ -62,14 +62,19 @@ def unpack(params, nominal: Geometry, targets: int = 0):
 def residual_of_pose(params, measured, nominal, measurement, targets):
     """The readings' residual ``fn(pose, *args)``, its Jacobians ``jac(pose, *args)`` and ``args``
     (the frames or targets of each calibration, and the readings)."""
-    _, fr, tg = unpack(params, nominal, targets)
-    frames = Frames(fr.base[:, None, :], fr.platform[:, None, :])  # one per calibration, over N
-    return meas.kind(measurement).residual(frames, None if tg is None else tg[:, None], measured)
+    tg = unpack(params, nominal, targets)[2]
+    return meas.kind(measurement).residual(row_frames(params), None if tg is None else tg[:, None], measured)
 
 
 def row_geometry(params, nominal):
     """The geometry of each calibration, leaves ``(C, 1, 3)`` (one per calibration, over N)."""
     return jax.tree_util.tree_map(lambda a: a[:, None, :], unpack(params, nominal)[0])
+
+
+def row_frames(params):
+    """The measurement frames of each calibration, leaves ``(C, 1, 6)`` (one per calibration, over N)."""
+    n = len(ERROR_NAMES)
+    return Frames(params[:, None, n : n + 6], params[:, None, n + 6 : n + 12])
 
 
 def readings(params, q, measured, nominal, measurement, targets, start=None):

@@ -45,7 +45,19 @@ from .._solve import fds, ids
 from .._tolerance import ToleranceSpec
 from ._calibrate import calibrate
 from ._identifiability import RANK_RTOL, identifiability
-from ._model import by_rows, components, evaluate, length_scale, pack, parameter_names, parameter_scale, row_weights, unpack
+from ._model import (
+    by_rows,
+    components,
+    evaluate,
+    length_scale,
+    pack,
+    parameter_names,
+    parameter_scale,
+    row_frames,
+    row_geometry,
+    row_weights,
+    unpack,
+)
 from ._prior import prior_precision, prior_spec
 
 #: The 15 signed validation errors: the reading's position (m) and rotation vector (rad) in
@@ -255,10 +267,9 @@ def _simulate(params, nominal, qb, z, noise, targets, measurement):
 
 @kept(static_argnames=("measurement",))
 def _simulate_rows(params, nominal, qb, z, noise, targets, measurement):
-    g, fr, _ = unpack(params[:, :34], nominal, 0)
-    sol = fds(qb, jax.tree_util.tree_map(lambda a: a[:, None, :], g))
+    sol = fds(qb, row_geometry(params, nominal))
     kind = meas.kind(measurement)
-    out = kind.noisy(kind.model(sol.pose, Frames(fr.base[:, None, :], fr.platform[:, None, :]), targets), z, noise)
+    out = kind.noisy(kind.model(sol.pose, row_frames(params), targets), z, noise)
     out = out.reshape(out.shape[:2] + (-1,))
     return jnp.where(sol.converged[..., None], out, 0.0), _world_joints(params, nominal, sol.pose), sol.converged
 
@@ -267,9 +278,8 @@ def _simulate_rows(params, nominal, qb, z, noise, targets, measurement):
 def _world_joints(params, nominal, pose):
     """The spherical joint centres in {W} ``(n, N, 9)`` (m) of the models ``params (n, P)`` at
     their poses ``(n, N, 6)``."""
-    g, fr, _ = unpack(params[:, :34], nominal, 0)
-    a = kin.spherical_joints(pose, jax.tree_util.tree_map(lambda x: x[:, None, :], g))  # (n, N, 3, 3)
-    rot, t = pose_matrix(fr.base)
+    a = kin.spherical_joints(pose, row_geometry(params, nominal))  # (n, N, 3, 3)
+    rot, t = pose_matrix(unpack(params, nominal)[1].base)
     return (jnp.einsum("nij,nvkj->nvki", rot, a) + t[:, None, None, :]).reshape(a.shape[:2] + (9,))
 
 
@@ -310,10 +320,7 @@ def _compensated_errors(params, params_true, reading, nominal):
 def _per_sample_models(params, params_true, nominal):
     """The identified and the true geometry and frames of ``params``, ``params_true (n, P)``,
     each leaf ``(n, 1, ...)`` (one per sample, over the validation configurations)."""
-    per = lambda t: jax.tree_util.tree_map(lambda a: a[:, None, :], t)  # noqa: E731
-    g, fr, _ = unpack(params[:, :34], nominal, 0)
-    g_t, fr_t, _ = unpack(params_true[:, :34], nominal, 0)
-    return per(g), per(fr), per(g_t), per(fr_t)
+    return row_geometry(params, nominal), row_frames(params), row_geometry(params_true, nominal), row_frames(params_true)
 
 
 @jit
